@@ -1,0 +1,1 @@
+"""`rapid bench …` benchmarks: each module exposes `register(subparsers)`."""

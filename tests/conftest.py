@@ -1,0 +1,18 @@
+"""Shared test helpers: where the shared fixtures live, and skips with a clear reason when they are absent."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED = REPO_ROOT.parent / "shared"
+DP_FIXTURES = SHARED / "fixtures" / "diffusion_planner"
+OFFICIAL_FEATURES = SHARED / "fixtures" / "official_features"
+
+
+def require_path(path: Path) -> Path:
+    """Skip the calling test (with the reason) when a shared fixture is not beside the repository."""
+    if not path.exists():
+        pytest.skip(f"shared fixture {path} is absent (expected ../shared beside the repository)")
+    return path
