@@ -16,6 +16,7 @@ COMMAND_MODULES: List[str] = [
 
 # Modules that register a `rapid bench <what>` benchmark.
 BENCH_MODULES: List[str] = [
+    "rapid_planner.benchmarks.features",
 ]
 
 
