@@ -207,6 +207,19 @@ def test_lanes_sorted_by_closest_baseline_point_and_capped():
     assert lane_ids_in_features(f, lanes) == ["near2", "long5"]
 
 
+def test_lane_distance_ties_break_by_polygon_distance_then_lanes_before_connectors():
+    # A lane ending at (0, 5) and a connector starting there: both have their closest vertex 5 m from the ego.
+    conn = straight_lane("C", (0.0, 5.0), (20.0, 5.0), connector=True)
+    lane = straight_lane("L", (-20.0, 5.0), (0.0, 5.0))
+    # Equal polygon distances (3.25 m): map order, lanes before connectors, whatever the Scene's list order.
+    f = build_features(make_scene(lanes=[conn, lane]))
+    assert f["lanes"][0, 0, 0] == pytest.approx(-20.0) and f["lanes"][1, 0, 0] == pytest.approx(0.0)
+    # A 12 m wide connector polygon contains the ego (distance 0 < 3.25): the connector comes first.
+    wide = straight_lane("C", (0.0, 5.0), (20.0, 5.0), connector=True, width=12.0)
+    f = build_features(make_scene(lanes=[lane, wide]))
+    assert f["lanes"][0, 0, 0] == pytest.approx(0.0) and f["lanes"][1, 0, 0] == pytest.approx(-20.0)
+
+
 def test_lane_resampling_offsets_and_frame():
     # Ego at (10, 20) heading π/2. A lane along global +y from (10, 25) to (10, 63) with unevenly spaced vertices:
     # in the ego frame it runs along +x from 5 to 43 at y = 0 → 20 points 2 m apart.
