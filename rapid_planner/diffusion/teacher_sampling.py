@@ -12,12 +12,13 @@ from __future__ import annotations
 
 from typing import Callable, Optional
 
-from torch import Tensor
 import torch
+from torch import Tensor
 
 from rapid_planner.diffusion.grids import time_grid
 from rapid_planner.diffusion.samplers import Callback, sample_dpmpp_multistep
 from rapid_planner.diffusion.schedule import DEFAULT_SCHEDULE, VPSchedule
+
 
 def official_logsnr_grid(schedule: VPSchedule, steps: int, t_start: float, t_end: float, device=None) -> Tensor:
     """The official solver's log-SNR grid: uniform in λ between λ(t_start) and λ(t_end) as the official code computes
