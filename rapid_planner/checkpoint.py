@@ -142,6 +142,7 @@ def safe_torch_load(path: PathLike) -> Any:
         text = str(e)
         if "Weights only load failed" in text:
             detail = next((line.strip() for line in text.splitlines() if "Unsupported" in line), text.splitlines()[0])
+            detail = detail.split(" was not an allowed global")[0].replace("WeightsUnpickler error: ", "")
             raise CheckpointError(
                 f"{path}: refusing to load: the file holds Python objects other than tensors and plain containers, "
                 f"which would need full (arbitrary-code) unpickling; only weights_only loading is allowed. "
@@ -149,14 +150,16 @@ def safe_torch_load(path: PathLike) -> Any:
             ) from None
         raise CheckpointError(f"{path}: not a torch checkpoint or corrupted ({text.splitlines()[0]})") from None
     except (RuntimeError, EOFError, OSError, ValueError, KeyError, IndexError) as e:
-        first = str(e).splitlines()[0] if str(e) else type(e).__name__
-        raise CheckpointError(f"{path}: truncated, corrupted or not a torch checkpoint ({first})") from None
+        first = str(e).splitlines()[0].split(". This is an internal")[0] if str(e) else ""
+        raise CheckpointError(
+            f"{path}: truncated, corrupted or not a torch checkpoint ({type(e).__name__}{': ' + first if first else ''})"
+        ) from None
 
 
 # ---------------------------------------------------------------------------------------------------- state dicts
 def _listing(keys: Sequence[str]) -> str:
     shown = ", ".join(repr(k) for k in list(keys)[:_LIST_AT_MOST])
-    more = f", ... ({len(keys)} in all)" if len(keys) > _LIST_AT_MOST else f" ({len(keys)})"
+    more = f", ... ({len(keys)} in all)" if len(keys) > _LIST_AT_MOST else ""
     return f"[{shown}{more}]"
 
 
