@@ -151,6 +151,12 @@ class Scene:
     log_name: str = ""  # source log, "" when not from a log
     token: str = ""  # lidar_pc / scenario token of the current frame, "" when unknown
     iteration: int = 0  # simulation iteration index of the current frame
+    scenario_token: str = ""  # token of the scenario (its anchor lidar_pc), "" when unknown
+    scenario_type: str = ""  # scenario type (nuPlan tag name or 'unknown'), "" when unknown
+    traffic_lights: Dict[str, TrafficLight] = field(default_factory=dict)  # every lane connector id with a status
+    route_roadblock_ids_raw: List[str] = field(default_factory=list)  # the scenario's route before correction
+    ego_future: Optional[EgoHistory] = None  # expert ego states after the current frame (if the builder was asked)
+    agents_future: Optional[Agents] = None  # the `agents` (same rows / track ids) after the current frame, if asked
 
     @property
     def timestamp_us(self) -> int:
