@@ -17,6 +17,7 @@ COMMAND_MODULES: List[str] = [
 # Modules that register a `rapid bench <what>` benchmark.
 BENCH_MODULES: List[str] = [
     "rapid_planner.benchmarks.features",
+    "rapid_planner.benchmarks.teacher",
 ]
 
 
