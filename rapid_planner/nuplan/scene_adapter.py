@@ -1,0 +1,263 @@
+"""nuplan-devkit `PlannerInput` + `PlannerInitialization` → the same `Scene` the devkit-free reader builds.
+
+Every devkit import is lazy (inside functions), so importing this module never needs nuplan-devkit.
+
+Mapping (devkit v1.2.2 objects → `rapid_planner.data.scene`):
+- ego: the history buffer's `EgoState`s (rear axle, body-frame rear-axle velocity / acceleration, yaw rate, tire
+  steering angle, time);
+- agents: vehicles / pedestrians / bicycles of every buffer observation, ordered by first appearance (within a frame
+  in `TrackedObjects` order); boxes are centres, velocities global; static objects: those of the current observation;
+- traffic lights: `traffic_light_data` (red over green over yellow when a connector repeats);
+- route: `PlannerInitialization.route_roadblock_ids`, corrected with the current ego pose by the same
+  `rapid_planner.data.route.correct_route`, run on the devkit map API through `DevkitMapGraph`; goal: `mission_goal`;
+- map: `get_proximal_map_objects` (a square of half size `map_half_size_m`) for lanes and lane connectors, car parks,
+  crosswalks, intersections and stop lines; roadblock polygons of the selected lanes and of the route.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from rapid_planner.data.errors import NuPlanDataError
+from rapid_planner.data.route import correct_route
+from rapid_planner.data.scene import (
+    Agents,
+    EgoHistory,
+    MapContext,
+    MapLane,
+    Scene,
+    StaticObjects,
+    StaticObjectType,
+    TrafficLight,
+)
+
+# reader layer names (used by `route.correct_route`) → devkit SemanticMapLayer names
+_LAYER_NAMES = {"lane_groups_polygons": "ROADBLOCK", "lane_group_connectors": "ROADBLOCK_CONNECTOR"}
+_STATIC_NAMES = {"CZONE_SIGN": StaticObjectType.CZONE_SIGN, "BARRIER": StaticObjectType.BARRIER,
+                 "TRAFFIC_CONE": StaticObjectType.TRAFFIC_CONE, "GENERIC_OBJECT": StaticObjectType.GENERIC_OBJECT}
+_AGENT_NAMES = {"VEHICLE": 0, "PEDESTRIAN": 1, "BICYCLE": 2}
+_LIGHT_RANK = {TrafficLight.RED: 3, TrafficLight.GREEN: 2, TrafficLight.YELLOW: 1, TrafficLight.UNKNOWN: 0}
+
+
+@dataclass
+class SceneAdapterConfig:
+    """How the adapter cuts the map and corrects the route (defaults equal the reader's `SceneBuilderConfig`)."""
+
+    map_half_size_m: float = 120.0  # [m] half side of the map square around the ego
+    correct_route: bool = True  # apply the official route correction with the current ego pose
+    route_search_depth_backward: int = 15  # BFS depth of the backward route search
+    route_search_depth_forward: int = 30  # BFS depth of the forward route search
+
+
+def _xy(points) -> np.ndarray:
+    array = np.array([[p.x, p.y] for p in points], dtype=np.float64).reshape(-1, 2)
+    array.flags.writeable = False
+    return array
+
+
+def _coords(geometry) -> np.ndarray:
+    import shapely
+
+    if geometry.geom_type == "Polygon":
+        geometry = geometry.exterior
+    array = np.array(shapely.get_coordinates(geometry), dtype=np.float64)
+    array.flags.writeable = False
+    return array
+
+
+class DevkitMapGraph:
+    """The roadblock-graph queries `route.correct_route` needs, answered by a devkit `AbstractMap`."""
+
+    def __init__(self, map_api: Any) -> None:
+        from nuplan.common.maps.maps_datatypes import SemanticMapLayer
+
+        self.map_api = map_api
+        self.path = f"<devkit map {getattr(map_api, 'map_name', '?')}>"
+        self._layer = SemanticMapLayer
+        self._blocks: Dict[str, Any] = {}
+
+    def _block(self, block_id: str):
+        if block_id not in self._blocks:
+            block = self.map_api.get_map_object(block_id, self._layer.ROADBLOCK)
+            self._blocks[block_id] = block or self.map_api.get_map_object(block_id, self._layer.ROADBLOCK_CONNECTOR)
+        return self._blocks[block_id]
+
+    def has_roadblock(self, block_id: str) -> bool:
+        return self._block(block_id) is not None
+
+    def is_roadblock_connector(self, block_id: str) -> bool:
+        return self.map_api.get_map_object(block_id, self._layer.ROADBLOCK) is None and self.has_roadblock(block_id)
+
+    def block_polygon(self, block_id: str):
+        return self._block(block_id).polygon
+
+    def block_interior(self, block_id: str) -> List[str]:
+        return [edge.id for edge in self._block(block_id).interior_edges]
+
+    def block_outgoing(self, block_id: str) -> List[str]:
+        return [edge.id for edge in self._block(block_id).outgoing_edges]
+
+    def block_incoming(self, block_id: str) -> List[str]:
+        return [edge.id for edge in self._block(block_id).incoming_edges]
+
+    def box_query(self, layer: str, x: float, y: float, half_size: float) -> List[str]:
+        from nuplan.common.actor_state.state_representation import Point2D
+
+        semantic = getattr(self._layer, _LAYER_NAMES[layer])
+        objects = self.map_api.get_proximal_map_objects(Point2D(x, y), half_size, [semantic])[semantic]
+        return [obj.id for obj in objects]
+
+    def nearest(self, layer: str, x: float, y: float) -> Tuple[Optional[str], Optional[float]]:
+        from nuplan.common.actor_state.state_representation import Point2D
+
+        semantic = getattr(self._layer, _LAYER_NAMES[layer])
+        block_id, distance = self.map_api.get_distance_to_nearest_map_object(Point2D(x, y), semantic)
+        return (None, None) if block_id is None else (str(block_id), float(distance))
+
+    def baseline(self, lane_id: str, is_connector: bool) -> np.ndarray:
+        layer = self._layer.LANE_CONNECTOR if is_connector else self._layer.LANE
+        return _coords(self.map_api.get_map_object(lane_id, layer).baseline_path.linestring)
+
+
+class SceneAdapter:
+    """Builds `Scene`s from devkit planner inputs; keeps per-map caches between steps.
+
+    :param initialization: the planner initialization (route, mission goal, map API).
+    :param config: map size and route-correction settings.
+    """
+
+    def __init__(self, initialization: Any, config: Optional[SceneAdapterConfig] = None) -> None:
+        self.initialization = initialization
+        self.config = config or SceneAdapterConfig()
+        self.map_api = initialization.map_api
+        self.graph = DevkitMapGraph(self.map_api)
+        self.route_raw: List[str] = [str(i) for i in initialization.route_roadblock_ids]
+        goal = initialization.mission_goal
+        self.goal = None if goal is None else np.array([goal.x, goal.y, goal.heading], dtype=np.float64)
+        self._lanes: Dict[str, MapLane] = {}
+
+    # --------------------------------------------------------------------------------------------------- map
+    def _lane(self, obj: Any, is_connector: bool) -> MapLane:
+        lane = self._lanes.get(obj.id)
+        if lane is None:
+            left = right = None
+            if not is_connector:
+                left_edge, right_edge = obj.adjacent_edges
+                left = None if left_edge is None else left_edge.id
+                right = None if right_edge is None else right_edge.id
+            lane = MapLane(
+                id=obj.id, is_connector=is_connector, roadblock_id=str(obj.get_roadblock_id()),
+                centerline=_xy(obj.baseline_path.discrete_path), left_boundary=_xy(obj.left_boundary.discrete_path),
+                right_boundary=_xy(obj.right_boundary.discrete_path), speed_limit_mps=obj.speed_limit_mps,
+                polygon=_coords(obj.polygon), successors=[e.id for e in obj.outgoing_edges],
+                predecessors=[e.id for e in obj.incoming_edges], left_neighbor=left, right_neighbor=right)
+            self._lanes[obj.id] = lane
+        return lane
+
+    def map_context(self, x: float, y: float, lights: Dict[str, TrafficLight], route: Sequence[str]) -> MapContext:
+        """Map elements intersecting the square around (x, y)."""
+        from nuplan.common.actor_state.state_representation import Point2D
+        from nuplan.common.maps.maps_datatypes import SemanticMapLayer as L
+
+        layers = [L.LANE, L.LANE_CONNECTOR, L.CARPARK_AREA, L.CROSSWALK, L.INTERSECTION, L.STOP_LINE]
+        objects = self.map_api.get_proximal_map_objects(Point2D(x, y), self.config.map_half_size_m, layers)
+        lanes = [self._lane(obj, False) for obj in objects[L.LANE]]
+        for obj in objects[L.LANE_CONNECTOR]:
+            lane = self._lane(obj, True)
+            status = lights.get(lane.id)
+            if status is not None and status != TrafficLight.UNKNOWN:
+                lane = replace(lane, traffic_light=status)
+            lanes.append(lane)
+        blocks = list(dict.fromkeys([lane.roadblock_id for lane in lanes] + list(route)))
+        roadblock_polygons = {b: _coords(self.graph.block_polygon(b)) for b in blocks if self.graph.has_roadblock(b)}
+        return MapContext(lanes=lanes, car_parks=[_coords(o.polygon) for o in objects[L.CARPARK_AREA]],
+                          crosswalks=[_coords(o.polygon) for o in objects[L.CROSSWALK]],
+                          intersections=[_coords(o.polygon) for o in objects[L.INTERSECTION]],
+                          stop_lines=[_coords(o.polygon) for o in objects[L.STOP_LINE]],
+                          roadblock_polygons=roadblock_polygons)
+
+    # ------------------------------------------------------------------------------------------------ agents
+    @staticmethod
+    def _agents(observations: Sequence[Any]) -> Agents:
+        num_frames = len(observations)
+        rows: Dict[str, int] = {}
+        entries: List[Tuple[int, int, Any]] = []
+        types: List[int] = []
+        for t, observation in enumerate(observations):
+            for obj in observation.tracked_objects.tracked_objects:
+                kind = _AGENT_NAMES.get(obj.tracked_object_type.name)
+                if kind is None:
+                    continue
+                token = obj.metadata.track_token
+                if token not in rows:
+                    rows[token] = len(rows)
+                    types.append(kind)
+                entries.append((rows[token], t, obj))
+        n = len(rows)
+        if n == 0:
+            return Agents.empty(num_frames)
+        pose, velocity, size = np.zeros((n, num_frames, 3)), np.zeros((n, num_frames, 2)), np.zeros((n, num_frames, 2))
+        valid = np.zeros((n, num_frames), bool)
+        for i, t, obj in entries:
+            box = obj.box
+            pose[i, t] = (obj.center.x, obj.center.y, obj.center.heading)
+            velocity[i, t] = (obj.velocity.x, obj.velocity.y)
+            size[i, t] = (box.width, box.length)
+            valid[i, t] = True
+        return Agents(list(rows), np.array(types, dtype=np.int64), pose, velocity, size, valid)
+
+    @staticmethod
+    def _static_objects(observation: Any) -> StaticObjects:
+        objects = [o for o in observation.tracked_objects.tracked_objects if o.tracked_object_type.name in _STATIC_NAMES]
+        if not objects:
+            return StaticObjects.empty()
+        return StaticObjects(
+            track_ids=[o.metadata.track_token for o in objects],
+            types=np.array([int(_STATIC_NAMES[o.tracked_object_type.name]) for o in objects], dtype=np.int64),
+            pose=np.array([[o.center.x, o.center.y, o.center.heading] for o in objects], dtype=np.float64),
+            size=np.array([[o.box.width, o.box.length] for o in objects], dtype=np.float64))
+
+    # ------------------------------------------------------------------------------------------------- build
+    def build(self, current_input: Any) -> Scene:
+        """The `Scene` of one planner input."""
+        history = current_input.history
+        states = list(history.ego_states)
+        observations = list(history.observations)
+        if not states:
+            raise NuPlanDataError("<PlannerInput>", "history buffer is empty")
+        if not all(hasattr(o, "tracked_objects") for o in observations):
+            raise NuPlanDataError("<PlannerInput>", "observations are not DetectionsTracks (sensor input unsupported)")
+        ego = EgoHistory(
+            timestamps_us=np.array([s.time_point.time_us for s in states], dtype=np.int64),
+            rear_axle=np.array([[s.rear_axle.x, s.rear_axle.y, s.rear_axle.heading] for s in states]),
+            velocity=np.array([[s.dynamic_car_state.rear_axle_velocity_2d.x,
+                                s.dynamic_car_state.rear_axle_velocity_2d.y] for s in states]),
+            acceleration=np.array([[s.dynamic_car_state.rear_axle_acceleration_2d.x,
+                                    s.dynamic_car_state.rear_axle_acceleration_2d.y] for s in states]),
+            angular_velocity=np.array([s.dynamic_car_state.angular_velocity for s in states], dtype=np.float64),
+            steering_angle=np.array([s.tire_steering_angle for s in states], dtype=np.float64))
+        lights: Dict[str, TrafficLight] = {}
+        for data in current_input.traffic_light_data or []:
+            status = TrafficLight(int(data.status.value))
+            key = str(data.lane_connector_id)
+            if key not in lights or _LIGHT_RANK[status] > _LIGHT_RANK[lights[key]]:
+                lights[key] = status
+        pose = ego.rear_axle[-1]
+        if self.config.correct_route:
+            route = correct_route(self.graph, pose, self.route_raw, self.config.route_search_depth_backward,
+                                  self.config.route_search_depth_forward)
+        else:
+            route = list(self.route_raw)
+        return Scene(ego=ego, agents=self._agents(observations), static_objects=self._static_objects(observations[-1]),
+                     map=self.map_context(float(pose[0]), float(pose[1]), lights, route), route_roadblock_ids=route,
+                     mission_goal=None if self.goal is None else self.goal.copy(),
+                     map_name=str(getattr(self.map_api, "map_name", "")), iteration=int(current_input.iteration.index),
+                     traffic_lights=lights, route_roadblock_ids_raw=list(self.route_raw))
+
+
+def scene_from_planner_input(current_input: Any, initialization: Any,
+                             config: Optional[SceneAdapterConfig] = None) -> Scene:
+    """One-shot conversion (a planner should keep a `SceneAdapter` to reuse its map caches)."""
+    return SceneAdapter(initialization, config).build(current_input)
