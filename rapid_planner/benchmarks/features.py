@@ -99,6 +99,25 @@ def busy_scene(seed: int = 0, origin=(664000.0, 3996000.0)) -> Scene:
     return Scene(ego, agents, static, MapContext(lanes), route, token="busy")
 
 
+def fixture_scene(data_root: str) -> Scene:
+    """The busiest scene (most agents, then most lanes) of the official_features cases, built by our reader."""
+    from pathlib import Path
+
+    from rapid_planner.data.scene_builder import NuPlanDataset
+
+    root = Path(data_root)
+    dataset = NuPlanDataset(root, root / "maps", "mini")
+    best, best_key = None, (-1, -1)
+    for ref in dataset.scenarios[:8]:
+        for scene in dataset.build_scenes(ref, [0, 20, 60]):
+            key = (int(scene.agents.valid[:, -1].sum()), len(scene.map.lanes))
+            if key > best_key:
+                best, best_key = scene, key
+    if best is None:
+        raise SystemExit(f"{root}: no scenarios found")
+    return best
+
+
 def run(args: argparse.Namespace) -> int:
     try:  # one core, as the target says
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
@@ -107,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features
 
     cfg = FeatureConfig()
-    scene = busy_scene(args.seed)
+    scene = busy_scene(args.seed) if args.fixture is None else fixture_scene(args.fixture)
     for _ in range(args.warmup):
         build_features(scene, cfg)
     times = []
@@ -131,4 +150,7 @@ def register(subparsers) -> None:
     p.add_argument("--repeats", type=int, default=200, help="timed runs")
     p.add_argument("--warmup", type=int, default=10, help="untimed runs first")
     p.add_argument("--seed", type=int, default=0, help="scene seed")
+    p.add_argument("--fixture", default=None, metavar="DATA",
+                   help="time the busiest scene of a nuPlan-layout dataset (e.g. the official_features data folder) "
+                        "instead of the hand-built one")
     p.set_defaults(func=run)
