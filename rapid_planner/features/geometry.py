@@ -25,12 +25,6 @@ def vectors_to_ego_frame(vectors: np.ndarray, anchor_heading: float) -> np.ndarr
     return np.stack([c * vectors[..., 0] + s * vectors[..., 1], c * vectors[..., 1] - s * vectors[..., 0]], axis=-1)
 
 
-def headings_to_ego_frame(headings: np.ndarray, anchor_heading: float) -> np.ndarray:
-    """Global headings → ego-frame headings wrapped to (−π, π]."""
-    rel = np.asarray(headings, dtype=np.float64) - anchor_heading
-    return np.arctan2(np.sin(rel), np.cos(rel))
-
-
 def concat_polylines(polylines: Sequence[np.ndarray]) -> tuple:
     """Flatten variable-length polylines: (points [ΣP, 2] float64, start offsets [L], point counts [L])."""
     counts = np.fromiter((len(p) for p in polylines), dtype=np.int64, count=len(polylines))
