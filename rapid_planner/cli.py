@@ -18,6 +18,7 @@ COMMAND_MODULES: List[str] = [
 BENCH_MODULES: List[str] = [
     "rapid_planner.benchmarks.features",
     "rapid_planner.benchmarks.teacher",
+    "rapid_planner.benchmarks.data",
 ]
 
 
