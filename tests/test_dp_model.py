@@ -214,8 +214,24 @@ def test_presets_and_config_round_trip():
         assert DiffusionPlannerConfig.from_dict(cfg.to_dict()) == cfg, name
     small, default = DiffusionPlanner(DiffusionPlannerConfig.small()), DiffusionPlannerConfig.default()
     assert small.num_parameters() < 1_500_000
-    assert DiffusionPlannerConfig.small().num_tokens == default.num_tokens  # same feature tensors as the release
+    assert DiffusionPlannerConfig.small().num_tokens < default.num_tokens
     with pytest.raises(ValueError, match="unexpected"):
         DiffusionPlannerConfig.from_dict({**default.to_dict(), "bogus": 1})
     with pytest.raises(ValueError, match="divisible"):
         DiffusionPlannerConfig(hidden_dim=100, num_heads=6)
+
+
+def test_fused_attention_path_matches_too(case, monkeypatch):
+    """The scaled_dot_product_attention branch (used on CUDA) gives the same numbers within tolerance."""
+    from rapid_planner.models.diffusion_planner.layers import MultiheadAttention
+
+    _, ref, _, model = case
+    monkeypatch.setattr(MultiheadAttention, "fused", True)
+    inputs, expected = batches(ref)[0]
+    with torch.no_grad():
+        enc = model.encode(inputs)["encoding"]
+        call = expected["denoiser"][-1]
+        out = model.denoise(expected["denoiser_x"], call["t"], enc, inputs["route_lanes"],
+                            expected["neighbor_current_mask"])
+    assert max_abs(enc, expected["encoding"]) <= TOL
+    assert max_abs(out, call["out"]) <= TOL

@@ -112,10 +112,16 @@ class DiffusionPlannerConfig:
     def small(cls) -> "DiffusionPlannerConfig":
         """A teacher that trains on a 2-core CPU in well under an hour on the synthetic dataset.
 
-        Full scene sizes (so features are the same tensors as for the released model) but width 64, 4 heads and one
-        block everywhere: about 0.5 M parameters, roughly 8x less compute per call than `default()`.
+        Width 64, 4 heads, one block everywhere, and fewer scene slots (16 neighbours, 32 lanes, 10 route lanes; the
+        feature builder reads these sizes from the config). The lane / agent mixers keep the official fixed widths
+        (64 x 128), so the slot counts, not the width, set the encoder cost. Dropout is off: on CPU its random masks
+        cost about a third of a training step. About 0.7 M parameters; one training step at batch 64 with every slot
+        occupied takes about 2 s on 2 cores.
         """
-        return cls(encoder_depth=1, decoder_depth=1, num_heads=4, hidden_dim=64)
+        return cls(
+            agent_num=16, lane_num=32, route_num=10, encoder_depth=1, decoder_depth=1, num_heads=4, hidden_dim=64,
+            encoder_drop_path_rate=0.0, decoder_drop_path_rate=0.0,
+        )
 
 
 PRESETS = {"default": DiffusionPlannerConfig.default, "tiny": DiffusionPlannerConfig.tiny,

@@ -113,7 +113,9 @@ class MultiheadAttention(nn.Module):
             scores = torch.matmul(q * (D // h) ** -0.5, k.transpose(-2, -1))
             if key_padding_mask is not None:
                 scores = scores.masked_fill(key_padding_mask.view(B, 1, 1, S), float("-inf"))
-            weights = F.dropout(torch.softmax(scores, dim=-1), p=dropout)
+            weights = torch.softmax(scores, dim=-1)
+            if dropout > 0.0:
+                weights = F.dropout(weights, p=dropout)
             out = torch.matmul(weights, v)
         return self.out_proj(out.transpose(1, 2).reshape(B, L, D))
 
