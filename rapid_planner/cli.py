@@ -12,6 +12,7 @@ from typing import List, Optional
 
 # Modules that register a top-level `rapid <command>`.
 COMMAND_MODULES: List[str] = [
+    "rapid_planner.data.synthetic.generate",
 ]
 
 # Modules that register a `rapid bench <what>` benchmark.

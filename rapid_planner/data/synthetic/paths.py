@@ -1,0 +1,237 @@
+"""Paths through the town: lane sequences (routes) turned into arc-length parametrised polylines.
+
+A path is a sequence of lanes and lane connectors; two consecutive lanes of the same roadblock mean a lane change,
+drawn as a quintic lateral blend (smoothstep) between the two lane centre lines. Each path carries, per point, the
+map segment it is on, whether it is inside a lane change, and the speed a driver would allow there
+(speed limit, lateral acceleration and yaw-rate limits of the curvature).
+
+`PathBank` concatenates many paths into one global arc-length axis, so that poses of all vehicles are one
+`np.interp` call per quantity (vectorised over vehicles).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from rapid_planner.data.synthetic import geometry as geo
+from rapid_planner.data.synthetic.town import Town
+
+TURN_WEIGHTS = {"straight": 0.4, "left": 0.3, "right": 0.3}
+
+
+@dataclass
+class Path:
+    """One vehicle's path (local frame)."""
+
+    points: np.ndarray  # [P, 2]
+    s: np.ndarray  # [P] cumulative arc length (m)
+    heading: np.ndarray  # [P] unwrapped heading (rad)
+    curvature: np.ndarray  # [P] signed curvature (1/m)
+    segment: np.ndarray  # [P] int, fid of the lane / connector the point belongs to
+    changing: np.ndarray  # [P] bool, inside a lane-change blend
+    v_allow: np.ndarray  # [P] allowed speed (m/s)
+    lights: List[Tuple[float, int]]  # (path s of a signalised connector's start, connector fid)
+    sequence: List[int]  # lane / connector fids in driving order (a lane change lists both lanes)
+
+    @property
+    def length(self) -> float:
+        return float(self.s[-1])
+
+
+def lane_point(town: Town, fid: int, s: float) -> np.ndarray:
+    cl = town.lanes[fid].centerline
+    cs = geo.arc_length(cl)
+    return np.stack([np.interp(s, cs, cl[:, 0]), np.interp(s, cs, cl[:, 1])], axis=-1)
+
+
+def build_path(town: Town, sequence: Sequence[int], start_s: float, changes: Sequence[Tuple[float, float]],
+               lat_acc_max: float = 2.0, yaw_rate_max: float = 0.6) -> Path:
+    """Path along `sequence` starting `start_s` metres into its first lane.
+
+    `changes[k] = (s1, blend_length)` gives, for the k-th lane change in the sequence (in order), where it starts on
+    the departing lane and over how many metres it blends into the target lane.
+    """
+    pts: List[np.ndarray] = []
+    seg: List[np.ndarray] = []
+    chg: List[np.ndarray] = []
+    change_iter = iter(changes)
+    i = 0
+    s_in = start_s  # where we enter the current element (its own arc length)
+    while i < len(sequence):
+        fid = sequence[i]
+        lane = town.lanes[fid]
+        cl = lane.centerline
+        cs = geo.arc_length(cl)
+        nxt = sequence[i + 1] if i + 1 < len(sequence) else None
+        if nxt is not None and not lane.is_connector and not town.lanes[nxt].is_connector:
+            # Lane change from `fid` to the neighbour `nxt` in the same roadblock.
+            target = town.lanes[nxt]
+            tl = geo.arc_length(target.centerline)[-1]
+            s1, lb = next(change_iter)
+            keep = (cs >= s_in) & (cs < s1)
+            pts.append(cl[keep]); seg.append(np.full(keep.sum(), fid)); chg.append(np.zeros(keep.sum(), bool))
+            u = np.linspace(0.0, 1.0, max(8, int(lb / 0.5)))
+            sa = s1 + u * lb
+            sb = sa * tl / cs[-1]
+            w = geo.smoothstep5(u)[:, None]
+            blend = (1 - w) * lane_point(town, fid, sa) + w * lane_point(town, nxt, sb)
+            pts.append(blend)
+            seg.append(np.where(u < 0.5, fid, nxt)); chg.append(np.ones(len(u), bool))
+            s_in = float(sb[-1]) + 1e-9
+            i += 1
+            continue
+        keep = cs >= s_in - 1e-9
+        pts.append(cl[keep]); seg.append(np.full(keep.sum(), fid)); chg.append(np.zeros(keep.sum(), bool))
+        s_in = 0.0
+        i += 1
+    p = np.concatenate(pts)
+    sg = np.concatenate(seg)
+    ch = np.concatenate(chg)
+    d = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    keep = np.concatenate([[True], d > 0.05])  # drop duplicated join points
+    p, sg, ch = p[keep], sg[keep], ch[keep]
+    s = geo.arc_length(p)
+    hd = geo.headings(p)
+    kappa = np.gradient(hd, s)
+    # Light smoothing of the curvature (joins of differently sampled polylines).
+    kappa = np.convolve(np.pad(kappa, 2, mode="edge"), np.ones(5) / 5, mode="valid")
+    limit = np.array([town.lanes[int(f)].speed_limit for f in sg])
+    ak = np.maximum(np.abs(kappa), 1e-6)
+    v_allow = np.minimum(limit, np.minimum(np.sqrt(lat_acc_max / ak), yaw_rate_max / ak))
+    lights = []
+    seen = set()
+    for k, f in enumerate(sg):
+        f = int(f)
+        lane = town.lanes[f]
+        if lane.is_connector and lane.stop_lines and f not in seen:
+            seen.add(f)
+            lights.append((float(s[k]), f))
+    return Path(p, s, hd, kappa, sg, ch, v_allow, lights, list(sequence))
+
+
+def speed_cap(path: Path, decel: float) -> np.ndarray:
+    """Highest speed at each point from which every later `v_allow` is reachable braking at `decel` (m/s²).
+
+    cap(s)² = min_{s' ≥ s} (v_allow(s')² + 2·decel·(s' − s)), a reverse cumulative minimum.
+    """
+    q = path.v_allow ** 2 + 2 * decel * path.s
+    m = np.minimum.accumulate(q[::-1])[::-1]
+    return np.sqrt(np.maximum(m - 2 * decel * path.s, 0.0))
+
+
+def random_walk(town: Town, rng: np.random.Generator, start_lane: int, min_length: float, max_length: float,
+                avoid_exits_until: float = 0.0) -> List[int]:
+    """Lanes and connectors from `start_lane` choosing turns at random (no lane changes), ending at a map exit or
+    once longer than `max_length`. Exits are avoided while the path is shorter than `avoid_exits_until`."""
+    seq = [start_lane]
+    length = town.lanes[start_lane].length
+    while length < max_length:
+        lane = town.lanes[seq[-1]]
+        options = [c for c in lane.successors]
+        if not options:
+            break
+        if length < avoid_exits_until:
+            inner = [c for c in options if town.lanes[town.lanes[c].entry_lane].successors]
+            options = inner or options
+        w = np.array([TURN_WEIGHTS[town.lanes[c].turn] for c in options])
+        c = options[int(rng.choice(len(options), p=w / w.sum()))]
+        seq += [c, town.lanes[c].entry_lane]
+        length += town.lanes[c].length + town.lanes[town.lanes[c].entry_lane].length
+        if length >= min_length and not town.lanes[seq[-1]].successors:
+            break
+    return seq
+
+
+def route_with_lane_changes(town: Town, rng: np.random.Generator, start_lane: int, start_s: float,
+                            min_length: float, optional_change_p: float = 0.2,
+                            blend_time_s: float = 3.6) -> Tuple[List[int], float, List[Tuple[float, float]]]:
+    """An expert route: a random roadblock walk, then the lanes each turn needs (left turns from lane 0, right
+    turns from lane 1), with the lane changes that requires (and some optional ones on straight stretches).
+
+    Returns (sequence, start_s, changes) for `build_path`.
+    """
+    walk = random_walk(town, rng, start_lane, min_length, min_length + 400.0, avoid_exits_until=min_length)
+    # Roadblocks and the turn taken at the end of each.
+    rbs = [town.lanes[f].roadblock for f in walk[0::2]]
+    turns = [town.lanes[f].turn for f in walk[1::2]] + [""]
+    seq: List[int] = []
+    changes: List[Tuple[float, float]] = []
+    cur = town.lanes[start_lane].lane_index
+    s_entry = start_s
+    for k, (rb_fid, turn) in enumerate(zip(rbs, turns)):
+        rb = town.roadblocks[rb_fid]
+        need = {"left": 0, "right": 1}.get(turn, cur)
+        if need == cur and turn == "straight" and rng.random() < optional_change_p:
+            need = 1 - cur
+        length = town.lanes[rb.lanes[cur]].length
+        limit = town.lanes[rb.lanes[cur]].speed_limit
+        lb = max(35.0, blend_time_s * limit)
+        lo, hi = s_entry + 10.0, length - lb - 35.0
+        if need != cur:
+            if hi > lo:
+                s1 = float(rng.uniform(lo, hi))
+                seq += [rb.lanes[cur], rb.lanes[need]]
+                changes.append((s1, lb))
+            elif k == 0:  # no room on the first roadblock: start on the lane the turn needs
+                seq += [rb.lanes[need]]
+            else:  # no room for the change: keep the lane (the turn below is then not possible: route ends)
+                need = cur
+                seq += [rb.lanes[cur]]
+            cur = need
+        else:
+            seq += [rb.lanes[cur]]
+        if turn:
+            lane = town.lanes[rb.lanes[cur]]
+            conns = [c for c in lane.successors if town.lanes[c].turn == turn
+                     and town.lanes[town.lanes[c].entry_lane].roadblock == rbs[k + 1]]
+            if not conns:  # cannot make this turn from the current lane: stop the route here
+                break
+            c = conns[0]
+            seq.append(c)
+            cur = town.lanes[town.lanes[c].entry_lane].lane_index
+        s_entry = 0.0
+    return seq, start_s, changes
+
+
+class PathBank:
+    """All paths of a simulation on one global arc-length axis (vectorised pose lookup)."""
+
+    GAP = 20.0  # metres between consecutive paths on the global axis
+
+    def __init__(self, paths: List[Path], caps: List[np.ndarray]):
+        self.paths = paths
+        offsets = []
+        gs, xs, ys, hs, ks, vs, cs, sg, ch = [], [], [], [], [], [], [], [], []
+        g = 0.0
+        for p, cap in zip(paths, caps):
+            offsets.append(g)
+            gs.append(p.s + g); xs.append(p.points[:, 0]); ys.append(p.points[:, 1]); hs.append(p.heading)
+            ks.append(p.curvature); vs.append(p.v_allow); cs.append(cap); sg.append(p.segment); ch.append(p.changing)
+            g += p.length + self.GAP
+        self.offset = np.array(offsets)
+        self.length = np.array([p.length for p in paths])
+        self.gs = np.concatenate(gs)
+        self.x, self.y, self.h = np.concatenate(xs), np.concatenate(ys), np.concatenate(hs)
+        self.k, self.v_allow, self.cap = np.concatenate(ks), np.concatenate(vs), np.concatenate(cs)
+        self.segment, self.changing = np.concatenate(sg), np.concatenate(ch)
+
+    def _g(self, path_idx: np.ndarray, s: np.ndarray) -> np.ndarray:
+        s = np.clip(s, 0.0, self.length[path_idx][..., None] if np.ndim(s) > np.ndim(path_idx) else
+                    self.length[path_idx])
+        return (self.offset[path_idx][..., None] if np.ndim(s) > np.ndim(path_idx) else self.offset[path_idx]) + s
+
+    def pose(self, path_idx: np.ndarray, s: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """x, y, heading at arc length s (shapes of s; path_idx broadcasts on the leading axes)."""
+        g = self._g(path_idx, s)
+        return np.interp(g, self.gs, self.x), np.interp(g, self.gs, self.y), np.interp(g, self.gs, self.h)
+
+    def field(self, name: str, path_idx: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """Linear interpolation of a per-point float field ('k', 'cap', 'v_allow')."""
+        return np.interp(self._g(path_idx, s), self.gs, getattr(self, name))
+
+    def label(self, name: str, path_idx: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """Per-point label ('segment', 'changing') of the point at or before arc length s."""
+        idx = np.searchsorted(self.gs, self._g(path_idx, s), side="right") - 1
+        return getattr(self, name)[np.clip(idx, 0, len(self.gs) - 1)]

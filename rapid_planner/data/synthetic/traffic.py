@@ -1,0 +1,558 @@
+"""Traffic in the synthetic town at 20 Hz: expert egos, vehicles, cyclists, pedestrians, parked cars, static objects.
+
+Every vehicle (egos included) drives along a precomputed path (`paths.py`) with an IDM-style longitudinal law
+(Treiber et al.: a = a_max·[1 − (v/v0)⁴ − (s*/gap)²], s* = s0 + v·T + v·Δv / (2√(a_max·b))), taking the most
+restrictive of: the first obstacle found on its path ahead (any vehicle, cyclist, pedestrian or static object whose
+box reaches the path), the stop line of a red (or stoppable yellow) traffic light, and — for egos — the end of the
+route. v0 comes from the path's speed cap (speed limit and curvature, braked for in advance). Egos are comfort
+limited (acceleration bounds and a jerk limit); near standstill every vehicle brakes proportionally to its speed so
+that it stops without a jerk spike.
+
+Traffic lights: each junction gives its approaches green in turn (green, yellow, all-red), with a random offset.
+Pedestrians cross at mid-block crosswalks once approaching vehicles can stop comfortably (vehicles then yield to
+them because they are on their path); others walk along walkways. Vehicles enter at the map edges and leave there.
+Several egos drive in one simulation; each ego's log records the others as vehicles.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, List, Tuple
+
+import numpy as np
+
+from rapid_planner.data.synthetic import geometry as geo
+from rapid_planner.data.synthetic.paths import Path, PathBank, build_path, random_walk, route_with_lane_changes, \
+    speed_cap
+from rapid_planner.data.synthetic.town import ROAD_HALF_WIDTH, Town
+
+# Ego vehicle (nuPlan Pacifica): the ego pose is the rear axle.
+EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = 5.176, 2.297, 1.777
+EGO_REAR_TO_CENTER = 1.461
+EGO_REAR_TO_FRONT = 4.049
+
+# Object categories (nuPlan global names) by code.
+CATEGORIES = ["vehicle", "bicycle", "pedestrian", "traffic_cone", "barrier", "czone_sign", "generic_object"]
+VEHICLE, BICYCLE, PEDESTRIAN, CONE, BARRIER, CZONE, GENERIC = range(7)
+
+GREEN, YELLOW, RED = 0, 1, 2  # TrafficLightStatusType values
+
+# Why an ego brakes (the binding term of its IDM law).
+FREE, FOLLOW, YIELD_PED, LIGHT, ROUTE_END = range(5)
+
+
+@dataclass
+class TrafficConfig:
+    """Traffic of one simulation."""
+
+    dt: float = 0.05  # step (s), the 20 Hz of nuPlan logs
+    warmup_s: float = 8.0  # simulated before recording starts (s)
+    duration_s: float = 85.0  # recorded (s)
+    num_egos: int = 8  # expert egos driving at once (one log each)
+    lane_gap_m: float = 60.0  # mean initial gap between vehicles on a lane (m)
+    entry_interval_s: float = 9.0  # mean time between vehicles entering on each entry lane (s)
+    bicycle_p: float = 0.07  # share of right-lane entries that are cyclists
+    crossing_interval_s: float = 12.0  # mean time between pedestrians arriving at a mid-block crosswalk (s)
+    walkers: int = 16  # pedestrians walking along walkways
+    parked: int = 16  # parked vehicles in the car park
+    green_s: float = 7.0  # green time per approach (s)
+    yellow_s: float = 3.0  # yellow time (s)
+    all_red_s: float = 1.5  # all-red clearance after each approach (s)
+    lookahead_m: float = 60.0  # obstacle search distance along the path (m)
+    lookahead_step_m: float = 3.0  # spacing of the path samples used for the search (m)
+    ego_accel: Tuple[float, float] = (-3.6, 1.6)  # ego acceleration bounds (m/s²)
+    ego_jerk: float = 3.0  # ego jerk limit (m/s³)
+    agent_accel: Tuple[float, float] = (-7.0, 2.5)  # other vehicles' acceleration bounds (m/s²)
+    lat_acc_max: float = 2.0  # lateral acceleration drivers allow in curves (m/s²)
+
+
+@dataclass
+class SimRecord:
+    """What a simulation recorded, per frame (local frame)."""
+
+    times_s: np.ndarray  # [F] time of each frame since recording start
+    ego: Dict[str, np.ndarray]  # name -> [E, F] arrays (see `TownSimulation._record_egos`)
+    ego_paths: List[Path]  # the expert routes
+    ego_vehicle: np.ndarray  # [E] vehicle index of each ego (its object id)
+    objects: List[Dict[str, np.ndarray]]  # per frame: id, category, x, y, h, vx, vy, length, width, height
+    lights: np.ndarray  # [F, C] int status of every signalised connector
+    light_connectors: np.ndarray  # [C] connector fids
+
+
+class TownSimulation:
+    """One traffic simulation with `config.num_egos` experts (see the module docstring)."""
+
+    def __init__(self, town: Town, config: TrafficConfig, rng: np.random.Generator):
+        self.town, self.cfg, self.rng = town, config, rng
+        self.dt = config.dt
+        self.n_warm = int(round(config.warmup_s / config.dt))
+        self.n_rec = int(round(config.duration_s / config.dt))
+        self._plan_lights()
+        self._plan_vehicles()
+        self._plan_pedestrians()
+        self._plan_static()
+
+    # ------------------------------------------------------------------ planning
+    def _plan_lights(self) -> None:
+        cfg = self.cfg
+        conns = [c for c in self.town.connectors() if c.stop_lines]
+        self.light_fids = np.array([c.fid for c in conns])
+        self.light_col = {f: k for k, f in enumerate(self.light_fids)}
+        slot = cfg.green_s + cfg.yellow_s + cfg.all_red_s
+        self._slot = slot
+        self._light_junction = np.array([c.junction for c in conns])
+        j_arms = {j.index: j.arms for j in self.town.junctions}
+        self._light_order = np.array([j_arms[c.junction].index(c.approach_arm) for c in conns])
+        self._light_cycle = np.array([len(j_arms[c.junction]) * slot for c in conns])
+        offsets = self.rng.uniform(0, 4 * slot, size=len(self.town.junctions))
+        self._light_offset = offsets[self._light_junction]
+
+    def light_status(self, t: float) -> np.ndarray:
+        """Status of every signalised connector at time t (s)."""
+        phase = np.mod(t + self._light_offset, self._light_cycle)
+        active = np.floor(phase / self._slot).astype(int)
+        within = phase - active * self._slot
+        st = np.full(len(self.light_fids), RED)
+        mine = active == self._light_order
+        st[mine & (within < self.cfg.green_s)] = GREEN
+        st[mine & (within >= self.cfg.green_s) & (within < self.cfg.green_s + self.cfg.yellow_s)] = YELLOW
+        return st
+
+    def _plan_vehicles(self) -> None:
+        town, rng, cfg = self.town, self.rng, self.cfg
+        paths: List[Path] = []
+        caps: List[np.ndarray] = []
+        veh: List[dict] = []
+        total_s = cfg.warmup_s + cfg.duration_s
+        lanes = town.plain_lanes()
+        occupied: Dict[int, List[float]] = {}
+        # Egos first, on distinct roadblocks, away from junctions.
+        order = rng.permutation(len(lanes))
+        used_rb = set()
+        self.ego_vehicle = []
+        for k in order:
+            if len(self.ego_vehicle) == cfg.num_egos:
+                break
+            lane = lanes[k]
+            if lane.roadblock in used_rb or lane.length < 120 or not lane.successors:
+                continue
+            start_s = float(rng.uniform(10.0, lane.length - 90.0))
+            need = total_s * 12.0
+            seq, s0, changes = route_with_lane_changes(town, rng, lane.fid, start_s, min_length=need)
+            path = build_path(town, seq, s0, changes, lat_acc_max=cfg.lat_acc_max)
+            if path.length < need:
+                continue
+            used_rb.add(lane.roadblock)
+            first_lane = seq[0]
+            occupied.setdefault(first_lane, []).append(start_s)
+            occupied.setdefault(self._neighbour(first_lane), []).append(start_s)
+            self.ego_vehicle.append(len(veh))
+            paths.append(path); caps.append(speed_cap(path, 1.0))
+            veh.append(dict(t=0.0, length=EGO_LENGTH, width=EGO_WIDTH, height=EGO_HEIGHT, cat=VEHICLE, ego=True,
+                            desire=float(rng.uniform(0.93, 0.99)), v=0.5))
+        # Vehicles along every lane at the start.
+        for lane in lanes:
+            s = float(rng.uniform(0, cfg.lane_gap_m))
+            while s < lane.length - 8.0:
+                if all(abs(s - e) > 25.0 for e in occupied.get(lane.fid, [])):
+                    self._add_agent(lane.fid, s, 0.0, paths, caps, veh, initial=True)
+                s += 14.0 + float(rng.exponential(cfg.lane_gap_m - 14.0))
+        # Entries at the map edge over time.
+        for fid in town.entry_lanes():
+            t = float(rng.exponential(cfg.entry_interval_s))
+            while t < total_s:
+                self._add_agent(fid, 0.5, t, paths, caps, veh, initial=False)
+                t += 3.0 + float(rng.exponential(cfg.entry_interval_s))
+        self.bank = PathBank(paths, caps)
+        n = len(veh)
+        self.nv = n
+        self.v_path = np.arange(n)
+        self.v_spawn_t = np.array([d["t"] for d in veh])
+        self.v_len = np.array([d["length"] for d in veh])
+        self.v_wid = np.array([d["width"] for d in veh])
+        self.v_hgt = np.array([d["height"] for d in veh])
+        self.v_cat = np.array([d["cat"] for d in veh])
+        self.v_ego = np.array([d["ego"] for d in veh])
+        self.v_desire = np.array([d["desire"] for d in veh])
+        self.v_center_off = np.where(self.v_ego, EGO_REAR_TO_CENTER, 0.0)
+        self.v_front_off = np.where(self.v_ego, EGO_REAR_TO_FRONT, self.v_len / 2)
+        start_s = np.array([float(p.s[0]) for p in paths])
+        self.s = start_s.copy()
+        self.v = np.array([d["v"] for d in veh]) * self.bank.field("cap", self.v_path, self.s)
+        self.a = np.zeros(n)
+        self.state = np.where(self.v_spawn_t <= 0.0, 1, 0)  # 0 pending, 1 active, 2 gone
+        ml = max(1, max(len(p.lights) for p in paths))
+        self.light_s = np.full((n, ml + 1), np.inf)
+        self.light_c = np.zeros((n, ml + 1), dtype=int)
+        for i, p in enumerate(paths):
+            for k, (ls, f) in enumerate(p.lights):
+                self.light_s[i, k] = ls
+                self.light_c[i, k] = self.light_col[f]
+        self.light_ptr = np.zeros(n, dtype=int)
+        self.committed = np.full(n, -1)
+        amin, amax = cfg.agent_accel
+        emin, emax = cfg.ego_accel
+        self.a_lo = np.where(self.v_ego, emin, amin)
+        self.a_hi = np.where(self.v_ego, emax, amax)
+        bike = self.v_cat == BICYCLE
+        self.idm_a = np.where(self.v_ego, 1.2, np.where(bike, 0.9, 1.5))
+        self.idm_b = np.where(self.v_ego, 1.8, 2.0)
+        self.idm_T = np.where(self.v_ego, 1.5, 1.3)
+        self.idm_s0 = np.where(self.v_ego, 2.5, 2.0)
+        self.ego_vehicle = np.array(self.ego_vehicle)
+
+    def _neighbour(self, fid: int) -> int:
+        lane = self.town.lanes[fid]
+        rb = self.town.roadblocks[lane.roadblock]
+        return rb.lanes[1 - lane.lane_index]
+
+    def _add_agent(self, fid: int, s: float, t: float, paths, caps, veh, initial: bool) -> None:
+        town, rng = self.town, self.rng
+        lane = town.lanes[fid]
+        bike = lane.lane_index == 1 and rng.random() < self.cfg.bicycle_p
+        seq = random_walk(town, rng, fid, 0.0, 3000.0)
+        path = build_path(town, seq, s, [], lat_acc_max=self.cfg.lat_acc_max)
+        paths.append(path)
+        caps.append(speed_cap(path, 1.5))
+        if bike:
+            veh.append(dict(t=t, length=1.8, width=0.7, height=1.6, cat=BICYCLE, ego=False,
+                            desire=float(rng.uniform(4.0, 6.0)) / max(lane.speed_limit, 1.0), v=0.6))
+        else:
+            length = float(rng.choice([4.4, 4.7, 5.0, 5.4, 6.5], p=[0.3, 0.3, 0.2, 0.15, 0.05]))
+            veh.append(dict(t=t, length=length, width=float(rng.uniform(1.8, 2.1)),
+                            height=float(rng.uniform(1.4, 2.0)), cat=VEHICLE, ego=False,
+                            desire=float(rng.uniform(0.8, 1.05)), v=0.6 if initial else 0.7))
+
+    def _plan_pedestrians(self) -> None:
+        """Crossing pedestrians (scheduled per mid-block crosswalk) and walkers (along walkways)."""
+        cfg, rng, town = self.cfg, self.rng, self.town
+        total_s = cfg.warmup_s + cfg.duration_s
+        peds = []
+        for c in town.crosswalks:
+            if not c.midblock:
+                continue
+            along = np.array([c.across[1], -c.across[0]])
+            t = float(rng.exponential(cfg.crossing_interval_s))
+            while t < total_s:
+                side = 1.0 if rng.random() < 0.5 else -1.0
+                lat = float(rng.uniform(-1.2, 1.2))
+                start = c.centre + side * (ROAD_HALF_WIDTH + 1.6) * c.across + lat * along
+                goal = c.centre - side * (ROAD_HALF_WIDTH + 1.6) * c.across + lat * along
+                peds.append(dict(t=t, start=start, goal=goal, speed=float(rng.uniform(1.1, 1.6)),
+                                 wait=float(rng.uniform(1.0, 4.0)), away=along * (1 if rng.random() < 0.5 else -1),
+                                 away_s=float(rng.uniform(5.0, 9.0)), cw=c))
+                t += 4.0 + float(rng.exponential(cfg.crossing_interval_s))
+        self.crossers = peds
+        walkers = []
+        for _ in range(cfg.walkers):
+            e = int(rng.integers(len(town.edge_centrelines)))
+            cl = town.edge_centrelines[e]
+            side = 1.0 if rng.random() < 0.5 else -1.0
+            line = geo.offset(cl, side * (ROAD_HALF_WIDTH + 2.0))
+            s = geo.arc_length(line)
+            walkers.append(dict(line=line, s=s, lo=0.2 * s[-1], hi=0.8 * s[-1], pos=float(rng.uniform(0.2, 0.8)) *
+                                s[-1], speed=float(rng.uniform(0.9, 1.5)) * (1 if rng.random() < 0.5 else -1)))
+        self.walkers = walkers
+        n = len(peds) + len(walkers)
+        self.np_ = n
+        self.p_pos = np.zeros((n, 2))
+        self.p_vel = np.zeros((n, 2))
+        self.p_h = np.zeros(n)
+        self.p_state = np.zeros(n, dtype=int)  # 0 pending, 1 waiting, 2 crossing, 3 leaving, 4 gone, 5 walking
+        self.p_timer = np.zeros(n)
+        self.p_size = np.stack([rng.uniform(0.55, 0.8, n), rng.uniform(0.55, 0.8, n), rng.uniform(1.5, 1.9, n)], 1)
+        for k in range(len(walkers)):
+            self.p_state[len(peds) + k] = 5
+
+    def _plan_static(self) -> None:
+        """Parked vehicles in the car park, cones / barriers / signs / generic objects off the lanes."""
+        rng, town = self.rng, self.town
+        x0, x1, y0, y1 = town.carpark_box
+        objs = []
+        slots = [(x, y) for y in (y0 + 6.0, y1 - 7.0) for x in np.arange(x0 + 4.0, x1 - 4.0, 3.2)]
+        pick = rng.choice(len(slots), size=min(self.cfg.parked, len(slots)), replace=False)
+        for k in sorted(pick):
+            x, y = slots[k]
+            objs.append((VEHICLE, x, y, np.pi / 2 + rng.normal(0, 0.03), float(rng.uniform(4.3, 5.0)),
+                         float(rng.uniform(1.8, 2.0)), 1.6))
+        for k in range(6):  # cones along the car park's west edge, barriers on its east edge
+            objs.append((CONE, x0 + 1.0, y0 + 12 + 3.0 * k, 0.0, 0.4, 0.4, 0.7))
+            objs.append((BARRIER, x1 - 1.0, y0 + 12 + 4.0 * k, np.pi / 2, 2.0, 0.5, 1.0))
+        for j in town.junctions[:4]:  # signs and generic objects on intersection corners (off the connectors)
+            c = j.centre
+            objs.append((CZONE, c[0] + 13.0, c[1] + 13.0, 0.0, 0.6, 0.6, 1.5))
+            objs.append((GENERIC, c[0] - 13.0, c[1] - 13.0, 0.3, 1.0, 0.8, 1.0))
+        self.statics = np.array(objs, dtype=np.float64).reshape(-1, 7)
+
+    # ------------------------------------------------------------------ simulation
+    def run(self) -> SimRecord:
+        n_total = self.n_warm + self.n_rec
+        rec_objects = []
+        rec_lights = []
+        ego_rows: Dict[str, List[np.ndarray]] = {}
+        for step in range(n_total):
+            t = step * self.dt
+            lights = self.light_status(t)
+            self._spawn(t)
+            info = self._step_vehicles(t, lights)
+            self._step_pedestrians(t)
+            if step >= self.n_warm:
+                rec_objects.append(self._snapshot())
+                rec_lights.append(lights.copy())
+                for k, v in info.items():
+                    ego_rows.setdefault(k, []).append(v)
+            self._integrate(info["a_all"])
+        ego = {k: np.stack(v, axis=1) for k, v in ego_rows.items() if k != "a_all"}
+        times = np.arange(self.n_rec) * self.dt
+        return SimRecord(times, ego, [self.bank.paths[i] for i in self.ego_vehicle], self.ego_vehicle,
+                         rec_objects, np.stack(rec_lights), self.light_fids)
+
+    def _spawn(self, t: float) -> None:
+        pend = np.nonzero((self.state == 0) & (self.v_spawn_t <= t))[0]
+        if len(pend) == 0:
+            return
+        act = np.nonzero(self.state == 1)[0]
+        x, y, _ = self.bank.pose(self.v_path[act], self.s[act])
+        for i in pend:
+            px, py, _ = self.bank.pose(np.array([i]), np.array([self.s[i]]))
+            if len(act) and np.min(np.hypot(x - px[0], y - py[0])) < 16.0:
+                continue  # entry blocked: try again next step
+            self.state[i] = 1
+            self.v[i] = min(self.v[i], self.bank.field("cap", np.array([i]), np.array([self.s[i]]))[0])
+
+    def _centres(self, idx: np.ndarray):
+        x, y, h = self.bank.pose(self.v_path[idx], self.s[idx])
+        off = self.v_center_off[idx]
+        return x + off * np.cos(h), y + off * np.sin(h), h
+
+    def _step_vehicles(self, t: float, lights: np.ndarray) -> Dict[str, np.ndarray]:
+        cfg = self.cfg
+        act = np.nonzero(self.state == 1)[0]
+        a_all = np.zeros(self.nv)
+        n = len(act)
+        cx, cy, ch = self._centres(act)
+        v = self.v[act]
+        # --- obstacles: vehicles, pedestrians, static objects
+        pa = np.nonzero((self.p_state >= 1) & (self.p_state <= 3) | (self.p_state == 5))[0]
+        ox = np.concatenate([cx, self.p_pos[pa, 0], self.statics[:, 1]])
+        oy = np.concatenate([cy, self.p_pos[pa, 1], self.statics[:, 2]])
+        oh = np.concatenate([ch, self.p_h[pa], self.statics[:, 3]])
+        ovx = np.concatenate([v * np.cos(ch), self.p_vel[pa, 0], np.zeros(len(self.statics))])
+        ovy = np.concatenate([v * np.sin(ch), self.p_vel[pa, 1], np.zeros(len(self.statics))])
+        ohl = np.concatenate([self.v_len[act] / 2, self.p_size[pa, 1] / 2, self.statics[:, 4] / 2])
+        ohw = np.concatenate([self.v_wid[act] / 2, self.p_size[pa, 0] / 2, self.statics[:, 5] / 2])
+        okind = np.concatenate([self.v_cat[act], np.full(len(pa), PEDESTRIAN), self.statics[:, 0].astype(int)])
+        oid = np.concatenate([act, self.nv + pa, self.nv + self.np_ + np.arange(len(self.statics))])
+        margin = np.where(okind == PEDESTRIAN, 1.2, 0.35)
+        # --- path samples ahead of each vehicle's front
+        K = int(cfg.lookahead_m / cfg.lookahead_step_m) + 1
+        d = self.v_front_off[act][:, None] + np.arange(K)[None, :] * cfg.lookahead_step_m
+        ss = self.s[act][:, None] + d
+        valid = ss <= self.bank.length[self.v_path[act]][:, None]
+        px, py, ph = self.bank.pose(self.v_path[act][:, None], ss)
+        # candidate pairs
+        pad = 4.0  # bounding box of each vehicle's path samples, grown by the largest obstacle reach
+        bx0, bx1 = np.where(valid, px, np.inf).min(1) - pad, np.where(valid, px, -np.inf).max(1) + pad
+        by0, by1 = np.where(valid, py, np.inf).min(1) - pad, np.where(valid, py, -np.inf).max(1) + pad
+        close = (ox[None, :] > bx0[:, None]) & (ox[None, :] < bx1[:, None]) & \
+                (oy[None, :] > by0[:, None]) & (oy[None, :] < by1[:, None])
+        close[np.arange(n), np.arange(n)] = False
+        pi, pj = np.nonzero(close)
+        gap = np.full(n, np.inf)
+        lead_v = np.zeros(n)
+        lead_id = np.full(n, -1)
+        lead_kind = np.full(n, -1)
+        if len(pi):
+            rx = ox[pj][:, None] - px[pi]
+            ry = oy[pj][:, None] - py[pi]
+            cph, sph = np.cos(ph[pi]), np.sin(ph[pi])
+            lon = rx * cph + ry * sph
+            lat = -rx * sph + ry * cph
+            dh = oh[pj][:, None] - ph[pi]
+            cd, sd = np.abs(np.cos(dh)), np.abs(np.sin(dh))
+            e_n = ohl[pj][:, None] * sd + ohw[pj][:, None] * cd
+            e_t = ohl[pj][:, None] * cd + ohw[pj][:, None] * sd
+            half_w = (self.v_wid[act][pi])[:, None] / 2
+            hit = (np.abs(lat) < half_w + e_n + margin[pj][:, None]) & \
+                  (np.abs(lon) < e_t + cfg.lookahead_step_m / 2 + 0.01) & valid[pi]
+            anyhit = hit.any(axis=1)
+            k0 = np.argmax(hit, axis=1)
+            r = np.arange(len(pi))
+            g = (d[pi, k0] - self.v_front_off[act][pi]) + lon[r, k0] - e_t[r, k0]
+            spd = ovx[pj] * cph[r, k0] + ovy[pj] * sph[r, k0]
+            # static obstacles and pedestrians get a larger standstill distance: fold it into the gap
+            g = g - np.where(okind[pj] == PEDESTRIAN, 2.0, 0.0)
+            g = np.where(anyhit, g, np.inf)
+            order = np.lexsort((g, pi))
+            first = np.ones(len(order), bool)
+            first[1:] = pi[order][1:] != pi[order][:-1]
+            sel = order[first]
+            gap[pi[sel]] = g[sel]
+            lead_v[pi[sel]] = spd[sel]
+            lead_id[pi[sel]] = np.where(np.isfinite(g[sel]), oid[pj[sel]], -1)
+            lead_kind[pi[sel]] = np.where(np.isfinite(g[sel]), okind[pj[sel]], -1)
+        # --- traffic lights
+        s_front = self.s[act] + self.v_front_off[act]
+        for _ in range(3):
+            ptr = self.light_ptr[act]
+            passed = s_front > self.light_s[act, ptr]
+            self.light_ptr[act[passed]] += 1
+        ptr = self.light_ptr[act]
+        ls = self.light_s[act, ptr]
+        st = np.where(np.isfinite(ls), lights[self.light_c[act, ptr]], GREEN)
+        lgap = ls - 1.0 - s_front
+        can_stop = lgap > v ** 2 / (2 * 2.5) + 0.4 * v
+        yellow_go = (st == YELLOW) & ~can_stop
+        self.committed[act[yellow_go]] = ptr[yellow_go]
+        committed = self.committed[act] == ptr
+        stop = ((st == RED) | ((st == YELLOW) & can_stop)) & ~committed & (lgap > -0.5)
+        # --- IDM
+        a_max, b, T, s0 = self.idm_a[act], self.idm_b[act], self.idm_T[act], self.idm_s0[act]
+        cap = self.bank.field("cap", self.v_path[act], self.s[act])
+        cap = np.minimum(cap, self.bank.field("cap", self.v_path[act], self.s[act] + 3.0))
+        v0 = np.maximum(cap * self.v_desire[act], 0.3)
+        free = 1.0 - (v / v0) ** 4
+
+        def term(gp, dv, s00):
+            s_star = s00 + np.maximum(0.0, v * T + v * dv / (2 * np.sqrt(a_max * b)))
+            return (s_star / np.maximum(gp, 0.05)) ** 2
+
+        t_lead = np.where(np.isfinite(gap), term(gap, v - lead_v, s0), 0.0)
+        t_light = np.where(stop, term(np.maximum(lgap, 0.0), v, np.full(n, 0.5)), 0.0)
+        is_ego = self.v_ego[act]
+        end_gap = self.bank.length[self.v_path[act]] - s_front - 1.0
+        t_end = np.where(is_ego & (end_gap < 120.0), term(np.maximum(end_gap, 0.0), v, np.full(n, 0.5)), 0.0)
+        terms = np.stack([np.zeros(n), t_lead, t_light, t_end], axis=1)
+        worst = np.argmax(terms, axis=1)
+        a_cmd = a_max * (free - terms.max(axis=1))
+        a_cmd = np.maximum(a_cmd, -1.2 * v - 0.0)  # proportional braking near standstill (smooth stop)
+        a_cmd = np.clip(a_cmd, self.a_lo[act], self.a_hi[act])
+        # jerk limit for egos
+        a_prev = self.a[act]
+        jl = cfg.ego_jerk * self.dt
+        a_new = np.where(is_ego, a_prev + np.clip(a_cmd - a_prev, -jl, jl), a_cmd)
+        a_new = np.clip(a_new, self.a_lo[act], self.a_hi[act])
+        a_new = np.maximum(a_new, -v / self.dt)
+        a_all[act] = a_new
+        # --- ego records
+        info: Dict[str, np.ndarray] = {"a_all": a_all}
+        e = self.ego_vehicle
+        pos = np.searchsorted(act, e)
+        ok = (pos < len(act)) & (act[np.minimum(pos, len(act) - 1)] == e)
+        pos = np.minimum(pos, len(act) - 1)
+        kind = np.where(worst == 1, np.where(lead_kind == PEDESTRIAN, YIELD_PED, FOLLOW),
+                        np.where(worst == 2, LIGHT, np.where(worst == 3, ROUTE_END, FREE)))
+        ex, ey, eh = self.bank.pose(self.v_path[e], self.s[e])
+        kap = self.bank.field("k", self.v_path[e], self.s[e])
+        ve = self.v[e]
+        near = (np.hypot(cx[None, :] - ex[:, None], cy[None, :] - ey[:, None]) < 30.0) & \
+               (self.v_cat[act] == VEHICLE)[None, :]
+        info.update(
+            x=ex, y=ey, h=eh, v=ve, a=np.where(ok, a_new[pos], 0.0), kappa=kap, s=self.s[e].copy(),
+            active=ok.copy(),
+            segment=self.bank.label("segment", self.v_path[e], self.s[e]),
+            changing=self.bank.label("changing", self.v_path[e], self.s[e]),
+            lead_id=np.where(ok, lead_id[pos], -1), lead_kind=np.where(ok, lead_kind[pos], -1),
+            lead_gap=np.where(ok, gap[pos], np.inf), lead_v=np.where(ok, lead_v[pos], 0.0),
+            reason=np.where(ok, kind[pos], FREE), light=np.where(ok, st[pos], GREEN),
+            light_gap=np.where(ok, lgap[pos], np.inf), near_vehicles=near.sum(axis=1) - 1,
+        )
+        return info
+
+    def _integrate(self, a_all: np.ndarray) -> None:
+        act = np.nonzero(self.state == 1)[0]
+        a = a_all[act]
+        v = self.v[act]
+        self.s[act] += v * self.dt + 0.5 * a * self.dt ** 2
+        self.v[act] = np.maximum(v + a * self.dt, 0.0)
+        self.a[act] = a
+        done = (self.s[act] >= self.bank.length[self.v_path[act]] - 0.5) & ~self.v_ego[act]
+        self.state[act[done]] = 2
+        ego = act[self.v_ego[act]]
+        self.s[ego] = np.minimum(self.s[ego], self.bank.length[self.v_path[ego]])
+
+    def _step_pedestrians(self, t: float) -> None:
+        dt = self.dt
+        nc = len(self.crossers)
+        for k, p in enumerate(self.crossers):
+            st = self.p_state[k]
+            if st == 0 and t >= p["t"]:
+                self.p_state[k] = 1
+                self.p_pos[k] = p["start"]
+                self.p_timer[k] = p["wait"]
+                d = p["goal"] - p["start"]
+                self.p_h[k] = np.arctan2(d[1], d[0])
+            elif st == 1:
+                self.p_timer[k] -= dt
+                if self.p_timer[k] <= 0 and self._crossing_safe(p["cw"]):
+                    self.p_state[k] = 2
+            elif st == 2:
+                d = p["goal"] - self.p_pos[k]
+                dist = float(np.hypot(*d))
+                if dist < 0.05:
+                    self.p_state[k] = 3
+                    self.p_timer[k] = p["away_s"]
+                    self.p_vel[k] = p["away"] * p["speed"]
+                    self.p_h[k] = np.arctan2(p["away"][1], p["away"][0])
+                else:
+                    step = min(dist, p["speed"] * dt)
+                    self.p_vel[k] = d / dist * p["speed"] if dist > p["speed"] * dt else d / dt
+                    self.p_pos[k] += d / dist * step
+            elif st == 3:
+                self.p_pos[k] += self.p_vel[k] * dt
+                self.p_timer[k] -= dt
+                if self.p_timer[k] <= 0:
+                    self.p_state[k] = 4
+            if self.p_state[k] in (1, 4):
+                self.p_vel[k] = 0.0
+        for k, w in enumerate(self.walkers):
+            i = nc + k
+            w["pos"] += w["speed"] * dt
+            if w["pos"] > w["hi"] or w["pos"] < w["lo"]:
+                w["speed"] = -w["speed"]
+                w["pos"] = float(np.clip(w["pos"], w["lo"], w["hi"]))
+            line, s = w["line"], w["s"]
+            x, y = np.interp(w["pos"], s, line[:, 0]), np.interp(w["pos"], s, line[:, 1])
+            j = min(int(np.searchsorted(s, w["pos"])), len(s) - 1)
+            j0 = max(j - 1, 0)
+            tang = line[max(j, 1)] - line[j0 if j0 != max(j, 1) else 0]
+            tang = tang / max(np.hypot(*tang), 1e-9) * np.sign(w["speed"])
+            self.p_pos[i] = (x, y)
+            self.p_vel[i] = tang * abs(w["speed"])
+            self.p_h[i] = np.arctan2(tang[1], tang[0])
+
+    def _crossing_safe(self, cw) -> bool:
+        """True when no vehicle is on the crosswalk or too close to it to stop comfortably (2 m/s²)."""
+        act = np.nonzero(self.state == 1)[0]
+        if len(act) == 0:
+            return True
+        cx, cy, ch = self._centres(act)
+        fx = cx + self.v_len[act] / 2 * np.cos(ch)
+        fy = cy + self.v_len[act] / 2 * np.sin(ch)
+        rx, ry = cw.centre[0] - fx, cw.centre[1] - fy
+        lon = rx * np.cos(ch) + ry * np.sin(ch)
+        lat = np.abs(-rx * np.sin(ch) + ry * np.cos(ch))
+        v = self.v[act]
+        dist = lon - 2.5
+        unsafe = (lat < ROAD_HALF_WIDTH + 2.0) & (dist > -(self.v_len[act] + 3.0)) & \
+                 (dist < v ** 2 / (2 * 2.0) + 1.5 * v + 3.0)
+        return not bool(unsafe.any())
+
+    def _snapshot(self) -> Dict[str, np.ndarray]:
+        act = np.nonzero(self.state == 1)[0]
+        cx, cy, ch = self._centres(act)
+        v = self.v[act]
+        pa = np.nonzero(((self.p_state >= 1) & (self.p_state <= 3)) | (self.p_state == 5))[0]
+        st = self.statics
+        ns = len(st)
+        return dict(
+            id=np.concatenate([act, self.nv + pa, self.nv + self.np_ + np.arange(ns)]),
+            category=np.concatenate([self.v_cat[act], np.full(len(pa), PEDESTRIAN), st[:, 0].astype(int)]),
+            x=np.concatenate([cx, self.p_pos[pa, 0], st[:, 1]]),
+            y=np.concatenate([cy, self.p_pos[pa, 1], st[:, 2]]),
+            h=np.concatenate([ch, self.p_h[pa], st[:, 3]]),
+            vx=np.concatenate([v * np.cos(ch), self.p_vel[pa, 0], np.zeros(ns)]),
+            vy=np.concatenate([v * np.sin(ch), self.p_vel[pa, 1], np.zeros(ns)]),
+            length=np.concatenate([self.v_len[act], self.p_size[pa, 1], st[:, 4]]),
+            width=np.concatenate([self.v_wid[act], self.p_size[pa, 0], st[:, 5]]),
+            height=np.concatenate([self.v_hgt[act], self.p_size[pa, 2], st[:, 6]]),
+        )
