@@ -80,12 +80,16 @@ class Teacher:
         return {k: v.to(self.device) if isinstance(v, Tensor) else v for k, v in features.items()}
 
     def normalize(self, raw_inputs: Features) -> Dict[str, Tensor]:
-        """Raw ego-frame features -> normalised model inputs on the teacher's device (all-zero rows stay zero)."""
-        return self.observation_normalizer.normalize(self._to_device(raw_inputs))
+        """Raw ego-frame features -> normalised model inputs on the teacher's device (all-zero rows stay zero).
+        Missing, mis-shaped or non-finite inputs raise a ValueError naming the key."""
+        raw = self._to_device(raw_inputs)
+        self.model.check_inputs(raw, check_finite=True)
+        return self.observation_normalizer.normalize(raw)
 
     def encode(self, normalized: Features) -> Dict[str, Tensor]:
         """Normalised inputs -> encoder outputs ("encoding" [B,N,D], per-source tokens / masks / positions) plus
         "route_encoding" [B,D], "current_states" [B,P,4] and "neighbor_current_mask" [B,P-1] for the DiT."""
+        self.model.check_inputs(normalized)
         out = dict(self.model.encode(normalized))
         out["route_encoding"] = self.model.route_encoding(normalized["route_lanes"])
         out["current_states"], out["neighbor_current_mask"] = self.model.current_states(normalized)

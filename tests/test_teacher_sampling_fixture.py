@@ -68,3 +68,17 @@ def test_untrained_teacher_samples_the_current_state_and_zero_future():
     assert torch.equal(result["x0"][:, :, 0], result["encoded"]["current_states"])
     assert torch.count_nonzero(result["x0"][:, :, 1:]) == 0
     assert torch.allclose(result["prediction"][0, 0, :, :2], torch.tensor([10.0, 0.0]).expand(80, 2))
+
+
+def test_bad_inputs_are_clear_errors():
+    teacher = Teacher.untrained(DiffusionPlannerConfig.tiny(), seed=0)
+    ref = torch.load(require_path(DP_FIXTURES / "tiny" / "reference.pt"), weights_only=True)
+    raw = dict(ref["inputs_raw"])
+    with pytest.raises(ValueError, match="missing input 'lanes'"):
+        teacher.normalize({k: v for k, v in raw.items() if k != "lanes"})
+    with pytest.raises(ValueError, match=r"'neighbor_agents_past' has shape \(2, 5, 21, 11\), expected \[B, 6, 21, 11\]"):
+        teacher.normalize({**raw, "neighbor_agents_past": raw["neighbor_agents_past"][:, :5]})
+    bad = raw["static_objects"].clone()
+    bad[0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="'static_objects' contains NaN"):
+        teacher.normalize({**raw, "static_objects": bad})

@@ -117,5 +117,36 @@ class DiffusionPlanner(nn.Module):
         return self.denoise(x, t, encoding, inputs["route_lanes"], mask)
 
     # ------------------------------------------------------------------ helpers
+    def input_shapes(self) -> Dict[str, Tuple[int, ...]]:
+        """Per-sample shape of every input the network reads (the batch axis comes first)."""
+        c = self.config
+        return {
+            "ego_current_state": (10,),
+            "neighbor_agents_past": (c.agent_num, c.time_len, c.agent_state_dim),
+            "static_objects": (c.static_objects_num, c.static_objects_state_dim),
+            "lanes": (c.lane_num, c.lane_len, c.lane_state_dim),
+            "lanes_speed_limit": (c.lane_num, 1),
+            "lanes_has_speed_limit": (c.lane_num, 1),
+            "route_lanes": (c.route_num, c.lane_len, c.route_state_dim),
+        }
+
+    def check_inputs(self, inputs: Dict[str, torch.Tensor], check_finite: bool = False) -> None:
+        """Raise a ValueError naming the key when an input is missing, mis-shaped or (optionally) not finite."""
+        batch = None
+        for key, shape in self.input_shapes().items():
+            if key not in inputs:
+                raise ValueError(f"missing input '{key}' (expected [B, {', '.join(map(str, shape))}])")
+            x = inputs[key]
+            if not isinstance(x, torch.Tensor) or tuple(x.shape[1:]) != shape:
+                got = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+                raise ValueError(f"input '{key}' has shape {got}, expected [B, {', '.join(map(str, shape))}] "
+                                 f"for this model config")
+            if batch is None:
+                batch = x.shape[0]
+            elif x.shape[0] != batch:
+                raise ValueError(f"input '{key}' has batch size {x.shape[0]}, other inputs {batch}")
+            if check_finite and x.is_floating_point() and not bool(torch.isfinite(x).all()):
+                raise ValueError(f"input '{key}' contains NaN or inf")
+
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
