@@ -1,0 +1,368 @@
+"""`rapid generate-data`: the synthetic town in the real nuPlan format (layout, schema, determinism, a plausible
+expert, scenario tags, disjoint splits, atomic writes; devkit loading where nuplan-devkit is installed)."""
+from __future__ import annotations
+
+import json
+import sqlite3
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pyogrio
+import pyogrio.raw
+import pytest
+import shapely
+
+from rapid_planner.data.synthetic import generate as gen
+from rapid_planner.data.synthetic.db_writer import REQUIRED_TABLES
+from rapid_planner.data.synthetic.generate import SPLITS, GenerateConfig, generate
+from rapid_planner.data.synthetic.gpkg_writer import MAP_LOCATIONS
+from rapid_planner.data.synthetic.tags import REQUIRED_TYPES
+from rapid_planner.data.synthetic.traffic import EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WIDTH
+
+SEED = 3
+# Comfort bounds of nuPlan's ego_is_comfortable metric.
+MAX_LON_ACC, MIN_LON_ACC, MAX_LAT_ACC = 2.40, -4.05, 4.89
+MAX_LON_JERK, MAX_JERK, MAX_YAW_RATE, MAX_YAW_ACC = 4.13, 8.37, 0.95, 1.93
+DT = 0.05
+
+LAYER_COLUMNS = {
+    "lanes_polygons": {"lane_fid", "lane_group_fid", "lane_index", "speed_limit_mps", "left_boundary_fid",
+                       "right_boundary_fid"},
+    "lane_connectors": {"exit_lane_fid", "entry_lane_fid", "lane_group_connector_fid", "speed_limit_mps",
+                        "traffic_light_stop_line_fids"},
+    "gen_lane_connectors_scaled_width_polygons": {"lane_connector_fid", "left_boundary_fid", "right_boundary_fid"},
+    "baseline_paths": {"lane_fid", "lane_connector_fid"},
+    "boundaries": set(),
+    "lane_groups_polygons": set(),
+    "lane_group_connectors": {"from_lane_group_fid", "to_lane_group_fid", "intersection_fid"},
+    "intersections": set(),
+    "stop_polygons": {"stop_polygon_type_fid"},
+    "crosswalks": set(), "walkways": set(), "carpark_areas": set(), "road_segments": set(),
+    "generic_drivable_areas": set(),
+}
+
+
+@pytest.fixture(scope="session")
+def tiny(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("synthetic") / "data"
+    generate(GenerateConfig.preset("tiny", seed=SEED), out, progress=False)
+    return out
+
+
+def _dbs(root: Path, split: str = None):
+    splits = [split] if split else SPLITS
+    return sorted(p for s in splits for p in (root / "nuplan-v1.1" / "splits" / s).glob("*.db"))
+
+
+def _query(db: Path, sql: str, args=()):
+    con = sqlite3.connect(str(db))
+    try:
+        return con.execute(sql, args).fetchall()
+    finally:
+        con.close()
+
+
+def _gpkg(root: Path, location: str = "us-nv-las-vegas-strip") -> Path:
+    return root / "maps" / location / MAP_LOCATIONS[location][0] / "map.gpkg"
+
+
+def _layer(path: Path, name: str):
+    """(fids, shapely geometries, {column: values}) of a GPKG layer."""
+    meta, fids, geoms, values = pyogrio.raw.read(str(path), layer=name, return_fids=True)
+    return fids, shapely.from_wkb(geoms), dict(zip(meta["fields"], values))
+
+
+# ---------------------------------------------------------------------------------------------------------- layout
+def test_layout_schema_and_layers(tiny):
+    meta = json.loads((tiny / "maps" / "nuplan-maps-v1.0.json").read_text())
+    assert set(meta) == set(MAP_LOCATIONS)
+    for loc, (version, epsg) in MAP_LOCATIONS.items():
+        assert meta[loc]["version"] == version
+        path = _gpkg(tiny, loc)
+        layers = {name for name, _ in pyogrio.list_layers(str(path))}
+        assert set(LAYER_COLUMNS) | {"meta"} <= layers
+        for name, cols in LAYER_COLUMNS.items():
+            info = pyogrio.read_info(str(path), layer=name)
+            assert cols <= set(info["fields"]), (loc, name)
+            assert info["crs"] == f"EPSG:{epsg}" and info["features"] > 0, (loc, name)
+        keys, vals = pyogrio.raw.read(str(path), layer="meta")[3]
+        assert dict(zip(keys, vals))["projectedCoordSystem"] == f"EPSG:{epsg}"
+    for split in SPLITS:
+        dbs = _dbs(tiny, split)
+        assert len(dbs) == 2
+        for db in dbs:
+            tables = {r[0] for r in _query(db, "SELECT name FROM sqlite_master WHERE type='table'")}
+            assert set(REQUIRED_TABLES) <= tables
+            log = _query(db, "SELECT logfile, map_version FROM log")
+            assert len(log) == 1 and log[0][0] == db.stem and log[0][1] in meta
+            assert _query(db, "SELECT DISTINCT channel FROM lidar") == [("MergedPointCloud",)]
+
+
+def test_map_graph_is_consistent(tiny):
+    path = _gpkg(tiny)
+    lane_fids, lane_polys, lanes = _layer(path, "lanes_polygons")
+    conn_fids, _, conns = _layer(path, "lane_connectors")
+    rb_fids = set(_layer(path, "lane_groups_polygons")[0].tolist())
+    rbc_fids, _, rbcs = _layer(path, "lane_group_connectors")
+    bnd_fids = set(_layer(path, "boundaries")[0].tolist())
+    assert np.array_equal(lane_fids, lanes["lane_fid"])
+    assert set(lanes["lane_group_fid"]) <= rb_fids
+    assert set(lanes["left_boundary_fid"]) | set(lanes["right_boundary_fid"]) <= bnd_fids
+    # lane_index 0 is the leftmost lane: its left boundary is the right boundary of no lane of its group.
+    by_group = defaultdict(dict)
+    for fid, g, i, lb, rb in zip(lane_fids, lanes["lane_group_fid"], lanes["lane_index"], lanes["left_boundary_fid"],
+                                 lanes["right_boundary_fid"]):
+        by_group[g][int(i)] = (lb, rb)
+    for g, idx in by_group.items():
+        assert sorted(idx) == [0, 1]
+        assert idx[0][1] == idx[1][0]  # lane 0's right boundary is lane 1's left boundary
+    # Every connector joins two lanes, and its roadblock connector joins their roadblocks.
+    lane_group = dict(zip(lane_fids.tolist(), lanes["lane_group_fid"].tolist()))
+    rbc = {f: (a, b) for f, a, b in zip(rbc_fids, rbcs["from_lane_group_fid"], rbcs["to_lane_group_fid"])}
+    for f, ex, en, g, sl in zip(conn_fids, conns["exit_lane_fid"], conns["entry_lane_fid"],
+                                conns["lane_group_connector_fid"], conns["traffic_light_stop_line_fids"]):
+        assert rbc[g] == (lane_group[ex], lane_group[en])
+        assert sl is not None
+    turns = set(conns["turn_type_fid"].tolist())
+    assert turns == {0, 1, 2}  # straight, right and left connectors
+    limits = np.concatenate([lanes["speed_limit_mps"], conns["speed_limit_mps"]])
+    assert limits.min() >= 8.0 - 1e-9 and limits.max() <= 20.0
+    # Every lane connector has a polygon with boundaries, and baseline paths cover lanes and connectors once.
+    _, _, cpoly = _layer(path, "gen_lane_connectors_scaled_width_polygons")
+    assert sorted(cpoly["lane_connector_fid"]) == sorted(conn_fids)
+    _, base_geoms, base = _layer(path, "baseline_paths")
+    assert sorted(base["lane_fid"][~np.isnan(base["lane_fid"])].astype(int)) == sorted(lane_fids)
+    assert sorted(base["lane_connector_fid"][~np.isnan(base["lane_connector_fid"])].astype(int)) == sorted(conn_fids)
+    assert min(g.length for g in base_geoms) > 0
+    # All ids are distinct across layers.
+    all_ids = [f for name in LAYER_COLUMNS for f in _layer(path, name)[0].tolist()]
+    assert len(all_ids) == len(set(all_ids))
+
+
+def test_log_rows_follow_the_devkit_rules(tiny):
+    path = _gpkg(tiny)
+    rb_ids = set(_layer(path, "lane_groups_polygons")[0].tolist())
+    rbc_fids, _, rbcs = _layer(path, "lane_group_connectors")
+    edges = {(a, f) for f, a in zip(rbc_fids, rbcs["from_lane_group_fid"])} | \
+        {(f, b) for f, b in zip(rbc_fids, rbcs["to_lane_group_fid"])}
+    conn_ids = set(_layer(path, "lane_connectors")[0].tolist())
+    for db in _dbs(tiny):
+        ts = np.array([r[0] for r in _query(db, "SELECT timestamp FROM lidar_pc ORDER BY timestamp")])
+        assert np.all(np.diff(ts) == 50_000)
+        assert _query(db, "SELECT COUNT(*) FROM lidar_pc WHERE next_token IS NULL OR prev_token IS NULL") == [(0,)]
+        scenes = _query(db, "SELECT s.name, MIN(lp.timestamp), s.goal_ego_pose_token, s.roadblock_ids FROM scene s "
+                            "JOIN lidar_pc lp ON lp.scene_token = s.token GROUP BY s.token ORDER BY s.name")
+        assert len(scenes) >= 5
+        assert [s[1] for s in scenes] == sorted(s[1] for s in scenes)  # names sort chronologically
+        for _, _, goal, route in scenes:
+            assert _query(db, "SELECT COUNT(*) FROM ego_pose WHERE token = ?", (goal,)) == [(1,)]
+            ids = [int(x) for x in route.split(" ")]
+            assert all(i in rb_ids or i in rbc_fids for i in ids)
+            assert all((a, b) in edges for a, b in zip(ids[:-1], ids[1:])), route  # driving order
+        tl = _query(db, "SELECT DISTINCT lane_connector_id, status FROM traffic_light_status")
+        assert {c for c, _ in tl} <= conn_ids and {s for _, s in tl} <= {"green", "yellow", "red"}
+        n_tracks = _query(db, "SELECT COUNT(*) FROM lidar_box lb LEFT JOIN track t ON t.token = lb.track_token "
+                              "WHERE t.token IS NULL")
+        assert n_tracks == [(0,)]
+
+
+def test_routes_turn_somewhere(tiny):
+    """Across the tiny dataset some expert route contains a turning lane connector."""
+    path = _gpkg(tiny)
+    rbc_fids, _, _ = _layer(path, "lane_group_connectors")
+    cfids, _, conns = _layer(path, "lane_connectors")
+    turning_rbc = {g for g, t in zip(conns["lane_group_connector_fid"], conns["turn_type_fid"]) if t != 0}
+    routes = [int(x) for db in _dbs(tiny) for (r,) in _query(db, "SELECT roadblock_ids FROM scene")
+              for x in r.split(" ")]
+    assert turning_rbc & set(routes)
+
+
+# ---------------------------------------------------------------------------------------------------- determinism
+def test_same_seed_same_bytes_other_seed_differs(tiny, tmp_path):
+    again = tmp_path / "again"
+    generate(GenerateConfig.preset("tiny", seed=SEED), again, progress=False)
+    files = sorted(p.relative_to(tiny) for p in tiny.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(again) for p in again.rglob("*") if p.is_file())
+    for rel in files:
+        assert (tiny / rel).read_bytes() == (again / rel).read_bytes(), rel
+
+
+def test_splits_share_no_log(tiny):
+    names = {s: {p.stem for p in _dbs(tiny, s)} for s in SPLITS}
+    tokens = {s: {_query(p, "SELECT token FROM log")[0][0] for p in _dbs(tiny, s)} for s in SPLITS}
+    for a in SPLITS:
+        for b in SPLITS:
+            if a < b:
+                assert not names[a] & names[b] and not tokens[a] & tokens[b]
+
+
+# ---------------------------------------------------------------------------------------------- a plausible expert
+def _box(x, y, h, length, width):
+    c, s = np.cos(h), np.sin(h)
+    local = np.array([[0.5, 0.5], [0.5, -0.5], [-0.5, -0.5], [-0.5, 0.5]])
+    lx, ly = local[:, 0] * length[..., None], local[:, 1] * width[..., None]
+    return np.stack([x[..., None] + lx * c[..., None] - ly * s[..., None],
+                     y[..., None] + lx * s[..., None] + ly * c[..., None]], axis=-1)
+
+
+def test_expert_is_physically_plausible(tiny):
+    """On every step of every log: speed ≤ limit + 1 m/s, nuPlan comfort bounds, no overlap with any object, ego
+    inside the drivable area, and the logged velocity matches the motion."""
+    path = _gpkg(tiny)
+    drivable = shapely.unary_union(np.concatenate(
+        [_layer(path, n)[1] for n in ("road_segments", "intersections", "carpark_areas", "generic_drivable_areas")]))
+    drivable = drivable.buffer(0.05)
+    shapely.prepare(drivable)
+    _, lane_polys, lanes = _layer(path, "lanes_polygons")
+    cfids, _, conns = _layer(path, "lane_connectors")
+    _, conn_polys, cpoly = _layer(path, "gen_lane_connectors_scaled_width_polygons")
+    conn_limit = dict(zip(cfids, conns["speed_limit_mps"]))
+    polys = np.concatenate([lane_polys, conn_polys])
+    limits = np.concatenate([lanes["speed_limit_mps"], [conn_limit[c] for c in cpoly["lane_connector_fid"]]])
+    tree = shapely.STRtree(polys)
+    for db in _dbs(tiny):
+        ep = np.array(_query(db, "SELECT ep.x, ep.y, ep.qw, ep.qz, ep.vx, ep.vy, ep.acceleration_x, "
+                                 "ep.acceleration_y, ep.angular_rate_z, lp.timestamp FROM lidar_pc lp JOIN ego_pose ep "
+                                 "ON ep.token = lp.ego_pose_token ORDER BY lp.timestamp"))
+        x, y, yaw = ep[:, 0], ep[:, 1], 2 * np.arctan2(ep[:, 3], ep[:, 2])
+        v, vy, ax, ay, yr = ep[:, 4], ep[:, 5], ep[:, 6], ep[:, 7], ep[:, 8]
+        assert np.all(v >= 0) and np.allclose(vy, 0)
+        # motion matches the logged speed
+        step = np.hypot(np.diff(x), np.diff(y)) / DT
+        assert np.max(np.abs(step - 0.5 * (v[1:] + v[:-1]))) < 0.1, db.name
+        # comfort
+        assert ax.max() < MAX_LON_ACC and ax.min() > MIN_LON_ACC, db.name
+        assert np.abs(ay).max() < MAX_LAT_ACC and np.abs(yr).max() < MAX_YAW_RATE, db.name
+        assert np.abs(np.diff(ax)).max() / DT < MAX_LON_JERK, db.name
+        assert np.abs(np.diff(np.hypot(ax, ay))).max() / DT < MAX_JERK, db.name
+        assert np.abs(np.diff(yr)).max() / DT < MAX_YAW_ACC, db.name
+        # speed limit of the lanes / connectors holding the ego's centre
+        cx, cy = x + EGO_REAR_TO_CENTER * np.cos(yaw), y + EGO_REAR_TO_CENTER * np.sin(yaw)
+        pt_idx, poly_idx = tree.query(shapely.points(cx, cy), predicate="within")
+        lim = np.full(len(v), -np.inf)
+        np.maximum.at(lim, pt_idx, limits[poly_idx])
+        assert np.all(np.isfinite(lim)), f"{db.name}: ego centre outside every lane"
+        assert np.all(v <= lim + 1.0), db.name
+        # inside the drivable area
+        ego_boxes = _box(cx, cy, yaw, np.full(len(v), EGO_LENGTH), np.full(len(v), EGO_WIDTH))
+        assert np.all(shapely.contains_xy(drivable, ego_boxes[..., 0].ravel(), ego_boxes[..., 1].ravel())), db.name
+        # no overlap with any tracked object
+        boxes = np.array(_query(db, "SELECT lp.timestamp, lb.x, lb.y, lb.yaw, lb.length, lb.width FROM lidar_box lb "
+                                    "JOIN lidar_pc lp ON lp.token = lb.lidar_pc_token"))
+        frame = ((boxes[:, 0] - ep[0, 9]) / 50_000).round().astype(int)
+        other = shapely.polygons(_box(boxes[:, 1], boxes[:, 2], boxes[:, 3], boxes[:, 4], boxes[:, 5]))
+        mine = shapely.polygons(ego_boxes)[frame]
+        assert not np.any(shapely.intersects(mine, other)), db.name
+
+
+# ----------------------------------------------------------------------------------------------- scenario types
+def _types(root: Path, split: str) -> set:
+    return {t for db in _dbs(root, split) for (t,) in _query(db, "SELECT DISTINCT type FROM scenario_tag")}
+
+
+def test_tags_are_nuplan_types_inside_the_scenario_window(tiny):
+    mapping = Path(__file__).resolve().parents[1].parent / "nuplan-devkit" / "nuplan" / "planning" / "script" / \
+        "config" / "common" / "scenario_builder" / "scenario_mapping" / "nuplan_challenge_scenario_mapping.yaml"
+    for split in SPLITS:
+        types = _types(tiny, split)
+        assert len(types) >= 3, (split, types)
+        if mapping.exists():
+            known = {line.split(":")[0].strip() for line in mapping.read_text().splitlines() if line.startswith("  ")}
+            known |= {"waiting_for_pedestrian_to_cross", "stationary"}
+            assert types <= known, types - known
+    for db in _dbs(tiny):
+        # tagged frames leave the devkit 5 s of history and 21 s of future (15 s scenario from 3 s before the tag)
+        t0, t1 = _query(db, "SELECT MIN(timestamp), MAX(timestamp) FROM lidar_pc")[0]
+        tagged = _query(db, "SELECT MIN(lp.timestamp), MAX(lp.timestamp) FROM scenario_tag st JOIN lidar_pc lp "
+                            "ON lp.token = st.lidar_pc_token")[0]
+        if tagged[0] is not None:
+            assert tagged[0] - t0 >= 5_000_000 and t1 - tagged[1] >= 21_000_000
+
+
+@pytest.mark.slow
+def test_default_size_has_every_required_type_in_every_split(tmp_path):
+    out = tmp_path / "default"
+    manifest = generate(GenerateConfig.preset("default", seed=0), out, progress=False)
+    for split in SPLITS:
+        missing = set(REQUIRED_TYPES) - _types(out, split)
+        assert not missing, (split, missing)
+    assert manifest["splits"]["train"]["planning_steps_10hz"] >= 10_000
+
+
+# --------------------------------------------------------------------------------------------------- safe writes
+def test_refuses_to_overwrite_and_writes_atomically(tiny, tmp_path, monkeypatch):
+    with pytest.raises(FileExistsError):
+        generate(GenerateConfig.preset("tiny", seed=SEED), tiny, progress=False)
+    assert len(_dbs(tiny)) == 6  # untouched
+    calls = {"n": 0}
+    real = gen.write_log_db
+
+    def failing(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt("interrupted")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(gen, "write_log_db", failing)
+    out = tmp_path / "interrupted"
+    with pytest.raises(KeyboardInterrupt):
+        generate(GenerateConfig.preset("tiny", seed=SEED), out, progress=False)
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+    # with --force an existing folder is replaced only once the new one is complete
+    (tmp_path / "interrupted").mkdir()
+    (tmp_path / "interrupted" / "stale.txt").write_text("old")
+    with pytest.raises(KeyboardInterrupt):
+        calls["n"] = 0
+        generate(GenerateConfig.preset("tiny", seed=SEED), out, force=True, progress=False)
+    assert (out / "stale.txt").read_text() == "old"
+
+
+def test_cli_registers_generate_data(tmp_path, capsys):
+    from rapid_planner.cli import build_parser
+    args = build_parser().parse_args(["generate-data", "--out", str(tmp_path / "x"), "--size", "tiny", "--seed", "1"])
+    assert args.size == "tiny" and args.seed == 1 and not args.force and callable(args.func)
+
+
+# ---------------------------------------------------------------------------------------------------- the devkit
+def test_devkit_loads_the_dataset_and_answers_map_queries(tiny, monkeypatch):
+    pytest.importorskip("nuplan", reason="nuplan-devkit is not installed (optional dependency)")
+    from nuplan.common.actor_state.state_representation import Point2D
+    from nuplan.common.actor_state.vehicle_parameters import get_pacifica_parameters
+    from nuplan.common.maps.maps_datatypes import SemanticMapLayer
+    from nuplan.planning.scenario_builder.nuplan_db.nuplan_scenario_builder import NuPlanScenarioBuilder
+    from nuplan.planning.scenario_builder.scenario_filter import ScenarioFilter
+    from nuplan.planning.utils.multithreading.worker_sequential import Sequential
+
+    monkeypatch.setenv("NUPLAN_MAPS_ROOT", str(tiny / "maps"))
+    splits = tiny / "nuplan-v1.1" / "splits"
+    builder = NuPlanScenarioBuilder(data_root=str(splits), map_root=str(tiny / "maps"), sensor_root=None,
+                                    db_files=[str(splits / s) for s in SPLITS], map_version="nuplan-maps-v1.0",
+                                    vehicle_parameters=get_pacifica_parameters())
+    flt = ScenarioFilter(scenario_types=None, scenario_tokens=None, log_names=None, map_names=None,
+                         num_scenarios_per_type=None, limit_total_scenarios=None, timestamp_threshold_s=None,
+                         ego_displacement_minimum_m=None, expand_scenarios=False, remove_invalid_goals=True,
+                         shuffle=False)
+    scenarios = builder.get_scenarios(flt, Sequential())
+    frames = sum(_query(db, "SELECT COUNT(*) FROM lidar_pc")[0][0] for db in _dbs(tiny))
+    assert 0 < len(scenarios) < frames
+    assert {s.log_name for s in scenarios} == {p.stem for p in _dbs(tiny)}
+    layers = [SemanticMapLayer.LANE, SemanticMapLayer.LANE_CONNECTOR, SemanticMapLayer.ROADBLOCK,
+              SemanticMapLayer.ROADBLOCK_CONNECTOR, SemanticMapLayer.STOP_LINE, SemanticMapLayer.CROSSWALK,
+              SemanticMapLayer.INTERSECTION]
+    for s in scenarios[:: max(1, len(scenarios) // 4)]:
+        ego = s.initial_ego_state
+        m = s.map_api
+        p = Point2D(ego.rear_axle.x, ego.rear_axle.y)
+        assert m.is_in_layer(p, SemanticMapLayer.DRIVABLE_AREA)
+        near = m.get_proximal_map_objects(p, 80.0, layers)
+        assert near[SemanticMapLayer.LANE] and near[SemanticMapLayer.ROADBLOCK]
+        for lane in near[SemanticMapLayer.LANE][:4]:
+            assert lane.speed_limit_mps and len(lane.left_boundary.discrete_path) > 1 and lane.outgoing_edges is not None
+        for c in near[SemanticMapLayer.LANE_CONNECTOR][:4]:
+            assert c.has_traffic_lights() and c.stop_lines and c.parent.id == c.get_roadblock_id()
+        route = s.get_route_roadblock_ids()
+        assert all(m.get_map_object(r, SemanticMapLayer.ROADBLOCK) or
+                   m.get_map_object(r, SemanticMapLayer.ROADBLOCK_CONNECTOR) for r in route)
+        assert s.get_mission_goal() is not None
+        assert len(list(s.get_ego_future_trajectory(0, 8.0))) > 0
