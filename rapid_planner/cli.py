@@ -20,6 +20,7 @@ BENCH_MODULES: List[str] = [
     "rapid_planner.benchmarks.features",
     "rapid_planner.benchmarks.teacher",
     "rapid_planner.benchmarks.data",
+    "rapid_planner.benchmarks.scorer",
 ]
 
 

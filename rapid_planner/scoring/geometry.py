@@ -14,6 +14,7 @@ import torch
 
 FRONT_LEFT, REAR_LEFT, REAR_RIGHT, FRONT_RIGHT = 0, 1, 2, 3
 _CORNER_SIGNS = ((1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0))  # (along length, along width)
+BOUNDARY_TOLERANCE = 1e-4  # [m] points this close outside a triangle count as inside (float32 rounding, shared edges)
 
 
 def box_corners(center: torch.Tensor, heading: torch.Tensor, length, width) -> torch.Tensor:
@@ -107,12 +108,13 @@ class PolygonIndex:
     """Point-in-polygon for many points against a fixed set of (possibly non-convex) polygons.
 
     Each polygon is split into constrained-Delaunay triangles once; triangles are bucketed in a uniform hash grid.
-    A query looks up its cell, tests the few triangles there with edge signs (boundary counts as inside) and returns
-    per-polygon membership — all tensor operations, on the device of the index.
+    A query looks up its cell, tests the few triangles listed there against their edges' unit normals (signed
+    distances; within `BOUNDARY_TOLERANCE` outside counts as inside) and returns per-polygon membership — all tensor
+    operations, on the device of the index. Coordinates should be local (tens of metres): the test runs in float32.
     """
 
-    def __init__(self, polygons: Sequence[np.ndarray], cell_size: float = 4.0,
-                 device: Optional[torch.device] = None, dtype: torch.dtype = torch.float64):
+    def __init__(self, polygons: Sequence[np.ndarray], cell_size: float = 2.0,
+                 device: Optional[torch.device] = None, dtype: torch.dtype = torch.float32):
         self.num_polygons = len(polygons)
         self.cell_size = float(cell_size)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
@@ -155,7 +157,11 @@ class PolygonIndex:
         uniq, start, cnt = np.unique(keys, return_index=True, return_counts=True)
         self.max_per_cell = int(cnt.max()) if len(cnt) else 0
         to = dict(device=self.device)
-        self._triangles = torch.as_tensor(tri_arr, dtype=dtype, **to)
+        a, b = tri_arr, np.roll(tri_arr, -1, axis=1)  # counter-clockwise edges a → b
+        normal = np.stack([-(b[..., 1] - a[..., 1]), b[..., 0] - a[..., 0]], -1)  # left normal
+        normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)  # side = signed distance [m]
+        offset_c = -(normal * a).sum(-1)
+        self._edges = torch.as_tensor(np.concatenate([normal, offset_c[..., None]], -1), dtype=dtype, **to)
         self._owner = torch.as_tensor(owner_arr, **to)
         self._cell_keys = torch.as_tensor(uniq, **to)
         self._cell_start = torch.as_tensor(start, **to)
@@ -169,23 +175,22 @@ class PolygonIndex:
     def contains(self, points: torch.Tensor) -> torch.Tensor:
         """Membership [..., num_polygons] (bool) of points [..., 2] (same frame as the polygons)."""
         shape = points.shape[:-1]
-        pts = points.reshape(-1, 2).to(self._triangles.dtype)
+        pts = points.reshape(-1, 2).to(self._edges.dtype)
         out = torch.zeros(pts.shape[0], self.num_polygons + 1, dtype=torch.bool, device=pts.device)
-        if self.max_per_cell == 0 or pts.shape[0] == 0:
-            return out[:, :-1].reshape(*shape, self.num_polygons)
-        cell = torch.floor(pts / self.cell_size).to(torch.int64)
-        keys = self._key(cell[:, 0], cell[:, 1])
-        pos = torch.searchsorted(self._cell_keys, keys).clamp(max=len(self._cell_keys) - 1)
-        found = self._cell_keys[pos] == keys
-        slot = torch.arange(self.max_per_cell, device=pts.device)
-        valid = found[:, None] & (slot[None] < self._cell_count[pos][:, None])
-        entry = (self._cell_start[pos][:, None] + slot[None]).clamp(max=len(self._cell_tris) - 1)
-        tri_idx = self._cell_tris[entry]  # [P, S]
-        tri = self._triangles[tri_idx]  # [P, S, 3, 2]
-        a, b = tri, tri.roll(-1, dims=-2)
-        p = pts[:, None, None, :]
-        cross = (b[..., 0] - a[..., 0]) * (p[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (p[..., 0] - a[..., 0])
-        inside = valid & (cross >= -1e-9).all(-1)
-        owner = torch.where(inside, self._owner[tri_idx], torch.full_like(tri_idx, self.num_polygons))
-        out.scatter_(1, owner, True)
+        if self.max_per_cell > 0 and pts.shape[0] > 0:
+            cell = torch.floor(pts / self.cell_size).to(torch.int64)
+            keys = self._key(cell[:, 0], cell[:, 1])
+            pos = torch.searchsorted(self._cell_keys, keys).clamp(max=len(self._cell_keys) - 1)
+            count = torch.where(self._cell_keys[pos] == keys, self._cell_count[pos], 0)
+            # ragged (point, triangle) pairs: only the triangles actually listed in each point's cell
+            slot = torch.arange(self.max_per_cell, device=pts.device)
+            point_idx, slot_idx = torch.nonzero(slot[None] < count[:, None], as_tuple=True)
+            tri_idx = self._cell_tris[self._cell_start[pos[point_idx]] + slot_idx]
+            edges = self._edges[tri_idx]  # [Q, 3, 3]: n_x, n_y, c with n·p + c ≥ 0 inside
+            p = pts[point_idx]
+            side = edges[..., 0] * p[:, None, 0] + edges[..., 1] * p[:, None, 1] + edges[..., 2]
+            inside = (side >= -BOUNDARY_TOLERANCE).all(-1)
+            flat = torch.where(inside, point_idx * (self.num_polygons + 1) + self._owner[tri_idx],
+                               point_idx * (self.num_polygons + 1) + self.num_polygons)
+            out.view(-1)[flat] = True
         return out[:, :-1].reshape(*shape, self.num_polygons)

@@ -256,13 +256,21 @@ def build_observation(scene: Scene, config: ScorerConfig = ScorerConfig(), devic
     on_route = [lane.roadblock_id in route_index for lane in lanes]
     polys_local = [lane_polygon(lane) - origin for lane in lanes]
     drivable_polys, drivable_flags = [], []
+    # PDM keeps the drivable-area polygons within map_radius of the ego
+    reach = config.map_radius + 4.0 * vehicle.length
+
+    def near(ring: np.ndarray) -> bool:
+        return len(ring) >= 3 and float(np.abs(np.clip(0.0, ring.min(0), ring.max(0))).max()) <= reach
+
     for lane, ring, flag in zip(lanes, polys_local, on_route):
-        if flag or not config.drivable_area_on_route_only:
+        if (flag or not config.drivable_area_on_route_only) and near(ring):
             drivable_polys.append(ring)
             drivable_flags.append(flag)
     for park in scene.map.car_parks:
-        drivable_polys.append(np.asarray(park, dtype=np.float64) - origin)
-        drivable_flags.append(False)
+        ring = np.asarray(park, dtype=np.float64) - origin
+        if near(ring):
+            drivable_polys.append(ring)
+            drivable_flags.append(False)
     drivable = PolygonIndex(drivable_polys, device=dev)
     red = [(lane.id, ring) for lane, ring, flag in zip(lanes, polys_local, on_route)
            if flag and lane.is_connector and lane.traffic_light == TrafficLight.RED]
