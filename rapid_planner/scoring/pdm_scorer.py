@@ -255,21 +255,28 @@ def score_states(states: torch.Tensor, obs: Observation, config: ScorerConfig,
 def _broad_phase(centers: torch.Tensor, obs: Observation, samples: torch.Tensor, ego_radius: float):
     """(candidate, slot, polygon) triples whose centres are closer than the sum of their radii.
 
-    :param centers: [K, F, 2] ego box centres per slot; :param samples: [K, F] forecast sample of each slot.
+    Two stages: whole-trajectory bounding boxes first ([K, M] pairs), then per slot only for the surviving pairs.
+    :param centers: [K, F, 2] ego box centres per slot; :param samples: [K, F] forecast sample of each slot (the same
+        for every candidate).
     """
     k_num, f_num = centers.shape[:2]
     m_num = obs.poly_corners.shape[1]
+    empty = torch.zeros(0, dtype=torch.long, device=centers.device)
     if m_num == 0 or f_num == 0:
-        empty = torch.zeros(0, dtype=torch.long, device=centers.device)
         return empty, empty, empty
     alive = ~obs.object_collided[obs.poly_object]  # [M]
-    poly_c = obs.poly_centers[samples[0]]  # [F, M, 2] (same samples for every candidate)
-    ego_c = centers.transpose(0, 1)  # [F, K, 2]
-    d2 = (ego_c * ego_c).sum(-1)[..., None] + (poly_c * poly_c).sum(-1)[:, None, :] - 2 * ego_c @ poly_c.transpose(1, 2)
-    reach = (ego_radius + obs.poly_radius) ** 2 + 1e-6  # [M]
-    close = (d2 <= reach) & alive  # [F, K, M]
-    f_i, k_i, m_i = torch.nonzero(close, as_tuple=True)
-    return k_i, f_i, m_i
+    poly_c = obs.poly_centers[samples[0]]  # [F, M, 2]
+    reach = ego_radius + obs.poly_radius  # [M]
+    ego_lo, ego_hi = centers.amin(1), centers.amax(1)  # [K, 2]
+    obj_lo, obj_hi = poly_c.amin(0) - reach[:, None], poly_c.amax(0) + reach[:, None]  # [M, 2]
+    near = ((ego_lo[:, None] <= obj_hi[None]) & (ego_hi[:, None] >= obj_lo[None])).all(-1) & alive  # [K, M]
+    k_p, m_p = torch.nonzero(near, as_tuple=True)
+    if len(k_p) == 0:
+        return empty, empty, empty
+    diff = centers[k_p] - poly_c[:, m_p].transpose(0, 1)  # [Q, F, 2]
+    close = (diff * diff).sum(-1) <= (reach[m_p] ** 2 + 1e-6)[:, None]
+    q_i, f_i = torch.nonzero(close, as_tuple=True)
+    return k_p[q_i], f_i, m_p[q_i]
 
 
 def _first_contact(k_i, obj, key, k_num: int, o_num: int, none_key: int) -> torch.Tensor:
@@ -296,9 +303,11 @@ def _lane_following(xy: torch.Tensor, heading: torch.Tensor, obs: Observation, c
     sub = max(int(config.lane_following_subsample), 1)
     pts, head = xy[:, ::sub], heading[:, ::sub]  # [K, T', 2]
     lanes = obs.route_lane_points  # [L, P, 2]
-    d = (pts[:, :, None, None, :] - lanes[None, None]).norm(dim=-1)  # [K, T', L, P]
-    d = torch.where(obs.route_lane_valid[None, None], d, torch.full_like(d, float("inf")))
-    dmin, closest = d.min(-1)  # [K, T', L]
+    diff = pts[:, :, None, None, :] - lanes[None, None]
+    d2 = (diff * diff).sum(-1)  # [K, T', L, P]
+    d2 = torch.where(obs.route_lane_valid[None, None], d2, torch.full_like(d2, float("inf")))
+    d2min, closest = d2.min(-1)  # [K, T', L]
+    dmin = d2min.sqrt()
     lane_heading = obs.route_lane_heading[None, None].expand(k_num, pts.shape[1], -1, -1).gather(
         -1, closest[..., None])[..., 0]
     cap = config.max_lane_deviation
