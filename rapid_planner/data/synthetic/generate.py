@@ -42,11 +42,11 @@ class GenerateConfig:
 
     seed: int = 0  # master seed; the same seed gives the same bytes
     train_logs: int = 40  # logs in the train split
-    val_logs: int = 8  # logs in the val split
-    test_logs: int = 16  # logs in the test split
+    val_logs: int = 10  # logs in the val split
+    test_logs: int = 20  # logs in the test split
     log_duration_s: float = 85.0  # recorded length of every log (≥ 45 s: five scenes)
-    egos_per_sim: int = 8  # experts driving together in one simulation (one log each)
-    lane_gap_m: float = 60.0  # mean initial gap between vehicles on a lane (traffic density)
+    egos_per_sim: int = 10  # experts driving together in one simulation (one log each)
+    lane_gap_m: float = 70.0  # mean initial gap between vehicles on a lane (traffic density)
     record_radius_m: float = 70.0  # objects within this distance of the ego are written to its log
     town: TownConfig = field(default_factory=TownConfig)  # the road network's size and placement
 

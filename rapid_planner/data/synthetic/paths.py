@@ -144,18 +144,46 @@ def random_walk(town: Town, rng: np.random.Generator, start_lane: int, min_lengt
     return seq
 
 
+def roadblock_walk(town: Town, rng: np.random.Generator, start_rb: int, min_length: float
+                   ) -> Tuple[List[int], List[str]]:
+    """Roadblocks from `start_rb` choosing among the turns any of its lanes allows (so routes need lane changes),
+    avoiding map exits until `min_length` metres; returns (roadblocks, turn taken at the end of each, '' last)."""
+    rbs, turns = [start_rb], []
+    length = town.lanes[town.roadblocks[start_rb].lanes[0]].length
+    while True:
+        rb = town.roadblocks[rbs[-1]]
+        options = {}
+        for lane_fid in rb.lanes:
+            for c in town.lanes[lane_fid].successors:
+                conn = town.lanes[c]
+                options.setdefault((conn.turn, town.lanes[conn.entry_lane].roadblock), conn)
+        if not options:
+            break
+        keys = sorted(options)
+        if length < min_length:
+            inner = [k for k in keys if town.roadblocks[k[1]].end_junction >= 0]
+            keys = inner or keys
+        elif length > min_length + 400.0:
+            break
+        w = np.array([TURN_WEIGHTS[k[0]] for k in keys])
+        turn, nxt = keys[int(rng.choice(len(keys), p=w / w.sum()))]
+        turns.append(turn)
+        rbs.append(nxt)
+        length += options[(turn, nxt)].length + town.lanes[town.roadblocks[nxt].lanes[0]].length
+        if length >= min_length and town.roadblocks[nxt].end_junction < 0:
+            break
+    return rbs, turns + [""]
+
+
 def route_with_lane_changes(town: Town, rng: np.random.Generator, start_lane: int, start_s: float,
-                            min_length: float, optional_change_p: float = 0.2,
+                            min_length: float, optional_change_p: float = 0.5,
                             blend_time_s: float = 3.6) -> Tuple[List[int], float, List[Tuple[float, float]]]:
     """An expert route: a random roadblock walk, then the lanes each turn needs (left turns from lane 0, right
     turns from lane 1), with the lane changes that requires (and some optional ones on straight stretches).
 
     Returns (sequence, start_s, changes) for `build_path`.
     """
-    walk = random_walk(town, rng, start_lane, min_length, min_length + 400.0, avoid_exits_until=min_length)
-    # Roadblocks and the turn taken at the end of each.
-    rbs = [town.lanes[f].roadblock for f in walk[0::2]]
-    turns = [town.lanes[f].turn for f in walk[1::2]] + [""]
+    rbs, turns = roadblock_walk(town, rng, town.lanes[start_lane].roadblock, min_length)
     seq: List[int] = []
     changes: List[Tuple[float, float]] = []
     cur = town.lanes[start_lane].lane_index

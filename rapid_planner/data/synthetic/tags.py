@@ -47,7 +47,8 @@ def ego_tags(town: Town, ego: Dict[str, np.ndarray], first: int, last: int) -> L
         "stationary_at_traffic_light_with_lead": (v < 0.1) & veh_lead & (gap < 8.0) & (ego["light"] == RED) &
                                                  (ego["light_gap"] < 40.0),
         "changing_lane": ego["changing"].astype(bool),
-        "waiting_for_pedestrian_to_cross": (reason == YIELD_PED) & (v < 2.5) & (lead_kind == PEDESTRIAN),
+        "waiting_for_pedestrian_to_cross": (reason == YIELD_PED) & (v < 5.0) & (lead_kind == PEDESTRIAN) &
+                                           (gap < 20.0),
         "near_multiple_vehicles": ego["near_vehicles"] >= 6,
         "high_magnitude_speed": v > HIGH_SPEED_MPS,
         "low_magnitude_speed": (v > LOW_SPEED_MPS[0]) & (v < LOW_SPEED_MPS[1]),

@@ -268,7 +268,7 @@ class Town:
             self._build_junction(j)
 
         # Mid-block crosswalks: (edge index, fraction along it).
-        for e, frac in [(0, 0.5), (2, 0.45), (4, 0.4), (6, 0.55), (10, 0.5)]:
+        for e, frac in [(0, 0.5), (1, 0.4), (2, 0.45), (3, 0.6), (4, 0.4), (6, 0.55), (8, 0.5), (10, 0.5), (11, 0.45)]:
             centre = edge_centrelines[e]
             s = geo.arc_length(centre)
             k = int(np.searchsorted(s, frac * s[-1]))

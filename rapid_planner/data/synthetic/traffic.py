@@ -49,16 +49,16 @@ class TrafficConfig:
     duration_s: float = 85.0  # recorded (s)
     num_egos: int = 8  # expert egos driving at once (one log each)
     lane_gap_m: float = 60.0  # mean initial gap between vehicles on a lane (m)
-    entry_interval_s: float = 9.0  # mean time between vehicles entering on each entry lane (s)
+    entry_interval_s: float = 10.0  # mean time between vehicles entering on each entry lane (s)
     bicycle_p: float = 0.07  # share of right-lane entries that are cyclists
-    crossing_interval_s: float = 12.0  # mean time between pedestrians arriving at a mid-block crosswalk (s)
+    crossing_interval_s: float = 7.0  # mean time between pedestrians arriving at a mid-block crosswalk (s)
     walkers: int = 16  # pedestrians walking along walkways
     parked: int = 16  # parked vehicles in the car park
     green_s: float = 7.0  # green time per approach (s)
     yellow_s: float = 3.0  # yellow time (s)
     all_red_s: float = 1.5  # all-red clearance after each approach (s)
-    lookahead_m: float = 60.0  # obstacle search distance along the path (m)
-    lookahead_step_m: float = 3.0  # spacing of the path samples used for the search (m)
+    lookahead_m: float = 50.0  # obstacle search distance along the path (m)
+    lookahead_step_m: float = 3.5  # spacing of the path samples used for the search (m)
     ego_accel: Tuple[float, float] = (-3.6, 1.6)  # ego acceleration bounds (m/s²)
     ego_jerk: float = 3.0  # ego jerk limit (m/s³)
     agent_accel: Tuple[float, float] = (-7.0, 2.5)  # other vehicles' acceleration bounds (m/s²)
@@ -342,7 +342,9 @@ class TownSimulation:
         ohw = np.concatenate([self.v_wid[act] / 2, self.p_size[pa, 0] / 2, self.statics[:, 5] / 2])
         okind = np.concatenate([self.v_cat[act], np.full(len(pa), PEDESTRIAN), self.statics[:, 0].astype(int)])
         oid = np.concatenate([act, self.nv + pa, self.nv + self.np_ + np.arange(len(self.statics))])
+        # Pedestrians get room; those crossing the road are yielded to wherever they are on the crosswalk.
         margin = np.where(okind == PEDESTRIAN, 1.2, 0.35)
+        margin[n:n + len(pa)] = np.where(self.p_state[pa] == 2, ROAD_HALF_WIDTH + 1.0, 1.2)
         # --- path samples ahead of each vehicle's front
         K = int(cfg.lookahead_m / cfg.lookahead_step_m) + 1
         d = self.v_front_off[act][:, None] + np.arange(K)[None, :] * cfg.lookahead_step_m
