@@ -1,0 +1,19 @@
+# RAPiD: K candidates from the 2-step consistency student, the IQL critic picks one.
+#   nuplan run_simulation +simulation=closed_loop_reactive_agents planner=rapid \
+#     planner.rapid.teacher_checkpoint=<teacher> planner.rapid.student_checkpoint=<student.pt> \
+#     planner.rapid.critic_checkpoint=<critic.pt>
+# With a GPU and ray: worker=ray_distributed number_of_gpus_allocated_per_simulation=0.25 (4 simulations per GPU).
+rapid:
+  _target_: rapid_planner.nuplan.planners.RAPiDPlanner
+  _convert_: 'all'
+
+  teacher_checkpoint: ???             # frozen DiffusionPlanner teacher (official folder or our .pt)
+  student_checkpoint: ???             # distilled consistency student (.pt, kind "student")
+  critic_checkpoint: ???              # IQL critic (.pt, kind "critic"); may be null with selection random / none
+  num_candidates: 32                  # K, candidate trajectories per planning step
+  nfe: 2                              # student network calls per candidate
+  selection: critic                   # critic (argmax Q), random, or none (first candidate)
+  device: auto                        # torch device; auto = cuda when this simulation was given a GPU, else cpu
+  num_threads: ${number_of_cpus_allocated_per_simulation}  # torch CPU threads per simulation (null = torch default)
+  deploy_overrides: {}                # further rapid_planner.deploy.DeployConfig fields, e.g. {clip: 1.0, seed: 0}
+  map_half_size_m: 120.0              # [m] half side of the map square fetched around the ego each step

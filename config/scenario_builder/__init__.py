@@ -1,0 +1,1 @@
+"""hydra configs (found through `pkg://rapid_planner.config`)."""

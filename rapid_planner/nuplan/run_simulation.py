@@ -1,0 +1,132 @@
+"""`nuplan run_simulation <hydra overrides>`: the devkit's own `run_simulation` with this project's configs.
+
+It runs nuplan-devkit's `nuplan/planning/script/run_simulation.py:main` unchanged; the only additions are
+- the full replacement hydra search path (the project's configs first, then the devkit's own two entries), so that
+  `planner=rapid`, `planner=diffusion_planner`, `scenario_filter=val14 | test14-hard | test14-random | synthetic_*`,
+  `scenario_builder=synthetic_* | nuplan_test` and `+simulation=synthetic_closed_loop_*` resolve after
+  `pip install -e .` (an explicit `hydra.searchpath=…` override is left as given);
+- environment defaults, each set only when unset: NUPLAN_MAPS_ROOT = $NUPLAN_DATA_ROOT/maps,
+  NUPLAN_MAP_VERSION = nuplan-maps-v1.0 (the devkit itself defaults NUPLAN_DATA_ROOT and NUPLAN_EXP_ROOT);
+- a plain message and exit code 2 when nuplan-devkit (or one of its dependencies) is not installed.
+Workers are the devkit's: `worker=sequential`, `worker=single_machine_thread_pool` and `worker=ray_distributed`
+(`number_of_gpus_allocated_per_simulation=0.25` shares one GPU between four simulations).
+"""
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import List, Optional, Sequence
+
+PROG = "nuplan"
+SEARCH_PATH = (
+    "pkg://rapid_planner.config",
+    "pkg://nuplan.planning.script.config.common",
+    "pkg://nuplan.planning.script.experiments",
+)
+DEFAULT_DATA_ROOT = "~/nuplan/dataset"  # the devkit's own default of NUPLAN_DATA_ROOT
+MAP_VERSION = "nuplan-maps-v1.0"
+
+INSTALL_HINT = """\
+nuplan-devkit is not installed in this Python environment ({detail}).
+`nuplan run_simulation` runs the devkit's simulator; install it (it is not on PyPI) and its run-time dependencies:
+    git clone https://github.com/motional/nuplan-devkit.git
+    pip install --no-deps -e ./nuplan-devkit          # editable: the hydra configs live in the checkout
+    pip install -e ".[nuplan]"                        # this project + versions on which the devkit runs (Py 3.11)
+The devkit-free harness needs none of this: see `rapid --help`."""
+
+USAGE = f"""\
+usage: {PROG} run_simulation [HYDRA_OVERRIDE ...]
+       {PROG} run_simulation --help                  (hydra's help: config groups and defaults)
+
+Runs nuplan-devkit's run_simulation with rapid-planner's configs on the hydra search path.
+
+examples:
+  {PROG} run_simulation +simulation=closed_loop_nonreactive_agents planner=diffusion_planner \\
+      planner.diffusion_planner.checkpoint_path=checkpoints/diffusion_planner \\
+      scenario_builder=nuplan scenario_filter=val14 worker=sequential
+  {PROG} run_simulation +simulation=closed_loop_reactive_agents planner=rapid \\
+      planner.rapid.teacher_checkpoint=T planner.rapid.student_checkpoint=S planner.rapid.critic_checkpoint=C \\
+      scenario_builder=nuplan_test scenario_filter=test14-hard \\
+      worker=ray_distributed number_of_gpus_allocated_per_simulation=0.25
+  {PROG} run_simulation +simulation=synthetic_closed_loop_nonreactive_agents planner=rapid ...
+
+project configs: {{groups}}
+environment: NUPLAN_DATA_ROOT, NUPLAN_MAPS_ROOT (default $NUPLAN_DATA_ROOT/maps), NUPLAN_EXP_ROOT,
+             NUPLAN_MAP_VERSION (default {MAP_VERSION})"""
+
+
+def project_config_groups() -> str:
+    """`group: name, name` of the yaml files shipped in `rapid_planner.config` (for the usage text)."""
+    try:
+        from importlib.resources import files
+
+        root = files("rapid_planner.config")
+        parts = []
+        for group in sorted((p for p in root.iterdir() if p.is_dir() and not p.name.startswith("_")),
+                            key=lambda p: p.name):
+            names = sorted(Path(f.name).stem for f in group.iterdir() if f.name.endswith(".yaml"))
+            if names:
+                prefix = "+simulation" if group.name == "simulation" else group.name
+                parts.append(f"{prefix}={'|'.join(names)}")
+        return "\n                 ".join(parts) or "(none found)"
+    except (ImportError, OSError) as err:  # pragma: no cover - a broken install
+        return f"(cannot list rapid_planner.config: {err})"
+
+
+def set_env_defaults(environ: Optional[dict] = None) -> None:
+    """Fill in NUPLAN_MAPS_ROOT and NUPLAN_MAP_VERSION when unset (nothing the user set is changed)."""
+    env = os.environ if environ is None else environ
+    data_root = env.get("NUPLAN_DATA_ROOT") or os.path.expanduser(DEFAULT_DATA_ROOT)
+    env.setdefault("NUPLAN_MAPS_ROOT", os.path.join(data_root, "maps"))
+    env.setdefault("NUPLAN_MAP_VERSION", MAP_VERSION)
+
+
+def hydra_overrides(overrides: Sequence[str]) -> List[str]:
+    """The user's overrides plus the search path (unless the user gave `hydra.searchpath` themselves)."""
+    overrides = list(overrides)
+    if not any(o.lstrip("+~").startswith("hydra.searchpath=") for o in overrides):
+        overrides.append(f"hydra.searchpath=[{','.join(SEARCH_PATH)}]")
+    return overrides
+
+
+def _devkit_missing(err: ImportError) -> int:
+    name = getattr(err, "name", None) or str(err)
+    detail = "no module 'nuplan'" if name.split(".")[0] == "nuplan" else f"importing it failed: {err}"
+    print(INSTALL_HINT.format(detail=detail), file=sys.stderr)
+    return 2
+
+
+def run_simulation(overrides: Sequence[str]) -> int:
+    """Run the devkit's simulation entry point with `overrides`; returns the exit code."""
+    set_env_defaults()
+    try:
+        import nuplan  # noqa: F401  (first: a clear message when the devkit itself is absent)
+        from nuplan.planning.script import run_simulation as devkit_run_simulation
+    except ImportError as err:
+        return _devkit_missing(err)
+    saved = sys.argv
+    sys.argv = [f"{PROG} run_simulation", *hydra_overrides(overrides)]
+    try:
+        devkit_run_simulation.main()  # hydra parses sys.argv; on error it prints and raises SystemExit(1)
+    finally:
+        sys.argv = saved
+    return 0
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Console entry point of `nuplan`."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help", "help"):
+        print(USAGE.format(groups=project_config_groups()))
+        return 0
+    command, rest = args[0], args[1:]
+    if command != "run_simulation":
+        print(f"{PROG}: unknown command {command!r} (expected run_simulation)\n\n"
+              + USAGE.format(groups=project_config_groups()), file=sys.stderr)
+        return 2
+    return run_simulation(rest)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
