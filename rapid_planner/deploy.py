@@ -1,0 +1,241 @@
+"""RAPiD deployment: 2-step consistency sampling of K candidates in one batch, critic best-of-K (paper Alg. 2).
+
+    policy = RAPiDPolicy.from_checkpoints(teacher="ckpt/teacher", student="ckpt/student.pt", critic="ckpt/critic.pt")
+    out = policy.plan(raw_features)          # dict of [B, ...] raw ego-frame features (one planning step per scene)
+    out.ego_plan                             # [B, 80, 3] x, y (m), heading (rad) in the ego frame
+    out.candidates, out.q, out.index         # [B, K, 80, 4] normalised, [B, K] critic values (or None), [B]
+    out.timings                              # ms per stage: normalize, encoder, sampler, critic, total
+
+One planning step (Alg. 2; method.md "Deployment"):
+
+    s = E(o)                                               the teacher encoder, ONCE per step
+    a_k = f_θ(σ_T z_k, T, s),  z_k ~ N(0, I), k = 1..K     all K candidates as one batch of K query tokens
+    for t in the interior nodes of linspace(T, t_floor, NFE + 1):
+        a_k = f_θ(α_t a_k + σ_t z'_k, t, s)                re-noise with fresh z', decode again
+    a_k = clip(a_k, ±1)
+    a* = argmax_k Q̄(s, a_k)                               selection "critic" (argmax and gather on the device)
+
+Selections: "critic" (the deployed rule), "random" (a uniformly random candidate: the ablation that separates sampling
+K from ranking them; the critic is not evaluated) and "none" (a single candidate, K = 1, as the paper's "single"
+column; `num_candidates` is ignored). Speed: the student decodes only the ego trajectory, its cross-attention keys and
+values are computed once per step from the encoder output and shared by all K candidates and all NFE calls
+(`ConsistencyStudent.context`), and nothing in the sampling loop reads a value back to the host. The only host syncs
+of a step are the optional input-finiteness check (one, before the encoder) and, when `measure_time`, reading the
+stage timers at the end (CUDA events; CPU perf_counter).
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from typing import Any, Dict, List, Mapping, Optional, Tuple, Union
+
+import torch
+from torch import Tensor
+
+from rapid_planner.diffusion import sample_consistency
+from rapid_planner.diffusion.schedule import VPSchedule
+from rapid_planner.models.student import ConsistencyStudent, StudentContext
+
+SELECTIONS = ("critic", "random", "none")
+STAGES = ("normalize", "encoder", "sampler", "critic", "total")
+
+
+@dataclass
+class DeployConfig:
+    """The deployment sampler and selection rule (defaults: the paper's deployment, K = 32, NFE = 2)."""
+
+    num_candidates: int = 32  # K, candidates drawn per planning step (ignored by selection "none": K = 1)
+    nfe: int = 2  # student calls per candidate: readout at T, then NFE - 1 re-noise + readout steps
+    selection: str = "critic"  # "critic" (argmax Q̄), "random" (uniform pick), "none" (single candidate)
+    clip: float = 1.0  # final readout clamped to [-clip, clip] (normalised action space)
+    seed: int = 0  # seed of the policy's noise generator (same seed and inputs -> same plan)
+    t_max: float = 0.98  # T, the time of the first readout (the student's maximum time)
+    t_floor: float = 1e-3  # the floor of linspace(T, t_floor, NFE + 1); it is never evaluated
+    noise_scale: float = 1.0  # z ~ N(0, noise_scale² I); 1 is the paper's (the teacher's own sampler uses 0.5)
+    check_finite: bool = True  # raise on NaN / inf inputs (one host sync per step, before the encoder)
+    measure_time: bool = True  # fill `PlanOutput.timings` (reading the timers syncs once, at the end)
+
+    def __post_init__(self) -> None:
+        if self.selection not in SELECTIONS:
+            raise ValueError(f"selection must be one of {SELECTIONS}, got {self.selection!r}")
+        if int(self.num_candidates) < 1 or int(self.nfe) < 1:
+            raise ValueError(f"num_candidates and nfe must be >= 1, got {self.num_candidates}, {self.nfe}")
+        if not (0.0 <= self.t_floor < self.t_max <= 1.0):
+            raise ValueError(f"need 0 <= t_floor < t_max <= 1, got t_floor={self.t_floor}, t_max={self.t_max}")
+        if self.clip <= 0:
+            raise ValueError(f"clip must be positive, got {self.clip}")
+
+    @property
+    def candidates(self) -> int:
+        """K actually decoded."""
+        return 1 if self.selection == "none" else int(self.num_candidates)
+
+    def time_grid(self, device: Optional[torch.device] = None) -> Tensor:
+        """linspace(T, t_floor, NFE + 1): the NFE readout times are the first NFE nodes (float64)."""
+        return torch.linspace(self.t_max, self.t_floor, int(self.nfe) + 1, dtype=torch.float64, device=device)
+
+
+@dataclass
+class PlanOutput:
+    """One planning step for a batch of B scenes."""
+
+    ego_plan: Tensor  # [B, F, 3] x, y (m), heading (rad) in the ego frame
+    candidates: Tensor  # [B, K, F, 4] clipped candidates in the normalised action space
+    q: Optional[Tensor]  # [B, K] Q̄ of every candidate (selection "critic"), else None
+    index: Tensor  # [B] the chosen candidate
+    timings: Dict[str, float]  # milliseconds per stage (empty when measure_time is off)
+
+
+class StageTimer:
+    """Wall-clock milliseconds per stage: CUDA events on a CUDA device (read once, at the end), else perf_counter."""
+
+    def __init__(self, device: torch.device, enabled: bool = True):
+        self.enabled = enabled
+        self.cuda = enabled and device.type == "cuda"
+        self.marks: List[Tuple[str, Any]] = []
+
+    def mark(self, name: str) -> None:
+        """Close the stage `name` (the first call, name "start", opens the step)."""
+        if not self.enabled:
+            return
+        if self.cuda:
+            event = torch.cuda.Event(enable_timing=True)
+            event.record()
+            self.marks.append((name, event))
+        else:
+            self.marks.append((name, time.perf_counter()))
+
+    def result(self) -> Dict[str, float]:
+        if not self.enabled or len(self.marks) < 2:
+            return {}
+        if self.cuda:
+            self.marks[-1][1].synchronize()
+            elapsed = lambda a, b: a.elapsed_time(b)  # noqa: E731
+        else:
+            elapsed = lambda a, b: (b - a) * 1e3  # noqa: E731
+        out = {name: elapsed(prev, cur) for (_, prev), (name, cur) in zip(self.marks, self.marks[1:])}
+        out["total"] = elapsed(self.marks[0][1], self.marks[-1][1])
+        return out
+
+
+class RAPiDPolicy:
+    """Teacher encoder + consistency student + critic, on one device, in eval mode (paper Alg. 2)."""
+
+    def __init__(self, teacher: Any, student: ConsistencyStudent, critic: Optional[Any] = None,
+                 config: Optional[DeployConfig] = None):
+        self.config = config or DeployConfig()
+        self.teacher = teacher
+        self.device = teacher.device
+        self.student = student.to(self.device).eval()
+        self.critic = critic.to(self.device).eval() if critic is not None else None
+        if self.config.selection == "critic" and self.critic is None:
+            raise ValueError("selection 'critic' needs a critic (pass critic=..., or selection='random' / 'none')")
+        if student.config.model_config.to_dict() != teacher.config.to_dict():
+            raise ValueError("the student was built for a different teacher configuration than this teacher's")
+        self.schedule: VPSchedule = student.schedule
+        self.ts = self.config.time_grid(self.device)
+        self.generator = torch.Generator(device=self.device)
+        self.reset(self.config.seed)
+        state = teacher.state_normalizer
+        self._ego_mean = state.mean[0, 0].to(self.device)
+        self._ego_std = state.std[0, 0].to(self.device)
+
+    @classmethod
+    def from_checkpoints(cls, teacher: Any, student: Any, critic: Any = None,
+                         device: Union[str, torch.device] = "cpu", **deploy_overrides: Any) -> "RAPiDPolicy":
+        """Load the three networks (paths; `teacher` may also be a `Teacher`) and build the policy."""
+        from rapid_planner.models.student import load_student
+        from rapid_planner.teacher import Teacher
+
+        teacher = teacher if isinstance(teacher, Teacher) else Teacher.from_checkpoint(teacher, device=device)
+        student = student if isinstance(student, ConsistencyStudent) else load_student(student, device=device)
+        if critic is not None and not isinstance(critic, torch.nn.Module):
+            from rapid_planner.models.critic import load_critic
+
+            critic = load_critic(critic, device=device)
+        return cls(teacher, student, critic, DeployConfig(**deploy_overrides))
+
+    def reset(self, seed: Optional[int] = None) -> None:
+        """Re-seed the noise generator (a new episode with the same seed replays the same noise)."""
+        self.generator.manual_seed(self.config.seed if seed is None else int(seed))
+
+    # ------------------------------------------------------------------ the step
+    def _check_finite(self, raw: Mapping[str, Tensor]) -> None:
+        floats = [(k, v) for k, v in raw.items() if isinstance(v, Tensor) and v.is_floating_point()]
+        if not floats:
+            return
+        ok = torch.stack([torch.isfinite(v).all() for _, v in floats])
+        if not bool(ok.all()):
+            bad = [k for (k, _), good in zip(floats, ok.tolist()) if not good]
+            raise ValueError(f"RAPiDPolicy.plan: inputs {bad} contain NaN or inf")
+
+    def normalize(self, raw_features: Mapping[str, Tensor]) -> Dict[str, Tensor]:
+        """Raw features -> normalised inputs on the device (shapes checked; finiteness if `check_finite`)."""
+        raw = {k: v.to(self.device) if isinstance(v, Tensor) else v for k, v in raw_features.items()}
+        self.teacher.model.check_inputs(raw)
+        if self.config.check_finite:
+            self._check_finite(raw)
+        return self.teacher.observation_normalizer.normalize(raw)
+
+    def sample(self, ctx: StudentContext, generator: Optional[torch.Generator] = None) -> Tensor:
+        """K clipped candidates [B, K, F, 4] for each scene of the context: NFE batched student calls."""
+        cfg = self.config
+        g = generator if generator is not None else self.generator
+        b, k = ctx.batch, cfg.candidates
+        shape = (b, k, self.student.future_len, 4)
+        dtype = ctx.route_encoding.dtype
+        z = torch.randn(shape, generator=g, device=self.device, dtype=dtype) * cfg.noise_scale
+        sigma_t = self.schedule.sigma(self.ts[0]).to(dtype)
+        noise = lambda x0: cfg.noise_scale * torch.randn(x0.shape, generator=g, device=x0.device,  # noqa: E731
+                                                         dtype=x0.dtype)
+        return sample_consistency(self.student.denoiser(ctx), sigma_t * z, self.ts, self.schedule,
+                                  noise_sampler=noise, clip=cfg.clip)
+
+    def select(self, encoded: Mapping[str, Tensor], candidates: Tensor,
+               generator: Optional[torch.Generator] = None) -> Tuple[Tensor, Optional[Tensor]]:
+        """(index [B], q [B, K] or None) by the configured rule; everything stays on the device."""
+        b, k = candidates.shape[:2]
+        sel = self.config.selection
+        if sel == "critic":
+            from rapid_planner.models.critic import critic_state
+
+            q = self.critic.q(critic_state(encoded), candidates)
+            return q.argmax(dim=-1), q
+        if sel == "random":
+            g = generator if generator is not None else self.generator
+            return torch.randint(k, (b,), generator=g, device=self.device), None
+        return torch.zeros(b, dtype=torch.long, device=self.device), None
+
+    def to_ego_plan(self, action: Tensor) -> Tensor:
+        """Normalised ego future [..., F, 4] -> [..., F, 3] x, y (m) and heading atan2(sin, cos) (rad), ego frame."""
+        a = action * self._ego_std.to(action.dtype) + self._ego_mean.to(action.dtype)
+        return torch.cat([a[..., :2], torch.atan2(a[..., 3], a[..., 2]).unsqueeze(-1)], dim=-1)
+
+    @torch.inference_mode()
+    def plan(self, raw_features: Mapping[str, Tensor], generator: Optional[torch.Generator] = None) -> PlanOutput:
+        """One planning step for B scenes: encode once, K candidates in one batch per NFE step, select, de-normalise."""
+        timer = StageTimer(self.device, self.config.measure_time)
+        timer.mark("start")
+        normalized = self.normalize(raw_features)
+        timer.mark("normalize")
+        encoded = self.teacher.encode(normalized)
+        ctx = self.student.context(encoded)
+        timer.mark("encoder")
+        candidates = self.sample(ctx, generator)
+        timer.mark("sampler")
+        index, q = self.select(encoded, candidates, generator)
+        best = candidates.gather(1, index.view(-1, 1, 1, 1).expand(-1, 1, *candidates.shape[2:])).squeeze(1)
+        ego_plan = self.to_ego_plan(best)
+        timer.mark("critic")
+        return PlanOutput(ego_plan=ego_plan, candidates=candidates, q=q, index=index, timings=timer.result())
+
+    def __repr__(self) -> str:
+        c = self.config
+        return (f"RAPiDPolicy(K={c.candidates}, nfe={c.nfe}, selection={c.selection!r}, device={self.device}, "
+                f"student={self.student.parameterization})")
+
+
+def deploy_config_fields() -> List[str]:
+    """Names of the `DeployConfig` fields (for command-line and planner-yaml overrides)."""
+    return [f.name for f in dataclasses.fields(DeployConfig)]

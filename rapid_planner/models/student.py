@@ -1,0 +1,349 @@
+"""The consistency student f_θ(a_t, t, s) of RAPiD Stage 3 and its continuous-time (TrigFlow / sCM) sibling.
+
+Discrete student (deployed; supplementary "Student Parameterization (EDM Preconditioning)"): on the teacher's VP
+process write x̃ = x_t / α_t = a0 + σ̃ ε, σ̃ = σ_t / α_t, σ_d = 0.5, and
+
+    c_skip = σ_d² / (σ̃² + σ_d²)          c_out = σ̃ σ_d / sqrt(σ̃² + σ_d²)          c_in = 1 / sqrt(σ̃² + σ_d²)
+    f_θ(x_t, t, s) = c_skip x̃ + c_out F_θ(c_in x̃, t, s)
+
+At t = 0, σ_0 = 0 exactly, so c_skip = 1, c_out = 0 and f_θ(x, 0) = x exactly (the consistency boundary condition).
+
+TrigFlow student (`parameterization="scm"`, supplementary "Continuous-Time Student (sCM)"): x_t = cos t · a0 + sin t · z,
+σ_d = 1, f_θ(x_t, t, s) = cos t · x_t - sin t · F_θ(x_t, t, s), again f_θ(x, 0) = x exactly. Both students expose the
+same VP-time call `student(x, t_vp, context)` (a VP sample at τ is the TrigFlow sample at t = arctan(σ_τ / α_τ)), so the
+deployment sampler and the distillation code treat them alike; `trigflow(x, t, context)` is the sCM-native call.
+
+F_θ is the teacher's DiT decoder, initialised from the teacher's weights (`ConsistencyStudent.from_teacher`), with
+three choices of ours, all for deployment speed:
+- Ego only. The student decodes one token per candidate: the ego row [current state, 80 future states]. The
+  neighbour slots the teacher decodes jointly are dropped: the student's self-attention sees the ego token alone
+  (softmax over one key is 1, so it reduces to out_proj(W_v h + b_v) with no score computation). With every neighbour
+  slot absent, the teacher's ego output is exactly this network (tested). The neighbours still shape the student
+  through the teacher's joint DDIM targets during distillation; the planner only needs the ego plan.
+- Conditioning is the frozen teacher encoder's output: the scene tokens ("encoding") and the teacher's route
+  encoding ("route_encoding" from `Teacher.encode`), so the student owns no route encoder and nothing the encoder
+  produced is recomputed. `StudentContext` precomputes, once per scene, every block's cross-attention keys and values.
+- K candidates are K query tokens of one scene: x [B, K, F, 4] attends to the B scene encodings directly (no copy of
+  the encoding per candidate), and per-candidate work is only token-wise MLPs and the K x N cross-attention.
+
+Shapes: x [B, K, F, 4] normalised (x, y, cos, sin) ego futures; t a scalar, [B] or [B, K]; output [B, K, F, 4].
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Mapping, Optional, Tuple, Union
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch import Tensor
+
+from rapid_planner.diffusion.schedule import DEFAULT_SCHEDULE, VPSchedule, append_dims
+from rapid_planner.models.diffusion_planner.config import STATE_DIM, DiffusionPlannerConfig
+from rapid_planner.models.diffusion_planner.decoder import TimestepEmbedder
+from rapid_planner.models.diffusion_planner.config import DIT_PREPROJ_HIDDEN, MLP_RATIO
+from rapid_planner.models.diffusion_planner.layers import DiTBlock, FinalLayer, Mlp, modulate
+
+STUDENT_KIND = "student"
+PARAMETERIZATIONS = ("discrete", "scm")
+EDM_SIGMA_DATA = 0.5  # σ_d of the discrete student (supplementary, EDM preconditioning)
+TRIGFLOW_SIGMA_DATA = 1.0  # σ_d of the TrigFlow student
+
+
+# ---------------------------------------------------------------------------------------------- preconditioning
+def edm_coefficients(sigma_tilde: Tensor, sigma_data: float = EDM_SIGMA_DATA) -> Tuple[Tensor, Tensor, Tensor]:
+    """(c_skip, c_out, c_in) of EDM preconditioning at the VE-equivalent noise level σ̃ (supplementary Eq. (EDM))."""
+    s2 = sigma_tilde ** 2 + sigma_data ** 2
+    c_skip = sigma_data ** 2 / s2
+    c_out = sigma_tilde * sigma_data / s2.sqrt()
+    c_in = s2.rsqrt()
+    return c_skip, c_out, c_in
+
+
+def trigflow_time(t_vp: Tensor, schedule: VPSchedule = DEFAULT_SCHEDULE) -> Tensor:
+    """TrigFlow time of a VP time: t = arctan(σ_τ / α_τ), so that (cos t, sin t) = (α_τ, σ_τ)."""
+    return torch.atan2(schedule.sigma(t_vp), schedule.alpha(t_vp))
+
+
+def vp_time(t_trig: Tensor, schedule: VPSchedule = DEFAULT_SCHEDULE) -> Tensor:
+    """The sCM teacher time map φ(t): the VP τ with α_τ = cos t (method.md, the positive root of the quadratic
+    a τ² + b τ + L = 0, a = ¼(β1-β0), b = ½β0, L = log cos t; computed cancellation-free by `t_from_log_alpha`)."""
+    return schedule.t_from_log_alpha(torch.log(torch.cos(t_trig)))
+
+
+# ---------------------------------------------------------------------------------------------- configuration
+@dataclass
+class StudentConfig:
+    """What defines a student network (stored in its checkpoint)."""
+
+    model: Dict[str, Any] = field(default_factory=lambda: DiffusionPlannerConfig().to_dict())  # the teacher's config
+    parameterization: str = "discrete"  # "discrete" (EDM on VP, deployed) or "scm" (TrigFlow sibling)
+    sigma_data: Optional[float] = None  # σ_d; None = 0.5 for "discrete", 1.0 for "scm"
+    dropout: Optional[float] = None  # attention dropout in train mode; None = the teacher's decoder_drop_path_rate
+    beta_0: float = DEFAULT_SCHEDULE.beta_0  # teacher VP schedule β0
+    beta_1: float = DEFAULT_SCHEDULE.beta_1  # teacher VP schedule β1
+
+    def __post_init__(self) -> None:
+        if self.parameterization not in PARAMETERIZATIONS:
+            raise ValueError(f"parameterization must be one of {PARAMETERIZATIONS}, got {self.parameterization!r}")
+        if isinstance(self.model, DiffusionPlannerConfig):
+            self.model = self.model.to_dict()
+
+    @property
+    def model_config(self) -> DiffusionPlannerConfig:
+        return DiffusionPlannerConfig.from_dict(dict(self.model))
+
+    @property
+    def data_scale(self) -> float:
+        if self.sigma_data is not None:
+            return float(self.sigma_data)
+        return EDM_SIGMA_DATA if self.parameterization == "discrete" else TRIGFLOW_SIGMA_DATA
+
+    @property
+    def attention_dropout(self) -> float:
+        return float(self.model_config.decoder_drop_path_rate if self.dropout is None else self.dropout)
+
+    @property
+    def schedule(self) -> VPSchedule:
+        return VPSchedule(self.beta_0, self.beta_1)
+
+    def to_dict(self) -> Dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "StudentConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        extra = sorted(set(d) - names)
+        if extra:
+            raise ValueError(f"StudentConfig: unexpected keys {extra}")
+        return cls(**dict(d))
+
+
+# ---------------------------------------------------------------------------------------------- conditioning
+@dataclass
+class StudentContext:
+    """Everything per scene that the student reads, computed once (`ConsistencyStudent.context`) and shared by every
+    candidate and every sampling step: route encoding [B, D], normalised ego current state [B, 4], and per DiT block
+    the cross-attention keys and values [B, heads, N, D/heads] of the scene encoding."""
+
+    route_encoding: Tensor
+    ego_current: Tensor
+    keys: List[Tensor]
+    values: List[Tensor]
+
+    @property
+    def batch(self) -> int:
+        return self.route_encoding.shape[0]
+
+
+def _attention(q: Tensor, k: Tensor, v: Tensor, dropout: float, fused: bool) -> Tensor:
+    """softmax(q kᵀ / sqrt(d)) v on [B, h, L, d]; explicit on CPU (and under forward-mode AD), fused on CUDA."""
+    if fused:
+        return F.scaled_dot_product_attention(q, k, v, dropout_p=dropout)
+    w = torch.softmax(torch.matmul(q * q.shape[-1] ** -0.5, k.transpose(-2, -1)), dim=-1)
+    if dropout > 0.0:
+        w = F.dropout(w, p=dropout)
+    return torch.matmul(w, v)
+
+
+# ---------------------------------------------------------------------------------------------- the network
+class StudentNet(nn.Module):
+    """F_θ: the teacher's DiT decoder restricted to the ego token (module and parameter names as in the teacher's
+    `DiT`, minus `route_encoder` and with the ego row of `agent_embedding` as `ego_embedding`)."""
+
+    def __init__(self, config: DiffusionPlannerConfig, dropout: float = 0.0):
+        super().__init__()
+        c = config
+        self.future_len = c.future_len
+        self.num_heads = c.num_heads
+        self.dropout = float(dropout)
+        self.ego_embedding = nn.Parameter(torch.zeros(c.hidden_dim))
+        self.preproj = Mlp(c.trajectory_dim, DIT_PREPROJ_HIDDEN, c.hidden_dim)
+        self.t_embedder = TimestepEmbedder(c.hidden_dim)
+        self.blocks = nn.ModuleList(
+            [DiTBlock(c.hidden_dim, c.num_heads, 0.0, MLP_RATIO) for _ in range(c.decoder_depth)])
+        self.final_layer = FinalLayer(c.hidden_dim, c.trajectory_dim)
+        self.force_explicit_attention = False  # set during forward-mode AD (the sCM tangent)
+
+    # -------------------------------------------------------------- weights from the teacher
+    def load_teacher_dit(self, dit: nn.Module, source: str = "teacher DiT") -> None:
+        """Copy the teacher DiT's weights (every key but the route encoder; the ego row of the agent embedding)."""
+        from rapid_planner.checkpoint import load_state_dict_strict
+
+        sd = {k: v for k, v in dit.state_dict().items() if not k.startswith("route_encoder.")}
+        sd["ego_embedding"] = sd.pop("agent_embedding.weight")[0]
+        load_state_dict_strict(self, {k: v.detach().clone() for k, v in sd.items()}, source)
+
+    # -------------------------------------------------------------- calls
+    def _split_heads(self, x: Tensor) -> Tensor:
+        b, n, d = x.shape
+        return x.view(b, n, self.num_heads, d // self.num_heads).transpose(1, 2)
+
+    def context(self, encoding: Tensor, route_encoding: Tensor, ego_current: Tensor) -> StudentContext:
+        """Per-scene conditioning: encoding [B,N,D] (frozen teacher encoder tokens), route_encoding [B,D],
+        ego_current [B,4] (normalised) -> `StudentContext` with each block's cross-attention K and V."""
+        keys, values = [], []
+        d = encoding.shape[-1]
+        for block in self.blocks:
+            attn = block.cross_attn
+            kv = F.linear(encoding, attn.in_proj_weight[d:], attn.in_proj_bias[d:])
+            k, v = kv.chunk(2, dim=-1)
+            keys.append(self._split_heads(k))
+            values.append(self._split_heads(v))
+        return StudentContext(route_encoding, ego_current[..., :STATE_DIM], keys, values)
+
+    def forward(self, x: Tensor, t: Tensor, ctx: StudentContext) -> Tensor:
+        """x [B,K,F,4] (already scaled by c_in), t (network time input) scalar / [B] / [B,K] -> F_θ [B,K,F,4]."""
+        b, k = x.shape[:2]
+        dtype = x.dtype
+        row = torch.cat([ctx.ego_current[:, None, :].to(dtype).expand(b, k, STATE_DIM), x.reshape(b, k, -1)], -1)
+        h = self.preproj(row) + self.ego_embedding
+        t = torch.as_tensor(t, device=x.device, dtype=dtype)
+        emb = self.t_embedder(t.reshape(-1)).reshape(t.shape + (-1,))  # [..., D]
+        if t.ndim == 0:
+            emb = emb[None, None]
+        elif t.ndim == 1:
+            emb = emb[:, None]
+        y = ctx.route_encoding[:, None, :] + emb  # [B, 1 or K, D]
+        p = self.dropout if self.training else 0.0
+        fused = x.is_cuda and not self.force_explicit_attention
+        d = h.shape[-1]
+        for block, keys, values in zip(self.blocks, ctx.keys, ctx.values):
+            shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = block.adaLN_modulation(y).chunk(6, -1)
+            hn = block.norm1(h) * (1 + scale_msa) + shift_msa
+            # self-attention over the single ego token: the softmax weight is 1, the output is the value
+            attn = block.attn
+            v_self = F.linear(hn, attn.in_proj_weight[2 * d:], attn.in_proj_bias[2 * d:])
+            if p > 0.0:  # attention-weight dropout on a single weight = dropping the head's value
+                keep = torch.bernoulli(torch.full((b, k, self.num_heads, 1), 1.0 - p, device=x.device, dtype=dtype))
+                v_self = (v_self.view(b, k, self.num_heads, -1) * keep / (1.0 - p)).view(b, k, d)
+            h = h + gate_msa * attn.out_proj(v_self)
+            hn = block.norm2(h) * (1 + scale_mlp) + shift_mlp
+            h = h + gate_mlp * block.mlp1(hn)
+            cross = block.cross_attn
+            q = self._split_heads(F.linear(block.norm3(h), cross.in_proj_weight[:d], cross.in_proj_bias[:d]))
+            o = _attention(q, keys.to(dtype), values.to(dtype), p, fused)  # [B, h, K, d/h]
+            h = cross.out_proj(o.transpose(1, 2).reshape(b, k, d))
+            h = block.mlp2(block.norm4(h))
+        shift, scale = self.final_layer.adaLN_modulation(y).chunk(2, -1)
+        out = self.final_layer.proj(self.final_layer.norm_final(h) * (1 + scale) + shift)
+        return out[..., STATE_DIM:].reshape(b, k, self.future_len, STATE_DIM)
+
+
+class ConsistencyStudent(nn.Module):
+    """f_θ: `StudentNet` F_θ inside the discrete (EDM-on-VP) or TrigFlow consistency parameterisation."""
+
+    def __init__(self, config: StudentConfig):
+        super().__init__()
+        self.config = config
+        self.schedule = config.schedule
+        self.sigma_data = config.data_scale
+        self.parameterization = config.parameterization
+        mc = config.model_config
+        self.future_len = mc.future_len
+        self.net = StudentNet(mc, dropout=config.attention_dropout)
+
+    @classmethod
+    def from_teacher(cls, teacher: Any, parameterization: str = "discrete", **overrides: Any) -> "ConsistencyStudent":
+        """A student whose F_θ starts from the teacher's DiT weights (`teacher`: a `Teacher` or `DiffusionPlanner`)."""
+        model = getattr(teacher, "model", teacher)
+        config = StudentConfig(model=model.config.to_dict(), parameterization=parameterization, **overrides)
+        student = cls(config)
+        student.net.load_teacher_dit(model.dit)
+        device = next(model.parameters()).device
+        return student.to(device)
+
+    # -------------------------------------------------------------- conditioning
+    def context(self, encoded: Mapping[str, Tensor]) -> StudentContext:
+        """From `Teacher.encode(...)` output ("encoding", "route_encoding", "current_states")."""
+        missing = [k for k in ("encoding", "route_encoding", "current_states") if k not in encoded]
+        if missing:
+            raise KeyError(f"student context needs the teacher encoder outputs {missing} (use Teacher.encode)")
+        return self.net.context(encoded["encoding"], encoded["route_encoding"], encoded["current_states"][:, 0])
+
+    # -------------------------------------------------------------- the consistency function
+    def _times(self, t: Union[Tensor, float], x: Tensor) -> Tensor:
+        t = torch.as_tensor(t, device=x.device, dtype=x.dtype)
+        if t.ndim > 2:
+            raise ValueError(f"time must be a scalar, [B] or [B, K], got shape {tuple(t.shape)}")
+        return t
+
+    @staticmethod
+    def _bcast(c: Tensor, x: Tensor) -> Tensor:
+        """A coefficient of shape [], [B] or [B, K] against x [B, K, F, 4]."""
+        if c.ndim == 1:
+            return c[:, None, None, None]
+        return append_dims(c, x.ndim)
+
+    def coefficients(self, t: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(1/α_t, c_skip, c_out, c_in) of the discrete student at VP time t (any shape)."""
+        alpha, sigma = self.schedule.alpha(t), self.schedule.sigma(t)
+        c_skip, c_out, c_in = edm_coefficients(sigma / alpha, self.sigma_data)
+        return 1.0 / alpha, c_skip, c_out, c_in
+
+    def forward(self, x: Tensor, t: Union[Tensor, float], ctx: StudentContext) -> Tensor:
+        """f_θ(x_t, t, s) at VP time t: x [B,K,F,4] -> clean trajectories [B,K,F,4]."""
+        t = self._times(t, x)
+        if self.parameterization == "scm":
+            return self.trigflow(x, trigflow_time(t, self.schedule), ctx)
+        inv_alpha, c_skip, c_out, c_in = (self._bcast(c, x) for c in self.coefficients(t))
+        x_tilde = x * inv_alpha
+        return c_skip * x_tilde + c_out * self.net(c_in * x_tilde, t, ctx)
+
+    def trigflow_velocity(self, x: Tensor, t_trig: Union[Tensor, float], ctx: StudentContext) -> Tensor:
+        """F_θ(x_t / σ_d, t) of the TrigFlow student; the network reads the VP time φ(t) (what the teacher-initialised
+        time embedding knows; α_φ(t) = cos t)."""
+        t_trig = self._times(t_trig, x)
+        return self.net(x / self.sigma_data, vp_time(t_trig, self.schedule), ctx)
+
+    def trigflow(self, x: Tensor, t_trig: Union[Tensor, float], ctx: StudentContext) -> Tensor:
+        """f_θ(x_t, t, s) = cos t · x_t - σ_d sin t · F_θ(x_t / σ_d, t, s) at TrigFlow time t (sCM)."""
+        t_trig = self._times(t_trig, x)
+        c, s = self._bcast(torch.cos(t_trig), x), self._bcast(torch.sin(t_trig), x)
+        return c * x - self.sigma_data * s * self.trigflow_velocity(x, t_trig, ctx)
+
+    def denoiser(self, ctx: StudentContext):
+        """`denoiser(x, t) -> f_θ(x, t)` for `rapid_planner.diffusion.sample_consistency` (x [B,K,F,4], t [B])."""
+        return lambda x, t: self(x, t, ctx)
+
+    def ema_copy(self) -> "ConsistencyStudent":
+        """A frozen copy (the EMA target θ⁻): eval mode, no gradients."""
+        target = copy.deepcopy(self).eval()
+        target.requires_grad_(False)
+        return target
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+
+# ---------------------------------------------------------------------------------------------- checkpoints
+def save_student(path, student: ConsistencyStudent, metadata: Optional[Mapping[str, Any]] = None,
+                 normalizers: Any = None):
+    """Write the student with `save_checkpoint(kind="student")` (weights + `StudentConfig` + metadata)."""
+    from rapid_planner.checkpoint import save_checkpoint
+
+    return save_checkpoint(path, {"student": student}, student.config.to_dict(), normalizers, metadata,
+                           kind=STUDENT_KIND)
+
+
+def load_student(path, device: Union[str, torch.device] = "cpu") -> ConsistencyStudent:
+    """Read a student checkpoint strictly (wrong kind, keys, shapes or non-finite weights raise `CheckpointError`)."""
+    from rapid_planner.checkpoint import CheckpointError, load_checkpoint, load_state_dict_strict
+
+    ckpt = load_checkpoint(path)
+    if ckpt.kind != STUDENT_KIND:
+        raise CheckpointError(f"{path}: holds a '{ckpt.kind}' network, not a consistency student ('{STUDENT_KIND}')")
+    if "student" not in ckpt.state_dicts:
+        raise CheckpointError(f"{path}: no 'student' state dict (has {sorted(ckpt.state_dicts)})")
+    try:
+        config = StudentConfig.from_dict(ckpt.config)
+        config.model_config
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: invalid student config: {e}") from None
+    student = ConsistencyStudent(config)
+    load_state_dict_strict(student, ckpt.state_dicts["student"], str(path))
+    student.metadata = dict(ckpt.metadata)
+    return student.to(device).eval()

@@ -1,0 +1,617 @@
+"""`rapid distill` (RAPiD Stage 3): reward-guided consistency distillation of the frozen teacher into a few-step student.
+
+Discrete student (deployed; paper Sec. III-E, supplementary "Consistency Distillation: Full Formulation", Alg. 1
+lines "Stage 3"). Per batch (s, a0), with the grid t_ε = t_0 < … < t_N = T (N = 20, uniform in log-SNR by default):
+
+    n ~ U{0..N-1},  ε ~ N(0, I),  x_{n+1} = α_{n+1} a0 + σ_{n+1} ε
+    x̂_n = α_n â0 + σ_n ε̂,  â0 = D_ψ(x_{n+1}, t_{n+1}, s),  ε̂ = (x_{n+1} - α_{n+1} â0)/σ_{n+1}    teacher DDIM, no grad
+    L_CD  = w(t_n) d( f_θ(x_{n+1}, t_{n+1}, s), sg f_θ⁻(x̂_n, t_n, s) )       θ⁻: EMA target (μ = 0.999), eval mode
+    L_DSM = d( f_θ(α_d a0 + σ_d ε_d, t_d, s), a0 ),  t_d ~ U(t_ε, t_max_anchor)                   low-noise anchor
+    L_Q   = -E[ Q̄(s, clip(f_θ(σ_T z, T, s), ±1)) / mean|Q| ]                         critic guidance, running mean|Q|
+    L     = w_q L_Q + λ L_CD + w_dsm L_DSM
+
+d is the per-dimension Huber loss (δ = 1) summed over the 80 x 4 trajectory dims (`distance`; "squared" and the iCT
+pseudo-Huber sqrt(||·||² + c²) - c are options). The teacher decodes the ego and its predicted neighbours jointly, so
+its DDIM step runs on the joint trajectory (ego + neighbour futures from the data, the current states clean in slot 0,
+as the teacher was trained); the student reads and predicts the ego slot only.
+
+Continuous-time sibling (`student="scm"`, supplementary "Continuous-Time Student (sCM)"), TrigFlow t ∈ (0, π/2):
+
+    log tan t ~ N(P_mean, P_std),  x_t = cos t a0 + sin t z,  teacher at VP τ = φ(t) (α_τ = cos t):
+    v_t = (ε̂ - sin t x_t)/cos t  (= cos t ε̂ - sin t â0, the form computed: it does not divide by cos t)
+    df_θ/dt = JVP of f_θ along (x_t, t) with tangent (v_t, 1)   (torch.func.jvp, no grad: θ⁻ = sg θ, no EMA)
+    g = cos t df_θ/dt,  L_sCM = || F_θ - sg[F_θ + g/(||g|| + c)] ||²,  L_diff = || F_θ - (cos t z - sin t a0) ||²
+    L = w_q L_Q + w_cons L_sCM + w_diff L_diff
+
+Data: every sample of a `FeatureCache` (or any map-style dataset of the same dicts) holds the raw features and the
+future targets; `future_targets` documents the accepted keys. The critic is optional (no critic: w_q has no effect).
+
+Everything is seeded: the data order and every noise draw of step k derive from (seed, k), so a run resumed from
+`last.pt` (written atomically every `save_every` steps) continues exactly as if never stopped.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from rapid_planner.diffusion import ddim_step, eps_from_x0, time_grid
+from rapid_planner.diffusion.schedule import VPSchedule
+from rapid_planner.features.diffusion_planner_features import FEATURE_KEYS
+from rapid_planner.models.student import (
+    ConsistencyStudent,
+    StudentContext,
+    save_student,
+    trigflow_time,
+    vp_time,
+)
+
+DISTANCES = ("huber", "squared", "pseudo_huber")
+WEIGHTINGS = ("uniform", "snr")
+TRAINING_KIND = "student_training"  # kind of the resumable `last.pt`
+
+
+# ---------------------------------------------------------------------------------------------- configuration
+@dataclass
+class DistillConfig:
+    """Stage 3 settings (defaults: the paper's where it states them, ours otherwise)."""
+
+    # --- inputs / outputs
+    teacher: str = ""  # teacher checkpoint (official folder or our .pt)
+    cache: str = ""  # feature-cache folder (`rapid cache-features`)
+    critic: Optional[str] = None  # critic checkpoint (`rapid train-critic`); None = no guidance
+    out: str = "runs/distill"  # output folder: last.pt, student.pt, loss_curves.png, history.json
+    student: str = "discrete"  # "discrete" (EDM on VP, deployed) or "scm" (TrigFlow sibling)
+    # --- discrete consistency distillation
+    num_intervals: int = 20  # N, grid intervals (N + 1 nodes)
+    grid: str = "logSNR"  # grid spacing: "logSNR" (default) or "uniform" (in t; the ablation)
+    t_max: float = 0.98  # T, the largest student time
+    t_eps: float = 1e-3  # t_ε, the smallest grid time
+    ema_decay: float = 0.999  # μ of the EMA target θ⁻
+    weighting: str = "uniform"  # w(t_n): "uniform" (1) or "snr" (α_n² / σ_n²)
+    distance: str = "huber"  # d: "huber" (summed), "squared" (summed), "pseudo_huber"
+    huber_delta: float = 1.0  # δ of the Huber distance
+    pseudo_huber_c: Optional[float] = None  # c of the pseudo-Huber distance; None = 0.00054 sqrt(dims) (iCT)
+    anchor_t_max: float = 0.1  # t_max of the low-noise data anchor: t_d ~ U(t_ε, anchor_t_max)
+    w_cd: float = 1.0  # λ, weight of L_CD
+    w_dsm: float = 1.0  # w_dsm (λ_anc), weight of the data anchor
+    # --- critic guidance (both students)
+    w_q: float = 0.05  # w_q (β), weight of the normalised critic term (small: distillation dominates)
+    q_scale_momentum: float = 0.99  # momentum of the running mean |Q| (initialised with the first batch)
+    # --- sCM
+    scm_p_mean: float = -1.0  # P_mean of log tan t
+    scm_p_std: float = 1.4  # P_std of log tan t
+    scm_tangent_c: float = 0.1  # c of the tangent normalisation g / (||g|| + c)
+    w_cons: float = 1.0  # weight of L_sCM
+    w_diff: float = 1.0  # weight of the velocity anchor L_diff
+    # --- optimisation
+    steps: int = 20000  # optimiser steps
+    batch_size: int = 64  # scenes per step
+    lr: float = 1e-4  # AdamW learning rate (the student starts from the teacher's decoder)
+    weight_decay: float = 0.0  # AdamW weight decay
+    warmup_steps: int = 500  # linear learning-rate warm-up
+    grad_clip: float = 1.0  # max global gradient norm (0 = off)
+    dropout: Optional[float] = None  # student attention dropout; None = teacher's (discrete), 0 (scm)
+    seed: int = 0  # master seed (data order and every noise draw)
+    device: str = "auto"  # "auto" (cuda if available), "cpu", "cuda", "cuda:1", ...
+    num_workers: int = 0  # DataLoader worker processes
+    log_every: int = 10  # steps between logged loss values
+    save_every: int = 500  # steps between `last.pt` writes
+    progress: bool = True  # tqdm progress bar
+
+    def __post_init__(self) -> None:
+        if self.student not in ("discrete", "scm"):
+            raise ValueError(f"student must be 'discrete' or 'scm', got {self.student!r}")
+        if self.grid not in ("logSNR", "uniform"):
+            raise ValueError(f"grid must be 'logSNR' or 'uniform', got {self.grid!r}")
+        if self.distance not in DISTANCES:
+            raise ValueError(f"distance must be one of {DISTANCES}, got {self.distance!r}")
+        if self.weighting not in WEIGHTINGS:
+            raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {self.weighting!r}")
+        if not (0.0 < self.t_eps < self.anchor_t_max <= self.t_max <= 1.0):
+            raise ValueError(f"need 0 < t_eps < anchor_t_max <= t_max <= 1, got {self.t_eps}, {self.anchor_t_max}, "
+                             f"{self.t_max}")
+        if self.num_intervals < 1 or not (0.0 <= self.ema_decay < 1.0):
+            raise ValueError(f"need num_intervals >= 1 and 0 <= ema_decay < 1, got {self.num_intervals}, "
+                             f"{self.ema_decay}")
+
+    def to_dict(self) -> Dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+# ---------------------------------------------------------------------------------------------- pieces of the loss
+def distance(a: Tensor, b: Tensor, kind: str = "huber", delta: float = 1.0, c: Optional[float] = None) -> Tensor:
+    """d(a, b) per sample [B] over all trailing dims: Huber (δ) summed, squared error summed, or pseudo-Huber."""
+    diff = (a - b).flatten(1)
+    if kind == "huber":
+        return F.huber_loss(diff, torch.zeros_like(diff), reduction="none", delta=delta).sum(1)
+    if kind == "squared":
+        return diff.square().sum(1)
+    if kind == "pseudo_huber":
+        c = 0.00054 * math.sqrt(diff.shape[1]) if c is None else c
+        return torch.sqrt(diff.square().sum(1) + c * c) - c
+    raise ValueError(f"unknown distance {kind!r}; expected one of {DISTANCES}")
+
+
+def consistency_grid(schedule: VPSchedule, num_intervals: int, t_eps: float, t_max: float, spacing: str = "logSNR",
+                     device: Optional[torch.device] = None) -> Tensor:
+    """The Stage-3 grid t_0 = t_ε < t_1 < … < t_N = T [N + 1], increasing (float64)."""
+    return time_grid(schedule, num_intervals, t_max, t_eps, spacing, device=device).flip(0)
+
+
+class RunningAbsMean:
+    """The running mean |Q| that normalises the critic term (an EMA of the batch mean |Q|, first value = first batch)."""
+
+    def __init__(self, momentum: float = 0.99):
+        self.momentum = float(momentum)
+        self.value: Optional[Tensor] = None
+
+    def update(self, q: Tensor) -> Tensor:
+        m = q.detach().abs().mean()
+        self.value = m if self.value is None else self.momentum * self.value + (1.0 - self.momentum) * m
+        return self.value
+
+    def state(self) -> Optional[float]:
+        return None if self.value is None else float(self.value)
+
+
+@torch.no_grad()
+def ema_update(target: torch.nn.Module, online: torch.nn.Module, decay: float) -> None:
+    """θ⁻ ← μ θ⁻ + (1 - μ) θ."""
+    t_params, o_params = list(target.parameters()), list(online.parameters())
+    torch._foreach_lerp_(t_params, o_params, 1.0 - decay)
+
+
+def sample_scm_times(batch: int, p_mean: float, p_std: float, t_min: float, t_max: float,
+                     generator: Optional[torch.Generator], device, dtype) -> Tensor:
+    """TrigFlow times with log tan t ~ N(P_mean, P_std), clamped to [t_min, t_max]."""
+    n = torch.randn(batch, generator=generator, device=device, dtype=dtype)
+    return torch.atan(torch.exp(p_mean + p_std * n)).clamp(t_min, t_max)
+
+
+def scm_tangent(student: ConsistencyStudent, x: Tensor, t: Tensor, v: Tensor, ctx: StudentContext) -> Tuple[Tensor, Tensor]:
+    """(f_θ, df_θ/dt) at (x_t, t): forward-mode JVP of the TrigFlow f_θ along (x_t, t) with tangent (v_t, 1), no grad."""
+    net = student.net
+    previous = net.force_explicit_attention
+    net.force_explicit_attention = True  # the fused attention kernels have no forward-mode derivative
+    try:
+        with torch.no_grad():
+            return torch.func.jvp(lambda xx, tt: student.trigflow(xx, tt, ctx), (x, t), (v, torch.ones_like(t)))
+    finally:
+        net.force_explicit_attention = previous
+
+
+# ---------------------------------------------------------------------------------------------- data
+EGO_TARGET_KEYS = ("ego_agent_future", "ego_future")  # [B, F, 3 | 4] ego future (x, y, heading | cos, sin)
+NEIGHBOR_TARGET_KEYS = ("neighbor_agents_future", "neighbors_future", "neighbor_future")  # [B, A, F, 3 | 4]
+JOINT_TARGET_KEYS = ("target", "future", "joint_future")  # [B, P, F, 4] ego + predicted neighbours
+
+
+def _as_cos_sin(x: Tensor, key: str) -> Tensor:
+    if x.shape[-1] == 4:
+        return x
+    if x.shape[-1] == 3:
+        return torch.cat([x[..., :2], torch.cos(x[..., 2:3]), torch.sin(x[..., 2:3])], dim=-1)
+    raise ValueError(f"target '{key}' must end in 3 (x, y, heading) or 4 (x, y, cos, sin) values, got "
+                     f"{tuple(x.shape)}")
+
+
+def future_targets(batch: Mapping[str, Tensor], num_agents: int, future_len: int) -> Tensor:
+    """The raw joint future [B, P, F, 4] (ego frame, x, y, cos, sin) of a batch: a joint key (`JOINT_TARGET_KEYS`), or
+    an ego key (`EGO_TARGET_KEYS`) plus optionally a neighbour key (`NEIGHBOR_TARGET_KEYS`; missing or short
+    neighbour slots are zero, i.e. absent, as in the teacher's training)."""
+    for key in JOINT_TARGET_KEYS:
+        if key in batch:
+            x = _as_cos_sin(batch[key].float(), key)
+            if x.ndim != 4 or x.shape[1] != num_agents or x.shape[2] != future_len:
+                raise ValueError(f"target '{key}' must be [B, {num_agents}, {future_len}, 4], got {tuple(x.shape)}")
+            return x
+    ego_key = next((k for k in EGO_TARGET_KEYS if k in batch), None)
+    if ego_key is None:
+        raise KeyError(f"batch has no future target: expected one of {JOINT_TARGET_KEYS + EGO_TARGET_KEYS}, got keys "
+                       f"{sorted(batch)}")
+    ego = _as_cos_sin(batch[ego_key].float(), ego_key)
+    if ego.ndim != 3 or ego.shape[1] != future_len:
+        raise ValueError(f"target '{ego_key}' must be [B, {future_len}, 3|4], got {tuple(ego.shape)}")
+    out = ego.new_zeros(ego.shape[0], num_agents, future_len, 4)
+    out[:, 0] = ego
+    nb_key = next((k for k in NEIGHBOR_TARGET_KEYS if k in batch), None)
+    if nb_key is not None and num_agents > 1:
+        nb = batch[nb_key].float()
+        nb = _as_cos_sin(nb, nb_key)[:, : num_agents - 1, :future_len]
+        missing = (nb[..., :2] == 0).all(-1, keepdim=True)
+        out[:, 1: 1 + nb.shape[1], : nb.shape[2]] = torch.where(missing, torch.zeros_like(nb), nb)
+    return out
+
+
+class StepBatches:
+    """Batch index lists for steps start, start+1, …: step k draws `batch_size` indices without replacement from a
+    generator seeded by (seed, k), so any step's batch is reproducible without replaying the ones before."""
+
+    def __init__(self, size: int, batch_size: int, seed: int, start: int, steps: int):
+        if size < 1:
+            raise ValueError("the dataset is empty")
+        self.size, self.batch_size, self.seed, self.start, self.steps = size, batch_size, seed, start, steps
+
+    def __len__(self) -> int:
+        return max(self.steps - self.start, 0)
+
+    def __iter__(self) -> Iterator[List[int]]:
+        for k in range(self.start, self.steps):
+            g = torch.Generator().manual_seed(self.seed * 1_000_003 + k)
+            n = min(self.batch_size, self.size)
+            yield torch.randperm(self.size, generator=g)[:n].tolist()
+
+
+# ---------------------------------------------------------------------------------------------- the trainer
+class Distiller:
+    """One optimiser step of Stage 3 at a time: `step(batch)` -> detached losses."""
+
+    def __init__(self, teacher: Any, student: ConsistencyStudent, config: DistillConfig, critic: Optional[Any] = None):
+        self.config = cfg = config
+        self.teacher = teacher
+        self.device = teacher.device
+        self.student = student.to(self.device).train()
+        if student.parameterization != cfg.student:
+            raise ValueError(f"config.student is {cfg.student!r} but the student is {student.parameterization!r}")
+        teacher.model.eval().requires_grad_(False)
+        self.critic = critic.to(self.device).eval().requires_grad_(False) if critic is not None else None
+        self.target = student.ema_copy() if cfg.student == "discrete" else None
+        self.schedule = student.schedule
+        self.grid = consistency_grid(self.schedule, cfg.num_intervals, cfg.t_eps, cfg.t_max, cfg.grid, self.device)
+        self.optimizer = torch.optim.AdamW(self.student.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.q_scale = RunningAbsMean(cfg.q_scale_momentum)
+        self.step_count = 0
+
+    # -------------------------------------------------------------- data
+    @torch.no_grad()
+    def prepare(self, batch: Mapping[str, Tensor]) -> Tuple[Dict[str, Tensor], Dict[str, Tensor], Tensor]:
+        """Raw batch -> (normalised inputs, frozen teacher encoder outputs, normalised joint a0 [B, P, F, 4])."""
+        c = self.teacher.config
+        raw = {k: batch[k].to(self.device) for k in FEATURE_KEYS if k in batch}
+        inputs = self.teacher.normalize(raw)
+        encoded = self.teacher.encode(inputs)
+        a0 = future_targets(batch, c.num_decoded_agents, c.future_len).to(self.device)
+        return inputs, encoded, self.teacher.state_normalizer.normalize(a0)
+
+    def teacher_x0(self, x_future: Tensor, t: Tensor, encoded: Mapping[str, Tensor], inputs: Mapping[str, Tensor]) -> Tensor:
+        """The teacher's joint x0 prediction [B,P,F,4] for noisy futures x_future [B,P,F,4] at VP times t [B]."""
+        x = torch.cat([encoded["current_states"][:, :, None].to(x_future.dtype), x_future], dim=2)
+        return self.teacher.denoise(x, t, encoded, inputs)[:, :, 1:]
+
+    # -------------------------------------------------------------- discrete losses
+    def _d(self, a: Tensor, b: Tensor) -> Tensor:
+        cfg = self.config
+        return distance(a, b, cfg.distance, cfg.huber_delta, cfg.pseudo_huber_c)
+
+    def loss_cd(self, ctx: StudentContext, ctx_target: StudentContext, encoded, inputs, a0: Tensor,
+                g: torch.Generator) -> Tensor:
+        """L_CD on one adjacent grid pair per sample (teacher DDIM step and EMA target under no grad)."""
+        b = a0.shape[0]
+        n = torch.randint(self.config.num_intervals, (b,), generator=g, device=self.device)
+        t_next, t_cur = self.grid[n + 1], self.grid[n]  # t_{n+1} > t_n, float64
+        eps = torch.randn(a0.shape, generator=g, device=self.device, dtype=a0.dtype)
+        x_next = self.schedule.add_noise(a0, eps, t_next)
+        with torch.no_grad():
+            x0_hat = self.teacher_x0(x_next, t_next.to(a0.dtype), encoded, inputs)
+            x_cur = ddim_step(x_next, x0_hat, t_next, t_cur, self.schedule)  # joint, [B, P, F, 4]
+            target = self.target(x_cur[:, :1], t_cur.to(a0.dtype), ctx_target)
+        online = self.student(x_next[:, :1], t_next.to(a0.dtype), ctx)
+        w = torch.ones_like(t_cur) if self.config.weighting == "uniform" else \
+            (self.schedule.alpha(t_cur) / self.schedule.sigma(t_cur)) ** 2
+        return (w.to(a0.dtype) * self._d(online, target)).mean()
+
+    def loss_anchor(self, ctx: StudentContext, a0_ego: Tensor, g: torch.Generator) -> Tensor:
+        """L_DSM: the student's readout at a low noise level t_d ~ U(t_ε, anchor_t_max) regressed to a0."""
+        cfg = self.config
+        b = a0_ego.shape[0]
+        u = torch.rand(b, generator=g, device=self.device, dtype=torch.float64)
+        t_d = cfg.t_eps + (cfg.anchor_t_max - cfg.t_eps) * u
+        eps = torch.randn(a0_ego.shape, generator=g, device=self.device, dtype=a0_ego.dtype)
+        x_d = self.schedule.add_noise(a0_ego, eps, t_d)
+        return self._d(self.student(x_d, t_d.to(a0_ego.dtype), ctx), a0_ego).mean()
+
+    def one_step_readout(self, ctx: StudentContext, shape: Sequence[int], g: torch.Generator) -> Tensor:
+        """clip(f_θ(σ_T z, T, s), ±1), differentiable (zero gradient where the clip is active)."""
+        z = torch.randn(tuple(shape), generator=g, device=self.device)
+        t_max = torch.tensor(self.config.t_max, dtype=torch.float64, device=self.device)
+        x = self.schedule.sigma(t_max).to(z.dtype) * z
+        return self.student(x, t_max.to(z.dtype), ctx).clamp(-1.0, 1.0)
+
+    def loss_q(self, ctx: StudentContext, encoded: Mapping[str, Tensor], shape: Sequence[int],
+               g: torch.Generator) -> Tuple[Tensor, Tensor]:
+        """(L_Q, mean Q̄): -Q̄(s, a_gen) / running mean |Q̄| on the one-step readout."""
+        from rapid_planner.models.critic import critic_state
+
+        a_gen = self.one_step_readout(ctx, shape, g)
+        with torch.no_grad():
+            s = critic_state(encoded)
+        q = self.critic.q(s, a_gen)
+        scale = self.q_scale.update(q)
+        return -(q / (scale + 1e-8)).mean(), q.detach().mean()
+
+    # -------------------------------------------------------------- sCM losses
+    def loss_scm(self, ctx: StudentContext, encoded, inputs, a0: Tensor, g: torch.Generator
+                 ) -> Tuple[Tensor, Tensor, Tensor]:
+        """(L_sCM, L_diff, mean ||g||) of the TrigFlow student."""
+        cfg = self.config
+        b = a0.shape[0]
+        bounds = trigflow_time(torch.tensor([cfg.t_eps, cfg.t_max], dtype=torch.float64, device=self.device),
+                               self.schedule)
+        t = sample_scm_times(b, cfg.scm_p_mean, cfg.scm_p_std, float(bounds[0]), float(bounds[1]), g, self.device,
+                             torch.float64)
+        z = torch.randn(a0.shape, generator=g, device=self.device, dtype=a0.dtype)
+        cos, sin = torch.cos(t).to(a0.dtype)[:, None, None, None], torch.sin(t).to(a0.dtype)[:, None, None, None]
+        x_t = cos * a0 + sin * z
+        with torch.no_grad():
+            tau = vp_time(t, self.schedule)
+            x0_hat = self.teacher_x0(x_t, tau.to(a0.dtype), encoded, inputs)
+            eps_hat = eps_from_x0(x_t, x0_hat, tau, self.schedule)
+            v_t = (cos * eps_hat - sin * x0_hat)[:, :1]
+            ctx_sg = StudentContext(ctx.route_encoding.detach(), ctx.ego_current.detach(),
+                                    [k.detach() for k in ctx.keys], [v.detach() for v in ctx.values])
+            _, df_dt = scm_tangent(self.student, x_t[:, :1], t.to(a0.dtype), v_t, ctx_sg)
+            grad = cos * df_dt
+            g_norm = grad.flatten(1).norm(dim=1)
+        F_pred = self.student.trigflow_velocity(x_t[:, :1], t.to(a0.dtype), ctx)
+        target = (F_pred + grad / (g_norm[:, None, None, None] + cfg.scm_tangent_c)).detach()
+        l_scm = (F_pred - target).square().flatten(1).sum(1).mean()
+        v_true = (cos * z - sin * a0)[:, :1]
+        l_diff = (F_pred - v_true).square().flatten(1).sum(1).mean()
+        return l_scm, l_diff, g_norm.mean()
+
+    # -------------------------------------------------------------- one step
+    def losses(self, batch: Mapping[str, Tensor], g: torch.Generator) -> Dict[str, Tensor]:
+        """Every loss term of one batch ("loss" = the weighted total, with gradient)."""
+        cfg = self.config
+        inputs, encoded, a0 = self.prepare(batch)
+        ctx = self.student.context(encoded)
+        out: Dict[str, Tensor] = {}
+        if cfg.student == "discrete":
+            with torch.no_grad():
+                ctx_target = self.target.context(encoded)
+            out["cd"] = self.loss_cd(ctx, ctx_target, encoded, inputs, a0, g)
+            out["anchor"] = self.loss_anchor(ctx, a0[:, :1], g)
+            total = cfg.w_cd * out["cd"] + cfg.w_dsm * out["anchor"]
+        else:
+            out["scm"], out["diff"], out["tangent_norm"] = self.loss_scm(ctx, encoded, inputs, a0, g)
+            total = cfg.w_cons * out["scm"] + cfg.w_diff * out["diff"]
+        if self.critic is not None and cfg.w_q != 0.0:
+            out["q_loss"], out["q_mean"] = self.loss_q(ctx, encoded, a0[:, :1].shape, g)
+            total = total + cfg.w_q * out["q_loss"]
+        out["loss"] = total
+        return out
+
+    def learning_rate(self, step: int) -> float:
+        cfg = self.config
+        return cfg.lr * min(1.0, (step + 1) / max(cfg.warmup_steps, 1))
+
+    def step(self, batch: Mapping[str, Tensor]) -> Dict[str, Tensor]:
+        """One optimiser step (+ EMA update); noise of step k seeded by (seed, k). Returns detached losses."""
+        cfg = self.config
+        g = torch.Generator(device=self.device).manual_seed(cfg.seed * 1_000_003 + self.step_count + 7)
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.learning_rate(self.step_count)
+        self.student.train()
+        out = self.losses(batch, g)
+        self.optimizer.zero_grad(set_to_none=True)
+        out["loss"].backward()
+        if cfg.grad_clip > 0:
+            out["grad_norm"] = torch.nn.utils.clip_grad_norm_(self.student.parameters(), cfg.grad_clip)
+        self.optimizer.step()
+        if self.target is not None:
+            ema_update(self.target, self.student, cfg.ema_decay)
+        self.step_count += 1
+        return {k: v.detach() for k, v in out.items()}
+
+    # -------------------------------------------------------------- resume
+    def training_state(self) -> Dict[str, Any]:
+        """(state dicts, metadata) for `save_checkpoint`: student, EMA target, flattened optimizer."""
+        sd = self.optimizer.state_dict()
+        opt = {f"{pid}.{name}": v for pid, st in sd["state"].items() for name, v in st.items()
+               if isinstance(v, Tensor)}
+        models: Dict[str, Any] = {"student": self.student}
+        if self.target is not None:
+            models["target"] = self.target
+        if opt:
+            models["optimizer"] = opt
+        meta = {"step": self.step_count, "q_scale": self.q_scale.state(), "param_groups": sd["param_groups"]}
+        return {"models": models, "metadata": meta}
+
+    def load_training_state(self, state_dicts: Mapping[str, Mapping[str, Tensor]], metadata: Mapping[str, Any],
+                            source: str) -> None:
+        from rapid_planner.checkpoint import load_state_dict_strict
+
+        load_state_dict_strict(self.student, state_dicts["student"], f"{source} (student)")
+        if self.target is not None:
+            load_state_dict_strict(self.target, state_dicts["target"], f"{source} (EMA target)")
+        state: Dict[int, Dict[str, Tensor]] = {}
+        for key, v in state_dicts.get("optimizer", {}).items():
+            pid, name = key.split(".", 1)
+            state.setdefault(int(pid), {})[name] = v.to(self.device) if name != "step" else v
+        self.optimizer.load_state_dict({"state": state, "param_groups": list(metadata["param_groups"])})
+        self.step_count = int(metadata["step"])
+        q = metadata.get("q_scale")
+        self.q_scale.value = None if q is None else torch.tensor(float(q), device=self.device)
+
+
+# ---------------------------------------------------------------------------------------------- the command
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def collate(samples: Sequence[Mapping[str, Any]]) -> Dict[str, Tensor]:
+    """Stack the tensor entries of the samples (other entries, e.g. metadata strings, are dropped)."""
+    first = samples[0]
+    out = {}
+    for key, value in first.items():
+        if isinstance(value, Tensor):
+            out[key] = torch.stack([s[key] for s in samples])
+        elif hasattr(value, "__array__") and not isinstance(value, (str, bytes)):
+            out[key] = torch.stack([torch.as_tensor(s[key]) for s in samples])
+    return out
+
+
+def plot_history(history: Mapping[str, Sequence[float]], steps: Sequence[int], path: Path) -> Path:
+    """Loss curves (one panel per logged series, log-scale where positive) as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [k for k in history if history[k]]
+    cols = min(3, max(len(names), 1))
+    rows = max(1, math.ceil(len(names) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(4.5 * cols, 3.2 * rows), squeeze=False)
+    for ax, name in zip(axes.flat, names):
+        values = history[name]
+        ax.plot(steps[: len(values)], values, lw=1)
+        if all(v > 0 for v in values):
+            ax.set_yscale("log")
+        ax.set_title(name)
+        ax.set_xlabel("step")
+    for ax in list(axes.flat)[len(names):]:
+        ax.axis("off")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def distill(config: DistillConfig, dataset: Optional[Any] = None, teacher: Optional[Any] = None,
+            critic: Optional[Any] = None, student: Optional[ConsistencyStudent] = None,
+            resume: bool = True) -> Path:
+    """Run Stage 3 and write `<out>/student.pt`; returns its path. `dataset`, `teacher`, `critic` and `student` default
+    to the config's paths (FeatureCache, teacher and critic checkpoints, a student initialised from the teacher)."""
+    from tqdm import tqdm
+
+    from rapid_planner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+
+    cfg = config
+    device = resolve_device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    if teacher is None:
+        from rapid_planner.teacher import Teacher
+
+        if not cfg.teacher:
+            raise ValueError("distill: no teacher checkpoint given (--teacher)")
+        teacher = Teacher.from_checkpoint(cfg.teacher, device=device)
+    if critic is None and cfg.critic:
+        from rapid_planner.models.critic import load_critic
+
+        critic = load_critic(cfg.critic, device=teacher.device)
+    if dataset is None:
+        from rapid_planner.training.feature_cache import FeatureCache
+
+        if not cfg.cache:
+            raise ValueError("distill: no feature cache given (--cache)")
+        dataset = FeatureCache(cfg.cache)
+    if student is None:
+        dropout = cfg.dropout if cfg.dropout is not None else (None if cfg.student == "discrete" else 0.0)
+        student = ConsistencyStudent.from_teacher(teacher, cfg.student, dropout=dropout)
+    trainer = Distiller(teacher, student, cfg, critic)
+
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    last = out / "last.pt"
+    history: Dict[str, List[float]] = {}
+    logged_steps: List[int] = []
+    if resume and last.exists():
+        ckpt = load_checkpoint(last)
+        if ckpt.kind != TRAINING_KIND:
+            raise CheckpointError(f"{last}: not a distillation state ('{ckpt.kind}')")
+        if ckpt.config.get("student") != cfg.student:
+            raise CheckpointError(f"{last}: was written by a '{ckpt.config.get('student')}' run, this run is "
+                                  f"'{cfg.student}' (use another --out)")
+        trainer.load_training_state(ckpt.state_dicts, ckpt.metadata, str(last))
+        history = {k: list(v) for k, v in ckpt.metadata.get("history", {}).items()}
+        logged_steps = list(ckpt.metadata.get("logged_steps", []))
+
+    teacher_info = {"teacher": str(cfg.teacher or getattr(teacher, "source", "") or ""),
+                    "teacher_config": teacher.config.to_dict()}
+
+    def save_last() -> None:
+        state = trainer.training_state()
+        meta = {**state["metadata"], "history": history, "logged_steps": logged_steps, **teacher_info}
+        save_checkpoint(last, state["models"], cfg.to_dict(), None, meta, kind=TRAINING_KIND)
+
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_sampler=StepBatches(len(dataset), cfg.batch_size, cfg.seed, trainer.step_count, cfg.steps),
+        collate_fn=collate, num_workers=cfg.num_workers)
+    bar = tqdm(total=cfg.steps, initial=trainer.step_count, desc=f"distill ({cfg.student})", unit="step",
+               disable=not cfg.progress)
+    pending: Dict[str, List[Tensor]] = {}
+    for batch in loader:
+        losses = trainer.step(batch)
+        for k, v in losses.items():
+            pending.setdefault(k, []).append(v)
+        step = trainer.step_count
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            means = {k: float(torch.stack(v).float().mean()) for k, v in pending.items()}
+            if not all(math.isfinite(v) for v in means.values()):
+                raise FloatingPointError(f"distill: non-finite loss at step {step}: {means}")
+            for k, v in means.items():
+                history.setdefault(k, []).append(v)
+            logged_steps.append(step)
+            pending = {}
+            bar.set_postfix({k: f"{v:.3g}" for k, v in means.items() if k in ("loss", "cd", "scm", "q_mean")})
+        if step % cfg.save_every == 0 or step == cfg.steps:
+            save_last()
+        bar.update(1)
+    bar.close()
+
+    plot_history(history, logged_steps, out / "loss_curves.png")
+    (out / "history.json").write_text(json.dumps({"steps": logged_steps, **history}))
+    metadata = {**teacher_info, "critic": cfg.critic, "steps": trainer.step_count, "distill_config": cfg.to_dict(),
+                "final_losses": {k: v[-1] for k, v in history.items() if v}}
+    normalizers = (teacher.observation_normalizer, teacher.state_normalizer)
+    return save_student(out / "student.pt", trainer.student, metadata, normalizers)
+
+
+def _cli(args: argparse.Namespace) -> int:
+    fields = {f.name for f in dataclasses.fields(DistillConfig)}
+    overrides = {k: v for k, v in vars(args).items() if k in fields and v is not None}
+    if args.no_progress:
+        overrides["progress"] = False
+    cfg = DistillConfig(**overrides)
+    path = distill(cfg, resume=not args.restart)
+    print(f"student written to {path}")
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add `rapid distill`."""
+    p = subparsers.add_parser("distill", help="Stage 3: reward-guided consistency distillation of the teacher")
+    defaults = DistillConfig()
+    p.add_argument("--teacher", required=True, help="teacher checkpoint (official folder or .pt)")
+    p.add_argument("--cache", required=True, help="feature-cache folder (rapid cache-features)")
+    p.add_argument("--critic", default=None, help="critic checkpoint (omit: no critic guidance)")
+    p.add_argument("--out", default=defaults.out, help="output folder")
+    p.add_argument("--student", choices=["discrete", "scm"], default=defaults.student, help="student type")
+    for name, typ in (("num_intervals", int), ("t_max", float), ("t_eps", float), ("ema_decay", float),
+                      ("huber_delta", float), ("pseudo_huber_c", float), ("anchor_t_max", float), ("w_cd", float),
+                      ("w_dsm", float), ("w_q", float), ("q_scale_momentum", float), ("scm_p_mean", float),
+                      ("scm_p_std", float), ("scm_tangent_c", float), ("w_cons", float), ("w_diff", float),
+                      ("steps", int), ("batch_size", int), ("lr", float), ("weight_decay", float),
+                      ("warmup_steps", int), ("grad_clip", float), ("dropout", float), ("seed", int),
+                      ("num_workers", int), ("log_every", int), ("save_every", int)):
+        p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=typ, default=None,
+                       help=f"default {getattr(defaults, name)}")
+    p.add_argument("--grid", choices=["logSNR", "uniform"], default=None, help=f"default {defaults.grid}")
+    p.add_argument("--distance", choices=list(DISTANCES), default=None, help=f"default {defaults.distance}")
+    p.add_argument("--weighting", choices=list(WEIGHTINGS), default=None, help=f"default {defaults.weighting}")
+    p.add_argument("--device", default=None, help="auto | cpu | cuda[:i] (default auto)")
+    p.add_argument("--restart", action="store_true", help="ignore an existing last.pt in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cli)
