@@ -366,3 +366,73 @@ def test_devkit_loads_the_dataset_and_answers_map_queries(tiny, monkeypatch):
                    m.get_map_object(r, SemanticMapLayer.ROADBLOCK_CONNECTOR) for r in route)
         assert s.get_mission_goal() is not None
         assert len(list(s.get_ego_future_trajectory(0, 8.0))) > 0
+
+
+# ------------------------------------------------------------------------------------------ round trip via the reader
+def test_reader_reads_back_what_the_generator_wrote(tmp_path):
+    """What one simulation recorded (in memory) equals what the devkit-free reader reads from the written log and
+    map: ego states, boxes, traffic lights, route, goal and lane objects."""
+    nuplan_db = pytest.importorskip("rapid_planner.data.nuplan_db", reason="reader not available")
+    nuplan_map = pytest.importorskip("rapid_planner.data.nuplan_map", reason="map reader not available")
+    from rapid_planner.data.synthetic.db_writer import LogMeta, write_log_db
+    from rapid_planner.data.synthetic.gpkg_writer import write_maps_root
+    from rapid_planner.data.synthetic.town import Town
+    from rapid_planner.data.synthetic.traffic import TownSimulation, TrafficConfig
+
+    town = Town()
+    record = TownSimulation(town, TrafficConfig(duration_s=45.0, num_egos=2, lane_gap_m=110.0),
+                            np.random.default_rng(11)).run()
+    loc = "us-ma-boston"
+    write_maps_root(town, tmp_path / "maps", [loc])
+    meta = LogMeta("2021.07.01.08.00.00_veh-11_00000_00900", loc, "boston", MAP_LOCATIONS[loc][1],
+                   1_625_126_400_000_000, "veh-11", "2021-07-01")
+    db_path = tmp_path / f"{meta.name}.db"
+    write_log_db(db_path, town, record, 1, meta, np.random.default_rng(12))
+    db = nuplan_db.NuPlanLogDB(db_path)
+    ego = {k: v[1] for k, v in record.ego.items()}
+    F = len(record.times_s)
+    assert db.num_frames == F
+    poses = db.ego
+    xy = town.to_global(np.stack([ego["x"], ego["y"]], 1))
+    np.testing.assert_allclose(poses.rear_axle[:, :2], xy, atol=1e-6)
+    dyaw = np.angle(np.exp(1j * (poses.rear_axle[:, 2] - town.heading_to_global(ego["h"]))))
+    assert np.abs(dyaw).max() < 1e-9
+    np.testing.assert_allclose(poses.velocity[:, 0], ego["v"], atol=1e-9)
+    np.testing.assert_allclose(poses.acceleration[:, 0], ego["a"], atol=1e-9)
+    np.testing.assert_allclose(poses.angular_rate, ego["v"] * ego["kappa"], atol=1e-9)
+    # boxes of a few frames
+    own = int(record.ego_vehicle[1])
+    for f in (0, F // 2, F - 1):
+        o = record.objects[f]
+        m = (o["id"] != own) & (np.hypot(o["x"] - ego["x"][f], o["y"] - ego["y"][f]) < 70.0)
+        boxes = db.boxes([f])
+        assert len(boxes) == int(m.sum())
+        want = town.to_global(np.stack([o["x"][m], o["y"][m]], 1))
+        got = boxes.pose[:, :2]
+        # same set of centres (order may differ)
+        d = np.linalg.norm(got[:, None] - want[None], axis=-1)
+        assert np.all(d.min(axis=1) < 1e-6) and np.all(d.min(axis=0) < 1e-6)
+        vel = town.rotate(np.stack([o["vx"][m], o["vy"][m]], 1))
+        assert np.allclose(np.sort(np.hypot(*boxes.velocity.T)), np.sort(np.hypot(*vel.T)), atol=1e-6)
+    # traffic lights of one frame
+    f = F // 3
+    lights = db.traffic_lights([f])
+    got = dict(zip(lights.lane_connector_id, lights.status.tolist()))
+    assert got and all(int(record.lights[f, list(record.light_connectors).index(int(c))]) == s
+                       for c, s in got.items())
+    # route and goal
+    scenes = db.scenes
+    assert len(scenes) >= 5
+    goal = town.to_global(np.array([ego["x"][-1], ego["y"][-1]]))
+    for sc in scenes:
+        np.testing.assert_allclose(sc.goal[:2], goal, atol=1e-6)
+        rbs = [str(town.lanes[int(s)].roadblock) for s in record.ego_paths[1].segment]
+        assert all(r in rbs for r in sc.roadblock_ids)
+    # map objects: a lane's speed limit and neighbours as built
+    vmap = nuplan_map.load_map(tmp_path / "maps", loc)
+    lane = next(l for l in town.plain_lanes() if l.lane_index == 0)
+    ml = vmap.lane(str(lane.fid))
+    assert ml.speed_limit_mps == pytest.approx(lane.speed_limit)
+    assert ml.right_neighbor == str(town.roadblocks[lane.roadblock].lanes[1]) and ml.left_neighbor is None
+    assert sorted(ml.successors) == sorted(map(str, lane.successors))
+    np.testing.assert_allclose(ml.centerline, town.to_global(lane.centerline), atol=1e-6)
