@@ -1,0 +1,315 @@
+"""The IQL critic of RAPiD: twin Q(s, a), V(s) on a pooled summary of the frozen teacher encoder (paper III-E).
+
+    s = critic_state(teacher.encode(inputs))        # [B, Ds], parameter-free, what the replay buffer stores
+    q = critic.q(s, a)                              # a: [B, K, 80, 4] normalised ego plans -> [B, K] (Q̄ = ½(Q1+Q2))
+
+State summary (`critic_state`, ours: the paper only says s = E(o)). The encoder gives N = agents + statics + lanes
+fused tokens of width D (107 x 192 for the released model: 21 k floats per step). We keep, per token type
+(neighbour agents, static objects, lanes), the masked mean and the masked max of the fused tokens; the fused tokens of
+the `NEAREST_AGENTS` agents and `NEAREST_LANES` lanes closest to the ego (by the token position the encoder embeds,
+in the normalised frame, measured from the ego's normalised current position); the route encoding the DiT
+conditions on; the fraction of occupied slots per type and a validity flag per nearest slot:
+
+    Ds = (3·2 + NEAREST_AGENTS + NEAREST_LANES + 1) · D + 3 + NEAREST_AGENTS + NEAREST_LANES
+
+(2,505 floats for D = 192: 5 KB per state in float16). Padded tokens are ignored (the fused encoder still writes
+values there) and the summary is invariant to the order of the slots (up to exact distance ties). An empty type gives
+zeros. The summary reads only the encoder output, as in the paper; note that the teacher's encoder does not see the
+ego's own speed (DiffusionPlanner zeroes that input), so neither does the critic, except through the action.
+
+Action. The critic reads an ego plan in the teacher's normalised state space, [..., 80, 4] (x, y, cos ψ, sin ψ after
+`StateNormalizer`, slot 0). Besides the poses it sees their first and second differences (the plan's per-step
+displacement and its change, from the ego's normalised current pose `action_origin`), scaled by fixed constants, so
+that speed, acceleration and comfort need not be discovered from raw positions. These are parameter-free input
+features; everything learnt is in `Critic`.
+
+Networks (CORL-style `TwinQ` / `ValueFunction`): each Q head embeds the state (LayerNorm -> Linear -> LayerNorm ->
+SiLU) and the action features (Linear -> LayerNorm -> SiLU) separately, so that for K candidates of one scene the
+state embedding is computed once and broadcast, then an MLP on their concatenation gives a scalar. V is an MLP on the
+state alone. The saved critic is the Polyak target of the trained twin Q (the paper selects and guides with the twin
+*target* critics) plus V.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
+
+import torch
+import torch.nn as nn
+from torch import Tensor
+
+NEAREST_AGENTS = 4  # fused tokens of the agents nearest to the ego kept verbatim in the state summary
+NEAREST_LANES = 2  # fused tokens of the lanes nearest to the ego kept verbatim in the state summary
+TOKEN_TYPES = ("neighbor", "static", "lane")  # encoder token blocks, in the order of the fused sequence
+STATE_LAYOUT_VERSION = 1  # bump when `critic_state` changes (a critic trained on another layout is refused)
+CRITIC_KIND = "critic"  # checkpoint kind
+
+
+# ---------------------------------------------------------------------------------------------------- state summary
+def critic_state_dim(hidden_dim: int) -> int:
+    """Ds of `critic_state` for an encoder of width `hidden_dim`."""
+    tokens = 2 * len(TOKEN_TYPES) + NEAREST_AGENTS + NEAREST_LANES + 1
+    return tokens * hidden_dim + len(TOKEN_TYPES) + NEAREST_AGENTS + NEAREST_LANES
+
+
+def _masked_mean_max(tokens: Tensor, valid: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+    """tokens [B, n, D], valid [B, n] -> mean [B, D], max [B, D] over valid tokens (0 if none), valid fraction [B]."""
+    w = valid.to(tokens.dtype).unsqueeze(-1)
+    count = w.sum(1)
+    mean = (tokens * w).sum(1) / count.clamp(min=1.0)
+    neg = torch.finfo(tokens.dtype).min
+    mx = torch.where(valid.unsqueeze(-1), tokens, torch.full_like(tokens, neg)).amax(1)
+    mx = torch.where(count > 0, mx, torch.zeros_like(mx))
+    fraction = count.squeeze(-1) / max(tokens.shape[1], 1)
+    return mean, mx, fraction
+
+
+def _nearest(tokens: Tensor, valid: Tensor, pos: Tensor, ego_xy: Tensor, k: int) -> Tuple[Tensor, Tensor]:
+    """The k valid tokens nearest `ego_xy` -> ([B, k, D] zero-filled, [B, k] validity), nearest first."""
+    B, n, D = tokens.shape
+    if n == 0:
+        return tokens.new_zeros(B, k, D), tokens.new_zeros(B, k)
+    dist = (pos[..., :2] - ego_xy[:, None, :]).square().sum(-1)
+    dist = torch.where(valid, dist, torch.full_like(dist, float("inf")))
+    m = min(k, n)
+    d, idx = torch.topk(dist, m, dim=1, largest=False)  # sorted ascending
+    picked = torch.gather(tokens, 1, idx.unsqueeze(-1).expand(B, m, D))
+    ok = torch.isfinite(d)
+    picked = picked * ok.unsqueeze(-1).to(tokens.dtype)
+    if m < k:
+        picked = torch.cat([picked, tokens.new_zeros(B, k - m, D)], 1)
+        ok = torch.cat([ok, ok.new_zeros(B, k - m)], 1)
+    return picked, ok.to(tokens.dtype)
+
+
+def critic_state(encoded: Mapping[str, Tensor]) -> Tensor:
+    """The parameter-free state summary s [B, Ds] of one batch of teacher encoder outputs (`Teacher.encode`).
+
+    Reads "encoding" [B, N, D] (fused tokens: neighbours, statics, lanes in this order), "<type>_mask" (True =
+    padded) and "<type>_pos" of each type, "route_encoding" [B, D] and "current_states" [B, P, 4] (slot 0 = ego).
+    """
+    missing = [k for k in ("encoding", "route_encoding", "current_states",
+                           *(f"{t}_{w}" for t in TOKEN_TYPES for w in ("mask", "pos"))) if k not in encoded]
+    if missing:
+        raise KeyError(f"critic_state: the encoder output lacks {missing} (pass the dict `Teacher.encode` returns)")
+    fused = encoded["encoding"]
+    B, N, D = fused.shape
+    sizes = [encoded[f"{t}_mask"].shape[1] for t in TOKEN_TYPES]
+    if sum(sizes) != N:
+        raise ValueError(f"critic_state: token blocks {dict(zip(TOKEN_TYPES, sizes))} do not add up to the "
+                         f"{N} fused tokens")
+    blocks = dict(zip(TOKEN_TYPES, torch.split(fused, sizes, dim=1)))
+    valid = {t: ~encoded[f"{t}_mask"].bool() for t in TOKEN_TYPES}
+    ego_xy = encoded["current_states"][:, 0, :2].to(fused.dtype)
+    pooled, fractions = [], []
+    for t in TOKEN_TYPES:
+        mean, mx, frac = _masked_mean_max(blocks[t], valid[t])
+        pooled += [mean, mx]
+        fractions.append(frac)
+    agents, agents_ok = _nearest(blocks["neighbor"], valid["neighbor"], encoded["neighbor_pos"].to(fused.dtype),
+                                 ego_xy, NEAREST_AGENTS)
+    lanes, lanes_ok = _nearest(blocks["lane"], valid["lane"], encoded["lane_pos"].to(fused.dtype), ego_xy,
+                               NEAREST_LANES)
+    route = encoded["route_encoding"].to(fused.dtype)
+    return torch.cat([*pooled, agents.flatten(1), lanes.flatten(1), route, torch.stack(fractions, -1), agents_ok,
+                      lanes_ok], dim=-1)
+
+
+# ---------------------------------------------------------------------------------------------------- action features
+def action_features(a: Tensor, origin: Tensor, velocity_scale: float, accel_scale: float) -> Tensor:
+    """Normalised plans [..., T, 4] -> flat features [..., T·12]: poses, scaled first and second differences.
+
+    The differences start from `origin` [4] (the ego's current pose in the same normalised space), so the first
+    displacement carries the plan's initial speed.
+    """
+    prev = torch.cat([origin.to(a).expand(*a.shape[:-2], 1, a.shape[-1]), a], dim=-2)
+    vel = prev[..., 1:, :] - prev[..., :-1, :]
+    acc = torch.diff(vel, dim=-2, prepend=torch.zeros_like(vel[..., :1, :]))
+    return torch.cat([a, velocity_scale * vel, accel_scale * acc], dim=-1).flatten(-2)
+
+
+# ---------------------------------------------------------------------------------------------------- networks
+@dataclass
+class CriticConfig:
+    """Sizes of the critic networks and of their inputs."""
+
+    state_dim: int  # Ds, the width of `critic_state` (`critic_state_dim(teacher hidden_dim)`)
+    encoder_hidden_dim: int = 192  # D of the teacher encoder the state summary was taken from
+    state_layout_version: int = STATE_LAYOUT_VERSION  # version of the `critic_state` layout the critic reads
+    future_len: int = 80  # poses per plan (8 s at 10 Hz)
+    action_dim: int = 4  # x, y, cos, sin (normalised)
+    action_origin: List[float] = field(default_factory=lambda: [-0.5, 0.0, 1.0, 0.0])  # ego now, normalised
+    velocity_scale: float = 10.0  # multiplies per-step differences of the normalised plan
+    accel_scale: float = 100.0  # multiplies second differences of the normalised plan
+    hidden_dim: int = 256  # width of every hidden layer
+    num_layers: int = 2  # hidden layers of the Q head after the state / action embeddings, and of V
+    layer_norm: bool = True  # LayerNorm after every hidden linear layer (keeps out-of-data inputs bounded)
+    dropout: float = 0.0  # dropout in the hidden layers (train mode only)
+
+    def __post_init__(self) -> None:
+        if self.state_dim <= 0 or self.hidden_dim <= 0 or self.num_layers < 1:
+            raise ValueError(f"CriticConfig: state_dim, hidden_dim must be > 0 and num_layers >= 1 ({self})")
+        if len(self.action_origin) != self.action_dim:
+            raise ValueError(f"CriticConfig: action_origin has {len(self.action_origin)} values, action_dim is "
+                             f"{self.action_dim}")
+
+    @classmethod
+    def for_teacher(cls, encoder_hidden_dim: int, state_mean: Sequence[float] = (10.0, 0.0, 0.0, 0.0),
+                    state_std: Sequence[float] = (20.0, 20.0, 1.0, 1.0), **overrides: Any) -> "CriticConfig":
+        """The config matching a teacher: its encoder width and its ego state normaliser (slot-0 mean / std)."""
+        origin = [(v - m) / s for v, m, s in zip((0.0, 0.0, 1.0, 0.0), state_mean, state_std)]
+        return cls(state_dim=critic_state_dim(encoder_hidden_dim), encoder_hidden_dim=encoder_hidden_dim,
+                   action_origin=origin, **overrides)
+
+    def to_dict(self) -> Dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "CriticConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        extra = sorted(set(d) - names)
+        if extra:
+            raise ValueError(f"CriticConfig.from_dict: unexpected keys {extra}")
+        return cls(**dict(d))
+
+
+def _mlp(in_dim: int, hidden: int, layers: int, out_dim: Optional[int], layer_norm: bool, dropout: float) -> nn.Sequential:
+    mods: List[nn.Module] = []
+    d = in_dim
+    for _ in range(layers):
+        mods.append(nn.Linear(d, hidden))
+        if layer_norm:
+            mods.append(nn.LayerNorm(hidden))
+        mods.append(nn.SiLU())
+        if dropout > 0:
+            mods.append(nn.Dropout(dropout))
+        d = hidden
+    if out_dim is not None:
+        mods.append(nn.Linear(d, out_dim))
+    return nn.Sequential(*mods)
+
+
+class QNetwork(nn.Module):
+    """One Q head: state and action embedded separately (the state once per scene), then an MLP -> scalar."""
+
+    def __init__(self, config: CriticConfig):
+        super().__init__()
+        c = config
+        self.state_embed = nn.Sequential(nn.LayerNorm(c.state_dim), _mlp(c.state_dim, c.hidden_dim, 1, None,
+                                                                           c.layer_norm, c.dropout))
+        self.action_embed = _mlp(c.future_len * c.action_dim * 3, c.hidden_dim, 1, None, c.layer_norm, c.dropout)
+        self.head = _mlp(2 * c.hidden_dim, c.hidden_dim, c.num_layers, 1, c.layer_norm, c.dropout)
+
+    def forward(self, s: Tensor, a_features: Tensor) -> Tensor:
+        """s [*S, Ds], action features [*S, *K, F] -> [*S, *K]."""
+        hs = self.state_embed(s)
+        ha = self.action_embed(a_features)
+        extra = ha.dim() - hs.dim()
+        hs = hs.reshape(*hs.shape[:-1], *([1] * extra), hs.shape[-1]).expand(*ha.shape[:-1], hs.shape[-1])
+        return self.head(torch.cat([hs, ha], dim=-1)).squeeze(-1)
+
+
+class ValueFunction(nn.Module):
+    """V(s): an MLP on the state summary."""
+
+    def __init__(self, config: CriticConfig):
+        super().__init__()
+        c = config
+        self.net = nn.Sequential(nn.LayerNorm(c.state_dim),
+                                 _mlp(c.state_dim, c.hidden_dim, c.num_layers, 1, c.layer_norm, c.dropout))
+
+    def forward(self, s: Tensor) -> Tensor:
+        return self.net(s).squeeze(-1)
+
+
+class Critic(nn.Module):
+    """Twin Q and V. `q(s [B, Ds], a [B, K, 80, 4]) -> [B, K]`; `a` may have any extra leading dims after s's."""
+
+    def __init__(self, config: CriticConfig):
+        super().__init__()
+        self.config = config
+        self.q_nets = nn.ModuleList([QNetwork(config), QNetwork(config)])
+        self.value = ValueFunction(config)
+        self.register_buffer("action_origin", torch.tensor(config.action_origin, dtype=torch.float32),
+                             persistent=False)
+
+    def _check(self, s: Tensor, a: Optional[Tensor] = None) -> None:
+        c = self.config
+        if s.shape[-1] != c.state_dim:
+            raise ValueError(f"critic: state has width {s.shape[-1]}, the critic reads {c.state_dim} "
+                             f"(critic_state of a D={c.encoder_hidden_dim} encoder)")
+        if a is not None:
+            if tuple(a.shape[-2:]) != (c.future_len, c.action_dim):
+                raise ValueError(f"critic: actions must be [..., {c.future_len}, {c.action_dim}] normalised plans, "
+                                 f"got {tuple(a.shape)}")
+            if tuple(a.shape[:s.dim() - 1]) != tuple(s.shape[:-1]):
+                raise ValueError(f"critic: action leading dims {tuple(a.shape[:-2])} do not start with the state's "
+                                 f"{tuple(s.shape[:-1])}")
+
+    def features(self, a: Tensor) -> Tensor:
+        """The parameter-free action features the Q heads read (see `action_features`)."""
+        c = self.config
+        return action_features(a, self.action_origin, c.velocity_scale, c.accel_scale)
+
+    def q_both(self, s: Tensor, a: Tensor) -> Tuple[Tensor, Tensor]:
+        """(Q1, Q2), each [*S, *K]; the action features are computed once."""
+        self._check(s, a)
+        s = s.to(self.action_origin.dtype)
+        f = self.features(a.to(self.action_origin.dtype))
+        return self.q_nets[0](s, f), self.q_nets[1](s, f)
+
+    def q1(self, s: Tensor, a: Tensor) -> Tensor:
+        self._check(s, a)
+        return self.q_nets[0](s.to(self.action_origin.dtype), self.features(a.to(self.action_origin.dtype)))
+
+    def q2(self, s: Tensor, a: Tensor) -> Tensor:
+        self._check(s, a)
+        return self.q_nets[1](s.to(self.action_origin.dtype), self.features(a.to(self.action_origin.dtype)))
+
+    def q(self, s: Tensor, a: Tensor) -> Tensor:
+        """Q̄ = ½(Q1 + Q2) (what selection and guidance use)."""
+        q1, q2 = self.q_both(s, a)
+        return 0.5 * (q1 + q2)
+
+    def v(self, s: Tensor) -> Tensor:
+        self._check(s)
+        return self.value(s.to(self.action_origin.dtype))
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+
+# ---------------------------------------------------------------------------------------------------- checkpoint
+def save_critic(path: Union[str, Path], critic: Critic, metadata: Optional[Mapping[str, Any]] = None) -> Path:
+    """Write the critic with `save_checkpoint(kind="critic")` (weights under "critic", `CriticConfig` as config)."""
+    from rapid_planner.checkpoint import save_checkpoint
+
+    return save_checkpoint(path, {"critic": critic}, critic.config, None, metadata, kind=CRITIC_KIND)
+
+
+def load_critic(path: Union[str, Path], device: Union[str, torch.device] = "cpu") -> Critic:
+    """Load a critic checkpoint strictly (kind, config, every weight), in eval mode on `device`."""
+    from rapid_planner.checkpoint import CheckpointError, load_checkpoint, load_state_dict_strict
+
+    ckpt = load_checkpoint(path)
+    if ckpt.kind != CRITIC_KIND:
+        raise CheckpointError(f"{path}: holds a '{ckpt.kind}' network, not a critic ('{CRITIC_KIND}')")
+    if "critic" not in ckpt.state_dicts:
+        raise CheckpointError(f"{path}: no 'critic' state dict (has {sorted(ckpt.state_dicts)})")
+    try:
+        config = CriticConfig.from_dict(ckpt.config)
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: bad critic config: {e}") from None
+    if config.state_layout_version != STATE_LAYOUT_VERSION:
+        raise CheckpointError(f"{path}: the critic reads state layout v{config.state_layout_version}, this "
+                              f"rapid-planner builds v{STATE_LAYOUT_VERSION}")
+    critic = Critic(config)
+    load_state_dict_strict(critic, ckpt.state_dicts["critic"], str(path))
+    critic.metadata = dict(ckpt.metadata)  # type: ignore[attr-defined]
+    return critic.to(device).eval().requires_grad_(False)
+
+
+__all__ = ["Critic", "CriticConfig", "QNetwork", "ValueFunction", "critic_state", "critic_state_dim",
+           "action_features", "save_critic", "load_critic", "NEAREST_AGENTS", "NEAREST_LANES"]

@@ -1,0 +1,459 @@
+"""`rapid train-critic` (Stage 2, paper III-E and Alg. 1 "Critic Training (IQL)"): Implicit Q-Learning on the buffer.
+
+Per step, on a batch (s, a, r, s', done) of the replay buffer:
+
+    L_V(ζ) = E[ L2^τ( Q_φ⁻(s, a) − V_ζ(s) ) ],  L2^τ(u) = |τ − 1{u < 0}| u²       (expectile regression, Alg. 1)
+    y      = r + γ (1 − done) V_ζ(s')                                              (after the V step, as in Alg. 1)
+    L_Q(φ) = E[ Σ_{i=1,2} ( y − Q_φ,i(s, a) )² ]
+    φ⁻    ← (1 − ρ) φ⁻ + ρ φ                                                       (Polyak, ρ = 0.005)
+
+Q_φ⁻ is the mean of the twin target heads (`v_target="mean"`, the paper's Q̄); `"min"` gives CORL / IQL's
+pessimistic target. The frozen critic written at the end holds the twin *target* heads (the paper guides and selects
+with Q̄ of the target critics) and V.
+
+Discount. One transition per 0.1 s and a reward that already scores the whole 8 s plan: r_k and r_{k+1} judge
+almost the same future, so a long horizon mostly re-counts it, and Q(s, a) = r(s, a) + γ E[V(s') | s, a] where the
+action changes s' only through the 0.1 s it is executed. With γ = 0.99 the action-dependent part r is ~1 % of Q
+(≈ r / (1 − γ) = 100) and the bootstrapping noise of V(s') swamps the ranking the critic is for; γ = 0.9 (a horizon
+of ~10 steps = 1 s) keeps r at ~10 % of Q while the value still sees where the executed step leads. We default to
+0.9; `--gamma 0.99` is the offline-RL reference and `--gamma 0` a pure reward regressor (a contextual bandit).
+
+Batches are drawn with replacement, 50/50 from the two sources when the buffer has both (`balance_sources`), from
+the training scenarios; whole scenarios (`held_out_fraction`) are held out to measure the ranking quality:
+Spearman's ρ between Q̄(s, a) and r on held-out transitions. Training resumes from `OUT/train_state.pt` (written
+atomically every `save_every` steps); `OUT/losses.png` plots the curves, `OUT/metrics.json` the numbers.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import json
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Tuple, Union
+
+import numpy as np
+import torch
+import torch.nn as nn
+from torch import Tensor
+
+from rapid_planner.models.critic import Critic, CriticConfig, save_critic
+from rapid_planner.training.replay_buffer import SOURCES, ReplayBuffer, ReplayBufferError, load_buffer
+
+TRAIN_STATE_FILE = "train_state.pt"
+CRITIC_FILE = "critic.pt"
+
+
+@dataclass
+class IQLConfig:
+    """Stage 2 hyper-parameters (offline-RL reference values unless documented above)."""
+
+    buffer: str = ""  # replay buffer folder (`rapid build-buffer --out`)
+    out: str = ""  # output folder: critic.pt, train_state.pt, losses.png, metrics.json
+    steps: int = 20_000  # gradient steps (V and Q each once per step)
+    batch_size: int = 256  # transitions per step
+    lr: float = 3e-4  # Adam learning rate of V and of the twin Q
+    gamma: float = 0.9  # discount per 0.1 s step (see the module docstring; 0.99 = offline-RL reference)
+    expectile: float = 0.7  # τ of the expectile regression of V (0.5 = mean; → 1 = max over the data's actions)
+    polyak: float = 0.005  # ρ of the target update φ⁻ ← (1 − ρ) φ⁻ + ρ φ
+    v_target: str = "mean"  # how the twin target heads combine in L_V: "mean" (paper) or "min" (CORL)
+    reward_scale: float = 1.0  # r is multiplied by this before the TD target
+    grad_clip: Optional[float] = None  # max global grad norm per optimiser (None = no clipping)
+    balance_sources: bool = True  # draw each batch 50/50 from log and teacher transitions
+    held_out_fraction: float = 0.1  # scenarios held out for the ranking metric (0 = none)
+    hidden_dim: int = 256  # critic width
+    num_layers: int = 2  # critic depth (see CriticConfig)
+    dropout: float = 0.0  # critic dropout
+    eval_every: int = 1000  # steps between held-out evaluations
+    save_every: int = 1000  # steps between training-state snapshots
+    log_every: int = 50  # steps between loss-curve points
+    seed: int = 0  # seed of initialisation, held-out split and batch sampling
+    device: str = "cpu"  # training device
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.expectile < 1.0:
+            raise ValueError(f"expectile must be in (0, 1), got {self.expectile}")
+        if not 0.0 <= self.gamma < 1.0:
+            raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
+        if not 0.0 < self.polyak <= 1.0:
+            raise ValueError(f"polyak must be in (0, 1], got {self.polyak}")
+        if self.v_target not in ("mean", "min"):
+            raise ValueError(f"v_target must be 'mean' or 'min', got {self.v_target!r}")
+        if self.steps < 0 or self.batch_size < 1:
+            raise ValueError("steps must be >= 0 and batch_size >= 1")
+
+    def identity(self) -> Dict[str, Any]:
+        """Fields that must match to resume (steps may grow; device and cadences may change)."""
+        d = dataclasses.asdict(self)
+        for k in ("out", "steps", "device", "eval_every", "save_every", "log_every"):
+            d.pop(k)
+        return d
+
+
+# ---------------------------------------------------------------------------------------------------- the losses
+def asymmetric_l2_loss(u: Tensor, tau: float) -> Tensor:
+    """Expectile loss E[ |τ − 1{u < 0}| u² ] (IQL Eq. 2; L2^τ of Alg. 1)."""
+    return torch.mean(torch.abs(tau - (u < 0).to(u.dtype)) * u.square())
+
+
+def td_target(reward: Tensor, next_v: Tensor, done: Tensor, gamma: float) -> Tensor:
+    """y = r + γ (1 − done) V(s')."""
+    return reward + gamma * (1.0 - done.to(reward.dtype)) * next_v
+
+
+def td_loss(q1: Tensor, q2: Tensor, y: Tensor) -> Tensor:
+    """L_Q = E[ Σ_i (y − Q_i)² ] (Alg. 1: the sum over the twin heads, the mean over the batch)."""
+    return torch.mean((y - q1).square() + (y - q2).square())
+
+
+@torch.no_grad()
+def polyak_update(target: nn.Module, source: nn.Module, rate: float) -> None:
+    """θ⁻ ← (1 − ρ) θ⁻ + ρ θ, parameter by parameter (buffers are copied)."""
+    for t, s in zip(target.parameters(), source.parameters()):
+        t.mul_(1.0 - rate).add_(s, alpha=rate)
+    for t, s in zip(target.buffers(), source.buffers()):
+        t.copy_(s)
+
+
+def spearman(x: Tensor, y: Tensor) -> float:
+    """Spearman's rank correlation (average ranks for ties); nan when either side is constant."""
+    from scipy.stats import spearmanr
+
+    x = x.detach().double().cpu().numpy()
+    y = y.detach().double().cpu().numpy()
+    if len(x) < 2 or np.all(x == x[0]) or np.all(y == y[0]):
+        return float("nan")
+    return float(spearmanr(x, y).statistic)
+
+
+# ---------------------------------------------------------------------------------------------------- the learner
+class ImplicitQLearning:
+    """V, twin Q, target twin Q and their optimisers; `train_step(batch)` is one step of Alg. 1 Stage 2."""
+
+    def __init__(self, critic: Critic, config: IQLConfig):
+        self.config = config
+        self.critic = critic
+        self.target_q = copy.deepcopy(critic.q_nets).requires_grad_(False)
+        self.q_optimizer = torch.optim.Adam(critic.q_nets.parameters(), lr=config.lr)
+        self.v_optimizer = torch.optim.Adam(critic.value.parameters(), lr=config.lr)
+        self.step = 0
+
+    def target_q_value(self, s: Tensor, a: Tensor) -> Tensor:
+        """Q_φ⁻(s, a): mean (or min) of the target heads."""
+        f = self.critic.features(a)
+        q1, q2 = self.target_q[0](s, f), self.target_q[1](s, f)
+        return 0.5 * (q1 + q2) if self.config.v_target == "mean" else torch.minimum(q1, q2)
+
+    def _clip(self, params: Iterable[nn.Parameter]) -> None:
+        if self.config.grad_clip is not None:
+            nn.utils.clip_grad_norm_(list(params), self.config.grad_clip)
+
+    def _update_v(self, s: Tensor, a: Tensor, log: Dict[str, float]) -> Tensor:
+        """Expectile regression of V(s) towards the target Q (L_V)."""
+        with torch.no_grad():
+            target = self.target_q_value(s, a)
+        v = self.critic.value(s)
+        adv = target - v
+        v_loss = asymmetric_l2_loss(adv, self.config.expectile)
+        self.v_optimizer.zero_grad(set_to_none=True)
+        v_loss.backward()
+        self._clip(self.critic.value.parameters())
+        self.v_optimizer.step()
+        log["v_loss"] = float(v_loss.detach())
+        log["v_mean"] = float(v.detach().mean())
+        return adv.detach()
+
+    def _update_q(self, s: Tensor, a: Tensor, r: Tensor, s_next: Tensor, done: Tensor,
+                  log: Dict[str, float]) -> None:
+        """TD regression of both heads towards y = r + γ (1 − done) V(s') (L_Q)."""
+        with torch.no_grad():
+            y = td_target(r * self.config.reward_scale, self.critic.value(s_next), done, self.config.gamma)
+        f = self.critic.features(a)
+        q1, q2 = self.critic.q_nets[0](s, f), self.critic.q_nets[1](s, f)
+        q_loss = td_loss(q1, q2, y)
+        self.q_optimizer.zero_grad(set_to_none=True)
+        q_loss.backward()
+        self._clip(self.critic.q_nets.parameters())
+        self.q_optimizer.step()
+        log["q_loss"] = float(q_loss.detach())
+        log["q_mean"] = float((0.5 * (q1 + q2)).detach().mean())
+
+    def _update_target(self) -> None:
+        polyak_update(self.target_q, self.critic.q_nets, self.config.polyak)
+
+    def train_step(self, batch: Mapping[str, Tensor]) -> Dict[str, float]:
+        """One IQL step on a batch {state, action, reward, next_state, done} (float32 on the critic's device)."""
+        self.critic.train()
+        log: Dict[str, float] = {}
+        s, a = batch["state"], batch["action"]
+        self._update_v(s, a, log)
+        self._update_q(s, a, batch["reward"], batch["next_state"], batch["done"], log)
+        self._update_target()
+        self.step += 1
+        return log
+
+    def frozen_critic(self) -> Critic:
+        """The critic to deploy: target twin heads + V, eval mode, no gradients."""
+        frozen = copy.deepcopy(self.critic)
+        frozen.q_nets.load_state_dict(self.target_q.state_dict())
+        return frozen.eval().requires_grad_(False)
+
+    def state_dict(self) -> Dict[str, Any]:
+        return {"critic": self.critic.state_dict(), "target_q": self.target_q.state_dict(),
+                "q_optimizer": self.q_optimizer.state_dict(), "v_optimizer": self.v_optimizer.state_dict(),
+                "step": self.step}
+
+    def load_state_dict(self, d: Mapping[str, Any], source: str) -> None:
+        from rapid_planner.checkpoint import load_state_dict_strict
+
+        load_state_dict_strict(self.critic, d["critic"], f"{source} (critic)")
+        load_state_dict_strict(self.target_q, d["target_q"], f"{source} (target_q)")
+        self.q_optimizer.load_state_dict(d["q_optimizer"])
+        self.v_optimizer.load_state_dict(d["v_optimizer"])
+        self.step = int(d["step"])
+
+
+# ---------------------------------------------------------------------------------------------------- data
+class BatchSampler:
+    """Batches with replacement from a buffer on a device, optionally 50/50 over sources; seeded."""
+
+    def __init__(self, buffer: ReplayBuffer, device: Union[str, torch.device], balance_sources: bool,
+                 generator: torch.Generator):
+        self.device = torch.device(device)
+        self.data = {"state": buffer.state, "next_state": buffer.next_state, "action": buffer.action,
+                     "reward": buffer.reward, "done": buffer.done}
+        self.data = {k: v.to(self.device) for k, v in self.data.items()}
+        self.generator = generator
+        groups = [torch.nonzero(buffer.source == i).flatten() for i in range(len(SOURCES))]
+        groups = [g for g in groups if len(g)]
+        self.groups = groups if balance_sources and len(groups) > 1 else [torch.arange(len(buffer))]
+
+    def sample(self, batch_size: int) -> Dict[str, Tensor]:
+        sizes = [batch_size // len(self.groups)] * len(self.groups)
+        sizes[0] += batch_size - sum(sizes)
+        idx = torch.cat([g[torch.randint(len(g), (n,), generator=self.generator)] for g, n in zip(self.groups, sizes)])
+        idx = idx.to(self.device)
+        out = {k: v[idx] for k, v in self.data.items()}
+        for k in ("state", "next_state", "action", "reward"):
+            out[k] = out[k].float()
+        return out
+
+
+@torch.no_grad()
+def evaluate(critic: Critic, buffer: ReplayBuffer, device: Union[str, torch.device], chunk: int = 4096) -> Dict[str, float]:
+    """Ranking quality on `buffer`: Spearman ρ(Q̄, r) overall and per source, and mean |Q̄ − r|-free stats."""
+    critic.eval()
+    qs = []
+    for i in range(0, len(buffer), chunk):
+        s = buffer.state[i:i + chunk].to(device).float()
+        a = buffer.action[i:i + chunk].to(device).float()
+        qs.append(critic.q(s, a).cpu())
+    q = torch.cat(qs) if qs else torch.zeros(0)
+    out = {"spearman_q_r": spearman(q, buffer.reward), "q_mean": float(q.mean()) if len(q) else float("nan"),
+           "transitions": len(buffer)}
+    for i, name in enumerate(SOURCES):
+        m = buffer.source == i
+        if int(m.sum()) > 1:
+            out[f"spearman_q_r_{name}"] = spearman(q[m], buffer.reward[m])
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------- training
+def _atomic_torch_save(obj: Any, path: Path) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def critic_config_for(buffer: ReplayBuffer, config: IQLConfig) -> CriticConfig:
+    """The critic matching the buffer's teacher (state width, ego normaliser) with the config's sizes."""
+    m = buffer.manifest
+    norm = m.get("state_normalizer_ego") or {"mean": [10.0, 0.0, 0.0, 0.0], "std": [20.0, 20.0, 1.0, 1.0]}
+    hidden = int(m.get("encoder_hidden_dim", 0))
+    cfg = CriticConfig.for_teacher(hidden, norm["mean"], norm["std"], hidden_dim=config.hidden_dim,
+                                   num_layers=config.num_layers, dropout=config.dropout) if hidden else \
+        CriticConfig(state_dim=int(buffer.state.shape[1]), hidden_dim=config.hidden_dim,
+                     num_layers=config.num_layers, dropout=config.dropout)
+    if cfg.state_dim != buffer.state.shape[1]:
+        raise ReplayBufferError(f"{config.buffer}: states have width {buffer.state.shape[1]}, the teacher's encoder "
+                                f"(D={hidden}) gives {cfg.state_dim}")
+    return cfg
+
+
+def train_critic(config: IQLConfig, progress: bool = True, buffer: Optional[ReplayBuffer] = None) -> Dict[str, Any]:
+    """Train (or resume) the IQL critic; writes critic.pt, losses.png and metrics.json to `config.out`."""
+    from tqdm import tqdm
+
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    buffer = buffer if buffer is not None else load_buffer(config.buffer)
+    train_buf, held_buf = buffer.split_by_scenario(config.held_out_fraction, config.seed)
+    device = torch.device(config.device)
+    torch.manual_seed(config.seed)
+    critic = Critic(critic_config_for(buffer, config)).to(device)
+    learner = ImplicitQLearning(critic, config)
+    generator = torch.Generator().manual_seed(config.seed)
+    history: Dict[str, List[float]] = {"step": [], "v_loss": [], "q_loss": [], "q_mean": [], "v_mean": []}
+    evals: List[Dict[str, float]] = []
+    state_path = out / TRAIN_STATE_FILE
+    if state_path.exists():
+        from rapid_planner.checkpoint import safe_torch_load
+
+        st = safe_torch_load(state_path)
+        if st.get("config") != config.identity():
+            raise ReplayBufferError(f"{state_path}: training state of another configuration; use a new --out "
+                                    f"folder (or delete it)")
+        learner.load_state_dict(st["learner"], str(state_path))
+        generator.set_state(st["generator"])
+        history = {k: list(v) for k, v in st["history"].items()}
+        evals = list(st["evals"])
+    sampler = BatchSampler(train_buf, device, config.balance_sources, generator)
+
+    def snapshot() -> None:
+        _atomic_torch_save({"config": config.identity(), "learner": learner.state_dict(),
+                            "generator": generator.get_state(), "history": history, "evals": evals}, state_path)
+
+    def run_eval() -> None:
+        if len(held_buf):
+            evals.append({"step": learner.step, **evaluate(learner.frozen_critic(), held_buf, device)})
+
+    t0, start = time.perf_counter(), learner.step
+    bar = tqdm(total=config.steps, initial=min(learner.step, config.steps), desc="train-critic", unit="step",
+               disable=not progress)
+    acc: Dict[str, List[float]] = {}
+    while learner.step < config.steps:
+        log = learner.train_step(sampler.sample(config.batch_size))
+        for k, v in log.items():
+            acc.setdefault(k, []).append(v)
+        if not all(math.isfinite(v) for v in log.values()):
+            raise FloatingPointError(f"train-critic: non-finite loss at step {learner.step}: {log}")
+        if learner.step % config.log_every == 0 or learner.step == config.steps:
+            history["step"].append(learner.step)
+            for k in ("v_loss", "q_loss", "q_mean", "v_mean"):
+                history[k].append(float(np.mean(acc.get(k, [float("nan")]))))
+            acc = {}
+            bar.set_postfix(q_loss=f"{history['q_loss'][-1]:.4f}", v_loss=f"{history['v_loss'][-1]:.4f}")
+        if config.eval_every and learner.step % config.eval_every == 0:
+            run_eval()
+        if config.save_every and learner.step % config.save_every == 0:
+            snapshot()
+        bar.update(1)
+    bar.close()
+    seconds = time.perf_counter() - t0
+    if not evals or evals[-1]["step"] != learner.step:
+        run_eval()
+    snapshot()
+    frozen = learner.frozen_critic()
+    final_eval = evals[-1] if evals else {}
+    train_eval = evaluate(frozen, train_buf.subset(torch.arange(len(train_buf)) % max(1, len(train_buf) // 20000) == 0),
+                          device)
+    metrics = {"steps": learner.step, "steps_per_s": (learner.step - start) / seconds if seconds > 0 and
+               learner.step > start else None, "held_out": final_eval, "train": train_eval,
+               "train_transitions": len(train_buf), "held_out_transitions": len(held_buf),
+               "critic_parameters": frozen.num_parameters()}
+    meta = {"stage": "iql", "iql_config": dataclasses.asdict(config), "buffer_teacher": buffer.manifest.get("teacher"),
+            "buffer_config": buffer.manifest.get("config"), "metrics": _json_safe(metrics)}
+    save_critic(out / CRITIC_FILE, frozen.cpu(), meta)
+    (out / "metrics.json").write_text(json.dumps(_json_safe({**metrics, "history": history, "evals": evals}),
+                                                 indent=1), encoding="utf-8")
+    plot_losses(history, evals, out / "losses.png")
+    return metrics
+
+
+def _json_safe(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def plot_losses(history: Mapping[str, List[float]], evals: List[Mapping[str, float]], path: Union[str, Path]) -> Path:
+    """V and Q losses, mean Q̄ / V and the held-out Spearman ρ over training steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    steps = history.get("step", [])
+    axes[0].plot(steps, history.get("v_loss", []), label="L_V (expectile)")
+    axes[0].plot(steps, history.get("q_loss", []), label="L_Q (TD, both heads)")
+    axes[0].set_yscale("log")
+    axes[0].set_xlabel("step")
+    axes[0].legend()
+    axes[1].plot(steps, history.get("q_mean", []), label="mean Q̄(s, a)")
+    axes[1].plot(steps, history.get("v_mean", []), label="mean V(s)")
+    axes[1].set_xlabel("step")
+    axes[1].legend()
+    if evals:
+        axes[2].plot([e["step"] for e in evals], [e.get("spearman_q_r", float("nan")) for e in evals], "o-",
+                     label="held-out Spearman(Q̄, r)")
+        for name in SOURCES:
+            key = f"spearman_q_r_{name}"
+            if any(key in e for e in evals):
+                axes[2].plot([e["step"] for e in evals], [e.get(key, float("nan")) for e in evals], ".--",
+                             label=name)
+        axes[2].legend()
+    axes[2].set_xlabel("step")
+    axes[2].set_title("ranking quality")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return Path(path)
+
+
+# ---------------------------------------------------------------------------------------------------- CLI
+def _cli(args: argparse.Namespace) -> int:
+    config = IQLConfig(buffer=args.buffer, out=args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                       gamma=args.gamma, expectile=args.expectile, polyak=args.polyak, v_target=args.v_target,
+                       balance_sources=not args.no_balance, held_out_fraction=args.held_out,
+                       hidden_dim=args.hidden_dim, eval_every=args.eval_every, save_every=args.save_every,
+                       seed=args.seed, device=args.device)
+    metrics = train_critic(config, progress=not args.quiet)
+    print(json.dumps(_json_safe({k: metrics[k] for k in ("steps", "steps_per_s", "held_out", "train")}), indent=1))
+    print(f"wrote {Path(config.out) / CRITIC_FILE}")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `rapid train-critic`."""
+    d = IQLConfig()
+    p = subparsers.add_parser("train-critic", help="Stage 2: IQL critic (twin Q, V) on a replay buffer")
+    p.add_argument("--buffer", required=True, help="replay buffer folder (rapid build-buffer --out)")
+    p.add_argument("--out", required=True, help="output folder (resumes from its train_state.pt)")
+    p.add_argument("--steps", type=int, default=d.steps, help="gradient steps")
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help="batch size")
+    p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
+    p.add_argument("--gamma", type=float, default=d.gamma, help="discount per 0.1 s step")
+    p.add_argument("--expectile", type=float, default=d.expectile, help="IQL expectile tau")
+    p.add_argument("--polyak", type=float, default=d.polyak, help="target update rate")
+    p.add_argument("--v-target", default=d.v_target, choices=["mean", "min"], help="twin target in L_V")
+    p.add_argument("--no-balance", action="store_true", help="sample batches uniformly, not 50/50 by source")
+    p.add_argument("--held-out", type=float, default=d.held_out_fraction, help="fraction of scenarios held out")
+    p.add_argument("--hidden-dim", type=int, default=d.hidden_dim, help="critic width")
+    p.add_argument("--eval-every", type=int, default=d.eval_every, help="steps between held-out evaluations")
+    p.add_argument("--save-every", type=int, default=d.save_every, help="steps between resumable snapshots")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed")
+    p.add_argument("--device", default=d.device, help="cpu or cuda")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cli)
+
+
+__all__ = ["IQLConfig", "ImplicitQLearning", "asymmetric_l2_loss", "td_target", "td_loss", "polyak_update",
+           "spearman", "evaluate", "train_critic", "BatchSampler", "plot_losses", "register"]

@@ -1,0 +1,635 @@
+"""`rapid build-buffer` (Stage 1, paper III-E and Alg. 1 "Offline Replay Buffer Creation"): PDM-scored transitions.
+
+For each planning step k of a scenario we store (s_k, s_{k+1}, a_k, r_k, done_k) with
+
+- s = `critic_state(E(o))`, the pooled summary of the frozen teacher encoder (see `rapid_planner.models.critic`),
+  s' the same 0.1 s later;
+- a = the 8 s ego plan: from the log ("log": the expert's future poses; s' = the log's scene one step later) or from a
+  closed-loop teacher rollout ("teacher": the plan the teacher output; s' = the next simulated step, after the
+  controller executed it), via `rapid_planner.sim.runner.run_scenario(..., on_step=...)`;
+- r = the modified PDM score of a on the scene of s (`rapid_planner.scoring.score`, one candidate), plus every
+  sub-score;
+- done = 1 at the scenario's last step (there is no s'; s' = s is stored and the TD target does not bootstrap).
+
+Our choices where the paper is silent:
+- Log steps whose expert future is shorter than 8 s (the log ends) are skipped; their scene still serves as s'.
+- Balance: per scenario, both sources keep the same number of steps (evenly spaced over the longer one), so the
+  buffer is 50/50 overall. With `step_stride` n only every n-th step is kept (s' is still 0.1 s later).
+- The reward scores the single action: the scorer's progress term is normalised over the candidates it is given, so
+  with one candidate it is 1 whenever the plan is valid; the raw progress (m) is stored among the sub-scores.
+- The action is stored in the teacher's normalised ego-frame space the critic reads ([80, 4]: x, y, cos, sin after
+  the state normaliser's ego slot) and in metres / radians in the ego frame ([80, 3]) for inspection.
+
+On disk (`OUT/`): `buffer.json` (config, teacher, shard -> scenarios plan), `shards/shard_XXXXX.pt` (one group of
+scenarios, both sources, written atomically; `torch.load(weights_only=True)`), `summary.json` (counts, reward
+statistics, build rate, bytes per transition) and `rewards.png` (reward histogram per source). Re-running with the
+same config skips finished shards; a different config in the same folder is refused. Shards are built in parallel
+processes; every random draw (teacher noise, scenario subset) comes from the seed, so the result does not depend on
+the number of workers.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import random
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+from torch import Tensor
+
+SHARD_FORMAT = "rapid-replay-shard"
+BUFFER_FORMAT = "rapid-replay-buffer"
+FORMAT_VERSION = 1
+SOURCES = ("log", "teacher")  # source ids are the positions in this tuple
+SUBSCORES = ("multiplicative", "no_collision", "drivable_area", "driving_direction", "speed_limit", "centerline",
+             "progress", "progress_raw", "ttc", "comfort", "lane_following", "proximity")
+FUTURE_LEN = 80  # poses per plan (8 s at 10 Hz)
+_TENSOR_KEYS = ("state", "next_state", "action", "action_m", "reward", "subscores", "done", "source", "scenario",
+                "iteration")
+
+
+class ReplayBufferError(RuntimeError):
+    """A replay buffer (or one of its shards) cannot be built or used; the message names the file and the problem."""
+
+
+# ---------------------------------------------------------------------------------------------------- config
+@dataclass
+class BufferConfig:
+    """What `rapid build-buffer` builds."""
+
+    data_root: str  # NUPLAN_DATA_ROOT-style folder (with nuplan-v1.1/splits/<split>/) or a folder of .db files
+    maps_root: str  # maps folder with nuplan-maps-v1.0.json
+    teacher: str  # teacher checkpoint (official folder / .pth, or ours), or "untrained:<preset>" for smoke tests
+    out: str  # output folder
+    split: Optional[str] = None  # split folder name ("mini", "train", ...); None = data_root holds the .db files
+    sources: Tuple[str, ...] = SOURCES  # which sources to record: "log", "teacher"
+    max_scenarios: Optional[int] = None  # a seeded random subset of this many scenarios (None = all)
+    scenario_tokens: Optional[List[str]] = None  # only these scenarios (applied before max_scenarios)
+    scenarios_per_shard: int = 1  # scenarios per shard file (the unit of parallel work and of resuming)
+    step_stride: int = 1  # keep every n-th planning step of each source
+    balance: bool = True  # equal step counts per source and scenario (50/50 buffer)
+    seed: int = 0  # seed of the scenario subset and of the teacher's sampling noise
+    workers: int = 1  # parallel processes (1 = in this process)
+    device: str = "cpu"  # device of the teacher (encoder and rollout sampling); scoring runs on CPU
+    state_dtype: str = "float16"  # storage dtype of s and s' ("float16" halves the buffer, "float32")
+    encode_batch: int = 64  # scenes per encoder call
+    sim_agents: str = "log"  # teacher rollouts: "log" (non-reactive) or "idm" agents
+    sim_duration_s: Optional[float] = None  # teacher rollout length (None = the simulation's default)
+    scorer: str = "diffusion_es"  # reward: "diffusion_es" (the paper's modified PDM) or "pdm_closed"
+
+    def __post_init__(self) -> None:
+        self.sources = tuple(self.sources)
+        bad = [s for s in self.sources if s not in SOURCES]
+        if bad or not self.sources:
+            raise ValueError(f"sources must be a non-empty subset of {SOURCES}, got {self.sources}")
+        if self.step_stride < 1 or self.scenarios_per_shard < 1 or self.workers < 1 or self.encode_batch < 1:
+            raise ValueError("step_stride, scenarios_per_shard, workers and encode_batch must be >= 1")
+        if self.state_dtype not in ("float16", "float32"):
+            raise ValueError(f"state_dtype must be 'float16' or 'float32', got {self.state_dtype!r}")
+        if self.scorer not in ("diffusion_es", "pdm_closed"):
+            raise ValueError(f"scorer must be 'diffusion_es' or 'pdm_closed', got {self.scorer!r}")
+
+    def identity(self) -> Dict[str, Any]:
+        """The fields that decide the buffer's content (resuming requires them to be equal)."""
+        d = dataclasses.asdict(self)
+        for k in ("out", "workers", "device", "encode_batch"):
+            d.pop(k)
+        d["sources"] = list(self.sources)
+        return d
+
+
+# ---------------------------------------------------------------------------------------------------- geometry
+def to_ego_frame(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Global poses [T, 3] (x, y, heading) -> the frame of `origin` [3] (x forward)."""
+    c, s = math.cos(origin[2]), math.sin(origin[2])
+    d = poses[:, :2] - origin[:2]
+    x = c * d[:, 0] + s * d[:, 1]
+    y = -s * d[:, 0] + c * d[:, 1]
+    h = np.arctan2(np.sin(poses[:, 2] - origin[2]), np.cos(poses[:, 2] - origin[2]))
+    return np.stack([x, y, h], -1)
+
+
+def to_global_frame(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Ego-frame poses [..., T, 3] -> global (inverse of `to_ego_frame`)."""
+    c, s = math.cos(origin[2]), math.sin(origin[2])
+    x = origin[0] + c * poses[..., 0] - s * poses[..., 1]
+    y = origin[1] + s * poses[..., 0] + c * poses[..., 1]
+    h = np.arctan2(np.sin(poses[..., 2] + origin[2]), np.cos(poses[..., 2] + origin[2]))
+    return np.stack([x, y, h], -1)
+
+
+def normalize_plan(plan_ego: np.ndarray, state_normalizer) -> np.ndarray:
+    """Ego-frame plans [..., T, 3] (m, rad) -> the teacher's normalised [..., T, 4] (x, y, cos, sin; ego slot)."""
+    mean = state_normalizer.mean[0, 0].numpy().astype(np.float64)
+    std = state_normalizer.std[0, 0].numpy().astype(np.float64)
+    xycs = np.concatenate([plan_ego[..., :2], np.cos(plan_ego[..., 2:3]), np.sin(plan_ego[..., 2:3])], -1)
+    return ((xycs - mean) / std).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------------- the worker
+def _load_teacher(spec: str, device: str, seed: int):
+    from rapid_planner.teacher import Teacher
+
+    if spec.startswith("untrained:"):
+        from rapid_planner.models.diffusion_planner.config import PRESETS
+
+        name = spec.split(":", 1)[1]
+        if name not in PRESETS:
+            raise ReplayBufferError(f"teacher '{spec}': unknown preset (choose from {sorted(PRESETS)})")
+        return Teacher.untrained(PRESETS[name](), device=device, seed=seed)
+    return Teacher.from_checkpoint(spec, device=device)
+
+
+def _make_teacher_planner(teacher, feature_config, generator: torch.Generator):
+    """A core `Planner` that drives with the teacher (official 10-step sampling, seeded noise)."""
+    from rapid_planner.features.diffusion_planner_features import build_features, to_torch
+    from rapid_planner.sim.planner import Planner
+
+    class _TeacherRolloutPlanner(Planner):
+        def name(self) -> str:
+            return "diffusion_planner_teacher"
+
+        def initialize(self, initialization) -> None:
+            pass
+
+        def compute_plan(self, scene) -> np.ndarray:
+            raw = to_torch({k: v[None] for k, v in build_features(scene, feature_config).items()}, teacher.device)
+            noise = teacher.noise(1, generator)
+            plan = teacher.plan(raw, noise=noise)[0].double().cpu().numpy()
+            return to_global_frame(plan, np.asarray(scene.ego.rear_axle[-1], dtype=np.float64))
+
+        def report(self) -> Dict[str, float]:
+            return {}
+
+    return _TeacherRolloutPlanner()
+
+
+class _ShardBuilder:
+    """Everything one process needs to build shards: the dataset, the frozen teacher, the scorer config."""
+
+    def __init__(self, config: BufferConfig):
+        from rapid_planner.data.scene_builder import NuPlanDataset, SceneBuilderConfig
+        from rapid_planner.features.diffusion_planner_features import FeatureConfig
+        from rapid_planner.scoring.config import ScorerConfig, pdm_closed
+
+        self.config = config
+        self.dataset = NuPlanDataset(config.data_root, config.maps_root, split=config.split,
+                                     config=SceneBuilderConfig(future_horizon_s=8.0, future_samples=FUTURE_LEN))
+        self.teacher = _load_teacher(config.teacher, config.device, config.seed)
+        self.feature_config = FeatureConfig.from_model_config(self.teacher.config)
+        self.scorer_config = pdm_closed() if config.scorer == "pdm_closed" else ScorerConfig()
+        self.state_dtype = getattr(torch, config.state_dtype)
+
+    # ---------------------------------------------------------------- pieces
+    @torch.no_grad()
+    def encode_states(self, scenes: Sequence) -> Tensor:
+        """critic_state of each scene [n, Ds] (float32, CPU), in batches."""
+        from rapid_planner.features.diffusion_planner_features import build_features_batch, to_torch
+        from rapid_planner.models.critic import critic_state
+
+        out = []
+        for i in range(0, len(scenes), self.config.encode_batch):
+            raw = to_torch(build_features_batch(scenes[i:i + self.config.encode_batch], self.feature_config),
+                           self.teacher.device)
+            out.append(critic_state(self.teacher.encode(self.teacher.normalize(raw))).float().cpu())
+        return torch.cat(out) if out else torch.zeros(0)
+
+    def reward(self, scene, plan_global: np.ndarray) -> Tuple[float, List[float]]:
+        """The modified PDM score of one plan [80, 3] (global) and its sub-scores (`SUBSCORES` order)."""
+        from rapid_planner.scoring.pdm_scorer import score
+
+        result = score(scene, torch.as_tensor(plan_global[None], dtype=torch.float64), self.scorer_config)
+        return float(result.total[0]), [float(getattr(result, k)[0]) for k in SUBSCORES]
+
+    def _transitions(self, scenes: Sequence, plans_global: Sequence[Optional[np.ndarray]], steps: Sequence[int],
+                     states: Tensor, source: int, scenario: int) -> Dict[str, list]:
+        """Transitions at `steps` of one trajectory of scenes (s' = the next scene; done at the last one)."""
+        rows: Dict[str, list] = {k: [] for k in _TENSOR_KEYS}
+        n = len(scenes)
+        for k in steps:
+            scene = scenes[k]
+            origin = np.asarray(scene.ego.rear_axle[-1], dtype=np.float64)
+            plan = plans_global[k]
+            plan_ego = to_ego_frame(plan, origin)
+            r, subs = self.reward(scene, plan)
+            last = k + 1 >= n
+            rows["state"].append(states[k])
+            rows["next_state"].append(states[k] if last else states[k + 1])
+            rows["action"].append(torch.from_numpy(normalize_plan(plan_ego, self.teacher.state_normalizer)))
+            rows["action_m"].append(torch.from_numpy(plan_ego.astype(np.float32)))
+            rows["reward"].append(r)
+            rows["subscores"].append(subs)
+            rows["done"].append(last)
+            rows["source"].append(source)
+            rows["scenario"].append(scenario)
+            rows["iteration"].append(int(scene.iteration))
+        return rows
+
+    # ---------------------------------------------------------------- sources
+    def log_steps(self, scenario) -> Tuple[List, List[Optional[np.ndarray]], List[int]]:
+        """Scenes of the log, the expert's 8 s future per step (None when the log ends sooner), usable steps."""
+        builder = self.dataset.builder(scenario)
+        scenes = [builder.build(i) for i in range(builder.num_iterations)]
+        plans: List[Optional[np.ndarray]] = []
+        for scene in scenes:
+            fut = scene.ego_future
+            ok = fut is not None and len(fut.rear_axle) >= FUTURE_LEN and np.isfinite(fut.rear_axle).all()
+            plans.append(np.asarray(fut.rear_axle[:FUTURE_LEN], dtype=np.float64) if ok else None)
+        usable = [k for k, p in enumerate(plans) if p is not None]
+        return scenes, plans, usable
+
+    def teacher_steps(self, scenario, generator: torch.Generator) -> Tuple[List, List[np.ndarray], List[int]]:
+        """Scenes and plans of one closed-loop teacher rollout."""
+        try:
+            from rapid_planner.sim.runner import SimulationConfig, run_scenario
+        except ImportError as e:
+            raise ReplayBufferError(f"the 'teacher' source needs rapid_planner.sim.runner.run_scenario ({e}); "
+                                    f"build with --sources log until it exists") from None
+        records: list = []
+        planner = _make_teacher_planner(self.teacher, self.feature_config, generator)
+        kwargs: Dict[str, Any] = {"agents": self.config.sim_agents}
+        if self.config.sim_duration_s is not None:
+            kwargs["duration_s"] = self.config.sim_duration_s
+        run_scenario(self.dataset, scenario, planner, SimulationConfig(**kwargs), on_step=records.append)
+        scenes = [r.scene for r in records]
+        plans = [np.asarray(r.plan, dtype=np.float64) for r in records]
+        return scenes, plans, list(range(len(records)))
+
+    # ---------------------------------------------------------------- one shard
+    def build_shard(self, index: int, scenario_tokens: Sequence[str], path: Path) -> Dict[str, Any]:
+        """Build and write one shard; returns its counts and timing."""
+        t0 = time.perf_counter()
+        c = self.config
+        generator = torch.Generator().manual_seed(c.seed * 1_000_003 + index)
+        parts: List[Dict[str, list]] = []
+        for j, token in enumerate(scenario_tokens):
+            scenario = self.dataset.scenario(token)
+            runs = {}
+            if "log" in c.sources:
+                runs["log"] = self.log_steps(scenario)
+            if "teacher" in c.sources:
+                runs["teacher"] = self.teacher_steps(scenario, generator)
+            kept = {name: run[2][::c.step_stride] for name, run in runs.items()}
+            if c.balance and len(kept) > 1:
+                n = min(len(v) for v in kept.values())
+                kept = {name: [v[i] for i in np.round(np.linspace(0, len(v) - 1, n)).astype(int)] if n else []
+                        for name, v in kept.items()}
+            for name, (scenes, plans, _) in runs.items():
+                steps = kept[name]
+                if not steps:
+                    continue
+                need = sorted(set(steps) | {k + 1 for k in steps if k + 1 < len(scenes)})
+                enc = self.encode_states([scenes[k] for k in need])
+                states = torch.zeros(len(scenes), enc.shape[1])
+                states[need] = enc
+                parts.append(self._transitions(scenes, plans, steps, states, SOURCES.index(name), j))
+        shard = _stack_rows(parts, self.state_dtype, self.teacher.config.hidden_dim)
+        shard.update({"format": SHARD_FORMAT, "format_version": FORMAT_VERSION, "shard": index,
+                      "scenario_tokens": list(scenario_tokens)})
+        check_shard(shard, str(path))
+        _atomic_save(shard, path)
+        counts = {name: int((shard["source"] == i).sum()) for i, name in enumerate(SOURCES)}
+        return {"shard": index, "counts": counts, "seconds": time.perf_counter() - t0}
+
+
+def _stack_rows(parts: List[Dict[str, list]], state_dtype: torch.dtype, hidden_dim: int) -> Dict[str, Any]:
+    from rapid_planner.models.critic import critic_state_dim
+
+    ds = critic_state_dim(hidden_dim)
+    rows: Dict[str, list] = {k: sum((p[k] for p in parts), []) for k in _TENSOR_KEYS}
+    n = len(rows["reward"])
+
+    def stack(key, empty_shape, dtype):
+        return torch.stack(rows[key]).to(dtype) if n else torch.zeros((0, *empty_shape), dtype=dtype)
+
+    return {
+        "state": stack("state", (ds,), state_dtype),
+        "next_state": stack("next_state", (ds,), state_dtype),
+        "action": stack("action", (FUTURE_LEN, 4), torch.float32),
+        "action_m": stack("action_m", (FUTURE_LEN, 3), torch.float32),
+        "reward": torch.tensor(rows["reward"], dtype=torch.float32),
+        "subscores": torch.tensor(rows["subscores"], dtype=torch.float32).reshape(n, len(SUBSCORES)),
+        "done": torch.tensor(rows["done"], dtype=torch.bool),
+        "source": torch.tensor(rows["source"], dtype=torch.int8),
+        "scenario": torch.tensor(rows["scenario"], dtype=torch.int32),
+        "iteration": torch.tensor(rows["iteration"], dtype=torch.int32),
+    }
+
+
+def check_shard(shard: Mapping[str, Any], source: str) -> None:
+    """Refuse a shard with missing keys, inconsistent lengths or non-finite rewards / latents / actions."""
+    missing = [k for k in _TENSOR_KEYS if k not in shard]
+    if missing:
+        raise ReplayBufferError(f"{source}: replay shard lacks {missing}")
+    n = shard["reward"].shape[0]
+    bad_len = [k for k in _TENSOR_KEYS if not isinstance(shard[k], Tensor) or shard[k].shape[0] != n]
+    if bad_len:
+        raise ReplayBufferError(f"{source}: replay shard entries {bad_len} are not tensors of length {n}")
+    for key in ("reward", "state", "next_state", "action", "subscores"):
+        x = shard[key]
+        finite = torch.isfinite(x.float()).reshape(n, -1).all(-1) if n else torch.ones(0, dtype=torch.bool)
+        if not bool(finite.all()):
+            rows = torch.nonzero(~finite).flatten()[:5].tolist()
+            raise ReplayBufferError(f"{source}: replay shard has non-finite (NaN / inf) '{key}' in "
+                                    f"{int((~finite).sum())} of {n} transitions (rows {rows}...)")
+
+
+def _atomic_save(obj: Any, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------------------------------- processes
+_WORKER: Optional[_ShardBuilder] = None
+
+
+def _worker_init(config: BufferConfig) -> None:
+    global _WORKER
+    torch.set_num_threads(1)
+    _WORKER = _ShardBuilder(config)
+
+
+def _worker_run(task: Tuple[int, List[str], str]) -> Dict[str, Any]:
+    assert _WORKER is not None
+    index, tokens, path = task
+    return _WORKER.build_shard(index, tokens, Path(path))
+
+
+def shard_path(out: Union[str, Path], index: int) -> Path:
+    return Path(out) / "shards" / f"shard_{index:05d}.pt"
+
+
+def plan_shards(config: BufferConfig) -> List[List[str]]:
+    """Scenario tokens per shard: the filtered scenario list (seeded subset), in groups."""
+    from rapid_planner.data.scene_builder import NuPlanDataset
+
+    tokens = [s.token for s in NuPlanDataset(config.data_root, config.maps_root, split=config.split).scenarios]
+    if config.scenario_tokens is not None:
+        wanted = set(config.scenario_tokens)
+        unknown = sorted(wanted - set(tokens))
+        if unknown:
+            raise ReplayBufferError(f"{config.data_root}: scenarios {unknown[:5]} are not in the split")
+        tokens = [t for t in tokens if t in wanted]
+    if config.max_scenarios is not None and config.max_scenarios < len(tokens):
+        tokens = sorted(random.Random(config.seed).sample(tokens, config.max_scenarios))
+    if not tokens:
+        raise ReplayBufferError(f"{config.data_root}: no scenarios to build a buffer from")
+    k = config.scenarios_per_shard
+    return [tokens[i:i + k] for i in range(0, len(tokens), k)]
+
+
+def build_buffer(config: BufferConfig, progress: bool = True) -> Dict[str, Any]:
+    """Build (or finish) the buffer in `config.out`; returns the summary (also written to summary.json)."""
+    from tqdm import tqdm
+
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    shards = plan_shards(config)
+    manifest_path = out / "buffer.json"
+    identity = config.identity()
+    if manifest_path.exists():
+        try:
+            old = json.loads(manifest_path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as e:
+            raise ReplayBufferError(f"{manifest_path}: not valid JSON ({e})") from None
+        if old.get("config") != identity or old.get("shards") != shards:
+            raise ReplayBufferError(f"{manifest_path}: the folder holds a buffer built with another configuration; "
+                                    f"use a new --out folder (or delete this one)")
+    t0 = time.perf_counter()
+    builder = _ShardBuilder(config) if config.workers == 1 else None
+    teacher_info = _teacher_info(config, builder)
+    manifest = {"format": BUFFER_FORMAT, "format_version": FORMAT_VERSION, "config": identity, "shards": shards,
+                "sources": list(SOURCES), "subscores": list(SUBSCORES), **teacher_info}
+    _atomic_write_text(manifest_path, json.dumps(manifest, indent=1))
+    todo = [(i, tokens, str(shard_path(out, i))) for i, tokens in enumerate(shards)
+            if not shard_path(out, i).exists()]
+    results = []
+    bar = tqdm(total=len(shards), initial=len(shards) - len(todo), desc="build-buffer", unit="shard",
+               disable=not progress)
+    if builder is not None:
+        for index, tokens, path in todo:
+            results.append(builder.build_shard(index, tokens, Path(path)))
+            bar.update(1)
+    elif todo:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(min(config.workers, len(todo)), _worker_init, (config,)) as pool:
+            for res in pool.imap_unordered(_worker_run, todo):
+                results.append(res)
+                bar.update(1)
+    bar.close()
+    elapsed = time.perf_counter() - t0
+    summary = summarize_buffer(out, built_now=sum(sum(r["counts"].values()) for r in results), seconds=elapsed)
+    return summary
+
+
+def _teacher_info(config: BufferConfig, builder: Optional[_ShardBuilder]) -> Dict[str, Any]:
+    teacher = builder.teacher if builder is not None else _load_teacher(config.teacher, "cpu", config.seed)
+    from rapid_planner.models.critic import critic_state_dim
+
+    sn = teacher.state_normalizer
+    return {"teacher": {"source": teacher.source or config.teacher, "config": teacher.config.to_dict()},
+            "state_dim": critic_state_dim(teacher.config.hidden_dim),
+            "encoder_hidden_dim": teacher.config.hidden_dim,
+            "state_normalizer_ego": {"mean": sn.mean[0, 0].tolist(), "std": sn.std[0, 0].tolist()}}
+
+
+# ---------------------------------------------------------------------------------------------------- reading
+@dataclass
+class ReplayBuffer:
+    """All transitions of a buffer in memory (states in their storage dtype)."""
+
+    state: Tensor  # [N, Ds] s = critic_state(E(o))
+    next_state: Tensor  # [N, Ds] s' (= s where done)
+    action: Tensor  # [N, 80, 4] normalised ego plan
+    reward: Tensor  # [N] modified PDM score
+    done: Tensor  # [N] bool, last step of its scenario
+    source: Tensor  # [N] int8 index into SOURCES
+    scenario: Tensor  # [N] int64 global scenario index (into `scenario_tokens`)
+    iteration: Tensor  # [N] int32 simulation iteration of s
+    subscores: Tensor  # [N, len(SUBSCORES)]
+    scenario_tokens: List[str] = field(default_factory=list)  # token per global scenario index
+    manifest: Dict[str, Any] = field(default_factory=dict)  # buffer.json
+
+    def __len__(self) -> int:
+        return int(self.reward.shape[0])
+
+    def subset(self, mask: Tensor) -> "ReplayBuffer":
+        names = [f.name for f in dataclasses.fields(self) if isinstance(getattr(self, f.name), Tensor)]
+        return ReplayBuffer(**{n: getattr(self, n)[mask] for n in names}, scenario_tokens=self.scenario_tokens,
+                            manifest=self.manifest)
+
+    def split_by_scenario(self, held_out_fraction: float, seed: int = 0) -> Tuple["ReplayBuffer", "ReplayBuffer"]:
+        """(train, held-out): whole scenarios are held out (a seeded choice), so held-out states are unseen."""
+        ids = sorted(set(self.scenario.tolist()))
+        k = int(round(held_out_fraction * len(ids)))
+        if held_out_fraction > 0 and len(ids) > 1:
+            k = min(max(k, 1), len(ids) - 1)
+        held = set(random.Random(seed).sample(ids, k)) if k else set()
+        mask = torch.tensor([int(i) in held for i in self.scenario.tolist()], dtype=torch.bool)
+        return self.subset(~mask), self.subset(mask)
+
+
+def read_shard(path: Union[str, Path]) -> Dict[str, Any]:
+    """One shard, validated (`check_shard`)."""
+    from rapid_planner.checkpoint import CheckpointError, safe_torch_load
+
+    try:
+        shard = safe_torch_load(path)
+    except CheckpointError as e:
+        raise ReplayBufferError(str(e)) from None
+    if not isinstance(shard, Mapping) or shard.get("format") != SHARD_FORMAT:
+        raise ReplayBufferError(f"{path}: not a replay shard (no format tag '{SHARD_FORMAT}')")
+    if int(shard.get("format_version", 0)) > FORMAT_VERSION:
+        raise ReplayBufferError(f"{path}: shard format {shard.get('format_version')} is newer than this reader")
+    check_shard(shard, str(path))
+    return dict(shard)
+
+
+def load_buffer(folder: Union[str, Path]) -> ReplayBuffer:
+    """Every shard of a finished buffer, concatenated (a missing shard is an error naming it)."""
+    folder = Path(folder)
+    manifest_path = folder / "buffer.json"
+    if not manifest_path.is_file():
+        raise ReplayBufferError(f"{folder}: no buffer.json (not a replay buffer folder; run `rapid build-buffer`)")
+    manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+    shards = manifest.get("shards")
+    if not isinstance(shards, list):
+        raise ReplayBufferError(f"{manifest_path}: no shard plan")
+    parts, tokens = [], []
+    for i, shard_tokens in enumerate(shards):
+        path = shard_path(folder, i)
+        if not path.is_file():
+            raise ReplayBufferError(f"{path}: shard missing (the build did not finish; re-run `rapid build-buffer` "
+                                    f"with the same arguments to resume)")
+        shard = read_shard(path)
+        shard["scenario"] = shard["scenario"].long() + len(tokens)
+        tokens += list(shard_tokens)
+        parts.append(shard)
+    if not parts:
+        raise ReplayBufferError(f"{folder}: the buffer has no shards")
+    cat = {k: torch.cat([p[k] for p in parts]) for k in _TENSOR_KEYS if k != "action_m"}
+    if cat["reward"].numel() == 0:
+        raise ReplayBufferError(f"{folder}: the buffer holds no transitions")
+    return ReplayBuffer(state=cat["state"], next_state=cat["next_state"], action=cat["action"], reward=cat["reward"],
+                        done=cat["done"], source=cat["source"], scenario=cat["scenario"],
+                        iteration=cat["iteration"], subscores=cat["subscores"], scenario_tokens=tokens,
+                        manifest=manifest)
+
+
+def summarize_buffer(folder: Union[str, Path], built_now: int = 0, seconds: float = 0.0) -> Dict[str, Any]:
+    """Counts and reward statistics per source, storage per transition; writes summary.json and rewards.png."""
+    folder = Path(folder)
+    buf = load_buffer(folder)
+    files = sorted((folder / "shards").glob("shard_*.pt"))
+    total_bytes = sum(p.stat().st_size for p in files)
+    per_source = {}
+    for i, name in enumerate(SOURCES):
+        r = buf.reward[buf.source == i]
+        if len(r):
+            per_source[name] = {"count": len(r), "reward_mean": float(r.mean()), "reward_min": float(r.min()),
+                                "reward_median": float(r.median()), "fraction_zero": float((r == 0).float().mean()),
+                                "subscore_means": {k: float(buf.subscores[buf.source == i, j].mean())
+                                                   for j, k in enumerate(SUBSCORES)}}
+    summary = {"transitions": len(buf), "scenarios": len(buf.scenario_tokens), "per_source": per_source,
+               "bytes_per_transition": total_bytes / max(len(buf), 1), "state_dim": int(buf.state.shape[1]),
+               "state_dtype": str(buf.state.dtype).replace("torch.", ""), "built_now": built_now,
+               "seconds": seconds, "transitions_per_s": built_now / seconds if seconds > 0 and built_now else None}
+    _atomic_write_text(folder / "summary.json", json.dumps(summary, indent=1))
+    plot_reward_histogram(buf, folder / "rewards.png")
+    return summary
+
+
+def plot_reward_histogram(buf: ReplayBuffer, path: Union[str, Path]) -> Path:
+    """Histogram of the rewards of each source (one picture)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    bins = np.linspace(0.0, 1.0, 41)
+    for i, name in enumerate(SOURCES):
+        r = buf.reward[buf.source == i].numpy()
+        if len(r):
+            ax.hist(r, bins=bins, alpha=0.6, label=f"{name} (n={len(r)}, mean {r.mean():.3f})")
+    ax.set_xlabel("reward r = modified PDM score")
+    ax.set_ylabel("transitions")
+    ax.set_yscale("log")
+    ax.set_title("Replay buffer rewards per source")
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return Path(path)
+
+
+# ---------------------------------------------------------------------------------------------------- CLI
+def _cli(args: argparse.Namespace) -> int:
+    config = BufferConfig(
+        data_root=args.data_root, maps_root=args.maps_root, teacher=args.teacher, out=args.out, split=args.split,
+        sources=tuple(s.strip() for s in args.sources.split(",") if s.strip()), max_scenarios=args.max_scenarios,
+        scenarios_per_shard=args.scenarios_per_shard, step_stride=args.step_stride, balance=not args.no_balance,
+        seed=args.seed, workers=args.workers, device=args.device, state_dtype=args.state_dtype,
+        sim_agents=args.sim_agents, sim_duration_s=args.sim_duration, scorer=args.scorer)
+    summary = build_buffer(config, progress=not args.quiet)
+    print(json.dumps({k: summary[k] for k in ("transitions", "scenarios", "bytes_per_transition",
+                                              "transitions_per_s")}, indent=1))
+    for name, s in summary["per_source"].items():
+        print(f"{name}: {s['count']} transitions, reward mean {s['reward_mean']:.4f}, min {s['reward_min']:.4f}")
+    print(f"wrote {Path(config.out) / 'rewards.png'}")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `rapid build-buffer`."""
+    p = subparsers.add_parser("build-buffer", help="Stage 1: PDM-scored replay buffer (log replay + teacher rollouts)")
+    p.add_argument("--data-root", required=True, help="nuPlan data root (with nuplan-v1.1/splits/<split>/)")
+    p.add_argument("--maps-root", required=True, help="nuPlan maps root")
+    p.add_argument("--split", default=None, help="split folder name (mini, train, ...)")
+    p.add_argument("--teacher", required=True, help="teacher checkpoint (official folder or ours), or untrained:<preset>")
+    p.add_argument("--out", required=True, help="output folder (resumes when it holds the same build)")
+    p.add_argument("--sources", default="log,teacher", help="comma-separated: log, teacher")
+    p.add_argument("--max-scenarios", type=int, default=None, help="seeded random subset of scenarios")
+    p.add_argument("--scenarios-per-shard", type=int, default=1, help="scenarios per shard file")
+    p.add_argument("--step-stride", type=int, default=1, help="keep every n-th planning step")
+    p.add_argument("--no-balance", action="store_true", help="keep all steps of each source (not 50/50)")
+    p.add_argument("--seed", type=int, default=0, help="seed (scenario subset, teacher noise)")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes")
+    p.add_argument("--device", default="cpu", help="teacher device (cpu, cuda)")
+    p.add_argument("--state-dtype", default="float16", choices=["float16", "float32"], help="storage dtype of s, s'")
+    p.add_argument("--sim-agents", default="log", choices=["log", "idm"], help="agents in the teacher rollouts")
+    p.add_argument("--sim-duration", type=float, default=None, help="teacher rollout length (s)")
+    p.add_argument("--scorer", default="diffusion_es", choices=["diffusion_es", "pdm_closed"], help="reward")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cli)
+
+
+__all__ = ["BufferConfig", "ReplayBuffer", "ReplayBufferError", "build_buffer", "load_buffer", "read_shard",
+           "check_shard", "summarize_buffer", "plot_reward_histogram", "to_ego_frame", "to_global_frame",
+           "normalize_plan", "SOURCES", "SUBSCORES", "register"]
