@@ -266,6 +266,15 @@ class Town:
         self.edge_centrelines = edge_centrelines  # road centre lines, one per two-way road
         for j in self.junctions:
             self._build_junction(j)
+            # Paved corners between neighbouring arms (generic drivable areas): room for a tracked vehicle that
+            # cuts a right turn a little, like the kerb radius of a real junction.
+            for a in j.arms:
+                if (a + 1) % 4 in j.arms:
+                    diag = ARM_VECTORS[a] + ARM_VECTORS[(a + 1) % 4]
+                    p0, p1 = j.centre + ROAD_HALF_WIDTH * diag, j.centre + (h + 4.0) * diag
+                    lo, hi = np.minimum(p0, p1), np.maximum(p0, p1)
+                    self.generic_areas.append(Area(self._fid(), np.array(
+                        [[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]], [lo[0], lo[1]]])))
 
         # Mid-block crosswalks: (edge index, fraction along it).
         for e, frac in [(0, 0.5), (1, 0.4), (2, 0.45), (3, 0.6), (4, 0.4), (6, 0.55), (8, 0.5), (10, 0.5), (11, 0.45)]:
