@@ -1,0 +1,348 @@
+"""The nuPlan plugin: packaging of the hydra configs, the `nuplan` console script, and (with nuplan-devkit installed)
+the planners inside a devkit `Simulation` and a full `nuplan run_simulation` on the official_features data.
+
+Without the devkit only the first group runs; the others skip with the reason.
+"""
+from __future__ import annotations
+
+import ast
+import importlib.util
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from conftest import OFFICIAL_FEATURES, REPO_ROOT, require_path
+
+CONFIG = REPO_ROOT / "config"
+HAS_DEVKIT = importlib.util.find_spec("nuplan") is not None
+needs_devkit = pytest.mark.skipif(not HAS_DEVKIT, reason="nuplan-devkit is not installed (run in the devkit venv)")
+SCENARIO_TOKENS = ("5b6655189736896c", "9056d2c446f9af15")  # tagged scenarios of the official_features logs
+BLOCK_DEVKIT = "import sys; sys.modules['nuplan'] = None\n"  # makes `import nuplan` fail as if it were absent
+
+
+def _run_python(code: str, env=None, timeout=120):
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout,
+                          cwd=REPO_ROOT, env=env)
+
+
+def _targets(node):
+    if isinstance(node, dict):
+        if "_target_" in node:
+            yield node["_target_"]
+        for value in node.values():
+            yield from _targets(value)
+    elif isinstance(node, list):
+        for value in node:
+            yield from _targets(value)
+
+
+def _defines_class(module: str, cls: str) -> bool:
+    spec = importlib.util.find_spec(module)
+    assert spec is not None and spec.origin, f"module {module} not found"
+    tree = ast.parse(Path(spec.origin).read_text())
+    return any(isinstance(n, ast.ClassDef) and n.name == cls for n in tree.body)
+
+
+# ------------------------------------------------------------------------------------------------ devkit-free
+def test_package_imports_without_the_devkit():
+    out = _run_python(BLOCK_DEVKIT + (
+        "import rapid_planner.nuplan as n, rapid_planner.nuplan.run_simulation, rapid_planner.nuplan.model_cache\n"
+        "import rapid_planner.nuplan.scene_adapter, rapid_planner.config\n"
+        "try:\n    n.RAPiDPlanner\nexcept ImportError:\n    print('planner needs devkit')\n"))
+    assert out.returncode == 0, out.stderr
+    assert "planner needs devkit" in out.stdout
+
+
+def test_yaml_files_parse_and_name_existing_classes():
+    files = sorted(CONFIG.rglob("*.yaml"))
+    groups = {p.parent.name for p in files}
+    assert {"planner", "scenario_filter", "scenario_builder", "simulation"} <= groups
+    checked = 0
+    for path in files:
+        data = yaml.safe_load(path.read_text())
+        assert isinstance(data, dict) and data, path
+        for target in _targets(data):
+            module, cls = target.rsplit(".", 1)
+            if module.startswith("rapid_planner."):
+                assert _defines_class(module, cls), f"{path}: {target} does not exist"
+                checked += 1
+            elif HAS_DEVKIT:
+                assert hasattr(importlib.import_module(module), cls), f"{path}: {target} does not exist"
+    assert checked == 2
+    planners = {p.stem: yaml.safe_load(p.read_text()) for p in (CONFIG / "planner").glob("*.yaml")}
+    assert planners["diffusion_planner"]["diffusion_planner"]["checkpoint_path"] == "???"
+    rapid = planners["rapid"]["rapid"]
+    assert [rapid[k] for k in ("teacher_checkpoint", "student_checkpoint", "critic_checkpoint")] == ["???"] * 3
+    assert (rapid["num_candidates"], rapid["nfe"], rapid["selection"]) == (32, 2, "critic")
+    for body in planners.values():
+        assert next(iter(body.values()))["_convert_"] == "all"
+
+
+def test_public_split_token_lists():
+    val14 = yaml.safe_load((CONFIG / "scenario_filter" / "val14.yaml").read_text())
+    hard = yaml.safe_load((CONFIG / "scenario_filter" / "test14-hard.yaml").read_text())
+    for data, count in ((val14, 1118), (hard, 272)):
+        tokens = data["scenario_tokens"]
+        assert len(tokens) == len(set(tokens)) == count
+        assert all(isinstance(t, str) and len(t) == 16 and int(t, 16) >= 0 for t in tokens)
+        assert len(data["scenario_types"]) == 14
+    assert val14["log_names"] == "${splitter.log_splits.val}"
+
+
+def test_every_package_is_listed_in_pyproject():
+    listed = set(tomllib.loads((REPO_ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(p.parent.relative_to(REPO_ROOT).parts) for p in (REPO_ROOT / "rapid_planner").rglob("__init__.py")}
+    found |= {".".join(("rapid_planner", "config") + p.parent.relative_to(CONFIG).parts)
+              for p in CONFIG.rglob("__init__.py")}
+    assert found - listed == set(), "add these packages to [tool.setuptools] packages in pyproject.toml"
+    assert listed - found == set()
+
+
+def test_configs_resolve_as_a_package():
+    from importlib.resources import files
+
+    root = files("rapid_planner.config")
+    assert root.joinpath("planner", "rapid.yaml").is_file()
+    assert root.joinpath("scenario_filter", "test14-hard.yaml").is_file()
+
+
+def test_help_lists_the_project_configs():
+    from rapid_planner.nuplan.run_simulation import main
+
+    out = _run_python(BLOCK_DEVKIT + "from rapid_planner.nuplan.run_simulation import main; raise SystemExit(main(['--help']))")
+    assert out.returncode == 0, out.stderr
+    assert "run_simulation" in out.stdout and "planner=diffusion_planner|rapid" in out.stdout
+    assert "scenario_filter=" in out.stdout and "test14-hard" in out.stdout
+    assert main(["no_such_command"]) == 2
+
+
+def test_missing_devkit_says_what_to_install():
+    out = _run_python(BLOCK_DEVKIT + "from rapid_planner.nuplan.run_simulation import main\n"
+                      "raise SystemExit(main(['run_simulation', 'planner=rapid']))")
+    assert out.returncode == 2
+    assert "nuplan-devkit is not installed" in out.stderr and "pip install --no-deps -e" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_search_path_and_env_defaults():
+    from rapid_planner.nuplan.run_simulation import SEARCH_PATH, hydra_overrides, set_env_defaults
+
+    overrides = hydra_overrides(["planner=rapid"])
+    assert overrides[0] == "planner=rapid"
+    assert overrides[1] == f"hydra.searchpath=[{','.join(SEARCH_PATH)}]"
+    assert SEARCH_PATH[0] == "pkg://rapid_planner.config" and "pkg://nuplan.planning.script.experiments" in SEARCH_PATH
+    mine = ["hydra.searchpath=[file:///x]"]
+    assert hydra_overrides(mine) == mine
+    env = {"NUPLAN_DATA_ROOT": "/data"}
+    set_env_defaults(env)
+    assert env == {"NUPLAN_DATA_ROOT": "/data", "NUPLAN_MAPS_ROOT": os.path.join("/data", "maps"),
+                   "NUPLAN_MAP_VERSION": "nuplan-maps-v1.0"}
+    env = {"NUPLAN_DATA_ROOT": "/data", "NUPLAN_MAPS_ROOT": "/m", "NUPLAN_MAP_VERSION": "v2"}
+    set_env_defaults(env)
+    assert env["NUPLAN_MAPS_ROOT"] == "/m" and env["NUPLAN_MAP_VERSION"] == "v2"
+
+
+def test_model_cache_loads_once_per_key_and_is_bounded():
+    from rapid_planner.nuplan import model_cache
+
+    model_cache.clear()
+    calls = []
+    first = model_cache.cached(("a", 1), lambda: calls.append(1) or object())
+    assert model_cache.cached(("a", 1), lambda: calls.append(1) or object()) is first
+    assert len(calls) == 1
+    for i in range(model_cache.MAX_ENTRIES + 2):
+        model_cache.cached(("b", i), object)
+    assert model_cache.size() == model_cache.MAX_ENTRIES
+    assert model_cache.cached(("a", 1), object) is not first  # evicted (least recently used)
+    model_cache.clear()
+    assert model_cache.resolve_device("cpu") == "cpu"
+    assert model_cache.resolve_device("auto") in ("cpu", "cuda")
+
+
+# ------------------------------------------------------------------------------------------------ with devkit
+@pytest.fixture(scope="module")
+def roots(tmp_path_factory):
+    data = require_path(OFFICIAL_FEATURES / "data")
+    maps = tmp_path_factory.mktemp("maps") / "maps"
+    shutil.copytree(data / "maps", maps)  # the devkit writes `.maplocks/` into the maps root
+    for path in maps.rglob("*"):
+        path.chmod(0o755 if path.is_dir() else 0o644)
+    return data, maps
+
+
+@pytest.fixture(scope="module")
+def small_teacher(tmp_path_factory):
+    from rapid_planner.models.diffusion_planner import DiffusionPlannerConfig
+    from rapid_planner.teacher import Teacher
+
+    path = tmp_path_factory.mktemp("ckpt") / "teacher_small.pt"
+    Teacher.untrained(DiffusionPlannerConfig.small(), seed=0).save(path)
+    return path
+
+
+def _compose(overrides):
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+
+    from rapid_planner.nuplan.run_simulation import hydra_overrides
+
+    GlobalHydra.instance().clear()
+    with initialize_config_module(config_module="nuplan.planning.script.config.simulation", version_base=None):
+        return compose(config_name="default_simulation", overrides=hydra_overrides(overrides))
+
+
+@needs_devkit
+@pytest.mark.nuplan
+def test_hydra_instantiates_both_planners(roots, small_teacher, monkeypatch):
+    from hydra.utils import instantiate
+    from omegaconf.errors import MissingMandatoryValue
+
+    from rapid_planner.nuplan.planners import DiffusionPlannerPlanner, RAPiDPlanner
+
+    data, maps = roots
+    monkeypatch.setenv("NUPLAN_DATA_ROOT", str(data))
+    monkeypatch.setenv("NUPLAN_MAPS_ROOT", str(maps))
+    monkeypatch.setenv("NUPLAN_EXP_ROOT", str(maps.parent / "exp"))
+    cfg = _compose(["+simulation=synthetic_closed_loop_reactive_agents", "planner=diffusion_planner",
+                    f"planner.diffusion_planner.checkpoint_path={small_teacher}", "scenario_filter=val14"])
+    assert cfg.scenario_builder.data_root.endswith("nuplan-v1.1/splits/test")
+    assert cfg.observation._target_.endswith("IDMAgents") and len(cfg.scenario_filter.scenario_tokens) == 1118
+    planner = instantiate(cfg.planner.diffusion_planner)
+    assert isinstance(planner, DiffusionPlannerPlanner)
+    assert planner._checkpoint_path == str(small_teacher) and planner._num_threads == 1
+    assert planner.requires_scenario is False and planner.observation_type().__name__ == "DetectionsTracks"
+
+    cfg = _compose(["+simulation=closed_loop_nonreactive_agents", "planner=rapid", "planner.rapid.teacher_checkpoint=t",
+                    "planner.rapid.student_checkpoint=s", "planner.rapid.critic_checkpoint=c", "planner.rapid.nfe=1"])
+    rapid = instantiate(cfg.planner.rapid)
+    assert isinstance(rapid, RAPiDPlanner)
+    assert rapid._deploy == {"num_candidates": 32, "nfe": 1, "selection": "critic"}
+    with pytest.raises(MissingMandatoryValue):
+        cfg = _compose(["+simulation=closed_loop_nonreactive_agents", "planner=rapid"])
+        instantiate(cfg.planner.rapid)
+
+
+def _devkit_scenarios(data, maps, tokens):
+    from nuplan.planning.scenario_builder.nuplan_db.nuplan_scenario_builder import NuPlanScenarioBuilder
+    from nuplan.planning.scenario_builder.nuplan_db.nuplan_scenario_utils import ScenarioMapping
+    from nuplan.planning.scenario_builder.scenario_filter import ScenarioFilter
+    from nuplan.planning.utils.multithreading.worker_sequential import Sequential
+
+    from rapid_planner.data.scenarios import DEVKIT_MAPPED_TYPES
+
+    logs = sorted(str(p) for p in (data / "nuplan-v1.1" / "splits" / "mini").glob("*.db"))
+    mapping = ScenarioMapping({name: (15.0, -3.0) for name in DEVKIT_MAPPED_TYPES}, 0.5)
+    builder = NuPlanScenarioBuilder(str(data), str(maps), str(data), logs, "nuplan-maps-v1.0",
+                                    scenario_mapping=mapping)
+    flt = ScenarioFilter(None, list(tokens), None, None, None, None, None, None, False, True, False)
+    return builder.get_scenarios(flt, Sequential())
+
+
+@needs_devkit
+@pytest.mark.nuplan
+def test_teacher_planner_drives_a_devkit_simulation(roots, small_teacher):
+    from nuplan.planning.simulation.callback.multi_callback import MultiCallback
+    from nuplan.planning.simulation.controller.perfect_tracking import PerfectTrackingController
+    from nuplan.planning.simulation.observation.tracks_observation import TracksObservation
+    from nuplan.planning.simulation.planner.planner_report import MLPlannerReport
+    from nuplan.planning.simulation.simulation import Simulation
+    from nuplan.planning.simulation.simulation_setup import SimulationSetup
+    from nuplan.planning.simulation.simulation_time_controller.step_simulation_time_controller import (
+        StepSimulationTimeController,
+    )
+
+    from rapid_planner.nuplan import model_cache
+    from rapid_planner.nuplan.planners import DiffusionPlannerPlanner
+
+    data, maps = roots
+    (scenario,) = _devkit_scenarios(data, maps, SCENARIO_TOKENS[:1])
+    model_cache.clear()
+    setup = SimulationSetup(StepSimulationTimeController(scenario), TracksObservation(scenario),
+                            PerfectTrackingController(scenario), scenario)
+    simulation = Simulation(setup, MultiCallback([]), simulation_history_buffer_duration=2.0)
+    planner = DiffusionPlannerPlanner(checkpoint_path=str(small_teacher), device="cpu", num_threads=1)
+    planner.initialize(simulation.initialize())
+    steps = 4
+    for _ in range(steps):
+        planner_input = simulation.get_planner_input()
+        current = planner_input.history.current_state[0]
+        trajectory = planner.compute_trajectory(planner_input)
+        states = trajectory.get_sampled_trajectory()
+        assert len(states) == 81
+        assert states[0] is current
+        times = np.array([s.time_point.time_us for s in states]) - current.time_point.time_us
+        np.testing.assert_allclose(times, np.arange(81) * 100_000, atol=1)  # the devkit truncates float seconds
+        xy = np.array([[s.rear_axle.x, s.rear_axle.y] for s in states])
+        assert np.all(np.isfinite(xy)) and np.abs(xy[1:] - xy[0]).max() < 500.0
+        simulation.propagate(trajectory)
+    assert simulation.get_planner_input().iteration.index == steps
+
+    # A second planner of the same process reuses the loaded network.
+    other = DiffusionPlannerPlanner(checkpoint_path=str(small_teacher), device="cpu")
+    other.initialize(simulation.initialize())
+    assert other._model is planner._model and model_cache.size() == 1
+
+    # Pickled (as the devkit's simulation log does) without the network or the map.
+    clone = pickle.loads(pickle.dumps(planner))
+    assert "_model" not in clone.__dict__ and clone._adapter is None
+    assert clone._checkpoint_path == str(small_teacher)
+    assert len(pickle.dumps(planner)) < 50_000
+
+    report = planner.generate_planner_report()
+    assert isinstance(report, MLPlannerReport)
+    assert len(report.compute_trajectory_runtimes) == len(report.feature_building_runtimes) == steps
+    assert len(report.inference_runtimes) == steps
+    total, parts = np.array(report.compute_trajectory_runtimes), np.add(report.feature_building_runtimes,
+                                                                         report.inference_runtimes)
+    assert np.all(parts > 0) and np.all(parts <= total)
+    assert planner.generate_planner_report().compute_trajectory_runtimes == []  # cleared
+    model_cache.clear()
+
+
+@needs_devkit
+@pytest.mark.nuplan
+def test_rapid_planner_drives_a_devkit_simulation(roots, small_teacher):
+    pytest.importorskip("rapid_planner.deploy", reason="rapid_planner/deploy.py (RAPiDPolicy) is not written yet")
+    pytest.skip("RAPiDPolicy exists: wire untrained student / critic checkpoints into this test")
+
+
+@needs_devkit
+@pytest.mark.nuplan
+@pytest.mark.slow
+@pytest.mark.parametrize("worker", ["sequential", "single_machine_thread_pool", "ray_distributed"])
+def test_nuplan_run_simulation(roots, small_teacher, tmp_path, worker):
+    import pandas as pd
+
+    if worker == "ray_distributed":
+        pytest.importorskip("ray", reason="ray is not installed")
+    data, maps = roots
+    env = dict(os.environ, NUPLAN_DATA_ROOT=str(data), NUPLAN_MAPS_ROOT=str(maps), NUPLAN_EXP_ROOT=str(tmp_path))
+    tokens = SCENARIO_TOKENS if worker == "sequential" else SCENARIO_TOKENS[:1]
+    overrides = ["+simulation=closed_loop_nonreactive_agents", "planner=diffusion_planner",
+                 f"planner.diffusion_planner.checkpoint_path={small_teacher}", "scenario_builder=nuplan_mini",
+                 "scenario_filter=all_scenarios", f"scenario_filter.scenario_tokens=[{','.join(tokens)}]",
+                 f"worker={worker}", "experiment_name=plugin_test"]
+    if worker == "ray_distributed":
+        overrides += ["worker.threads_per_node=2", "number_of_gpus_allocated_per_simulation=0"]
+    else:  # the metric summary (plots) once is enough
+        overrides += ["main_callback=[time_callback,metric_file_callback,metric_aggregator_callback]"]
+    out = subprocess.run([sys.executable, "-m", "rapid_planner.nuplan.run_simulation", "run_simulation", *overrides],
+                         capture_output=True, text=True, timeout=900, cwd=tmp_path, env=env)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    (report_file,) = tmp_path.rglob("runner_report.parquet")
+    report = pd.read_parquet(report_file)
+    assert sorted(report.scenario_name) == sorted(tokens)
+    assert report.succeeded.all(), report.error_message.tolist()
+    assert (report.planner_name == "DiffusionPlannerPlanner").all()
+    assert (report.inference_runtimes_median > 0).all() and (report.feature_building_runtimes_median > 0).all()
+    run_dir = report_file.parent
+    assert len(list((run_dir / "metrics").glob("*.parquet"))) > 0
+    assert len(list((run_dir / "aggregator_metric").glob("*.parquet"))) == 1
