@@ -13,6 +13,7 @@ from typing import List, Optional
 # Modules that register a top-level `rapid <command>`.
 COMMAND_MODULES: List[str] = [
     "rapid_planner.data.synthetic.generate",
+    "rapid_planner.training.feature_cache",
     "rapid_planner.training.replay_buffer",
     "rapid_planner.training.iql",
 ]
