@@ -246,31 +246,42 @@ def _devkit_scenarios(data, maps, tokens):
     return builder.get_scenarios(flt, Sequential())
 
 
-@needs_devkit
-@pytest.mark.nuplan
-def test_teacher_planner_drives_a_devkit_simulation(roots, small_teacher):
+@pytest.fixture(scope="module")
+def rapid_checkpoints(small_teacher):
+    """(teacher, student, critic) paths: untrained networks sized for the small teacher."""
+    pytest.importorskip("rapid_planner.deploy", reason="rapid_planner/deploy.py (RAPiDPolicy) is not written yet")
+    from rapid_planner.models.critic import Critic, CriticConfig, save_critic
+    from rapid_planner.models.student import ConsistencyStudent, save_student
+    from rapid_planner.teacher import Teacher
+
+    teacher = Teacher.from_checkpoint(small_teacher)
+    folder = small_teacher.parent
+    torch = pytest.importorskip("torch")
+    torch.manual_seed(0)
+    save_student(folder / "student.pt", ConsistencyStudent.from_teacher(teacher))
+    ego = teacher.state_normalizer
+    config = CriticConfig.for_teacher(teacher.config.hidden_dim, state_mean=ego.mean[0, 0].tolist(),
+                                      state_std=ego.std[0, 0].tolist(), hidden_dim=64)
+    save_critic(folder / "critic.pt", Critic(config))
+    return small_teacher, folder / "student.pt", folder / "critic.pt"
+
+
+def _simulate(planner, scenario, steps):
+    """`steps` closed-loop steps of a devkit Simulation (perfect tracking); checks every returned trajectory."""
     from nuplan.planning.simulation.callback.multi_callback import MultiCallback
     from nuplan.planning.simulation.controller.perfect_tracking import PerfectTrackingController
     from nuplan.planning.simulation.observation.tracks_observation import TracksObservation
-    from nuplan.planning.simulation.planner.planner_report import MLPlannerReport
     from nuplan.planning.simulation.simulation import Simulation
     from nuplan.planning.simulation.simulation_setup import SimulationSetup
     from nuplan.planning.simulation.simulation_time_controller.step_simulation_time_controller import (
         StepSimulationTimeController,
     )
 
-    from rapid_planner.nuplan import model_cache
-    from rapid_planner.nuplan.planners import DiffusionPlannerPlanner
-
-    data, maps = roots
-    (scenario,) = _devkit_scenarios(data, maps, SCENARIO_TOKENS[:1])
-    model_cache.clear()
     setup = SimulationSetup(StepSimulationTimeController(scenario), TracksObservation(scenario),
                             PerfectTrackingController(scenario), scenario)
     simulation = Simulation(setup, MultiCallback([]), simulation_history_buffer_duration=2.0)
-    planner = DiffusionPlannerPlanner(checkpoint_path=str(small_teacher), device="cpu", num_threads=1)
-    planner.initialize(simulation.initialize())
-    steps = 4
+    initialization = simulation.initialize()
+    planner.initialize(initialization)
     for _ in range(steps):
         planner_input = simulation.get_planner_input()
         current = planner_input.history.current_state[0]
@@ -284,17 +295,11 @@ def test_teacher_planner_drives_a_devkit_simulation(roots, small_teacher):
         assert np.all(np.isfinite(xy)) and np.abs(xy[1:] - xy[0]).max() < 500.0
         simulation.propagate(trajectory)
     assert simulation.get_planner_input().iteration.index == steps
+    return initialization
 
-    # A second planner of the same process reuses the loaded network.
-    other = DiffusionPlannerPlanner(checkpoint_path=str(small_teacher), device="cpu")
-    other.initialize(simulation.initialize())
-    assert other._model is planner._model and model_cache.size() == 1
 
-    # Pickled (as the devkit's simulation log does) without the network or the map.
-    clone = pickle.loads(pickle.dumps(planner))
-    assert "_model" not in clone.__dict__ and clone._adapter is None
-    assert clone._checkpoint_path == str(small_teacher)
-    assert len(pickle.dumps(planner)) < 50_000
+def _check_report(planner, steps):
+    from nuplan.planning.simulation.planner.planner_report import MLPlannerReport
 
     report = planner.generate_planner_report()
     assert isinstance(report, MLPlannerReport)
@@ -304,35 +309,85 @@ def test_teacher_planner_drives_a_devkit_simulation(roots, small_teacher):
                                                                          report.inference_runtimes)
     assert np.all(parts > 0) and np.all(parts <= total)
     assert planner.generate_planner_report().compute_trajectory_runtimes == []  # cleared
+
+
+@needs_devkit
+@pytest.mark.nuplan
+def test_teacher_planner_drives_a_devkit_simulation(roots, small_teacher):
+    from rapid_planner.nuplan import model_cache
+    from rapid_planner.nuplan.planners import DiffusionPlannerPlanner
+
+    data, maps = roots
+    (scenario,) = _devkit_scenarios(data, maps, SCENARIO_TOKENS[:1])
+    model_cache.clear()
+    planner = DiffusionPlannerPlanner(checkpoint_path=str(small_teacher), device="cpu", num_threads=1)
+    initialization = _simulate(planner, scenario, steps=4)
+
+    # A second planner of the same process reuses the loaded network.
+    other = DiffusionPlannerPlanner(checkpoint_path=str(small_teacher), device="cpu")
+    other.initialize(initialization)
+    assert other._model is planner._model and model_cache.size() == 1
+
+    # Pickled (as the devkit's simulation log does) without the network or the map.
+    clone = pickle.loads(pickle.dumps(planner))
+    assert "_model" not in clone.__dict__ and clone._adapter is None
+    assert clone._checkpoint_path == str(small_teacher)
+    assert len(pickle.dumps(planner)) < 50_000
+    _check_report(planner, steps=4)
     model_cache.clear()
 
 
 @needs_devkit
 @pytest.mark.nuplan
-def test_rapid_planner_drives_a_devkit_simulation(roots, small_teacher):
-    pytest.importorskip("rapid_planner.deploy", reason="rapid_planner/deploy.py (RAPiDPolicy) is not written yet")
-    pytest.skip("RAPiDPolicy exists: wire untrained student / critic checkpoints into this test")
+def test_rapid_planner_drives_a_devkit_simulation(roots, rapid_checkpoints):
+    from rapid_planner.nuplan import model_cache
+    from rapid_planner.nuplan.planners import RAPiDPlanner
+
+    data, maps = roots
+    (scenario,) = _devkit_scenarios(data, maps, SCENARIO_TOKENS[:1])
+    teacher, student, critic = (str(p) for p in rapid_checkpoints)
+    model_cache.clear()
+    planner = RAPiDPlanner(teacher, student, critic, num_candidates=8, nfe=2, device="cpu", num_threads=1)
+    _simulate(planner, scenario, steps=3)
+    assert planner._model.config.num_candidates == 8 and planner._model.critic is not None
+    assert planner.last_timings["total"] > 0
+    assert len(pickle.dumps(planner)) < 50_000
+    _check_report(planner, steps=3)
+    with pytest.raises(ValueError, match="critic_checkpoint"):
+        RAPiDPlanner(teacher, student, None, selection="critic")
+    model_cache.clear()
 
 
 @needs_devkit
 @pytest.mark.nuplan
 @pytest.mark.slow
-@pytest.mark.parametrize("worker", ["sequential", "single_machine_thread_pool", "ray_distributed"])
-def test_nuplan_run_simulation(roots, small_teacher, tmp_path, worker):
+@pytest.mark.parametrize("planner, worker", [("diffusion_planner", "sequential"),
+                                             ("diffusion_planner", "single_machine_thread_pool"),
+                                             ("diffusion_planner", "ray_distributed"), ("rapid", "sequential")])
+def test_nuplan_run_simulation(roots, small_teacher, request, tmp_path, planner, worker):
     import pandas as pd
 
     if worker == "ray_distributed":
         pytest.importorskip("ray", reason="ray is not installed")
     data, maps = roots
     env = dict(os.environ, NUPLAN_DATA_ROOT=str(data), NUPLAN_MAPS_ROOT=str(maps), NUPLAN_EXP_ROOT=str(tmp_path))
-    tokens = SCENARIO_TOKENS if worker == "sequential" else SCENARIO_TOKENS[:1]
-    overrides = ["+simulation=closed_loop_nonreactive_agents", "planner=diffusion_planner",
-                 f"planner.diffusion_planner.checkpoint_path={small_teacher}", "scenario_builder=nuplan_mini",
-                 "scenario_filter=all_scenarios", f"scenario_filter.scenario_tokens=[{','.join(tokens)}]",
-                 f"worker={worker}", "experiment_name=plugin_test"]
+    tokens = SCENARIO_TOKENS if worker == "sequential" and planner == "diffusion_planner" else SCENARIO_TOKENS[:1]
+    if planner == "rapid":  # reactive agents (IDM) with the RAPiD planner
+        teacher, student, critic = request.getfixturevalue("rapid_checkpoints")
+        overrides = ["+simulation=closed_loop_reactive_agents", "planner=rapid",
+                     f"planner.rapid.teacher_checkpoint={teacher}", f"planner.rapid.student_checkpoint={student}",
+                     f"planner.rapid.critic_checkpoint={critic}"]
+        name = "RAPiDPlanner"
+    else:
+        overrides = ["+simulation=closed_loop_nonreactive_agents", "planner=diffusion_planner",
+                     f"planner.diffusion_planner.checkpoint_path={small_teacher}"]
+        name = "DiffusionPlannerPlanner"
+    overrides += ["scenario_builder=nuplan_mini", "scenario_filter=all_scenarios",
+                  f"scenario_filter.scenario_tokens=[{','.join(tokens)}]", f"worker={worker}",
+                  "experiment_name=plugin_test"]
     if worker == "ray_distributed":
         overrides += ["worker.threads_per_node=2", "number_of_gpus_allocated_per_simulation=0"]
-    else:  # the metric summary (plots) once is enough
+    elif planner == "rapid" or worker != "sequential":  # the metric summary (plots) once is enough
         overrides += ["main_callback=[time_callback,metric_file_callback,metric_aggregator_callback]"]
     out = subprocess.run([sys.executable, "-m", "rapid_planner.nuplan.run_simulation", "run_simulation", *overrides],
                          capture_output=True, text=True, timeout=900, cwd=tmp_path, env=env)
@@ -341,7 +396,7 @@ def test_nuplan_run_simulation(roots, small_teacher, tmp_path, worker):
     report = pd.read_parquet(report_file)
     assert sorted(report.scenario_name) == sorted(tokens)
     assert report.succeeded.all(), report.error_message.tolist()
-    assert (report.planner_name == "DiffusionPlannerPlanner").all()
+    assert (report.planner_name == name).all()
     assert (report.inference_runtimes_median > 0).all() and (report.feature_building_runtimes_median > 0).all()
     run_dir = report_file.parent
     assert len(list((run_dir / "metrics").glob("*.parquet"))) > 0

@@ -223,9 +223,12 @@ class RAPiDPlanner(_LearnedPlanner):
         config = self._model.teacher.config
         self._feature_config = FeatureConfig.from_model_config(config)
         self._future_len = int(config.future_len)
+        # The policy is shared by the planners of a process: each scenario draws its noise from its own generator,
+        # seeded with the deploy seed at every `initialize` (so a scenario replays identically on any worker).
+        self._generator = torch.Generator(device=self._model.device).manual_seed(int(self._model.config.seed))
         self.last_timings: Dict[str, float] = {}
 
     def _infer(self, raw: Dict[str, torch.Tensor]) -> torch.Tensor:
-        out = self._model.plan(raw)
-        self.last_timings = dict(getattr(out, "timings", None) or {})
+        out = self._model.plan(raw, generator=self._generator)
+        self.last_timings = dict(out.timings or {})  # ms per stage: normalize, encoder, sampler, critic, total
         return out.ego_plan
