@@ -1,0 +1,439 @@
+"""Agents of the closed loop: non-reactive log replay, and reactive IDM vehicles along lanes (vectorised over agents).
+
+Both produce, per iteration, an `ObjectFrame`: every box the devkit's observation holds at that iteration
+(`DetectionsTracks`): the metrics score against it and the scene builder turns its agents into the `Scene`'s history.
+
+- `LogAgents` — nuplan-devkit `TracksObservation` (`box_observation`): the log's boxes at each iteration.
+- `IDMAgents` — nuplan-devkit `IDMAgents` (`idm_agents_observation.yaml`): the vehicles of iteration 0 that lie in a
+  lane (or, inside an intersection, a lane connector) are snapped onto its baseline (skipped when the snapped box
+  hits an open-loop object, the ego or an earlier agent) and driven along their lane route by IDM; the route grows by
+  the outgoing lane / connector of lowest curvature (not red; with a light only when green) whenever less than
+  `minimum_path_length + v0·T` is left. Each step an agent's lead is the object nearest to its projected footprint
+  among those its path corridor (path to go, buffered by half its width) touches: the ego, the open-loop objects
+  (pedestrians and static objects, from the log), the other agents' projected footprints (box + the path ahead of it
+  up to v·T) and the stop lines of red connectors on its route. Agents farther than `radius` from the ego are dropped
+  for good. Bicycles are not simulated and not observed (as in the devkit).
+
+Difference from the devkit, by design: all agents take their lead from the footprints of the previous step (one
+vectorised update), where the devkit updates agents one after another in track order.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+import shapely
+
+from rapid_planner.data.nuplan_map import INTERSECTIONS, LANE_CONNECTORS, LANES, STOP_LINES, VectorMap
+from rapid_planner.data.scene import TrafficLight
+from rapid_planner.sim.planner import _box_polygons, _wrap, idm_euler_step
+from rapid_planner.sim.vehicle import EgoStateIndex as S
+from rapid_planner.sim.vehicle import VehicleParameters
+
+# devkit TrackedObjectType values
+VEHICLE, PEDESTRIAN, BICYCLE = 0, 1, 2
+TRAFFIC_CONE, BARRIER, CZONE_SIGN, GENERIC_OBJECT = 3, 4, 5, 6
+VRU_TYPES = (PEDESTRIAN, BICYCLE)
+OBJECT_TYPES = (TRAFFIC_CONE, BARRIER, CZONE_SIGN, GENERIC_OBJECT)
+
+
+@dataclass
+class ObjectFrame:
+    """The boxes observed at one iteration (the devkit's `DetectionsTracks`), in observation order."""
+
+    track_ids: List[str]  # [M] track tokens
+    types: np.ndarray  # [M] int64 devkit TrackedObjectType (0 vehicle, 1 pedestrian, 2 bicycle, 3-6 static)
+    pose: np.ndarray  # [M, 3] float64 box-centre x, y, heading (global)
+    size: np.ndarray  # [M, 2] float64 width, length
+    velocity: np.ndarray  # [M, 2] float64 global vx, vy (0 for static objects)
+
+    def __len__(self) -> int:
+        return len(self.track_ids)
+
+    @property
+    def is_agent(self) -> np.ndarray:
+        """[M] bool, a dynamic agent (vehicle, pedestrian, bicycle)."""
+        return self.types <= BICYCLE
+
+    def select(self, mask: np.ndarray) -> "ObjectFrame":
+        idx = np.nonzero(mask)[0]
+        return ObjectFrame([self.track_ids[i] for i in idx], self.types[idx], self.pose[idx], self.size[idx],
+                           self.velocity[idx])
+
+    @staticmethod
+    def concat(frames: Sequence["ObjectFrame"]) -> "ObjectFrame":
+        return ObjectFrame([t for f in frames for t in f.track_ids], np.concatenate([f.types for f in frames]),
+                           np.concatenate([f.pose for f in frames]), np.concatenate([f.size for f in frames]),
+                           np.concatenate([f.velocity for f in frames]))
+
+    @staticmethod
+    def empty() -> "ObjectFrame":
+        return ObjectFrame([], np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)))
+
+
+def log_frame(builder, frame: int) -> ObjectFrame:
+    """All boxes of a log frame, in the devkit's TrackedObjects order (type, then DB row)."""
+    boxes = builder.boxes
+    rows = builder._box_rows(np.array([int(frame)]))
+    return ObjectFrame([boxes.track_tokens[k] for k in boxes.track[rows].tolist()], boxes.tracked_type[rows].copy(),
+                       boxes.pose[rows].copy(), boxes.size[rows].copy(), boxes.velocity[rows].copy())
+
+
+class LogAgents:
+    """Non-reactive agents: the log's boxes at every iteration (devkit `TracksObservation`)."""
+
+    reactive = False
+
+    def __init__(self, builder) -> None:
+        self.builder = builder
+
+    def observation(self, iteration: int) -> ObjectFrame:
+        return log_frame(self.builder, self.builder.rows[iteration])
+
+    def step(self, iteration: int, ego_state: np.ndarray) -> None:
+        """Advance from `iteration` to `iteration + 1` (nothing to do for log replay)."""
+
+
+@dataclass
+class IDMAgentsConfig:
+    """The devkit's `idm_agents_observation.yaml`."""
+
+    target_velocity: float = 10.0  # [m/s] desired velocity in free traffic (when the lane has no speed limit)
+    min_gap_to_lead_agent: float = 1.0  # [m] minimum relative distance to the lead
+    headway_time: float = 1.5  # [s] desired time headway
+    accel_max: float = 1.0  # [m/s²] maximum acceleration
+    decel_max: float = 2.0  # [m/s²] maximum deceleration (positive)
+    open_loop_types: tuple = (PEDESTRIAN, BARRIER, CZONE_SIGN, TRAFFIC_CONE, GENERIC_OBJECT)  # replayed from the log
+    minimum_path_length: float = 20.0  # [m] path kept ahead of each agent
+    radius: float = 100.0  # [m] agents farther from the ego centre are removed
+    max_route_len: int = 5  # route segments remembered per agent
+    curvature_distance: float = 2.0  # [m] point spacing of the curvature estimate at a segment's start
+
+
+@dataclass
+class _AgentPath:
+    points: np.ndarray  # [P, 2]
+    progress: np.ndarray  # [P] arc length
+    heading: np.ndarray  # [P] unwrapped heading per point
+
+    @staticmethod
+    def build(points: np.ndarray) -> "_AgentPath":
+        pts = np.asarray(points, dtype=np.float64)[:, :2]
+        keep = np.ones(len(pts), bool)
+        keep[1:] = ~np.isclose(np.hypot(*np.diff(pts, axis=0).T), 0.0)
+        pts = pts[keep]
+        if len(pts) == 1:
+            pts = np.concatenate([pts, pts + 1e-3])
+        seg = np.diff(pts, axis=0)
+        heading = np.arctan2(seg[:, 1], seg[:, 0])
+        return _AgentPath(pts, np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))]),
+                          np.unwrap(np.concatenate([heading, heading[-1:]])))
+
+    @property
+    def length(self) -> float:
+        return float(self.progress[-1])
+
+    def state(self, s: float) -> np.ndarray:
+        s = min(max(s, 0.0), self.length)
+        return np.array([np.interp(s, self.progress, self.points[:, 0]), np.interp(s, self.progress, self.points[:, 1]),
+                         float(_wrap(np.interp(s, self.progress, self.heading)))])
+
+    def sub_points(self, start: float, end: float) -> np.ndarray:
+        start, end = min(max(start, 0.0), self.length), min(max(end, 0.0), self.length)
+        inside = (self.progress > start) & (self.progress < end)
+        pts = np.concatenate([self.state(start)[None, :2], self.points[inside], self.state(end)[None, :2]])
+        if end - start < 1e-6:
+            pts = np.concatenate([pts[:1], pts[:1] + 1e-6])
+        return pts
+
+
+def _curvature_at_start(line: np.ndarray, d: float) -> float:
+    """Three-point (circumscribed circle) curvature at a polyline's start (devkit `estimate_curvature_along_path`)."""
+    path = _AgentPath.build(line)
+    length = path.length
+    s = (0.0, length / 2, length) if length < 2 * d else (0.0, d, 2 * d)
+    p = np.stack([path.state(v)[:2] for v in s])
+    a, b, c = np.hypot(*(p[1] - p[0])), np.hypot(*(p[2] - p[1])), np.hypot(*(p[2] - p[0]))
+    area2 = abs((p[1, 0] - p[0, 0]) * (p[2, 1] - p[0, 1]) - (p[1, 1] - p[0, 1]) * (p[2, 0] - p[0, 0]))
+    denom = a * b * c
+    return 0.0 if denom < 1e-12 else 2.0 * area2 / denom
+
+
+def _nearest_pose_on(line: np.ndarray, point: np.ndarray, heading_delta: float = 0.5):
+    """(pose on the polyline nearest to the point, its arc length) (devkit `get_nearest_pose_from_position`)."""
+    ls = shapely.LineString(line)
+    s = float(ls.project(shapely.Point(float(point[0]), float(point[1]))))
+    p1 = ls.interpolate(s)
+    p2 = ls.interpolate(s + heading_delta)
+    if p1.equals(p2):
+        p0 = ls.interpolate(s - heading_delta)
+        heading = math.atan2(p1.y - p0.y, p1.x - p0.x)
+    else:
+        heading = math.atan2(p2.y - p1.y, p2.x - p1.x)
+    return np.array([p1.x, p1.y, heading]), s
+
+
+class IDMAgents:
+    """Reactive IDM vehicles along lanes (devkit `IDMAgents`), updated for all agents at once.
+
+    :param builder: the scenario's `ScenarioSceneBuilder` (log boxes, traffic lights, map).
+    :param initial_ego_state: [11] ego state at iteration 0.
+    """
+
+    reactive = True
+
+    def __init__(self, builder, initial_ego_state: np.ndarray, config: Optional[IDMAgentsConfig] = None,
+                 vehicle: VehicleParameters = VehicleParameters()) -> None:
+        self.builder, self.map = builder, builder.map
+        self.config = config or IDMAgentsConfig()
+        self.vehicle = vehicle
+        self.iteration = 0
+        self._build(np.asarray(initial_ego_state, dtype=np.float64))
+
+    # -------------------------------------------------------------------------------------- construction
+    def _ego_box(self, ego_state: np.ndarray):
+        r = self.vehicle.rear_axle_to_center
+        x, y, h = ego_state[S.X], ego_state[S.Y], ego_state[S.HEADING]
+        center = np.array([[x + r * math.cos(h), y + r * math.sin(h), h]])
+        return center[0], _box_polygons(center, self.vehicle.length, self.vehicle.width)[0]
+
+    def _starting_segment(self, center: np.ndarray):
+        vm = self.map
+        x, y = float(center[0]), float(center[1])
+        if vm.contains(LANES, x, y):
+            segments = vm.contains(LANES, x, y)
+        elif vm.contains(INTERSECTIONS, x, y):
+            point = shapely.Point(x, y)
+            segments = [c for c in vm.radius_query(LANE_CONNECTORS, x, y, 50.0)
+                        if shapely.Polygon(vm.lane(c).polygon).contains(point)]
+        else:
+            return None, None
+        if not segments:
+            return None, None
+        diffs = []
+        for seg in segments:
+            pose, _ = _nearest_pose_on(vm.lane(seg).centerline, center)
+            diffs.append(abs(pose[2] - center[2]))
+        best = segments[int(np.argmin(diffs))]
+        _, progress = _nearest_pose_on(vm.lane(best).centerline, center)
+        return best, progress
+
+    def _build(self, ego_state: np.ndarray) -> None:
+        cfg, vm, builder = self.config, self.map, self.builder
+        frame0 = log_frame(builder, builder.rows[0])
+        open_loop = frame0.select(np.isin(frame0.types, cfg.open_loop_types))
+        _, ego_poly = self._ego_box(ego_state)
+        occupied = list(_box_polygons(open_loop.pose, open_loop.size[:, 1], open_loop.size[:, 0])) + [ego_poly]
+        ids, types, widths, lengths, routes, paths, progress, velocity, v0 = [], [], [], [], [], [], [], [], []
+        ego_speed = float(np.hypot(ego_state[S.VELOCITY_X], ego_state[S.VELOCITY_Y]))
+        for k in np.nonzero(frame0.types == VEHICLE)[0]:
+            token = frame0.track_ids[k]
+            if token in ids:
+                continue
+            segment, s0 = self._starting_segment(frame0.pose[k])
+            if segment is None:
+                continue
+            lane = vm.lane(segment)
+            snapped, _ = _nearest_pose_on(lane.centerline, frame0.pose[k])
+            width, length = frame0.size[k]
+            box = _box_polygons(snapped[None], length, width)[0]
+            if len(occupied) and shapely.intersects(box, np.array(occupied, dtype=object)).any():
+                continue
+            occupied.append(box)
+            vel = frame0.velocity[k]
+            speed = ego_speed if np.isnan(vel).any() else float(np.hypot(vel[0], vel[1]))
+            ids.append(token)
+            types.append(int(frame0.types[k]))
+            widths.append(float(width))
+            lengths.append(float(length))
+            routes.append([segment])
+            paths.append(_AgentPath.build(lane.centerline))
+            progress.append(float(s0))
+            velocity.append(speed)
+            v0.append(lane.speed_limit_mps or cfg.target_velocity)
+        self.track_ids: List[str] = ids
+        self.types = np.array(types, dtype=np.int64)
+        self.width, self.length = np.array(widths), np.array(lengths)
+        self.routes: List[List[str]] = routes
+        self.paths: List[_AgentPath] = paths
+        self.progress, self.velocity = np.array(progress, dtype=np.float64), np.array(velocity, dtype=np.float64)
+        self.target_velocity = np.array(v0, dtype=np.float64)
+        self.alive = np.ones(len(ids), bool)
+        # occupancy geometry of each agent: its snapped box until it has moved once, then its projected footprint
+        self.footprint = np.array([_box_polygons(self._pose(i)[None], self.length[i], self.width[i])[0]
+                                   for i in range(len(ids))], dtype=object)
+
+    # -------------------------------------------------------------------------------------- state
+    def _bounded(self, i: int) -> float:
+        return min(max(self.progress[i], 0.0), self.paths[i].length)
+
+    def _pose(self, i: int) -> np.ndarray:
+        return self.paths[i].state(self._bounded(i))
+
+    def observation(self, iteration: int) -> ObjectFrame:
+        """Active IDM vehicles, then the open-loop objects of the log at `iteration`."""
+        alive = np.nonzero(self.alive)[0]
+        pose = np.stack([self._pose(i) for i in alive]) if len(alive) else np.zeros((0, 3))
+        vel = self.velocity[alive, None] * np.stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])], -1)
+        agents = ObjectFrame([self.track_ids[i] for i in alive], self.types[alive], pose,
+                             np.stack([self.width[alive], self.length[alive]], -1), vel)
+        frame = log_frame(self.builder, self.builder.rows[iteration])
+        return ObjectFrame.concat([agents, frame.select(np.isin(frame.types, self.config.open_loop_types))])
+
+    # -------------------------------------------------------------------------------------- route planning
+    def _lights(self, iteration: int) -> Dict[str, TrafficLight]:
+        return self.builder._lights.get(int(self.builder.rows[iteration]), {})
+
+    def _extend_routes(self, lights: Dict[str, TrafficLight]) -> None:
+        cfg, vm = self.config, self.map
+        to_go = np.array([p.length for p in self.paths]) - self.progress
+        need = self.alive & (to_go < cfg.minimum_path_length + self.target_velocity * cfg.headway_time)
+        for i in np.nonzero(need)[0]:
+            while self.paths[i].length - self.progress[i] < (cfg.minimum_path_length
+                                                             + self.target_velocity[i] * cfg.headway_time):
+                end = self.routes[i][-1]
+                outgoing = vm.lane_successors.get(end) if end in vm.lane_successors else (
+                    [vm.connector_entry[end]] if vm.connector_entry.get(end) else [])
+                allowed = []
+                for edge in outgoing or []:
+                    status = lights.get(edge)
+                    if edge in vm.connector_entry and vm.connector_stop_lines(edge):
+                        if status == TrafficLight.GREEN:
+                            allowed.append(edge)
+                    elif status != TrafficLight.RED:
+                        allowed.append(edge)
+                if not allowed:
+                    break
+                curvature = [abs(_curvature_at_start(vm.lane(e).centerline, cfg.curvature_distance)) for e in allowed]
+                new = allowed[int(np.argmin(curvature))]
+                self.routes[i] = (self.routes[i] + [new])[-cfg.max_route_len:]
+                to_go_points = self.paths[i].sub_points(self._bounded(i), self.paths[i].length)
+                self.paths[i] = _AgentPath.build(np.concatenate([to_go_points, vm.lane(new).centerline]))
+                self.progress[i] = 0.0
+
+    def _stop_lines(self, lights: Dict[str, TrafficLight]) -> Dict[str, object]:
+        """Stop-line polygons (id → shapely) of red connectors, crossing their baselines."""
+        vm = self.map
+        out = {}
+        layer = vm.layers[STOP_LINES]
+        for connector, status in lights.items():
+            if status != TrafficLight.RED or connector not in vm.connector_entry:
+                continue
+            baseline = shapely.LineString(vm.lane(connector).centerline)
+            for sid in vm.connector_stop_lines(connector):
+                if sid in layer.index:
+                    polygon = layer.geometries[layer.index[sid]]
+                    if polygon.intersects(baseline):
+                        out.setdefault(connector, []).append((f"stop_line_{sid}", polygon))
+        return out
+
+    # -------------------------------------------------------------------------------------- propagation
+    def step(self, iteration: int, ego_state: np.ndarray) -> None:
+        """Advance every agent from `iteration` to `iteration + 1`, reacting to the ego state at `iteration`."""
+        cfg = self.config
+        nxt = iteration + 1
+        dt = float(self.builder.interval_s)
+        ego_state = np.asarray(ego_state, dtype=np.float64)
+        ego_center, ego_poly = self._ego_box(ego_state)
+        self.iteration = nxt
+        n = len(self.track_ids)
+        if n == 0:
+            return
+        # agents out of range are removed for good
+        alive = np.nonzero(self.alive)[0]
+        centers = np.stack([self._pose(i) for i in alive])
+        far = np.hypot(centers[:, 0] - ego_center[0], centers[:, 1] - ego_center[1]) > cfg.radius
+        self.alive[alive[far]] = False
+        lights = self._lights(nxt)
+        self._extend_routes(lights)
+        alive = np.nonzero(self.alive)[0]
+        if len(alive) == 0:
+            return
+        frame = log_frame(self.builder, self.builder.rows[nxt])
+        open_loop = frame.select(np.isin(frame.types, cfg.open_loop_types))
+        # occupancy: ego, open-loop objects, the agents' current footprints (kind 0 ego, 1 agent, 2 other)
+        geoms = [ego_poly] + list(_box_polygons(open_loop.pose, open_loop.size[:, 1], open_loop.size[:, 0])) \
+            + list(self.footprint[alive])
+        kind = np.array([0] + [2] * len(open_loop) + [1] * len(alive))
+        owner = np.array([-1] * (1 + len(open_loop)) + alive.tolist())
+        stop_lines = self._stop_lines(lights)
+        agent_stops: List[List] = []
+        extra_geoms, extra_owner = [], []
+        for i in alive:
+            lines = [g for c in set(self.routes[i]) & set(stop_lines) for g in stop_lines[c]]
+            for _, polygon in lines:
+                extra_geoms.append(polygon)
+                extra_owner.append(i)
+            agent_stops.append(lines)
+        geoms = np.array(geoms + extra_geoms, dtype=object)
+        kind = np.concatenate([kind, np.full(len(extra_geoms), 3)])
+        owner = np.concatenate([owner, np.array(extra_owner, dtype=np.int64)]).astype(np.int64)
+        # path corridors of all agents (path to go, buffered by half the width, flat caps)
+        corridors = shapely.buffer(
+            _lines([self.paths[i].sub_points(self._bounded(i), self.paths[i].length) for i in alive]),
+            self.width[alive] / 2, cap_style="flat")
+        tree = shapely.STRtree(geoms)
+        a_idx, g_idx = tree.query(corridors, predicate="intersects")
+        agent_of = alive[a_idx]
+        own = (kind[g_idx] == 1) & (owner[g_idx] == agent_of)
+        foreign_stop = (kind[g_idx] == 3) & (owner[g_idx] != agent_of)  # stop lines are per agent
+        keep = ~own & ~foreign_stop
+        a_idx, g_idx = a_idx[keep], g_idx[keep]
+        gap = np.array([p.length for p in self.paths])[alive] - self.progress[alive]
+        v_lead = np.zeros(len(alive))
+        l_rear = self.length[alive] / 2
+        if len(a_idx):
+            dist = shapely.distance(self.footprint[alive[a_idx]], geoms[g_idx])
+            order = np.lexsort((dist, a_idx))
+            first = np.ones(len(order), bool)
+            first[1:] = a_idx[order][1:] != a_idx[order][:-1]
+            lead_a, lead_g, lead_d = a_idx[order][first], g_idx[order][first], dist[order][first]
+            heading = np.array([self._pose(i)[2] for i in alive])
+            lead_v = np.zeros(len(lead_a))
+            is_ego = kind[lead_g] == 0
+            ego_speed = float(np.hypot(ego_state[S.VELOCITY_X], ego_state[S.VELOCITY_Y]))
+            lead_v[is_ego] = ego_speed * np.cos(_wrap(ego_state[S.HEADING] - heading[lead_a[is_ego]]))
+            is_agent = kind[lead_g] == 1
+            other = owner[lead_g[is_agent]]
+            other_heading = np.array([self._pose(j)[2] for j in other])
+            lead_v[is_agent] = self.velocity[other] * np.cos(_wrap(other_heading - heading[lead_a[is_agent]]))
+            gap[lead_a], v_lead[lead_a], l_rear[lead_a] = lead_d, lead_v, 0.0
+        # target velocity: the speed limit of the route's last segment when it has one
+        for k, i in enumerate(alive):
+            limit = self.map.lane(self.routes[i][-1]).speed_limit_mps
+            if limit is not None and limit > 0.0:
+                self.target_velocity[i] = limit
+        ds, v_new = idm_euler_step(self.velocity[alive], gap, v_lead, l_rear, dt, self.target_velocity[alive],
+                                   cfg.min_gap_to_lead_agent, cfg.headway_time, cfg.accel_max, cfg.decel_max)
+        self.progress[alive] += ds
+        self.velocity[alive] = v_new
+        self.footprint[alive] = self._projected_footprints(alive)
+
+    def _projected_footprints(self, agents: np.ndarray) -> np.ndarray:
+        """Box ∪ (path from progress − L/2 to progress + L/2 + v·T, buffered by half the width, flat caps)."""
+        headway = self.config.headway_time
+        lines = [self.paths[i].sub_points(self.progress[i] - self.length[i] / 2,
+                                          self.progress[i] + self.length[i] / 2 + self.velocity[i] * headway)
+                 for i in agents]
+        corridor = shapely.buffer(_lines(lines), self.width[agents] / 2, cap_style="flat")
+        poses = np.stack([self._pose(i) for i in agents])
+        boxes = _box_polygons(poses, self.length[agents], self.width[agents])
+        return shapely.union(corridor, boxes)
+
+
+def _lines(point_lists: List[np.ndarray]) -> np.ndarray:
+    """An object array of shapely LineStrings (ragged point lists)."""
+    out = np.empty(len(point_lists), dtype=object)
+    out[:] = [shapely.LineString(p) for p in point_lists]
+    return out
+
+
+def build_agents(kind: str, builder, initial_ego_state: np.ndarray, idm: Optional[IDMAgentsConfig] = None):
+    """`LogAgents` ("log") or `IDMAgents` ("idm") for a scenario."""
+    if kind == "log":
+        return LogAgents(builder)
+    if kind == "idm":
+        return IDMAgents(builder, initial_ego_state, idm)
+    raise ValueError(f"unknown agents {kind!r} (log, idm)")

@@ -1,0 +1,236 @@
+"""Closed-loop rollout of one scenario: the nuplan-devkit simulation loop without the devkit.
+
+Loop (devkit `Simulation` + `SimulationRunner`, v1.2.2): the scenario's iterations are 0.1 s apart; the history
+buffer holds `int((2.0 + dt) / dt) + 1` = 22 frames, first filled with the log before iteration 0. At iterations
+0 … N−2 the planner gets the `Scene` of the simulated state (ego history from the simulation, agents from the log or
+the IDM agents, that iteration's traffic lights, the route corrected for the simulated ego pose, the map around it),
+returns 80 global poses, and the ego is propagated by one step of the two-stage controller
+(`track_trajectories(state, plan, horizon=1)`: LQR tracker → kinematic bicycle); then the agents advance. The
+history the metrics read holds iterations 0 … N−2 (the devkit records no sample for the last iteration), the expert
+all N.
+"""
+from __future__ import annotations
+
+import time
+import traceback
+from dataclasses import dataclass, field
+from typing import Callable, Dict, List, Optional
+
+import numpy as np
+
+from rapid_planner.data.route import correct_route
+from rapid_planner.data.scene import Agents, EgoHistory, Scene
+from rapid_planner.sim.agents import IDMAgentsConfig, ObjectFrame, build_agents
+from rapid_planner.sim.planner import Planner, PlannerInitialization, ScenarioLog
+from rapid_planner.sim.tracking import ego_state_from_scene, track_trajectories
+from rapid_planner.sim.vehicle import EGO_STATE_DIM
+from rapid_planner.sim.vehicle import EgoStateIndex as S
+
+
+@dataclass
+class SimulationConfig:
+    """How a scenario is simulated."""
+
+    agents: str = "log"  # "log" (non-reactive log replay) or "idm" (reactive IDM vehicles)
+    duration_s: Optional[float] = 15.0  # [s] simulated time, capped at the scenario's length (None: all of it)
+    dt: float = 0.1  # [s] simulation step (must equal the scenario's iteration interval)
+    idm: IDMAgentsConfig = field(default_factory=IDMAgentsConfig)  # reactive agents' parameters
+    keep_scenes: bool = False  # keep every step's Scene in the result (memory heavy)
+
+
+@dataclass
+class StepRecord:
+    """One planning step, handed to `on_step`."""
+
+    iteration: int  # iteration index
+    scene: Scene  # what the planner saw
+    plan: np.ndarray  # [80, 3] the plan (global rear-axle poses)
+    ego_state: np.ndarray  # [11] the ego state at this iteration (EgoStateIndex layout)
+
+
+@dataclass
+class ScenarioResult:
+    """A simulated scenario: the ego and object history the metrics read, the expert, timings."""
+
+    scenario_token: str  # scenario token
+    scenario_type: str  # scenario type
+    log_name: str  # log name
+    map_name: str  # map location
+    planner_name: str  # planner name
+    agents: str  # "log" or "idm"
+    timestamps_us: np.ndarray  # [N-1] iteration timestamps of the history
+    ego_states: np.ndarray  # [N-1, 11] simulated ego states (EgoStateIndex layout)
+    observations: List[ObjectFrame]  # [N-1] boxes at each history iteration
+    expert_rear_axle: np.ndarray  # [N, 3] log ego rear-axle poses of all iterations
+    plans: np.ndarray  # [N-1, 80, 3] plans
+    route_roadblock_ids: List[str]  # the scenario's route (as the devkit's PlannerInitialization gives it)
+    mission_goal: Optional[np.ndarray]  # [3] goal
+    traffic_lights: List[Dict[str, int]]  # [N-1] connector id → status at each history iteration
+    step_times_s: np.ndarray  # [N-1] wall time of each step (scene + planner + controller + agents)
+    planner_times_s: np.ndarray  # [N-1] wall time of each planner call
+    planner_reports: List[Dict[str, float]]  # [N-1] planner.report() after each call
+    scenes: Optional[List[Scene]] = None  # every step's Scene when SimulationConfig.keep_scenes
+
+    @property
+    def num_steps(self) -> int:
+        return int(len(self.ego_states))
+
+
+def _ego_row(state: np.ndarray) -> Dict[str, np.ndarray]:
+    return dict(rear_axle=state[[S.X, S.Y, S.HEADING]], velocity=state[[S.VELOCITY_X, S.VELOCITY_Y]],
+                acceleration=state[[S.ACCELERATION_X, S.ACCELERATION_Y]], angular=state[S.ANGULAR_VELOCITY],
+                steering=state[S.STEERING_ANGLE])
+
+
+def _agents_from_frames(frames: List[ObjectFrame]) -> Agents:
+    """`Agents` over the buffer frames: every dynamic agent seen, ordered by first appearance."""
+    num = len(frames)
+    index: Dict[str, int] = {}
+    types: List[int] = []
+    for f in frames:
+        for token, kind in zip(f.track_ids, f.types.tolist()):
+            if kind <= 2 and token not in index:
+                index[token] = len(index)
+                types.append(kind)
+    n = len(index)
+    pose, vel, size = np.zeros((n, num, 3)), np.zeros((n, num, 2)), np.zeros((n, num, 2))
+    valid = np.zeros((n, num), bool)
+    for t, f in enumerate(frames):
+        if not len(f):
+            continue
+        rows = np.nonzero(f.types <= 2)[0]
+        agent = np.array([index[f.track_ids[r]] for r in rows], dtype=np.int64)
+        pose[agent, t], vel[agent, t], size[agent, t] = f.pose[rows], f.velocity[rows], f.size[rows]
+        valid[agent, t] = True
+    return Agents(list(index), np.array(types, dtype=np.int64), pose, vel, size, valid)
+
+
+class ClosedLoopSceneBuilder:
+    """Scenes of a simulated state, from a `ScenarioSceneBuilder`'s tables (log part) and the simulated frames."""
+
+    def __init__(self, builder, agents_kind: str) -> None:
+        self.builder = builder
+        self.agents_kind = agents_kind
+        b = builder
+        past = b.timeline[:b.num_past]
+        ego = b.db.ego
+        self.past_ego = dict(rear_axle=list(ego.rear_axle[past]), velocity=list(ego.velocity[past]),
+                             acceleration=list(ego.acceleration[past]), angular=[0.0] * len(past),
+                             steering=[0.0] * len(past), timestamps=list(b.db.timestamps_us[past]))
+        from rapid_planner.sim.agents import log_frame
+
+        self.past_frames: List[ObjectFrame] = [log_frame(b, f) for f in past]
+
+    def scene(self, iteration: int, ego_states: List[np.ndarray], frames: List[ObjectFrame]) -> Scene:
+        """Scene at `iteration` given the simulated ego states / object frames of iterations 0 … iteration."""
+        b = self.builder
+        size = b.buffer_size
+        past_n = b.num_past
+        rows = [_ego_row(s) for s in ego_states[max(0, len(ego_states) - size):]]
+        keep_past = max(0, size - len(rows))
+        p = self.past_ego
+        sl = slice(past_n - keep_past, past_n)
+        ts = np.array(p["timestamps"][sl] + [int(b.db.timestamps_us[b.rows[i]])
+                                             for i in range(iteration + 1 - len(rows), iteration + 1)], np.int64)
+        ego = EgoHistory(
+            timestamps_us=ts,
+            rear_axle=np.array(p["rear_axle"][sl] + [r["rear_axle"] for r in rows]).reshape(-1, 3),
+            velocity=np.array(p["velocity"][sl] + [r["velocity"] for r in rows]).reshape(-1, 2),
+            acceleration=np.array(p["acceleration"][sl] + [r["acceleration"] for r in rows]).reshape(-1, 2),
+            angular_velocity=np.array(p["angular"][sl] + [float(r["angular"]) for r in rows]),
+            steering_angle=np.array(p["steering"][sl] + [float(r["steering"]) for r in rows]))
+        hi = b.num_past + iteration + 1
+        log_frames = b.timeline[max(0, hi - size):hi]
+        if self.agents_kind == "log":
+            agents = b._agents(log_frames)
+        else:
+            sim_frames = frames[max(0, len(frames) - size):]
+            agents = _agents_from_frames(self.past_frames[past_n - keep_past:] + sim_frames)
+        current = int(b.rows[iteration])
+        lights = dict(b._lights.get(current, {}))
+        pose = ego.rear_axle[-1]
+        route = correct_route(b.map, pose, b.route_raw, b.config.route_search_depth_backward,
+                              b.config.route_search_depth_forward) if b.config.correct_route else list(b.route_raw)
+        map_context = b.map.map_context(float(pose[0]), float(pose[1]), b.config.map_half_size_m, lights,
+                                        extra_roadblock_ids=route)
+        return Scene(ego=ego, agents=agents, static_objects=b._static_objects(current), map=map_context,
+                     route_roadblock_ids=route, mission_goal=None if b.goal is None else b.goal.copy(),
+                     map_name=b.db.map_name, log_name=b.db.log_name, token=b.db.frame_tokens[current],
+                     iteration=iteration, scenario_token=b.scenario.token, scenario_type=b.scenario.scenario_type,
+                     traffic_lights=lights, route_roadblock_ids_raw=list(b.route_raw))
+
+
+def num_iterations(builder, config: SimulationConfig) -> int:
+    """Iterations simulated: the scenario's, capped at `duration_s / dt + 1`."""
+    if abs(builder.interval_s - config.dt) > 1e-9:
+        raise ValueError(f"scenario {builder.scenario.token}: iteration interval {builder.interval_s} s differs "
+                         f"from the simulation dt {config.dt} s")
+    n = builder.num_iterations
+    if config.duration_s is not None:
+        n = min(n, int(round(config.duration_s / config.dt)) + 1)
+    if n < 2:
+        raise ValueError(f"scenario {builder.scenario.token} has {n} iteration(s); a closed loop needs 2")
+    return n
+
+
+def run_scenario(dataset, scenario, planner: Planner, config: Optional[SimulationConfig] = None,
+                 on_step: Optional[Callable[[StepRecord], None]] = None) -> ScenarioResult:
+    """Simulate one scenario closed loop with `planner`.
+
+    :param dataset: a `NuPlanDataset` (log DBs and maps).
+    :param scenario: a `ScenarioRef` of the dataset, or its token.
+    :param planner: a fresh (or re-initialisable) `Planner`.
+    :param on_step: called after every planning step with a `StepRecord`.
+    """
+    config = config or SimulationConfig()
+    builder = dataset.builder(scenario)
+    n_iter = num_iterations(builder, config)
+    scenes = ClosedLoopSceneBuilder(builder, config.agents)
+    log_scene0 = builder.build(0)
+    state = ego_state_from_scene(log_scene0).numpy()
+    ego_log = builder.db.ego
+    rows = np.asarray(builder.rows[:n_iter], dtype=np.int64)
+    init = PlannerInitialization(route_roadblock_ids=list(builder.route_raw),
+                                 mission_goal=None if builder.goal is None else builder.goal.copy(),
+                                 map_api=builder.map)
+    if planner.requires_scenario:
+        init.scenario_log = ScenarioLog(builder.db.timestamps_us, ego_log.rear_axle, rows)
+    planner.initialize(init)
+    agents = build_agents(config.agents, builder, state, config.idm)
+
+    ego_states: List[np.ndarray] = [state]
+    frames: List[ObjectFrame] = [agents.observation(0)]
+    plans, step_times, planner_times, reports, lights, kept = [], [], [], [], [], []
+    for i in range(n_iter - 1):
+        t0 = time.perf_counter()
+        scene = scenes.scene(i, ego_states, frames)
+        t1 = time.perf_counter()
+        plan = np.asarray(planner.compute_plan(scene), dtype=np.float64)
+        t2 = time.perf_counter()
+        if plan.shape != (80, 3) or not np.isfinite(plan).all():
+            raise ValueError(f"planner {planner.name()} returned a plan of shape {plan.shape} "
+                             f"(finite: {bool(np.isfinite(plan).all())}) at iteration {i}; expected finite [80, 3]")
+        if on_step is not None:
+            on_step(StepRecord(i, scene, plan, state.copy()))
+        if config.keep_scenes:
+            kept.append(scene)
+        new_state = track_trajectories(state, plan[None], config.dt, horizon=1)[0, 1].numpy()
+        agents.step(i, state)
+        plans.append(plan)
+        reports.append(planner.report())
+        lights.append({k: int(v) for k, v in scene.traffic_lights.items()})
+        planner_times.append(t2 - t1)
+        step_times.append(time.perf_counter() - t0)
+        if i + 1 < n_iter - 1:
+            state = new_state
+            ego_states.append(state)
+            frames.append(agents.observation(i + 1))
+    return ScenarioResult(
+        scenario_token=builder.scenario.token, scenario_type=builder.scenario.scenario_type,
+        log_name=builder.db.log_name, map_name=builder.db.map_name, planner_name=planner.name(),
+        agents=config.agents, timestamps_us=builder.db.timestamps_us[rows[:-1]].astype(np.int64),
+        ego_states=np.stack(ego_states), observations=frames, expert_rear_axle=ego_log.rear_axle[rows].copy(),
+        plans=np.stack(plans), route_roadblock_ids=list(builder.route_raw),
+        mission_goal=None if builder.goal is None else builder.goal.copy(), traffic_lights=lights,
+        step_times_s=np.array(step_times), planner_times_s=np.array(planner_times), planner_reports=reports,
+        scenes=kept if config.keep_scenes else None)
