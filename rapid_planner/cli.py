@@ -16,6 +16,7 @@ COMMAND_MODULES: List[str] = [
     "rapid_planner.training.feature_cache",
     "rapid_planner.training.replay_buffer",
     "rapid_planner.training.iql",
+    "rapid_planner.sim.simulate",
 ]
 
 # Modules that register a `rapid bench <what>` benchmark.

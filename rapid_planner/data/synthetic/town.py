@@ -48,7 +48,7 @@ class TownConfig:
 
     block: float = 220.0  # distance between neighbouring intersections (m)
     stub: float = 170.0  # length of the roads leaving the town (m)
-    junction_half: float = 16.0  # half size of an intersection square; lanes end on its edge (m)
+    junction_half: float = 18.0  # half size of an intersection square; lanes end on its edge (m)
     origin: Tuple[float, float] = (664000.0, 3996000.0)  # UTM position of the local origin (m)
     rotation: float = 0.35  # rotation of the town in the UTM frame (rad)
 
@@ -271,7 +271,7 @@ class Town:
             for a in j.arms:
                 if (a + 1) % 4 in j.arms:
                     diag = ARM_VECTORS[a] + ARM_VECTORS[(a + 1) % 4]
-                    p0, p1 = j.centre + ROAD_HALF_WIDTH * diag, j.centre + (h + 4.0) * diag
+                    p0, p1 = j.centre + ROAD_HALF_WIDTH * diag, j.centre + (h + 8.0) * diag
                     lo, hi = np.minimum(p0, p1), np.maximum(p0, p1)
                     self.generic_areas.append(Area(self._fid(), np.array(
                         [[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]], [lo[0], lo[1]]])))
