@@ -5,7 +5,9 @@ scenario with the route, the goal and the map (`PlannerInitialization`), then as
 from the `Scene` of that step (ego history from the simulation, agents from the log or the IDM agents, that step's
 traffic lights). A plan is 80 rear-axle poses (x, y, heading) in the GLOBAL frame at t = 0.1 … 8.0 s; the runner
 prepends the current pose and tracks it with the two-stage controller, as the devkit does with an
-`InterpolatedTrajectory` that starts at the current state.
+`InterpolatedTrajectory` that starts at the current state. A planner whose trajectory starts somewhere else (the
+devkit's log-future and IDM planners start at the log's / the path's pose) may return 81 poses, t = 0 … 8.0 s; the
+controller then tracks that reference from the ego's actual state.
 
 - `LogReplayPlanner` — the devkit's `LogFuturePlanner` (an oracle): the log's ego future, 16 poses over 8 s from the
   log's current state, linearly interpolated to 0.1 s.
@@ -20,7 +22,7 @@ import abc
 import math
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
@@ -68,7 +70,7 @@ class Planner(abc.ABC):
 
     @abc.abstractmethod
     def compute_plan(self, scene: Scene) -> np.ndarray:
-        """[80, 3] float64 rear-axle x, y, heading in the GLOBAL frame at t = 0.1 … 8.0 s."""
+        """[80, 3] float64 rear-axle x, y, heading in the GLOBAL frame at t = 0.1 … 8.0 s (or [81, 3] from t = 0)."""
 
     def report(self) -> Dict[str, float]:
         """Optional timings of the last step (feature_ms, inference_ms, …)."""
@@ -157,7 +159,7 @@ class LogReplayPlanner(Planner):
             return self._last
         times = (log.timestamps_us[frames] - log.timestamps_us[frame]) * 1e-6
         current_time = (int(scene.timestamp_us) - int(log.timestamps_us[frame])) * 1e-6
-        plan = interpolate_poses(times, log.rear_axle[frames], current_time + plan_times())
+        plan = interpolate_poses(times, log.rear_axle[frames], current_time + np.concatenate([[0.0], plan_times()]))
         self._last = plan
         return plan
 
@@ -399,7 +401,7 @@ class IDMPlanner(Planner):
         tree = shapely.STRtree(polys) if len(polys) else None
         progress = float(path.line.project(shapely.Point(center[0], center[1])))
         body_v = scene.ego.velocity[-1]
-        velocity = float(body_v[0] - scene.ego.angular_velocity[-1] * 0.0)  # centre vx = rear-axle vx
+        velocity = float(body_v[0])  # the centre's longitudinal velocity equals the rear axle's
         horizon = cfg.planned_trajectory_samples * cfg.planned_trajectory_sample_interval
         states = [path.state_at(progress)]
         pose_center = states[0]
@@ -431,7 +433,7 @@ class IDMPlanner(Planner):
         rear[:, 0] -= r * np.cos(centers[:, 2])
         rear[:, 1] -= r * np.sin(centers[:, 2])
         times = cfg.planned_trajectory_sample_interval * np.arange(len(rear))
-        return interpolate_poses(times, rear, plan_times())
+        return interpolate_poses(times, rear, np.concatenate([[0.0], plan_times()]))  # starts on the path
 
 
 # ------------------------------------------------------------------------------------------------ teacher

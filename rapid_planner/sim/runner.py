@@ -62,7 +62,7 @@ class ScenarioResult:
     ego_states: np.ndarray  # [N-1, 11] simulated ego states (EgoStateIndex layout)
     observations: List[ObjectFrame]  # [N-1] boxes at each history iteration
     expert_rear_axle: np.ndarray  # [N, 3] log ego rear-axle poses of all iterations
-    plans: np.ndarray  # [N-1, 80, 3] plans
+    plans: np.ndarray  # [N-1, 80, 3] plans (t = 0.1 … 8.0 s)
     route_roadblock_ids: List[str]  # the scenario's route (as the devkit's PlannerInitialization gives it)
     mission_goal: Optional[np.ndarray]  # [3] goal
     traffic_lights: List[Dict[str, int]]  # [N-1] connector id → status at each history iteration
@@ -205,16 +205,18 @@ def run_scenario(dataset, scenario, planner: Planner, config: Optional[Simulatio
         t0 = time.perf_counter()
         scene = scenes.scene(i, ego_states, frames)
         t1 = time.perf_counter()
-        plan = np.asarray(planner.compute_plan(scene), dtype=np.float64)
+        reference = np.asarray(planner.compute_plan(scene), dtype=np.float64)
         t2 = time.perf_counter()
-        if plan.shape != (80, 3) or not np.isfinite(plan).all():
-            raise ValueError(f"planner {planner.name()} returned a plan of shape {plan.shape} "
-                             f"(finite: {bool(np.isfinite(plan).all())}) at iteration {i}; expected finite [80, 3]")
+        if reference.shape not in ((80, 3), (81, 3)) or not np.isfinite(reference).all():
+            raise ValueError(f"planner {planner.name()} returned a plan of shape {reference.shape} (finite: "
+                             f"{bool(np.isfinite(reference).all())}) at iteration {i}; expected finite [80, 3]")
+        plan = reference[-80:]
         if on_step is not None:
             on_step(StepRecord(i, scene, plan, state.copy()))
         if config.keep_scenes:
             kept.append(scene)
-        new_state = track_trajectories(state, plan[None], config.dt, horizon=1)[0, 1].numpy()
+        new_state = track_trajectories(state, reference[None], config.dt, horizon=1,
+                                       includes_current=len(reference) == 81)[0, 1].numpy()
         agents.step(i, state)
         plans.append(plan)
         reports.append(planner.report())

@@ -1,0 +1,282 @@
+"""`rapid simulate`: closed-loop evaluation of a planner over the scenarios of a split, with nuPlan's metrics.
+
+    rapid simulate --data-root D --maps-root M --split mini --planner idm --agents log --out runs/idm_nr \\
+        [--workers 4] [--limit 50] [--scenario-types a b] [--duration 15] [--backend processes|ray]
+
+Output folder:
+- `run.json` — what was simulated (planner, agents, duration); a rerun with other settings into it is refused;
+- `scenarios/<token>.json` — one file per finished scenario (metrics, timings) or failed one (error, traceback),
+  written atomically: a rerun skips every scenario that has one (resumable; `--retry-failed` re-runs failures);
+- `results.parquet` — one row per scenario; `summary.md` / `summary.csv` — mean metrics, CLS, failures, throughput.
+
+Scenarios run in parallel worker processes (`--backend ray` uses ray when installed); a failing scenario is
+recorded and the others go on.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Dict, List, Optional, Sequence
+
+import numpy as np
+
+from rapid_planner.sim.metrics import MULTIPLIER_METRICS, WEIGHTED_METRICS
+from rapid_planner.sim.runner import SimulationConfig
+
+METRIC_COLUMNS = list(MULTIPLIER_METRICS) + list(WEIGHTED_METRICS) + ["score"]
+SHORT = {"no_ego_at_fault_collisions": "NC", "drivable_area_compliance": "DAC", "ego_is_making_progress": "MP",
+         "driving_direction_compliance": "DDC", "ego_progress_along_expert_route": "EP",
+         "time_to_collision_within_bound": "TTC", "speed_limit_compliance": "SLC", "ego_is_comfortable": "C",
+         "score": "CLS"}
+
+
+@dataclass
+class DatasetSpec:
+    """Where the scenarios are (picklable, so every worker opens its own reader)."""
+
+    data_root: str  # NUPLAN_DATA_ROOT (or a folder of .db files with split None)
+    maps_root: str  # NUPLAN_MAPS_ROOT
+    split: Optional[str] = None  # split folder name
+    scenario_types: Optional[List[str]] = None  # keep only these types
+
+    def open(self):
+        from rapid_planner.data.scenarios import ScenarioFilter
+        from rapid_planner.data.scene_builder import NuPlanDataset
+
+        flt = ScenarioFilter(scenario_types=list(self.scenario_types)) if self.scenario_types else None
+        return NuPlanDataset(self.data_root, self.maps_root, self.split, scenario_filter=flt)
+
+
+@dataclass
+class PlannerSpec:
+    """Which planner to build per scenario (picklable)."""
+
+    kind: str  # log_replay | idm | teacher | rapid
+    checkpoint: Optional[str] = None  # teacher checkpoint
+    checkpoints: Dict[str, str] = field(default_factory=dict)  # rapid: teacher=, student=, critic=
+    device: Optional[str] = None  # torch device
+
+    def __call__(self):
+        from rapid_planner.sim.planner import build_planner
+
+        return build_planner(self.kind, self.checkpoint, self.checkpoints, self.device)
+
+
+_DATASETS: Dict[str, object] = {}
+
+
+def _dataset(spec: DatasetSpec):
+    key = json.dumps(asdict(spec), sort_keys=True)
+    if key not in _DATASETS:
+        _DATASETS[key] = spec.open()
+    return _DATASETS[key]
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=1, default=float))
+    os.replace(tmp, path)
+
+
+def simulate_one(dataset_spec: DatasetSpec, token: str, planner_factory: Callable, config: SimulationConfig,
+                 out_dir: str) -> dict:
+    """Simulate and score one scenario; write and return its record (status 'ok' or 'failed')."""
+    import torch
+
+    from rapid_planner.sim.metrics import scenario_metrics
+    from rapid_planner.sim.runner import run_scenario
+
+    torch.set_num_threads(1)
+    record: dict = {"token": token}
+    start = time.perf_counter()
+    try:
+        dataset = _dataset(dataset_spec)
+        scenario = dataset.scenario(token)
+        record.update(scenario_type=scenario.scenario_type, log_name=scenario.log_name, map_name=scenario.map_name)
+        planner = planner_factory()
+        result = run_scenario(dataset, scenario, planner, config)
+        sim_s = time.perf_counter() - start
+        metrics = scenario_metrics(result, dataset.map(result.map_name))
+        reports: Dict[str, List[float]] = {}
+        for rep in result.planner_reports:
+            for k, v in rep.items():
+                reports.setdefault(k, []).append(float(v))
+        record.update(status="ok", planner=result.planner_name, agents=result.agents, steps=result.num_steps,
+                      simulation_s=sim_s, metrics_s=time.perf_counter() - start - sim_s,
+                      planner_ms_mean=1e3 * float(np.mean(result.planner_times_s)),
+                      step_ms_mean=1e3 * float(np.mean(result.step_times_s)),
+                      **{f"{k}_mean": float(np.mean(v)) for k, v in reports.items()}, **metrics.as_dict())
+    except Exception as error:  # one failing scenario is recorded and does not stop the run
+        record.update(status="failed", error=f"{type(error).__name__}: {error}", traceback=traceback.format_exc(),
+                      simulation_s=time.perf_counter() - start)
+    _write_json(Path(out_dir) / "scenarios" / f"{token}.json", record)
+    return record
+
+
+def _finished(out_dir: Path, retry_failed: bool) -> Dict[str, dict]:
+    done = {}
+    for path in sorted((out_dir / "scenarios").glob("*.json")):
+        try:
+            record = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue  # a torn file: the scenario runs again
+        if retry_failed and record.get("status") != "ok":
+            continue
+        done[record.get("token", path.stem)] = record
+    return done
+
+
+def simulate_scenarios(dataset_spec: DatasetSpec, tokens: Sequence[str], planner_factory: Callable,
+                       config: SimulationConfig, out_dir, workers: int = 1, backend: str = "processes",
+                       retry_failed: bool = False, progress: bool = True) -> List[dict]:
+    """Simulate the scenarios not yet finished in `out_dir` and return the records of all of them.
+
+    :param planner_factory: a picklable callable returning a fresh `Planner` (one per scenario).
+    :param workers: worker processes (1: in this process).
+    :param backend: "processes" (concurrent.futures) or "ray".
+    """
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    (out / "scenarios").mkdir(parents=True, exist_ok=True)
+    done = _finished(out, retry_failed)
+    todo = [t for t in tokens if t not in done]
+    bar = tqdm(total=len(tokens), initial=len(tokens) - len(todo), desc="simulate", unit="scenario",
+               disable=not progress)
+    records = dict(done)
+    if todo and workers <= 1:
+        for token in todo:
+            records[token] = simulate_one(dataset_spec, token, planner_factory, config, str(out))
+            bar.update(1)
+    elif todo and backend == "ray":
+        try:
+            import ray
+        except ImportError as error:
+            raise RuntimeError("--backend ray needs ray (pip install ray)") from error
+        if not ray.is_initialized():
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        remote = ray.remote(num_cpus=1)(simulate_one)
+        pending = [remote.remote(dataset_spec, t, planner_factory, config, str(out)) for t in todo]
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            record = ray.get(ready[0])
+            records[record["token"]] = record
+            bar.update(1)
+    elif todo:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = [pool.submit(simulate_one, dataset_spec, t, planner_factory, config, str(out)) for t in todo]
+            for future in as_completed(futures):
+                record = future.result()
+                records[record["token"]] = record
+                bar.update(1)
+    bar.close()
+    return [records[t] for t in tokens if t in records]
+
+
+def summarize(records: Sequence[dict]) -> Dict[str, float]:
+    """Mean metrics over finished scenarios, failures, throughput (scenario-steps per second of simulation)."""
+    ok = [r for r in records if r.get("status") == "ok"]
+    summary: Dict[str, float] = {"scenarios": len(records), "finished": len(ok), "failed": len(records) - len(ok)}
+    for column in METRIC_COLUMNS:
+        summary[column] = float(np.mean([r[column] for r in ok])) if ok else float("nan")
+    steps = sum(r["steps"] for r in ok)
+    sim_s = sum(r["simulation_s"] for r in ok)
+    summary["steps_per_s"] = steps / sim_s if sim_s > 0 else float("nan")
+    summary["planner_ms_mean"] = float(np.mean([r["planner_ms_mean"] for r in ok])) if ok else float("nan")
+    return summary
+
+
+def write_outputs(records: Sequence[dict], out_dir, title: str = "") -> str:
+    """results.parquet, summary.csv, summary.md; returns the markdown summary."""
+    import pandas as pd
+
+    out = Path(out_dir)
+    frame = pd.DataFrame([{k: v for k, v in r.items() if k != "traceback"} for r in records])
+    frame.to_parquet(out / "results.parquet", index=False)
+    summary = summarize(records)
+    pd.DataFrame([summary]).to_csv(out / "summary.csv", index=False)
+    lines = [f"# {title}" if title else "# Closed-loop results", "",
+             "| " + " | ".join(SHORT[c] for c in METRIC_COLUMNS) + " | scenarios | failed | steps/s |",
+             "|" + "---|" * (len(METRIC_COLUMNS) + 3),
+             "| " + " | ".join(f"{summary[c]:.4f}" for c in METRIC_COLUMNS)
+             + f" | {summary['finished']} | {summary['failed']} | {summary['steps_per_s']:.1f} |"]
+    ok = [r for r in records if r.get("status") == "ok"]
+    types = sorted({r["scenario_type"] for r in ok})
+    if len(types) > 1:
+        lines += ["", "| scenario type | n | CLS |", "|---|---|---|"]
+        for t in types:
+            scores = [r["score"] for r in ok if r["scenario_type"] == t]
+            lines.append(f"| {t} | {len(scores)} | {np.mean(scores):.4f} |")
+    failed = [r for r in records if r.get("status") != "ok"]
+    if failed:
+        lines += ["", "## Failed scenarios", ""] + [f"- {r['token']}: {r.get('error', '')}" for r in failed]
+    text = "\n".join(lines) + "\n"
+    (out / "summary.md").write_text(text)
+    return text
+
+
+def _parse_checkpoints(items: Optional[List[str]]) -> Dict[str, str]:
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise SystemExit(f"--checkpoints takes name=path items (teacher=…, student=…, critic=…), got {item!r}")
+        name, path = item.split("=", 1)
+        out[name] = path
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.planner == "teacher" and not args.checkpoint:
+        raise SystemExit("--planner teacher needs --checkpoint")
+    checkpoints = _parse_checkpoints(args.checkpoints)
+    if args.planner == "rapid" and not {"teacher", "student"} <= set(checkpoints):
+        raise SystemExit("--planner rapid needs --checkpoints teacher=PATH student=PATH [critic=PATH]")
+    spec = DatasetSpec(str(args.data_root), str(args.maps_root), args.split, args.scenario_types)
+    dataset = spec.open()
+    tokens = [s.token for s in dataset.scenarios]
+    if args.limit is not None:
+        tokens = tokens[:args.limit]
+    config = SimulationConfig(agents=args.agents, duration_s=None if args.duration <= 0 else args.duration)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    run_info = {"planner": args.planner, "checkpoint": args.checkpoint, "checkpoints": checkpoints,
+                "agents": args.agents, "duration_s": config.duration_s, "split": args.split}
+    info_path = out / "run.json"
+    if info_path.exists():
+        previous = json.loads(info_path.read_text())
+        if previous != run_info:
+            raise SystemExit(f"{out} holds a run with other settings ({previous}); use another --out")
+    else:
+        _write_json(info_path, run_info)
+    factory = PlannerSpec(args.planner, args.checkpoint, checkpoints, args.device)
+    records = simulate_scenarios(spec, tokens, factory, config, out, args.workers, args.backend, args.retry_failed)
+    title = f"{args.planner} planner, {'reactive IDM' if args.agents == 'idm' else 'non-reactive log'} agents"
+    print(write_outputs(records, out, title))
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("simulate", help="closed-loop simulation with nuPlan's metrics (CLS)")
+    p.add_argument("--data-root", required=True, help="NUPLAN_DATA_ROOT (holds nuplan-v1.1/splits/<split>)")
+    p.add_argument("--maps-root", required=True, help="NUPLAN_MAPS_ROOT")
+    p.add_argument("--split", default=None, help="split folder (mini, val, …); none: data-root holds the .db files")
+    p.add_argument("--planner", required=True, choices=["log_replay", "idm", "teacher", "rapid"])
+    p.add_argument("--checkpoint", default=None, help="teacher checkpoint (--planner teacher)")
+    p.add_argument("--checkpoints", nargs="*", default=None, metavar="NAME=PATH",
+                   help="RAPiD checkpoints: teacher=… student=… [critic=…] (--planner rapid)")
+    p.add_argument("--agents", default="log", choices=["log", "idm"], help="non-reactive log or reactive IDM")
+    p.add_argument("--out", required=True, help="output folder (resumable)")
+    p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    p.add_argument("--backend", default="processes", choices=["processes", "ray"], help="parallel engine")
+    p.add_argument("--limit", type=int, default=None, help="first N scenarios (token order)")
+    p.add_argument("--scenario-types", nargs="*", default=None, help="only these scenario types")
+    p.add_argument("--duration", type=float, default=15.0, help="[s] simulated time per scenario (≤ 0: all)")
+    p.add_argument("--device", default=None, help="torch device of learned planners (default: cuda if available)")
+    p.add_argument("--retry-failed", action="store_true", help="re-run scenarios recorded as failed")
+    p.set_defaults(func=run)
