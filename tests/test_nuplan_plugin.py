@@ -12,7 +12,6 @@ import pickle
 import shutil
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -98,6 +97,7 @@ def test_public_split_token_lists():
 
 
 def test_every_package_is_listed_in_pyproject():
+    tomllib = pytest.importorskip("tomllib", reason="tomllib needs Python >= 3.11")
     listed = set(tomllib.loads((REPO_ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
     found = {".".join(p.parent.relative_to(REPO_ROOT).parts) for p in (REPO_ROOT / "rapid_planner").rglob("__init__.py")}
     found |= {".".join(("rapid_planner", "config") + p.parent.relative_to(CONFIG).parts)
