@@ -397,13 +397,17 @@ class Distiller:
     def step(self, batch: Mapping[str, Tensor]) -> Dict[str, Tensor]:
         """One optimiser step (+ EMA update); noise of step k seeded by (seed, k). Returns detached losses."""
         cfg = self.config
-        g = torch.Generator(device=self.device).manual_seed(cfg.seed * 1_000_003 + self.step_count + 7)
+        seed = cfg.seed * 1_000_003 + self.step_count + 7
+        g = torch.Generator(device=self.device).manual_seed(seed)
         for group in self.optimizer.param_groups:
             group["lr"] = self.learning_rate(self.step_count)
         self.student.train()
-        out = self.losses(batch, g)
-        self.optimizer.zero_grad(set_to_none=True)
-        out["loss"].backward()
+        devices = [self.device] if self.device.type == "cuda" else []
+        with torch.random.fork_rng(devices=devices):  # dropout masks use the global generator: seed it per step
+            torch.manual_seed(seed)
+            out = self.losses(batch, g)
+            self.optimizer.zero_grad(set_to_none=True)
+            out["loss"].backward()
         if cfg.grad_clip > 0:
             out["grad_norm"] = torch.nn.utils.clip_grad_norm_(self.student.parameters(), cfg.grad_clip)
         self.optimizer.step()

@@ -1,0 +1,128 @@
+"""Deployment (paper Alg. 2): one encoder call and one batched student call per NFE step, selection rules, seeding,
+de-normalisation, loading from checkpoints."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from rapid_planner.deploy import DeployConfig, RAPiDPolicy
+from rapid_planner.models.critic import Critic, CriticConfig, save_critic
+from rapid_planner.models.student import ConsistencyStudent, save_student
+from student_helpers import LinearCritic, perturbed_teacher, raw_batch
+
+
+@pytest.fixture(scope="module")
+def parts():
+    teacher = perturbed_teacher()
+    student = ConsistencyStudent.from_teacher(teacher)
+    w = torch.randn(80, 4, generator=torch.Generator().manual_seed(0))
+    return teacher, student, LinearCritic(w)
+
+
+def policy(parts, **cfg):
+    teacher, student, critic = parts
+    return RAPiDPolicy(teacher, student, critic, DeployConfig(**cfg))
+
+
+class Counter:
+    def __init__(self):
+        self.calls = []
+
+
+def test_one_encoder_call_and_one_batched_student_call_per_step(parts, monkeypatch):
+    teacher, student, _ = parts
+    encoder_calls, student_calls = Counter(), Counter()
+    enc_forward = type(teacher.model.scene_encoder).forward
+    stu_forward = type(student).forward
+
+    def counted_encoder(self, *a, **k):
+        encoder_calls.calls.append(1)
+        return enc_forward(self, *a, **k)
+
+    def counted_student(self, x, t, ctx):
+        student_calls.calls.append((tuple(x.shape), torch.as_tensor(t).clone()))
+        return stu_forward(self, x, t, ctx)
+
+    monkeypatch.setattr(type(teacher.model.scene_encoder), "forward", counted_encoder)
+    monkeypatch.setattr(type(student), "forward", counted_student)
+    for nfe in (1, 2, 4):
+        encoder_calls.calls.clear()
+        student_calls.calls.clear()
+        out = policy(parts, num_candidates=16, nfe=nfe).plan(raw_batch(3))
+        assert len(encoder_calls.calls) == 1
+        assert [s for s, _ in student_calls.calls] == [(3, 16, 80, 4)] * nfe
+        times = torch.stack([t[0] for _, t in student_calls.calls]).double()
+        expected = torch.linspace(0.98, 1e-3, nfe + 1, dtype=torch.float64)[:nfe]
+        torch.testing.assert_close(times, expected, atol=1e-6, rtol=0)
+        assert out.candidates.shape == (3, 16, 80, 4) and out.ego_plan.shape == (3, 80, 3)
+        assert float(out.candidates.abs().max()) <= 1.0
+
+
+def test_critic_selection_picks_the_argmax(parts):
+    out = policy(parts, num_candidates=8).plan(raw_batch(2))
+    _, _, critic = parts
+    assert out.q.shape == (2, 8)
+    torch.testing.assert_close(out.q, critic.q(torch.zeros(2, 1), out.candidates))
+    assert torch.equal(out.index, out.q.argmax(-1))
+    best = out.candidates[torch.arange(2), out.index]
+    torch.testing.assert_close(out.ego_plan, policy(parts).to_ego_plan(best))
+    assert set(out.timings) == {"normalize", "encoder", "sampler", "critic", "total"}
+    assert all(v >= 0 for v in out.timings.values())
+
+
+def test_random_and_none_selection(parts):
+    out = policy(parts, num_candidates=8, selection="random").plan(raw_batch(4))
+    assert out.q is None and out.index.shape == (4,) and bool(((out.index >= 0) & (out.index < 8)).all())
+    indices = {tuple(policy(parts, num_candidates=8, selection="random", seed=s).plan(raw_batch(4)).index.tolist())
+               for s in range(6)}
+    assert len(indices) > 1  # the pick depends on the seed
+    single = policy(parts, num_candidates=8, selection="none").plan(raw_batch(2))
+    assert single.candidates.shape == (2, 1, 80, 4) and single.q is None and single.index.tolist() == [0, 0]
+    teacher, student, _ = parts
+    with pytest.raises(ValueError, match="needs a critic"):
+        RAPiDPolicy(teacher, student, None, DeployConfig())
+    RAPiDPolicy(teacher, student, None, DeployConfig(selection="random"))  # no critic needed
+
+
+def test_same_seed_same_plan(parts):
+    raw = raw_batch(2)
+    a = policy(parts, seed=3).plan(raw)
+    b = policy(parts, seed=3).plan(raw)
+    c = policy(parts, seed=4).plan(raw)
+    assert torch.equal(a.ego_plan, b.ego_plan) and torch.equal(a.candidates, b.candidates)
+    assert not torch.equal(a.candidates, c.candidates)
+    p = policy(parts, seed=3)
+    first = p.plan(raw).candidates
+    assert not torch.equal(first, p.plan(raw).candidates)  # fresh noise every step
+    p.reset()
+    assert torch.equal(first, p.plan(raw).candidates)  # replayed after reset
+
+
+def test_ego_plan_is_metres_and_radians(parts):
+    p = policy(parts)
+    x = torch.tensor([[[0.0, 0.5, 0.0, 1.0]]])  # normalised: x = 10 m, y = 10 m, heading = +90°
+    torch.testing.assert_close(p.to_ego_plan(x), torch.tensor([[[10.0, 10.0, torch.pi / 2]]]))
+
+
+def test_plan_rejects_bad_input(parts):
+    raw = raw_batch(1)
+    raw["lanes"][0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="lanes"):
+        policy(parts).plan(raw)
+    raw = raw_batch(1)
+    del raw["route_lanes"]
+    with pytest.raises(ValueError, match="route_lanes"):
+        policy(parts).plan(raw)
+
+
+def test_from_checkpoints(parts, tmp_path):
+    teacher, student, _ = parts
+    tpath = teacher.save(tmp_path / "teacher.pt")
+    spath = save_student(tmp_path / "student.pt", student)
+    critic = Critic(CriticConfig.for_teacher(teacher.config.hidden_dim, hidden_dim=16))
+    cpath = save_critic(tmp_path / "critic.pt", critic)
+    p = RAPiDPolicy.from_checkpoints(teacher=tpath, student=spath, critic=cpath, num_candidates=4, seed=1)
+    out = p.plan(raw_batch(2))
+    assert out.q.shape == (2, 4) and torch.equal(out.index, out.q.argmax(-1))
+    direct = RAPiDPolicy(teacher, student, critic, DeployConfig(num_candidates=4, seed=1)).plan(raw_batch(2))
+    torch.testing.assert_close(out.ego_plan, direct.ego_plan)

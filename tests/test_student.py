@@ -1,0 +1,158 @@
+"""The consistency student: boundary condition, preconditioning, the ego-only DiT against the teacher, sCM time map,
+batching of K candidates, checkpoints."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from rapid_planner.checkpoint import CheckpointError, save_checkpoint
+from rapid_planner.diffusion.schedule import DEFAULT_SCHEDULE
+from rapid_planner.models.student import (
+    ConsistencyStudent,
+    edm_coefficients,
+    load_student,
+    save_student,
+    trigflow_time,
+    vp_time,
+)
+from student_helpers import perturbed_teacher, raw_batch
+
+
+@pytest.fixture(scope="module")
+def setup():
+    torch.manual_seed(0)
+    teacher = perturbed_teacher()
+    raw = raw_batch(3)
+    inputs = teacher.normalize(raw)
+    encoded = teacher.encode(inputs)
+    return teacher, inputs, encoded
+
+
+@pytest.mark.parametrize("kind", ["discrete", "scm"])
+def test_boundary_condition_is_exact_at_zero(setup, kind):
+    teacher, _, encoded = setup
+    student = ConsistencyStudent.from_teacher(teacher, kind).eval()
+    ctx = student.context(encoded)
+    x = torch.randn(3, 5, 80, 4)
+    with torch.no_grad():
+        assert torch.equal(student(x, 0.0, ctx), x)
+        assert torch.equal(student(x, torch.zeros(3), ctx), x)
+        near = student(x, 1e-6, ctx)
+        far = student(x, 0.5, ctx)
+    assert (near - x).abs().max() < 1e-3
+    assert (far - x).abs().max() > 0.1  # the network does act away from the boundary
+
+
+def test_edm_coefficients_at_known_sigma():
+    c_skip, c_out, c_in = edm_coefficients(torch.tensor([0.0, 0.5, 1.5]), 0.5)
+    torch.testing.assert_close(c_skip, torch.tensor([1.0, 0.5, 0.25 / 2.5]))
+    torch.testing.assert_close(c_out, torch.tensor([0.0, 0.25 / math.sqrt(0.5), 0.75 / math.sqrt(2.5)]))
+    torch.testing.assert_close(c_in, torch.tensor([2.0, 1.0 / math.sqrt(0.5), 1.0 / math.sqrt(2.5)]))
+    # unit-variance network input: c_in² (σ̃² + σ_d²) = 1
+    s = torch.tensor([0.3, 2.0])
+    _, _, c_in = edm_coefficients(s, 0.5)
+    torch.testing.assert_close(c_in ** 2 * (s ** 2 + 0.25), torch.ones(2))
+
+
+def test_student_preconditioning_uses_sigma_over_alpha(setup):
+    teacher, _, _ = setup
+    student = ConsistencyStudent.from_teacher(teacher)
+    t = torch.tensor([0.1, 0.5, 0.98], dtype=torch.float64)
+    inv_alpha, c_skip, c_out, c_in = student.coefficients(t)
+    sigma_tilde = DEFAULT_SCHEDULE.sigma(t) / DEFAULT_SCHEDULE.alpha(t)
+    torch.testing.assert_close(inv_alpha, 1 / DEFAULT_SCHEDULE.alpha(t))
+    torch.testing.assert_close(c_skip, 0.25 / (sigma_tilde ** 2 + 0.25))
+    torch.testing.assert_close(c_out, 0.5 * sigma_tilde / torch.sqrt(sigma_tilde ** 2 + 0.25))
+    torch.testing.assert_close(c_in, 1 / torch.sqrt(sigma_tilde ** 2 + 0.25))
+
+
+def test_discrete_forward_is_the_formula(setup):
+    teacher, _, encoded = setup
+    student = ConsistencyStudent.from_teacher(teacher).eval()
+    ctx = student.context(encoded)
+    x = torch.randn(3, 2, 80, 4)
+    t = torch.tensor([0.2, 0.6, 0.9])
+    a, s = DEFAULT_SCHEDULE.alpha(t)[:, None, None, None], DEFAULT_SCHEDULE.sigma(t)[:, None, None, None]
+    st = s / a
+    with torch.no_grad():
+        expected = (0.25 / (st ** 2 + 0.25)) * (x / a) + (0.5 * st / (st ** 2 + 0.25).sqrt()) * student.net(
+            (x / a) / (st ** 2 + 0.25).sqrt(), t, ctx)
+        torch.testing.assert_close(student(x, t, ctx), expected)
+
+
+def test_ego_only_network_equals_teacher_dit_without_neighbours():
+    teacher = perturbed_teacher(seed=3)
+    raw = raw_batch(2, seed=3)
+    raw["neighbor_agents_past"][:, : teacher.config.predicted_neighbor_num] = 0.0  # no predicted neighbour present
+    inputs = teacher.normalize(raw)
+    encoded = teacher.encode(inputs)
+    assert bool(encoded["neighbor_current_mask"].all())
+    student = ConsistencyStudent.from_teacher(teacher).eval()
+    x = torch.randn(2, teacher.config.num_decoded_agents, 81, 4)
+    x[:, :, 0] = encoded["current_states"]
+    t = torch.tensor([0.3, 0.8])
+    with torch.no_grad():
+        ref = teacher.denoise(x, t, encoded, inputs)[:, 0, 1:]
+        out = student.net(x[:, :1, 1:], t, student.context(encoded))[:, 0]
+    torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
+
+
+def test_k_candidates_in_one_batch_equal_separate_calls(setup):
+    teacher, _, encoded = setup
+    student = ConsistencyStudent.from_teacher(teacher).eval()
+    ctx = student.context(encoded)
+    x = torch.randn(3, 4, 80, 4)
+    with torch.no_grad():
+        batched = student(x, 0.7, ctx)
+        single = torch.cat([student(x[:, k:k + 1], 0.7, ctx) for k in range(4)], dim=1)
+        per_candidate_t = student(x, torch.full((3, 4), 0.7), ctx)
+    torch.testing.assert_close(batched, single, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(batched, per_candidate_t, atol=1e-5, rtol=1e-5)
+
+
+def test_scm_teacher_time_map():
+    t = torch.linspace(0.01, 1.55, 50, dtype=torch.float64)
+    tau = vp_time(t)
+    torch.testing.assert_close(DEFAULT_SCHEDULE.alpha(tau), torch.cos(t))
+    torch.testing.assert_close(DEFAULT_SCHEDULE.sigma(tau), torch.sin(t))
+    torch.testing.assert_close(trigflow_time(tau), t)
+    # method.md's closed form of the positive root
+    a, b = 0.25 * (20.0 - 0.1), 0.5 * 0.1
+    L = torch.log(torch.cos(t))
+    torch.testing.assert_close(tau, (-b + torch.sqrt(b * b - 4 * a * L)) / (2 * a))
+
+
+def test_scm_forward_is_trigflow(setup):
+    teacher, _, encoded = setup
+    student = ConsistencyStudent.from_teacher(teacher, "scm").eval()
+    ctx = student.context(encoded)
+    x = torch.randn(3, 2, 80, 4)
+    t_vp = torch.tensor([0.2, 0.5, 0.9])
+    t = trigflow_time(t_vp)
+    with torch.no_grad():
+        F_ = student.net(x, vp_time(t), ctx)
+        expected = torch.cos(t)[:, None, None, None] * x - torch.sin(t)[:, None, None, None] * F_
+        torch.testing.assert_close(student(x, t_vp, ctx), expected, atol=1e-5, rtol=1e-5)
+
+
+def test_student_checkpoint_round_trip(setup, tmp_path):
+    teacher, _, encoded = setup
+    student = ConsistencyStudent.from_teacher(teacher).eval()
+    path = save_student(tmp_path / "s.pt", student, {"teacher": "tiny"})
+    loaded = load_student(path)
+    assert loaded.metadata["teacher"] == "tiny"
+    x = torch.randn(3, 2, 80, 4)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(x, 0.5, loaded.context(encoded)), student(x, 0.5, student.context(encoded)))
+    save_checkpoint(tmp_path / "other.pt", student, student.config.to_dict(), kind="critic")
+    with pytest.raises(CheckpointError, match="not a consistency student"):
+        load_student(tmp_path / "other.pt")
+
+
+def test_context_requires_teacher_encoder_outputs(setup):
+    teacher, _, encoded = setup
+    student = ConsistencyStudent.from_teacher(teacher)
+    with pytest.raises(KeyError, match="route_encoding"):
+        student.context({"encoding": encoded["encoding"], "current_states": encoded["current_states"]})
