@@ -17,6 +17,7 @@ COMMAND_MODULES: List[str] = [
     "rapid_planner.training.replay_buffer",
     "rapid_planner.training.iql",
     "rapid_planner.sim.simulate",
+    "rapid_planner.training.distillation",
 ]
 
 # Modules that register a `rapid bench <what>` benchmark.
@@ -25,6 +26,7 @@ BENCH_MODULES: List[str] = [
     "rapid_planner.benchmarks.teacher",
     "rapid_planner.benchmarks.data",
     "rapid_planner.benchmarks.scorer",
+    "rapid_planner.benchmarks.rapid",
 ]
 
 

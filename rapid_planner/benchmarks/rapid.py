@@ -1,0 +1,184 @@
+"""`rapid bench rapid`: latency of one planning step of RAPiD beside the teacher's, per stage, measured in one run.
+
+Both planners start from the same raw features (batch 1, every neighbour, static-object, lane and route slot occupied:
+the encoder's worst case) and end with the ego plan in metres in the ego frame:
+- teacher: normalise -> encoder -> official sampling (DPM-Solver++(2M), 10 steps + denoise-to-zero = 11 DiT calls on
+  all 1 + predicted_neighbor_num agents) -> ego plan;
+- RAPiD: normalise -> encoder (+ the student's per-scene cross-attention keys / values) -> K candidates, NFE student
+  calls on the ego token only -> critic Q̄ of the K candidates, argmax, ego plan (`RAPiDPolicy.plan`, K = 32, NFE = 2).
+Feature building from a `Scene` is the same for both and is measured by `rapid bench features`.
+
+Reported: medians (ms) of every stage and of the whole step, the teacher / RAPiD ratio of the whole step and of the
+decoder alone (teacher sampling vs RAPiD sampler), the decoder latency for NFE 1 / 2 / 4 / 8 (K = 32), and a K sweep
+(sampler + critic, NFE = 2). Weights are random unless checkpoints are given (latency does not depend on their values).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from typing import Callable, Dict, List, Optional, Sequence
+
+import torch
+
+from rapid_planner.benchmarks.teacher import synthetic_inputs
+from rapid_planner.models.diffusion_planner.config import PRESETS
+
+NFE_SWEEP = (1, 2, 4, 8)
+K_SWEEP = (1, 4, 8, 16, 32, 64, 128)
+
+
+def _sync(device: torch.device) -> Callable[[], None]:
+    return torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+
+
+def teacher_stages(teacher, raw, repeats: int, warmup: int) -> Dict[str, float]:
+    """Median ms of the teacher's normalise / encoder / sampler stages and of the whole step (`Teacher.plan` path)."""
+    dev = teacher.device
+    sync = _sync(dev)
+    noise = teacher.noise(1).to(dev)
+    times: Dict[str, List[float]] = {"normalize": [], "encoder": [], "sampler": [], "total": []}
+    with torch.inference_mode():
+        for i in range(warmup + repeats):
+            sync()
+            t0 = time.perf_counter()
+            inputs = teacher.normalize(raw)
+            sync()
+            t1 = time.perf_counter()
+            encoded = teacher.encode(inputs)
+            sync()
+            t2 = time.perf_counter()
+            ego = teacher.sample(inputs, noise=noise, encoded=encoded)["prediction"][:, 0]
+            plan = torch.cat([ego[..., :2], torch.atan2(ego[..., 3], ego[..., 2]).unsqueeze(-1)], dim=-1)
+            sync()
+            t3 = time.perf_counter()
+            del plan
+            if i >= warmup:
+                for name, (a, b) in {"normalize": (t0, t1), "encoder": (t1, t2), "sampler": (t2, t3),
+                                     "total": (t0, t3)}.items():
+                    times[name].append((b - a) * 1e3)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def rapid_stages(policy, raw, repeats: int, warmup: int) -> Dict[str, float]:
+    """Median ms of every stage of `RAPiDPolicy.plan` (its own CUDA-safe stage timer) and of the whole step."""
+    sync = _sync(policy.device)
+    times: Dict[str, List[float]] = {}
+    for i in range(warmup + repeats):
+        sync()
+        t0 = time.perf_counter()
+        out = policy.plan(raw)
+        sync()
+        wall = (time.perf_counter() - t0) * 1e3
+        if i >= warmup:
+            for k, v in out.timings.items():
+                times.setdefault(k, []).append(v)
+            times.setdefault("wall", []).append(wall)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def build(config_name: str, device: str, teacher_path: Optional[str] = None, student_path: Optional[str] = None,
+          critic_path: Optional[str] = None):
+    """(teacher, student, critic) from checkpoints, or untrained on the preset (student from the teacher's DiT)."""
+    from rapid_planner.models.critic import Critic, CriticConfig, load_critic
+    from rapid_planner.models.student import ConsistencyStudent, load_student
+    from rapid_planner.teacher import Teacher
+
+    if teacher_path:
+        teacher = Teacher.from_checkpoint(teacher_path, device=device)
+    else:
+        teacher = Teacher.untrained(PRESETS[config_name](), device=device, seed=0)
+    student = load_student(student_path, device) if student_path else ConsistencyStudent.from_teacher(teacher)
+    if critic_path:
+        critic = load_critic(critic_path, device)
+    else:
+        state = teacher.state_normalizer
+        critic = Critic(CriticConfig.for_teacher(teacher.config.hidden_dim, state.mean[0, 0].tolist(),
+                                                 state.std[0, 0].tolist())).to(device)
+    return teacher, student.to(device).eval(), critic.eval()
+
+
+def run(config_name: str = "default", repeats: int = 20, warmup: int = 3, device: str = "cpu",
+        threads: Optional[int] = None, num_candidates: int = 32, nfe: int = 2,
+        nfe_sweep: Sequence[int] = NFE_SWEEP, k_sweep: Sequence[int] = K_SWEEP,
+        teacher_path: Optional[str] = None, student_path: Optional[str] = None, critic_path: Optional[str] = None,
+        print_fn: Callable[[str], None] = print) -> Dict[str, object]:
+    """Run the benchmark; returns every median (ms) and the ratios."""
+    from rapid_planner.deploy import DeployConfig, RAPiDPolicy
+
+    previous = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(int(threads))
+    try:
+        dev = torch.device(device)
+        teacher, student, critic = build(config_name, device, teacher_path, student_path, critic_path)
+        raw = {k: v.to(dev) for k, v in synthetic_inputs(teacher.config).items()}
+        where = f"cuda ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else \
+            f"cpu, {torch.get_num_threads()} threads"
+        print_fn(f"rapid bench rapid: config {teacher_path or config_name}, teacher {teacher.model.num_parameters():,} "
+                 f"params, student {student.num_parameters():,}, critic {critic.num_parameters():,}; batch 1, {where}; "
+                 f"median of {repeats} after {warmup} warm-up; torch {torch.__version__}")
+
+        def policy(**over):
+            return RAPiDPolicy(teacher, student, critic, DeployConfig(**{"num_candidates": num_candidates,
+                                                                       "nfe": nfe, **over}))
+
+        t = teacher_stages(teacher, raw, repeats, warmup)
+        r = rapid_stages(policy(), raw, repeats, warmup)
+        result: Dict[str, object] = {"device": where, "teacher": t, "rapid": r,
+                                     "ratio_step": t["total"] / r["total"],
+                                     "ratio_decoder": t["sampler"] / r["sampler"]}
+        print_fn(f"  {'stage':<10} {'teacher':>10} {'RAPiD':>10}   (RAPiD: K={num_candidates}, NFE={nfe}, critic)")
+        for stage in ("normalize", "encoder", "sampler", "critic", "total"):
+            tv = f"{t[stage]:10.2f}" if stage in t else f"{'-':>10}"
+            print_fn(f"  {stage:<10} {tv} {r[stage]:10.2f}")
+        print_fn(f"  complete step: teacher / RAPiD = {result['ratio_step']:.2f}x;  decoder only (11 joint DiT calls "
+                 f"vs {nfe} batched student calls): {result['ratio_decoder']:.2f}x")
+
+        sweep_nfe = {}
+        for n in nfe_sweep:
+            sweep_nfe[n] = rapid_stages(policy(nfe=n), raw, repeats, warmup)["sampler"]
+        result["nfe_sampler_ms"] = sweep_nfe
+        print_fn("  decoder (sampler) by NFE, K=%d: " % num_candidates +
+                 "  ".join(f"NFE {n}: {v:.2f} ms" for n, v in sweep_nfe.items()))
+        sweep_k = {}
+        for k in k_sweep:
+            s = rapid_stages(policy(num_candidates=k), raw, repeats, warmup)
+            sweep_k[k] = {"sampler": s["sampler"], "critic": s["critic"], "total": s["total"]}
+        result["k_sweep_ms"] = sweep_k
+        print_fn(f"  K sweep (NFE={nfe}): " + "  ".join(
+            f"K {k}: {v['sampler']:.1f}+{v['critic']:.1f} ({v['total']:.1f})" for k, v in sweep_k.items())
+                 + "   [sampler+critic (step) ms]")
+        return result
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _main(args: argparse.Namespace) -> int:
+    result = run(args.config, repeats=args.repeats, warmup=args.warmup, device=args.device, threads=args.threads,
+                 num_candidates=args.num_candidates, nfe=args.nfe, teacher_path=args.teacher,
+                 student_path=args.student, critic_path=args.critic,
+                 nfe_sweep=args.nfe_sweep, k_sweep=args.k_sweep)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=1)
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("rapid", help="latency of a RAPiD planning step per stage, beside the teacher's")
+    p.add_argument("--config", choices=sorted(PRESETS), default="default", help="model preset (random weights)")
+    p.add_argument("--teacher", default=None, help="teacher checkpoint instead of the preset")
+    p.add_argument("--student", default=None, help="student checkpoint (default: initialised from the teacher)")
+    p.add_argument("--critic", default=None, help="critic checkpoint (default: an untrained default critic)")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu | cuda[:i]")
+    p.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's current setting)")
+    p.add_argument("--repeats", type=int, default=20, help="timed repetitions (median reported)")
+    p.add_argument("--warmup", type=int, default=3, help="untimed repetitions before timing")
+    p.add_argument("--num-candidates", type=int, default=32, help="K of the main comparison")
+    p.add_argument("--nfe", type=int, default=2, help="NFE of the main comparison")
+    p.add_argument("--nfe-sweep", type=int, nargs="*", default=list(NFE_SWEEP), help="NFE values of the sweep")
+    p.add_argument("--k-sweep", type=int, nargs="*", default=list(K_SWEEP), help="K values of the sweep")
+    p.add_argument("--json", default=None, help="also write the numbers to this JSON file")
+    p.set_defaults(func=_main)
