@@ -23,8 +23,9 @@ displacement and its change, from the ego's normalised current pose `action_orig
 that speed, acceleration and comfort need not be discovered from raw positions. These are parameter-free input
 features; everything learnt is in `Critic`.
 
-Networks (CORL-style `TwinQ` / `ValueFunction`): each Q head embeds the state (LayerNorm -> Linear -> LayerNorm ->
-SiLU) and the action features (Linear -> LayerNorm -> SiLU) separately, so that for K candidates of one scene the
+Networks (CORL-style `TwinQ` / `ValueFunction`): s is standardised per feature with statistics of the training
+buffer (stored in the critic); each Q head embeds the state (Linear -> LayerNorm -> SiLU) and the action features
+(Linear -> LayerNorm -> SiLU) separately, so that for K candidates of one scene the
 state embedding is computed once and broadcast, then an MLP on their concatenation gives a scalar. V is an MLP on the
 state alone. The saved critic is the Polyak target of the trained twin Q (the paper selects and guides with the twin
 *target* critics) plus V.
@@ -126,7 +127,7 @@ def action_features(a: Tensor, origin: Tensor, velocity_scale: float, accel_scal
     """
     prev = torch.cat([origin.to(a).expand(*a.shape[:-2], 1, a.shape[-1]), a], dim=-2)
     vel = prev[..., 1:, :] - prev[..., :-1, :]
-    acc = torch.diff(vel, dim=-2, prepend=torch.zeros_like(vel[..., :1, :]))
+    acc = torch.cat([torch.zeros_like(vel[..., :1, :]), vel[..., 1:, :] - vel[..., :-1, :]], dim=-2)  # 0 at the start
     return torch.cat([a, velocity_scale * vel, accel_scale * acc], dim=-1).flatten(-2)
 
 
@@ -197,13 +198,12 @@ class QNetwork(nn.Module):
     def __init__(self, config: CriticConfig):
         super().__init__()
         c = config
-        self.state_embed = nn.Sequential(nn.LayerNorm(c.state_dim), _mlp(c.state_dim, c.hidden_dim, 1, None,
-                                                                           c.layer_norm, c.dropout))
+        self.state_embed = _mlp(c.state_dim, c.hidden_dim, 1, None, c.layer_norm, c.dropout)
         self.action_embed = _mlp(c.future_len * c.action_dim * 3, c.hidden_dim, 1, None, c.layer_norm, c.dropout)
         self.head = _mlp(2 * c.hidden_dim, c.hidden_dim, c.num_layers, 1, c.layer_norm, c.dropout)
 
     def forward(self, s: Tensor, a_features: Tensor) -> Tensor:
-        """s [*S, Ds], action features [*S, *K, F] -> [*S, *K]."""
+        """Standardised s [*S, Ds], action features [*S, *K, F] -> [*S, *K]."""
         hs = self.state_embed(s)
         ha = self.action_embed(a_features)
         extra = ha.dim() - hs.dim()
@@ -217,8 +217,7 @@ class ValueFunction(nn.Module):
     def __init__(self, config: CriticConfig):
         super().__init__()
         c = config
-        self.net = nn.Sequential(nn.LayerNorm(c.state_dim),
-                                 _mlp(c.state_dim, c.hidden_dim, c.num_layers, 1, c.layer_norm, c.dropout))
+        self.net = _mlp(c.state_dim, c.hidden_dim, c.num_layers, 1, c.layer_norm, c.dropout)
 
     def forward(self, s: Tensor) -> Tensor:
         return self.net(s).squeeze(-1)
@@ -234,6 +233,21 @@ class Critic(nn.Module):
         self.value = ValueFunction(config)
         self.register_buffer("action_origin", torch.tensor(config.action_origin, dtype=torch.float32),
                              persistent=False)
+        # per-feature standardisation of s, fitted on the training buffer (`set_state_statistics`), saved with it
+        self.register_buffer("state_mean", torch.zeros(config.state_dim))
+        self.register_buffer("state_std", torch.ones(config.state_dim))
+
+    @torch.no_grad()
+    def set_state_statistics(self, states: Tensor) -> None:
+        """Fit the standardisation of s on states [N, Ds] (constant features keep std 1)."""
+        x = states.float()
+        mean, std = x.mean(0), x.std(0, unbiased=False)
+        self.state_mean.copy_(mean)
+        self.state_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+
+    def normalize_state(self, s: Tensor) -> Tensor:
+        """(s − mean) / std, what every network of the critic reads."""
+        return (s.to(self.state_mean.dtype) - self.state_mean) / self.state_std
 
     def _check(self, s: Tensor, a: Optional[Tensor] = None) -> None:
         c = self.config
@@ -256,17 +270,17 @@ class Critic(nn.Module):
     def q_both(self, s: Tensor, a: Tensor) -> Tuple[Tensor, Tensor]:
         """(Q1, Q2), each [*S, *K]; the action features are computed once."""
         self._check(s, a)
-        s = s.to(self.action_origin.dtype)
+        s = self.normalize_state(s)
         f = self.features(a.to(self.action_origin.dtype))
         return self.q_nets[0](s, f), self.q_nets[1](s, f)
 
     def q1(self, s: Tensor, a: Tensor) -> Tensor:
         self._check(s, a)
-        return self.q_nets[0](s.to(self.action_origin.dtype), self.features(a.to(self.action_origin.dtype)))
+        return self.q_nets[0](self.normalize_state(s), self.features(a.to(self.action_origin.dtype)))
 
     def q2(self, s: Tensor, a: Tensor) -> Tensor:
         self._check(s, a)
-        return self.q_nets[1](s.to(self.action_origin.dtype), self.features(a.to(self.action_origin.dtype)))
+        return self.q_nets[1](self.normalize_state(s), self.features(a.to(self.action_origin.dtype)))
 
     def q(self, s: Tensor, a: Tensor) -> Tensor:
         """Q̄ = ½(Q1 + Q2) (what selection and guidance use)."""
@@ -275,7 +289,7 @@ class Critic(nn.Module):
 
     def v(self, s: Tensor) -> Tensor:
         self._check(s)
-        return self.value(s.to(self.action_origin.dtype))
+        return self.value(self.normalize_state(s))
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

@@ -33,6 +33,7 @@ import math
 import os
 import tempfile
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Tuple, Union
@@ -154,7 +155,7 @@ class ImplicitQLearning:
             nn.utils.clip_grad_norm_(list(params), self.config.grad_clip)
 
     def _update_v(self, s: Tensor, a: Tensor, log: Dict[str, float]) -> Tensor:
-        """Expectile regression of V(s) towards the target Q (L_V)."""
+        """Expectile regression of V(s) towards the target Q (L_V); s standardised."""
         with torch.no_grad():
             target = self.target_q_value(s, a)
         v = self.critic.value(s)
@@ -170,7 +171,7 @@ class ImplicitQLearning:
 
     def _update_q(self, s: Tensor, a: Tensor, r: Tensor, s_next: Tensor, done: Tensor,
                   log: Dict[str, float]) -> None:
-        """TD regression of both heads towards y = r + γ (1 − done) V(s') (L_Q)."""
+        """TD regression of both heads towards y = r + γ (1 − done) V(s') (L_Q); s, s' standardised."""
         with torch.no_grad():
             y = td_target(r * self.config.reward_scale, self.critic.value(s_next), done, self.config.gamma)
         f = self.critic.features(a)
@@ -190,9 +191,10 @@ class ImplicitQLearning:
         """One IQL step on a batch {state, action, reward, next_state, done} (float32 on the critic's device)."""
         self.critic.train()
         log: Dict[str, float] = {}
-        s, a = batch["state"], batch["action"]
+        s, s_next = self.critic.normalize_state(batch["state"]), self.critic.normalize_state(batch["next_state"])
+        a = batch["action"].to(s.dtype)
         self._update_v(s, a, log)
-        self._update_q(s, a, batch["reward"], batch["next_state"], batch["done"], log)
+        self._update_q(s, a, batch["reward"].to(s.dtype), s_next, batch["done"], log)
         self._update_target()
         self.step += 1
         return log
@@ -303,7 +305,9 @@ def train_critic(config: IQLConfig, progress: bool = True, buffer: Optional[Repl
     train_buf, held_buf = buffer.split_by_scenario(config.held_out_fraction, config.seed)
     device = torch.device(config.device)
     torch.manual_seed(config.seed)
-    critic = Critic(critic_config_for(buffer, config)).to(device)
+    critic = Critic(critic_config_for(buffer, config))
+    critic.set_state_statistics(train_buf.state[::max(1, len(train_buf) // 50_000)])
+    critic = critic.to(device)
     learner = ImplicitQLearning(critic, config)
     generator = torch.Generator().manual_seed(config.seed)
     history: Dict[str, List[float]] = {"step": [], "v_loss": [], "q_loss": [], "q_mean": [], "v_mean": []}
@@ -413,7 +417,9 @@ def plot_losses(history: Mapping[str, List[float]], evals: List[Mapping[str, flo
     axes[2].set_xlabel("step")
     axes[2].set_title("ranking quality")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    with warnings.catch_warnings():  # matplotlib's mathtext tick labels trip pyparsing deprecation warnings
+        warnings.simplefilter("ignore", DeprecationWarning)
+        fig.savefig(path, dpi=100)
     plt.close(fig)
     return Path(path)
 

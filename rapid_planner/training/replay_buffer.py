@@ -37,6 +37,7 @@ import os
 import random
 import tempfile
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
@@ -584,7 +585,9 @@ def plot_reward_histogram(buf: ReplayBuffer, path: Union[str, Path]) -> Path:
     ax.set_title("Replay buffer rewards per source")
     ax.legend(loc="upper left")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    with warnings.catch_warnings():  # matplotlib's mathtext tick labels trip pyparsing deprecation warnings
+        warnings.simplefilter("ignore", DeprecationWarning)
+        fig.savefig(path, dpi=100)
     plt.close(fig)
     return Path(path)
 

@@ -1,0 +1,184 @@
+"""IQL (Stage 2): the losses against hand computation, the Polyak update, learning on a contextual bandit and a
+chain MDP, and `train_critic` end to end (resume gives the same critic as an uninterrupted run)."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+import torch.nn as nn
+
+from rapid_planner.models.critic import Critic, CriticConfig, critic_state_dim, load_critic
+from rapid_planner.training.iql import (IQLConfig, ImplicitQLearning, asymmetric_l2_loss, polyak_update, spearman,
+                                        td_loss, td_target, train_critic)
+from rapid_planner.training.replay_buffer import FORMAT_VERSION, SHARD_FORMAT, SOURCES, SUBSCORES, _atomic_save
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Small networks: one thread is fastest, and the machine is shared."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+# ---------------------------------------------------------------------------------------------------- hand checks
+def test_asymmetric_l2_loss_matches_hand_computation():
+    u = torch.tensor([-2.0, -0.5, 1.0, 3.0])
+    # weights |τ − 1{u<0}|: 0.3, 0.3, 0.7, 0.7
+    expected = (0.3 * 4.0 + 0.3 * 0.25 + 0.7 * 1.0 + 0.7 * 9.0) / 4
+    assert asymmetric_l2_loss(u, 0.7).item() == pytest.approx(expected, rel=1e-6)
+    assert asymmetric_l2_loss(u, 0.5).item() == pytest.approx(0.5 * u.square().mean().item(), rel=1e-6)
+
+
+def test_expectile_minimiser_is_the_expectile():
+    """argmin_v E[L2^τ(x − v)] over a constant v: the mean at τ = 0.5, above it at τ = 0.9."""
+    x = torch.tensor([0.0, 0.0, 0.0, 1.0])
+    grid = torch.linspace(0, 1, 10001)
+    for tau, want in ((0.5, 0.25), (0.9, 0.75)):  # τ·(1 − v)·1 = (1 − τ)·3v  =>  v = τ / (3 − 2τ)
+        losses = torch.stack([asymmetric_l2_loss(x - v, tau) for v in grid])
+        assert grid[losses.argmin()].item() == pytest.approx(want, abs=2e-4)
+
+
+def test_td_target_and_loss_match_hand_computation():
+    r = torch.tensor([1.0, 0.5, 0.0])
+    v_next = torch.tensor([2.0, 4.0, 10.0])
+    done = torch.tensor([False, False, True])
+    y = td_target(r, v_next, done, gamma=0.9)
+    torch.testing.assert_close(y, torch.tensor([1.0 + 1.8, 0.5 + 3.6, 0.0]))
+    q1 = torch.tensor([2.0, 4.0, 1.0])
+    q2 = torch.tensor([3.0, 4.1, -1.0])
+    expected = ((0.8 ** 2 + 0.2 ** 2) + (0.1 ** 2 + 0.0) + (1.0 + 1.0)) / 3
+    assert td_loss(q1, q2, y).item() == pytest.approx(expected, rel=1e-5)
+
+
+def test_polyak_update_formula():
+    target, source = nn.Linear(2, 2), nn.Linear(2, 2)
+    with torch.no_grad():
+        target.weight.fill_(1.0)
+        target.bias.fill_(-1.0)
+        source.weight.fill_(3.0)
+        source.bias.fill_(1.0)
+    polyak_update(target, source, 0.25)
+    torch.testing.assert_close(target.weight, torch.full((2, 2), 0.75 * 1.0 + 0.25 * 3.0))
+    torch.testing.assert_close(target.bias, torch.full((2,), 0.75 * -1.0 + 0.25 * 1.0))
+    torch.testing.assert_close(source.weight, torch.full((2, 2), 3.0))  # the source is untouched
+
+
+def test_spearman_against_known_values():
+    assert spearman(torch.tensor([1.0, 2.0, 3.0, 4.0]), torch.tensor([10.0, 20.0, 25.0, 100.0])) == pytest.approx(1.0)
+    assert spearman(torch.tensor([1.0, 2.0, 3.0]), torch.tensor([3.0, 2.0, 1.0])) == pytest.approx(-1.0)
+
+
+# ---------------------------------------------------------------------------------------------------- learning
+def tiny_critic(state_dim: int, seed: int = 0) -> Critic:
+    torch.manual_seed(seed)
+    return Critic(CriticConfig(state_dim=state_dim, encoder_hidden_dim=1, future_len=5, hidden_dim=64,
+                               action_origin=[0.0, 0.0, 0.0, 0.0]))
+
+
+def templates(k: int) -> torch.Tensor:
+    """k distinct constant 'trajectories' [k, 5, 4]."""
+    return torch.stack([torch.full((5, 4), 0.5 * (j - (k - 1) / 2)) for j in range(k)])
+
+
+def fit(learner: ImplicitQLearning, data: dict, steps: int, batch: int, seed: int = 0) -> None:
+    g = torch.Generator().manual_seed(seed)
+    n = len(data["reward"])
+    for _ in range(steps):
+        idx = torch.randint(n, (batch,), generator=g)
+        learner.train_step({k: v[idx] for k, v in data.items()})
+
+
+def test_iql_ranks_actions_of_a_contextual_bandit():
+    """One-step problem (done = 1): r(s, a_j) = j/3 when s₀ > 0, else 1 − j/3; Q must rank the actions by reward."""
+    g = torch.Generator().manual_seed(0)
+    A = templates(4)
+    n = 2048
+    s = torch.randn(n, 4, generator=g)
+    j = torch.randint(4, (n,), generator=g)
+    r = torch.where(s[:, 0] > 0, j / 3, 1 - j / 3)
+    data = {"state": s, "action": A[j], "reward": r, "next_state": s, "done": torch.ones(n, dtype=torch.bool)}
+    learner = ImplicitQLearning(tiny_critic(4), IQLConfig(lr=1e-3, polyak=0.05, gamma=0.9))
+    fit(learner, data, steps=400, batch=128)
+    critic = learner.frozen_critic()
+    s_test = torch.randn(256, 4, generator=g)
+    q = critic.q(s_test, A.expand(256, 4, 5, 4))  # [256, 4]
+    best = torch.where(s_test[:, 0] > 0, 3, 0)
+    assert (q.argmax(1) == best).float().mean() >= 0.95
+    r_test = torch.where(s_test[:, :1] > 0, torch.arange(4) / 3, 1 - torch.arange(4) / 3)
+    assert spearman(q.flatten(), r_test.flatten()) > 0.8
+
+
+def test_iql_value_converges_to_the_expectile_on_a_chain():
+    """Chain s₀ → s₁ → s₂ → s₃ (terminal), both actions in the data at every state, r = 1 for a₁ and 0 for a₀.
+    V(s) is the τ-expectile of {Q(s, a₀), Q(s, a₁)} = τ + γ V(s'), so V(s_k) = τ (1 − γ^{4−k}) / (1 − γ)."""
+    tau, gamma, n = 0.7, 0.9, 4
+    eye = torch.eye(n)
+    A = templates(2)
+    rows = [(k, a) for k in range(n) for a in range(2)] * 64
+    k = torch.tensor([row[0] for row in rows])
+    a = torch.tensor([row[1] for row in rows])
+    data = {"state": eye[k], "action": A[a], "reward": a.float(), "next_state": eye[torch.clamp(k + 1, max=n - 1)],
+            "done": k == n - 1}
+    learner = ImplicitQLearning(tiny_critic(n, seed=1), IQLConfig(lr=2e-3, polyak=0.05, gamma=gamma,
+                                                                  expectile=tau))
+    fit(learner, data, steps=1200, batch=64)
+    v = learner.frozen_critic().v(eye)
+    expected = torch.tensor([tau * (1 - gamma ** (n - i)) / (1 - gamma) for i in range(n)])
+    torch.testing.assert_close(v, expected, atol=0.08, rtol=0.0)
+    assert v[-1].item() > 0.6  # the expectile, not the mean (0.5) over the two actions
+
+
+# ---------------------------------------------------------------------------------------------------- end to end
+HIDDEN = 8
+
+
+def write_synthetic_buffer(folder, scenarios: int = 6, per_scenario: int = 40, seed: int = 0) -> None:
+    """A buffer folder in the on-disk format with a reward that depends on the action (its mean forward offset)."""
+    g = torch.Generator().manual_seed(seed)
+    ds = critic_state_dim(HIDDEN)
+    shards = []
+    for i in range(scenarios):
+        n = per_scenario
+        state = torch.randn(n, ds, generator=g)
+        action = 0.3 * torch.randn(n, 80, 4, generator=g)
+        reward = torch.sigmoid(4 * action[:, :, 0].mean(1) + 0.5 * state[:, 0])
+        shard = {"format": SHARD_FORMAT, "format_version": FORMAT_VERSION, "shard": i,
+                 "scenario_tokens": [f"tok{i}"], "state": state.half(), "next_state": torch.roll(state, -1, 0).half(),
+                 "action": action, "action_m": torch.zeros(n, 80, 3), "reward": reward,
+                 "subscores": torch.zeros(n, len(SUBSCORES)), "done": torch.arange(n) == n - 1,
+                 "source": (torch.arange(n) % len(SOURCES)).to(torch.int8), "scenario": torch.zeros(n, dtype=torch.int32),
+                 "iteration": torch.arange(n, dtype=torch.int32)}
+        _atomic_save(shard, folder / "shards" / f"shard_{i:05d}.pt")
+        shards.append([f"tok{i}"])
+    manifest = {"format": "rapid-replay-buffer", "format_version": 1, "config": {}, "shards": shards,
+                "state_dim": ds, "encoder_hidden_dim": HIDDEN,
+                "state_normalizer_ego": {"mean": [10.0, 0.0, 0.0, 0.0], "std": [20.0, 20.0, 1.0, 1.0]}}
+    (folder / "buffer.json").write_text(json.dumps(manifest))
+
+
+def test_train_critic_writes_a_loadable_critic_and_resumes_exactly(tmp_path):
+    buf = tmp_path / "buffer"
+    write_synthetic_buffer(buf)
+    common = dict(buffer=str(buf), batch_size=64, hidden_dim=32, eval_every=20, save_every=20, log_every=10,
+                  held_out_fraction=0.34)
+    straight = train_critic(IQLConfig(out=str(tmp_path / "a"), steps=60, **common), progress=False)
+    train_critic(IQLConfig(out=str(tmp_path / "b"), steps=40, **common), progress=False)
+    resumed = train_critic(IQLConfig(out=str(tmp_path / "b"), steps=60, **common), progress=False)
+    assert straight["steps"] == resumed["steps"] == 60
+    ca, cb = load_critic(tmp_path / "a" / "critic.pt"), load_critic(tmp_path / "b" / "critic.pt")
+    for (name, pa), pb in zip(ca.state_dict().items(), cb.state_dict().values()):
+        torch.testing.assert_close(pa, pb, rtol=0, atol=0, msg=f"parameter {name} differs after resuming")
+    assert ca.config.state_dim == critic_state_dim(HIDDEN)
+    assert ca.config.action_origin == [-0.5, 0.0, 1.0, 0.0]
+    assert ca.metadata["iql_config"]["gamma"] == IQLConfig().gamma
+    assert straight["held_out_transitions"] == 2 * 40 and straight["train_transitions"] == 4 * 40
+    assert "spearman_q_r" in straight["held_out"]
+    assert (tmp_path / "a" / "losses.png").stat().st_size > 0
+    metrics = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    assert len(metrics["history"]["step"]) == 6 and metrics["history"]["step"][-1] == 60
+    # a different configuration in the same folder is refused
+    with pytest.raises(RuntimeError, match="another configuration"):
+        train_critic(IQLConfig(out=str(tmp_path / "b"), steps=80, **{**common, "batch_size": 32}), progress=False)

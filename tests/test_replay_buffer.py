@@ -1,0 +1,209 @@
+"""Stage 1 replay buffer on the official_features data (split mini) with a tiny untrained teacher: shapes, rewards
+equal to `score()` on the same scene and action, stored states equal to the encoder summary, balance, resume,
+worker-count independence and refusal of non-finite shards."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import OFFICIAL_FEATURES, require_path
+from rapid_planner.training.replay_buffer import (SOURCES, SUBSCORES, BufferConfig, ReplayBufferError, build_buffer,
+                                                  load_buffer, normalize_plan, read_shard, shard_path, to_ego_frame,
+                                                  to_global_frame)
+
+DATA = OFFICIAL_FEATURES / "data"
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def teacher_path(tmp_path_factory):
+    from rapid_planner.models.diffusion_planner.config import DiffusionPlannerConfig
+    from rapid_planner.teacher import Teacher
+
+    path = tmp_path_factory.mktemp("teacher") / "teacher.pt"
+    Teacher.untrained(DiffusionPlannerConfig.tiny(), seed=0).save(path)
+    return path
+
+
+def config(out, teacher, **kw) -> BufferConfig:
+    require_path(DATA)
+    base = dict(data_root=str(DATA), maps_root=str(DATA / "maps"), split="mini", teacher=str(teacher), out=str(out),
+                max_scenarios=2, step_stride=12, sim_duration_s=3.0, seed=0)
+    return BufferConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory, teacher_path):
+    """A two-scenario buffer with both sources."""
+    cfg = config(tmp_path_factory.mktemp("buffer") / "buf", teacher_path)
+    summary = build_buffer(cfg, progress=False)
+    return cfg, summary, load_buffer(cfg.out)
+
+
+def test_shapes_balance_and_outputs(built):
+    cfg, summary, buf = built
+    from rapid_planner.models.critic import critic_state_dim
+
+    n = len(buf)
+    assert n == summary["transitions"] > 0
+    assert buf.state.shape == buf.next_state.shape == (n, critic_state_dim(32))
+    assert buf.state.dtype == torch.float16
+    assert buf.action.shape == (n, 80, 4) and buf.reward.shape == (n,)
+    assert buf.subscores.shape == (n, len(SUBSCORES))
+    counts = [int((buf.source == i).sum()) for i in range(len(SOURCES))]
+    assert counts[0] == counts[1] > 0  # balanced 50/50
+    for sid in range(2):  # per scenario as well
+        m = buf.scenario == sid
+        assert int((buf.source[m] == 0).sum()) == int((buf.source[m] == 1).sum())
+    assert len(buf.scenario_tokens) == 2
+    assert (buf.reward >= 0).all() and (buf.reward <= 1).all()
+    cfg_path = Path(cfg.out)
+    assert (cfg_path / "rewards.png").stat().st_size > 0
+    summary_file = json.loads((cfg_path / "summary.json").read_text())
+    assert set(summary_file["per_source"]) == set(SOURCES)
+    assert summary_file["bytes_per_transition"] > 0
+
+
+def test_log_rewards_equal_the_scorer_and_are_high(built, teacher_path):
+    from rapid_planner.data.scene_builder import NuPlanDataset, SceneBuilderConfig
+    from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features_batch, to_torch
+    from rapid_planner.models.critic import critic_state
+    from rapid_planner.scoring.pdm_scorer import score
+    from rapid_planner.teacher import Teacher
+
+    cfg, _, buf = built
+    ds = NuPlanDataset(cfg.data_root, cfg.maps_root, split="mini",
+                       config=SceneBuilderConfig(future_horizon_s=8.0, future_samples=80))
+    teacher = Teacher.from_checkpoint(teacher_path)
+    log_rows = torch.nonzero(buf.source == 0).flatten()
+    shard = read_shard(shard_path(cfg.out, 0))
+    for row in log_rows[:3].tolist():
+        token = buf.scenario_tokens[int(buf.scenario[row])]
+        scene = ds.build_scene(token, int(buf.iteration[row]))
+        origin = scene.ego.rear_axle[-1]
+        expert = scene.ego_future.rear_axle[:80]
+        # the stored action is the log's future, in the ego frame, metres and normalised
+        local = int(torch.nonzero((shard["source"] == 0) & (shard["iteration"] == buf.iteration[row])
+                                  & (shard["scenario"] == buf.scenario[row])).flatten()[0])
+        np.testing.assert_allclose(shard["action_m"][local].numpy(), to_ego_frame(expert, origin), atol=1e-4)
+        np.testing.assert_allclose(buf.action[row].numpy(), normalize_plan(to_ego_frame(expert, origin),
+                                                                            teacher.state_normalizer), atol=1e-5)
+        # the reward is score() of that scene and action
+        r = score(scene, torch.as_tensor(expert[None]))
+        assert buf.reward[row].item() == pytest.approx(float(r.total[0]), abs=1e-6)
+        assert buf.subscores[row, SUBSCORES.index("ttc")].item() == pytest.approx(float(r.ttc[0]), abs=1e-6)
+        # the stored state is the critic summary of the frozen encoder on that scene (float16 storage)
+        fc = FeatureConfig.from_model_config(teacher.config)
+        s = critic_state(teacher.encode(teacher.normalize(to_torch(build_features_batch([scene], fc)))))[0]
+        torch.testing.assert_close(buf.state[row].float(), s, atol=2e-2, rtol=2e-3)
+    log_r = buf.reward[buf.source == 0]
+    assert log_r.median() > 0.9  # the log is an expert
+    assert log_r.mean() > 0.8
+
+
+def test_teacher_rewards_equal_the_scorer_on_the_simulated_scene(built):
+    cfg, _, buf = built
+    rows = torch.nonzero(buf.source == 1).flatten()
+    # teacher transitions start at iteration 0 of the rollout, with s' the next simulated step (not done)
+    assert int(buf.iteration[rows].min()) == 0
+    assert not bool(buf.done[rows[:-1]].any()) or bool(buf.done[rows].sum() <= 2)
+    # a rebuilt rollout gives the same plan and reward (seeded teacher noise)
+    from rapid_planner.scoring.pdm_scorer import score
+    from rapid_planner.training.replay_buffer import _ShardBuilder
+
+    builder = _ShardBuilder(cfg)
+    scenes, plans, _ = builder.teacher_steps(builder.dataset.scenario(buf.scenario_tokens[0]),
+                                             torch.Generator().manual_seed(cfg.seed * 1_000_003 + 0))
+    shard = read_shard(shard_path(cfg.out, 0))
+    m = torch.nonzero(shard["source"] == 1).flatten()
+    k = int(shard["iteration"][m[1]])
+    step = [i for i, s in enumerate(scenes) if s.iteration == k][0]
+    r = score(scenes[step], torch.as_tensor(plans[step][None]))
+    assert shard["reward"][m[1]].item() == pytest.approx(float(r.total[0]), abs=1e-6)
+    origin = scenes[step].ego.rear_axle[-1]
+    np.testing.assert_allclose(to_global_frame(shard["action_m"][m[1]].double().numpy(), origin), plans[step],
+                               atol=1e-3)
+
+
+def test_done_only_at_the_end_of_each_trajectory(built):
+    _, _, buf = built
+    for sid in range(2):
+        for src in range(2):
+            m = (buf.scenario == sid) & (buf.source == src)
+            its = buf.iteration[m]
+            done = buf.done[m]
+            assert not done[its < its.max()].any()
+    # s' = s exactly where done
+    d = buf.done
+    if d.any():
+        assert torch.equal(buf.state[d], buf.next_state[d])
+    assert not torch.equal(buf.state[~d], buf.next_state[~d])
+
+
+def test_resume_skips_finished_shards_and_rebuilds_identically(tmp_path, built, teacher_path):
+    cfg, _, buf = built
+    out = tmp_path / "copy"
+    shutil.copytree(cfg.out, out)
+    cfg2 = config(out, teacher_path)
+    first = shard_path(out, 0)
+    mtime = first.stat().st_mtime_ns
+    shard_path(out, 1).unlink()
+    summary = build_buffer(cfg2, progress=False)
+    assert first.stat().st_mtime_ns == mtime  # untouched
+    assert summary["built_now"] == int((buf.scenario == 1).sum())  # only the missing shard
+    again = load_buffer(out)
+    for key in ("reward", "action", "state", "next_state", "done", "source", "iteration"):
+        assert torch.equal(getattr(again, key), getattr(buf, key)), key
+    with pytest.raises(ReplayBufferError, match="another configuration"):
+        build_buffer(config(out, teacher_path, step_stride=5), progress=False)
+
+
+def test_non_finite_shards_are_refused_naming_the_shard(tmp_path, built):
+    cfg, _, _ = built
+    for key in ("reward", "state"):
+        out = tmp_path / key
+        shutil.copytree(cfg.out, out)
+        path = shard_path(out, 1)
+        shard = torch.load(path, weights_only=True)
+        shard[key][0] = float("nan")
+        torch.save(shard, path)
+        with pytest.raises(ReplayBufferError, match=rf"shard_00001\.pt.*non-finite.*'{key}'"):
+            load_buffer(out)
+
+
+def test_missing_shard_and_folder_errors(tmp_path, built):
+    cfg, _, _ = built
+    with pytest.raises(ReplayBufferError, match="no buffer.json"):
+        load_buffer(tmp_path)
+    out = tmp_path / "partial"
+    shutil.copytree(cfg.out, out)
+    shard_path(out, 0).unlink()
+    with pytest.raises(ReplayBufferError, match=r"shard_00000\.pt: shard missing"):
+        load_buffer(out)
+
+
+def test_two_workers_and_the_cli_give_the_same_log_buffer(tmp_path, teacher_path):
+    from rapid_planner.cli import main
+
+    kw = dict(sources=("log",), step_stride=50)
+    build_buffer(config(tmp_path / "one", teacher_path, **kw), progress=False)
+    assert main(["build-buffer", "--data-root", str(DATA), "--maps-root", str(DATA / "maps"), "--split", "mini",
+                 "--teacher", str(teacher_path), "--out", str(tmp_path / "two"), "--sources", "log",
+                 "--max-scenarios", "2", "--step-stride", "50", "--sim-duration", "3", "--workers", "2",
+                 "--quiet"]) == 0
+    a, b = load_buffer(tmp_path / "one"), load_buffer(tmp_path / "two")
+    assert len(a) > 0 and set(a.source.tolist()) == {0}
+    for key in ("reward", "action", "state", "next_state", "done", "iteration"):
+        assert torch.equal(getattr(a, key), getattr(b, key)), key
