@@ -24,7 +24,8 @@ Continuous-time sibling (`student="scm"`, supplementary "Continuous-Time Student
     L = w_q L_Q + w_cons L_sCM + w_diff L_diff
 
 Data: every sample of a `FeatureCache` (or any map-style dataset of the same dicts) holds the raw features and the
-future targets; `future_targets` documents the accepted keys. The critic is optional (no critic: w_q has no effect).
+future targets (the cache's "future" [P, F, 4]: ego + neighbour slots, ego frame; `future_targets` documents the
+accepted keys). The critic is optional (no critic: w_q has no effect).
 
 Everything is seeded: the data order and every noise draw of step k derive from (seed, k), so a run resumed from
 `last.pt` (written atomically every `save_every` steps) continues exactly as if never stopped.
@@ -192,7 +193,7 @@ def scm_tangent(student: ConsistencyStudent, x: Tensor, t: Tensor, v: Tensor, ct
 # ---------------------------------------------------------------------------------------------- data
 EGO_TARGET_KEYS = ("ego_agent_future", "ego_future")  # [B, F, 3 | 4] ego future (x, y, heading | cos, sin)
 NEIGHBOR_TARGET_KEYS = ("neighbor_agents_future", "neighbors_future", "neighbor_future")  # [B, A, F, 3 | 4]
-JOINT_TARGET_KEYS = ("target", "future", "joint_future")  # [B, P, F, 4] ego + predicted neighbours
+JOINT_TARGET_KEYS = ("future", "target", "joint_future")  # [B, P, F, 4] ego + predicted neighbours
 
 
 def _as_cos_sin(x: Tensor, key: str) -> Tensor:
@@ -550,9 +551,13 @@ def distill(config: DistillConfig, dataset: Optional[Any] = None, teacher: Optio
         meta = {**state["metadata"], "history": history, "logged_steps": logged_steps, **teacher_info}
         save_checkpoint(last, state["models"], cfg.to_dict(), None, meta, kind=TRAINING_KIND)
 
-    loader = torch.utils.data.DataLoader(
-        dataset, batch_sampler=StepBatches(len(dataset), cfg.batch_size, cfg.seed, trainer.step_count, cfg.steps),
-        collate_fn=collate, num_workers=cfg.num_workers)
+    batches = StepBatches(len(dataset), cfg.batch_size, cfg.seed, trainer.step_count, cfg.steps)
+    if hasattr(dataset, "batch") and cfg.num_workers == 0:  # FeatureCache: gather whole batches from its shards
+        keys = tuple(k for k in FEATURE_KEYS + ("future",) if k in dataset[0])
+        loader: Any = (dataset.batch(indices, keys) for indices in batches)
+    else:
+        loader = torch.utils.data.DataLoader(dataset, batch_sampler=batches, collate_fn=collate,
+                                             num_workers=cfg.num_workers)
     bar = tqdm(total=cfg.steps, initial=trainer.step_count, desc=f"distill ({cfg.student})", unit="step",
                disable=not cfg.progress)
     pending: Dict[str, List[Tensor]] = {}
