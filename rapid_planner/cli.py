@@ -14,6 +14,7 @@ from typing import List, Optional
 COMMAND_MODULES: List[str] = [
     "rapid_planner.data.synthetic.generate",
     "rapid_planner.training.feature_cache",
+    "rapid_planner.training.teacher_training",
     "rapid_planner.training.replay_buffer",
     "rapid_planner.training.iql",
     "rapid_planner.sim.simulate",

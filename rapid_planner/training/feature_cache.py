@@ -37,11 +37,10 @@ import argparse
 import dataclasses
 import json
 import os
-import sys
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from multiprocessing import get_all_start_methods, get_context
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
@@ -619,6 +618,22 @@ class FeatureCache(Dataset):
 
 
 # ---------------------------------------------------------------------------------------------------- CLI
+def _command_line(args: argparse.Namespace) -> str:
+    """The `rapid cache-features` command of these arguments (every option spelled out)."""
+    parts = ["rapid", "cache-features"]
+    for key, value in vars(args).items():
+        if key in ("func", "command") or value is None or value is False:
+            continue
+        flag = "--" + key.replace("_", "-")
+        if value is True:
+            parts.append(flag)
+        elif isinstance(value, list):
+            parts += [flag, *map(str, value)] if value else []
+        else:
+            parts += [flag, str(value)]
+    return " ".join(parts)
+
+
 def _cli(args: argparse.Namespace) -> int:
     from rapid_planner.data.scenarios import ScenarioFilter
 
@@ -629,7 +644,7 @@ def _cli(args: argparse.Namespace) -> int:
         flt = ScenarioFilter(limit_total_scenarios=args.limit_scenarios or None,
                              scenario_types=args.scenario_types or None, scenario_tokens=args.scenario_tokens or None)
     manifest = build_cache(args.data_root, args.maps_root, args.split, args.out, config, scenario_filter=flt,
-                           progress=not args.quiet, force=args.force, command=" ".join(sys.argv))
+                           progress=not args.quiet, force=args.force, command=_command_line(args))
     c = manifest["counts"]
     rate = manifest.get("steps_per_s")
     print(f"{args.out}: {c['steps']} steps in {len(manifest['plan']['shards'])} shards from {c['scenarios']} "
