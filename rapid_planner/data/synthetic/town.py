@@ -271,7 +271,7 @@ class Town:
             for a in j.arms:
                 if (a + 1) % 4 in j.arms:
                     diag = ARM_VECTORS[a] + ARM_VECTORS[(a + 1) % 4]
-                    p0, p1 = j.centre + ROAD_HALF_WIDTH * diag, j.centre + (h + 8.0) * diag
+                    p0, p1 = j.centre + ROAD_HALF_WIDTH * diag, j.centre + (h + 14.0) * diag
                     lo, hi = np.minimum(p0, p1), np.maximum(p0, p1)
                     self.generic_areas.append(Area(self._fid(), np.array(
                         [[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]], [lo[0], lo[1]]])))
