@@ -8,7 +8,15 @@ import torch
 from rapid_planner.deploy import DeployConfig, RAPiDPolicy
 from rapid_planner.models.critic import Critic, CriticConfig, save_critic
 from rapid_planner.models.student import ConsistencyStudent, save_student
-from student_helpers import LinearCritic, perturbed_teacher, raw_batch
+from student_helpers import LinearCritic, perturbed_teacher, raw_batch, sparse_raw_batch
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
 
 
 @pytest.fixture(scope="module")
@@ -71,12 +79,12 @@ def test_critic_selection_picks_the_argmax(parts):
 
 
 def test_random_and_none_selection(parts):
-    out = policy(parts, num_candidates=8, selection="random").plan(raw_batch(4))
+    out = policy(parts, num_candidates=8, selection="random").plan(sparse_raw_batch(4))
     assert out.q is None and out.index.shape == (4,) and bool(((out.index >= 0) & (out.index < 8)).all())
-    indices = {tuple(policy(parts, num_candidates=8, selection="random", seed=s).plan(raw_batch(4)).index.tolist())
+    indices = {tuple(policy(parts, num_candidates=8, selection="random", seed=s).plan(sparse_raw_batch(4)).index.tolist())
                for s in range(6)}
     assert len(indices) > 1  # the pick depends on the seed
-    single = policy(parts, num_candidates=8, selection="none").plan(raw_batch(2))
+    single = policy(parts, num_candidates=8, selection="none").plan(sparse_raw_batch(2))
     assert single.candidates.shape == (2, 1, 80, 4) and single.q is None and single.index.tolist() == [0, 0]
     teacher, student, _ = parts
     with pytest.raises(ValueError, match="needs a critic"):
@@ -85,7 +93,7 @@ def test_random_and_none_selection(parts):
 
 
 def test_same_seed_same_plan(parts):
-    raw = raw_batch(2)
+    raw = sparse_raw_batch(2)
     a = policy(parts, seed=3).plan(raw)
     b = policy(parts, seed=3).plan(raw)
     c = policy(parts, seed=4).plan(raw)
@@ -126,3 +134,11 @@ def test_from_checkpoints(parts, tmp_path):
     assert out.q.shape == (2, 4) and torch.equal(out.index, out.q.argmax(-1))
     direct = RAPiDPolicy(teacher, student, critic, DeployConfig(num_candidates=4, seed=1)).plan(raw_batch(2))
     torch.testing.assert_close(out.ego_plan, direct.ego_plan)
+
+
+def test_scm_student_deploys_through_the_same_sampler(parts):
+    teacher, _, critic = parts
+    scm = ConsistencyStudent.from_teacher(teacher, "scm")
+    out = RAPiDPolicy(teacher, scm, critic, DeployConfig(num_candidates=4)).plan(raw_batch(2))
+    assert out.candidates.shape == (2, 4, 80, 4) and bool(torch.isfinite(out.ego_plan).all())
+    assert torch.equal(out.index, out.q.argmax(-1))

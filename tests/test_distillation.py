@@ -310,6 +310,18 @@ def test_two_mode_distillation_approaches_the_teacher():
     assert near1 < 0.6 * near0, (near0, near1)
     assert 0.15 < plus < 0.85, plus  # both modes
 
+    # critic best-of-K picks the rewarded mode (+m); a random pick does not prefer it
+    from rapid_planner.deploy import DeployConfig, RAPiDPolicy
+
+    scenes8 = {k: v[:8] for k, v in scenes.items()}
+    best = RAPiDPolicy(teacher, student, LinearCritic(m), DeployConfig(num_candidates=32, seed=1)).plan(scenes8)
+    chosen = best.candidates[torch.arange(8), best.index]
+    assert bool(((chosen - m).pow(2).sum((-1, -2)) < (chosen + m).pow(2).sum((-1, -2))).all())
+    rand = RAPiDPolicy(teacher, student, None, DeployConfig(num_candidates=32, seed=1, selection="random"))
+    picked = rand.plan(scenes8)
+    picked = picked.candidates[torch.arange(8), picked.index]
+    assert not bool(((picked - m).pow(2).sum((-1, -2)) < (picked + m).pow(2).sum((-1, -2))).all())
+
 
 # ---------------------------------------------------------------------------------------------- the command
 def test_distill_writes_files_and_resumes_exactly(tmp_path):
