@@ -28,6 +28,7 @@ BENCH_MODULES: List[str] = [
     "rapid_planner.benchmarks.data",
     "rapid_planner.benchmarks.scorer",
     "rapid_planner.benchmarks.rapid",
+    "rapid_planner.benchmarks.simulate",
 ]
 
 

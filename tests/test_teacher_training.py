@@ -166,7 +166,7 @@ def test_loss_decreases_on_a_tiny_overfit_set(cache_dir):
 
 def _config(**overrides) -> TeacherTrainConfig:
     base = dict(model="tiny", epochs=2, batch_size=16, warmup_epochs=0.5, log_every=1, val_samples=8,
-                val_batch_size=8, seed=7, num_threads=1)
+                val_batch_size=8, seed=7, num_threads=1, val_every_steps=3, ema_warmup=True)
     return TeacherTrainConfig(**{**base, **overrides})
 
 
@@ -184,7 +184,7 @@ def test_resume_is_bit_identical_and_the_teacher_loads_strictly(cache_dir, tmp_p
     rc = main(["train-teacher", "--cache", str(cache_dir), "--val-cache", str(cache_dir), "--out", str(straight),
                "--model", "tiny", "--epochs", "2", "--batch-size", "16", "--warmup-epochs", "0.5",
                "--log-every", "1", "--val-samples", "8", "--val-batch-size", "8", "--seed", "7",
-               "--num-threads", "1", "--quiet"])
+               "--num-threads", "1", "--val-every-steps", "3", "--ema-warmup", "--quiet"])
     assert rc == 0
     first = train_teacher(_config(max_steps=3), cache_dir, split, val_cache_dir=cache_dir, progress=False)
     assert not first.finished and first.global_step == 3
@@ -216,6 +216,8 @@ def test_resume_is_bit_identical_and_the_teacher_loads_strictly(cache_dir, tmp_p
     assert meta["final"]["val_ade"] > 0
     history = json.loads((straight / "history.json").read_text())
     assert [e["epoch"] for e in history["epochs"]] == [1, 2] and (straight / "loss_curve.png").stat().st_size > 0
+    assert [e["step"] for e in history["evals"]] == [2, 3, 4]  # epoch ends and every third step
+    assert "--ema-warmup" in meta["command"] and "--val-every-steps 3" in meta["command"]
     plan = teacher.plan({k: v for k, v in FeatureCache(cache_dir).batch([0]).items() if k in FEATURE_KEYS})
     assert plan.shape == (1, TINY.future_len, 3) and torch.isfinite(plan).all()
 

@@ -70,6 +70,7 @@ class TeacherTrainConfig:
     warmup_epochs: float = 1.0  # linear warm-up from 0.1 x lr over this many epochs (official: 5 of 500)
     lr_schedule: str = "cosine"  # after warm-up: "cosine" decay to 0, or "constant" (what the official code does)
     ema_decay: float = 0.999  # EMA of the weights, updated every step; the saved teacher holds the EMA weights
+    ema_warmup: bool = False  # decay min(ema_decay, (1 + n) / (10 + n)) at step n, for short runs (official: off)
     grad_clip: float = 5.0  # maximum global gradient norm
     alpha_planning_loss: float = 1.0  # weight of the ego loss (the neighbour loss has weight 1)
     augment: bool = True  # the state-perturbation augmentation
@@ -83,6 +84,7 @@ class TeacherTrainConfig:
     val_samples: int = 256  # validation steps scored each evaluation (ego ADE / FDE, loss); 0: none
     val_batch_size: int = 64  # batch of the validation sampling
     val_every: int = 1  # epochs between validations (the last epoch is always validated)
+    val_every_steps: int = 0  # also validate every this many optimiser steps (0: only at epoch ends)
     export: str = "ema"  # weights written to teacher.pt: "ema" or "model" (the raw optimised weights)
     resume: bool = True  # continue from out_dir/last.pt when it exists
 
@@ -97,7 +99,8 @@ class TeacherTrainConfig:
 
 # Fields that may differ when a run is continued from last.pt (everything else must match).
 RESUMABLE_FIELDS = frozenset({"epochs", "device", "num_threads", "max_steps", "max_minutes", "log_every",
-                              "val_samples", "val_batch_size", "val_every", "export", "resume"})
+                              "val_samples", "val_batch_size", "val_every", "val_every_steps", "export",
+                              "resume"})
 
 
 # ---------------------------------------------------------------------------------------------------- the objective
@@ -202,7 +205,7 @@ def plot_history(history: Mapping[str, List[Dict[str, Any]]], path: PathLike) ->
     import matplotlib.pyplot as plt
 
     steps = history.get("steps", [])
-    evals = [e for e in history.get("epochs", []) if e.get("val_ade") is not None]
+    evals = history.get("evals", [])
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     ax = axes[0]
     if steps:
@@ -325,7 +328,7 @@ def train_teacher(config: TeacherTrainConfig, cache_dir: PathLike, out_dir: Path
     augmentation = StatePerturbationConfig(probability=config.augment_probability)
 
     epoch, step_in_epoch, global_step = 0, 0, 0
-    history: Dict[str, List[Dict[str, Any]]] = {"steps": [], "epochs": []}
+    history: Dict[str, List[Dict[str, Any]]] = {"steps": [], "epochs": [], "evals": []}
     epoch_losses: List[float] = []  # train losses of the current epoch's logged steps
     last_path = out_dir / LAST_FILE
     if config.resume and last_path.is_file():
@@ -368,6 +371,17 @@ def train_teacher(config: TeacherTrainConfig, cache_dir: PathLike, out_dir: Path
         pending.clear()
         return means
 
+    def validate() -> Dict[str, Any]:
+        """Score the EMA weights on the val cache; the result goes onto the curve."""
+        result = {"step": global_step, "epoch": epoch + step_in_epoch / steps_per_epoch,
+                  **evaluate(ema, val_cache, observation_normalizer, state_normalizer, config.val_samples,
+                             config.val_batch_size, seed=config.seed, device=device)}
+        history.setdefault("evals", []).append(result)
+        bar.write(f"step {global_step} (epoch {result['epoch']:.2f}): val loss {result['val_loss']:.4f}, "
+                  f"val ego ADE {result['val_ade']:.2f} m, FDE {result['val_fde']:.2f} m")
+        plot_history(history, out_dir / CURVE_FILE)
+        return result
+
     bar = tqdm(total=total_steps, initial=global_step, unit="step", desc="train-teacher", disable=not progress,
                dynamic_ncols=True)
     run_steps = 0
@@ -394,7 +408,10 @@ def train_teacher(config: TeacherTrainConfig, cache_dir: PathLike, out_dir: Path
                 nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
                 optimizer.step()
                 scheduler.step()
-                ema_update(ema, model, config.ema_decay)
+                decay = config.ema_decay
+                if config.ema_warmup:
+                    decay = min(decay, (1.0 + global_step) / (10.0 + global_step))
+                ema_update(ema, model, decay)
                 global_step += 1
                 step_in_epoch += 1
                 run_steps += 1
@@ -403,6 +420,9 @@ def train_teacher(config: TeacherTrainConfig, cache_dir: PathLike, out_dir: Path
                     means = flush()
                     bar.set_postfix(loss=f"{means['loss']:.4f}", ego=f"{means['ego_planning_loss']:.4f}")
                 bar.update(1)
+                if val_cache is not None and config.val_every_steps and global_step % config.val_every_steps == 0 \
+                        and step_in_epoch < steps_per_epoch:
+                    validate()
             if step_in_epoch < steps_per_epoch:
                 break
             record: Dict[str, Any] = {"epoch": epoch + 1, "step": global_step,
@@ -410,11 +430,7 @@ def train_teacher(config: TeacherTrainConfig, cache_dir: PathLike, out_dir: Path
                                       "seconds": time.perf_counter() - t_start}
             epoch_losses = []
             if val_cache is not None and ((epoch + 1) % config.val_every == 0 or epoch + 1 == config.epochs):
-                record.update(evaluate(ema, val_cache, observation_normalizer, state_normalizer, config.val_samples,
-                                       config.val_batch_size, seed=config.seed, device=device))
-                bar.write(f"epoch {epoch + 1}: train loss {record['train_loss']:.4f}, val loss "
-                          f"{record['val_loss']:.4f}, val ego ADE {record['val_ade']:.2f} m, "
-                          f"FDE {record['val_fde']:.2f} m")
+                record.update({k: v for k, v in validate().items() if k.startswith("val_")})
             history["epochs"].append(record)
             epoch += 1
             step_in_epoch = 0
@@ -437,7 +453,7 @@ def train_teacher(config: TeacherTrainConfig, cache_dir: PathLike, out_dir: Path
     finished = epoch >= config.epochs
 
     exported = ema if config.export == "ema" else model
-    last_epoch = history["epochs"][-1] if history["epochs"] else {}
+    last_eval = history["evals"][-1] if history.get("evals") else {}
     manifest = cache.manifest
     metadata = {
         "stage": "teacher", "command": command or "", "seed": config.seed, "finished": finished,
@@ -447,7 +463,8 @@ def train_teacher(config: TeacherTrainConfig, cache_dir: PathLike, out_dir: Path
                  "data_root": manifest.get("data_root"), "counts": manifest.get("counts"),
                  "val_cache": str(val_cache.path) if val_cache is not None else None},
         "normalizers": "official args.json defaults" if init is None else f"from {config.init_checkpoint}",
-        "final": {k: v for k, v in last_epoch.items() if k != "seconds"},
+        "final": {"train_loss": history["steps"][-1]["loss"] if history["steps"] else None,
+                  **{k: v for k, v in last_eval.items() if k.startswith("val_") or k == "step"}},
         "torch": torch.__version__,
     }
     teacher = Teacher(copy.deepcopy(exported).cpu(), observation_normalizer, state_normalizer, "cpu",
@@ -493,7 +510,7 @@ def _cli(args: argparse.Namespace) -> int:
     config = TeacherTrainConfig(**{k: v for k, v in vars(args).items() if k in fields})
     result = train_teacher(config, args.cache, args.out, val_cache_dir=args.val_cache, progress=not args.quiet,
                            command=command_line(config, args.cache, args.out, args.val_cache))
-    last = result.history["epochs"][-1] if result.history.get("epochs") else {}
+    last = result.history["evals"][-1] if result.history.get("evals") else {}
     state = "finished" if result.finished else "stopped (rerun the command to continue)"
     print(f"{state} after {result.global_step} steps ({result.steps_per_s:.2f} steps/s this run); "
           f"teacher: {result.teacher_path}"
