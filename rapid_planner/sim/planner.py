@@ -132,7 +132,7 @@ class LogReplayPlanner(Planner):
     def __init__(self, num_poses: int = 16, horizon_s: float = 8.0) -> None:
         self.num_poses, self.horizon_s = int(num_poses), float(horizon_s)
         self._log: Optional[ScenarioLog] = None
-        self._last: Optional[np.ndarray] = None
+        self._last: Optional[Tuple[np.ndarray, np.ndarray]] = None  # (timestamps, poses) of the last log future
 
     def name(self) -> str:
         return "log_replay"
@@ -150,18 +150,15 @@ class LogReplayPlanner(Planner):
         if not 0 <= scene.iteration < len(log.iteration_frames):
             raise ValueError(f"iteration {scene.iteration} outside the scenario's {len(log.iteration_frames)}")
         frame = int(log.iteration_frames[scene.iteration])
-        interval_s = 0.05
-        step = int(round(self.horizon_s / self.num_poses / interval_s))
+        step = int(round(self.horizon_s / self.num_poses / 0.05))  # log rows between poses (20 Hz log)
         frames = frame + step * np.arange(0, self.num_poses + 1)
-        if frames[-1] >= len(log.rear_axle):  # the devkit keeps its previous trajectory when the log ends
-            if self._last is None:
-                raise ValueError(f"the log has no {self.horizon_s} s ego future after iteration {scene.iteration}")
-            return self._last
-        times = (log.timestamps_us[frames] - log.timestamps_us[frame]) * 1e-6
-        current_time = (int(scene.timestamp_us) - int(log.timestamps_us[frame])) * 1e-6
-        plan = interpolate_poses(times, log.rear_axle[frames], current_time + np.concatenate([[0.0], plan_times()]))
-        self._last = plan
-        return plan
+        if frames[-1] < len(log.rear_axle):
+            self._last = (log.timestamps_us[frames].astype(np.int64), log.rear_axle[frames].copy())
+        elif self._last is None:  # the devkit keeps its previous trajectory when the log ends
+            raise ValueError(f"the log has no {self.horizon_s} s ego future after iteration {scene.iteration}")
+        times_us, poses = self._last
+        query = (int(scene.timestamp_us) - int(times_us[0])) * 1e-6 + np.concatenate([[0.0], plan_times()])
+        return interpolate_poses((times_us - times_us[0]) * 1e-6, poses, query)  # held at its end
 
 
 # ------------------------------------------------------------------------------------------------ IDM planner
