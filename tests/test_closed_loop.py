@@ -363,3 +363,17 @@ def test_log_replay_scores_one_on_generated_data(tiny):
         metrics = scenario_metrics(result, tiny.map(result.map_name))
         assert all(getattr(metrics, k) == 1.0 for k in MULTIPLIERS), (scenario.token, metrics)
         assert metrics.score > 0.95
+
+
+def test_teacher_planner_runs_closed_loop(dataset, tagged):
+    from rapid_planner.models.diffusion_planner import DiffusionPlannerConfig
+    from rapid_planner.sim.planner import TeacherPlanner
+    from rapid_planner.teacher import Teacher
+
+    planner = TeacherPlanner(teacher=Teacher.untrained(DiffusionPlannerConfig.tiny(), seed=0))
+    result = run_scenario(dataset, tagged[0], planner, SimulationConfig(duration_s=0.5))
+    assert result.planner_name == "teacher" and result.plans.shape == (5, 80, 3)
+    assert np.isfinite(result.plans).all()
+    assert all(r["inference_ms"] > 0 and r["feature_ms"] > 0 for r in result.planner_reports)
+    # the plan is expressed around the ego: its first pose is near the current position
+    assert np.hypot(*(result.plans[:, 0, :2] - result.ego_states[:, :2]).T).max() < 50.0
