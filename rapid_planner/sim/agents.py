@@ -343,6 +343,8 @@ class IDMAgents:
             return
         # agents out of range are removed for good
         alive = np.nonzero(self.alive)[0]
+        if len(alive) == 0:
+            return
         centers = np.stack([self._pose(i) for i in alive])
         far = np.hypot(centers[:, 0] - ego_center[0], centers[:, 1] - ego_center[1]) > cfg.radius
         self.alive[alive[far]] = False
