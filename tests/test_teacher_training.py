@@ -226,3 +226,22 @@ def test_resume_with_another_configuration_is_refused(cache_dir, tmp_path):
     train_teacher(_config(epochs=1, max_steps=1, val_samples=0), cache_dir, tmp_path, progress=False)
     with pytest.raises(RuntimeError, match="learning_rate"):
         train_teacher(_config(epochs=1, val_samples=0, learning_rate=1e-3), cache_dir, tmp_path, progress=False)
+
+
+def test_training_starts_from_an_official_checkpoint(cache_dir, tmp_path):
+    fixture = require_path(DP_FIXTURES / "tiny")
+    official = tmp_path / "official"
+    official.mkdir()
+    (official / "args.json").write_text((fixture / "args.json").read_text())
+    weights = torch.load(fixture / "reference.pt", weights_only=True)["state_dict"]
+    prefixed = {f"module.{k}": v for k, v in weights.items()}  # the released layout: DDP keys, EMA + raw
+    torch.save({"ema_state_dict": prefixed, "model": prefixed}, official / "model.pth")
+
+    result = train_teacher(_config(init_checkpoint=str(official), epochs=1, max_steps=1, ema_decay=1.0,
+                                   ema_warmup=False, val_samples=0), cache_dir, tmp_path / "out", progress=False)
+    teacher = Teacher.from_checkpoint(result.teacher_path)
+    for k, v in teacher.model.state_dict().items():  # EMA with decay 1 keeps the initial (official) weights
+        assert torch.equal(v, weights[k]), k
+    args = json.loads((fixture / "args.json").read_text())
+    assert teacher.state_normalizer.to_dict() == StateNormalizer.from_dict(args["state_normalizer"]).to_dict()
+    assert str(official) in load_checkpoint(result.teacher_path).metadata["normalizers"]
