@@ -574,21 +574,22 @@ class FeatureCache(Dataset):
             raise IndexError(f"indices out of range for a cache of {n} steps")
         idx = idx % max(n, 1)
         shard_of = torch.from_numpy(np.searchsorted(self._offsets, idx.numpy(), side="right") - 1)
+        by_shard = torch.argsort(shard_of, stable=True)  # gather shard by shard, then restore the order
+        restore = torch.argsort(by_shard)
+        sorted_shards = shard_of[by_shard]
+        groups = []
+        for s in torch.unique_consecutive(sorted_shards).tolist():
+            rows = by_shard[sorted_shards == s]
+            groups.append((s, idx[rows] - int(self._offsets[s])))
         out = {}
         for key in keys:
-            parts, order = [], []
-            for s in torch.unique(shard_of).tolist():
-                sel = torch.nonzero(shard_of == s).reshape(-1)
-                parts.append(self._shards[s][key].index_select(0, idx[sel] - int(self._offsets[s])))
-                order.append(sel)
-            if not parts:
+            if not groups:
                 shape, dtype = self._expected_shapes()[key]
                 out[key] = torch.zeros((0,) + shape, dtype=dtype)
                 continue
-            gathered = torch.cat(parts)
-            result = torch.empty_like(gathered)
-            result[torch.cat(order)] = gathered
-            out[key] = result
+            parts = [self._shards[s][key].index_select(0, local) for s, local in groups]
+            gathered = parts[0] if len(parts) == 1 else torch.cat(parts)
+            out[key] = gathered.index_select(0, restore)
         return out
 
     def strings(self, index: int) -> Dict[str, str]:
