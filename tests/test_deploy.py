@@ -142,3 +142,15 @@ def test_scm_student_deploys_through_the_same_sampler(parts):
     out = RAPiDPolicy(teacher, scm, critic, DeployConfig(num_candidates=4)).plan(raw_batch(2))
     assert out.candidates.shape == (2, 4, 80, 4) and bool(torch.isfinite(out.ego_plan).all())
     assert torch.equal(out.index, out.q.argmax(-1))
+
+
+def test_bench_rapid_reports_every_stage_and_sweep():
+    from rapid_planner.benchmarks.rapid import run
+
+    lines = []
+    result = run("tiny", repeats=1, warmup=0, threads=1, nfe_sweep=(1, 2), k_sweep=(1, 4), print_fn=lines.append)
+    assert set(result["teacher"]) == {"normalize", "encoder", "sampler", "total"}
+    assert {"normalize", "encoder", "sampler", "critic", "total", "wall"} <= set(result["rapid"])
+    assert set(result["nfe_sampler_ms"]) == {1, 2} and set(result["k_sweep_ms"]) == {1, 4}
+    assert result["ratio_step"] == result["teacher"]["total"] / result["rapid"]["total"]
+    assert any("teacher / RAPiD" in line for line in lines) and "1 threads" in lines[0]

@@ -8,7 +8,8 @@ the encoder's worst case) and end with the ego plan in metres in the ego frame:
   calls on the ego token only -> critic Q̄ of the K candidates, argmax, ego plan (`RAPiDPolicy.plan`, K = 32, NFE = 2).
 Feature building from a `Scene` is the same for both and is measured by `rapid bench features`.
 
-Reported: medians (ms) of every stage and of the whole step, the teacher / RAPiD ratio of the whole step and of the
+The teacher and RAPiD steps are interleaved (teacher, RAPiD, teacher, …) so that background load on a shared machine
+hits both alike. Reported: medians (ms) of every stage and of the whole step, the teacher / RAPiD ratio of the whole step and of the
 decoder alone (teacher sampling vs RAPiD sampler), the decoder latency for NFE 1 / 2 / 4 / 8 (K = 32), and a K sweep
 (sampler + critic, NFE = 2). Weights are random unless checkpoints are given (latency does not depend on their values).
 """
@@ -18,7 +19,7 @@ import argparse
 import json
 import statistics
 import time
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import torch
 
@@ -33,49 +34,58 @@ def _sync(device: torch.device) -> Callable[[], None]:
     return torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
 
 
-def teacher_stages(teacher, raw, repeats: int, warmup: int) -> Dict[str, float]:
-    """Median ms of the teacher's normalise / encoder / sampler stages and of the whole step (`Teacher.plan` path)."""
-    dev = teacher.device
-    sync = _sync(dev)
-    noise = teacher.noise(1).to(dev)
-    times: Dict[str, List[float]] = {"normalize": [], "encoder": [], "sampler": [], "total": []}
+def teacher_step(teacher, raw, noise) -> Dict[str, float]:
+    """One teacher planning step (the `Teacher.plan` path) -> ms of normalise / encoder / sampler and the total."""
+    sync = _sync(teacher.device)
     with torch.inference_mode():
-        for i in range(warmup + repeats):
-            sync()
-            t0 = time.perf_counter()
-            inputs = teacher.normalize(raw)
-            sync()
-            t1 = time.perf_counter()
-            encoded = teacher.encode(inputs)
-            sync()
-            t2 = time.perf_counter()
-            ego = teacher.sample(inputs, noise=noise, encoded=encoded)["prediction"][:, 0]
-            plan = torch.cat([ego[..., :2], torch.atan2(ego[..., 3], ego[..., 2]).unsqueeze(-1)], dim=-1)
-            sync()
-            t3 = time.perf_counter()
-            del plan
-            if i >= warmup:
-                for name, (a, b) in {"normalize": (t0, t1), "encoder": (t1, t2), "sampler": (t2, t3),
-                                     "total": (t0, t3)}.items():
-                    times[name].append((b - a) * 1e3)
-    return {k: statistics.median(v) for k, v in times.items()}
+        sync()
+        t0 = time.perf_counter()
+        inputs = teacher.normalize(raw)
+        sync()
+        t1 = time.perf_counter()
+        encoded = teacher.encode(inputs)
+        sync()
+        t2 = time.perf_counter()
+        ego = teacher.sample(inputs, noise=noise, encoded=encoded)["prediction"][:, 0]
+        plan = torch.cat([ego[..., :2], torch.atan2(ego[..., 3], ego[..., 2]).unsqueeze(-1)], dim=-1)
+        sync()
+        t3 = time.perf_counter()
+    del plan
+    return {"normalize": (t1 - t0) * 1e3, "encoder": (t2 - t1) * 1e3, "sampler": (t3 - t2) * 1e3,
+            "total": (t3 - t0) * 1e3}
+
+
+def rapid_step(policy, raw) -> Dict[str, float]:
+    """One `RAPiDPolicy.plan` step -> its own (CUDA-safe) stage timings plus the wall time around the call."""
+    sync = _sync(policy.device)
+    sync()
+    t0 = time.perf_counter()
+    out = policy.plan(raw)
+    sync()
+    return {**out.timings, "wall": (time.perf_counter() - t0) * 1e3}
+
+
+def _medians(rows: List[Dict[str, float]]) -> Dict[str, float]:
+    return {k: statistics.median(r[k] for r in rows) for k in rows[0]}
+
+
+def side_by_side(teacher, policy, raw, repeats: int, warmup: int) -> Tuple[Dict[str, float], Dict[str, float]]:
+    """Teacher and RAPiD steps interleaved (teacher, RAPiD, teacher, …) so that background load hits both alike;
+    medians per stage of each."""
+    noise = teacher.noise(1).to(teacher.device)
+    t_rows, r_rows = [], []
+    for i in range(warmup + repeats):
+        t, r = teacher_step(teacher, raw, noise), rapid_step(policy, raw)
+        if i >= warmup:
+            t_rows.append(t)
+            r_rows.append(r)
+    return _medians(t_rows), _medians(r_rows)
 
 
 def rapid_stages(policy, raw, repeats: int, warmup: int) -> Dict[str, float]:
-    """Median ms of every stage of `RAPiDPolicy.plan` (its own CUDA-safe stage timer) and of the whole step."""
-    sync = _sync(policy.device)
-    times: Dict[str, List[float]] = {}
-    for i in range(warmup + repeats):
-        sync()
-        t0 = time.perf_counter()
-        out = policy.plan(raw)
-        sync()
-        wall = (time.perf_counter() - t0) * 1e3
-        if i >= warmup:
-            for k, v in out.timings.items():
-                times.setdefault(k, []).append(v)
-            times.setdefault("wall", []).append(wall)
-    return {k: statistics.median(v) for k, v in times.items()}
+    """Median ms of every stage of `RAPiDPolicy.plan` and of the whole step."""
+    rows = [rapid_step(policy, raw) for _ in range(warmup + repeats)][warmup:]
+    return _medians(rows)
 
 
 def build(config_name: str, device: str, teacher_path: Optional[str] = None, student_path: Optional[str] = None,
@@ -124,8 +134,7 @@ def run(config_name: str = "default", repeats: int = 20, warmup: int = 3, device
             return RAPiDPolicy(teacher, student, critic, DeployConfig(**{"num_candidates": num_candidates,
                                                                        "nfe": nfe, **over}))
 
-        t = teacher_stages(teacher, raw, repeats, warmup)
-        r = rapid_stages(policy(), raw, repeats, warmup)
+        t, r = side_by_side(teacher, policy(), raw, repeats, warmup)
         result: Dict[str, object] = {"device": where, "teacher": t, "rapid": r,
                                      "ratio_step": t["total"] / r["total"],
                                      "ratio_decoder": t["sampler"] / r["sampler"]}
