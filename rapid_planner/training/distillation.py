@@ -271,6 +271,9 @@ class Distiller:
         self.optimizer = torch.optim.AdamW(self.student.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.q_scale = RunningAbsMean(cfg.q_scale_momentum)
         self.step_count = 0
+        # TrigFlow times of the VP range [t_ε, T] (host floats, computed once: no sync per step)
+        bounds = trigflow_time(torch.tensor([cfg.t_eps, cfg.t_max], dtype=torch.float64), self.schedule).tolist()
+        self.scm_bounds: Tuple[float, float] = (bounds[0], bounds[1])
 
     # -------------------------------------------------------------- data
     @torch.no_grad()
@@ -345,10 +348,7 @@ class Distiller:
         """(L_sCM, L_diff, mean ||g||) of the TrigFlow student."""
         cfg = self.config
         b = a0.shape[0]
-        bounds = trigflow_time(torch.tensor([cfg.t_eps, cfg.t_max], dtype=torch.float64, device=self.device),
-                               self.schedule)
-        t = sample_scm_times(b, cfg.scm_p_mean, cfg.scm_p_std, float(bounds[0]), float(bounds[1]), g, self.device,
-                             torch.float64)
+        t = sample_scm_times(b, cfg.scm_p_mean, cfg.scm_p_std, *self.scm_bounds, g, self.device, torch.float64)
         z = torch.randn(a0.shape, generator=g, device=self.device, dtype=a0.dtype)
         cos, sin = torch.cos(t).to(a0.dtype)[:, None, None, None], torch.sin(t).to(a0.dtype)[:, None, None, None]
         x_t = cos * a0 + sin * z
