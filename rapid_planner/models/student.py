@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Optional, Tuple, Union
 
@@ -42,10 +41,10 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from rapid_planner.diffusion.schedule import DEFAULT_SCHEDULE, VPSchedule, append_dims
-from rapid_planner.models.diffusion_planner.config import STATE_DIM, DiffusionPlannerConfig
+from rapid_planner.models.diffusion_planner.config import (DIT_PREPROJ_HIDDEN, MLP_RATIO, STATE_DIM,
+                                                           DiffusionPlannerConfig)
 from rapid_planner.models.diffusion_planner.decoder import TimestepEmbedder
-from rapid_planner.models.diffusion_planner.config import DIT_PREPROJ_HIDDEN, MLP_RATIO
-from rapid_planner.models.diffusion_planner.layers import DiTBlock, FinalLayer, Mlp, modulate
+from rapid_planner.models.diffusion_planner.layers import DiTBlock, FinalLayer, Mlp
 
 STUDENT_KIND = "student"
 PARAMETERIZATIONS = ("discrete", "scm")
