@@ -23,7 +23,6 @@ import json
 import math
 import os
 import pickle
-import tempfile
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +31,7 @@ from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
 import torch
 import torch.nn as nn
 
+from rapid_planner.atomic_io import atomic_torch_save
 from rapid_planner.features.normalization import ObservationNormalizer, StateNormalizer
 from rapid_planner.models.diffusion_planner.config import DiffusionPlannerConfig
 
@@ -290,18 +290,7 @@ def save_checkpoint(path: PathLike, model: Union[nn.Module, Mapping[str, Union[n
         "normalizers": _normalizers_dict(normalizers),
         "metadata": _plain(dict(metadata or {}), "metadata"),
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_torch_save(payload, path)
     return path
 
 

@@ -11,7 +11,8 @@ import torch.nn as nn
 from rapid_planner.models.critic import Critic, CriticConfig, critic_state_dim, load_critic
 from rapid_planner.training.iql import (IQLConfig, ImplicitQLearning, asymmetric_l2_loss, polyak_update, spearman,
                                         td_loss, td_target, train_critic)
-from rapid_planner.training.replay_buffer import FORMAT_VERSION, SHARD_FORMAT, SOURCES, SUBSCORES, _atomic_save
+from rapid_planner.training.replay_buffer import FORMAT_VERSION, SHARD_FORMAT, SOURCES, SUBSCORES
+from rapid_planner.atomic_io import atomic_torch_save
 
 
 @pytest.fixture(autouse=True)
@@ -151,7 +152,7 @@ def write_synthetic_buffer(folder, scenarios: int = 6, per_scenario: int = 40, s
                  "subscores": torch.zeros(n, len(SUBSCORES)), "done": torch.arange(n) == n - 1,
                  "source": (torch.arange(n) % len(SOURCES)).to(torch.int8), "scenario": torch.zeros(n, dtype=torch.int32),
                  "iteration": torch.arange(n, dtype=torch.int32)}
-        _atomic_save(shard, folder / "shards" / f"shard_{i:05d}.pt")
+        atomic_torch_save(shard, folder / "shards" / f"shard_{i:05d}.pt")
         shards.append([f"tok{i}"])
     manifest = {"format": "rapid-replay-buffer", "format_version": 1, "config": {}, "shards": shards,
                 "state_dim": ds, "encoder_hidden_dim": HIDDEN,

@@ -37,7 +37,6 @@ import argparse
 import dataclasses
 import json
 import os
-import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -49,6 +48,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from rapid_planner.atomic_io import atomic_write
 from rapid_planner.data.scene import AgentType, Scene
 from rapid_planner.features.diffusion_planner_features import (
     FEATURE_KEYS,
@@ -308,23 +308,8 @@ def plan_shards(dataset: Any, config: CacheConfig, model_config: DiffusionPlanne
 
 
 # ---------------------------------------------------------------------------------------------------- building
-def _atomic_write(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _write_json(path: Path, obj: Any) -> None:
-    _atomic_write(path, lambda f: f.write(json.dumps(obj, indent=1, sort_keys=True).encode()))
+    atomic_write(path, lambda f: f.write(json.dumps(obj, indent=1, sort_keys=True).encode()))
 
 
 def _worker_init() -> None:
@@ -354,7 +339,7 @@ def build_shard(task: ShardTask, out_path: PathLike) -> Dict[str, Any]:
             except ValueError as e:
                 raise CacheError(f"{task.log_path}: scenario {ref.token} iteration {i}: {e}") from e
     payload = {"format": SHARD_FORMAT, "format_version": CACHE_VERSION, "name": task.name, **stack_samples(samples)}
-    _atomic_write(Path(out_path), lambda f: torch.save(payload, f))
+    atomic_write(Path(out_path), lambda f: torch.save(payload, f))
     db.close()
     return {"name": task.name, "steps": len(samples), "seconds": time.perf_counter() - start}
 

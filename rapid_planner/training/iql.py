@@ -30,19 +30,18 @@ import copy
 import dataclasses
 import json
 import math
-import os
-import tempfile
 import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Tuple, Union
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Union
 
 import numpy as np
 import torch
 import torch.nn as nn
 from torch import Tensor
 
+from rapid_planner.atomic_io import atomic_torch_save
 from rapid_planner.models.critic import Critic, CriticConfig, save_critic
 from rapid_planner.training.replay_buffer import SOURCES, ReplayBuffer, ReplayBufferError, load_buffer
 
@@ -266,20 +265,6 @@ def evaluate(critic: Critic, buffer: ReplayBuffer, device: Union[str, torch.devi
 
 
 # ---------------------------------------------------------------------------------------------------- training
-def _atomic_torch_save(obj: Any, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def critic_config_for(buffer: ReplayBuffer, config: IQLConfig) -> CriticConfig:
     """The critic matching the buffer's teacher (state width, ego normaliser) with the config's sizes."""
     m = buffer.manifest
@@ -327,7 +312,7 @@ def train_critic(config: IQLConfig, progress: bool = True, buffer: Optional[Repl
     sampler = BatchSampler(train_buf, device, config.balance_sources, generator)
 
     def snapshot() -> None:
-        _atomic_torch_save({"config": config.identity(), "learner": learner.state_dict(),
+        atomic_torch_save({"config": config.identity(), "learner": learner.state_dict(),
                             "generator": generator.get_state(), "history": history, "evals": evals}, state_path)
 
     def run_eval() -> None:

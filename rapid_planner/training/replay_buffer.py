@@ -33,9 +33,7 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 import random
-import tempfile
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -45,6 +43,8 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 from torch import Tensor
+
+from rapid_planner.atomic_io import atomic_torch_save, atomic_write_text
 
 SHARD_FORMAT = "rapid-replay-shard"
 BUFFER_FORMAT = "rapid-replay-buffer"
@@ -296,7 +296,7 @@ class _ShardBuilder:
         shard.update({"format": SHARD_FORMAT, "format_version": FORMAT_VERSION, "shard": index,
                       "scenario_tokens": list(scenario_tokens)})
         check_shard(shard, str(path))
-        _atomic_save(shard, path)
+        atomic_torch_save(shard, path)
         counts = {name: int((shard["source"] == i).sum()) for i, name in enumerate(SOURCES)}
         return {"shard": index, "counts": counts, "seconds": time.perf_counter() - t0}
 
@@ -341,28 +341,6 @@ def check_shard(shard: Mapping[str, Any], source: str) -> None:
             rows = torch.nonzero(~finite).flatten()[:5].tolist()
             raise ReplayBufferError(f"{source}: replay shard has non-finite (NaN / inf) '{key}' in "
                                     f"{int((~finite).sum())} of {n} transitions (rows {rows}...)")
-
-
-def _atomic_save(obj: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 # ---------------------------------------------------------------------------------------------------- processes
@@ -426,7 +404,7 @@ def build_buffer(config: BufferConfig, progress: bool = True) -> Dict[str, Any]:
     teacher_info = _teacher_info(config, builder)
     manifest = {"format": BUFFER_FORMAT, "format_version": FORMAT_VERSION, "config": identity, "shards": shards,
                 "sources": list(SOURCES), "subscores": list(SUBSCORES), **teacher_info}
-    _atomic_write_text(manifest_path, json.dumps(manifest, indent=1))
+    atomic_write_text(manifest_path, json.dumps(manifest, indent=1))
     todo = [(i, tokens, str(shard_path(out, i))) for i, tokens in enumerate(shards)
             if not shard_path(out, i).exists()]
     results = []
@@ -561,7 +539,7 @@ def summarize_buffer(folder: Union[str, Path], built_now: int = 0, seconds: floa
                "bytes_per_transition": total_bytes / max(len(buf), 1), "state_dim": int(buf.state.shape[1]),
                "state_dtype": str(buf.state.dtype).replace("torch.", ""), "built_now": built_now,
                "seconds": seconds, "transitions_per_s": built_now / seconds if seconds > 0 and built_now else None}
-    _atomic_write_text(folder / "summary.json", json.dumps(summary, indent=1))
+    atomic_write_text(folder / "summary.json", json.dumps(summary, indent=1))
     plot_reward_histogram(buf, folder / "rewards.png")
     return summary
 
