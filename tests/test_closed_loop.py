@@ -13,7 +13,7 @@ import pytest
 from conftest import OFFICIAL_FEATURES, require_path
 from rapid_planner.sim.agents import VEHICLE, ObjectFrame
 from rapid_planner.sim.metrics import (
-    MetricsConfig, comfort_bounds, compute_metrics, closed_loop_score, scenario_metrics)
+    closed_loop_score, comfort_bounds, compute_metrics, scenario_metrics)
 from rapid_planner.sim.planner import (
     LogReplayPlanner, Planner, PlannerInitialization, ego_to_global, global_to_ego, idm_euler_step, plan_times)
 from rapid_planner.sim.runner import SimulationConfig, run_scenario

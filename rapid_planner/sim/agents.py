@@ -20,13 +20,13 @@ vectorised update), where the devkit updates agents one after another in track o
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 import shapely
 
-from rapid_planner.data.nuplan_map import INTERSECTIONS, LANE_CONNECTORS, LANES, STOP_LINES, VectorMap
+from rapid_planner.data.nuplan_map import INTERSECTIONS, LANE_CONNECTORS, LANES, STOP_LINES
 from rapid_planner.data.scene import TrafficLight
 from rapid_planner.sim.planner import _box_polygons, _wrap, idm_euler_step
 from rapid_planner.sim.vehicle import EgoStateIndex as S

@@ -44,10 +44,10 @@ import torch
 from scipy.signal import savgol_filter
 
 from rapid_planner.data.nuplan_map import (
-    BASELINE_PATHS, DRIVABLE_AREA_LAYERS, INTERSECTIONS, LANE_CONNECTOR_POLYGONS, LANES, ROADBLOCK_CONNECTORS,
+    DRIVABLE_AREA_LAYERS, INTERSECTIONS, LANE_CONNECTOR_POLYGONS, LANES, ROADBLOCK_CONNECTORS,
     ROADBLOCKS, VectorMap)
 from rapid_planner.scoring.geometry import FRONT_LEFT, FRONT_RIGHT, box_corners, boxes_overlap, segment_overlaps_box
-from rapid_planner.sim.agents import BICYCLE, OBJECT_TYPES, VEHICLE, VRU_TYPES, ObjectFrame
+from rapid_planner.sim.agents import BICYCLE, VEHICLE, VRU_TYPES, ObjectFrame
 from rapid_planner.sim.vehicle import EgoStateIndex as S
 from rapid_planner.sim.vehicle import VehicleParameters
 

@@ -12,7 +12,6 @@ all N.
 from __future__ import annotations
 
 import time
-import traceback
 from dataclasses import dataclass, field
 from typing import Callable, Dict, List, Optional
 
@@ -23,7 +22,6 @@ from rapid_planner.data.scene import Agents, EgoHistory, Scene
 from rapid_planner.sim.agents import IDMAgentsConfig, ObjectFrame, build_agents
 from rapid_planner.sim.planner import Planner, PlannerInitialization, ScenarioLog
 from rapid_planner.sim.tracking import ego_state_from_scene, track_trajectories
-from rapid_planner.sim.vehicle import EGO_STATE_DIM
 from rapid_planner.sim.vehicle import EgoStateIndex as S
 
 
