@@ -169,17 +169,19 @@ def lr_factor(step: int, warmup_steps: int, total_steps: int, schedule: str = "c
 def evaluate(model: DiffusionPlanner, cache: FeatureCache, observation_normalizer: ObservationNormalizer,
              state_normalizer: StateNormalizer, num_samples: int, batch_size: int = 64, seed: int = 0,
              device: Union[str, torch.device] = "cpu") -> Dict[str, float]:
-    """Ego ADE / FDE (m) of the official 10-step sampling and the training loss (fixed t and ε) on the first
-    `num_samples` steps of `cache`; every draw comes from generators seeded with `seed` (global RNG untouched)."""
+    """Ego ADE / FDE (m) of the official 10-step sampling and the training loss (fixed t and ε) on `num_samples`
+    steps spread evenly over `cache` (every log, not one log's first seconds); every draw comes from generators
+    seeded with `seed` (the global RNG is untouched)."""
     from rapid_planner.teacher import Teacher
 
     was_training = model.training
     teacher = Teacher(model, observation_normalizer, state_normalizer, device)
     n = min(num_samples, len(cache))
+    chosen = torch.linspace(0, len(cache) - 1, n).round().long() if n > 1 else torch.zeros(n, dtype=torch.long)
     gen = torch.Generator().manual_seed(seed)
     ade = fde = loss = 0.0
     for start in range(0, n, batch_size):
-        idx = torch.arange(start, min(start + batch_size, n))
+        idx = chosen[start:start + batch_size]
         batch = {k: v.to(teacher.device) for k, v in cache.batch(idx, TRAIN_KEYS).items()}
         inputs = teacher.normalize({k: batch[k] for k in FEATURE_KEYS})
         P = teacher.config.num_decoded_agents
