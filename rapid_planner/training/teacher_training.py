@@ -32,7 +32,6 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +40,7 @@ from typing import Any, Dict, List, Mapping, Optional, Union
 import torch
 from torch import Tensor, nn
 
+from rapid_planner.atomic_io import atomic_torch_save, atomic_write_text
 from rapid_planner.diffusion.schedule import DEFAULT_SCHEDULE, VPSchedule, append_dims
 from rapid_planner.features.diffusion_planner_features import FEATURE_KEYS
 from rapid_planner.features.normalization import ObservationNormalizer, StateNormalizer
@@ -238,21 +238,6 @@ def plot_history(history: Mapping[str, List[Dict[str, Any]]], path: PathLike) ->
 
 
 # ---------------------------------------------------------------------------------------------------- state files
-def _atomic_torch_save(obj: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _rng_state(device: torch.device) -> Dict[str, Any]:
     state = {"torch": torch.get_rng_state()}
     if device.type == "cuda":
@@ -355,14 +340,14 @@ def train_teacher(config: TeacherTrainConfig, cache_dir: PathLike, out_dir: Path
         _set_rng_state(state["rng"], device)
 
     def save_state() -> None:
-        _atomic_torch_save({
+        atomic_torch_save({
             "format": STATE_FORMAT, "config": dataclasses.asdict(config), "model_config": model_config.to_dict(),
             "train_steps": n, "model": model.state_dict(), "ema": ema.state_dict(),
             "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "epoch": epoch,
             "step_in_epoch": step_in_epoch, "global_step": global_step, "rng": _rng_state(device),
             "history": json.dumps(history), "epoch_losses": list(epoch_losses),
         }, last_path)
-        (out_dir / HISTORY_FILE).write_text(json.dumps(history, indent=1))
+        atomic_write_text(out_dir / HISTORY_FILE, json.dumps(history, indent=1))
 
     def flush() -> Dict[str, float]:
         """Move the losses of the steps since the last point onto the loss curve."""
