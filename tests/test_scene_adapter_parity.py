@@ -176,3 +176,32 @@ def test_adapter_scene_equals_reader_scene(dataset, devkit_scenarios):
         builder = dataset.builder(token, ITERATIONS)
         for iteration in ITERATIONS:
             _assert_scene_equal(builder.build(iteration), scenes[iteration])
+
+
+def test_adapter_features_equal_reader_features(dataset, devkit_scenarios):
+    """Issue 4: the DiffusionPlanner tensors built through the devkit adapter equal the reader path's (≤ 1e-5),
+    on every scenario and iteration checked, and for both fixture model sizes."""
+    from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features
+    from rapid_planner.models.diffusion_planner.config import DiffusionPlannerConfig
+
+    configs = [FeatureConfig(), FeatureConfig.from_model_config(DiffusionPlannerConfig.tiny())]
+    compared = 0
+    for token, scenario in devkit_scenarios.items():
+        scenes = _adapter_scenes(scenario, ITERATIONS)
+        builder = dataset.builder(token, ITERATIONS)
+        for iteration in ITERATIONS:
+            reader_scene = builder.build(iteration)
+            for cfg in configs:
+                ours, theirs = build_features(reader_scene, cfg), build_features(scenes[iteration], cfg)
+                assert ours.keys() == theirs.keys()
+                for key in ours:
+                    assert ours[key].dtype == theirs[key].dtype, key
+                    if ours[key].dtype == bool:
+                        np.testing.assert_array_equal(theirs[key], ours[key], err_msg=f"{token} {iteration} {key}")
+                    else:
+                        np.testing.assert_allclose(theirs[key], ours[key], atol=1e-5, rtol=0,
+                                                   err_msg=f"{token} {iteration} {key}")
+                # the scenes are not trivially empty: some lanes and agents are encoded
+                assert np.abs(ours["lanes"]).sum() > 0
+                compared += 1
+    assert compared == len(devkit_scenarios) * len(ITERATIONS) * len(configs)
