@@ -14,7 +14,7 @@ import torch.nn as nn
 
 from .config import (DIT_PREPROJ_HIDDEN, MLP_RATIO, ROUTE_CHANNELS_MLP_DIM, ROUTE_TOKENS_MLP_DIM, TIME_FREQUENCIES,
                      DiffusionPlannerConfig)
-from .encoder import all_zero
+from .encoder import all_zero, dense_rows
 from .layers import DiTBlock, FinalLayer, MixerBlock, Mlp
 
 # VP-SDE with linear beta(t) from 0.1 to 20 (used only by the "score" parameterisation's output scaling).
@@ -47,10 +47,14 @@ class RouteEncoder(nn.Module):
         x = route_lanes[..., :4]
         B, R, V, _ = x.shape
         has_route = ~all_zero(x).all(dim=-1).all(dim=-1)  # [B]
-        h = self.channel_pre_project(x.reshape(B, R * V, 4)[has_route])
+        dense = dense_rows(x)  # CUDA: every entry, zeroed after (a boolean gather would force a host sync)
+        x = x.reshape(B, R * V, 4)
+        h = self.channel_pre_project(x if dense else x[has_route])
         h = self.token_pre_project(h.transpose(1, 2)).transpose(1, 2)
         h = self.Mixer(h).mean(dim=1)
         h = self.emb_project(self.norm(h))
+        if dense:
+            return torch.where(has_route.unsqueeze(-1), h, h.new_zeros(()))
         out = h.new_zeros(B, h.shape[-1])
         out[has_route] = h
         return out

@@ -3,17 +3,28 @@
 Input: the normalised feature dict (see `rapid_planner.features.normalization`). Output: 107 tokens (32 neighbours,
 5 static objects, 70 lanes for the default config) of width `hidden_dim`, plus each sub-encoder's tokens, padding
 masks (True = padded slot) and 7-d positions. A padded slot is a row whose features are all exactly zero; padded
-slots are not computed and get zero tokens, as in the official model.
+slots get zero tokens, as in the official model.
+
+Speed (the numbers are the official model's, same state dict):
+- The neighbour / lane mixers run token-major: activations [tokens, rows, channels], contiguous, so channel Linears
+  act on the last axis and token Linears on the first (`layers.linear_leading`) with no transposed copies.
+- Rows: on CPU the valid rows are gathered once per sub-encoder (one `nonzero`, `index_select`, `index_copy`), so
+  padded slots cost nothing. On CUDA a boolean gather forces a host sync per sub-encoder, so all rows are computed
+  densely and padded ones zeroed with `torch.where` (no sync). `ROW_MODE` overrides the choice ("gather" / "dense").
+  Static objects and the position embedding are always dense (a few rows of a small MLP / Linear).
+- The last mixer block averages over tokens before its final channel Linear when dropout is inactive
+  (`MixerBlock.forward_token_major_mean`). The float32 outputs differ from the official ones by summation order only
+  (about 2e-6 on the default fixture; float64 agrees to 1e-10).
 """
 from __future__ import annotations
 
-from typing import Dict, Tuple
+from typing import Dict, Optional, Tuple
 
 import torch
 import torch.nn as nn
 
 from .config import AGENT_CHANNELS_MLP_DIM, AGENT_TOKENS_MLP_DIM, MLP_RATIO, POSITION_DIM, DiffusionPlannerConfig
-from .layers import MixerBlock, Mlp, SelfAttentionBlock
+from .layers import MixerBlock, Mlp, SelfAttentionBlock, mlp_leading
 
 EncoderOutput = Tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # tokens [B,N,D], padding mask [B,N], pos [B,N,7]
 
@@ -23,11 +34,49 @@ def all_zero(x: torch.Tensor) -> torch.Tensor:
     return ~(x != 0).any(dim=-1)
 
 
-def _scatter_rows(values: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """Place `values` [n, D] at the True positions of `valid` [...] in a zero tensor [..., D]."""
-    out = values.new_zeros(valid.shape + values.shape[-1:])
-    out[valid] = values
-    return out
+ROW_MODE = "auto"  # valid-row handling of the mixer encoders: "auto" (dense on CUDA, gather on CPU), "gather", "dense"
+
+
+def dense_rows(x: torch.Tensor) -> bool:
+    """Whether the valid rows of x are handled densely (see `ROW_MODE`)."""
+    if ROW_MODE not in ("auto", "gather", "dense"):
+        raise ValueError(f"encoder.ROW_MODE must be 'auto', 'gather' or 'dense', got {ROW_MODE!r}")
+    return ROW_MODE == "dense" or (ROW_MODE == "auto" and x.is_cuda)
+
+
+def _valid_index(valid: torch.Tensor, dense: bool) -> Optional[torch.Tensor]:
+    """Flat indices of the valid rows (one `nonzero`), or None on the dense path (every row)."""
+    return None if dense else valid.reshape(-1).nonzero().squeeze(1)
+
+
+def _take_rows(x: torch.Tensor, index: Optional[torch.Tensor]) -> torch.Tensor:
+    """x [B, S, ...] -> rows [n, ...]: the indexed rows, or all B*S rows when `index` is None."""
+    x = x.reshape((-1,) + x.shape[2:])
+    return x if index is None else x.index_select(0, index)
+
+
+def _put_rows(values: torch.Tensor, valid: torch.Tensor, index: Optional[torch.Tensor]) -> torch.Tensor:
+    """Rows [n, D] back to [B, S, D] with zeros at the padded slots (inverse of `_take_rows`)."""
+    shape = valid.shape + values.shape[-1:]
+    if index is None:
+        return torch.where(valid.reshape(-1, 1), values, values.new_zeros(())).view(shape)
+    return values.new_zeros(valid.numel(), values.shape[-1]).index_copy(0, index, values).view(shape)
+
+
+def _set_type(pos: torch.Tensor, k: int) -> None:
+    """Write the token-type one-hot (neighbour 0, static 1, lane 2) into pos[..., 4:7] (scalar fills: no upload)."""
+    pos[..., 4:].zero_()
+    pos[..., 4 + k].fill_(1.0)
+
+
+def _mix(rows: torch.Tensor, channel_pre_project: Mlp, token_pre_project: Mlp, blocks: nn.ModuleList) -> torch.Tensor:
+    """Token-major mixer stack: rows [T, n, F] -> per-step MLP, across-steps MLP, mixer blocks -> mean [n, C]."""
+    h = mlp_leading(token_pre_project, channel_pre_project(rows))  # [tokens, n, C]
+    if len(blocks) == 0:
+        return h.mean(dim=0)
+    for block in blocks[:-1]:
+        h = block.forward_token_major(h)
+    return blocks[-1].forward_token_major_mean(h)
 
 
 class AgentFusionEncoder(nn.Module):
@@ -44,25 +93,22 @@ class AgentFusionEncoder(nn.Module):
         self.emb_project = Mlp(channels, hidden_dim, hidden_dim, drop=drop)
 
     def forward(self, neighbors: torch.Tensor) -> EncoderOutput:
-        agent_type = neighbors[:, :, -1, 8:11]  # one-hot of the current step
-        x = neighbors[..., :8]
-        pos = x[:, :, -1, :POSITION_DIM].clone()
-        pos[..., 4:] = torch.tensor([1.0, 0.0, 0.0], dtype=pos.dtype, device=pos.device)  # type: neighbour
-        step_invalid = all_zero(x)  # [B, A, T]
-        agent_invalid = step_invalid.all(dim=-1)  # [B, A]
-        x = torch.cat([x, (~step_invalid).to(x.dtype).unsqueeze(-1)], dim=-1)
+        pos = neighbors[:, :, -1, :POSITION_DIM].clone()
+        _set_type(pos, 0)  # type: neighbour
+        agent_invalid = all_zero(neighbors[..., :8]).all(dim=-1)  # [B, A]
         valid = ~agent_invalid
-        h = self.channel_pre_project(x[valid])  # [n, T, C]
-        h = self.token_pre_project(h.transpose(1, 2)).transpose(1, 2)  # [n, tokens, C]
-        for block in self.blocks:
-            h = block(h)
-        h = h.mean(dim=1) + self.type_emb(agent_type[valid])
-        h = self.emb_project(self.norm(h))
-        return _scatter_rows(h, valid), agent_invalid, pos
+        index = _valid_index(valid, dense_rows(neighbors))
+        rows = _take_rows(neighbors, index)  # [n, T, 11]
+        agent_type = rows[:, -1, 8:11]  # one-hot of the current step
+        x = rows.transpose(0, 1)[..., :8]  # [T, n, 8], token-major
+        step_valid = (x != 0).any(dim=-1, keepdim=True).to(x.dtype)
+        h = _mix(torch.cat([x, step_valid], dim=-1), self.channel_pre_project, self.token_pre_project, self.blocks)
+        h = self.emb_project(self.norm(h + self.type_emb(agent_type)))
+        return _put_rows(h, valid, index), agent_invalid, pos
 
 
 class StaticFusionEncoder(nn.Module):
-    """Static objects [B, S, 10] -> tokens by one MLP on the valid rows."""
+    """Static objects [B, S, 10] -> tokens by one MLP (every row; padded rows zeroed after)."""
 
     def __init__(self, state_dim: int, hidden_dim: int, drop: float):
         super().__init__()
@@ -70,10 +116,9 @@ class StaticFusionEncoder(nn.Module):
 
     def forward(self, static: torch.Tensor) -> EncoderOutput:
         pos = static[..., :POSITION_DIM].clone()
-        pos[..., 4:] = torch.tensor([0.0, 1.0, 0.0], dtype=pos.dtype, device=pos.device)  # type: static object
+        _set_type(pos, 1)  # type: static object
         invalid = all_zero(static)
-        valid = ~invalid
-        return _scatter_rows(self.projection(static[valid]), valid), invalid, pos
+        return _put_rows(self.projection(static.reshape(-1, static.shape[-1])), ~invalid, None), invalid, pos
 
 
 class LaneFusionEncoder(nn.Module):
@@ -93,25 +138,24 @@ class LaneFusionEncoder(nn.Module):
         self.emb_project = Mlp(channels, hidden_dim, hidden_dim, drop=drop)
 
     def forward(self, lanes: torch.Tensor, speed_limit: torch.Tensor, has_speed_limit: torch.Tensor) -> EncoderOutput:
-        traffic = lanes[:, :, 0, 8:12]  # traffic-light one-hot of point 0
         x = lanes[..., :8]
         pos = x[:, :, self.lane_len // 2, :POSITION_DIM].clone()  # middle point
         heading = torch.atan2(pos[..., 3], pos[..., 2])
         pos[..., 2] = torch.cos(heading)
         pos[..., 3] = torch.sin(heading)
-        pos[..., 4:] = torch.tensor([0.0, 0.0, 1.0], dtype=pos.dtype, device=pos.device)  # type: lane
+        _set_type(pos, 2)  # type: lane
         lane_invalid = all_zero(x).all(dim=-1)  # [B, L]
         valid = ~lane_invalid
-        h = self.channel_pre_project(x[valid])
-        h = self.token_pre_project(h.transpose(1, 2)).transpose(1, 2)
-        for block in self.blocks:
-            h = block(h)
-        h = h.mean(dim=1)
-        has = has_speed_limit[valid].reshape(-1, 1).bool()
-        speed = torch.where(has, self.speed_limit_emb(speed_limit[valid].reshape(-1, 1)), self.unknown_speed_emb.weight)
-        h = h + speed + self.traffic_emb(traffic[valid])
+        index = _valid_index(valid, dense_rows(lanes))
+        rows = _take_rows(lanes, index)  # [n, V, 12]
+        h = _mix(rows.transpose(0, 1)[..., :8].contiguous(), self.channel_pre_project, self.token_pre_project,
+                 self.blocks)
+        has = _take_rows(has_speed_limit, index).reshape(-1, 1).bool()
+        speed_limit = _take_rows(speed_limit, index).reshape(-1, 1)
+        speed = torch.where(has, self.speed_limit_emb(speed_limit), self.unknown_speed_emb.weight)
+        h = h + speed + self.traffic_emb(rows[:, 0, 8:12])  # traffic-light one-hot of point 0
         h = self.emb_project(self.norm(h))
-        return _scatter_rows(h, valid), lane_invalid, pos
+        return _put_rows(h, valid, index), lane_invalid, pos
 
 
 class FusionEncoder(nn.Module):
@@ -154,7 +198,7 @@ class SceneEncoder(nn.Module):
         tokens = torch.cat([n_enc, s_enc, l_enc], dim=1)
         mask = torch.cat([n_mask, s_mask, l_mask], dim=1)
         pos = torch.cat([n_pos, s_pos, l_pos], dim=1)
-        tokens = tokens + _scatter_rows(self.pos_emb(pos[~mask]), ~mask)
+        tokens = tokens + torch.where(mask.unsqueeze(-1), 0.0, self.pos_emb(pos))
         return {
             "neighbor_encoding": n_enc, "neighbor_mask": n_mask, "neighbor_pos": n_pos,
             "static_encoding": s_enc, "static_mask": s_mask, "static_pos": s_pos,

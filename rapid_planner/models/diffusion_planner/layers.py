@@ -45,8 +45,29 @@ class Mlp(nn.Module):
         return self.drop(self.fc2(self.drop(self.act(self.fc1(x)))))
 
 
+def linear_leading(linear: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    """`linear` applied along the LEADING axis of x [T, N, C] -> [T', N, C], as one matrix product with no copy.
+
+    Equals `linear(x.permute(1, 2, 0)).permute(2, 0, 1)`: W [T', T] @ x.view(T, N*C) + b[:, None]. The mixers keep
+    their activations token-major ([tokens, rows, channels], contiguous), so the channel Linears act on the last axis
+    and the token Linears on the first, and neither needs a transposed copy.
+    """
+    T, N, C = x.shape
+    bias = linear.bias.unsqueeze(1) if linear.bias is not None else x.new_zeros(1, 1)
+    return torch.addmm(bias, linear.weight, x.reshape(T, N * C)).view(linear.out_features, N, C)
+
+
+def mlp_leading(mlp: "Mlp", x: torch.Tensor) -> torch.Tensor:
+    """`mlp` (fc1 -> act -> drop -> fc2 -> drop) along the leading axis of x [T, N, C] (see `linear_leading`)."""
+    return mlp.drop(linear_leading(mlp.fc2, mlp.drop(mlp.act(linear_leading(mlp.fc1, x)))))
+
+
 class MixerBlock(nn.Module):
-    """MLP-Mixer block on [N, tokens, channels]: token-mixing MLP, then channel-mixing MLP, both pre-norm residual."""
+    """MLP-Mixer block on [N, tokens, channels]: token-mixing MLP, then channel-mixing MLP, both pre-norm residual.
+
+    `forward_token_major` is the same block on the token-major layout [tokens, N, channels] (what the scene encoder
+    uses: no transposed copies); `forward` keeps the official [N, tokens, channels] call.
+    """
 
     def __init__(self, tokens: int, channels: int, drop: float = 0.0):
         super().__init__()
@@ -58,6 +79,21 @@ class MixerBlock(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = x + self.tokens_mlp(self.norm1(x).transpose(1, 2)).transpose(1, 2)
         return x + self.channels_mlp(self.norm2(x))
+
+    def forward_token_major(self, x: torch.Tensor) -> torch.Tensor:
+        """x [tokens, N, channels] (contiguous) -> same shape; the numbers of `forward` on x.transpose(0, 1)."""
+        x = x + mlp_leading(self.tokens_mlp, self.norm1(x))
+        return x + self.channels_mlp(self.norm2(x))
+
+    def forward_token_major_mean(self, x: torch.Tensor) -> torch.Tensor:
+        """`forward_token_major(x).mean(dim=0)` -> [N, channels]. Without active dropout the mean over tokens is
+        taken before the last (linear) layer of the channel MLP, mean(fc2(g)) = fc2(mean(g)), which saves that
+        layer's work on all but one token; with dropout active it is the plain block followed by the mean."""
+        mlp = self.channels_mlp
+        if self.training and mlp.drop.p > 0.0:
+            return self.forward_token_major(x).mean(dim=0)
+        x = x + mlp_leading(self.tokens_mlp, self.norm1(x))
+        return x.mean(dim=0) + mlp.fc2(mlp.act(mlp.fc1(self.norm2(x))).mean(dim=0))
 
 
 class MultiheadAttention(nn.Module):
