@@ -16,3 +16,13 @@ def require_path(path: Path) -> Path:
     if not path.exists():
         pytest.skip(f"shared fixture {path} is absent (expected ../shared beside the repository)")
     return path
+
+
+@pytest.fixture(scope="session")
+def synthetic_tiny(tmp_path_factory) -> Path:
+    """The root of a tiny generated synthetic dataset (`rapid generate-data --size tiny`), written once per session."""
+    from rapid_planner.data.synthetic.generate import GenerateConfig, generate
+
+    root = tmp_path_factory.mktemp("synthetic_tiny") / "data"
+    generate(GenerateConfig.preset("tiny"), root, progress=False)
+    return root

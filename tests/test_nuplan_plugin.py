@@ -1,5 +1,6 @@
 """The nuPlan plugin: packaging of the hydra configs, the `nuplan` console script, and (with nuplan-devkit installed)
-the planners inside a devkit `Simulation` and a full `nuplan run_simulation` on the official_features data.
+the planners inside a devkit `Simulation` and a full `nuplan run_simulation` on the official_features data and on a
+tiny generated synthetic dataset (non-reactive and reactive, `planner.rapid.checkpoint=<bundle>`).
 
 Without the devkit only the first group runs; the others skip with the reason.
 """
@@ -78,8 +79,9 @@ def test_yaml_files_parse_and_name_existing_classes():
     assert checked == 2
     planners = {p.stem: yaml.safe_load(p.read_text()) for p in (CONFIG / "planner").glob("*.yaml")}
     assert planners["diffusion_planner"]["diffusion_planner"]["checkpoint_path"] == "???"
-    rapid = planners["rapid"]["rapid"]
-    assert [rapid[k] for k in ("teacher_checkpoint", "student_checkpoint", "critic_checkpoint")] == ["???"] * 3
+    rapid = planners["rapid"]["rapid"]  # one bundle folder or three explicit paths: the planner checks which
+    assert [rapid[k] for k in ("checkpoint", "teacher_checkpoint", "student_checkpoint", "critic_checkpoint")] == [
+        None] * 4
     assert (rapid["num_candidates"], rapid["nfe"], rapid["selection"]) == (32, 2, "critic")
     for body in planners.values():
         assert next(iter(body.values()))["_convert_"] == "all"
@@ -167,6 +169,41 @@ def test_model_cache_loads_once_per_key_and_is_bounded():
     assert model_cache.resolve_device("auto") in ("cpu", "cuda")
 
 
+def test_checkpoint_bundle_resolution(tmp_path):
+    from rapid_planner.nuplan.bundle import BUNDLE_FILES, BundleError, resolve_checkpoints
+    from rapid_planner.training import iql, teacher_training
+
+    assert BUNDLE_FILES == {"teacher": teacher_training.TEACHER_FILE, "student": "student.pt",
+                            "critic": iql.CRITIC_FILE}  # the names the training stages write
+    bundle = tmp_path / "bundle"
+    bundle.mkdir()
+    for name in ("teacher.pt", "student.pt"):
+        (bundle / name).write_bytes(b"x")
+    with pytest.raises(BundleError, match=r"bundle .*bundle: critic\.pt is missing"):
+        resolve_checkpoints(bundle)
+    # Without critic.pt the bundle still serves a selection that needs no critic.
+    assert resolve_checkpoints(bundle, critic_required=False) == (str(bundle / "teacher.pt"),
+                                                                  str(bundle / "student.pt"), None)
+    (bundle / "critic.pt").write_bytes(b"x")
+    assert resolve_checkpoints(str(bundle)) == tuple(str(bundle / n) for n in ("teacher.pt", "student.pt", "critic.pt"))
+    # Explicit paths win over the bundle's file of the same role; hydra's "???" / "" count as unset.
+    assert resolve_checkpoints(bundle, teacher="official/dp", critic="???") == (
+        "official/dp", str(bundle / "student.pt"), str(bundle / "critic.pt"))
+    (bundle / "student.pt").unlink()
+    with pytest.raises(BundleError, match="student.pt is missing"):
+        resolve_checkpoints(bundle)
+    assert resolve_checkpoints(bundle, student="s.pt")[1] == "s.pt"
+    with pytest.raises(BundleError, match="not a folder"):
+        resolve_checkpoints(tmp_path / "nowhere")
+    # No bundle: the explicit paths alone, as before.
+    assert resolve_checkpoints(None, "t", "s", "c") == ("t", "s", "c")
+    assert resolve_checkpoints("", "t", "s", None, critic_required=False) == ("t", "s", None)
+    with pytest.raises(ValueError, match=r"planner\.rapid\.checkpoint=.*planner\.rapid\.student_checkpoint"):
+        resolve_checkpoints(None, teacher="t")
+    with pytest.raises(ValueError, match="critic"):
+        resolve_checkpoints(None, "t", "s")
+
+
 # ------------------------------------------------------------------------------------------------ with devkit
 @pytest.fixture(scope="module")
 def roots(tmp_path_factory):
@@ -202,6 +239,7 @@ def _compose(overrides):
 @needs_devkit
 @pytest.mark.nuplan
 def test_hydra_instantiates_both_planners(roots, small_teacher, monkeypatch):
+    from hydra.errors import InstantiationException
     from hydra.utils import instantiate
     from omegaconf.errors import MissingMandatoryValue
 
@@ -225,9 +263,27 @@ def test_hydra_instantiates_both_planners(roots, small_teacher, monkeypatch):
     rapid = instantiate(cfg.planner.rapid)
     assert isinstance(rapid, RAPiDPlanner)
     assert rapid._deploy == {"num_candidates": 32, "nfe": 1, "selection": "critic"}
-    with pytest.raises(MissingMandatoryValue):
+    assert (rapid._teacher_checkpoint, rapid._student_checkpoint, rapid._critic_checkpoint) == ("t", "s", "c")
+
+    # Issue 5's single override: one bundle folder; an explicit path still wins over the bundle's file.
+    bundle = maps.parent / "bundle"
+    bundle.mkdir(exist_ok=True)
+    for name in ("teacher.pt", "student.pt", "critic.pt"):
+        (bundle / name).write_bytes(b"x")  # only resolved here; nothing is loaded before initialize()
+    cfg = _compose(["+simulation=closed_loop_nonreactive_agents", "planner=rapid", f"planner.rapid.checkpoint={bundle}",
+                    f"planner.rapid.teacher_checkpoint={small_teacher}"])
+    rapid = instantiate(cfg.planner.rapid)
+    assert (rapid._teacher_checkpoint, rapid._student_checkpoint, rapid._critic_checkpoint) == (
+        str(small_teacher), str(bundle / "student.pt"), str(bundle / "critic.pt"))
+    with pytest.raises(InstantiationException, match=r"critic\.pt is missing"):
+        (bundle / "critic.pt").unlink()
+        instantiate(cfg.planner.rapid)
+    with pytest.raises(InstantiationException, match=r"planner\.rapid\.checkpoint="):
         cfg = _compose(["+simulation=closed_loop_nonreactive_agents", "planner=rapid"])
         instantiate(cfg.planner.rapid)
+    with pytest.raises(MissingMandatoryValue):
+        cfg = _compose(["+simulation=closed_loop_nonreactive_agents", "planner=diffusion_planner"])
+        instantiate(cfg.planner.diffusion_planner)
 
 
 def _devkit_scenarios(data, maps, tokens):
@@ -248,14 +304,16 @@ def _devkit_scenarios(data, maps, tokens):
 
 @pytest.fixture(scope="module")
 def rapid_checkpoints(small_teacher):
-    """(teacher, student, critic) paths: untrained networks sized for the small teacher."""
+    """(teacher, student, critic) paths: untrained networks sized for the small teacher, in one bundle folder."""
     pytest.importorskip("rapid_planner.deploy", reason="rapid_planner/deploy.py (RAPiDPolicy) is not written yet")
     from rapid_planner.models.critic import Critic, CriticConfig, save_critic
     from rapid_planner.models.student import ConsistencyStudent, save_student
     from rapid_planner.teacher import Teacher
 
     teacher = Teacher.from_checkpoint(small_teacher)
-    folder = small_teacher.parent
+    folder = small_teacher.parent / "bundle"
+    folder.mkdir()
+    shutil.copyfile(small_teacher, folder / "teacher.pt")
     torch = pytest.importorskip("torch")
     torch.manual_seed(0)
     save_student(folder / "student.pt", ConsistencyStudent.from_teacher(teacher))
@@ -263,7 +321,7 @@ def rapid_checkpoints(small_teacher):
     config = CriticConfig.for_teacher(teacher.config.hidden_dim, state_mean=ego.mean[0, 0].tolist(),
                                       state_std=ego.std[0, 0].tolist(), hidden_dim=64)
     save_critic(folder / "critic.pt", Critic(config))
-    return small_teacher, folder / "student.pt", folder / "critic.pt"
+    return folder / "teacher.pt", folder / "student.pt", folder / "critic.pt"
 
 
 def _simulate(planner, scenario, steps):
@@ -348,9 +406,13 @@ def test_rapid_planner_drives_a_devkit_simulation(roots, rapid_checkpoints):
     teacher, student, critic = (str(p) for p in rapid_checkpoints)
     model_cache.clear()
     planner = RAPiDPlanner(teacher, student, critic, num_candidates=8, nfe=2, device="cpu", num_threads=1)
-    _simulate(planner, scenario, steps=3)
+    planner_initialization = _simulate(planner, scenario, steps=3)
     assert planner._model.config.num_candidates == 8 and planner._model.critic is not None
     assert planner.last_timings["total"] > 0
+    # The same networks named by their bundle folder: the same files, so the process's cached policy is reused.
+    bundled = RAPiDPlanner(checkpoint=str(Path(teacher).parent), num_candidates=8, nfe=2, device="cpu")
+    bundled.initialize(planner_initialization)
+    assert bundled._model is planner._model and model_cache.size() == 1
     assert len(pickle.dumps(planner)) < 50_000
     _check_report(planner, steps=3)
     with pytest.raises(ValueError, match="critic_checkpoint"):
@@ -358,36 +420,73 @@ def test_rapid_planner_drives_a_devkit_simulation(roots, rapid_checkpoints):
     model_cache.clear()
 
 
+@pytest.fixture(scope="module")
+def synthetic_tokens(synthetic_tiny):
+    """Scenarios of the tiny synthetic test split that `scenario_filter=synthetic_test` selects (types, 15 s apart)."""
+    from rapid_planner.data.scene_builder import NuPlanDataset
+    from rapid_planner.data.scenarios import ScenarioFilter
+
+    spec = yaml.safe_load((CONFIG / "scenario_filter" / "synthetic_test.yaml").read_text())
+    flt = ScenarioFilter(scenario_types=spec["scenario_types"], timestamp_threshold_s=spec["timestamp_threshold_s"])
+    tokens = [s.token for s in NuPlanDataset(synthetic_tiny, synthetic_tiny / "maps", "test", flt).scenarios]
+    assert len(tokens) >= 2, "the tiny synthetic test split should hold at least two benchmark-type scenarios"
+    return tuple(tokens[:2])
+
+
+RUNS = [  # (data, planner, agents, worker): official_features (nuplan_mini builder) and the tiny synthetic town
+    ("official", "diffusion_planner", "nonreactive", "sequential"),
+    ("official", "diffusion_planner", "nonreactive", "single_machine_thread_pool"),
+    ("official", "diffusion_planner", "nonreactive", "ray_distributed"),
+    ("official", "rapid", "reactive", "sequential"),
+    ("synthetic", "diffusion_planner", "nonreactive", "sequential"),
+    ("synthetic", "diffusion_planner", "reactive", "sequential"),
+    ("synthetic", "rapid", "nonreactive", "sequential"),
+    ("synthetic", "rapid", "reactive", "sequential"),
+]
+CLS_METRICS = ("no_ego_at_fault_collisions", "drivable_area_compliance", "ego_is_making_progress",
+               "driving_direction_compliance", "ego_progress_along_expert_route", "time_to_collision_within_bound",
+               "speed_limit_compliance", "ego_is_comfortable")
+
+
 @needs_devkit
 @pytest.mark.nuplan
 @pytest.mark.slow
-@pytest.mark.parametrize("planner, worker", [("diffusion_planner", "sequential"),
-                                             ("diffusion_planner", "single_machine_thread_pool"),
-                                             ("diffusion_planner", "ray_distributed"), ("rapid", "sequential")])
-def test_nuplan_run_simulation(roots, small_teacher, request, tmp_path, planner, worker):
+@pytest.mark.parametrize("data, planner, agents, worker", RUNS, ids=["-".join(run) for run in RUNS])
+def test_nuplan_run_simulation(roots, small_teacher, request, tmp_path, data, planner, agents, worker):
     import pandas as pd
 
     if worker == "ray_distributed":
         pytest.importorskip("ray", reason="ray is not installed")
-    data, maps = roots
-    env = dict(os.environ, NUPLAN_DATA_ROOT=str(data), NUPLAN_MAPS_ROOT=str(maps), NUPLAN_EXP_ROOT=str(tmp_path))
-    tokens = SCENARIO_TOKENS if worker == "sequential" and planner == "diffusion_planner" else SCENARIO_TOKENS[:1]
-    if planner == "rapid":  # reactive agents (IDM) with the RAPiD planner
+    if data == "synthetic":  # the project's synthetic experiment: scenario_builder / scenario_filter synthetic_test
+        root = request.getfixturevalue("synthetic_tiny")
+        env_roots = dict(NUPLAN_DATA_ROOT=str(root), NUPLAN_MAPS_ROOT=str(root / "maps"))
+        all_tokens = request.getfixturevalue("synthetic_tokens")
+        overrides = [f"+simulation=synthetic_closed_loop_{agents}_agents"]
+    else:
+        official, maps = roots
+        env_roots = dict(NUPLAN_DATA_ROOT=str(official), NUPLAN_MAPS_ROOT=str(maps))
+        all_tokens = SCENARIO_TOKENS
+        overrides = [f"+simulation=closed_loop_{agents}_agents", "scenario_builder=nuplan_mini",
+                     "scenario_filter=all_scenarios"]
+    env = dict(os.environ, **env_roots, NUPLAN_EXP_ROOT=str(tmp_path))
+    two = worker == "sequential" and planner == "diffusion_planner" and agents == "nonreactive"
+    tokens = all_tokens if two else all_tokens[:1]
+    if planner == "rapid":
         teacher, student, critic = request.getfixturevalue("rapid_checkpoints")
-        overrides = ["+simulation=closed_loop_reactive_agents", "planner=rapid",
-                     f"planner.rapid.teacher_checkpoint={teacher}", f"planner.rapid.student_checkpoint={student}",
-                     f"planner.rapid.critic_checkpoint={critic}"]
+        if data == "synthetic":  # issue 5's single override: the bundle folder
+            overrides += ["planner=rapid", f"planner.rapid.checkpoint={Path(teacher).parent}"]
+        else:
+            overrides += ["planner=rapid", f"planner.rapid.teacher_checkpoint={teacher}",
+                          f"planner.rapid.student_checkpoint={student}", f"planner.rapid.critic_checkpoint={critic}"]
         name = "RAPiDPlanner"
     else:
-        overrides = ["+simulation=closed_loop_nonreactive_agents", "planner=diffusion_planner",
-                     f"planner.diffusion_planner.checkpoint_path={small_teacher}"]
+        overrides += ["planner=diffusion_planner", f"planner.diffusion_planner.checkpoint_path={small_teacher}"]
         name = "DiffusionPlannerPlanner"
-    overrides += ["scenario_builder=nuplan_mini", "scenario_filter=all_scenarios",
-                  f"scenario_filter.scenario_tokens=[{','.join(tokens)}]", f"worker={worker}",
+    overrides += [f"scenario_filter.scenario_tokens=[{','.join(tokens)}]", f"worker={worker}",
                   "experiment_name=plugin_test"]
     if worker == "ray_distributed":
         overrides += ["worker.threads_per_node=2", "number_of_gpus_allocated_per_simulation=0"]
-    elif planner == "rapid" or worker != "sequential":  # the metric summary (plots) once is enough
+    elif not (two and data == "official"):  # the metric summary (plots) once is enough
         overrides += ["main_callback=[time_callback,metric_file_callback,metric_aggregator_callback]"]
     out = subprocess.run([sys.executable, "-m", "rapid_planner.nuplan.run_simulation", "run_simulation", *overrides],
                          capture_output=True, text=True, timeout=900, cwd=tmp_path, env=env)
@@ -400,4 +499,14 @@ def test_nuplan_run_simulation(roots, small_teacher, request, tmp_path, planner,
     assert (report.inference_runtimes_median > 0).all() and (report.feature_building_runtimes_median > 0).all()
     run_dir = report_file.parent
     assert len(list((run_dir / "metrics").glob("*.parquet"))) > 0
-    assert len(list((run_dir / "aggregator_metric").glob("*.parquet"))) == 1
+    (aggregate_file,) = (run_dir / "aggregator_metric").glob("*.parquet")
+    if data == "synthetic":  # every CLS metric file scores every scenario; the aggregate has the final score
+        for metric in CLS_METRICS:
+            scores = pd.read_parquet(run_dir / "metrics" / f"{metric}.parquet")
+            assert sorted(scores.scenario_name) == sorted(tokens), metric
+            assert scores.metric_score.between(0.0, 1.0).all(), metric
+        aggregate = pd.read_parquet(aggregate_file)
+        assert f"closed_loop_{agents}_agents" in aggregate_file.name
+        final = aggregate[aggregate.scenario == "final_score"]
+        assert len(final) == 1 and final.num_scenarios.iloc[0] == len(tokens)
+        assert 0.0 <= final.score.iloc[0] <= 1.0

@@ -33,6 +33,7 @@ from nuplan.planning.simulation.trajectory.interpolated_trajectory import Interp
 
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features_batch, to_torch
 from rapid_planner.nuplan import model_cache
+from rapid_planner.nuplan.bundle import resolve_checkpoints
 from rapid_planner.nuplan.scene_adapter import SceneAdapter, SceneAdapterConfig
 
 STEP_INTERVAL_S = 0.1  # [s] spacing of the planned poses (the DiffusionPlanner output rate)
@@ -178,6 +179,8 @@ class RAPiDPlanner(_LearnedPlanner):
     :param teacher_checkpoint: the frozen teacher (its encoder feeds student and critic; its normalisers are used).
     :param student_checkpoint: the distilled consistency student.
     :param critic_checkpoint: the IQL critic (may be null when `selection` is "random" or "none").
+    :param checkpoint: a RAPiD bundle folder holding teacher.pt, student.pt and critic.pt (`rapid_planner.nuplan.
+        bundle`); each explicit path above takes precedence over the bundle's file of that role.
     :param num_candidates: K, candidates per step.
     :param nfe: student network calls per candidate (1 or 2).
     :param selection: "critic" (argmax Q), "random", or "none" (the first candidate).
@@ -187,24 +190,19 @@ class RAPiDPlanner(_LearnedPlanner):
     :param map_half_size_m: [m] half side of the map square around the ego.
     """
 
-    def __init__(self, teacher_checkpoint: str, student_checkpoint: str, critic_checkpoint: Optional[str] = None,
-                 num_candidates: int = 32, nfe: int = 2, selection: str = "critic", device: str = "auto",
-                 num_threads: Optional[int] = None, deploy_overrides: Optional[Dict[str, Any]] = None,
-                 map_half_size_m: float = 120.0) -> None:
+    def __init__(self, teacher_checkpoint: Optional[str] = None, student_checkpoint: Optional[str] = None,
+                 critic_checkpoint: Optional[str] = None, num_candidates: int = 32, nfe: int = 2,
+                 selection: str = "critic", device: str = "auto", num_threads: Optional[int] = None,
+                 deploy_overrides: Optional[Dict[str, Any]] = None, map_half_size_m: float = 120.0,
+                 checkpoint: Optional[str] = None) -> None:
         super().__init__(device=device, num_threads=num_threads, map_half_size_m=map_half_size_m)
-        for name, value in (("teacher_checkpoint", teacher_checkpoint), ("student_checkpoint", student_checkpoint)):
-            if not value or str(value) == "???":
-                raise ValueError(f"RAPiDPlanner needs {name} (planner.rapid.{name}=<path>)")
         if selection not in ("critic", "random", "none"):
             raise ValueError(f"RAPiDPlanner selection must be 'critic', 'random' or 'none', got {selection!r}")
-        if selection == "critic" and not critic_checkpoint:
-            raise ValueError("RAPiDPlanner with selection='critic' needs critic_checkpoint "
-                             "(planner.rapid.critic_checkpoint=<path>)")
         if int(num_candidates) < 1 or int(nfe) < 1:
             raise ValueError(f"num_candidates and nfe must be >= 1, got {num_candidates}, {nfe}")
-        self._teacher_checkpoint = str(teacher_checkpoint)
-        self._student_checkpoint = str(student_checkpoint)
-        self._critic_checkpoint = None if not critic_checkpoint else str(critic_checkpoint)
+        self._teacher_checkpoint, self._student_checkpoint, self._critic_checkpoint = resolve_checkpoints(
+            checkpoint, teacher_checkpoint, student_checkpoint, critic_checkpoint,
+            critic_required=selection == "critic")
         self._deploy = dict(deploy_overrides or {})
         self._deploy.update(num_candidates=int(num_candidates), nfe=int(nfe), selection=selection)
 

@@ -46,10 +46,12 @@ examples:
       planner.diffusion_planner.checkpoint_path=checkpoints/diffusion_planner \\
       scenario_builder=nuplan scenario_filter=val14 worker=sequential
   {PROG} run_simulation +simulation=closed_loop_reactive_agents planner=rapid \\
-      planner.rapid.teacher_checkpoint=T planner.rapid.student_checkpoint=S planner.rapid.critic_checkpoint=C \\
+      planner.rapid.checkpoint=BUNDLE \\
       scenario_builder=nuplan_test scenario_filter=test14-hard \\
       worker=ray_distributed number_of_gpus_allocated_per_simulation=0.25
-  {PROG} run_simulation +simulation=synthetic_closed_loop_nonreactive_agents planner=rapid ...
+  {PROG} run_simulation +simulation=synthetic_closed_loop_nonreactive_agents planner=rapid \\
+      planner.rapid.teacher_checkpoint=T planner.rapid.student_checkpoint=S planner.rapid.critic_checkpoint=C
+  (BUNDLE: a folder holding teacher.pt, student.pt, critic.pt; an explicit *_checkpoint path wins over its file)
 
 project configs: {{groups}}
 environment: NUPLAN_DATA_ROOT, NUPLAN_MAPS_ROOT (default $NUPLAN_DATA_ROOT/maps), NUPLAN_EXP_ROOT,
