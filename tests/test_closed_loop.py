@@ -9,13 +9,15 @@ import math
 
 import numpy as np
 import pytest
+import shapely
 
 from conftest import OFFICIAL_FEATURES, require_path
-from rapid_planner.sim.agents import VEHICLE, ObjectFrame
+from rapid_planner.sim.agents import VEHICLE, IDMAgentsConfig, ObjectFrame
 from rapid_planner.sim.metrics import (
     closed_loop_score, comfort_bounds, compute_metrics, scenario_metrics)
 from rapid_planner.sim.planner import (
-    LogReplayPlanner, Planner, PlannerInitialization, ego_to_global, global_to_ego, idm_euler_step, plan_times)
+    LogReplayPlanner, Path, Planner, PlannerInitialization, _wrap, ego_to_global, global_to_ego, idm_euler_step,
+    plan_times)
 from rapid_planner.sim.runner import SimulationConfig, run_scenario
 from rapid_planner.sim.simulate import DatasetSpec, PlannerSpec, simulate_scenarios, summarize, write_outputs
 from rapid_planner.sim.vehicle import EgoStateIndex as S
@@ -66,6 +68,47 @@ class SidewaysPlanner(Planner):
         angle = -math.radians(30.0)
         local = np.stack([s * math.cos(angle), s * math.sin(angle), np.full(80, angle)], -1)
         return ego_to_global(local, scene.ego.current)
+
+
+class ExpertPathPlanner(Planner):
+    """Drives along the log ego's path (extended straight past its end) with its own speed profile: from the
+    current speed towards `target_speed` (None: keep the first step's speed) at `accel` m/s², shifted sideways
+    by `lateral_m` (left positive) once `shift_after_m` metres along the path, over `shift_over_m` metres."""
+
+    requires_scenario = True
+
+    def __init__(self, target_speed=None, accel=1.0, lateral_m=0.0, shift_after_m=0.0, shift_over_m=20.0):
+        self.target_speed, self.accel = target_speed, accel
+        self.lateral_m, self.shift_after_m, self.shift_over_m = lateral_m, shift_after_m, shift_over_m
+
+    def initialize(self, initialization: PlannerInitialization) -> None:
+        log = initialization.scenario_log
+        poses = log.rear_axle[int(log.iteration_frames[0]):]
+        end = poses[-1]
+        tail = end[None, :2] + np.linspace(1.0, 300.0, 60)[:, None] * np.array([math.cos(end[2]), math.sin(end[2])])
+        self.path = Path(np.concatenate([poses[:, :2], tail]))
+        self.start, self.speed = None, None
+
+    def _offset(self, s):
+        u = np.clip((s - self.start - self.shift_after_m) / self.shift_over_m, 0.0, 1.0)
+        return self.lateral_m * (3 * u ** 2 - 2 * u ** 3), self.lateral_m * 6 * u * (1 - u) / self.shift_over_m
+
+    def compute_plan(self, scene):
+        ego = scene.ego.current
+        v = float(scene.ego.velocity[-1, 0])
+        s0 = float(self.path.line.project(shapely.Point(ego[0], ego[1])))
+        if self.start is None:
+            self.start, self.speed = s0, v
+        target = self.speed if self.target_speed is None else self.target_speed
+        t = plan_times()
+        speeds = v + np.clip(target - v, -self.accel * t, self.accel * t)
+        s = s0 + np.cumsum(speeds * 0.1)
+        poses = self.path.state_at(s)
+        off, slope = self._offset(s)
+        normal = np.stack([-np.sin(poses[:, 2]), np.cos(poses[:, 2])], -1)
+        poses[:, :2] += off[:, None] * normal
+        poses[:, 2] = _wrap(poses[:, 2] + np.arctan(slope))
+        return poses
 
 
 class FailingPlanner(LogReplayPlanner):
@@ -377,3 +420,117 @@ def test_teacher_planner_runs_closed_loop(dataset, tagged):
     assert all(r["inference_ms"] > 0 and r["feature_ms"] > 0 for r in result.planner_reports)
     # the plan is expressed around the ego: its first pose is near the current position
     assert np.hypot(*(result.plans[:, 0, :2] - result.ego_states[:, :2]).T).max() < 50.0
+
+
+# ------------------------------------------------------------------------------------------- each failure costs its metric
+# Scenarios of the tiny generated dataset (deterministic): picked by token, checked by type.
+STOPPED_LEAD = "ebd4ca541d7679e1"  # stopping_with_lead: a stopped car 31 m ahead in the ego lane, a faster car
+#                                    22 m behind in the lane to the right
+FREE_LANE = "ec0a0e5b3e66fd90"  # following_lane_with_lead: nothing within 40 m ahead, speed-limited lane
+SLOW_START = "ec2c74aec51008b6"  # low_magnitude_speed: the ego starts at 2.7 m/s and drives 23 m in 8 s
+METRICS = MULTIPLIERS + ("ego_progress_along_expert_route", "time_to_collision_within_bound",
+                         "speed_limit_compliance", "ego_is_comfortable")
+
+
+def _scenario(tiny, token: str, kind: str):
+    scenario = next((s for s in tiny.scenarios if s.token == token), None)
+    assert scenario is not None and scenario.scenario_type == kind, f"the tiny dataset changed: {token} ({kind})"
+    return scenario
+
+
+def _run(tiny, scenario, planner, duration_s: float, agents: str = "log"):
+    result = run_scenario(tiny, scenario, planner, SimulationConfig(agents=agents, duration_s=duration_s))
+    return result, scenario_metrics(result, tiny.map(result.map_name))
+
+
+def _assert_only(metrics, reference, dropped):
+    """The metrics in `dropped` fall below the reference run's; every other one equals the reference's (or 1)."""
+    for key in METRICS:
+        value, ref = getattr(metrics, key), getattr(reference, key)
+        if key in dropped:
+            assert value < ref - 0.02, (key, value, ref)
+        else:
+            assert value == pytest.approx(ref, abs=1e-3) or value == 1.0, (key, value, ref)
+
+
+def test_gentle_braking_loses_only_progress(tiny):
+    """Braking to a stop at 1.5 m/s² (within the comfort bounds) loses making progress, and with it ego progress
+    (MP is a threshold on the EP ratio, so both must drop); collisions, drivable area, direction, TTC, speed limit
+    and comfort keep their log-replay values."""
+    scenario = _scenario(tiny, SLOW_START, "low_magnitude_speed")
+    _, reference = _run(tiny, scenario, LogReplayPlanner(), 8.0)
+    result, m = _run(tiny, scenario, ExpertPathPlanner(target_speed=0.0, accel=1.5), 8.0)
+    assert result.ego_states[-1, S.VELOCITY_X] < 0.1
+    _assert_only(m, reference, {"ego_is_making_progress", "ego_progress_along_expert_route"})
+    assert m.ego_is_making_progress == 0.0 and m.score == 0.0
+
+
+def test_driving_beside_the_road_loses_only_drivable_area(tiny):
+    """Following the expert's path 6 m to the right of it, at the expert's start speed: off the road. Besides DAC,
+    ego progress drops: progress is counted along the expert route's roadblocks, and off the road the ego is in none
+    of them (the devkit's `ego_progress_along_expert_route`). Collisions, direction, TTC, speed limit and comfort
+    keep their log-replay values; the ego still makes progress (ratio ≥ 0.2)."""
+    scenario = _scenario(tiny, FREE_LANE, "following_lane_with_lead")
+    _, reference = _run(tiny, scenario, LogReplayPlanner(), 8.0)
+    _, m = _run(tiny, scenario, ExpertPathPlanner(lateral_m=-6.0, shift_after_m=5.0, shift_over_m=25.0), 8.0)
+    _assert_only(m, reference, {"drivable_area_compliance", "ego_progress_along_expert_route"})
+    assert m.drivable_area_compliance == 0.0 and m.score == 0.0
+
+
+def test_ramming_the_stopped_lead_loses_only_collisions_and_ttc(tiny):
+    """Keeping its speed along the expert's path, the ego runs into the stopped car ahead: an at-fault vehicle
+    collision; TTC drops with it (the devkit sets TTC to 0 at an at-fault collision). Drivable area, progress,
+    direction, speed limit and comfort keep their log-replay values."""
+    scenario = _scenario(tiny, STOPPED_LEAD, "stopping_with_lead")
+    _, reference = _run(tiny, scenario, LogReplayPlanner(), 8.0)
+    assert reference.no_ego_at_fault_collisions == 1.0 and reference.time_to_collision_within_bound == 1.0
+    _, m = _run(tiny, scenario, ExpertPathPlanner(), 8.0)
+    _assert_only(m, reference, {"no_ego_at_fault_collisions", "time_to_collision_within_bound"})
+    assert m.num_at_fault_collisions_vehicle >= 1 and m.score == 0.0
+
+
+def test_speeding_loses_only_speed_limit_and_comfort(tiny):
+    """Accelerating at 2.2 m/s² to 16 m/s in a 13.4 m/s lane breaks the speed limit. With log agents the speeder
+    rams the traffic ahead of it, so the reactive (IDM) agents are used: the lead drives off at its own pace.
+    Comfort drops too: to pass the limit within the 6 s the ego needs an acceleration whose onset exceeds the
+    longitudinal-jerk bound (4.13 m/s³); collisions, drivable area, progress, direction and TTC keep their
+    log-replay values."""
+    scenario = _scenario(tiny, FREE_LANE, "following_lane_with_lead")
+    _, reference = _run(tiny, scenario, LogReplayPlanner(), 6.0, agents="idm")
+    result, m = _run(tiny, scenario, ExpertPathPlanner(target_speed=16.0, accel=2.2), 6.0, agents="idm")
+    assert result.ego_states[:, S.VELOCITY_X].max() > 13.4 + 0.5
+    _assert_only(m, reference, {"speed_limit_compliance", "ego_is_comfortable"})
+    assert not m.comfort["lon_jerk"] and m.comfort["lon_acceleration"] and m.comfort["lat_acceleration"]
+
+
+def _track_speeds(result, track_id: str) -> np.ndarray:
+    return np.array([float(np.hypot(*f.velocity[f.track_ids.index(track_id)])) for f in result.observations])
+
+
+def test_reactive_agents_brake_for_an_ego_that_cuts_in(tiny):
+    """The ego slows to 3 m/s while changing into the right lane, 22 m ahead of a car driving at 10.7 m/s there;
+    the same speed profile without the lane change is the control. The IDM follower brakes harder and longer for
+    the cut-in (at its 2 m/s² maximum) and does not hit the ego."""
+    scenario = _scenario(tiny, STOPPED_LEAD, "stopping_with_lead")
+    runs = {}
+    for name, lateral in (("stay", 0.0), ("cut_in", -3.5)):
+        planner = ExpertPathPlanner(target_speed=3.0, accel=1.5, lateral_m=lateral, shift_over_m=12.0)
+        runs[name] = _run(tiny, scenario, planner, 4.0, agents="idm")
+    result, m = runs["cut_in"]
+    first = result.observations[0]
+    x, y, h = result.ego_states[0, [S.X, S.Y, S.HEADING]]
+    rel = first.pose[:, :2] - [x, y]
+    lon, lat = rel @ [math.cos(h), math.sin(h)], rel @ [-math.sin(h), math.cos(h)]
+    behind = [i for i in range(len(first)) if first.types[i] == VEHICLE and -30 < lon[i] < -5 and -5 < lat[i] < -2]
+    assert len(behind) == 1, "one car behind in the lane to the right"
+    follower = first.track_ids[behind[0]]
+    cut, stay = _track_speeds(result, follower), _track_speeds(runs["stay"][0], follower)
+    assert cut[0] == pytest.approx(stay[0]) and cut[0] > 10.0
+    assert cut[-1] < stay[-1] - 1.0  # it slowed down more for the cut-in
+    assert np.all(cut <= stay + 1e-9)  # and never drove faster than without it
+    assert np.diff(cut).min() == pytest.approx(-0.1 * IDMAgentsConfig().decel_max, abs=1e-6)  # full IDM braking
+    assert m.num_collisions == 0 and m.no_ego_at_fault_collisions == 1.0
+    # the ego really did move over: it ends well to the right of where it stayed
+    x1, y1, h1 = runs["stay"][0].ego_states[-1, [S.X, S.Y, S.HEADING]]
+    right = (result.ego_states[-1, S.X] - x1) * -math.sin(h1) + (result.ego_states[-1, S.Y] - y1) * math.cos(h1)
+    assert right < -1.5
