@@ -390,13 +390,10 @@ def test_rapid_simulate_cli(tmp_path):
 
 # ------------------------------------------------------------------------------------------- generated data
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
+def tiny(synthetic_tiny):
     from rapid_planner.data.scene_builder import NuPlanDataset
-    from rapid_planner.data.synthetic.generate import GenerateConfig, generate
 
-    root = tmp_path_factory.mktemp("tiny") / "data"
-    generate(GenerateConfig.preset("tiny"), root, progress=False)
-    return NuPlanDataset(root, root / "maps", "val")
+    return NuPlanDataset(synthetic_tiny, synthetic_tiny / "maps", "val")
 
 
 def test_log_replay_scores_one_on_generated_data(tiny):
