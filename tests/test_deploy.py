@@ -149,8 +149,11 @@ def test_bench_rapid_reports_every_stage_and_sweep():
 
     lines = []
     result = run("tiny", repeats=1, warmup=0, threads=1, nfe_sweep=(1, 2), k_sweep=(1, 4), print_fn=lines.append)
-    assert set(result["teacher"]) == {"normalize", "encoder", "sampler", "total"}
-    assert {"normalize", "encoder", "sampler", "critic", "total", "wall"} <= set(result["rapid"])
+    assert set(result["teacher"]) == {"features", "normalize", "encoder", "sampler", "total", "step"}
+    assert {"features", "normalize", "encoder", "sampler", "critic", "total", "step", "wall"} <= set(result["rapid"])
     assert set(result["nfe_sampler_ms"]) == {1, 2} and set(result["k_sweep_ms"]) == {1, 4}
-    assert result["ratio_step"] == result["teacher"]["total"] / result["rapid"]["total"]
+    for who in ("teacher", "rapid"):  # the complete step is feature building plus the model stages
+        assert result[who]["step"] == result[who]["features"] + result[who]["total"] and result[who]["features"] > 0
+    assert result["ratio_step"] == result["teacher"]["step"] / result["rapid"]["step"]
+    assert result["ratio_model"] == result["teacher"]["total"] / result["rapid"]["total"]
     assert any("teacher / RAPiD" in line for line in lines) and "1 threads" in lines[0]

@@ -130,11 +130,36 @@ def test_teacher_rewards_equal_the_scorer_on_the_simulated_scene(built):
     m = torch.nonzero(shard["source"] == 1).flatten()
     k = int(shard["iteration"][m[1]])
     step = [i for i, s in enumerate(scenes) if s.iteration == k][0]
-    r = score(scenes[step], torch.as_tensor(plans[step][None]))
+    # progress is normalised against the expert's plan of the log at the same iteration (progress_reference="log")
+    log_scenes, log_plans, _ = builder.log_steps(builder.dataset.scenario(buf.scenario_tokens[0]))
+    expert = [p for sc, p in zip(log_scenes, log_plans) if sc.iteration == k][0]
+    assert expert is not None
+    r = score(scenes[step], torch.as_tensor(np.stack([plans[step], expert])))
     assert shard["reward"][m[1]].item() == pytest.approx(float(r.total[0]), abs=1e-6)
+    assert shard["subscores"][m[1], SUBSCORES.index("progress")].item() == pytest.approx(float(r.progress[0]),
+                                                                                         abs=1e-6)
     origin = scenes[step].ego.rear_axle[-1]
     np.testing.assert_allclose(to_global_frame(shard["action_m"][m[1]].double().numpy(), origin), plans[step],
                                atol=1e-3)
+
+
+def test_progress_reference_scores_a_creeping_plan_low(built):
+    """Scored alone, a plan that stands still gets progress 1 (normalised over itself); against the expert's plan
+    it gets only the braking distance the tracker still covers, relative to the expert's, and the expert keeps 1."""
+    from rapid_planner.training.replay_buffer import _ShardBuilder
+
+    cfg, _, _ = built
+    builder = _ShardBuilder(cfg)
+    scenes, plans, usable = builder.log_steps(builder.dataset.scenario(builder.dataset.scenarios[0].token))
+    k = next(i for i in usable if np.linalg.norm(plans[i][-1, :2] - plans[i][0, :2]) > 20.0)
+    still = np.repeat(scenes[k].ego.rear_axle[-1][None], 80, axis=0).astype(np.float64)
+    progress = SUBSCORES.index("progress")
+    _, alone = builder.reward(scenes[k], still)
+    _, against = builder.reward(scenes[k], still, plans[k])
+    _, expert = builder.reward(scenes[k], plans[k], still)
+    assert alone[progress] == 1.0
+    assert against[progress] < 0.5
+    assert expert[progress] == pytest.approx(1.0)
 
 
 def test_done_only_at_the_end_of_each_trajectory(built):

@@ -1,4 +1,5 @@
-"""`rapid bench rapid`: latency of one planning step of RAPiD beside the teacher's, per stage, measured in one run.
+"""`rapid bench latency` (alias `rapid bench rapid`): one complete planning step of RAPiD beside the teacher's, per
+stage, measured in one run.
 
 Both planners start from the same raw features (batch 1, every neighbour, static-object, lane and route slot occupied:
 the encoder's worst case) and end with the ego plan in metres in the ego frame:
@@ -6,7 +7,8 @@ the encoder's worst case) and end with the ego plan in metres in the ego frame:
   all 1 + predicted_neighbor_num agents) -> ego plan;
 - RAPiD: normalise -> encoder (+ the student's per-scene cross-attention keys / values) -> K candidates, NFE student
   calls on the ego token only -> critic Q̄ of the K candidates, argmax, ego plan (`RAPiDPolicy.plan`, K = 32, NFE = 2).
-Feature building from a `Scene` is the same for both and is measured by `rapid bench features`.
+Feature building (`Scene` -> raw tensors on the device) is the same code for both; it is timed in the same loop on the
+busy scene of `rapid bench features` (`features` column) and added to the model stages in `step` (the complete step).
 
 The teacher and RAPiD steps are interleaved (teacher, RAPiD, teacher, …) so that background load on a shared machine
 hits both alike. Reported: medians (ms) of every stage and of the whole step, the teacher / RAPiD ratio of the whole step and of the
@@ -69,13 +71,34 @@ def _medians(rows: List[Dict[str, float]]) -> Dict[str, float]:
     return {k: statistics.median(r[k] for r in rows) for k in rows[0]}
 
 
+def feature_step(scene, feature_config, device: torch.device) -> float:
+    """ms to build the raw features of one `Scene` and move them to the device."""
+    from rapid_planner.features.diffusion_planner_features import build_features, to_torch
+
+    sync = _sync(device)
+    t0 = time.perf_counter()
+    raw = build_features(scene, feature_config)
+    to_torch({k: v[None] for k, v in raw.items()}, device)
+    sync()
+    return (time.perf_counter() - t0) * 1e3
+
+
 def side_by_side(teacher, policy, raw, repeats: int, warmup: int) -> Tuple[Dict[str, float], Dict[str, float]]:
     """Teacher and RAPiD steps interleaved (teacher, RAPiD, teacher, …) so that background load hits both alike;
-    medians per stage of each."""
+    medians per stage of each, `step` = features + the model stages."""
+    from rapid_planner.benchmarks.features import busy_scene
+    from rapid_planner.features.diffusion_planner_features import FeatureConfig
+
+    scene, fc = busy_scene(), FeatureConfig.from_model_config(teacher.config)
     noise = teacher.noise(1).to(teacher.device)
     t_rows, r_rows = [], []
     for i in range(warmup + repeats):
-        t, r = teacher_step(teacher, raw, noise), rapid_step(policy, raw)
+        tf = feature_step(scene, fc, teacher.device)
+        t = teacher_step(teacher, raw, noise)
+        rf = feature_step(scene, fc, teacher.device)
+        r = rapid_step(policy, raw)
+        t.update(features=tf, step=tf + t["total"])
+        r.update(features=rf, step=rf + r["total"])
         if i >= warmup:
             t_rows.append(t)
             r_rows.append(r)
@@ -126,7 +149,7 @@ def run(config_name: str = "default", repeats: int = 20, warmup: int = 3, device
         raw = {k: v.to(dev) for k, v in synthetic_inputs(teacher.config).items()}
         where = f"cuda ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else \
             f"cpu, {torch.get_num_threads()} threads"
-        print_fn(f"rapid bench rapid: config {teacher_path or config_name}, teacher {teacher.model.num_parameters():,} "
+        print_fn(f"rapid bench latency: config {teacher_path or config_name}, teacher {teacher.model.num_parameters():,} "
                  f"params, student {student.num_parameters():,}, critic {critic.num_parameters():,}; batch 1, {where}; "
                  f"median of {repeats} after {warmup} warm-up; torch {torch.__version__}")
 
@@ -136,14 +159,17 @@ def run(config_name: str = "default", repeats: int = 20, warmup: int = 3, device
 
         t, r = side_by_side(teacher, policy(), raw, repeats, warmup)
         result: Dict[str, object] = {"device": where, "teacher": t, "rapid": r,
-                                     "ratio_step": t["total"] / r["total"],
+                                     "ratio_step": t["step"] / r["step"],
+                                     "ratio_model": t["total"] / r["total"],
                                      "ratio_decoder": t["sampler"] / r["sampler"]}
         print_fn(f"  {'stage':<10} {'teacher':>10} {'RAPiD':>10}   (RAPiD: K={num_candidates}, NFE={nfe}, critic)")
-        for stage in ("normalize", "encoder", "sampler", "critic", "total"):
+        for stage in ("features", "normalize", "encoder", "sampler", "critic", "total", "step"):
             tv = f"{t[stage]:10.2f}" if stage in t else f"{'-':>10}"
-            print_fn(f"  {stage:<10} {tv} {r[stage]:10.2f}")
-        print_fn(f"  complete step: teacher / RAPiD = {result['ratio_step']:.2f}x;  decoder only (11 joint DiT calls "
-                 f"vs {nfe} batched student calls): {result['ratio_decoder']:.2f}x")
+            label = {"total": "model", "step": "step"}.get(stage, stage)
+            print_fn(f"  {label:<10} {tv} {r[stage]:10.2f}")
+        print_fn(f"  complete step (features + model): teacher / RAPiD = {result['ratio_step']:.2f}x;  model only "
+                 f"{result['ratio_model']:.2f}x;  decoder only (11 joint DiT calls vs {nfe} batched student calls): "
+                 f"{result['ratio_decoder']:.2f}x")
 
         sweep_nfe = {}
         for n in nfe_sweep:
@@ -176,7 +202,7 @@ def _main(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("rapid", help="latency of a RAPiD planning step per stage, beside the teacher's")
+    p = subparsers.add_parser("latency", aliases=["rapid"], help="latency of a RAPiD planning step per stage, beside the teacher's")
     p.add_argument("--config", choices=sorted(PRESETS), default="default", help="model preset (random weights)")
     p.add_argument("--teacher", default=None, help="teacher checkpoint instead of the preset")
     p.add_argument("--student", default=None, help="student checkpoint (default: initialised from the teacher)")

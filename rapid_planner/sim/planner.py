@@ -508,9 +508,9 @@ class RAPiDPlanner(Planner):
     critic selection; one batched policy call per step."""
 
     def __init__(self, teacher: str, student: str, critic: Optional[str] = None, device: Optional[str] = None,
-                 **deploy_overrides) -> None:
+                 seed: int = 0, **deploy_overrides) -> None:
         self.paths = dict(teacher=teacher, student=student, critic=critic)
-        self.device, self.overrides = device, deploy_overrides
+        self.device, self.seed, self.overrides = device, int(seed), deploy_overrides
         self._policy = None
         self._feature_cfg = None
         self._timings: Dict[str, float] = {}
@@ -534,6 +534,8 @@ class RAPiDPlanner(Planner):
         teacher = getattr(self._policy, "teacher", None)
         config = getattr(teacher, "config", None)
         self._feature_cfg = FeatureConfig.from_model_config(config) if config is not None else FeatureConfig()
+        # Own noise per scenario: the same seed replays the same candidates whatever ran before in this process.
+        self._generator = torch.Generator(device=getattr(self._policy, "device", "cpu")).manual_seed(self.seed)
 
     def compute_plan(self, scene: Scene) -> np.ndarray:
         from rapid_planner.features.diffusion_planner_features import build_features, to_torch
@@ -543,7 +545,7 @@ class RAPiDPlanner(Planner):
         device = getattr(self._policy, "device", "cpu")
         inputs = to_torch({k: v[None] for k, v in raw.items()}, device)
         t1 = time.perf_counter()
-        out = self._policy.plan(inputs)
+        out = self._policy.plan(inputs, generator=self._generator)
         plan = out.ego_plan[0].detach().double().cpu().numpy()
         t2 = time.perf_counter()
         self._timings = {"feature_ms": 1e3 * (t1 - t0), "inference_ms": 1e3 * (t2 - t1)}
@@ -556,18 +558,23 @@ class RAPiDPlanner(Planner):
 
 
 def build_planner(kind: str, checkpoint: Optional[str] = None, checkpoints: Optional[Dict[str, str]] = None,
-                  device: Optional[str] = None) -> Planner:
-    """A fresh planner by name: log_replay | idm | teacher (needs `checkpoint`) | rapid (needs `checkpoints`)."""
+                  device: Optional[str] = None, options: Optional[Dict[str, object]] = None) -> Planner:
+    """A fresh planner by name: log_replay | idm | teacher (needs `checkpoint`) | rapid (needs `checkpoints`).
+
+    `options` go to the learned planners: `seed` (both) and the `DeployConfig` fields of RAPiD (num_candidates,
+    nfe, selection, ...).
+    """
+    options = dict(options or {})
     if kind == "log_replay":
         return LogReplayPlanner()
     if kind == "idm":
         return IDMPlanner()
     if kind == "teacher":
-        return TeacherPlanner(checkpoint=checkpoint, device=device)
+        return TeacherPlanner(checkpoint=checkpoint, device=device, seed=int(options.get("seed", 0)))
     if kind == "rapid":
         checkpoints = dict(checkpoints or {})
         missing = [k for k in ("teacher", "student") if k not in checkpoints]
         if missing:
             raise ValueError(f"the rapid planner needs checkpoints {missing} (teacher=…, student=…, critic=…)")
-        return RAPiDPlanner(device=device, **checkpoints)
+        return RAPiDPlanner(device=device, **checkpoints, **options)
     raise ValueError(f"unknown planner {kind!r} (log_replay, idm, teacher, rapid)")

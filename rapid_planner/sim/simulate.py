@@ -61,11 +61,12 @@ class PlannerSpec:
     checkpoint: Optional[str] = None  # teacher checkpoint
     checkpoints: Dict[str, str] = field(default_factory=dict)  # rapid: teacher=, student=, critic=
     device: Optional[str] = None  # torch device
+    options: Dict[str, object] = field(default_factory=dict)  # seed (learned planners); RAPiD's DeployConfig fields
 
     def __call__(self):
         from rapid_planner.sim.planner import build_planner
 
-        return build_planner(self.kind, self.checkpoint, self.checkpoints, self.device)
+        return build_planner(self.kind, self.checkpoint, self.checkpoints, self.device, self.options)
 
 
 _DATASETS: Dict[str, object] = {}
@@ -245,8 +246,15 @@ def run(args: argparse.Namespace) -> int:
     config = SimulationConfig(agents=args.agents, duration_s=None if args.duration <= 0 else args.duration)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    options: Dict[str, object] = {}
+    if args.planner in ("teacher", "rapid"):
+        options["seed"] = args.seed
+    if args.planner == "rapid":
+        options.update(num_candidates=args.num_candidates, nfe=args.nfe, selection=args.selection)
     run_info = {"planner": args.planner, "checkpoint": args.checkpoint, "checkpoints": checkpoints,
                 "agents": args.agents, "duration_s": config.duration_s, "split": args.split}
+    if options:
+        run_info["options"] = options
     info_path = out / "run.json"
     if info_path.exists():
         previous = json.loads(info_path.read_text())
@@ -254,7 +262,7 @@ def run(args: argparse.Namespace) -> int:
             raise SystemExit(f"{out} holds a run with other settings ({previous}); use another --out")
     else:
         _write_json(info_path, run_info)
-    factory = PlannerSpec(args.planner, args.checkpoint, checkpoints, args.device)
+    factory = PlannerSpec(args.planner, args.checkpoint, checkpoints, args.device, options)
     records = simulate_scenarios(spec, tokens, factory, config, out, args.workers, args.backend, args.retry_failed)
     title = f"{args.planner} planner, {'reactive IDM' if args.agents == 'idm' else 'non-reactive log'} agents"
     print(write_outputs(records, out, title))
@@ -279,4 +287,8 @@ def register(subparsers) -> None:
     p.add_argument("--duration", type=float, default=15.0, help="[s] simulated time per scenario (≤ 0: all)")
     p.add_argument("--device", default=None, help="torch device of learned planners (default: cuda if available)")
     p.add_argument("--retry-failed", action="store_true", help="re-run scenarios recorded as failed")
+    p.add_argument("--seed", type=int, default=0, help="noise seed of learned planners (reset for every scenario)")
+    p.add_argument("--num-candidates", type=int, default=32, help="RAPiD: K candidates per step")
+    p.add_argument("--nfe", type=int, default=2, help="RAPiD: student calls per candidate")
+    p.add_argument("--selection", default="critic", choices=["critic", "random", "none"], help="RAPiD: selection rule")
     p.set_defaults(func=run)

@@ -15,8 +15,11 @@ Our choices where the paper is silent:
 - Log steps whose expert future is shorter than 8 s (the log ends) are skipped; their scene still serves as s'.
 - Balance: per scenario, both sources keep the same number of steps (evenly spaced over the longer one), so the
   buffer is 50/50 overall. With `step_stride` n only every n-th step is kept (s' is still 0.1 s later).
-- The reward scores the single action: the scorer's progress term is normalised over the candidates it is given, so
-  with one candidate it is 1 whenever the plan is valid; the raw progress (m) is stored among the sub-scores.
+- Progress reference. The scorer normalises progress over the candidates it is given, so a single action would get
+  progress 1 whenever it is valid. With `progress_reference="log"` (default) the action is scored together with the
+  expert's 8 s future of the log at the same iteration and only its own row is kept: progress is then relative to
+  max(own, expert's) weighted progress — a teacher plan that creeps along scores lower, the expert scores 1.
+  `"none"` scores the action alone (the literal reading of r = S_PDM(o, a)). Raw progress (m) is always stored.
 - The action is stored in the teacher's normalised ego-frame space the critic reads ([80, 4]: x, y, cos, sin after
   the state normaliser's ego slot) and in metres / radians in the ego frame ([80, 3]) for inspection.
 
@@ -85,6 +88,7 @@ class BufferConfig:
     sim_agents: str = "log"  # teacher rollouts: "log" (non-reactive) or "idm" agents
     sim_duration_s: Optional[float] = None  # teacher rollout length (None = the simulation's default)
     scorer: str = "diffusion_es"  # reward: "diffusion_es" (the paper's modified PDM) or "pdm_closed"
+    progress_reference: str = "log"  # progress normalised against the expert's plan ("log") or not at all ("none")
 
     def __post_init__(self) -> None:
         self.sources = tuple(self.sources)
@@ -95,6 +99,8 @@ class BufferConfig:
             raise ValueError("step_stride, scenarios_per_shard, workers and encode_batch must be >= 1")
         if self.state_dtype not in ("float16", "float32"):
             raise ValueError(f"state_dtype must be 'float16' or 'float32', got {self.state_dtype!r}")
+        if self.progress_reference not in ("log", "none"):
+            raise ValueError(f"progress_reference must be 'log' or 'none', got {self.progress_reference!r}")
         if self.scorer not in ("diffusion_es", "pdm_closed"):
             raise ValueError(f"scorer must be 'diffusion_es' or 'pdm_closed', got {self.scorer!r}")
 
@@ -203,16 +209,26 @@ class _ShardBuilder:
             out.append(critic_state(self.teacher.encode(self.teacher.normalize(raw))).float().cpu())
         return torch.cat(out) if out else torch.zeros(0)
 
-    def reward(self, scene, plan_global: np.ndarray) -> Tuple[float, List[float]]:
-        """The modified PDM score of one plan [80, 3] (global) and its sub-scores (`SUBSCORES` order)."""
+    def reward(self, scene, plan_global: np.ndarray, reference: Optional[np.ndarray] = None
+               ) -> Tuple[float, List[float]]:
+        """The modified PDM score of one plan [80, 3] (global) and its sub-scores (`SUBSCORES` order).
+
+        With a `reference` plan [80, 3] both are scored as one candidate set (progress normalised over the two) and
+        the plan's row is returned.
+        """
         from rapid_planner.scoring.pdm_scorer import score
 
-        result = score(scene, torch.as_tensor(plan_global[None], dtype=torch.float64), self.scorer_config)
+        plans = plan_global[None] if reference is None else np.stack([plan_global, reference])
+        result = score(scene, torch.as_tensor(plans, dtype=torch.float64), self.scorer_config)
         return float(result.total[0]), [float(getattr(result, k)[0]) for k in SUBSCORES]
 
     def _transitions(self, scenes: Sequence, plans_global: Sequence[Optional[np.ndarray]], steps: Sequence[int],
-                     states: Tensor, source: int, scenario: int) -> Dict[str, list]:
-        """Transitions at `steps` of one trajectory of scenes (s' = the next scene; done at the last one)."""
+                     states: Tensor, source: int, scenario: int,
+                     references: Optional[Mapping[int, Optional[np.ndarray]]] = None) -> Dict[str, list]:
+        """Transitions at `steps` of one trajectory of scenes (s' = the next scene; done at the last one).
+
+        `references` maps a scene's iteration to the expert plan its progress is normalised against (see module doc).
+        """
         rows: Dict[str, list] = {k: [] for k in _TENSOR_KEYS}
         n = len(scenes)
         for k in steps:
@@ -220,7 +236,10 @@ class _ShardBuilder:
             origin = np.asarray(scene.ego.rear_axle[-1], dtype=np.float64)
             plan = plans_global[k]
             plan_ego = to_ego_frame(plan, origin)
-            r, subs = self.reward(scene, plan)
+            ref = None if references is None else references.get(int(scene.iteration))
+            if ref is not None and source == SOURCES.index("log") and ref is plan:
+                ref = None  # the expert's own plan is its reference
+            r, subs = self.reward(scene, plan, ref)
             last = k + 1 >= n
             rows["state"].append(states[k])
             rows["next_state"].append(states[k] if last else states[k + 1])
@@ -274,8 +293,9 @@ class _ShardBuilder:
         for j, token in enumerate(scenario_tokens):
             scenario = self.dataset.scenario(token)
             runs = {}
+            log_run = self.log_steps(scenario) if ("log" in c.sources or c.progress_reference == "log") else None
             if "log" in c.sources:
-                runs["log"] = self.log_steps(scenario)
+                runs["log"] = log_run
             if "teacher" in c.sources:
                 runs["teacher"] = self.teacher_steps(scenario, generator)
             kept = {name: run[2][::c.step_stride] for name, run in runs.items()}
@@ -291,7 +311,10 @@ class _ShardBuilder:
                 enc = self.encode_states([scenes[k] for k in need])
                 states = torch.zeros(len(scenes), enc.shape[1])
                 states[need] = enc
-                parts.append(self._transitions(scenes, plans, steps, states, SOURCES.index(name), j))
+                refs = None
+                if log_run is not None and c.progress_reference == "log":
+                    refs = {int(sc.iteration): p for sc, p in zip(log_run[0], log_run[1])}
+                parts.append(self._transitions(scenes, plans, steps, states, SOURCES.index(name), j, refs))
         shard = _stack_rows(parts, self.state_dtype, self.teacher.config.hidden_dim)
         shard.update({"format": SHARD_FORMAT, "format_version": FORMAT_VERSION, "shard": index,
                       "scenario_tokens": list(scenario_tokens)})
@@ -577,7 +600,8 @@ def _cli(args: argparse.Namespace) -> int:
         sources=tuple(s.strip() for s in args.sources.split(",") if s.strip()), max_scenarios=args.max_scenarios,
         scenarios_per_shard=args.scenarios_per_shard, step_stride=args.step_stride, balance=not args.no_balance,
         seed=args.seed, workers=args.workers, device=args.device, state_dtype=args.state_dtype,
-        sim_agents=args.sim_agents, sim_duration_s=args.sim_duration, scorer=args.scorer)
+        sim_agents=args.sim_agents, sim_duration_s=args.sim_duration, scorer=args.scorer,
+        progress_reference=args.progress_reference)
     summary = build_buffer(config, progress=not args.quiet)
     print(json.dumps({k: summary[k] for k in ("transitions", "scenarios", "bytes_per_transition",
                                               "transitions_per_s")}, indent=1))
@@ -607,6 +631,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--sim-agents", default="log", choices=["log", "idm"], help="agents in the teacher rollouts")
     p.add_argument("--sim-duration", type=float, default=None, help="teacher rollout length (s)")
     p.add_argument("--scorer", default="diffusion_es", choices=["diffusion_es", "pdm_closed"], help="reward")
+    p.add_argument("--progress-reference", default="log", choices=["log", "none"],
+                   help="normalise the progress term against the expert's plan (log) or score the action alone")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cli)
 
