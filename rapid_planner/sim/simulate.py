@@ -255,6 +255,8 @@ def run(args: argparse.Namespace) -> int:
                 "agents": args.agents, "duration_s": config.duration_s, "split": args.split}
     if options:
         run_info["options"] = options
+    if args.label:
+        run_info["label"] = args.label
     info_path = out / "run.json"
     if info_path.exists():
         previous = json.loads(info_path.read_text())
@@ -287,6 +289,7 @@ def register(subparsers) -> None:
     p.add_argument("--duration", type=float, default=15.0, help="[s] simulated time per scenario (≤ 0: all)")
     p.add_argument("--device", default=None, help="torch device of learned planners (default: cuda if available)")
     p.add_argument("--retry-failed", action="store_true", help="re-run scenarios recorded as failed")
+    p.add_argument("--label", default=None, help="free-form name of this run (kept in run.json; `rapid report` shows it)")
     p.add_argument("--seed", type=int, default=0, help="noise seed of learned planners (reset for every scenario)")
     p.add_argument("--num-candidates", type=int, default=32, help="RAPiD: K candidates per step")
     p.add_argument("--nfe", type=int, default=2, help="RAPiD: student calls per candidate")
