@@ -44,12 +44,18 @@ class DatasetSpec:
     maps_root: str  # NUPLAN_MAPS_ROOT
     split: Optional[str] = None  # split folder name
     scenario_types: Optional[List[str]] = None  # keep only these types
+    per_type: Optional[int] = None  # at most this many scenarios per type (the first in time order)
+    timestamp_threshold_s: Optional[float] = None  # min time between kept scenarios of one type (no overlap)
 
     def open(self):
         from rapid_planner.data.scenarios import ScenarioFilter
         from rapid_planner.data.scene_builder import NuPlanDataset
 
-        flt = ScenarioFilter(scenario_types=list(self.scenario_types)) if self.scenario_types else None
+        flt = None
+        if self.scenario_types or self.per_type or self.timestamp_threshold_s:
+            flt = ScenarioFilter(scenario_types=list(self.scenario_types) if self.scenario_types else None,
+                                 num_scenarios_per_type=self.per_type,
+                                 timestamp_threshold_s=self.timestamp_threshold_s)
         return NuPlanDataset(self.data_root, self.maps_root, self.split, scenario_filter=flt)
 
 
@@ -238,7 +244,8 @@ def run(args: argparse.Namespace) -> int:
     checkpoints = _parse_checkpoints(args.checkpoints)
     if args.planner == "rapid" and not {"teacher", "student"} <= set(checkpoints):
         raise SystemExit("--planner rapid needs --checkpoints teacher=PATH student=PATH [critic=PATH]")
-    spec = DatasetSpec(str(args.data_root), str(args.maps_root), args.split, args.scenario_types)
+    spec = DatasetSpec(str(args.data_root), str(args.maps_root), args.split, args.scenario_types, args.per_type,
+                       args.timestamp_threshold)
     dataset = spec.open()
     tokens = [s.token for s in dataset.scenarios]
     if args.limit is not None:
@@ -252,7 +259,9 @@ def run(args: argparse.Namespace) -> int:
     if args.planner == "rapid":
         options.update(num_candidates=args.num_candidates, nfe=args.nfe, selection=args.selection)
     run_info = {"planner": args.planner, "checkpoint": args.checkpoint, "checkpoints": checkpoints,
-                "agents": args.agents, "duration_s": config.duration_s, "split": args.split}
+                "agents": args.agents, "duration_s": config.duration_s, "split": args.split,
+                "scenarios": {"types": args.scenario_types, "per_type": args.per_type,
+                              "timestamp_threshold_s": args.timestamp_threshold, "limit": args.limit}}
     if options:
         run_info["options"] = options
     if args.label:
@@ -286,6 +295,9 @@ def register(subparsers) -> None:
     p.add_argument("--backend", default="processes", choices=["processes", "ray"], help="parallel engine")
     p.add_argument("--limit", type=int, default=None, help="first N scenarios (token order)")
     p.add_argument("--scenario-types", nargs="*", default=None, help="only these scenario types")
+    p.add_argument("--per-type", type=int, default=None, help="at most N scenarios per type (first in time order)")
+    p.add_argument("--timestamp-threshold", type=float, default=None,
+                   help="[s] min time between kept scenarios of one type (e.g. 15: no overlapping scenarios)")
     p.add_argument("--duration", type=float, default=15.0, help="[s] simulated time per scenario (≤ 0: all)")
     p.add_argument("--device", default=None, help="torch device of learned planners (default: cuda if available)")
     p.add_argument("--retry-failed", action="store_true", help="re-run scenarios recorded as failed")
