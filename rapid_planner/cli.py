@@ -19,6 +19,7 @@ COMMAND_MODULES: List[str] = [
     "rapid_planner.training.iql",
     "rapid_planner.sim.simulate",
     "rapid_planner.training.distillation",
+    "rapid_planner.report",
 ]
 
 # Modules that register a `rapid bench <what>` benchmark.

@@ -1,0 +1,348 @@
+"""`rapid report` on small hand-written results folders (real results.parquet through `write_outputs`, real JSON
+layouts), and the bird's-eye-view pictures of `rapid_planner.viz` on hand-built scenes."""
+from __future__ import annotations
+
+import json
+import re
+import statistics
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+import pytest
+
+from rapid_planner.data.scene import (
+    Agents,
+    AgentType,
+    EgoHistory,
+    MapContext,
+    MapLane,
+    Scene,
+    StaticObjects,
+)
+from rapid_planner.report import ReportError, build_report
+from rapid_planner.sim.simulate import METRIC_COLUMNS, write_outputs
+from rapid_planner.viz import SceneStyle, plot_scene, save_scene_png
+
+PNG = b"\x89PNG\r\n\x1a\n"
+# matplotlib 3.8's font / mathtext parsers call pyparsing names that pyparsing 3.3 deprecates
+pytestmark = [pytest.mark.filterwarnings("ignore::DeprecationWarning:matplotlib"),
+              pytest.mark.filterwarnings("ignore::DeprecationWarning:pyparsing")]
+
+
+# ------------------------------------------------------------------------------------------------ fake results
+def make_records(scores: Sequence[float], failed: int = 0, ep: float = 0.9) -> List[dict]:
+    """Scenario records as `simulate_one` writes them: ok rows with the given CLS, then `failed` failures."""
+    records = []
+    for i, score in enumerate(scores):
+        metrics = {c: 1.0 for c in METRIC_COLUMNS}
+        metrics.update(score=float(score), ego_progress_along_expert_route=ep)
+        records.append({"token": f"t{i}", "scenario_type": "s", "log_name": "l", "map_name": "m", "status": "ok",
+                        "steps": 150, "simulation_s": 1.0, "metrics_s": 0.1, "planner_ms_mean": 5.0,
+                        "step_ms_mean": 6.0, **metrics})
+    for j in range(failed):
+        records.append({"token": f"f{j}", "status": "failed", "error": "RuntimeError: boom", "simulation_s": 0.5})
+    return records
+
+
+def write_sim(results: Path, name: str, planner: str, agents: str, scores: Sequence[float], failed: int = 0,
+              options: Optional[dict] = None, label: Optional[str] = None) -> Path:
+    folder = results / "sim" / name
+    (folder / "scenarios").mkdir(parents=True)
+    info = {"planner": planner, "checkpoint": None, "checkpoints": {}, "agents": agents, "duration_s": 15.0,
+            "split": "test"}
+    if options is not None:
+        info["options"] = options
+    if label:
+        info["label"] = label
+    (folder / "run.json").write_text(json.dumps(info))
+    write_outputs(make_records(scores, failed), folder)
+    return folder
+
+
+def rapid_options(k: int = 32, nfe: int = 2, selection: str = "critic", seed: int = 0) -> dict:
+    return {"seed": seed, "num_candidates": k, "nfe": nfe, "selection": selection}
+
+
+def table(md: str, heading: str) -> Dict[str, List[str]]:
+    """The rows (first cell → the other cells) of the table under `### heading`."""
+    lines = md.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("### ") and heading in line)
+    rows: Dict[str, List[str]] = {}
+    for line in lines[start + 1:]:
+        if line.startswith("#"):
+            break
+        if line.startswith("| ") and not line.startswith("|---"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            rows[cells[0]] = cells[1:]
+    return rows
+
+
+def table_order(md: str, heading: str) -> List[str]:
+    return list(table(md, heading))[1:]  # without the header row
+
+
+def write_png(path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(1, 1))
+    ax.plot([0, 1], [0, 1])
+    fig.savefig(path, dpi=20)
+    plt.close(fig)
+    return path
+
+
+def is_png(path: Path) -> bool:
+    return path.is_file() and path.read_bytes()[:8] == PNG
+
+
+# ------------------------------------------------------------------------------------------------ report
+def test_closed_loop_table_means_failures_and_seed_noise(tmp_path):
+    results = tmp_path / "results"
+    write_sim(results, "teacher_nr", "teacher", "log", [0.9, 0.7, 0.8], failed=1, options={"seed": 0})
+    write_sim(results, "teacher_r", "teacher", "idm", [0.6, 0.5], options={"seed": 0})
+    seed_scores = {0: [0.80, 0.70], 1: [0.90, 0.86], 2: [0.71, 0.70]}
+    for seed, scores in seed_scores.items():
+        write_sim(results, f"rapid_nr_s{seed}", "rapid", "log", scores, options=rapid_options(seed=seed))
+    write_sim(results, "log_nr", "log_replay", "log", [0.95, 0.93, 0.97, 0.99])
+    md = build_report(results, tmp_path / "out", title="Fake").read_text()
+
+    assert md.startswith("# Fake\n")
+    nr = table(md, "Non-reactive")
+    header = nr["planner"]
+    cls, ep = header.index("CLS"), header.index("EP")
+    assert nr["teacher"][cls] == f"{np.mean([0.9, 0.7, 0.8]):.4f}"  # the failed scenario does not count
+    assert nr["teacher"][header.index("scenarios")] == "4"
+    assert nr["teacher"][header.index("failed")] == "1"
+    assert nr["teacher"][ep] == "0.9000"
+    assert nr["log replay"][cls] == f"{np.mean([0.95, 0.93, 0.97, 0.99]):.4f}"
+    assert nr["IDM"][0] == "not run"
+
+    per_seed = [float(np.mean(s)) for s in seed_scores.values()]
+    expected = f"{statistics.mean(per_seed):.4f} ± {statistics.stdev(per_seed):.4f}"  # sample std, ddof 1
+    rapid = nr["RAPiD (K=32, NFE=2, critic)"]
+    assert rapid[cls] == expected
+    assert rapid[header.index("seeds")] == "3"
+    assert rapid[header.index("failed")] == "0"
+    assert re.search(r"RAPiD \(K=32, NFE=2, critic\), NR: mean ± sample std \(ddof 1\) over 3 seeds \(0, 1, 2\)", md)
+
+    r = table(md, "Reactive")
+    assert r["teacher"][cls] == f"{np.mean([0.6, 0.5]):.4f}"
+    assert r["RAPiD (K=32, NFE=2, critic)"][0] == "not run"
+
+    side = table(md, "side by side")
+    assert side["teacher"] == [f"{np.mean([0.9, 0.7, 0.8]):.4f}", f"{np.mean([0.6, 0.5]):.4f}"]
+    assert side["RAPiD (K=32, NFE=2, critic)"] == [f"{expected} (n=3)", "not run"]
+
+
+def test_ablations_in_sweep_order_with_bench_latency(tmp_path):
+    results = tmp_path / "results"
+    # folder names sort differently from K (k1, k32, k64, k8) and from NFE
+    cls_by_k = {64: 0.83, 8: 0.78, 32: 0.81, 1: 0.60}
+    for k, score in cls_by_k.items():
+        write_sim(results, f"k{k}_nr", "rapid", "log", [score], options=rapid_options(k=k))
+        write_sim(results, f"k{k}_r", "rapid", "idm", [score - 0.1], options=rapid_options(k=k))
+    write_sim(results, "nfe8", "rapid", "log", [0.74], options=rapid_options(nfe=8))
+    write_sim(results, "nfe1", "rapid", "log", [0.70], options=rapid_options(nfe=1))
+    write_sim(results, "sel_random", "rapid", "log", [0.66], options=rapid_options(selection="random"))
+    write_sim(results, "sel_none", "rapid", "log", [0.62], options=rapid_options(selection="none"))
+    write_sim(results, "scm", "rapid", "log", [0.77], options=rapid_options(), label="sCM")
+    bench = {"device": "cpu, 1 threads",
+             "teacher": {"features": 3.0, "normalize": 0.5, "encoder": 40.0, "sampler": 50.0, "total": 90.5,
+                         "step": 93.5},
+             "rapid": {"features": 3.0, "normalize": 0.5, "encoder": 41.0, "sampler": 11.5, "critic": 2.0,
+                       "total": 55.0, "wall": 55.2, "step": 58.0},
+             "ratio_step": 93.5 / 58.0, "ratio_model": 90.5 / 55.0, "ratio_decoder": 50.0 / 11.5,
+             "nfe_sampler_ms": {"1": 6.0, "2": 11.3, "4": 21.3, "8": 39.1},
+             "k_sweep_ms": {"1": {"sampler": 5.0, "critic": 1.0, "total": 47.0},
+                            "8": {"sampler": 7.0, "critic": 1.5, "total": 49.5},
+                            "32": {"sampler": 11.5, "critic": 2.0, "total": 55.0}}}
+    (results / "bench").mkdir()
+    (results / "bench" / "latency.json").write_text(json.dumps(bench))
+    (results / "machine.json").write_text(json.dumps({"cpu": "2-core test box", "torch": "2.13.0"}))
+    out = tmp_path / "out"
+    md = build_report(results, out).read_text()
+
+    best = table(md, "Best-of-K")
+    assert table_order(md, "Best-of-K") == ["K=1", "K=8", "K=32", "K=64"]
+    for k, score in cls_by_k.items():
+        assert best[f"K={k}"][:2] == [f"{score:.4f}", f"{score - 0.1:.4f}"]
+    assert best["K=8"][2] == "7.00 + 1.50"
+    assert best["K=64"][2] == "–"  # not in the bench's K sweep
+    assert is_png(out / "figures" / "cls_vs_k.png")
+
+    nfe = table(md, "Student calls")
+    assert table_order(md, "Student calls") == ["NFE=1", "NFE=2", "NFE=8"]
+    assert nfe["NFE=1"] == ["0.7000", "not run", "6.00"]
+    assert nfe["NFE=2"] == ["0.8100", "0.7100", "11.30"]
+    assert nfe["NFE=8"][2] == "39.10"
+
+    assert table_order(md, "Selection rule") == ["none (K=1)", "random", "critic"]
+    assert table(md, "Selection rule")["random"][0] == "0.6600"
+    variants = table(md, "Student variants")
+    assert variants["sCM"] == ["0.7700", "not run", "32", "2", "critic"]
+    assert variants["reference (no label)"][0] == "0.8100"
+
+    section = md[md.index("## 5. Latency"):md.index("## 6.")]
+    assert "- cpu: 2-core test box" in section and "cpu, 1 threads" in section
+    assert "| decoder (sampler) | 50.00 | 11.50 |" in section
+    assert "| critic | – | 2.00 |" in section
+    assert f"complete step {93.5 / 58.0:.2f}×" in section and f"decoder only {50.0 / 11.5:.2f}×" in section
+    assert is_png(out / "figures" / "latency_stages.png")
+
+
+def test_missing_parts_say_not_run(tmp_path):
+    results = tmp_path / "results"
+    results.mkdir()
+    out = tmp_path / "out"
+    md = build_report(results, out).read_text()
+    for line in ("Closed-loop simulation: not run", "RAPiD ablations: not run", "Sub-metric comparison: not run",
+                 "Replay buffer: not run", "Latency benchmark: not run", "Scenario pictures: not run"):
+        assert line in md
+    assert not (out / "figures").exists()
+
+
+def test_corrupt_files_are_errors_naming_them(tmp_path):
+    results = tmp_path / "results"
+    folder = write_sim(results, "teacher_nr", "teacher", "log", [0.8])
+    bad = folder / "results.parquet"
+    bad.write_bytes(b"PAR1 this is not parquet")
+    with pytest.raises(ReportError, match=re.escape(str(bad))):
+        build_report(results, tmp_path / "out")
+    bad.unlink()
+    write_outputs(make_records([0.8]), folder)
+    (results / "bench").mkdir()
+    latency = results / "bench" / "latency.json"
+    latency.write_text("{ not json")
+    with pytest.raises(ReportError, match=re.escape(str(latency))):
+        build_report(results, tmp_path / "out")
+
+    from rapid_planner.cli import main
+
+    latency.unlink()
+    (folder / "run.json").write_text(json.dumps({"planner": "magic", "agents": "log"}))
+    with pytest.raises(SystemExit, match=re.escape(str(folder / "run.json"))):
+        main(["report", "--results", str(results), "--out", str(tmp_path / "out")])
+
+
+def test_figures_are_pngs_and_linked(tmp_path, capsys):
+    from rapid_planner.cli import main
+
+    results = tmp_path / "results"
+    write_sim(results, "teacher_nr", "teacher", "log", [0.8, 0.9], options={"seed": 0})
+    write_sim(results, "rapid_r", "rapid", "idm", [0.7], options=rapid_options())
+    write_sim(results, "unfinished", "idm", "log", [0.5])
+    (results / "sim" / "unfinished" / "results.parquet").unlink()
+    summary = {"transitions": 1200, "scenarios": 10, "bytes_per_transition": 1546.0, "state_dim": 384,
+               "state_dtype": "float16",
+               "per_source": {"log": {"count": 700, "reward_mean": 0.8123, "reward_min": 0.0, "reward_median": 0.9,
+                                      "fraction_zero": 0.05, "subscore_means": {"no_collision": 0.97}},
+                              "teacher": {"count": 500, "reward_mean": 0.7011, "reward_min": 0.0,
+                                          "reward_median": 0.75, "fraction_zero": 0.1,
+                                          "subscore_means": {"no_collision": 0.93}}}}
+    (results / "buffer").mkdir()
+    (results / "buffer" / "summary.json").write_text(json.dumps(summary))
+    write_png(results / "buffer" / "rewards.png")
+    write_png(results / "scenes" / "b_turn.png")
+    write_png(results / "scenes" / "a_follow.png")
+    out = tmp_path / "out"
+    assert main(["report", "--results", str(results), "--out", str(out), "--title", "T"]) == 0
+    assert "report.md" in capsys.readouterr().out
+    md = (out / "report.md").read_text()
+
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
+    assert {"figures/submetrics.png", "figures/buffer_rewards.png", "figures/scenes/a_follow.png",
+            "figures/scenes/b_turn.png"} <= set(links)
+    assert links.index("figures/scenes/a_follow.png") < links.index("figures/scenes/b_turn.png")
+    for link in links:
+        assert is_png(out / link), link
+    assert (out / "figures" / "scenes" / "a_follow.png").read_bytes() == \
+        (results / "scenes" / "a_follow.png").read_bytes()
+    assert "| log | 700 | 0.8123 | 0.9000 | 0.0000 | 0.0500 |" in md
+    assert "| teacher | 0.9300 |" in md  # sub-score means
+    assert "1,200 transitions from 10 scenarios" in md
+    assert "`unfinished`: no results.parquet (not finished), skipped" in md
+    assert not list(out.rglob(".*.tmp"))  # atomic writes left no temporary files
+
+    (results / "scenes" / "c_bad.png").write_bytes(b"GIF89a")
+    with pytest.raises(ReportError, match=re.escape(str(results / "scenes" / "c_bad.png"))):
+        build_report(results, out)
+
+
+# ------------------------------------------------------------------------------------------------ pictures
+def small_scene() -> Scene:
+    """Ego at (100, 50) heading +y; one route lane and one other lane; a vehicle 10 m ahead, a pedestrian, a cone."""
+    t = 3
+    ego = EgoHistory(np.arange(t, dtype=np.int64) * 100_000, np.tile([100.0, 50.0, np.pi / 2], (t, 1)),
+                     np.tile([5.0, 0.0], (t, 1)), np.zeros((t, 2)), np.zeros(t), np.zeros(t))
+    y = np.linspace(20.0, 90.0, 8)
+    route_lane = MapLane("1", False, "rb_route", np.stack([np.full(8, 100.0), y], 1),
+                         np.stack([np.full(8, 98.25), y], 1), np.stack([np.full(8, 101.75), y], 1), 13.4)
+    other_lane = MapLane("2", False, "rb_other", np.stack([np.full(8, 96.5), y[::-1]], 1),
+                         np.stack([np.full(8, 98.25), y[::-1]], 1), np.stack([np.full(8, 94.75), y[::-1]], 1), 13.4)
+    pose = np.zeros((2, t, 3))
+    pose[0] = [100.0, 60.0, np.pi / 2]  # vehicle, 10 m ahead of the ego, same heading
+    pose[1] = [90.0, 55.0, 0.0]  # pedestrian
+    agents = Agents(["v", "p"], np.array([AgentType.VEHICLE, AgentType.PEDESTRIAN]), pose, np.zeros((2, t, 2)),
+                    np.tile([[[2.0, 4.0]], [[0.6, 0.6]]], (1, t, 1)), np.ones((2, t), bool))
+    static = StaticObjects(["c"], np.array([2]), np.array([[103.0, 45.0, 0.0]]), np.array([[0.5, 0.5]]))
+    return Scene(ego, agents, static, MapContext([route_lane, other_lane], crosswalks=[
+        np.array([[95.0, 70.0], [105.0, 70.0], [105.0, 73.0], [95.0, 73.0]])]), ["rb_route"],
+        mission_goal=np.array([100.0, 80.0, np.pi / 2]))
+
+
+def candidates(k: int = 5, f: int = 20) -> np.ndarray:
+    s = np.linspace(0.5, 30.0, f)
+    return np.stack([np.stack([s, 0.002 * (i - k // 2) * s ** 2, np.zeros(f)], -1) for i in range(k)])
+
+
+def test_plot_scene_draws_in_the_ego_frame():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import to_rgba
+
+    cand = candidates()
+    fig, ax = plt.subplots()
+    plot_scene(small_scene(), candidates_m=cand, selected=3, q=np.linspace(0, 1, 5), ax=ax, radius=40.0)
+    boxes = [p.vertices for c in ax.collections if hasattr(c, "get_paths") and not hasattr(c, "get_segments")
+             for p in c.get_paths()]
+    bounds = [(v[:, 0].min(), v[:, 0].max(), v[:, 1].min(), v[:, 1].max()) for v in boxes]
+    # the vehicle 10 m ahead along +y (global) is at x = 10 in the ego frame, 4 m long along x, 2 m wide
+    assert any(np.allclose(b, (8.0, 12.0, -1.0, 1.0)) for b in bounds), bounds
+    # the ego box: rear axle at the origin, 1.127 m rear overhang, 4.049 m to the front bumper
+    assert any(np.allclose(b, (-1.127, 4.049, -1.1485, 1.1485)) for b in bounds), bounds
+    # crosswalk 20-23 m ahead, 5 m either side
+    assert any(np.allclose(b, (20.0, 23.0, -5.0, 5.0)) for b in bounds), bounds
+
+    lines = [c for c in ax.collections if hasattr(c, "get_segments")]
+    route = [c for c in lines if len(c.get_segments()) and
+             np.allclose(c.get_colors()[0][:3], to_rgba(SceneStyle().route_color)[:3])]
+    assert len(route) == 1 and len(route[0].get_segments()) == 1
+    assert np.allclose(route[0].get_segments()[0][:, 1], 0.0)  # the route lane runs along the ego's x axis
+    q_lines = [c for c in lines if c.get_array() is not None]
+    assert len(q_lines) == 1 and np.allclose(q_lines[0].get_array(), np.linspace(0, 1, 5))
+    thick = [line for line in ax.get_lines() if line.get_linewidth() == SceneStyle().selected_width]
+    assert len(thick) == 1 and np.allclose(thick[0].get_xydata(), cand[3, :, :2])
+    assert ax.get_xlim() == (-40.0, 40.0)
+    plt.close(fig)
+
+    with pytest.raises(ValueError, match="candidates_m"):
+        plot_scene(small_scene(), candidates_m=np.zeros((4, 10)))
+    with pytest.raises(ValueError, match="selected=7"):
+        plot_scene(small_scene(), candidates_m=cand, selected=7)
+    plt.close("all")
+
+
+def test_save_scene_png_busy_scene(tmp_path):
+    from rapid_planner.benchmarks.features import busy_scene
+
+    path = save_scene_png(tmp_path / "pics" / "busy.png", busy_scene(), candidates_m=candidates(32, 80),
+                          selected=0, title="busy")
+    assert is_png(path) and path.stat().st_size > 10_000
+    assert sorted(p.name for p in path.parent.iterdir()) == ["busy.png"]  # no temporary file left
