@@ -158,7 +158,8 @@ def run(config_name: str = "default", repeats: int = 20, warmup: int = 3, device
                                                                        "nfe": nfe, **over}))
 
         t, r = side_by_side(teacher, policy(), raw, repeats, warmup)
-        result: Dict[str, object] = {"device": where, "teacher": t, "rapid": r,
+        result: Dict[str, object] = {"device": where, "config": teacher_path or config_name,
+                                     "num_candidates": num_candidates, "nfe": nfe, "teacher": t, "rapid": r,
                                      "ratio_step": t["step"] / r["step"],
                                      "ratio_model": t["total"] / r["total"],
                                      "ratio_decoder": t["sampler"] / r["sampler"]}
