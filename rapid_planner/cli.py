@@ -20,6 +20,7 @@ COMMAND_MODULES: List[str] = [
     "rapid_planner.sim.simulate",
     "rapid_planner.training.distillation",
     "rapid_planner.report",
+    "rapid_planner.render_scenes",
 ]
 
 # Modules that register a `rapid bench <what>` benchmark.

@@ -1,0 +1,197 @@
+"""`rapid render-scenes`: bird's-eye pictures of RAPiD's K candidates, one scenario per picture, for the report.
+
+    rapid render-scenes --data-root D --maps-root M --split test \
+        --checkpoints teacher=ckpt/teacher.pt student=ckpt/student.pt critic=ckpt/critic.pt --out results/scenes
+
+For each chosen scenario the `Scene` at `--iteration` is built, the policy plans once (K candidates from one seeded
+`torch.Generator`, so the same seed gives the same candidates), and `OUT/<index:02d>_<scenario_type>.png` shows the
+scene in the ego frame with all K candidates coloured by their critic value Q̄ and the selected one thick
+(`rapid_planner.viz.save_scene_png`); the title is the scenario type and the chosen Q̄. `rapid report` shows the
+pictures of `RESULTS/scenes/`.
+
+Scenarios: the first `--per-type` of each `--scenario-types` (default: every type in the split), picked by the
+reader's `ScenarioFilter` (`num_scenarios_per_type`), ordered by type (the order asked for, else alphabetical) and then
+by time. Without a critic checkpoint the selection falls back to "random" (the pictures then have no Q̄ colours).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Optional, Sequence, Union
+
+import torch
+from torch import Tensor
+
+from rapid_planner.viz import save_scene_png
+
+PathLike = Union[str, "os.PathLike[str]"]
+CHECKPOINT_NAMES = ("teacher", "student", "critic")
+
+
+@dataclass
+class SceneCandidates:
+    """One planning step of the policy on one scene, on the CPU: what the picture draws."""
+
+    candidates: Tensor  # [K, F, 4] clipped candidates, normalised action space (the policy's output)
+    candidates_m: Tensor  # [K, F, 3] the same in metres / radians, ego frame (x, y, heading)
+    q: Optional[Tensor]  # [K] Q̄ of every candidate (selection "critic"), else None
+    index: int  # the selected candidate
+    ego_plan: Tensor  # [F, 3] the policy's plan (= candidates_m[index])
+
+    @property
+    def chosen_q(self) -> Optional[float]:
+        """Q̄ of the selected candidate (None without a critic)."""
+        return None if self.q is None else float(self.q[self.index])
+
+
+def plan_candidates(policy: Any, scene: Any, seed: int = 0, feature_config: Any = None) -> SceneCandidates:
+    """Run `policy` (a `RAPiDPolicy`) once on `scene` with a fresh generator seeded `seed` → its K candidates.
+
+    The candidates are turned into metres with the policy's own de-normalisation (`RAPiDPolicy.to_ego_plan`, the
+    inverse of the teacher's state normaliser that produces `ego_plan`).
+    """
+    from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features, to_torch
+
+    cfg = feature_config if feature_config is not None else FeatureConfig.from_model_config(policy.teacher.config)
+    raw = build_features(scene, cfg)
+    inputs = to_torch({k: v[None] for k, v in raw.items()}, policy.device)
+    generator = torch.Generator(device=policy.device).manual_seed(int(seed))
+    out = policy.plan(inputs, generator=generator)
+    candidates = out.candidates[0]
+    candidates_m = policy.to_ego_plan(candidates)
+    return SceneCandidates(candidates=candidates.detach().cpu().clone(),
+                           candidates_m=candidates_m.detach().cpu().clone(),
+                           q=None if out.q is None else out.q[0].detach().cpu().clone(),
+                           index=int(out.index[0]), ego_plan=out.ego_plan[0].detach().cpu().clone())
+
+
+def picture_name(index: int, scenario_type: str) -> str:
+    """`<index:02d>_<scenario_type>.png` (characters other than letters, digits, '_', '-' become '_')."""
+    safe = re.sub(r"[^A-Za-z0-9_-]", "_", scenario_type or "unknown")
+    return f"{index:02d}_{safe}.png"
+
+
+def picture_title(scenario_type: str, result: SceneCandidates, selection: str = "critic") -> str:
+    """Scenario type + the chosen Q̄ (or the selection rule when there is no critic value)."""
+    k = int(result.candidates.shape[0])
+    if result.chosen_q is None:
+        return f"{scenario_type}: K={k}, {selection} selection (no critic)"
+    return rf"{scenario_type}: K={k}, chosen $\bar{{Q}}$ = {result.chosen_q:.3f}"
+
+
+def render_scenes(dataset: Any, policy: Any, tokens_or_refs: Sequence[Any], out_dir: PathLike, iteration: int = 0,
+                  seed: int = 0, radius: float = 60.0) -> List[Path]:
+    """Render one picture per scenario (tokens or `ScenarioRef`s of `dataset`, a `NuPlanDataset`) into `out_dir`.
+
+    Each scenario's `Scene` at `iteration` is planned once by `policy` (`plan_candidates`, generator seeded `seed`
+    for every scenario) and written as `out_dir/<index:02d>_<scenario_type>.png`. Returns the paths in order.
+    """
+    from rapid_planner.features.diffusion_planner_features import FeatureConfig
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    feature_config = FeatureConfig.from_model_config(policy.teacher.config)
+    selection = getattr(getattr(policy, "config", None), "selection", "critic")
+    paths: List[Path] = []
+    for i, item in enumerate(tokens_or_refs):
+        ref = dataset.scenario(item) if isinstance(item, str) else item
+        scene = dataset.build_scene(ref, iteration)
+        scenario_type = getattr(ref, "scenario_type", "") or scene.scenario_type or "unknown"
+        result = plan_candidates(policy, scene, seed=seed, feature_config=feature_config)
+        path = out / picture_name(i, scenario_type)
+        save_scene_png(path, scene, candidates_m=result.candidates_m.numpy(), selected=result.index,
+                       q=None if result.q is None else result.q.numpy(), radius=radius,
+                       title=picture_title(scenario_type, result, selection))
+        paths.append(path)
+    return paths
+
+
+def order_by_type(scenarios: Iterable[Any], scenario_types: Optional[Sequence[str]] = None) -> List[Any]:
+    """Scenarios grouped by type (the order of `scenario_types`, else alphabetical), by time within a type."""
+    scenarios = list(scenarios)
+    types = list(dict.fromkeys(scenario_types)) if scenario_types else sorted({s.scenario_type for s in scenarios})
+    rank = {t: i for i, t in enumerate(types)}
+    kept = [s for s in scenarios if s.scenario_type in rank]
+    return sorted(kept, key=lambda s: (rank[s.scenario_type], s.timestamp_us, s.token))
+
+
+# ------------------------------------------------------------------------------------------------------ CLI
+def checkpoint_paths(items: Optional[List[str]]) -> Dict[str, str]:
+    """`--checkpoints name=path …` → {name: path}; teacher and student required, every path must exist."""
+    from rapid_planner.sim.simulate import _parse_checkpoints
+
+    paths = _parse_checkpoints(items)
+    unknown = sorted(set(paths) - set(CHECKPOINT_NAMES))
+    if unknown:
+        raise SystemExit(f"rapid render-scenes: unknown checkpoint name(s) {unknown} (expected teacher, student, "
+                         f"critic)")
+    missing = [n for n in ("teacher", "student") if n not in paths]
+    if missing:
+        raise SystemExit(f"rapid render-scenes: --checkpoints needs {' and '.join(f'{n}=PATH' for n in missing)} "
+                         f"(teacher=… student=… [critic=…])")
+    for name in CHECKPOINT_NAMES:
+        if name in paths and not Path(paths[name]).exists():
+            raise SystemExit(f"rapid render-scenes: {name} checkpoint {paths[name]} does not exist")
+    return paths
+
+
+def _cli(args: argparse.Namespace) -> int:
+    from rapid_planner.data.scenarios import ScenarioFilter
+    from rapid_planner.data.scene_builder import NuPlanDataset
+    from rapid_planner.deploy import RAPiDPolicy
+
+    paths = checkpoint_paths(args.checkpoints)
+    if args.per_type < 1:
+        raise SystemExit(f"rapid render-scenes: --per-type must be >= 1, got {args.per_type}")
+    selection = args.selection or ("critic" if "critic" in paths else "random")
+    if selection == "critic" and "critic" not in paths:
+        raise SystemExit("rapid render-scenes: --selection critic needs --checkpoints critic=PATH")
+    flt = ScenarioFilter(scenario_types=list(args.scenario_types) if args.scenario_types else None,
+                         num_scenarios_per_type=args.per_type)
+    dataset = NuPlanDataset(args.data_root, args.maps_root, args.split, scenario_filter=flt)
+    scenarios = order_by_type(dataset.scenarios, args.scenario_types)
+    if args.scenario_types:
+        absent = [t for t in dict.fromkeys(args.scenario_types) if t not in {s.scenario_type for s in scenarios}]
+        if absent:
+            print(f"rapid render-scenes: no scenario of type(s) {absent} in split {args.split!r}")
+    if not scenarios:
+        raise SystemExit(f"rapid render-scenes: no scenarios to render in split {args.split!r}")
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    policy = RAPiDPolicy.from_checkpoints(teacher=paths["teacher"], student=paths["student"],
+                                          critic=paths.get("critic"), device=device,
+                                          num_candidates=args.num_candidates, nfe=args.nfe, selection=selection,
+                                          seed=args.seed, measure_time=False)
+    written = render_scenes(dataset, policy, scenarios, args.out, iteration=args.iteration, seed=args.seed,
+                            radius=args.radius)
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `rapid render-scenes`."""
+    p = subparsers.add_parser("render-scenes", help="bird's-eye pictures of RAPiD's K candidates (for the report)")
+    p.add_argument("--data-root", required=True, help="NUPLAN_DATA_ROOT (holds nuplan-v1.1/splits/<split>)")
+    p.add_argument("--maps-root", required=True, help="NUPLAN_MAPS_ROOT")
+    p.add_argument("--split", default="test", help="split folder (default test; none: data-root holds the .db files)")
+    p.add_argument("--checkpoints", nargs="+", required=True, metavar="NAME=PATH",
+                   help="RAPiD checkpoints: teacher=… student=… [critic=…]")
+    p.add_argument("--out", required=True, help="output folder (gets <index>_<scenario_type>.png)")
+    p.add_argument("--scenario-types", nargs="*", default=None, help="these scenario types (default: every type)")
+    p.add_argument("--per-type", type=int, default=1, help="scenarios per type (the first ones)")
+    p.add_argument("--iteration", type=int, default=20, help="scenario iteration to plan at")
+    p.add_argument("--num-candidates", type=int, default=32, help="K candidates drawn")
+    p.add_argument("--nfe", type=int, default=2, help="student calls per candidate")
+    p.add_argument("--selection", default=None, choices=["critic", "random", "none"],
+                   help="selection rule (default: critic when a critic is given, else random)")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (the same for every scenario)")
+    p.add_argument("--radius", type=float, default=60.0, help="[m] half-side of the view around the ego")
+    p.add_argument("--device", default=None, help="torch device (default: cuda if available)")
+    p.set_defaults(func=_cli)
+
+
+__all__ = ["SceneCandidates", "plan_candidates", "picture_name", "picture_title", "render_scenes", "order_by_type",
+           "checkpoint_paths", "register"]
