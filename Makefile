@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip
 TORCH  := torch==2.13.0
 
-.PHONY: venv install test demo bench clean
+.PHONY: venv install test demo bench clean reproduce evaluate
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -18,25 +18,95 @@ venv install: $(VENV)/.installed
 test: $(VENV)/.installed
 	$(PY) -m pytest -q
 
-# The main job on the embedded default: the synthetic nuPlan-format dataset (generated once, ~1.5 min) and the
-# closed-loop baselines on its test split, non-reactive and reactive. RAPiD vs its teacher joins this table once
-# the small pretrained checkpoints ship (issue 7).
+# ---------------------------------------------------------------------------------------------------------------
+# The main job on the embedded default: the synthetic nuPlan-format dataset (generated once, ~1.5 min), then RAPiD
+# (the shipped small checkpoints in $(CKPT)) against its teacher, log replay and IDM, closed loop, non-reactive and
+# reactive, on a balanced subset of the synthetic test split; prints the table and writes $(DEMO_OUT)/report/.
 DATA       ?= data/synthetic
-DEMO_OUT   ?= runs/demo
-DEMO_TYPES ?= following_lane_with_lead stopping_with_lead starting_left_turn starting_right_turn \
-              starting_straight_traffic_light_intersection_traversal changing_lane
-DEMO_LIMIT ?= 24
+CKPT       ?= checkpoints/synthetic-small
 RAPID      := $(VENV)/bin/rapid
+WORKERS    ?= 2
+EVAL_TYPES ?= following_lane_with_lead stopping_with_lead starting_left_turn starting_right_turn \
+              starting_straight_traffic_light_intersection_traversal changing_lane stationary_in_traffic \
+              waiting_for_pedestrian_to_cross near_multiple_vehicles high_magnitude_speed low_magnitude_speed
+DEMO_OUT   ?= runs/demo
+DEMO_PER_TYPE ?= 2
+EVAL_PER_TYPE ?= 4
+SIM         = $(RAPID) simulate --data-root $(DATA) --maps-root $(DATA)/maps --split test --workers $(WORKERS) \
+              --scenario-types $(EVAL_TYPES) --timestamp-threshold 15
+BUNDLE      = teacher=$(1)/teacher.pt student=$(1)/student.pt critic=$(1)/critic.pt
 
 $(DATA)/synthetic_manifest.json: | $(VENV)/.installed
 	$(RAPID) generate-data --out $(DATA) --size default
 
+# $(call main_table,CHECKPOINT_FOLDER,RESULTS_FOLDER,PER_TYPE,SEED)
+define main_table
+	for agents in log idm; do \
+	  $(SIM) --per-type $(3) --planner log_replay --agents $$agents --out $(2)/sim/log_replay-$$agents || exit 1; \
+	  $(SIM) --per-type $(3) --planner idm --agents $$agents --out $(2)/sim/idm-$$agents || exit 1; \
+	  $(SIM) --per-type $(3) --planner teacher --checkpoint $(1)/teacher.pt --seed $(4) --agents $$agents \
+	    --out $(2)/sim/teacher-$$agents-s$(4) || exit 1; \
+	  $(SIM) --per-type $(3) --planner rapid --checkpoints $(call BUNDLE,$(1)) --seed $(4) --agents $$agents \
+	    --out $(2)/sim/rapid-$$agents-s$(4) || exit 1; \
+	done
+endef
+
 demo: $(VENV)/.installed $(DATA)/synthetic_manifest.json
-	@for planner in log_replay idm; do for agents in log idm; do \
-	  $(RAPID) simulate --data-root $(DATA) --maps-root $(DATA)/maps --split test --planner $$planner \
-	    --agents $$agents --out $(DEMO_OUT)/$$planner-$$agents --workers 2 --limit $(DEMO_LIMIT) \
-	    --scenario-types $(DEMO_TYPES) || exit 1; \
-	done; done
+	@$(call main_table,$(CKPT),$(DEMO_OUT)/results,$(DEMO_PER_TYPE),0)
+	$(RAPID) report --results $(DEMO_OUT)/results --out $(DEMO_OUT)/report --title "make demo: RAPiD vs its teacher"
+	@cat $(DEMO_OUT)/report/report.md | sed -n '1,/^## 2/p'
+
+# ---------------------------------------------------------------------------------------------------------------
+# `make reproduce`: every stage from scratch with the recorded commands and seeds, then the evaluation and the report.
+# The shipped $(CKPT) and results/ were made by exactly these commands (REPRO=runs/reproduce, SEED=0).
+REPRO      ?= runs/reproduce
+SEED       ?= 0
+TEACHER_ARGS ?= --model small --epochs 4 --batch-size 32 --ema-warmup --val-every-steps 500 --seed 3407
+BUFFER_ARGS  ?= --split train --max-scenarios 80 --step-stride 5 --sim-agents log
+CRITIC_ARGS  ?= --steps 4000
+DISTILL_ARGS ?= --steps 1500 --batch-size 32
+
+reproduce: $(VENV)/.installed $(DATA)/synthetic_manifest.json
+	$(RAPID) cache-features --data-root $(DATA) --maps-root $(DATA)/maps --split train --model-config small \
+	  --workers $(WORKERS) --out $(REPRO)/cache/train
+	$(RAPID) cache-features --data-root $(DATA) --maps-root $(DATA)/maps --split val --model-config small \
+	  --workers $(WORKERS) --stride 10 --out $(REPRO)/cache/val
+	$(RAPID) train-teacher --cache $(REPRO)/cache/train --val-cache $(REPRO)/cache/val --out $(REPRO)/teacher \
+	  $(TEACHER_ARGS)
+	$(RAPID) build-buffer --data-root $(DATA) --maps-root $(DATA)/maps $(BUFFER_ARGS) --seed $(SEED) \
+	  --workers $(WORKERS) --teacher $(REPRO)/teacher/teacher.pt --out $(REPRO)/buffer
+	$(RAPID) train-critic --buffer $(REPRO)/buffer --out $(REPRO)/critic $(CRITIC_ARGS) --seed $(SEED)
+	$(RAPID) distill --teacher $(REPRO)/teacher/teacher.pt --cache $(REPRO)/cache/train \
+	  --critic $(REPRO)/critic/critic.pt --out $(REPRO)/student $(DISTILL_ARGS) --seed $(SEED)
+	mkdir -p $(REPRO)/bundle && cp $(REPRO)/teacher/teacher.pt $(REPRO)/student/student.pt \
+	  $(REPRO)/critic/critic.pt $(REPRO)/bundle/
+	$(MAKE) evaluate CKPT=$(REPRO)/bundle RESULTS=$(REPRO)/results BUFFER=$(REPRO)/buffer
+	$(RAPID) report --results $(REPRO)/results --out $(REPRO)/report
+
+# The evaluation behind the report: main table over 3 sampling seeds, the ablations of the paper that need no
+# retraining (best-of-K, selection rule, NFE), latency, the replay-buffer histogram, scenario pictures.
+RESULTS    ?= results
+EVAL_SEEDS ?= 0 1 2
+BUFFER     ?=
+evaluate: $(VENV)/.installed $(DATA)/synthetic_manifest.json
+	@for seed in $(EVAL_SEEDS); do $(call main_table,$(CKPT),$(RESULTS),$(EVAL_PER_TYPE),$$seed); done
+	@for agents in log idm; do \
+	  for sel in random none; do \
+	    $(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoints $(call BUNDLE,$(CKPT)) --selection $$sel \
+	      --agents $$agents --out $(RESULTS)/sim/rapid-$$sel-$$agents || exit 1; done; \
+	  $(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoints $(call BUNDLE,$(CKPT)) --nfe 1 \
+	    --agents $$agents --out $(RESULTS)/sim/rapid-nfe1-$$agents || exit 1; \
+	done
+	@for k in 8 128; do \
+	  $(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoints $(call BUNDLE,$(CKPT)) --num-candidates $$k \
+	    --agents log --out $(RESULTS)/sim/rapid-k$$k-log || exit 1; done
+	$(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoints $(call BUNDLE,$(CKPT)) --nfe 4 \
+	  --agents log --out $(RESULTS)/sim/rapid-nfe4-log
+	mkdir -p $(RESULTS)/bench $(RESULTS)/buffer
+	$(RAPID) bench latency --threads 1 --json $(RESULTS)/bench/latency.json
+	if [ -n "$(BUFFER)" ]; then cp $(BUFFER)/summary.json $(BUFFER)/rewards.png $(RESULTS)/buffer/; fi
+	$(RAPID) render-scenes --data-root $(DATA) --maps-root $(DATA)/maps --split test \
+	  --checkpoints $(call BUNDLE,$(CKPT)) --per-type 1 --iteration 20 --out $(RESULTS)/scenes
 
 bench: $(VENV)/.installed
 	$(VENV)/bin/rapid bench teacher

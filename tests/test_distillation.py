@@ -295,20 +295,31 @@ def test_two_mode_distillation_approaches_the_teacher():
             ts = torch.linspace(0.98, 1e-3, 3, dtype=torch.float64)
             x = sample_consistency(student.denoiser(ctx), x_T, ts, S, generator=torch.Generator().manual_seed(5),
                                    clip=1.0)
-        dist = torch.stack([(x - m).pow(2).mean((-1, -2)).sqrt(), (x + m).pow(2).mean((-1, -2)).sqrt()])
-        return float(one_step_err), float(dist.min(0).values.mean()), float((dist[0] < dist[1]).float().mean())
+            readout = student(x_T, 0.98, ctx).clamp(-1.0, 1.0)
 
-    err0, near0, _ = evaluate()
+        def nearest_mode(y):
+            dist = torch.stack([(y - m).pow(2).mean((-1, -2)).sqrt(), (y + m).pow(2).mean((-1, -2)).sqrt()])
+            return dist.min(0).values.mean(), dist
+
+        near, dist = nearest_mode(x)
+        return (float(one_step_err), float(near), float((dist[0] < dist[1]).float().mean()),
+                float(nearest_mode(readout)[0]))
+
+    err0, near0, _, _ = evaluate()
     g = torch.Generator().manual_seed(0)
     for _ in range(400):
         a = teacher.samples(32, g)
         joint = torch.zeros(32, 4, 8, 4)
         joint[:, 0] = a
         d.step({"target": teacher.state_normalizer.inverse(joint)})
-    err1, near1, plus = evaluate()
+    err1, near1, plus, near_readout = evaluate()
     assert err1 < 0.8 * err0, (err0, err1)
     assert near1 < 0.6 * near0, (near0, near1)
     assert 0.15 < plus < 0.85, plus  # both modes
+    # the 1-step readout regresses towards the average of the modes, so the 2-step samples sit closer to a mode.
+    # Measured (seed 0, 400 steps): RMS to the nearest mode 0.097 (2 steps) vs 0.113 (1-step readout), with
+    # |m| ~ 0.3: the averaging is real but weak on this toy (the readout already lands near a mode).
+    assert near1 < near_readout, (near1, near_readout)
 
     # critic best-of-K picks the rewarded mode (+m); a random pick does not prefer it
     from rapid_planner.deploy import DeployConfig, RAPiDPolicy
