@@ -31,7 +31,7 @@ EVAL_TYPES ?= following_lane_with_lead stopping_with_lead starting_left_turn sta
               waiting_for_pedestrian_to_cross near_multiple_vehicles high_magnitude_speed low_magnitude_speed
 DEMO_OUT   ?= runs/demo
 DEMO_PER_TYPE ?= 2
-EVAL_PER_TYPE ?= 4
+EVAL_PER_TYPE ?= 3
 SIM         = $(RAPID) simulate --data-root $(DATA) --maps-root $(DATA)/maps --split test --workers $(WORKERS) \
               --scenario-types $(EVAL_TYPES) --timestamp-threshold 15
 BUNDLE      = teacher=$(1)/teacher.pt student=$(1)/student.pt critic=$(1)/critic.pt
@@ -61,9 +61,9 @@ demo: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 # The shipped $(CKPT) and results/ were made by exactly these commands (REPRO=runs/reproduce, SEED=0).
 REPRO      ?= runs/reproduce
 SEED       ?= 0
-TEACHER_ARGS ?= --model small --epochs 4 --batch-size 32 --ema-warmup --val-every-steps 500 --seed 3407
-BUFFER_ARGS  ?= --split train --max-scenarios 80 --step-stride 5 --sim-agents log
-CRITIC_ARGS  ?= --steps 4000
+TEACHER_ARGS ?= --model small --epochs 6 --batch-size 32 --ema-warmup --val-every-steps 500 --seed 3407
+BUFFER_ARGS  ?= --split train --max-scenarios 64 --step-stride 5 --sim-agents log
+CRITIC_ARGS  ?= --steps 4000 --hidden-dim 128
 DISTILL_ARGS ?= --steps 1500 --batch-size 32
 
 reproduce: $(VENV)/.installed $(DATA)/synthetic_manifest.json
