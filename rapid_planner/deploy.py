@@ -41,6 +41,12 @@ SELECTIONS = ("critic", "random", "none")
 STAGES = ("normalize", "encoder", "sampler", "critic", "total")
 
 
+# The paper clips actions to ±1 in the normalised space. With DiffusionPlanner's state normaliser (x = 10 + 20 a) that
+# bound is x <= 30 m: 8 s plans of an ego faster than ~3 m/s are cut off (measured on the synthetic train split: 10-30 %
+# of the expert's future poses have |a_x| > 1), and the closed loop stalls. We keep the clip as a guard against outlier
+# readouts and set it where no real plan reaches: ±10 is x in [-190, 210] m, y in ±200 m.
+ACTION_CLIP = 10.0
+
 @dataclass
 class DeployConfig:
     """The deployment sampler and selection rule (defaults: the paper's deployment, K = 32, NFE = 2)."""
@@ -48,7 +54,7 @@ class DeployConfig:
     num_candidates: int = 32  # K, candidates drawn per planning step (ignored by selection "none": K = 1)
     nfe: int = 2  # student calls per candidate: readout at T, then NFE - 1 re-noise + readout steps
     selection: str = "critic"  # "critic" (argmax Q̄), "random" (uniform pick), "none" (single candidate)
-    clip: float = 1.0  # final readout clamped to [-clip, clip] (normalised action space)
+    clip: float = ACTION_CLIP  # final readout clamped to [-clip, clip] (normalised action space; see ACTION_CLIP)
     seed: int = 0  # seed of the policy's noise generator (same seed and inputs -> same plan)
     t_max: float = 0.98  # T, the time of the first readout (the student's maximum time)
     t_floor: float = 1e-3  # the floor of linspace(T, t_floor, NFE + 1); it is never evaluated

@@ -56,14 +56,15 @@ def test_one_encoder_call_and_one_batched_student_call_per_step(parts, monkeypat
     for nfe in (1, 2, 4):
         encoder_calls.calls.clear()
         student_calls.calls.clear()
-        out = policy(parts, num_candidates=16, nfe=nfe).plan(raw_batch(3))
+        pol = policy(parts, num_candidates=16, nfe=nfe)
+        out = pol.plan(raw_batch(3))
         assert len(encoder_calls.calls) == 1
         assert [s for s, _ in student_calls.calls] == [(3, 16, 80, 4)] * nfe
         times = torch.stack([t[0] for _, t in student_calls.calls]).double()
         expected = torch.linspace(0.98, 1e-3, nfe + 1, dtype=torch.float64)[:nfe]
         torch.testing.assert_close(times, expected, atol=1e-6, rtol=0)
         assert out.candidates.shape == (3, 16, 80, 4) and out.ego_plan.shape == (3, 80, 3)
-        assert float(out.candidates.abs().max()) <= 1.0
+        assert float(out.candidates.abs().max()) <= pol.config.clip
 
 
 def test_critic_selection_picks_the_argmax(parts):

@@ -189,7 +189,7 @@ def test_guidance_gradient_is_zero_outside_the_clip():
     inputs, encoded, _ = d.prepare(raw_batch(2))
     ctx = d.student.context(encoded)
     readout = d.one_step_readout(ctx, (2, 1, 80, 4), torch.Generator().manual_seed(0))
-    assert bool((readout.abs() == 1.0).all())
+    assert bool((readout.abs() == d.config.readout_clip).all())
     loss, _ = d.loss_q(ctx, encoded, (2, 1, 80, 4), torch.Generator().manual_seed(0))
     loss.backward()
     grads = [p.grad for p in d.student.parameters() if p.grad is not None]
@@ -204,7 +204,7 @@ def test_guidance_points_up_the_critic_inside_the_clip():
         inputs, encoded, _ = d.prepare(batch)
         with torch.no_grad():
             a = d.one_step_readout(d.student.context(encoded), (2, 1, 80, 4), torch.Generator().manual_seed(3))
-        assert float(a.abs().max()) < 1.0  # inside the clip
+        assert float(a.abs().max()) < d.config.readout_clip  # inside the clip
         return float((a * w).sum())
 
     before = q_of_readout()

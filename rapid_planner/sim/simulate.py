@@ -258,6 +258,8 @@ def run(args: argparse.Namespace) -> int:
         options["seed"] = args.seed
     if args.planner == "rapid":
         options.update(num_candidates=args.num_candidates, nfe=args.nfe, selection=args.selection)
+        if args.clip is not None:
+            options["clip"] = args.clip
     run_info = {"planner": args.planner, "checkpoint": args.checkpoint, "checkpoints": checkpoints,
                 "agents": args.agents, "duration_s": config.duration_s, "split": args.split,
                 "scenarios": {"types": args.scenario_types, "per_type": args.per_type,
@@ -305,5 +307,6 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="noise seed of learned planners (reset for every scenario)")
     p.add_argument("--num-candidates", type=int, default=32, help="RAPiD: K candidates per step")
     p.add_argument("--nfe", type=int, default=2, help="RAPiD: student calls per candidate")
+    p.add_argument("--clip", type=float, default=None, help="RAPiD: action clip (default DeployConfig's)")
     p.add_argument("--selection", default="critic", choices=["critic", "random", "none"], help="RAPiD: selection rule")
     p.set_defaults(func=run)

@@ -86,6 +86,7 @@ class DistillConfig:
     w_dsm: float = 1.0  # w_dsm (λ_anc), weight of the data anchor
     # --- critic guidance (both students)
     w_q: float = 0.05  # w_q (β), weight of the normalised critic term (small: distillation dominates)
+    readout_clip: float = 10.0  # the guided readout is clip(f, ±readout_clip): the paper's ±1 cuts plans at x = 30 m
     q_scale_momentum: float = 0.99  # momentum of the running mean |Q| (initialised with the first batch)
     # --- sCM
     scm_p_mean: float = -1.0  # P_mean of log tan t
@@ -324,11 +325,13 @@ class Distiller:
         return self._d(self.student(x_d, t_d.to(a0_ego.dtype), ctx), a0_ego).mean()
 
     def one_step_readout(self, ctx: StudentContext, shape: Sequence[int], g: torch.Generator) -> Tensor:
-        """clip(f_θ(σ_T z, T, s), ±1), differentiable (zero gradient where the clip is active)."""
+        """clip(f_θ(σ_T z, T, s), ±c) with c = `readout_clip` (the paper's ±1; see `deploy.ACTION_CLIP` for why ours
+        is wider), differentiable (zero gradient where the clip is active)."""
         z = torch.randn(tuple(shape), generator=g, device=self.device)
         t_max = torch.tensor(self.config.t_max, dtype=torch.float64, device=self.device)
         x = self.schedule.sigma(t_max).to(z.dtype) * z
-        return self.student(x, t_max.to(z.dtype), ctx).clamp(-1.0, 1.0)
+        c = float(self.config.readout_clip)
+        return self.student(x, t_max.to(z.dtype), ctx).clamp(-c, c)
 
     def loss_q(self, ctx: StudentContext, encoded: Mapping[str, Tensor], shape: Sequence[int],
                g: torch.Generator) -> Tuple[Tensor, Tensor]:
@@ -610,7 +613,7 @@ def register(subparsers) -> None:
     p.add_argument("--student", choices=["discrete", "scm"], default=defaults.student, help="student type")
     for name, typ in (("num_intervals", int), ("t_max", float), ("t_eps", float), ("ema_decay", float),
                       ("huber_delta", float), ("pseudo_huber_c", float), ("anchor_t_max", float), ("w_cd", float),
-                      ("w_dsm", float), ("w_q", float), ("q_scale_momentum", float), ("scm_p_mean", float),
+                      ("w_dsm", float), ("w_q", float), ("readout_clip", float), ("q_scale_momentum", float), ("scm_p_mean", float),
                       ("scm_p_std", float), ("scm_tangent_c", float), ("w_cons", float), ("w_diff", float),
                       ("steps", int), ("batch_size", int), ("lr", float), ("weight_decay", float),
                       ("warmup_steps", int), ("grad_clip", float), ("dropout", float), ("seed", int),
