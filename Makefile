@@ -102,11 +102,16 @@ evaluate: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	    --agents log --out $(RESULTS)/sim/rapid-k$$k-log || exit 1; done
 	$(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoints $(call BUNDLE,$(CKPT)) --nfe 4 \
 	  --agents log --out $(RESULTS)/sim/rapid-nfe4-log
+	$(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoints $(call BUNDLE,$(CKPT)) --clip 1 \
+	  --label paper-clip-1 --agents log --out $(RESULTS)/sim/rapid-clip1-log
 	mkdir -p $(RESULTS)/bench $(RESULTS)/buffer
 	$(RAPID) bench latency --threads 1 --json $(RESULTS)/bench/latency.json
 	if [ -n "$(BUFFER)" ]; then cp $(BUFFER)/summary.json $(BUFFER)/rewards.png $(RESULTS)/buffer/; fi
 	$(RAPID) render-scenes --data-root $(DATA) --maps-root $(DATA)/maps --split test \
-	  --checkpoints $(call BUNDLE,$(CKPT)) --per-type 1 --iteration 20 --out $(RESULTS)/scenes
+	  --checkpoints $(call BUNDLE,$(CKPT)) --per-type 1 --iteration 20 --out $(RESULTS)/scenes \
+	  --scenario-types following_lane_with_lead stopping_with_lead starting_left_turn changing_lane \
+	  waiting_for_pedestrian_to_cross near_multiple_vehicles
+	$(RAPID) report --results $(RESULTS) --out $(RESULTS) --title "RAPiD on the synthetic nuPlan-format dataset"
 
 bench: $(VENV)/.installed
 	$(VENV)/bin/rapid bench teacher
