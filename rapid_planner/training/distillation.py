@@ -45,6 +45,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from rapid_planner.diffusion import ddim_step, eps_from_x0, time_grid
+from rapid_planner.deploy import ACTION_CLIP
 from rapid_planner.diffusion.schedule import VPSchedule
 from rapid_planner.features.diffusion_planner_features import FEATURE_KEYS
 from rapid_planner.models.student import (
@@ -86,7 +87,7 @@ class DistillConfig:
     w_dsm: float = 1.0  # w_dsm (λ_anc), weight of the data anchor
     # --- critic guidance (both students)
     w_q: float = 0.05  # w_q (β), weight of the normalised critic term (small: distillation dominates)
-    readout_clip: float = 10.0  # the guided readout is clip(f, ±readout_clip): the paper's ±1 cuts plans at x = 30 m
+    readout_clip: float = ACTION_CLIP  # the guided readout is clip(f, ±readout_clip): the paper's ±1 cuts plans at x = 30 m
     q_scale_momentum: float = 0.99  # momentum of the running mean |Q| (initialised with the first batch)
     # --- sCM
     scm_p_mean: float = -1.0  # P_mean of log tan t

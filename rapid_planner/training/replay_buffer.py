@@ -237,8 +237,6 @@ class _ShardBuilder:
             plan = plans_global[k]
             plan_ego = to_ego_frame(plan, origin)
             ref = None if references is None else references.get(int(scene.iteration))
-            if ref is not None and source == SOURCES.index("log") and ref is plan:
-                ref = None  # the expert's own plan is its reference
             r, subs = self.reward(scene, plan, ref)
             last = k + 1 >= n
             rows["state"].append(states[k])
@@ -311,8 +309,8 @@ class _ShardBuilder:
                 enc = self.encode_states([scenes[k] for k in need])
                 states = torch.zeros(len(scenes), enc.shape[1])
                 states[need] = enc
-                refs = None
-                if log_run is not None and c.progress_reference == "log":
+                refs = None  # the expert's own plan is its reference: only the teacher's are scored against it
+                if name != "log" and log_run is not None and c.progress_reference == "log":
                     refs = {int(sc.iteration): p for sc, p in zip(log_run[0], log_run[1])}
                 parts.append(self._transitions(scenes, plans, steps, states, SOURCES.index(name), j, refs))
         shard = _stack_rows(parts, self.state_dtype, self.teacher.config.hidden_dim)
