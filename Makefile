@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip
 TORCH  := torch==2.13.0
 
-.PHONY: venv install test demo bench clean reproduce evaluate
+.PHONY: venv install test demo bench clean reproduce evaluate distill-ablations
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -64,7 +64,7 @@ SEED       ?= 0
 TEACHER_ARGS ?= --model small --epochs 6 --batch-size 32 --ema-warmup --val-every-steps 500 --seed 3407
 BUFFER_ARGS  ?= --split train --max-scenarios 64 --step-stride 5 --sim-agents log
 CRITIC_ARGS  ?= --steps 4000 --hidden-dim 128
-DISTILL_ARGS ?= --steps 1500 --batch-size 32
+DISTILL_ARGS ?= --steps 3000 --batch-size 32
 
 reproduce: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	$(RAPID) cache-features --data-root $(DATA) --maps-root $(DATA)/maps --split train --model-config small \
@@ -97,11 +97,15 @@ evaluate: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	  $(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoints $(call BUNDLE,$(CKPT)) --nfe 1 \
 	    --agents $$agents --out $(RESULTS)/sim/rapid-nfe1-$$agents || exit 1; \
 	done
-	@for k in 8 128; do \
+	@for k in 4 8 16 64 128; do \
 	  $(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoints $(call BUNDLE,$(CKPT)) --num-candidates $$k \
 	    --agents log --out $(RESULTS)/sim/rapid-k$$k-log || exit 1; done
-	$(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoints $(call BUNDLE,$(CKPT)) --nfe 4 \
-	  --agents log --out $(RESULTS)/sim/rapid-nfe4-log
+	@for nfe in 4 8; do \
+	  $(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoints $(call BUNDLE,$(CKPT)) --nfe $$nfe \
+	    --agents log --out $(RESULTS)/sim/rapid-nfe$$nfe-log || exit 1; done
+	@for agents in log idm; do \
+	  $(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoints $(call BUNDLE,$(CKPT)) --skip-noise keep \
+	    --label paper-sampler-skip-noise-kept --agents $$agents --out $(RESULTS)/sim/rapid-keep-$$agents || exit 1; done
 	$(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoints $(call BUNDLE,$(CKPT)) --clip 1 \
 	  --label paper-clip-1 --agents log --out $(RESULTS)/sim/rapid-clip1-log
 	mkdir -p $(RESULTS)/bench $(RESULTS)/buffer
@@ -113,6 +117,32 @@ evaluate: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	  waiting_for_pedestrian_to_cross near_multiple_vehicles
 	$(RAPID) report --results $(RESULTS) --out $(RESULTS) --title "RAPiD on the synthetic nuPlan-format dataset"
 
+# Distillation ablations of the paper (grid spacing and size, discrete vs sCM, with and without reward guidance) and
+# of our warm start: each student is distilled with the main recipe at ABL_STEPS steps (shorter than the shipped
+# student's, CPU time), next to the main recipe at the same length, and run closed loop NR with its label.
+ABL        ?= runs/ablations
+ABL_STEPS  ?= 1000
+ABL_NAMES  ?= main grid-uniform logsnr-n80 no-guidance no-warm-start scm scm-no-guidance
+ABL_main            :=
+ABL_grid-uniform    := --grid uniform
+ABL_logsnr-n80      := --num-intervals 80
+ABL_no-guidance     := --w-q 0
+ABL_no-warm-start   := --init-steps 0
+ABL_scm             := --student scm
+ABL_scm-no-guidance := --student scm --w-q 0
+
+# $(call distill_ablation,NAME)
+define distill_ablation
+	$(RAPID) distill --teacher $(CKPT)/teacher.pt --cache $(REPRO)/cache/train --critic $(CKPT)/critic.pt \
+	  $(DISTILL_ARGS) --steps $(ABL_STEPS) --seed $(SEED) $(ABL_$(1)) --out $(ABL)/$(1) --no-progress
+	$(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --label distill-$(1)-$(ABL_STEPS)-steps --agents log \
+	  --checkpoints teacher=$(CKPT)/teacher.pt student=$(ABL)/$(1)/student.pt critic=$(CKPT)/critic.pt \
+	  --out $(RESULTS)/sim/rapid-distill-$(1)-log
+
+endef
+
+distill-ablations: $(VENV)/.installed $(DATA)/synthetic_manifest.json
+	$(foreach name,$(ABL_NAMES),$(call distill_ablation,$(name)))
 bench: $(VENV)/.installed
 	$(VENV)/bin/rapid bench teacher
 

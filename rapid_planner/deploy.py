@@ -11,8 +11,10 @@ One planning step (Alg. 2; method.md "Deployment"):
     s = E(o)                                               the teacher encoder, ONCE per step
     a_k = f_θ(σ_T z_k, T, s),  z_k ~ N(0, I), k = 1..K     all K candidates as one batch of K query tokens
     for t in the interior nodes of linspace(T, t_floor, NFE + 1):
-        a_k = f_θ(α_t a_k + σ_t z'_k, t, s)                re-noise with fresh z', decode again
-    a_k = clip(a_k, ±1)
+        a_k = f_θ(α_t a_k + σ_t z'_k, t, s) - s(t) σ_t z'_k     re-noise with fresh z', decode again, remove the copy
+                                                           of z' the skip path passes through (SKIP_NOISE; Alg. 2
+                                                           itself, without the subtraction: skip_noise="keep")
+    a_k = clip(a_k, ±ACTION_CLIP)                          (the paper's ±1: clip=1; see ACTION_CLIP)
     a* = argmax_k Q̄(s, a_k)                               selection "critic" (argmax and gather on the device)
 
 Selections: "critic" (the deployed rule), "random" (a uniformly random candidate: the ablation that separates sampling
@@ -47,6 +49,16 @@ STAGES = ("normalize", "encoder", "sampler", "critic", "total")
 # readouts and set it where no real plan reaches: ±10 is x in [-190, 210] m, y in ±200 m.
 ACTION_CLIP = 10.0
 
+# The student's output is f = s(t) x_t + (network term), s(t) = c_skip / α_t. After a re-noise x_t = α_t a + σ_t z the
+# skip path copies s(t) σ_t z into the readout (0.076 z at the 2-step interior node t = 0.49: 1.5 m of white noise per
+# pose in x), which the network has to cancel. DiffusionPlanner's DiT reads a whole 80-pose trajectory as one token
+# (width 128-192 < 324 numbers), so it cannot reproduce per-pose noise and the copy stays: measured on the synthetic
+# val split, pose-to-pose accelerations of ~465 m/s² at NFE 2 (NFE 1: ~50-80; the expert: 0.5) and comfort 0 closed
+# loop. "cancel" subtracts the known copy, x0 = f(x_t, t) - s(t) σ_t z; the readout from pure noise is unchanged.
+# Closed loop (synthetic test split, 30 scenarios, NR, seed 0, the shipped student): CLS 0.61 with "cancel" (comfort
+# 0.87) vs 0.26 with "keep" (comfort 0.00). "keep" is the paper's Alg. 2 and stays available as the ablation.
+SKIP_NOISE = ("keep", "cancel")
+
 @dataclass
 class DeployConfig:
     """The deployment sampler and selection rule (defaults: the paper's deployment, K = 32, NFE = 2)."""
@@ -59,6 +71,7 @@ class DeployConfig:
     t_max: float = 0.98  # T, the time of the first readout (the student's maximum time)
     t_floor: float = 1e-3  # the floor of linspace(T, t_floor, NFE + 1); it is never evaluated
     noise_scale: float = 1.0  # z ~ N(0, noise_scale² I); 1 is the paper's (the teacher's own sampler uses 0.5)
+    skip_noise: str = "cancel"  # re-noise copied by the student's skip path: "cancel" (ours) or "keep" (Alg. 2); SKIP_NOISE
     check_finite: bool = True  # raise on NaN / inf inputs (one host sync per step, before the encoder)
     measure_time: bool = True  # fill `PlanOutput.timings` (reading the timers syncs once, at the end)
 
@@ -69,6 +82,8 @@ class DeployConfig:
             raise ValueError(f"num_candidates and nfe must be >= 1, got {self.num_candidates}, {self.nfe}")
         if not (0.0 <= self.t_floor < self.t_max <= 1.0):
             raise ValueError(f"need 0 <= t_floor < t_max <= 1, got t_floor={self.t_floor}, t_max={self.t_max}")
+        if self.skip_noise not in SKIP_NOISE:
+            raise ValueError(f"skip_noise must be one of {SKIP_NOISE}, got {self.skip_noise!r}")
         if self.clip <= 0:
             raise ValueError(f"clip must be positive, got {self.clip}")
 
@@ -195,8 +210,9 @@ class RAPiDPolicy:
         sigma_t = self.schedule.sigma(self.ts[0]).to(dtype)
         noise = lambda x0: cfg.noise_scale * torch.randn(x0.shape, generator=g, device=x0.device,  # noqa: E731
                                                          dtype=x0.dtype)
+        skip = self.student.skip_weight if cfg.skip_noise == "cancel" else None
         return sample_consistency(self.student.denoiser(ctx), sigma_t * z, self.ts, self.schedule,
-                                  noise_sampler=noise, clip=cfg.clip)
+                                  noise_sampler=noise, clip=cfg.clip, skip=skip)
 
     def select(self, encoded: Mapping[str, Tensor], candidates: Tensor,
                generator: Optional[torch.Generator] = None) -> Tuple[Tensor, Optional[Tensor]]:

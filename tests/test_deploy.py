@@ -158,3 +158,51 @@ def test_bench_rapid_reports_every_stage_and_sweep():
     assert result["ratio_step"] == result["teacher"]["step"] / result["rapid"]["step"]
     assert result["ratio_model"] == result["teacher"]["total"] / result["rapid"]["total"]
     assert any("teacher / RAPiD" in line for line in lines) and "1 threads" in lines[0]
+
+
+class ZeroNet(torch.nn.Module):
+    """A network term of 0: the student's output is its skip path alone, f = s(t) x_t."""
+
+    def forward(self, x, t, ctx):
+        return torch.zeros_like(x)
+
+
+@pytest.mark.parametrize("parameterization", ["discrete", "scm"])
+def test_skip_noise_cancel_removes_exactly_the_renoise_copied_by_the_skip_path(parts, parameterization):
+    teacher, _, _ = parts
+    student = ConsistencyStudent.from_teacher(teacher, parameterization).eval()
+    x = torch.randn(2, 3, 80, 4, generator=torch.Generator().manual_seed(1))
+    t = torch.tensor(0.49)
+    ctx = student.context(teacher.encode(teacher.normalize(raw_batch(2))))
+    net_term = student(x, t, ctx) - student.skip_weight(t) * x  # the output minus s(t) x_t ...
+    student.net.forward = ZeroNet().forward
+    torch.testing.assert_close(student(x, t, ctx), student.skip_weight(t) * x)  # ... s(t) is the skip weight
+    assert net_term.abs().max() > 0
+    # With the network term 0, NFE 2 from the same start x_T: "keep" returns s(t)(α_t a + σ_t z) and depends on the
+    # re-noise z; "cancel" returns s(t) α_t a whatever z is.
+    from rapid_planner.diffusion import sample_consistency
+
+    ts = DeployConfig(nfe=2).time_grid()
+    sched = student.schedule
+    renoise = [torch.randn(x.shape, generator=torch.Generator().manual_seed(s)) for s in (2, 3)]
+    run = lambda z, skip: sample_consistency(student.denoiser(ctx), x, ts, sched,  # noqa: E731
+                                             noise_sampler=lambda x0: z, skip=skip)
+    keep = [run(z, None) for z in renoise]
+    cancel = [run(z, student.skip_weight) for z in renoise]
+    assert (keep[0] - keep[1]).abs().max() > 1e-3
+    a = student.skip_weight(ts[0]) * x
+    torch.testing.assert_close(cancel[0], student.skip_weight(ts[1]) * sched.alpha(ts[1]).float() * a)
+    torch.testing.assert_close(cancel[0], cancel[1])
+    with pytest.raises(ValueError, match="skip_noise"):
+        DeployConfig(skip_noise="drop")
+
+
+def test_skip_noise_option_reaches_the_sampler(parts):
+    raw = raw_batch(2)
+    keep = policy(parts, nfe=2, seed=0, skip_noise="keep").plan(raw).candidates
+    cancel = policy(parts, nfe=2, seed=0, skip_noise="cancel").plan(raw).candidates
+    assert DeployConfig().skip_noise == "cancel"
+    torch.testing.assert_close(policy(parts, nfe=2, seed=0).plan(raw).candidates, cancel)
+    one = policy(parts, nfe=1, seed=0).plan(raw).candidates
+    assert (keep - cancel).abs().max() > 1e-4  # the interior readout changed ...
+    torch.testing.assert_close(policy(parts, nfe=1, seed=0, skip_noise="cancel").plan(raw).candidates, one)  # NFE 1 not

@@ -41,6 +41,7 @@ def one_thread():
 def make(kind="discrete", critic=None, **cfg):
     teacher = perturbed_teacher()
     student = ConsistencyStudent.from_teacher(teacher, kind, dropout=cfg.pop("dropout", 0.0))
+    cfg.setdefault("init_steps", 0)  # most tests look at the consistency phase; the warm start has its own
     config = DistillConfig(student=kind, device="cpu", warmup_steps=1, **cfg)
     return Distiller(teacher, student, config, critic)
 
@@ -162,6 +163,55 @@ def test_ema_target_is_eval_mode_without_gradient_and_follows_polyak():
         assert not torch.equal(d.student(x, 0.5, ctx_s), d.student(x, 0.5, ctx_s))
 
 
+def test_warm_start_phase_then_consistency_phase():
+    d = make(init_steps=2, ema_decay=0.9)
+    for _ in range(2):
+        out = d.step(raw_batch(3))
+        assert {"init", "anchor"} <= set(out) and "cd" not in out and "q_loss" not in out
+        for t, s in zip(d.target.parameters(), d.student.parameters()):  # the target copies the student
+            assert torch.equal(t, s)
+    before = [p.detach().clone() for p in d.target.parameters()]
+    out = d.step(raw_batch(3))
+    assert "cd" in out and "init" not in out
+    for old, new, online in zip(before, d.target.parameters(), d.student.parameters()):
+        torch.testing.assert_close(new, 0.9 * old + 0.1 * online.detach())
+
+
+def test_warm_start_reads_grid_nodes_and_regresses_onto_the_teacher_denoiser():
+    d = make(init_steps=10_000, anchor_t_max=0.05, w_dsm=0.0, lr=1e-3)
+    batch = raw_batch(8)
+    inputs, encoded, a0 = d.prepare(batch)
+    seen = []
+    original = d.teacher_x0
+    d.teacher_x0 = lambda x, t, e, i: (seen.append(t.double()), original(x, t, e, i))[1]
+    ctx = d.student.context(encoded)
+    d.loss_init(ctx, encoded, inputs, a0, torch.Generator().manual_seed(0))
+    grid = d.grid.float()
+    nodes = ((seen[0][:, None] - grid[None, 1:].double()).abs() < 1e-6).any(1)
+    assert bool(nodes.all()), "warm-start times must be grid nodes t_1..t_N"
+    d.teacher_x0 = original
+
+    def gap():  # the student's distance to the teacher's ego x0 prediction on fixed noise, all grid nodes
+        d.student.eval()
+        with torch.no_grad():
+            c = d.student.context(encoded)
+            g = torch.Generator().manual_seed(1)
+            total = 0.0
+            for t in grid[1:]:
+                x = d.schedule.add_noise(a0, torch.randn(a0.shape, generator=g), t.double().expand(a0.shape[0]))
+                total += float(d._d(d.student(x[:, :1], t, c), d.teacher_x0(x, t.expand(a0.shape[0]), encoded,
+                                                                             inputs)[:, :1]).mean())
+        d.student.train()
+        return total / (len(grid) - 1)
+
+    start = gap()
+    for _ in range(60):
+        d.step(batch)
+    # measured 53 -> 33; the rest is mostly the skip path's copy of the noise at mid noise levels, which the network
+    # (one token per trajectory) cannot cancel (deploy.SKIP_NOISE)
+    assert gap() < 0.75 * start
+
+
 def test_anchor_samples_only_low_noise_and_regresses_to_data(monkeypatch):
     d = make(anchor_t_max=0.05)
     inputs, encoded, a0 = d.prepare(raw_batch(4))
@@ -275,7 +325,8 @@ def test_two_mode_distillation_approaches_the_teacher():
     m = two_mode_pattern(8)
     teacher = TwoModeTeacher(m)
     student = ConsistencyStudent.from_teacher(teacher, dropout=0.0)
-    cfg = DistillConfig(device="cpu", lr=3e-3, warmup_steps=10, ema_decay=0.95, w_q=0.0, batch_size=32)
+    cfg = DistillConfig(device="cpu", lr=3e-3, warmup_steps=10, ema_decay=0.95, w_q=0.0, batch_size=32,
+                        init_steps=0)
     d = Distiller(teacher, student, cfg)
     scenes = raw_batch(32, seed=1, config=teacher.config)
     inputs, encoded = d.prepare({**scenes, "target": torch.zeros(32, 4, 8, 4)})[:2]
@@ -345,7 +396,7 @@ def test_distill_writes_files_and_resumes_exactly(tmp_path):
 
     def run(out, steps, resume=True):
         cfg = DistillConfig(out=str(out), steps=steps, batch_size=2, log_every=1, save_every=2, device="cpu",
-                            progress=False, warmup_steps=1, teacher="tiny-teacher")
+                            progress=False, warmup_steps=1, teacher="tiny-teacher", init_steps=3)
         return distill(cfg, dataset=data, teacher=teacher, critic=LinearCritic(w), resume=resume)
 
     straight = run(tmp_path / "a", 4)

@@ -17,5 +17,5 @@ rapid:
   selection: critic                   # critic (argmax Q), random, or none (first candidate)
   device: auto                        # torch device; auto = cuda when this simulation was given a GPU, else cpu
   num_threads: ${number_of_cpus_allocated_per_simulation}  # torch CPU threads per simulation (null = torch default)
-  deploy_overrides: {}                # further rapid_planner.deploy.DeployConfig fields, e.g. {clip: 1.0, seed: 0}
+  deploy_overrides: {}                # further DeployConfig fields, e.g. {clip: 1.0, skip_noise: keep} (the paper's sampler)
   map_half_size_m: 120.0              # [m] half side of the map square fetched around the ego each step

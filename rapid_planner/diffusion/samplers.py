@@ -141,6 +141,7 @@ def sample_consistency(
     generator: Optional[torch.Generator] = None,
     noise_sampler: Optional[Callable[[Tensor], Tensor]] = None,
     clip: Optional[float] = None,
+    skip: Optional[Callable[[Tensor], Tensor]] = None,
 ) -> Tensor:
     """Multistep consistency sampling (Song et al. 2023, Alg. 1; RAPiD Alg. 2): readout at ts[0], re-noise, readout.
 
@@ -148,6 +149,10 @@ def sample_consistency(
     x = α_t x0 + σ_t z with fresh z ~ N(0, I) (from `noise_sampler(x0)` or `generator`), x0 = f(x, t). ts[N] is the
     floor of the grid and is never evaluated, so NFE = len(ts) - 1. `post_step` is applied to every readout,
     `clip` (if given) clamps the final readout to [-clip, clip].
+
+    `skip(t)` (optional) is the weight s(t) of the sample in the student's output, f = s(t) x_t + (network term). The
+    skip path then copies s(t) σ_t z of the re-noise into the readout, noise the network must cancel; with `skip`
+    given, that known copy is subtracted: x0 = f(x, t) - s(t) σ_t z (see `DeployConfig.skip_noise`).
     """
     check_time_grid(ts)
     n = ts.numel() - 1
@@ -156,11 +161,14 @@ def sample_consistency(
     t_model = ts.to(x.dtype)
     x0 = x
     for i in range(n):
+        z = None
         if i > 0:
             z = noise_sampler(x0) if noise_sampler is not None else torch.randn(
                 x0.shape, generator=generator, device=x0.device, dtype=x0.dtype)
             x = alpha[i] * x0 + sigma[i] * z
         x0 = denoiser(x, _model_time(t_model[i], x))
+        if skip is not None and z is not None:
+            x0 = x0 - (skip(t_model[i]) * sigma[i]).to(x0.dtype) * z
         if post_step is not None:
             x0 = post_step(x0)
         if callback is not None:

@@ -292,6 +292,15 @@ class ConsistencyStudent(nn.Module):
         x_tilde = x * inv_alpha
         return c_skip * x_tilde + c_out * self.net(c_in * x_tilde, t, ctx)
 
+    def skip_weight(self, t: Union[Tensor, float]) -> Tensor:
+        """s(t), the weight of the VP sample x_t in f_θ(x_t, t) = s(t) x_t + (network term): c_skip / α_t
+        (discrete) or cos t = α_t (sCM, TrigFlow t of VP time t)."""
+        t = torch.as_tensor(t)
+        if self.parameterization == "scm":
+            return self.schedule.alpha(t)
+        inv_alpha, c_skip, _, _ = self.coefficients(t)
+        return c_skip * inv_alpha
+
     def trigflow_velocity(self, x: Tensor, t_trig: Union[Tensor, float], ctx: StudentContext) -> Tensor:
         """F_θ(x_t / σ_d, t) of the TrigFlow student; the network reads the VP time φ(t) (what the teacher-initialised
         time embedding knows; α_φ(t) = cos t)."""

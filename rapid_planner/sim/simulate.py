@@ -257,9 +257,13 @@ def run(args: argparse.Namespace) -> int:
     if args.planner in ("teacher", "rapid"):
         options["seed"] = args.seed
     if args.planner == "rapid":
-        options.update(num_candidates=args.num_candidates, nfe=args.nfe, selection=args.selection)
-        if args.clip is not None:
-            options["clip"] = args.clip
+        from rapid_planner.deploy import DeployConfig
+
+        defaults = DeployConfig()  # recorded resolved, so that a changed default cannot pass for an old run
+        options.update(num_candidates=args.num_candidates, nfe=args.nfe, selection=args.selection,
+                       clip=defaults.clip if args.clip is None else args.clip,
+                       noise_scale=defaults.noise_scale if args.noise_scale is None else args.noise_scale,
+                       skip_noise=defaults.skip_noise if args.skip_noise is None else args.skip_noise)
     run_info = {"planner": args.planner, "checkpoint": args.checkpoint, "checkpoints": checkpoints,
                 "agents": args.agents, "duration_s": config.duration_s, "split": args.split,
                 "scenarios": {"types": args.scenario_types, "per_type": args.per_type,
@@ -308,5 +312,9 @@ def register(subparsers) -> None:
     p.add_argument("--num-candidates", type=int, default=32, help="RAPiD: K candidates per step")
     p.add_argument("--nfe", type=int, default=2, help="RAPiD: student calls per candidate")
     p.add_argument("--clip", type=float, default=None, help="RAPiD: action clip (default DeployConfig's)")
+    p.add_argument("--noise-scale", type=float, default=None,
+                   help="RAPiD: z ~ N(0, s² I) of the sampler (default DeployConfig's, 1 as in the paper)")
+    p.add_argument("--skip-noise", default=None, choices=["keep", "cancel"],
+                   help="RAPiD: re-noise copied by the student's skip path (default DeployConfig's; see deploy.SKIP_NOISE)")
     p.add_argument("--selection", default="critic", choices=["critic", "random", "none"], help="RAPiD: selection rule")
     p.set_defaults(func=run)

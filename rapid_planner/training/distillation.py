@@ -10,6 +10,18 @@ lines "Stage 3"). Per batch (s, a0), with the grid t_ε = t_0 < … < t_N = T (N
     L_Q   = -E[ Q̄(s, clip(f_θ(σ_T z, T, s), ±1)) / mean|Q| ]                         critic guidance, running mean|Q|
     L     = w_q L_Q + λ L_CD + w_dsm L_DSM
 
+Warm start (ours; `init_steps`, default 500): the consistency-distillation recipe (Song et al. 2023) starts the
+student at the teacher's denoiser, f_θ = D_ψ, which comes for free when both share one parameterisation. Here they do
+not: the teacher is x0-parameterised, the student is c_skip x̃ + c_out F_θ(c_in x̃), so F_θ with the teacher's weights
+is f_θ ≈ c_out D_ψ ≈ ½ D_ψ at high noise, plus c_skip x̃ of unremoved noise at mid noise (0.075 z at t = 0.49, the
+interior node of the 2-step sampler: 1.5 m per pose in x). For the first `init_steps` steps the loss is therefore
+
+    L_init = d( f_θ(x_n, t_n, s), D_ψ(x_n, t_n, s) ),  n ~ U{1..N},  x_n = α_n a0 + σ_n ε        (+ w_dsm L_DSM)
+
+and the EMA target copies the student (μ = 0), so that L_CD starts from a student that already is the teacher's
+denoiser on the grid. Without it (`init_steps 0`) the 2-step samples of a short CPU run are jagged (pose-to-pose
+accelerations of hundreds of m/s²) and fail comfort closed loop.
+
 d is the per-dimension Huber loss (δ = 1) summed over the 80 x 4 trajectory dims (`distance`; "squared" and the iCT
 pseudo-Huber sqrt(||·||² + c²) - c are options). The teacher decodes the ego and its predicted neighbours jointly, so
 its DDIM step runs on the joint trajectory (ego + neighbour futures from the data, the current states clean in slot 0,
@@ -85,6 +97,7 @@ class DistillConfig:
     anchor_t_max: float = 0.1  # t_max of the low-noise data anchor: t_d ~ U(t_ε, anchor_t_max)
     w_cd: float = 1.0  # λ, weight of L_CD
     w_dsm: float = 1.0  # w_dsm (λ_anc), weight of the data anchor
+    init_steps: int = 500  # warm start: the first steps regress f_θ onto the teacher's denoiser D_ψ (0 = off)
     # --- critic guidance (both students)
     w_q: float = 0.05  # w_q (β), weight of the normalised critic term (small: distillation dominates)
     readout_clip: float = ACTION_CLIP  # the guided readout is clip(f, ±readout_clip): the paper's ±1 cuts plans at x = 30 m
@@ -315,6 +328,20 @@ class Distiller:
             (self.schedule.alpha(t_cur) / self.schedule.sigma(t_cur)) ** 2
         return (w.to(a0.dtype) * self._d(online, target)).mean()
 
+    def loss_init(self, ctx: StudentContext, encoded, inputs, a0: Tensor, g: torch.Generator) -> Tensor:
+        """L_init (warm start): f_θ(x_n, t_n) regressed onto the teacher's ego x0 prediction at grid nodes n ≥ 1."""
+        b = a0.shape[0]
+        n = torch.randint(1, self.config.num_intervals + 1, (b,), generator=g, device=self.device)
+        t = self.grid[n]
+        eps = torch.randn(a0.shape, generator=g, device=self.device, dtype=a0.dtype)
+        x = self.schedule.add_noise(a0, eps, t)
+        with torch.no_grad():
+            target = self.teacher_x0(x, t.to(a0.dtype), encoded, inputs)[:, :1]
+        return self._d(self.student(x[:, :1], t.to(a0.dtype), ctx), target).mean()
+
+    def in_warm_start(self) -> bool:
+        return self.config.student == "discrete" and self.step_count < self.config.init_steps
+
     def loss_anchor(self, ctx: StudentContext, a0_ego: Tensor, g: torch.Generator) -> Tensor:
         """L_DSM: the student's readout at a low noise level t_d ~ U(t_ε, anchor_t_max) regressed to a0."""
         cfg = self.config
@@ -380,6 +407,11 @@ class Distiller:
         inputs, encoded, a0 = self.prepare(batch)
         ctx = self.student.context(encoded)
         out: Dict[str, Tensor] = {}
+        if self.in_warm_start():
+            out["init"] = self.loss_init(ctx, encoded, inputs, a0, g)
+            out["anchor"] = self.loss_anchor(ctx, a0[:, :1], g)
+            out["loss"] = out["init"] + cfg.w_dsm * out["anchor"]
+            return out
         if cfg.student == "discrete":
             with torch.no_grad():
                 ctx_target = self.target.context(encoded)
@@ -416,8 +448,8 @@ class Distiller:
         if cfg.grad_clip > 0:
             out["grad_norm"] = torch.nn.utils.clip_grad_norm_(self.student.parameters(), cfg.grad_clip)
         self.optimizer.step()
-        if self.target is not None:
-            ema_update(self.target, self.student, cfg.ema_decay)
+        if self.target is not None:  # during the warm start the target copies the student
+            ema_update(self.target, self.student, 0.0 if self.in_warm_start() else cfg.ema_decay)
         self.step_count += 1
         return {k: v.detach() for k, v in out.items()}
 
@@ -578,7 +610,7 @@ def distill(config: DistillConfig, dataset: Optional[Any] = None, teacher: Optio
                 history.setdefault(k, []).append(v)
             logged_steps.append(step)
             pending = {}
-            bar.set_postfix({k: f"{v:.3g}" for k, v in means.items() if k in ("loss", "cd", "scm", "q_mean")})
+            bar.set_postfix({k: f"{v:.3g}" for k, v in means.items() if k in ("loss", "init", "cd", "scm", "q_mean")})
         if step % cfg.save_every == 0 or step == cfg.steps:
             save_last()
         bar.update(1)
@@ -614,7 +646,7 @@ def register(subparsers) -> None:
     p.add_argument("--student", choices=["discrete", "scm"], default=defaults.student, help="student type")
     for name, typ in (("num_intervals", int), ("t_max", float), ("t_eps", float), ("ema_decay", float),
                       ("huber_delta", float), ("pseudo_huber_c", float), ("anchor_t_max", float), ("w_cd", float),
-                      ("w_dsm", float), ("w_q", float), ("readout_clip", float), ("q_scale_momentum", float), ("scm_p_mean", float),
+                      ("w_dsm", float), ("init_steps", int), ("w_q", float), ("readout_clip", float), ("q_scale_momentum", float), ("scm_p_mean", float),
                       ("scm_p_std", float), ("scm_tangent_c", float), ("w_cons", float), ("w_diff", float),
                       ("steps", int), ("batch_size", int), ("lr", float), ("weight_decay", float),
                       ("warmup_steps", int), ("grad_clip", float), ("dropout", float), ("seed", int),
