@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip
 TORCH  := torch==2.13.0
 
-.PHONY: venv install test demo bench clean reproduce evaluate distill-ablations
+.PHONY: venv install test demo bench clean reproduce evaluate evaluate-wide distill-ablations
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -80,7 +80,7 @@ reproduce: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	  --critic $(REPRO)/critic/critic.pt --out $(REPRO)/student $(DISTILL_ARGS) --seed $(SEED)
 	mkdir -p $(REPRO)/bundle && cp $(REPRO)/teacher/teacher.pt $(REPRO)/student/student.pt \
 	  $(REPRO)/critic/critic.pt $(REPRO)/bundle/
-	$(MAKE) evaluate CKPT=$(REPRO)/bundle RESULTS=$(REPRO)/results BUFFER=$(REPRO)/buffer
+	$(MAKE) evaluate evaluate-wide distill-ablations CKPT=$(REPRO)/bundle RESULTS=$(REPRO)/results BUFFER=$(REPRO)/buffer
 	$(RAPID) report --results $(REPRO)/results --out $(REPRO)/report
 
 # The evaluation behind the report: main table over 3 sampling seeds, the ablations of the paper that need no
@@ -130,6 +130,17 @@ ABL_no-guidance     := --w-q 0
 ABL_no-warm-start   := --init-steps 0
 ABL_scm             := --student scm
 ABL_scm-no-guidance := --student scm --w-q 0
+
+# The main comparison on a wider evaluation set (every non-overlapping scenario up to WIDE_PER_TYPE per type: 70 on the
+# synthetic test split), seed 0: 30 scenarios leave a paired scenario-level standard error of 0.07-0.12 CLS.
+WIDE_PER_TYPE ?= 10
+evaluate-wide: $(VENV)/.installed $(DATA)/synthetic_manifest.json
+	@for agents in log idm; do \
+	  $(SIM) --per-type $(WIDE_PER_TYPE) --planner teacher --checkpoint $(CKPT)/teacher.pt --seed 0 --agents $$agents \
+	    --label per-type-$(WIDE_PER_TYPE) --out $(RESULTS)/sim/teacher-wide-$$agents || exit 1; \
+	  $(SIM) --per-type $(WIDE_PER_TYPE) --planner rapid --checkpoints $(call BUNDLE,$(CKPT)) --seed 0 --agents $$agents \
+	    --label per-type-$(WIDE_PER_TYPE) --out $(RESULTS)/sim/rapid-wide-$$agents || exit 1; \
+	done
 
 # $(call distill_ablation,NAME)
 define distill_ablation

@@ -82,6 +82,7 @@ class SimRun:
     options: Dict[str, Any]  # options without the seed (RAPiD: num_candidates, nfe, selection filled in)
     config_key: str  # canonical JSON of run.json without agents and seed: equal keys differ only in those
     summary: Dict[str, float]  # `summarize` of its results.parquet rows
+    scores: Dict[str, float] = field(default_factory=dict)  # scenario token → CLS (scenarios that ran, status ok)
 
 
 def _normalised_options(planner: str, options: Dict[str, Any]) -> Dict[str, Any]:
@@ -130,7 +131,9 @@ def read_sim_run(folder: Path) -> Optional[SimRun]:
     return SimRun(name=folder.name, planner=planner, agents=info["agents"],
                   seed=None if seed is None else int(seed), label=str(info.get("label") or ""),
                   options=normalised, config_key=json.dumps(key_info, sort_keys=True, default=str),
-                  summary=summarize(records))
+                  summary=summarize(records),
+                  scores={str(r["token"]): float(r["score"]) for r in records
+                          if r.get("status") == "ok" and "token" in r and _is_number(r.get("score"))})
 
 
 @dataclass
@@ -395,6 +398,17 @@ class _Report:
         self.add(f"![{caption}]({path.relative_to(self.out).as_posix()})", "")
 
 
+def evaluation_labels(configs: Sequence[Config]) -> set:
+    """Labels a teacher run carries: they name an evaluation set (e.g. a wider scenario selection), not a variant, so
+    RAPiD runs with such a label belong in the main table, next to the teacher with the same label."""
+    return {c.label for c in configs if c.planner == "teacher" and c.label}
+
+
+def _is_main_rapid(c: Config, eval_labels: set) -> bool:
+    return (c.planner == "rapid" and (not c.label or c.label in eval_labels) and c.k == 32 and c.nfe == 2
+            and c.selection == "critic")
+
+
 def _main_rows(configs: Sequence[Config]) -> List[Tuple[str, List[Config]]]:
     """The rows of the main table: teacher, RAPiD at its deployment setting, log replay, IDM."""
     def of_planner(planner: str) -> List[Config]:
@@ -403,10 +417,11 @@ def _main_rows(configs: Sequence[Config]) -> List[Tuple[str, List[Config]]]:
     def labelled(base: str) -> Callable[[Config], str]:
         return lambda c: f"{base} ({c.label})" if c.label else base
 
-    rapid = [c for c in configs if c.planner == "rapid" and not c.label and c.k == 32 and c.nfe == 2
-             and c.selection == "critic"]
+    eval_labels = evaluation_labels(configs)
+    rapid = [c for c in configs if _is_main_rapid(c, eval_labels)]
     return [("teacher", of_planner("teacher"), labelled("teacher")),
-            ("RAPiD (K=32, NFE=2, critic)", rapid, _rapid_name),
+            ("RAPiD (K=32, NFE=2, critic)", rapid,
+             lambda c: _rapid_name(c) + (f" ({c.label})" if c.label else "")),
             ("log replay", of_planner("log_replay"), labelled("log replay")),
             ("IDM", of_planner("idm"), labelled("IDM"))]
 
@@ -444,6 +459,50 @@ def section_closed_loop(rep: _Report, configs: Sequence[Config]) -> None:
         for row_name, config in _named(matches, name):
             rows.append([row_name, _cls_cell(config.groups.get("log")), _cls_cell(config.groups.get("idm"))])
     rep.add(*_table(["planner", "CLS NR", "CLS R"], rows), "")
+    section_paired(rep, configs)
+
+
+def paired_difference(a: RunGroup, b: RunGroup) -> Optional[Dict[str, float]]:
+    """a − b over the scenarios both ran: each scenario's CLS averaged over a group's seeds first. Returns mean,
+    standard error (sample std / sqrt n), n and the counts of scenarios where a is better / worse by > 0.01."""
+    def per_scenario(group: RunGroup) -> Dict[str, float]:
+        values: Dict[str, List[float]] = {}
+        for run in group.runs:
+            for token, score in run.scores.items():
+                values.setdefault(token, []).append(score)
+        return {t: float(np.mean(v)) for t, v in values.items()}
+
+    sa, sb = per_scenario(a), per_scenario(b)
+    common = sorted(set(sa) & set(sb))
+    if len(common) < 2:
+        return None
+    d = np.array([sa[t] - sb[t] for t in common])
+    return {"mean": float(d.mean()), "se": float(d.std(ddof=1) / math.sqrt(len(d))), "n": len(d),
+            "better": int((d > 0.01).sum()), "worse": int((d < -0.01).sum())}
+
+
+def section_paired(rep: _Report, configs: Sequence[Config]) -> None:
+    """RAPiD − teacher per scenario, for every main RAPiD configuration and the teacher of the same label."""
+    eval_labels = evaluation_labels(configs)
+    rows = []
+    for rapid in (c for c in configs if _is_main_rapid(c, eval_labels)):
+        teacher = next((c for c in configs if c.planner == "teacher" and c.label == rapid.label), None)
+        if teacher is None:
+            continue
+        for agents, tag in AGENTS.items():
+            if agents not in rapid.groups or agents not in teacher.groups:
+                continue
+            p = paired_difference(rapid.groups[agents], teacher.groups[agents])
+            if p is None:
+                continue
+            rows.append([rapid.label or "main", tag, str(p["n"]), f"{p['mean']:+.4f} ± {p['se']:.4f}",
+                         f"{p['better']} / {p['worse']} / {p['n'] - p['better'] - p['worse']}"])
+    if rows:
+        rep.add("### RAPiD − teacher, paired over scenarios", "",
+                "Each scenario's CLS averaged over the seeds, then RAPiD minus teacher; ± is the standard error over "
+                "scenarios (sample std / √n), the scenario noise that seed std does not show.", "",
+                *_table(["evaluation set", "agents", "scenarios", "CLS difference", "RAPiD better / worse / tie"],
+                        rows), "")
 
 
 def _ablation_table(rep: _Report, title: str, rows: Sequence[Tuple[str, Config]], extra_header: Sequence[str],
@@ -490,7 +549,9 @@ def section_ablations(rep: _Report, configs: Sequence[Config], latency: Optional
                     ["decoder ms (bench)"], lambda c: [_num(nfe_ms.get(c.nfe), 2)],
                     "no RAPiD runs at K 32 with critic selection")
 
-    variants = sorted((c for c in rapid if c.label), key=lambda c: (c.label, c.k, c.nfe, c.selection))
+    eval_labels = evaluation_labels(configs)
+    variants = sorted((c for c in rapid if c.label and c.label not in eval_labels),
+                      key=lambda c: (c.label, c.k, c.nfe, c.selection))
     reference = [c for c in plain if c.k == 32 and c.nfe == 2 and c.selection == "critic"]
     rows = _named(reference, lambda c: "reference (no label)") + _named(variants, lambda c: c.label) \
         if variants else []

@@ -195,6 +195,32 @@ def test_ablations_in_sweep_order_with_bench_latency(tmp_path):
     assert is_png(out / "figures" / "latency_stages.png")
 
 
+def test_paired_difference_and_evaluation_set_labels(tmp_path):
+    results = tmp_path / "results"
+    write_sim(results, "teacher", "teacher", "log", [0.5, 1.0, 0.0, 0.8], options={"seed": 0})
+    for seed, scores in {0: [0.6, 1.0, 1.0, 0.0], 1: [0.8, 1.0, 1.0, 0.0]}.items():
+        write_sim(results, f"rapid_s{seed}", "rapid", "log", scores, options=rapid_options(seed=seed))
+    # a wider evaluation set: its label is carried by a teacher run too, so its RAPiD run joins the main table
+    write_sim(results, "teacher_wide", "teacher", "log", [0.5, 0.5, 0.5, 0.5, 0.5], options={"seed": 0}, label="wide")
+    write_sim(results, "rapid_wide", "rapid", "log", [1.0, 0.5, 0.5, 0.5, 0.0], options=rapid_options(),
+              label="wide")
+    write_sim(results, "rapid_variant", "rapid", "log", [0.1, 0.1], options=rapid_options(), label="variant")
+    md = build_report(results, tmp_path / "out").read_text()
+
+    nr = table(md, "Non-reactive")
+    assert "RAPiD (K=32, NFE=2, critic) (wide)" in nr and "teacher (wide)" in nr
+    assert not any("variant" in name for name in nr)
+    variants = table(md, "Student variants")
+    assert "variant" in variants and "wide" not in variants
+    paired = table(md, "paired over scenarios")
+    # main: per-scenario seed means 0.7, 1, 1, 0 minus 0.5, 1, 0, 0.8 -> +0.2, 0, +1, -0.8
+    d = np.array([0.2, 0.0, 1.0, -0.8])
+    assert paired["main"][2] == f"{d.mean():+.4f} ± {d.std(ddof=1) / 2:.4f}"
+    assert paired["main"][3] == "2 / 1 / 1"
+    w = np.array([0.5, 0.0, 0.0, 0.0, -0.5])
+    assert paired["wide"][1:] == ["5", f"{w.mean():+.4f} ± {w.std(ddof=1) / np.sqrt(5):.4f}", "1 / 1 / 3"]
+
+
 def test_missing_parts_say_not_run(tmp_path):
     results = tmp_path / "results"
     results.mkdir()
