@@ -154,6 +154,7 @@ endef
 
 distill-ablations: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	$(foreach name,$(ABL_NAMES),$(call distill_ablation,$(name)))
+
 bench: $(VENV)/.installed
 	$(VENV)/bin/rapid bench teacher
 

@@ -52,7 +52,7 @@ ACTION_CLIP = 10.0
 # The student's output is f = s(t) x_t + (network term), s(t) = c_skip / α_t. After a re-noise x_t = α_t a + σ_t z the
 # skip path copies s(t) σ_t z into the readout (0.076 z at the 2-step interior node t = 0.49: 1.5 m of white noise per
 # pose in x), which the network has to cancel. DiffusionPlanner's DiT reads a whole 80-pose trajectory as one token
-# (width 128-192 < 324 numbers), so it cannot reproduce per-pose noise and the copy stays: measured on the synthetic
+# (width 64-192 < 324 numbers), so it cannot reproduce per-pose noise and the copy stays: measured on the synthetic
 # val split, pose-to-pose accelerations of ~465 m/s² at NFE 2 (NFE 1: ~50-80; the expert: 0.5) and comfort 0 closed
 # loop. "cancel" subtracts the known copy, x0 = f(x_t, t) - s(t) σ_t z; the readout from pure noise is unchanged.
 # Closed loop (synthetic test split, 30 scenarios, NR, seed 0, the shipped student): CLS 0.61 with "cancel" (comfort

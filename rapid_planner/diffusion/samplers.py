@@ -158,17 +158,17 @@ def sample_consistency(
     n = ts.numel() - 1
     t64 = ts.to(torch.float64)
     alpha, sigma = schedule.alpha(t64).to(x.dtype), schedule.sigma(t64).to(x.dtype)
+    copied = None if skip is None else (skip(t64) * schedule.sigma(t64)).to(x.dtype)  # s(t_i) σ_i, once, float64
     t_model = ts.to(x.dtype)
     x0 = x
     for i in range(n):
-        z = None
         if i > 0:
             z = noise_sampler(x0) if noise_sampler is not None else torch.randn(
                 x0.shape, generator=generator, device=x0.device, dtype=x0.dtype)
             x = alpha[i] * x0 + sigma[i] * z
         x0 = denoiser(x, _model_time(t_model[i], x))
-        if skip is not None and z is not None:
-            x0 = x0 - (skip(t_model[i]) * sigma[i]).to(x0.dtype) * z
+        if copied is not None and i > 0:
+            x0 = x0 - copied[i] * z
         if post_step is not None:
             x0 = post_step(x0)
         if callback is not None:

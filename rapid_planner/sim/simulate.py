@@ -260,10 +260,10 @@ def run(args: argparse.Namespace) -> int:
         from rapid_planner.deploy import DeployConfig
 
         defaults = DeployConfig()  # recorded resolved, so that a changed default cannot pass for an old run
-        options.update(num_candidates=args.num_candidates, nfe=args.nfe, selection=args.selection,
-                       clip=defaults.clip if args.clip is None else args.clip,
-                       noise_scale=defaults.noise_scale if args.noise_scale is None else args.noise_scale,
-                       skip_noise=defaults.skip_noise if args.skip_noise is None else args.skip_noise)
+        options.update(num_candidates=args.num_candidates, nfe=args.nfe, selection=args.selection)
+        for name in ("clip", "noise_scale", "skip_noise"):
+            value = getattr(args, name)
+            options[name] = getattr(defaults, name) if value is None else value
     run_info = {"planner": args.planner, "checkpoint": args.checkpoint, "checkpoints": checkpoints,
                 "agents": args.agents, "duration_s": config.duration_s, "split": args.split,
                 "scenarios": {"types": args.scenario_types, "per_type": args.per_type,

@@ -13,14 +13,14 @@ lines "Stage 3"). Per batch (s, a0), with the grid t_ε = t_0 < … < t_N = T (N
 Warm start (ours; `init_steps`, default 500): the consistency-distillation recipe (Song et al. 2023) starts the
 student at the teacher's denoiser, f_θ = D_ψ, which comes for free when both share one parameterisation. Here they do
 not: the teacher is x0-parameterised, the student is c_skip x̃ + c_out F_θ(c_in x̃), so F_θ with the teacher's weights
-is f_θ ≈ c_out D_ψ ≈ ½ D_ψ at high noise, plus c_skip x̃ of unremoved noise at mid noise (0.075 z at t = 0.49, the
-interior node of the 2-step sampler: 1.5 m per pose in x). For the first `init_steps` steps the loss is therefore
+is f_θ ≈ c_out D_ψ ≈ ½ D_ψ at high noise. For the first `init_steps` steps the loss is therefore
 
     L_init = d( f_θ(x_n, t_n, s), D_ψ(x_n, t_n, s) ),  n ~ U{1..N},  x_n = α_n a0 + σ_n ε        (+ w_dsm L_DSM)
 
 and the EMA target copies the student (μ = 0), so that L_CD starts from a student that already is the teacher's
-denoiser on the grid. Without it (`init_steps 0`) the 2-step samples of a short CPU run are jagged (pose-to-pose
-accelerations of hundreds of m/s²) and fail comfort closed loop.
+denoiser on the grid (up to the noise its skip path copies, which no training removes: `deploy.SKIP_NOISE`).
+Measured, synthetic test split, 30 scenarios, NR, seed 0: CLS 0.606 with it vs 0.514 without at 3,000 steps, 0.339
+vs 0.457 at 1,000 steps; both within the scenario noise, so its benefit is not established.
 
 d is the per-dimension Huber loss (δ = 1) summed over the 80 x 4 trajectory dims (`distance`; "squared" and the iCT
 pseudo-Huber sqrt(||·||² + c²) - c are options). The teacher decodes the ego and its predicted neighbours jointly, so
