@@ -64,7 +64,8 @@ SEED       ?= 0
 TEACHER_ARGS ?= --model small --epochs 6 --batch-size 32 --ema-warmup --val-every-steps 500 --seed 3407
 BUFFER_ARGS  ?= --split train --max-scenarios 64 --step-stride 5 --sim-agents log
 CRITIC_ARGS  ?= --steps 4000 --hidden-dim 128
-DISTILL_ARGS ?= --steps 3000 --batch-size 32
+DISTILL_STEPS ?= 3000
+DISTILL_ARGS ?= --batch-size 32
 
 reproduce: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	$(RAPID) cache-features --data-root $(DATA) --maps-root $(DATA)/maps --split train --model-config small \
@@ -77,10 +78,11 @@ reproduce: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	  --workers $(WORKERS) --teacher $(REPRO)/teacher/teacher.pt --out $(REPRO)/buffer
 	$(RAPID) train-critic --buffer $(REPRO)/buffer --out $(REPRO)/critic $(CRITIC_ARGS) --seed $(SEED)
 	$(RAPID) distill --teacher $(REPRO)/teacher/teacher.pt --cache $(REPRO)/cache/train \
-	  --critic $(REPRO)/critic/critic.pt --out $(REPRO)/student $(DISTILL_ARGS) --seed $(SEED)
+	  --critic $(REPRO)/critic/critic.pt --out $(REPRO)/student --steps $(DISTILL_STEPS) $(DISTILL_ARGS) --seed $(SEED)
 	mkdir -p $(REPRO)/bundle && cp $(REPRO)/teacher/teacher.pt $(REPRO)/student/student.pt \
 	  $(REPRO)/critic/critic.pt $(REPRO)/bundle/
-	$(MAKE) evaluate evaluate-wide distill-ablations CKPT=$(REPRO)/bundle RESULTS=$(REPRO)/results BUFFER=$(REPRO)/buffer
+	$(MAKE) evaluate evaluate-wide distill-ablations CKPT=$(REPRO)/bundle RESULTS=$(REPRO)/results BUFFER=$(REPRO)/buffer \
+	  REPRO=$(REPRO) ABL=$(REPRO)/ablations
 	$(RAPID) report --results $(REPRO)/results --out $(REPRO)/report
 
 # The evaluation behind the report: main table over 3 sampling seeds, the ablations of the paper that need no
