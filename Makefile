@@ -58,8 +58,10 @@ demo: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 
 # ---------------------------------------------------------------------------------------------------------------
 # `make reproduce`: every stage from scratch with the recorded commands and seeds, then the evaluation and the report.
-# The shipped $(CKPT) and results/ were made by exactly these commands (REPRO=runs/reproduce, SEED=0).
+# The shipped $(CKPT) and results/ were made by these commands (SEED=0); the report's section 7 sets the retrained
+# numbers against $(SHIPPED), configuration by configuration.
 REPRO      ?= runs/reproduce
+SHIPPED    ?= results
 SEED       ?= 0
 TEACHER_ARGS ?= --model small --epochs 6 --batch-size 32 --ema-warmup --val-every-steps 500 --seed 3407
 BUFFER_ARGS  ?= --split train --max-scenarios 64 --step-stride 5 --sim-agents log
@@ -83,7 +85,8 @@ reproduce: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	  $(REPRO)/critic/critic.pt $(REPRO)/bundle/
 	$(MAKE) evaluate evaluate-wide distill-ablations CKPT=$(REPRO)/bundle RESULTS=$(REPRO)/results BUFFER=$(REPRO)/buffer \
 	  REPRO=$(REPRO) ABL=$(REPRO)/ablations
-	$(RAPID) report --results $(REPRO)/results --out $(REPRO)/report
+	$(RAPID) report --results $(REPRO)/results --out $(REPRO)/report --reference $(SHIPPED) \
+	  --title "make reproduce: RAPiD retrained from scratch, against the shipped results"
 
 # The evaluation behind the report: main table over 3 sampling seeds, the ablations of the paper that need no
 # retraining (best-of-K, selection rule, NFE), latency, the replay-buffer histogram, scenario pictures.

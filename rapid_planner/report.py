@@ -1,6 +1,6 @@
 """`rapid report`: one markdown report (+ PNG figures) from a folder of results.
 
-    rapid report --results RESULTS --out OUT [--title "RAPiD on the synthetic test split"]
+    rapid report --results RESULTS --out OUT [--title "RAPiD on the synthetic test split"] [--reference SHIPPED]
 
 `RESULTS` may hold any of (a missing part is one "not run" line, a corrupt file is an error naming it):
 - `sim/<name>/` — `rapid simulate` output folders (`run.json`, `results.parquet`);
@@ -16,7 +16,8 @@ Runs pair up as non-reactive (agents `log`, NR) and reactive (agents `idm`, R) w
 critic); selection "none" draws one candidate, so its K is 1 whatever was asked.
 
 `OUT/report.md` links the figures under `OUT/figures/` (written there, or copied there for the buffer histogram and
-the scenario pictures), so the folder is self-contained. Every file is written atomically.
+the scenario pictures), so the folder is self-contained. With `--reference`, section 7 sets every configuration
+against the same configuration in another results folder (`make reproduce` against the shipped `results/`). Every file is written atomically.
 """
 from __future__ import annotations
 
@@ -83,6 +84,7 @@ class SimRun:
     config_key: str  # canonical JSON of run.json without agents and seed: equal keys differ only in those
     summary: Dict[str, float]  # `summarize` of its results.parquet rows
     scores: Dict[str, float] = field(default_factory=dict)  # scenario token → CLS (scenarios that ran, status ok)
+    match_key: str = ""  # config_key without the checkpoint paths: the same configuration in another results folder
 
 
 def _normalised_options(planner: str, options: Dict[str, Any]) -> Dict[str, Any]:
@@ -127,10 +129,12 @@ def read_sim_run(folder: Path) -> Optional[SimRun]:
     normalised = _normalised_options(planner, options)
     key_info = {k: v for k, v in info.items() if k not in ("agents", "options")}
     key_info["options"] = normalised
+    match_info = {k: v for k, v in key_info.items() if k not in ("checkpoint", "checkpoints")}
     seed = options.get("seed")
     return SimRun(name=folder.name, planner=planner, agents=info["agents"],
                   seed=None if seed is None else int(seed), label=str(info.get("label") or ""),
                   options=normalised, config_key=json.dumps(key_info, sort_keys=True, default=str),
+                  match_key=json.dumps(match_info, sort_keys=True, default=str),
                   summary=summarize(records),
                   scores={str(r["token"]): float(r["score"]) for r in records
                           if r.get("status") == "ok" and "token" in r and _is_number(r.get("score"))})
@@ -171,6 +175,7 @@ class Config:
     planner: str  # log_replay | idm | teacher | rapid
     label: str  # run label ("" when none)
     options: Dict[str, Any]  # normalised options (no seed)
+    match_key: str = ""  # SimRun.match_key of its runs (equal across results folders made with other checkpoints)
     groups: Dict[str, RunGroup] = field(default_factory=dict)  # agents (log | idm) → run group
 
     @property
@@ -200,7 +205,7 @@ def read_sim(sim_dir: Path) -> Tuple[List[Config], List[SimRun], List[str]]:
             runs.append(run)
     configs: Dict[str, Config] = {}
     for run in runs:
-        config = configs.setdefault(run.config_key, Config(run.planner, run.label, run.options))
+        config = configs.setdefault(run.config_key, Config(run.planner, run.label, run.options, run.match_key))
         config.groups.setdefault(run.agents, RunGroup([])).runs.append(run)
     for config in configs.values():
         for group in config.groups.values():
@@ -647,6 +652,73 @@ def section_scenes(rep: _Report) -> None:
         rep.figure(_copy_png(png, rep.figures / "scenes" / png.name), png.stem)
 
 
+def _row_name(c: Config) -> str:
+    base = {"teacher": "teacher", "log_replay": "log replay", "idm": "IDM"}.get(c.planner)
+    name = base if base else _rapid_name(c)
+    return f"{name} ({c.label})" if c.label else name
+
+
+def _reference_order(c: Config, eval_labels: set) -> Tuple[float, str]:
+    """Main-table rows first (teacher, RAPiD at deployment, log replay, IDM), then the variants by name."""
+    main = {"teacher": 0, "log_replay": 2, "idm": 3}
+    if c.planner == "rapid":
+        rank = 1 if _is_main_rapid(c, eval_labels) else 4
+    else:
+        rank = main[c.planner]
+    return rank + (0.5 if c.label and rank < 4 else 0), _row_name(c)
+
+
+def section_reference(rep: _Report, configs: Sequence[Config], reference: Path) -> None:
+    """This results folder against another one made by the same commands (e.g. `make reproduce` against the shipped
+    results): configurations are matched on everything in run.json but the checkpoint paths and the seed."""
+    rep.add(f"## 7. Against the reference results `{reference.name}`", "")
+    ref_configs, ref_runs, _ = read_sim(reference / "sim") if (reference / "sim").is_dir() else ([], [], [])
+    by_key = {c.match_key: c for c in ref_configs}
+    eval_labels = evaluation_labels(configs)
+    rows, within, total = [], 0, 0
+    for config in sorted((c for c in configs if c.match_key in by_key), key=lambda c: _reference_order(c, eval_labels)):
+        ref = by_key[config.match_key]
+        for agents, tag in AGENTS.items():
+            if agents not in config.groups or agents not in ref.groups:
+                continue
+            mine, theirs = config.groups[agents], ref.groups[agents]
+            delta = mine.stat("score")[0] - theirs.stat("score")[0]
+            paired = paired_difference(mine, theirs)
+            se = paired["se"] if paired else float("nan")
+            ok = not math.isnan(se) and abs(delta) <= 2 * se + 1e-9
+            within += ok
+            total += 1
+            rows.append([_row_name(config), tag, _cls_cell(theirs), _cls_cell(mine), f"{delta:+.4f}",
+                         DASH if paired is None else f"{paired['mean']:+.4f} ± {se:.4f} (n={paired['n']})",
+                         "yes" if ok else "no"])
+    if not rows:
+        rep.add(f"No configuration of this folder was also run in `{reference}` ({len(ref_runs)} runs there).", "")
+        return
+    rep.add("The same commands and seeds, other checkpoints. Δ = this − reference of the seed means; the paired "
+            "column is the same difference per scenario (seed means first) with its standard error over scenarios; "
+            "*within noise* when |Δ| ≤ 2 SE. Rows with several seeds also show the seed std of each side.", "",
+            "### Closed loop against the reference, configuration by configuration", "", *_table(["planner", "agents", "reference CLS", "this CLS", "Δ", "paired Δ ± SE", "within noise"], rows),
+            "", f"{within} of {total} rows within noise.", "")
+    lines = []
+    ref_latency = reference / "bench" / "latency.json"
+    my_latency = rep.results / "bench" / "latency.json"
+    if ref_latency.exists() and my_latency.exists():
+        a, b = read_latency(my_latency), read_latency(ref_latency)
+        for key, text in (("ratio_step", "complete step"), ("ratio_decoder", "decoder only")):
+            if a.get(key) is not None and b.get(key) is not None:
+                lines.append(f"- teacher / RAPiD latency, {text}: {_num(a[key], 2)}× here, {_num(b[key], 2)}× in "
+                             "the reference (random weights: the checkpoints do not change it; the machine's load does)")
+    ref_buffer, my_buffer = reference / "buffer" / "summary.json", rep.results / "buffer" / "summary.json"
+    if ref_buffer.exists() and my_buffer.exists():
+        a, b = read_buffer_summary(my_buffer)["per_source"], read_buffer_summary(ref_buffer)["per_source"]
+        for name in sorted(set(a) & set(b)):
+            lines.append(f"- replay buffer, {name}: mean reward {_num(a[name]['reward_mean'])} here, "
+                         f"{_num(b[name]['reward_mean'])} in the reference ({int(a[name]['count']):,} / "
+                         f"{int(b[name]['count']):,} transitions)")
+    if lines:
+        rep.add(*lines, "")
+
+
 def section_runs(rep: _Report, runs: Sequence[SimRun], notes: Sequence[str]) -> None:
     rep.add("## Simulation runs read", "")
     if not runs and not notes:
@@ -664,16 +736,21 @@ def section_runs(rep: _Report, runs: Sequence[SimRun], notes: Sequence[str]) -> 
 
 
 # ------------------------------------------------------------------------------------------------ API / CLI
-def build_report(results_dir: PathLike, out_dir: PathLike, title: str = "RAPiD results") -> Path:
-    """Write `out_dir/report.md` (+ figures under `out_dir/figures/`) from `results_dir`; returns the report path."""
-    return _build(results_dir, out_dir, title)[0]
+def build_report(results_dir: PathLike, out_dir: PathLike, title: str = "RAPiD results",
+                 reference: Optional[PathLike] = None) -> Path:
+    """Write `out_dir/report.md` (+ figures under `out_dir/figures/`) from `results_dir`; returns the report path.
+    `reference`: another results folder made by the same commands, compared row by row in section 7."""
+    return _build(results_dir, out_dir, title, reference)[0]
 
 
-def _build(results_dir: PathLike, out_dir: PathLike, title: str) -> Tuple[Path, List[Path]]:
+def _build(results_dir: PathLike, out_dir: PathLike, title: str,
+           reference: Optional[PathLike] = None) -> Tuple[Path, List[Path]]:
     """`build_report`, also returning the figures it wrote or copied."""
     results, out = Path(results_dir), Path(out_dir)
     if not results.is_dir():
         raise ReportError(f"{results}: no such results folder")
+    if reference is not None and not Path(reference).is_dir():
+        raise ReportError(f"{reference}: no such reference results folder")
     sim_dir = results / "sim"
     configs, runs, notes = read_sim(sim_dir) if sim_dir.is_dir() else ([], [], [])
     latency_path = results / "bench" / "latency.json"
@@ -687,13 +764,15 @@ def _build(results_dir: PathLike, out_dir: PathLike, title: str) -> Tuple[Path, 
     section_buffer(rep)
     section_latency(rep, latency)
     section_scenes(rep)
+    if reference is not None:
+        section_reference(rep, configs, Path(reference))
     section_runs(rep, runs, notes)
     return atomic_write_text(out / "report.md", "\n".join(rep.lines).rstrip() + "\n"), rep.written
 
 
 def _cli(args: argparse.Namespace) -> int:
     try:
-        path, figures = _build(args.results, args.out, args.title)
+        path, figures = _build(args.results, args.out, args.title, args.reference)
     except ReportError as error:
         raise SystemExit(f"rapid report: {error}") from error
     print(f"wrote {path} and {len(figures)} figures under {path.parent / 'figures'}")
@@ -706,4 +785,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--results", required=True, help="results folder (sim/, bench/latency.json, buffer/, scenes/)")
     p.add_argument("--out", required=True, help="output folder (report.md, figures/)")
     p.add_argument("--title", default="RAPiD results", help="title of the report")
+    p.add_argument("--reference", default=None,
+                   help="another results folder made by the same commands (e.g. the shipped results/): section 7 "
+                        "compares every configuration both ran, with its noise")
     p.set_defaults(func=_cli)

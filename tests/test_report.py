@@ -372,3 +372,33 @@ def test_save_scene_png_busy_scene(tmp_path):
                           selected=0, title="busy")
     assert is_png(path) and path.stat().st_size > 10_000
     assert sorted(p.name for p in path.parent.iterdir()) == ["busy.png"]  # no temporary file left
+
+
+def test_reference_section_matches_configurations_across_checkpoints(tmp_path):
+    """`--reference`: the same configuration in another folder (other checkpoint paths) is compared row by row."""
+    ref, mine = tmp_path / "shipped", tmp_path / "reproduced"
+    for folder, scores, ckpt in ((ref, [0.5, 1.0, 0.0, 0.8], "checkpoints/a"), (mine, [0.6, 1.0, 0.0, 0.0], "runs/b")):
+        for name in ("teacher", "rapid"):
+            path = write_sim(folder, f"{name}-s0", name, "log", scores, options=rapid_options() if name == "rapid"
+                             else {"seed": 0})
+            info = json.loads((path / "run.json").read_text())
+            info["checkpoints"] = {"student": f"{ckpt}/student.pt"}
+            (path / "run.json").write_text(json.dumps(info))
+        write_sim(folder, "log_replay-log", "log_replay", "log", [1.0, 0.9, 0.8])
+    write_sim(mine, "rapid-k8", "rapid", "log", [0.3, 0.3], options=rapid_options(k=8))  # only here: no row
+    md = build_report(mine, tmp_path / "out", reference=ref).read_text()
+    rows = table(md, "Closed loop against the reference")
+    assert list(rows)[1:] == ["teacher", "RAPiD (K=32, NFE=2, critic)", "log replay"]
+    d = np.array([0.1, 0.0, 0.0, -0.8])
+    assert rows["teacher"][3] == f"{d.mean():+.4f}"
+    assert rows["teacher"][4] == f"{d.mean():+.4f} ± {d.std(ddof=1) / 2:.4f} (n=4)"
+    assert rows["teacher"][5] == "yes"  # |−0.175| ≤ 2 × 0.206
+    assert rows["log replay"][3:] == ["+0.0000", "+0.0000 ± 0.0000 (n=3)", "yes"]
+    assert "3 of 3 rows within noise." in md
+    # a clear difference is not within noise
+    write_sim(mine, "idm-log", "idm", "log", [0.0, 0.0, 0.0, 0.1])
+    write_sim(ref, "idm-log", "idm", "log", [1.0, 1.0, 1.0, 1.0])
+    rows = table(build_report(mine, tmp_path / "out", reference=ref).read_text(), "Closed loop against the reference")
+    assert rows["IDM"][5] == "no"
+    with pytest.raises(ReportError, match="no such reference results folder"):
+        build_report(mine, tmp_path / "out", reference=tmp_path / "missing")
