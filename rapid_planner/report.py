@@ -658,14 +658,14 @@ def _row_name(c: Config) -> str:
     return f"{name} ({c.label})" if c.label else name
 
 
-def _reference_order(c: Config, eval_labels: set) -> Tuple[float, str]:
+def _reference_order(c: Config, eval_labels: set) -> Tuple[float, str, int, int, str]:
     """Main-table rows first (teacher, RAPiD at deployment, log replay, IDM), then the variants by name."""
     main = {"teacher": 0, "log_replay": 2, "idm": 3}
     if c.planner == "rapid":
         rank = 1 if _is_main_rapid(c, eval_labels) else 4
     else:
         rank = main[c.planner]
-    return rank + (0.5 if c.label and rank < 4 else 0), _row_name(c)
+    return rank + (0.5 if c.label and rank < 4 else 0), c.label, c.k or 0, c.nfe or 0, str(c.selection)
 
 
 def section_reference(rep: _Report, configs: Sequence[Config], reference: Path) -> None:
