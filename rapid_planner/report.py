@@ -46,6 +46,7 @@ STAGES = [("features", "features"), ("normalize", "normalize"), ("encoder", "enc
 STACKED_STAGES = ("features", "normalize", "encoder", "sampler", "critic")  # the parts of `step`
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 DASH = "–"
+NEGLIGIBLE_CLS = 0.01  # a CLS difference below one point counts as agreement whatever its standard error
 
 
 class ReportError(RuntimeError):
@@ -685,7 +686,7 @@ def section_reference(rep: _Report, configs: Sequence[Config], reference: Path) 
             delta = mine.stat("score")[0] - theirs.stat("score")[0]
             paired = paired_difference(mine, theirs)
             se = paired["se"] if paired else float("nan")
-            ok = not math.isnan(se) and abs(delta) <= 2 * se + 1e-9
+            ok = abs(delta) < NEGLIGIBLE_CLS or (not math.isnan(se) and abs(delta) <= 2 * se + 1e-9)
             within += ok
             total += 1
             rows.append([_row_name(config), tag, _cls_cell(theirs), _cls_cell(mine), f"{delta:+.4f}",
@@ -696,7 +697,8 @@ def section_reference(rep: _Report, configs: Sequence[Config], reference: Path) 
         return
     rep.add("The same commands and seeds, other checkpoints. Δ = this − reference of the seed means; the paired "
             "column is the same difference per scenario (seed means first) with its standard error over scenarios; "
-            "*within noise* when |Δ| ≤ 2 SE. Rows with several seeds also show the seed std of each side.", "",
+            f"*within noise* when |Δ| ≤ 2 SE or |Δ| < {NEGLIGIBLE_CLS} (one CLS point). Rows with several seeds also "
+            "show the seed std of each side.", "",
             "### Closed loop against the reference, configuration by configuration", "", *_table(["planner", "agents", "reference CLS", "this CLS", "Δ", "paired Δ ± SE", "within noise"], rows),
             "", f"{within} of {total} rows within noise.", "")
     lines = []

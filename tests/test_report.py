@@ -400,5 +400,10 @@ def test_reference_section_matches_configurations_across_checkpoints(tmp_path):
     write_sim(ref, "idm-log", "idm", "log", [1.0, 1.0, 1.0, 1.0])
     rows = table(build_report(mine, tmp_path / "out", reference=ref).read_text(), "Closed loop against the reference")
     assert rows["IDM"][5] == "no"
+    # a difference under one CLS point agrees even when its standard error is smaller still
+    write_sim(mine, "idm-idm", "idm", "idm", [0.505, 0.505, 0.505, 0.505])
+    write_sim(ref, "idm-idm", "idm", "idm", [0.5, 0.5, 0.5, 0.5])
+    rows = table(build_report(mine, tmp_path / "out", reference=ref).read_text(), "Closed loop against the reference")
+    assert rows["IDM"][4:] == ["+0.0050 ± 0.0000 (n=4)", "yes"]  # the R row (the NR row's key is overwritten)
     with pytest.raises(ReportError, match="no such reference results folder"):
         build_report(mine, tmp_path / "out", reference=tmp_path / "missing")
