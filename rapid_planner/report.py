@@ -17,7 +17,8 @@ critic); selection "none" draws one candidate, so its K is 1 whatever was asked.
 
 `OUT/report.md` links the figures under `OUT/figures/` (written there, or copied there for the buffer histogram and
 the scenario pictures), so the folder is self-contained. With `--reference`, section 7 sets every configuration
-against the same configuration in another results folder (`make reproduce` against the shipped `results/`). Every file is written atomically.
+against the same configuration in another results folder (`make reproduce` against the shipped `results/`). Every
+file is written atomically.
 """
 from __future__ import annotations
 
@@ -294,6 +295,13 @@ def _rapid_name(config: Config) -> str:
     return f"RAPiD (K={config.k}, NFE={config.nfe}, {config.selection})"
 
 
+def _row_name(c: Config) -> str:
+    """A configuration's row name in every table: the planner (RAPiD with K, NFE, selection), then its label."""
+    base = {"teacher": "teacher", "log_replay": "log replay", "idm": "IDM"}.get(c.planner)
+    name = base if base else _rapid_name(c)
+    return f"{name} ({c.label})" if c.label else name
+
+
 def _named(configs: Sequence[Config], name: Callable[[Config], str]) -> List[Tuple[str, Config]]:
     """(row name, config), the folders appended where two rows would carry the same name."""
     names = [name(c) for c in configs]
@@ -420,16 +428,12 @@ def _main_rows(configs: Sequence[Config]) -> List[Tuple[str, List[Config]]]:
     def of_planner(planner: str) -> List[Config]:
         return [c for c in configs if c.planner == planner]
 
-    def labelled(base: str) -> Callable[[Config], str]:
-        return lambda c: f"{base} ({c.label})" if c.label else base
-
     eval_labels = evaluation_labels(configs)
     rapid = [c for c in configs if _is_main_rapid(c, eval_labels)]
-    return [("teacher", of_planner("teacher"), labelled("teacher")),
-            ("RAPiD (K=32, NFE=2, critic)", rapid,
-             lambda c: _rapid_name(c) + (f" ({c.label})" if c.label else "")),
-            ("log replay", of_planner("log_replay"), labelled("log replay")),
-            ("IDM", of_planner("idm"), labelled("IDM"))]
+    return [("teacher", of_planner("teacher"), _row_name),
+            ("RAPiD (K=32, NFE=2, critic)", rapid, _row_name),
+            ("log replay", of_planner("log_replay"), _row_name),
+            ("IDM", of_planner("idm"), _row_name)]
 
 
 def section_closed_loop(rep: _Report, configs: Sequence[Config]) -> None:
@@ -653,14 +657,9 @@ def section_scenes(rep: _Report) -> None:
         rep.figure(_copy_png(png, rep.figures / "scenes" / png.name), png.stem)
 
 
-def _row_name(c: Config) -> str:
-    base = {"teacher": "teacher", "log_replay": "log replay", "idm": "IDM"}.get(c.planner)
-    name = base if base else _rapid_name(c)
-    return f"{name} ({c.label})" if c.label else name
-
-
 def _reference_order(c: Config, eval_labels: set) -> Tuple[float, str, int, int, str]:
-    """Main-table rows first (teacher, RAPiD at deployment, log replay, IDM), then the variants by name."""
+    """Main-table rows first (teacher, RAPiD at deployment, log replay, IDM; labelled evaluation sets after each),
+    then the other RAPiD configurations by label, K, NFE and selection."""
     main = {"teacher": 0, "log_replay": 2, "idm": 3}
     if c.planner == "rapid":
         rank = 1 if _is_main_rapid(c, eval_labels) else 4
@@ -669,7 +668,8 @@ def _reference_order(c: Config, eval_labels: set) -> Tuple[float, str, int, int,
     return rank + (0.5 if c.label and rank < 4 else 0), c.label, c.k or 0, c.nfe or 0, str(c.selection)
 
 
-def section_reference(rep: _Report, configs: Sequence[Config], reference: Path) -> None:
+def section_reference(rep: _Report, configs: Sequence[Config], latency: Optional[Dict[str, Any]],
+                      reference: Path) -> None:
     """This results folder against another one made by the same commands (e.g. `make reproduce` against the shipped
     results): configurations are matched on everything in run.json but the checkpoint paths and the seed."""
     rep.add(f"## 7. Against the reference results `{reference.name}`", "")
@@ -699,13 +699,13 @@ def section_reference(rep: _Report, configs: Sequence[Config], reference: Path) 
             "column is the same difference per scenario (seed means first) with its standard error over scenarios; "
             f"*within noise* when |Δ| ≤ 2 SE or |Δ| < {NEGLIGIBLE_CLS} (one CLS point). Rows with several seeds also "
             "show the seed std of each side.", "",
-            "### Closed loop against the reference, configuration by configuration", "", *_table(["planner", "agents", "reference CLS", "this CLS", "Δ", "paired Δ ± SE", "within noise"], rows),
+            "### Closed loop against the reference, configuration by configuration", "",
+            *_table(["planner", "agents", "reference CLS", "this CLS", "Δ", "paired Δ ± SE", "within noise"], rows),
             "", f"{within} of {total} rows within noise.", "")
     lines = []
     ref_latency = reference / "bench" / "latency.json"
-    my_latency = rep.results / "bench" / "latency.json"
-    if ref_latency.exists() and my_latency.exists():
-        a, b = read_latency(my_latency), read_latency(ref_latency)
+    if latency is not None and ref_latency.exists():
+        a, b = latency, read_latency(ref_latency)
         for key, text in (("ratio_step", "complete step"), ("ratio_decoder", "decoder only")):
             if a.get(key) is not None and b.get(key) is not None:
                 lines.append(f"- teacher / RAPiD latency, {text}: {_num(a[key], 2)}× here, {_num(b[key], 2)}× in "
@@ -767,7 +767,7 @@ def _build(results_dir: PathLike, out_dir: PathLike, title: str,
     section_latency(rep, latency)
     section_scenes(rep)
     if reference is not None:
-        section_reference(rep, configs, Path(reference))
+        section_reference(rep, configs, latency, Path(reference))
     section_runs(rep, runs, notes)
     return atomic_write_text(out / "report.md", "\n".join(rep.lines).rstrip() + "\n"), rep.written
 
