@@ -708,8 +708,8 @@ def section_reference(rep: _Report, configs: Sequence[Config], latency: Optional
         a, b = latency, read_latency(ref_latency)
         for key, text in (("ratio_step", "complete step"), ("ratio_decoder", "decoder only")):
             if a.get(key) is not None and b.get(key) is not None:
-                lines.append(f"- teacher / RAPiD latency, {text}: {_num(a[key], 2)}× here, {_num(b[key], 2)}× in "
-                             "the reference (random weights: the checkpoints do not change it; the machine's load does)")
+                lines.append(f"- teacher / RAPiD latency, {text}: {_num(a[key], 2)}× here, {_num(b[key], 2)}× in the "
+                             "reference (random weights: the checkpoints do not change it; the machine's load does)")
     ref_buffer, my_buffer = reference / "buffer" / "summary.json", rep.results / "buffer" / "summary.json"
     if ref_buffer.exists() and my_buffer.exists():
         a, b = read_buffer_summary(my_buffer)["per_source"], read_buffer_summary(ref_buffer)["per_source"]
