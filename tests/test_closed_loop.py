@@ -16,12 +16,12 @@ from rapid_planner.sim.agents import VEHICLE, IDMAgentsConfig, ObjectFrame
 from rapid_planner.sim.metrics import (
     closed_loop_score, comfort_bounds, compute_metrics, scenario_metrics)
 from rapid_planner.sim.planner import (
-    LogReplayPlanner, Path, Planner, PlannerInitialization, _wrap, ego_to_global, global_to_ego, idm_euler_step,
-    plan_times)
+    LogReplayPlanner, Path, Planner, PlannerInitialization, _wrap, ego_to_global, global_to_ego, idm_euler_step)
 from rapid_planner.sim.runner import SimulationConfig, run_scenario
 from rapid_planner.sim.simulate import DatasetSpec, PlannerSpec, simulate_scenarios, summarize, write_outputs
 from rapid_planner.sim.vehicle import EgoStateIndex as S
 from rapid_planner.sim.vehicle import VehicleParameters
+from rapid_planner.timing import plan_times
 
 VEH = VehicleParameters()
 SHORT = SimulationConfig(agents="log", duration_s=4.0)

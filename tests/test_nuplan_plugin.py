@@ -54,7 +54,7 @@ def _defines_class(module: str, cls: str) -> bool:
 # ------------------------------------------------------------------------------------------------ devkit-free
 def test_package_imports_without_the_devkit():
     out = _run_python(BLOCK_DEVKIT + (
-        "import rapid_planner.nuplan as n, rapid_planner.nuplan.run_simulation, rapid_planner.nuplan.model_cache\n"
+        "import rapid_planner.nuplan as n, rapid_planner.nuplan.run_simulation, rapid_planner.policy.model_cache\n"
         "import rapid_planner.nuplan.scene_adapter, rapid_planner.config\n"
         "try:\n    n.RAPiDPlanner\nexcept ImportError:\n    print('planner needs devkit')\n"))
     assert out.returncode == 0, out.stderr
@@ -153,7 +153,7 @@ def test_search_path_and_env_defaults():
 
 
 def test_model_cache_loads_once_per_key_and_is_bounded():
-    from rapid_planner.nuplan import model_cache
+    from rapid_planner.policy import model_cache
 
     model_cache.clear()
     calls = []
@@ -170,7 +170,7 @@ def test_model_cache_loads_once_per_key_and_is_bounded():
 
 
 def test_checkpoint_bundle_resolution(tmp_path):
-    from rapid_planner.nuplan.bundle import BUNDLE_FILES, BundleError, resolve_checkpoints
+    from rapid_planner.policy.bundle import BUNDLE_FILES, BundleError, resolve_checkpoints
     from rapid_planner.training import iql, teacher_training
 
     assert BUNDLE_FILES == {"teacher": teacher_training.TEACHER_FILE, "student": "student.pt",
@@ -372,7 +372,7 @@ def _check_report(planner, steps):
 @needs_devkit
 @pytest.mark.nuplan
 def test_teacher_planner_drives_a_devkit_simulation(roots, small_teacher):
-    from rapid_planner.nuplan import model_cache
+    from rapid_planner.policy import model_cache
     from rapid_planner.nuplan.planners import DiffusionPlannerPlanner
 
     data, maps = roots
@@ -398,7 +398,7 @@ def test_teacher_planner_drives_a_devkit_simulation(roots, small_teacher):
 @needs_devkit
 @pytest.mark.nuplan
 def test_rapid_planner_drives_a_devkit_simulation(roots, rapid_checkpoints):
-    from rapid_planner.nuplan import model_cache
+    from rapid_planner.policy import model_cache
     from rapid_planner.nuplan.planners import RAPiDPlanner
 
     data, maps = roots

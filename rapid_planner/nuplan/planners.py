@@ -32,8 +32,8 @@ from nuplan.planning.simulation.trajectory.abstract_trajectory import AbstractTr
 from nuplan.planning.simulation.trajectory.interpolated_trajectory import InterpolatedTrajectory
 
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features_batch, to_torch
-from rapid_planner.nuplan import model_cache
-from rapid_planner.nuplan.bundle import resolve_checkpoints
+from rapid_planner.policy import model_cache
+from rapid_planner.policy.bundle import resolve_checkpoints
 from rapid_planner.nuplan.scene_adapter import SceneAdapter, SceneAdapterConfig
 
 STEP_INTERVAL_S = 0.1  # [s] spacing of the planned poses (the DiffusionPlanner output rate)

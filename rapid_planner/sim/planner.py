@@ -31,9 +31,8 @@ import shapely
 from rapid_planner.data.nuplan_map import VectorMap
 from rapid_planner.data.scene import Scene, TrafficLight
 from rapid_planner.sim.vehicle import VehicleParameters
+from rapid_planner.timing import plan_times
 
-PLAN_STEPS = 80  # poses per plan
-PLAN_DT = 0.1  # [s] between plan poses
 
 
 @dataclass
@@ -112,11 +111,6 @@ def interpolate_poses(times: np.ndarray, poses: np.ndarray, query: np.ndarray) -
                     np.interp(query, times, heading)], -1)
     out[:, 2] = _wrap(out[:, 2])
     return out
-
-
-def plan_times() -> np.ndarray:
-    """[80] plan times 0.1 … 8.0 s."""
-    return PLAN_DT * np.arange(1, PLAN_STEPS + 1)
 
 
 # ------------------------------------------------------------------------------------------------ log replay
