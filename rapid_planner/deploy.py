@@ -30,13 +30,14 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
-from typing import Any, Dict, List, Mapping, Optional, Tuple, Union
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import torch
 from torch import Tensor
 
 from rapid_planner.diffusion import sample_consistency
 from rapid_planner.diffusion.schedule import VPSchedule
+from rapid_planner.models.critic import critic_state
 from rapid_planner.models.student import ConsistencyStudent, StudentContext
 
 SELECTIONS = ("critic", "random", "none")
@@ -140,6 +141,40 @@ class StageTimer:
         return out
 
 
+GeneratorArg = Union[None, torch.Generator, Sequence[torch.Generator]]
+
+
+class BatchNoise:
+    """The sampling noise of a batch of B scenes, drawn on each generator's device (by convention the CPU) and moved
+    to `device`: from one generator for the whole batch, or scene b's slice from generator b, so a scene's noise
+    does not depend on the other scenes of its batch. Draws happen in the order the sampler consumes them."""
+
+    def __init__(self, generator: Union[torch.Generator, Sequence[torch.Generator]], batch: int,
+                 device: torch.device) -> None:
+        self.per_scene = not isinstance(generator, torch.Generator)
+        self.generators = list(generator) if self.per_scene else [generator]
+        if self.per_scene and len(self.generators) != batch:
+            raise ValueError(f"{len(self.generators)} generators for a batch of {batch} scenes")
+        self.batch, self.device = int(batch), device
+
+    def randn(self, shape: Sequence[int], dtype: torch.dtype) -> Tensor:
+        """Unit Gaussian of `shape` (leading dimension B)."""
+        if not self.per_scene:
+            g = self.generators[0]
+            return torch.randn(tuple(shape), generator=g, device=g.device, dtype=dtype).to(self.device)
+        rest = tuple(shape[1:])
+        return torch.cat([torch.randn((1,) + rest, generator=g, device=g.device, dtype=dtype)
+                          for g in self.generators]).to(self.device)
+
+    def randint(self, high: int) -> Tensor:
+        """[B] uniform integers in [0, high)."""
+        if not self.per_scene:
+            g = self.generators[0]
+            return torch.randint(high, (self.batch,), generator=g, device=g.device).to(self.device)
+        return torch.cat([torch.randint(high, (1,), generator=g, device=g.device)
+                          for g in self.generators]).to(self.device)
+
+
 class RAPiDPolicy:
     """Teacher encoder + consistency student + critic, on one device, in eval mode (paper Alg. 2)."""
 
@@ -156,7 +191,7 @@ class RAPiDPolicy:
             raise ValueError("the student was built for a different teacher configuration than this teacher's")
         self.schedule: VPSchedule = student.schedule
         self.ts = self.config.time_grid(self.device)
-        self.generator = torch.Generator(device=self.device)
+        self.generator = torch.Generator(device="cpu")  # noise is drawn on the CPU (see BatchNoise)
         self.reset(self.config.seed)
         state = teacher.state_normalizer
         self._ego_mean = state.mean[0, 0].to(self.device)
@@ -199,34 +234,29 @@ class RAPiDPolicy:
             self._check_finite(raw)
         return self.teacher.observation_normalizer.normalize(raw)
 
-    def sample(self, ctx: StudentContext, generator: Optional[torch.Generator] = None) -> Tensor:
+    def sample(self, ctx: StudentContext, generator: GeneratorArg = None) -> Tensor:
         """K clipped candidates [B, K, F, 4] for each scene of the context: NFE batched student calls."""
         cfg = self.config
-        g = generator if generator is not None else self.generator
-        b, k = ctx.batch, cfg.candidates
-        shape = (b, k, self.student.future_len, 4)
+        draw = BatchNoise(self.generator if generator is None else generator, ctx.batch, self.device)
+        shape = (ctx.batch, cfg.candidates, self.student.future_len, 4)
         dtype = ctx.route_encoding.dtype
-        z = torch.randn(shape, generator=g, device=self.device, dtype=dtype) * cfg.noise_scale
+        z = draw.randn(shape, dtype) * cfg.noise_scale
         sigma_t = self.schedule.sigma(self.ts[0]).to(dtype)
-        noise = lambda x0: cfg.noise_scale * torch.randn(x0.shape, generator=g, device=x0.device,  # noqa: E731
-                                                         dtype=x0.dtype)
+        noise = lambda x0: cfg.noise_scale * draw.randn(x0.shape, x0.dtype)  # noqa: E731
         skip = self.student.skip_weight if cfg.skip_noise == "cancel" else None
         return sample_consistency(self.student.denoiser(ctx), sigma_t * z, self.ts, self.schedule,
                                   noise_sampler=noise, clip=cfg.clip, skip=skip)
 
     def select(self, encoded: Mapping[str, Tensor], candidates: Tensor,
-               generator: Optional[torch.Generator] = None) -> Tuple[Tensor, Optional[Tensor]]:
+               generator: GeneratorArg = None) -> Tuple[Tensor, Optional[Tensor]]:
         """(index [B], q [B, K] or None) by the configured rule; everything stays on the device."""
         b, k = candidates.shape[:2]
         sel = self.config.selection
         if sel == "critic":
-            from rapid_planner.models.critic import critic_state
-
             q = self.critic.q(critic_state(encoded), candidates)
             return q.argmax(dim=-1), q
         if sel == "random":
-            g = generator if generator is not None else self.generator
-            return torch.randint(k, (b,), generator=g, device=self.device), None
+            return BatchNoise(self.generator if generator is None else generator, b, self.device).randint(k), None
         return torch.zeros(b, dtype=torch.long, device=self.device), None
 
     def to_ego_plan(self, action: Tensor) -> Tensor:
@@ -235,8 +265,11 @@ class RAPiDPolicy:
         return torch.cat([a[..., :2], torch.atan2(a[..., 3], a[..., 2]).unsqueeze(-1)], dim=-1)
 
     @torch.inference_mode()
-    def plan(self, raw_features: Mapping[str, Tensor], generator: Optional[torch.Generator] = None) -> PlanOutput:
-        """One planning step for B scenes: encode once, K candidates in one batch per NFE step, select, de-normalise."""
+    def plan(self, raw_features: Mapping[str, Tensor], generator: GeneratorArg = None) -> PlanOutput:
+        """One planning step for B scenes: encode once, K candidates in one batch per NFE step, select, de-normalise.
+
+        `generator`: one generator for the whole batch, a sequence of one per scene (scene b's noise then comes from
+        generator b alone, whatever else is in the batch), or None (the policy's own, seeded by `reset`)."""
         timer = StageTimer(self.device, self.config.measure_time)
         timer.mark("start")
         normalized = self.normalize(raw_features)

@@ -384,11 +384,11 @@ def test_teacher_planner_drives_a_devkit_simulation(roots, small_teacher):
     # A second planner of the same process reuses the loaded network.
     other = DiffusionPlannerPlanner(checkpoint_path=str(small_teacher), device="cpu")
     other.initialize(initialization)
-    assert other._model is planner._model and model_cache.size() == 1
+    assert other._step.model is planner._step.model and model_cache.size() == 1
 
     # Pickled (as the devkit's simulation log does) without the network or the map.
     clone = pickle.loads(pickle.dumps(planner))
-    assert "_model" not in clone.__dict__ and clone._adapter is None
+    assert clone._step is None and clone._adapter is None
     assert clone._checkpoint_path == str(small_teacher)
     assert len(pickle.dumps(planner)) < 50_000
     _check_report(planner, steps=4)
@@ -407,17 +407,60 @@ def test_rapid_planner_drives_a_devkit_simulation(roots, rapid_checkpoints):
     model_cache.clear()
     planner = RAPiDPlanner(teacher, student, critic, num_candidates=8, nfe=2, device="cpu", num_threads=1)
     planner_initialization = _simulate(planner, scenario, steps=3)
-    assert planner._model.config.num_candidates == 8 and planner._model.critic is not None
+    assert planner._step.model.config.num_candidates == 8 and planner._step.model.critic is not None
     assert planner.last_timings["total"] > 0
     # The same networks named by their bundle folder: the same files, so the process's cached policy is reused.
     bundled = RAPiDPlanner(checkpoint=str(Path(teacher).parent), num_candidates=8, nfe=2, device="cpu")
     bundled.initialize(planner_initialization)
-    assert bundled._model is planner._model and model_cache.size() == 1
+    # Two entries: the teacher network (shared with the teacher baseline) and the RAPiD policy built on it.
+    assert bundled._step.model is planner._step.model and model_cache.size() == 2
     assert len(pickle.dumps(planner)) < 50_000
     _check_report(planner, steps=3)
     with pytest.raises(ValueError, match="critic_checkpoint"):
         RAPiDPlanner(teacher, student, None, selection="critic")
     model_cache.clear()
+
+
+@needs_devkit
+@pytest.mark.nuplan
+@pytest.mark.parametrize("kind", ["teacher", "rapid"])
+def test_harness_and_devkit_planners_give_the_same_plan(roots, small_teacher, rapid_checkpoints, kind):
+    """The same scene and seed plan the same in the harness (`sim.planner`) and under the devkit (`nuplan.planners`):
+    both wrap one `PolicyStep` and draw each scenario's noise from a CPU generator seeded at `initialize`."""
+    from nuplan.planning.simulation.callback.multi_callback import MultiCallback
+    from nuplan.planning.simulation.controller.perfect_tracking import PerfectTrackingController
+    from nuplan.planning.simulation.observation.tracks_observation import TracksObservation
+    from nuplan.planning.simulation.simulation import Simulation
+    from nuplan.planning.simulation.simulation_setup import SimulationSetup
+    from nuplan.planning.simulation.simulation_time_controller.step_simulation_time_controller import (
+        StepSimulationTimeController,
+    )
+
+    from rapid_planner.data.scene_builder import NuPlanDataset
+    from rapid_planner.nuplan import planners as devkit_planners
+    from rapid_planner.sim import planner as harness_planners
+
+    data, maps = roots
+    (scenario,) = _devkit_scenarios(data, maps, SCENARIO_TOKENS[:1])
+    teacher, student, critic = (str(p) for p in rapid_checkpoints)
+    if kind == "teacher":
+        devkit = devkit_planners.DiffusionPlannerPlanner(checkpoint_path=teacher, device="cpu", seed=3)
+        harness = harness_planners.TeacherPlanner(checkpoint=teacher, device="cpu", seed=3)
+    else:
+        devkit = devkit_planners.RAPiDPlanner(teacher, student, critic, num_candidates=8, device="cpu", seed=3)
+        harness = harness_planners.RAPiDPlanner(teacher, student, critic, device="cpu", seed=3, num_candidates=8)
+    setup = SimulationSetup(StepSimulationTimeController(scenario), TracksObservation(scenario),
+                            PerfectTrackingController(scenario), scenario)
+    simulation = Simulation(setup, MultiCallback([]), simulation_history_buffer_duration=2.0)
+    devkit.initialize(simulation.initialize())
+    states = devkit.compute_trajectory(simulation.get_planner_input()).get_sampled_trajectory()[1:]
+    theirs = np.array([[s.rear_axle.x, s.rear_axle.y, s.rear_axle.heading] for s in states])
+
+    builder = NuPlanDataset(data, maps, "mini").builder(scenario.token, (0,))
+    harness.initialize(None)
+    ours = harness.compute_plan(builder.build(0))
+    assert ours.shape == theirs.shape == (80, 3)
+    assert np.abs(ours - theirs).max() < 1e-3  # the two scenes agree to 1e-6 (test_scene_adapter_parity)
 
 
 @pytest.fixture(scope="module")

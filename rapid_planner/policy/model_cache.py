@@ -17,7 +17,7 @@ from typing import Any, Callable, Hashable, Optional, Tuple
 MAX_ENTRIES = 4  # models kept alive per process (a sweep over a few checkpoints stays cached)
 
 _CACHE: "OrderedDict[Hashable, Any]" = OrderedDict()
-_LOCK = threading.Lock()
+_LOCK = threading.RLock()  # re-entrant: a loader may fetch a cached part (RAPiD its teacher)
 
 
 def resolve_device(device: Optional[str]) -> str:

@@ -20,17 +20,19 @@ from __future__ import annotations
 
 import abc
 import math
-import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import shapely
+import torch
 
 from rapid_planner.data.nuplan_map import VectorMap
 from rapid_planner.data.scene import Scene, TrafficLight
+from rapid_planner.policy.policy_step import PolicyStep, StepOutput, TeacherStep, load_rapid_step, load_teacher_step
 from rapid_planner.sim.vehicle import VehicleParameters
+from rapid_planner.teacher import Teacher
 from rapid_planner.timing import plan_times
 
 
@@ -427,128 +429,78 @@ class IDMPlanner(Planner):
         return interpolate_poses(times, rear, np.concatenate([[0.0], plan_times()]))  # starts on the path
 
 
-# ------------------------------------------------------------------------------------------------ teacher
-class TeacherPlanner(Planner):
-    """The DiffusionPlanner teacher: `build_features(scene)` → `Teacher.plan` → global poses; one model call a step.
+# ------------------------------------------------------------------------------------------------ learned planners
+class LearnedPlanner(Planner):
+    """A harness planner over a `PolicyStep` (`rapid_planner.policy.policy_step`): the scene of each step in, the
+    step's global plan out; the scenario's own noise stream, re-seeded with `seed` at every `initialize`.
 
-    :param checkpoint: a teacher checkpoint (official folder / .pth, or ours); ignored when `teacher` is given.
-    :param device: torch device ("cuda" when available if None).
-    :param teacher: an already loaded `Teacher` (shared between scenarios of a process).
+    :param load: builds the step (networks from the process-wide model cache); called at the first `initialize`.
+    :param seed: seed of each scenario's noise stream.
+    :param generator: a noise stream to continue instead of re-seeding one per scenario.
     """
 
-    def __init__(self, checkpoint: Optional[str] = None, device: Optional[str] = None, teacher=None,
-                 seed: int = 0) -> None:
-        self.checkpoint, self.device, self.seed = checkpoint, device, int(seed)
-        self._teacher = teacher
-        self._feature_cfg = None
-        self._timings: Dict[str, float] = {}
+    def __init__(self, load: Callable[[], PolicyStep], seed: int = 0,
+                 generator: Optional[torch.Generator] = None) -> None:
+        self._load, self.seed, self._fixed_generator = load, int(seed), generator
+        self.step: Optional[PolicyStep] = None
+        self._generator: Optional[torch.Generator] = None
+        self.last: Optional[StepOutput] = None  # the last step's output (candidates, scores, timings)
+
+    def name(self) -> str:
+        return self.step.name if self.step is not None else "learned"
+
+    def initialize(self, initialization: PlannerInitialization) -> None:
+        if self.step is None:
+            self.step = self._load()
+        self._generator = self._fixed_generator or PolicyStep.generator(self.seed)
+
+    def compute_plan(self, scene: Scene) -> np.ndarray:
+        if self.step is None:
+            raise RuntimeError(f"{type(self).__name__}.compute_plan called before initialize")
+        self.last = self.step.plan([scene], [self._generator])
+        return self.last.plans[0]
+
+    def report(self) -> Dict[str, float]:
+        return dict(self.last.timings) if self.last is not None else {}
+
+
+class TeacherPlanner(LearnedPlanner):
+    """The DiffusionPlanner teacher (official sampler; `policy_step.TeacherStep`), one model call a step.
+
+    :param checkpoint: a teacher checkpoint (official folder / .pth, or ours); ignored when `teacher` is given.
+    :param device: torch device (None: cuda when available).
+    :param teacher: an already loaded `Teacher`.
+    :param seed: seed of each scenario's noise stream.
+    :param generator: a noise stream to continue across scenarios instead (the replay buffer's rollouts).
+    """
+
+    def __init__(self, checkpoint: Optional[str] = None, device: Optional[str] = None, teacher: Optional[Teacher] = None,
+                 seed: int = 0, generator: Optional[torch.Generator] = None) -> None:
+        if teacher is None and checkpoint is None:
+            raise ValueError("TeacherPlanner needs a checkpoint (or a loaded teacher)")
+        load = (lambda: TeacherStep(teacher)) if teacher is not None else (
+            lambda: load_teacher_step(str(checkpoint), device))
+        super().__init__(load, seed, generator)
 
     def name(self) -> str:
         return "teacher"
 
-    def initialize(self, initialization: PlannerInitialization) -> None:
-        import torch
 
-        from rapid_planner.features.diffusion_planner_features import FeatureConfig
-        from rapid_planner.teacher import Teacher
+class RAPiDPlanner(LearnedPlanner):
+    """RAPiD (`policy_step.RAPiDStep`): K student candidates in one batched pass, the critic picks one.
 
-        if self._teacher is None:
-            if self.checkpoint is None:
-                raise ValueError("TeacherPlanner needs a checkpoint (or a loaded teacher)")
-            device = self.device or ("cuda" if torch.cuda.is_available() else "cpu")
-            self._teacher = _cached_teacher(str(self.checkpoint), device)
-        self._feature_cfg = FeatureConfig.from_model_config(self._teacher.config)
-        self._generator = torch.Generator(device=self._teacher.device).manual_seed(self.seed)
-
-    def compute_plan(self, scene: Scene) -> np.ndarray:
-        import torch
-
-        from rapid_planner.features.diffusion_planner_features import build_features, to_torch
-
-        if self._teacher is None:
-            raise RuntimeError("TeacherPlanner.compute_plan called before initialize")
-        t0 = time.perf_counter()
-        raw = build_features(scene, self._feature_cfg)
-        inputs = to_torch({k: v[None] for k, v in raw.items()}, self._teacher.device)
-        t1 = time.perf_counter()
-        with torch.no_grad():
-            noise = self._teacher.noise(1, generator=self._generator)
-            plan = self._teacher.plan(inputs, noise=noise)[0].double().cpu().numpy()
-        if self._teacher.device.type == "cuda":
-            torch.cuda.synchronize(self._teacher.device)
-        t2 = time.perf_counter()
-        self._timings = {"feature_ms": 1e3 * (t1 - t0), "inference_ms": 1e3 * (t2 - t1)}
-        return ego_to_global(plan, scene.ego.current)
-
-    def report(self) -> Dict[str, float]:
-        return dict(self._timings)
-
-
-_TEACHERS: Dict[Tuple[str, str], object] = {}
-
-
-def _cached_teacher(checkpoint: str, device: str):
-    """One teacher per (checkpoint, device) per process (planners are re-created per scenario)."""
-    from rapid_planner.teacher import Teacher
-
-    key = (checkpoint, device)
-    if key not in _TEACHERS:
-        _TEACHERS[key] = Teacher.from_checkpoint(checkpoint, device=device)
-    return _TEACHERS[key]
-
-
-class RAPiDPlanner(Planner):
-    """RAPiD (`rapid_planner.deploy.RAPiDPolicy`, imported only when this planner is built): student candidates,
-    critic selection; one batched policy call per step."""
+    :param teacher, student, critic: checkpoint paths (the critic may be None with selection "random" / "none").
+    :param device: torch device (None: cuda when available).
+    :param seed: seed of each scenario's noise stream (`DeployConfig.seed`).
+    :param deploy_overrides: further `DeployConfig` fields (num_candidates, nfe, selection, clip, ...).
+    """
 
     def __init__(self, teacher: str, student: str, critic: Optional[str] = None, device: Optional[str] = None,
                  seed: int = 0, **deploy_overrides) -> None:
-        self.paths = dict(teacher=teacher, student=student, critic=critic)
-        self.device, self.seed, self.overrides = device, int(seed), deploy_overrides
-        self._policy = None
-        self._feature_cfg = None
-        self._timings: Dict[str, float] = {}
+        super().__init__(lambda: load_rapid_step(teacher, student, critic, device, **deploy_overrides), seed)
 
     def name(self) -> str:
         return "rapid"
-
-    def initialize(self, initialization: PlannerInitialization) -> None:
-        import torch
-
-        from rapid_planner.features.diffusion_planner_features import FeatureConfig
-
-        if self._policy is None:
-            device = self.device or ("cuda" if torch.cuda.is_available() else "cpu")
-            key = ("rapid", repr(sorted(self.paths.items())), device, repr(sorted(self.overrides.items())))
-            if key not in _TEACHERS:
-                from rapid_planner.deploy import RAPiDPolicy  # written in parallel: imported only when asked
-
-                _TEACHERS[key] = RAPiDPolicy.from_checkpoints(device=device, **self.paths, **self.overrides)
-            self._policy = _TEACHERS[key]
-        teacher = getattr(self._policy, "teacher", None)
-        config = getattr(teacher, "config", None)
-        self._feature_cfg = FeatureConfig.from_model_config(config) if config is not None else FeatureConfig()
-        # Own noise per scenario: the same seed replays the same candidates whatever ran before in this process.
-        self._generator = torch.Generator(device=getattr(self._policy, "device", "cpu")).manual_seed(self.seed)
-
-    def compute_plan(self, scene: Scene) -> np.ndarray:
-        from rapid_planner.features.diffusion_planner_features import build_features, to_torch
-
-        t0 = time.perf_counter()
-        raw = build_features(scene, self._feature_cfg)
-        device = getattr(self._policy, "device", "cpu")
-        inputs = to_torch({k: v[None] for k, v in raw.items()}, device)
-        t1 = time.perf_counter()
-        out = self._policy.plan(inputs, generator=self._generator)
-        plan = out.ego_plan[0].detach().double().cpu().numpy()
-        t2 = time.perf_counter()
-        self._timings = {"feature_ms": 1e3 * (t1 - t0), "inference_ms": 1e3 * (t2 - t1)}
-        self._timings.update({k: float(v) for k, v in (getattr(out, "timings", None) or {}).items()
-                              if isinstance(v, (int, float))})
-        return ego_to_global(plan, scene.ego.current)
-
-    def report(self) -> Dict[str, float]:
-        return dict(self._timings)
 
 
 def build_planner(kind: str, checkpoint: Optional[str] = None, checkpoints: Optional[Dict[str, str]] = None,

@@ -48,6 +48,7 @@ import torch
 from torch import Tensor
 
 from rapid_planner.atomic_io import atomic_torch_save, atomic_write_text
+from rapid_planner.sim.planner import TeacherPlanner
 
 SHARD_FORMAT = "rapid-replay-shard"
 BUFFER_FORMAT = "rapid-replay-buffer"
@@ -155,30 +156,6 @@ def _load_teacher(spec: str, device: str, seed: int):
     return Teacher.from_checkpoint(spec, device=device)
 
 
-def _make_teacher_planner(teacher, feature_config, generator: torch.Generator):
-    """A core `Planner` that drives with the teacher (official 10-step sampling, seeded noise)."""
-    from rapid_planner.features.diffusion_planner_features import build_features, to_torch
-    from rapid_planner.sim.planner import Planner
-
-    class _TeacherRolloutPlanner(Planner):
-        def name(self) -> str:
-            return "diffusion_planner_teacher"
-
-        def initialize(self, initialization) -> None:
-            pass
-
-        def compute_plan(self, scene) -> np.ndarray:
-            raw = to_torch({k: v[None] for k, v in build_features(scene, feature_config).items()}, teacher.device)
-            noise = teacher.noise(1, generator)
-            plan = teacher.plan(raw, noise=noise)[0].double().cpu().numpy()
-            return to_global_frame(plan, np.asarray(scene.ego.rear_axle[-1], dtype=np.float64))
-
-        def report(self) -> Dict[str, float]:
-            return {}
-
-    return _TeacherRolloutPlanner()
-
-
 class _ShardBuilder:
     """Everything one process needs to build shards: the dataset, the frozen teacher, the scorer config."""
 
@@ -272,7 +249,7 @@ class _ShardBuilder:
             raise ReplayBufferError(f"the 'teacher' source needs rapid_planner.sim.runner.run_scenario ({e}); "
                                     f"build with --sources log until it exists") from None
         records: list = []
-        planner = _make_teacher_planner(self.teacher, self.feature_config, generator)
+        planner = TeacherPlanner(teacher=self.teacher, generator=generator)  # one stream across the shard's rollouts
         kwargs: Dict[str, Any] = {"agents": self.config.sim_agents}
         if self.config.sim_duration_s is not None:
             kwargs["duration_s"] = self.config.sim_duration_s

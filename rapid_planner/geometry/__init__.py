@@ -1,0 +1,1 @@
+"""Leaf package: boxes, polygon tests, ego / global frames, angle wrap — the one place for each."""

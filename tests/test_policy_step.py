@@ -1,0 +1,155 @@
+"""The one planning step of the learned planners (`rapid_planner.policy.policy_step`) and the harness planners that
+wrap it: global-frame plans equal to the policy's own output, per-scene noise streams (a scene's plan does not
+depend on its batch), re-seeding per scenario, and the harness RAPiD planner closed loop."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import OFFICIAL_FEATURES, require_path
+from rapid_planner.deploy import RAPiDPolicy
+from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features_batch, to_torch
+from rapid_planner.geometry.frames import ego_to_global
+from rapid_planner.models.critic import Critic, CriticConfig, save_critic
+from rapid_planner.models.student import ConsistencyStudent, save_student
+from rapid_planner.policy import model_cache
+from rapid_planner.policy.policy_step import PolicyStep, TeacherStep, load_rapid_step
+from rapid_planner.sim.planner import RAPiDPlanner, TeacherPlanner
+from rapid_planner.sim.runner import SimulationConfig, run_scenario
+from student_helpers import perturbed_teacher
+
+
+@pytest.fixture(scope="module")
+def dataset():
+    from rapid_planner.data.scene_builder import NuPlanDataset
+
+    data = require_path(OFFICIAL_FEATURES / "data")
+    return NuPlanDataset(data, data / "maps", "mini")
+
+
+@pytest.fixture(scope="module")
+def scenes(dataset):
+    """Three scenes of different scenarios (different agents and maps around the ego)."""
+    tagged = [s for s in dataset.scenarios if s.scenario_type != "unknown"][:3]
+    return [dataset.builder(s.token, (0,)).build(0) for s in tagged]
+
+
+@pytest.fixture(scope="module")
+def teacher():
+    return perturbed_teacher()  # its DiT is not zero: plans depend on the noise
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory, teacher):
+    """teacher.pt, student.pt, critic.pt of untrained networks sized for the tiny teacher."""
+    folder = tmp_path_factory.mktemp("bundle")
+    teacher.save(folder / "teacher.pt")
+    torch.manual_seed(0)
+    save_student(folder / "student.pt", ConsistencyStudent.from_teacher(teacher))
+    ego = teacher.state_normalizer
+    config = CriticConfig.for_teacher(teacher.config.hidden_dim, state_mean=ego.mean[0, 0].tolist(),
+                                      state_std=ego.std[0, 0].tolist())
+    save_critic(folder / "critic.pt", Critic(config))
+    return folder
+
+
+@pytest.fixture
+def fresh_cache():
+    model_cache.clear()
+    yield
+    model_cache.clear()
+
+
+def _rapid(bundle, **overrides):
+    return load_rapid_step(str(bundle / "teacher.pt"), str(bundle / "student.pt"), str(bundle / "critic.pt"), "cpu",
+                           **{"num_candidates": 8, **overrides})
+
+
+def test_teacher_step_equals_the_teacher_in_the_global_frame(teacher, scenes):
+    step = TeacherStep(teacher)
+    out = step.plan(scenes[:1], [PolicyStep.generator(5)])
+    raw = to_torch(build_features_batch(scenes[:1], FeatureConfig.from_model_config(teacher.config)))
+    direct = teacher.plan(raw, noise=teacher.noise(1, torch.Generator().manual_seed(5)))[0].double().numpy()
+    np.testing.assert_array_equal(out.ego_plans[0], direct)
+    np.testing.assert_array_equal(out.plans[0], ego_to_global(direct, scenes[0].ego.current))
+    assert out.plans.shape == (1, teacher.config.future_len, 3)
+    assert out.timings["feature_ms"] > 0 and out.timings["inference_ms"] > 0
+
+
+def test_rapid_step_equals_the_policy(bundle, scenes, fresh_cache):
+    step = _rapid(bundle)
+    out = step.plan(scenes[:1], [PolicyStep.generator(2)])
+    policy = RAPiDPolicy.from_checkpoints(bundle / "teacher.pt", bundle / "student.pt", bundle / "critic.pt",
+                                          num_candidates=8)
+    raw = to_torch(build_features_batch(scenes[:1], step.feature_config))
+    direct = policy.plan(raw, generator=torch.Generator().manual_seed(2))
+    np.testing.assert_array_equal(out.ego_plans[0], direct.ego_plan[0].double().numpy())
+    assert out.candidates.shape == (1, 8, 80, 4) and out.scores.shape == (1, 8)
+    assert int(out.index[0]) == int(out.scores[0].argmax())
+    assert {"feature_ms", "inference_ms", "normalize", "encoder", "sampler", "critic", "total"} <= set(out.timings)
+
+
+@pytest.mark.parametrize("kind", ["teacher", "rapid", "rapid-random"])
+def test_a_scenes_plan_does_not_depend_on_its_batch(kind, teacher, bundle, scenes, fresh_cache):
+    """Each scene draws its noise from its own generator: alone or batched with others, the same plan."""
+    step = TeacherStep(teacher) if kind == "teacher" else _rapid(
+        bundle, selection="random" if kind == "rapid-random" else "critic")
+    seeds = [11, 12, 13]
+    batched = step.plan(scenes, [PolicyStep.generator(s) for s in seeds])
+    for b, (scene, seed) in enumerate(zip(scenes, seeds)):
+        alone = step.plan([scene], [PolicyStep.generator(seed)])
+        np.testing.assert_allclose(batched.plans[b], alone.plans[0], atol=1e-4)
+        if batched.index is not None:
+            assert int(batched.index[b]) == int(alone.index[0])
+    reordered = step.plan(scenes[::-1], [PolicyStep.generator(s) for s in seeds[::-1]])
+    np.testing.assert_allclose(reordered.plans[::-1], batched.plans, atol=1e-4)
+
+
+def test_generators_must_match_the_scenes(teacher, scenes):
+    with pytest.raises(ValueError, match="3 scenes but 1 generators"):
+        TeacherStep(teacher).plan(scenes, [PolicyStep.generator(0)])
+
+
+def test_rapid_and_teacher_share_the_cached_teacher(bundle, fresh_cache):
+    from rapid_planner.policy.policy_step import load_teacher_step
+
+    rapid = _rapid(bundle)
+    again = _rapid(bundle, seed=7)  # the seed is the caller's noise stream, not part of the cached policy
+    assert again.model is rapid.model
+    assert load_teacher_step(str(bundle / "teacher.pt"), "cpu").teacher is rapid.teacher
+    assert model_cache.size() == 2
+
+
+def test_harness_rapid_planner_closed_loop(dataset, bundle, fresh_cache):
+    """The harness RAPiD planner (every number of the README goes through it): the plans it returns are the
+    step's, each scenario replays its noise from `seed`, another seed gives other candidates."""
+    tagged = [s for s in dataset.scenarios if s.scenario_type != "unknown"]
+    paths = dict(teacher=str(bundle / "teacher.pt"), student=str(bundle / "student.pt"),
+                 critic=str(bundle / "critic.pt"))
+    planner = RAPiDPlanner(**paths, device="cpu", seed=1, num_candidates=8)
+    config = SimulationConfig(duration_s=0.5)
+    first = run_scenario(dataset, tagged[0], planner, config)
+    assert first.planner_name == "rapid" and first.plans.shape == (5, 80, 3) and np.isfinite(first.plans).all()
+    assert all({"feature_ms", "inference_ms", "encoder", "sampler", "critic"} <= set(r) for r in first.planner_reports)
+    assert planner.last.candidates.shape == (1, 8, 80, 4)
+    assert np.hypot(*(first.plans[:, 0, :2] - first.ego_states[:, :2]).T).max() < 50.0
+    run_scenario(dataset, tagged[1], planner, config)  # another scenario in between
+    replay = run_scenario(dataset, tagged[0], planner, config)
+    np.testing.assert_array_equal(replay.plans, first.plans)
+    other = run_scenario(dataset, tagged[0], RAPiDPlanner(**paths, device="cpu", seed=2, num_candidates=8), config)
+    assert np.abs(other.plans - first.plans).max() > 1e-6
+
+
+def test_teacher_planner_continues_a_given_stream(teacher, scenes):
+    """The replay buffer's rollouts continue one noise stream across scenarios: not re-seeded at initialize."""
+    seeded = TeacherPlanner(teacher=teacher, seed=4)
+    shared = TeacherPlanner(teacher=teacher, generator=PolicyStep.generator(4))
+    seeded.initialize(None)
+    shared.initialize(None)
+    first = seeded.compute_plan(scenes[0])
+    np.testing.assert_array_equal(shared.compute_plan(scenes[0]), first)
+    seeded.initialize(None)  # re-seeded: the same plan again
+    shared.initialize(None)  # continues its stream: another plan
+    np.testing.assert_array_equal(seeded.compute_plan(scenes[0]), first)
+    assert np.abs(shared.compute_plan(scenes[0]) - first).max() > 1e-6
