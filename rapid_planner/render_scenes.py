@@ -58,7 +58,7 @@ def plan_candidates(policy: Any, scene: Any, seed: int = 0, feature_config: Any 
     cfg = feature_config if feature_config is not None else FeatureConfig.from_model_config(policy.teacher.config)
     raw = build_features(scene, cfg)
     inputs = to_torch({k: v[None] for k, v in raw.items()}, policy.device)
-    generator = torch.Generator(device=policy.device).manual_seed(int(seed))
+    generator = torch.Generator(device="cpu").manual_seed(int(seed))  # CPU noise: the policy_step convention
     out = policy.plan(inputs, generator=generator)
     candidates = out.candidates[0]
     candidates_m = policy.to_ego_plan(candidates)

@@ -60,6 +60,7 @@ class Planner(abc.ABC):
     """A closed-loop planner: `initialize` once per scenario, then `compute_plan` every step."""
 
     requires_scenario: bool = False  # True only for oracles (log replay)
+    includes_current_pose: bool = False  # True: the plan's first pose is at t = 0 (log replay, IDM), else at t = dt
 
     def name(self) -> str:
         """Planner name (results are filed under it)."""
@@ -71,7 +72,8 @@ class Planner(abc.ABC):
 
     @abc.abstractmethod
     def compute_plan(self, scene: Scene) -> np.ndarray:
-        """[80, 3] float64 rear-axle x, y, heading in the GLOBAL frame at t = 0.1 … 8.0 s (or [81, 3] from t = 0)."""
+        """[F, 3] float64 rear-axle x, y, heading in the GLOBAL frame at t = 0.1 … F·0.1 s ([F + 1, 3] from t = 0
+        when `includes_current_pose`)."""
 
     def report(self) -> Dict[str, float]:
         """Optional timings of the last step (feature_ms, inference_ms, …)."""
@@ -124,6 +126,7 @@ class LogReplayPlanner(Planner):
     """
 
     requires_scenario = True
+    includes_current_pose = True
 
     def __init__(self, num_poses: int = 16, horizon_s: float = 8.0) -> None:
         self.num_poses, self.horizon_s = int(num_poses), float(horizon_s)
@@ -291,6 +294,8 @@ def _lane_block(vector_map: VectorMap, lane_id: str) -> str:
 
 class IDMPlanner(Planner):
     """IDM along a lane route through the route roadblocks (devkit `IDMPlanner` with `idm_planner.yaml`)."""
+
+    includes_current_pose = True
 
     def __init__(self, config: Optional[IDMPlannerConfig] = None,
                  vehicle: VehicleParameters = VehicleParameters()) -> None:

@@ -4,7 +4,7 @@ Loop (devkit `Simulation` + `SimulationRunner`, v1.2.2): the scenario's iteratio
 buffer holds `int((2.0 + dt) / dt) + 1` = 22 frames, first filled with the log before iteration 0. At iterations
 0 … N−2 the planner gets the `Scene` of the simulated state (ego history from the simulation, agents from the log or
 the IDM agents, that iteration's traffic lights, the route corrected for the simulated ego pose, the map around it),
-returns 80 global poses, and the ego is propagated by one step of the two-stage controller
+returns its global plan (F poses at 0.1 s; F from the planner's model), and the ego is propagated by one step of the two-stage controller
 (`track_trajectories(state, plan, horizon=1)`: LQR tracker → kinematic bicycle); then the agents advance. The
 history the metrics read holds iterations 0 … N−2 (the devkit records no sample for the last iteration), the expert
 all N.
@@ -42,7 +42,7 @@ class StepRecord:
 
     iteration: int  # iteration index
     scene: Scene  # what the planner saw
-    plan: np.ndarray  # [80, 3] the plan (global rear-axle poses)
+    plan: np.ndarray  # [F, 3] the plan (global rear-axle poses at t = 0.1 … F·0.1 s)
     ego_state: np.ndarray  # [11] the ego state at this iteration (EgoStateIndex layout)
 
 
@@ -60,7 +60,7 @@ class ScenarioResult:
     ego_states: np.ndarray  # [N-1, 11] simulated ego states (EgoStateIndex layout)
     observations: List[ObjectFrame]  # [N-1] boxes at each history iteration
     expert_rear_axle: np.ndarray  # [N, 3] log ego rear-axle poses of all iterations
-    plans: np.ndarray  # [N-1, 80, 3] plans (t = 0.1 … 8.0 s)
+    plans: np.ndarray  # [N-1, F, 3] plans (t = 0.1 … F·0.1 s)
     route_roadblock_ids: List[str]  # the scenario's route (as the devkit's PlannerInitialization gives it)
     mission_goal: Optional[np.ndarray]  # [3] goal
     traffic_lights: List[Dict[str, int]]  # [N-1] connector id → status at each history iteration
@@ -205,16 +205,18 @@ def run_scenario(dataset, scenario, planner: Planner, config: Optional[Simulatio
         t1 = time.perf_counter()
         reference = np.asarray(planner.compute_plan(scene), dtype=np.float64)
         t2 = time.perf_counter()
-        if reference.shape not in ((80, 3), (81, 3)) or not np.isfinite(reference).all():
+        first = 1 if planner.includes_current_pose else 0  # the plan proper starts at t = dt
+        if reference.ndim != 2 or reference.shape[1] != 3 or len(reference) < first + 2 \
+                or not np.isfinite(reference).all():
             raise ValueError(f"planner {planner.name()} returned a plan of shape {reference.shape} (finite: "
-                             f"{bool(np.isfinite(reference).all())}) at iteration {i}; expected finite [80, 3]")
-        plan = reference[-80:]
+                             f"{bool(np.isfinite(reference).all())}) at iteration {i}; expected finite [F, 3]")
+        plan = reference[first:]
         if on_step is not None:
             on_step(StepRecord(i, scene, plan, state.copy()))
         if config.keep_scenes:
             kept.append(scene)
         new_state = track_trajectories(state, reference[None], config.dt, horizon=1,
-                                       includes_current=len(reference) == 81)[0, 1].numpy()
+                                       includes_current=bool(first))[0, 1].numpy()
         agents.step(i, state)
         plans.append(plan)
         reports.append(planner.report())
