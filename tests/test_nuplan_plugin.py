@@ -134,6 +134,22 @@ def test_missing_devkit_says_what_to_install():
     assert "Traceback" not in out.stderr
 
 
+def test_a_gpu_fraction_without_a_gpu_is_refused():
+    """Ray would wait forever for a GPU node; the bridge refuses before starting anything (devkit or not)."""
+    from rapid_planner.nuplan.run_simulation import unavailable_gpu_request
+
+    asked = ["planner=rapid", "worker=ray_distributed", "number_of_gpus_allocated_per_simulation=0.25"]
+    assert "no CUDA device is visible" in unavailable_gpu_request(asked, cuda_available=False)
+    assert unavailable_gpu_request(asked, cuda_available=True) is None
+    assert unavailable_gpu_request(["number_of_gpus_allocated_per_simulation=0"], cuda_available=False) is None
+    assert unavailable_gpu_request(["planner=rapid"], cuda_available=False) is None
+    assert "takes a number" in unavailable_gpu_request(["number_of_gpus_allocated_per_simulation=x"])
+    out = _run_python("import torch; torch.cuda.is_available = lambda: False\n"
+                      "from rapid_planner.nuplan.run_simulation import main\n"
+                      "raise SystemExit(main(['run_simulation', 'number_of_gpus_allocated_per_simulation=0.25']))")
+    assert out.returncode == 2 and "no CUDA device is visible" in out.stderr and "Traceback" not in out.stderr
+
+
 def test_search_path_and_env_defaults():
     from rapid_planner.nuplan.run_simulation import SEARCH_PATH, hydra_overrides, set_env_defaults
 

@@ -7,7 +7,9 @@ It runs nuplan-devkit's `nuplan/planning/script/run_simulation.py:main` unchange
   `pip install -e .` (an explicit `hydra.searchpath=…` override is left as given);
 - environment defaults, each set only when unset: NUPLAN_MAPS_ROOT = $NUPLAN_DATA_ROOT/maps,
   NUPLAN_MAP_VERSION = nuplan-maps-v1.0 (the devkit itself defaults NUPLAN_DATA_ROOT and NUPLAN_EXP_ROOT);
-- a plain message and exit code 2 when nuplan-devkit (or one of its dependencies) is not installed.
+- a plain message and exit code 2 when nuplan-devkit (or one of its dependencies) is not installed, and when
+  `number_of_gpus_allocated_per_simulation` asks for a GPU that torch does not see (ray would otherwise wait
+  forever for a GPU node: "No available node types can fulfill resource request").
 Workers are the devkit's: `worker=sequential`, `worker=single_machine_thread_pool` and `worker=ray_distributed`
 (`number_of_gpus_allocated_per_simulation=0.25` shares one GPU between four simulations).
 """
@@ -92,6 +94,31 @@ def hydra_overrides(overrides: Sequence[str]) -> List[str]:
     return overrides
 
 
+GPU_OVERRIDE = "number_of_gpus_allocated_per_simulation"
+
+
+def unavailable_gpu_request(overrides: Sequence[str], cuda_available: Optional[bool] = None) -> Optional[str]:
+    """The message refusing a GPU fraction > 0 when no CUDA device is visible, else None."""
+    for override in overrides:
+        key, _, value = override.lstrip("+~").partition("=")
+        if key != GPU_OVERRIDE:
+            continue
+        try:
+            fraction = float(value)
+        except ValueError:
+            return f"{PROG}: {override!r}: {GPU_OVERRIDE} takes a number (GPUs per simulation, e.g. 0.25)"
+        if fraction <= 0:
+            return None
+        if cuda_available is None:
+            import torch
+
+            cuda_available = torch.cuda.is_available()
+        if not cuda_available:
+            return (f"{PROG}: {override!r} asks for a GPU per simulation, but no CUDA device is visible here "
+                    f"(ray would wait for one forever). Drop it or set {GPU_OVERRIDE}=0 to run on the CPU.")
+    return None
+
+
 def _devkit_missing(err: ImportError) -> int:
     name = getattr(err, "name", None) or str(err)
     detail = "no module 'nuplan'" if name.split(".")[0] == "nuplan" else f"importing it failed: {err}"
@@ -102,6 +129,10 @@ def _devkit_missing(err: ImportError) -> int:
 def run_simulation(overrides: Sequence[str]) -> int:
     """Run the devkit's simulation entry point with `overrides`; returns the exit code."""
     set_env_defaults()
+    refusal = unavailable_gpu_request(overrides)
+    if refusal is not None:
+        print(refusal, file=sys.stderr)
+        return 2
     try:
         import nuplan  # noqa: F401  (first: a clear message when the devkit itself is absent)
         from nuplan.planning.script import run_simulation as devkit_run_simulation
