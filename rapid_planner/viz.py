@@ -24,8 +24,9 @@ import numpy as np
 
 from rapid_planner.atomic_io import atomic_write
 from rapid_planner.data.scene import AgentType, Scene
-from rapid_planner.features.geometry import points_to_ego_frame
-from rapid_planner.sim.vehicle import VehicleParameters
+from rapid_planner.dynamics.vehicle import VehicleParameters
+from rapid_planner.geometry.boxes import FRONT_LEFT, FRONT_RIGHT, box_corners
+from rapid_planner.geometry.frames import points_to_ego_frame
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -63,21 +64,6 @@ def _pyplot():
     import matplotlib.pyplot as plt
 
     return plt
-
-
-def box_corners_np(center: np.ndarray, heading: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
-    """Corners [N, 4, 2] (front-left, front-right, rear-right, rear-left) of oriented boxes, numpy."""
-    center = np.asarray(center, float).reshape(-1, 2)
-    heading = np.asarray(heading, float).reshape(-1)
-    hl = np.broadcast_to(np.asarray(length, float) / 2.0, heading.shape)
-    hw = np.broadcast_to(np.asarray(width, float) / 2.0, heading.shape)
-    signs = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]])
-    dl = signs[None, :, 0] * hl[:, None]
-    dw = signs[None, :, 1] * hw[:, None]
-    c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
-    x = center[:, None, 0] + dl * c - dw * s
-    y = center[:, None, 1] + dl * s + dw * c
-    return np.stack([x, y], axis=-1)
 
 
 def _near(points: np.ndarray, reach: float) -> bool:
@@ -162,11 +148,11 @@ def plot_scene(scene: Scene, candidates_m=None, selected: Optional[int] = None, 
         keep = np.max(np.abs(center), axis=-1) <= reach
         center, heading = center[keep], pose[keep, 2] - anchor[2]
         size, types = size[keep], types[keep]
-        corners = box_corners_np(center, heading, size[:, 1], size[:, 0])
+        corners = box_corners(center, heading, size[:, 1], size[:, 0])
         colors = [getattr(style, AGENT_COLORS.get(int(t), "vehicle_color")) for t in types]
         ax.add_collection(PolyCollection(list(corners), facecolors=colors, edgecolors="black", linewidths=0.4,
                                          alpha=0.85, zorder=4))
-        front = (corners[:, 0] + corners[:, 1]) / 2.0  # heading tick: centre → front edge
+        front = (corners[:, FRONT_LEFT] + corners[:, FRONT_RIGHT]) / 2.0  # heading tick: centre → front edge
         ax.add_collection(LineCollection(list(np.stack([center, front], axis=1)), colors="black", linewidths=0.6,
                                          zorder=5))
         trails = []
@@ -180,12 +166,12 @@ def plot_scene(scene: Scene, candidates_m=None, selected: Optional[int] = None, 
     static = scene.static_objects
     if len(static):
         center = to_ego(static.pose[:, :2])
-        corners = box_corners_np(center, static.pose[:, 2] - anchor[2], static.size[:, 1], static.size[:, 0])
+        corners = box_corners(center, static.pose[:, 2] - anchor[2], static.size[:, 1], static.size[:, 0])
         ax.add_collection(PolyCollection(list(corners), facecolors=style.static_color, edgecolors="black",
                                          linewidths=0.4, zorder=4))
 
-    ego_box = box_corners_np(np.array([[vehicle.rear_axle_to_center, 0.0]]), np.zeros(1), vehicle.length,
-                             vehicle.width)
+    ego_box = box_corners(np.array([[vehicle.rear_axle_to_center, 0.0]]), np.zeros(1), vehicle.length,
+                          vehicle.width)
     ax.add_collection(PolyCollection(list(ego_box), facecolors=style.ego_color, edgecolors="black", linewidths=0.8,
                                      zorder=6))
 

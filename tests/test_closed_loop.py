@@ -12,15 +12,20 @@ import pytest
 import shapely
 
 from conftest import OFFICIAL_FEATURES, require_path
+from rapid_planner.dynamics.vehicle import EgoStateIndex as S
+from rapid_planner.dynamics.vehicle import VehicleParameters
+from rapid_planner.geometry.angles import wrap_angle
+from rapid_planner.geometry.boxes import box_polygons
+from rapid_planner.geometry.frames import ego_to_global, global_to_ego
+from rapid_planner.geometry.path import Path
 from rapid_planner.sim.agents import VEHICLE, IDMAgentsConfig, ObjectFrame
+from rapid_planner.sim.idm import idm_euler_step
+from rapid_planner.sim.log_replay_planner import LogReplayPlanner
 from rapid_planner.sim.metrics import (
     closed_loop_score, comfort_bounds, compute_metrics, scenario_metrics)
-from rapid_planner.sim.planner import (
-    LogReplayPlanner, Path, Planner, PlannerInitialization, _wrap, ego_to_global, global_to_ego, idm_euler_step)
+from rapid_planner.sim.planner import Planner, PlannerInitialization
 from rapid_planner.sim.runner import SimulationConfig, run_scenario
 from rapid_planner.sim.simulate import DatasetSpec, PlannerSpec, simulate_scenarios, summarize, write_outputs
-from rapid_planner.sim.vehicle import EgoStateIndex as S
-from rapid_planner.sim.vehicle import VehicleParameters
 from rapid_planner.timing import plan_times
 
 VEH = VehicleParameters()
@@ -107,7 +112,7 @@ class ExpertPathPlanner(Planner):
         off, slope = self._offset(s)
         normal = np.stack([-np.sin(poses[:, 2]), np.cos(poses[:, 2])], -1)
         poses[:, :2] += off[:, None] * normal
-        poses[:, 2] = _wrap(poses[:, 2] + np.arctan(slope))
+        poses[:, 2] = wrap_angle(poses[:, 2] + np.arctan(slope))
         return poses
 
 
@@ -330,8 +335,6 @@ def test_idm_follower_keeps_distance_to_a_stopped_leader():
 def test_reactive_agents_do_not_run_into_a_stopped_ego(dataset, tagged):
     import shapely
 
-    from rapid_planner.sim.planner import _box_polygons
-
     result = run_scenario(dataset, tagged[1], HoldPlanner(), SimulationConfig(agents="idm", duration_s=8.0))
     assert result.agents == "idm"
     for state, frame in zip(result.ego_states, result.observations):
@@ -341,8 +344,8 @@ def test_reactive_agents_do_not_run_into_a_stopped_ego(dataset, tagged):
         r = VEH.rear_axle_to_center
         center = np.array([[state[S.X] + r * math.cos(state[S.HEADING]), state[S.Y] + r * math.sin(state[S.HEADING]),
                             state[S.HEADING]]])
-        ego = _box_polygons(center, VEH.length, VEH.width)[0]
-        boxes = _box_polygons(vehicles.pose, vehicles.size[:, 1], vehicles.size[:, 0])
+        ego = box_polygons(center, VEH.length, VEH.width)[0]
+        boxes = box_polygons(vehicles.pose, vehicles.size[:, 1], vehicles.size[:, 0])
         assert not shapely.intersects(ego, boxes).any()
 
 

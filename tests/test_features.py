@@ -25,7 +25,7 @@ from rapid_planner.features.diffusion_planner_features import (
     build_features_batch,
     to_torch,
 )
-from rapid_planner.features.geometry import resample_polylines
+from rapid_planner.geometry.polylines import resample_polylines
 
 T = 22  # nuPlan history buffer frames; features use the last 21
 

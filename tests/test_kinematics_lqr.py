@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from rapid_planner.sim.kinematic_bicycle import BicycleConfig, propagate
-from rapid_planner.sim.lqr import fit_velocity_curvature_profiles
-from rapid_planner.sim.tracking import track_trajectories
-from rapid_planner.sim.vehicle import EGO_STATE_DIM, VehicleParameters
-from rapid_planner.sim.vehicle import EgoStateIndex as S
+from rapid_planner.dynamics.kinematic_bicycle import BicycleConfig, propagate
+from rapid_planner.dynamics.lqr import fit_velocity_curvature_profiles
+from rapid_planner.dynamics.tracking import track_trajectories
+from rapid_planner.dynamics.vehicle import EGO_STATE_DIM, VehicleParameters
+from rapid_planner.dynamics.vehicle import EgoStateIndex as S
 
 DT = 0.1
 

@@ -10,13 +10,14 @@ import shapely
 import torch
 
 from rapid_planner.data.scene import AgentType, TrafficLight
+from rapid_planner.dynamics.vehicle import EGO_STATE_DIM
+from rapid_planner.dynamics.vehicle import EgoStateIndex as S
+from rapid_planner.geometry.boxes import box_corners, box_distance, boxes_overlap
+from rapid_planner.geometry.polygon_index import PolygonIndex
 from rapid_planner.scoring.config import ScorerConfig, pdm_closed
-from rapid_planner.scoring.geometry import PolygonIndex, box_corners, box_distance, boxes_overlap
 from rapid_planner.scoring.observation import build_observation
 from rapid_planner.scoring.pdm_scorer import score
 from rapid_planner.scoring.synthetic import candidate_fan, road_scene
-from rapid_planner.sim.vehicle import EGO_STATE_DIM
-from rapid_planner.sim.vehicle import EgoStateIndex as S
 
 DT = 0.1
 T = np.arange(1, 81) * DT

@@ -12,9 +12,10 @@ import pytest
 import torch
 
 from conftest import OFFICIAL_FEATURES, require_path
+from rapid_planner.geometry.angles import wrap_angle_atan2
+from rapid_planner.geometry.frames import ego_to_global, global_to_ego
 from rapid_planner.training.replay_buffer import (SOURCES, SUBSCORES, BufferConfig, ReplayBufferError, build_buffer,
-                                                  load_buffer, normalize_plan, read_shard, shard_path, to_ego_frame,
-                                                  to_global_frame)
+                                                  load_buffer, normalize_plan, read_shard, shard_path)
 
 DATA = OFFICIAL_FEATURES / "data"
 
@@ -97,9 +98,10 @@ def test_log_rewards_equal_the_scorer_and_are_high(built, teacher_path):
         # the stored action is the log's future, in the ego frame, metres and normalised
         local = int(torch.nonzero((shard["source"] == 0) & (shard["iteration"] == buf.iteration[row])
                                   & (shard["scenario"] == buf.scenario[row])).flatten()[0])
-        np.testing.assert_allclose(shard["action_m"][local].numpy(), to_ego_frame(expert, origin), atol=1e-4)
-        np.testing.assert_allclose(buf.action[row].numpy(), normalize_plan(to_ego_frame(expert, origin),
-                                                                            teacher.state_normalizer), atol=1e-5)
+        expert_ego = global_to_ego(expert, origin, wrap_angle_atan2)
+        np.testing.assert_allclose(shard["action_m"][local].numpy(), expert_ego, atol=1e-4)
+        np.testing.assert_allclose(buf.action[row].numpy(), normalize_plan(expert_ego, teacher.state_normalizer),
+                                   atol=1e-5)
         # the reward is score() of that scene and action
         r = score(scene, torch.as_tensor(expert[None]))
         assert buf.reward[row].item() == pytest.approx(float(r.total[0]), abs=1e-6)
@@ -139,8 +141,8 @@ def test_teacher_rewards_equal_the_scorer_on_the_simulated_scene(built):
     assert shard["subscores"][m[1], SUBSCORES.index("progress")].item() == pytest.approx(float(r.progress[0]),
                                                                                          abs=1e-6)
     origin = scenes[step].ego.rear_axle[-1]
-    np.testing.assert_allclose(to_global_frame(shard["action_m"][m[1]].double().numpy(), origin), plans[step],
-                               atol=1e-3)
+    np.testing.assert_allclose(ego_to_global(shard["action_m"][m[1]].double().numpy(), origin, wrap_angle_atan2),
+                               plans[step], atol=1e-3)
 
 
 def test_progress_reference_scores_a_creeping_plan_low(built):

@@ -20,7 +20,7 @@ roadblock nor a roadblock connector raise `NuPlanDataError` (the official code f
 from __future__ import annotations
 
 from collections import deque
-from typing import Dict, List, Optional, Sequence, Tuple, Union
+from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import shapely
@@ -28,15 +28,12 @@ from shapely import STRtree
 
 from rapid_planner.data.errors import NuPlanDataError
 from rapid_planner.data.nuplan_map import ROADBLOCK_CONNECTORS, ROADBLOCKS, VectorMap
+from rapid_planner.geometry.angles import wrap_angle
 
 HEADING_ERROR_THRESH = np.pi / 4  # [rad] max heading error of a lane vertex to count as "ego is on this block"
 DISPLACEMENT_ERROR_THRESH = 3.0  # [m] max distance of a lane vertex to count as "ego is on this block"
 CANDIDATE_RADIUS = 1.0  # [m] half size of the square the ego block candidates must intersect
 LOOP_AREA_THRESH = 1.0  # [m²] overlap of two roadblock-connector polygons that marks a route loop
-
-
-def _normalize_angle(angle: np.ndarray) -> np.ndarray:
-    return (angle + np.pi) % (2 * np.pi) - np.pi
 
 
 def _baseline_headings(points: np.ndarray) -> np.ndarray:
@@ -65,7 +62,7 @@ def ego_block_candidates(vector_map: VectorMap, ego_pose: Sequence[float],
             points = vector_map.baseline(lane_id, is_connector)
             distances = np.sqrt(((points - np.array([x, y])[None]) ** 2.0).sum(axis=-1))
             nearest = int(np.argmin(distances))
-            heading_error = abs(float(_normalize_angle(_baseline_headings(points)[nearest] - heading)))
+            heading_error = abs(float(wrap_angle(_baseline_headings(points)[nearest] - heading)))
             displacement = float(distances[nearest])
             best_displacement = min(best_displacement, displacement)
             if heading_error < HEADING_ERROR_THRESH and displacement < DISPLACEMENT_ERROR_THRESH:
@@ -85,13 +82,13 @@ def ego_block_candidates(vector_map: VectorMap, ego_pose: Sequence[float],
     return candidates[int(np.argmin(block_errors))], candidates
 
 
-def breadth_first_search(vector_map: VectorMap, start_id: str, targets: Union[str, Sequence[str]], max_depth: int,
-                         forward: bool = True) -> Tuple[List[str], bool]:
-    """Iterative BFS over the roadblock graph: (path of block ids in driving order when forward, found)."""
-    targets = [targets] if isinstance(targets, str) else list(targets)
-    queue: deque = deque([start_id, None])
-    parent: Dict[Tuple[str, int], Optional[str]] = {(start_id, 1): None}
-    end_id, end_depth, depth, found = start_id, 1, 1, False
+def graph_search(start: str, neighbors: Callable[[str], Iterable[str]], is_target: Callable[[str, int], bool],
+                 max_depth: int) -> Tuple[List[str], bool]:
+    """The devkit's iterative breadth-first search (no visited set; parents keyed by node and depth; the last pushed
+    node is the end when no target is reached): (path from `start` to the end, found). Depth 1 is `start`."""
+    queue: deque = deque([start, None])
+    parent: Dict[Tuple[str, int], Optional[str]] = {(start, 1): None}
+    end_id, end_depth, depth, found = start, 1, 1, False
     while queue:
         current = queue.popleft()
         if depth > max_depth:
@@ -102,10 +99,10 @@ def breadth_first_search(vector_map: VectorMap, start_id: str, targets: Union[st
             if queue[0] is None:
                 break
             continue
-        if current in targets and depth <= max_depth:
+        if is_target(current, depth):
             end_id, end_depth, found = current, depth, True
             break
-        for neighbor in (vector_map.block_outgoing(current) if forward else vector_map.block_incoming(current)):
+        for neighbor in neighbors(current):
             queue.append(neighbor)
             parent[(neighbor, depth + 1)] = current
             end_id, end_depth = neighbor, depth + 1
@@ -115,9 +112,39 @@ def breadth_first_search(vector_map: VectorMap, start_id: str, targets: Union[st
         node = parent[(node, node_depth)]  # type: ignore[assignment]
         path.append(node)
         node_depth -= 1
-    if forward:
-        path.reverse()
-    return path, found
+    return path[::-1], found
+
+
+def breadth_first_search(vector_map: VectorMap, start_id: str, targets: Union[str, Sequence[str]], max_depth: int,
+                         forward: bool = True) -> Tuple[List[str], bool]:
+    """BFS over the roadblock graph: (path of block ids in driving order when forward, found)."""
+    targets = [targets] if isinstance(targets, str) else list(targets)
+    path, found = graph_search(start_id, vector_map.block_outgoing if forward else vector_map.block_incoming,
+                               lambda block_id, depth: block_id in targets, max_depth)
+    return (path if forward else path[::-1]), found
+
+
+def lane_roadblock(vector_map: VectorMap, lane_id: str) -> str:
+    """The roadblock (lane group) of a lane, or the roadblock connector of a lane connector ("" when unknown)."""
+    return vector_map.lane_roadblock.get(lane_id) or vector_map.connector_roadblock.get(lane_id, "")
+
+
+def lane_outgoing(vector_map: VectorMap, lane_id: str) -> List[str]:
+    """The lane connectors leaving a lane, or the lane a lane connector enters."""
+    if lane_id in vector_map.lane_successors:
+        return list(vector_map.lane_successors[lane_id])
+    entry = vector_map.connector_entry.get(lane_id)
+    return [entry] if entry else []
+
+
+def lane_route_bfs(vector_map: VectorMap, start: str, candidates: Sequence[str], target_block: str,
+                   target_depth: int) -> Tuple[List[str], bool]:
+    """BFS over the lanes / connectors `candidates` from `start` to a lane of `target_block` at exactly
+    `target_depth` (devkit `BreadthFirstSearch.search` of the IDM planner): (lane path, found)."""
+    candidate_set = set(candidates)
+    return graph_search(start, lambda lane: [n for n in lane_outgoing(vector_map, lane) if n in candidate_set],
+                        lambda lane, depth: lane_roadblock(vector_map, lane) == target_block and depth == target_depth,
+                        target_depth)
 
 
 def remove_route_loops(vector_map: VectorMap, route_ids: List[str]) -> List[str]:

@@ -36,13 +36,8 @@ import numpy as np
 import shapely
 
 from rapid_planner.data.scene import AgentType, MapLane, Scene, TrafficLight
-from rapid_planner.features.geometry import (
-    concat_polylines,
-    points_to_ego_frame,
-    polyline_min_distances,
-    resample_polylines,
-    vectors_to_ego_frame,
-)
+from rapid_planner.geometry.frames import global_to_ego_cos_sin, points_to_ego_frame, vectors_to_ego_frame
+from rapid_planner.geometry.polylines import concat_polylines, polyline_min_distances, resample_polylines
 
 FEATURE_KEYS = (
     "ego_current_state",
@@ -187,16 +182,12 @@ def _agent_features(scene: Scene, anchor: np.ndarray, cfg: FeatureConfig) -> np.
                                                         & np.isfinite(size).all((1, 2)))]]
         raise ValueError(f"scene {scene.token or scene.log_name!r}: non-finite state of observed agents {bad[:5]}")
 
-    xy = points_to_ego_frame(pose[..., :2], anchor)
-    rel_heading = pose[..., 2] - anchor[2]
     state = np.empty(pose.shape[:2] + (8,), np.float64)
-    state[..., 0:2] = xy
-    state[..., 2] = np.cos(rel_heading)
-    state[..., 3] = np.sin(rel_heading)
+    state[..., 0:4] = global_to_ego_cos_sin(pose, anchor)
     state[..., 4:6] = vectors_to_ego_frame(vel, anchor[2])
     state[..., 6:8] = size
 
-    selected = select_agents(np.linalg.norm(xy[:, -1], axis=-1), types, cfg.agent_num, cfg.max_ped_bike)
+    selected = select_agents(np.linalg.norm(state[:, -1, 0:2], axis=-1), types, cfg.agent_num, cfg.max_ped_bike)
     n = len(selected)
     out[:n, :, :8] = state[selected]
     out[np.arange(n), :, 8 + types[selected]] = 1.0
@@ -234,10 +225,8 @@ def _static_object_features(scene: Scene, anchor: np.ndarray, cfg: FeatureConfig
     types = types[order]
     if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(size))):
         raise ValueError(f"scene {scene.token or scene.log_name!r}: non-finite static object pose or size")
-    xy = points_to_ego_frame(pose[:, :2], anchor)
-    rel_heading = pose[:, 2] - anchor[2]
-    state = np.column_stack([xy, np.cos(rel_heading), np.sin(rel_heading), size])
-    chosen = np.argsort(np.linalg.norm(xy, axis=-1))[: cfg.static_objects_num]
+    state = np.concatenate([global_to_ego_cos_sin(pose, anchor), size], axis=-1)
+    chosen = np.argsort(np.linalg.norm(state[:, 0:2], axis=-1))[: cfg.static_objects_num]
     n = len(chosen)
     out[:n, :6] = state[chosen]
     category = np.where((types[chosen] >= 0) & (types[chosen] <= 3), types[chosen], 3)  # unknown → generic

@@ -21,9 +21,12 @@ import numpy as np
 import torch
 
 from rapid_planner.data.scene import MapLane, Scene, TrafficLight
+from rapid_planner.dynamics.vehicle import VehicleParameters
+from rapid_planner.geometry.angles import wrap_angle
+from rapid_planner.geometry.boxes import box_corners, box_distance, boxes_overlap, point_box_distance
+from rapid_planner.geometry.polygon_index import PolygonIndex
+from rapid_planner.geometry.polylines import project_on_polyline
 from rapid_planner.scoring.config import ScorerConfig
-from rapid_planner.scoring.geometry import PolygonIndex, box_corners, box_distance, point_box_distance
-from rapid_planner.sim.vehicle import VehicleParameters
 
 CONNECTOR_FALLBACK_SPEED_LIMIT = 100.0  # [m/s] Diffusion-ES' value for a connector with no speed limit around it
 ROUTE_SEARCH_DEPTH = 30  # lanes followed at most when building the route centerline
@@ -120,7 +123,7 @@ def _starting_lane(lanes: Sequence[MapLane], polys: Sequence[np.ndarray], pose: 
         d = np.linalg.norm(cl - pose[:2], axis=1)
         i = int(d.argmin())
         heading = _headings(cl)[i]
-        err = abs((pose[2] - heading + math.pi) % (2 * math.pi) - math.pi)
+        err = abs(wrap_angle(pose[2] - heading))
         inside = shapely.Polygon(ring).buffer(0).covers(point) if len(ring) >= 3 else False
         key = (0 if inside else 1, err if inside else float(d.min()) + 5.0 * err)
         if best_key is None or key < best_key:
@@ -241,8 +244,6 @@ def build_observation(scene: Scene, config: ScorerConfig = ScorerConfig(), devic
     ego_heading_t = torch.tensor(ego_pose[2], **f64)
     ego_center_local = torch.as_tensor(ego_center - origin, **f64)
     ego_box = box_corners(ego_center_local, ego_heading_t, vehicle.length, vehicle.width)  # [4, 2]
-    from rapid_planner.scoring.geometry import boxes_overlap
-
     overlap0 = boxes_overlap(ego_box.expand(corners.shape[1], 4, 2), corners[0]) if corners.shape[1] else \
         torch.zeros(0, dtype=torch.bool, device=dev)
     collided = torch.zeros(len(object_ids), dtype=torch.bool, device=dev)
@@ -329,8 +330,6 @@ def _lead_agent(nearby, centers, corners, heading, length, width, poly_object, p
                 ego_box, vehicle, n_samples) -> Optional[int]:
     """Nearest agent (ratio-1.0 forecast at 0.2 s) whose box touches the ego-width corridor along the nearby
     centerline, with its centre ahead of the ego's projection."""
-    from rapid_planner.scoring.geometry import project_on_polyline
-
     sample = min(1, n_samples - 1)
     cand = torch.nonzero(poly_nominal & is_agent[poly_object] & ~collided[poly_object]).flatten()
     if len(cand) == 0:

@@ -21,14 +21,14 @@ import torch
 from scipy.signal import savgol_filter
 
 from rapid_planner.data.scene import Scene
+from rapid_planner.dynamics.tracking import ego_state_from_scene, track_trajectories
+from rapid_planner.dynamics.vehicle import EGO_STATE_DIM, VehicleParameters
+from rapid_planner.dynamics.vehicle import EgoStateIndex as S
+from rapid_planner.geometry.boxes import (
+    FRONT_LEFT, FRONT_RIGHT, box_corners, box_distance, boxes_overlap, segment_overlaps_box)
+from rapid_planner.geometry.polylines import distance_to_polyline, project_on_polyline
 from rapid_planner.scoring.config import ComfortBounds, ScorerConfig
-from rapid_planner.scoring.geometry import (
-    FRONT_LEFT, FRONT_RIGHT, box_corners, box_distance, boxes_overlap, distance_to_polyline, project_on_polyline,
-    segment_overlaps_box)
 from rapid_planner.scoring.observation import Observation, build_observation
-from rapid_planner.sim.tracking import ego_state_from_scene, track_trajectories
-from rapid_planner.sim.vehicle import EGO_STATE_DIM, VehicleParameters
-from rapid_planner.sim.vehicle import EgoStateIndex as S
 
 AHEAD_ANGLE = math.radians(30.0)  # devkit `is_agent_ahead` tolerance
 BEHIND_ANGLE = math.radians(150.0)  # devkit `is_agent_behind` tolerance

@@ -28,9 +28,11 @@ import shapely
 
 from rapid_planner.data.nuplan_map import INTERSECTIONS, LANE_CONNECTORS, LANES, STOP_LINES
 from rapid_planner.data.scene import TrafficLight
-from rapid_planner.sim.planner import _box_polygons, _wrap, idm_euler_step
-from rapid_planner.sim.vehicle import EgoStateIndex as S
-from rapid_planner.sim.vehicle import VehicleParameters
+from rapid_planner.dynamics.vehicle import EgoStateIndex as S
+from rapid_planner.dynamics.vehicle import VehicleParameters
+from rapid_planner.geometry.angles import wrap_angle
+from rapid_planner.geometry.boxes import box_polygons
+from rapid_planner.sim.idm import idm_euler_step
 
 # devkit TrackedObjectType values
 VEHICLE, PEDESTRIAN, BICYCLE = 0, 1, 2
@@ -138,7 +140,7 @@ class _AgentPath:
     def state(self, s: float) -> np.ndarray:
         s = min(max(s, 0.0), self.length)
         return np.array([np.interp(s, self.progress, self.points[:, 0]), np.interp(s, self.progress, self.points[:, 1]),
-                         float(_wrap(np.interp(s, self.progress, self.heading)))])
+                         float(wrap_angle(np.interp(s, self.progress, self.heading)))])
 
     def sub_points(self, start: float, end: float) -> np.ndarray:
         start, end = min(max(start, 0.0), self.length), min(max(end, 0.0), self.length)
@@ -197,7 +199,7 @@ class IDMAgents:
         r = self.vehicle.rear_axle_to_center
         x, y, h = ego_state[S.X], ego_state[S.Y], ego_state[S.HEADING]
         center = np.array([[x + r * math.cos(h), y + r * math.sin(h), h]])
-        return center[0], _box_polygons(center, self.vehicle.length, self.vehicle.width)[0]
+        return center[0], box_polygons(center, self.vehicle.length, self.vehicle.width)[0]
 
     def _starting_segment(self, center: np.ndarray):
         vm = self.map
@@ -225,7 +227,7 @@ class IDMAgents:
         frame0 = log_frame(builder, builder.rows[0])
         open_loop = frame0.select(np.isin(frame0.types, cfg.open_loop_types))
         _, ego_poly = self._ego_box(ego_state)
-        occupied = list(_box_polygons(open_loop.pose, open_loop.size[:, 1], open_loop.size[:, 0])) + [ego_poly]
+        occupied = list(box_polygons(open_loop.pose, open_loop.size[:, 1], open_loop.size[:, 0])) + [ego_poly]
         ids, types, widths, lengths, routes, paths, progress, velocity, v0 = [], [], [], [], [], [], [], [], []
         ego_speed = float(np.hypot(ego_state[S.VELOCITY_X], ego_state[S.VELOCITY_Y]))
         for k in np.nonzero(frame0.types == VEHICLE)[0]:
@@ -238,7 +240,7 @@ class IDMAgents:
             lane = vm.lane(segment)
             snapped, _ = _nearest_pose_on(lane.centerline, frame0.pose[k])
             width, length = frame0.size[k]
-            box = _box_polygons(snapped[None], length, width)[0]
+            box = box_polygons(snapped[None], length, width)[0]
             if len(occupied) and shapely.intersects(box, np.array(occupied, dtype=object)).any():
                 continue
             occupied.append(box)
@@ -262,7 +264,7 @@ class IDMAgents:
         self.target_velocity = np.array(v0, dtype=np.float64)
         self.alive = np.ones(len(ids), bool)
         # occupancy geometry of each agent: its snapped box until it has moved once, then its projected footprint
-        self.footprint = np.array([_box_polygons(self._pose(i)[None], self.length[i], self.width[i])[0]
+        self.footprint = np.array([box_polygons(self._pose(i)[None], self.length[i], self.width[i])[0]
                                    for i in range(len(ids))], dtype=object)
 
     # -------------------------------------------------------------------------------------- state
@@ -356,7 +358,7 @@ class IDMAgents:
         frame = log_frame(self.builder, self.builder.rows[nxt])
         open_loop = frame.select(np.isin(frame.types, cfg.open_loop_types))
         # occupancy: ego, open-loop objects, the agents' current footprints (kind 0 ego, 1 agent, 2 other)
-        geoms = [ego_poly] + list(_box_polygons(open_loop.pose, open_loop.size[:, 1], open_loop.size[:, 0])) \
+        geoms = [ego_poly] + list(box_polygons(open_loop.pose, open_loop.size[:, 1], open_loop.size[:, 0])) \
             + list(self.footprint[alive])
         kind = np.array([0] + [2] * len(open_loop) + [1] * len(alive))
         owner = np.array([-1] * (1 + len(open_loop)) + alive.tolist())
@@ -396,11 +398,11 @@ class IDMAgents:
             lead_v = np.zeros(len(lead_a))
             is_ego = kind[lead_g] == 0
             ego_speed = float(np.hypot(ego_state[S.VELOCITY_X], ego_state[S.VELOCITY_Y]))
-            lead_v[is_ego] = ego_speed * np.cos(_wrap(ego_state[S.HEADING] - heading[lead_a[is_ego]]))
+            lead_v[is_ego] = ego_speed * np.cos(wrap_angle(ego_state[S.HEADING] - heading[lead_a[is_ego]]))
             is_agent = kind[lead_g] == 1
             other = owner[lead_g[is_agent]]
             other_heading = np.array([self._pose(j)[2] for j in other])
-            lead_v[is_agent] = self.velocity[other] * np.cos(_wrap(other_heading - heading[lead_a[is_agent]]))
+            lead_v[is_agent] = self.velocity[other] * np.cos(wrap_angle(other_heading - heading[lead_a[is_agent]]))
             gap[lead_a], v_lead[lead_a], l_rear[lead_a] = lead_d, lead_v, 0.0
         # target velocity: the speed limit of the route's last segment when it has one
         for k, i in enumerate(alive):
@@ -421,7 +423,7 @@ class IDMAgents:
                  for i in agents]
         corridor = shapely.buffer(_lines(lines), self.width[agents] / 2, cap_style="flat")
         poses = np.stack([self._pose(i) for i in agents])
-        boxes = _box_polygons(poses, self.length[agents], self.width[agents])
+        boxes = box_polygons(poses, self.length[agents], self.width[agents])
         return shapely.union(corridor, boxes)
 
 

@@ -29,7 +29,7 @@ iterations 0 … N−2 with that iteration's observation; the expert's poses of 
   |yaw rate| < 0.95.
 
 Vectorised: point-in-polygon memberships of every ego centre and corner come from one bulk STRtree query per layer,
-collisions and TTC projections are batched separating-axis tests (`rapid_planner.scoring.geometry`); only the
+collisions and TTC projections are batched separating-axis tests (`rapid_planner.geometry.boxes`); only the
 sequential lane-assignment bookkeeping loops over the ~150 steps.
 """
 from __future__ import annotations
@@ -46,10 +46,10 @@ from scipy.signal import savgol_filter
 from rapid_planner.data.nuplan_map import (
     DRIVABLE_AREA_LAYERS, INTERSECTIONS, LANE_CONNECTOR_POLYGONS, LANES, ROADBLOCK_CONNECTORS,
     ROADBLOCKS, VectorMap)
-from rapid_planner.scoring.geometry import FRONT_LEFT, FRONT_RIGHT, box_corners, boxes_overlap, segment_overlaps_box
+from rapid_planner.dynamics.vehicle import EgoStateIndex as S
+from rapid_planner.dynamics.vehicle import VehicleParameters
+from rapid_planner.geometry.boxes import FRONT_LEFT, FRONT_RIGHT, box_corners, boxes_overlap, segment_overlaps_box
 from rapid_planner.sim.agents import BICYCLE, VEHICLE, VRU_TYPES, ObjectFrame
-from rapid_planner.sim.vehicle import EgoStateIndex as S
-from rapid_planner.sim.vehicle import VehicleParameters
 
 Key = Tuple[str, str]  # ("L", lane id) or ("C", lane-connector id)
 MULTIPLIER_METRICS = ("no_ego_at_fault_collisions", "drivable_area_compliance", "ego_is_making_progress",

@@ -19,10 +19,10 @@ import numpy as np
 
 from rapid_planner.data.route import correct_route
 from rapid_planner.data.scene import Agents, EgoHistory, Scene
+from rapid_planner.dynamics.tracking import ego_state_from_scene, track_trajectories
+from rapid_planner.dynamics.vehicle import EgoStateIndex as S
 from rapid_planner.sim.agents import IDMAgentsConfig, ObjectFrame, build_agents
 from rapid_planner.sim.planner import Planner, PlannerInitialization, ScenarioLog
-from rapid_planner.sim.tracking import ego_state_from_scene, track_trajectories
-from rapid_planner.sim.vehicle import EgoStateIndex as S
 
 
 @dataclass

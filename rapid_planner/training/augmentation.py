@@ -27,7 +27,8 @@ from typing import Dict, Mapping, Optional, Tuple
 import torch
 from torch import Tensor
 
-from rapid_planner.sim.vehicle import pacifica
+from rapid_planner.dynamics.vehicle import pacifica
+from rapid_planner.geometry.angles import wrap_angle
 
 # noise order: x, y, heading, vx, vy, ax, ay, steering, yaw rate
 _NOISE_LOW = (0.0, -0.75, -0.35, -1.0, -0.5, -0.2, -0.1, 0.0, 0.0)
@@ -89,10 +90,6 @@ def _quintic_basis(cfg: StatePerturbationConfig, dtype, device) -> Tuple[Tensor,
     return torch.linalg.inv(m).to(dtype=dtype, device=device), powers.to(dtype=dtype, device=device)
 
 
-def _wrap(a: Tensor) -> Tensor:
-    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
-
-
 def refit_ego_future(ego_future: Tensor, state: Tensor, cfg: StatePerturbationConfig) -> Tensor:
     """The quintic refit of the first `refine_steps` steps (module docstring).
 
@@ -112,7 +109,7 @@ def refit_ego_future(ego_future: Tensor, state: Tensor, cfg: StatePerturbationCo
     thetaT = end[:, 2]
     vT = torch.linalg.vector_norm(end[:, :2] - prev[:, :2], dim=-1) / cfg.dt
     aT = torch.linalg.vector_norm(end[:, :2] - 2 * prev[:, :2] + prev2[:, :2], dim=-1) / cfg.dt ** 2
-    wT = _wrap(end[:, 2] - prev[:, 2]) / cfg.dt
+    wT = wrap_angle(end[:, 2] - prev[:, 2]) / cfg.dt
     c0, s0, cT, sT = torch.cos(theta0), torch.sin(theta0), torch.cos(thetaT), torch.sin(thetaT)
     bx = torch.stack([x0, v0 * c0, a0 * c0 - v0 * s0 * w0, end[:, 0], vT * cT, aT * cT - vT * sT * wT], dim=-1)
     by = torch.stack([y0, v0 * s0, a0 * s0 + v0 * c0 * w0, end[:, 1], vT * sT, aT * sT + vT * cT * wT], dim=-1)

@@ -56,9 +56,9 @@ from rapid_planner.features.diffusion_planner_features import (
     build_features,
     select_agents,
 )
-from rapid_planner.features.geometry import points_to_ego_frame
+from rapid_planner.dynamics.vehicle import pacifica
+from rapid_planner.geometry.frames import global_to_ego_cos_sin, points_to_ego_frame
 from rapid_planner.models.diffusion_planner.config import PRESETS, STATE_DIM, DiffusionPlannerConfig
-from rapid_planner.sim.vehicle import pacifica
 
 PathLike = Union[str, os.PathLike]
 
@@ -153,13 +153,6 @@ def ego_dynamics(scene: Scene) -> np.ndarray:
     return np.array([vx, vy, ax, ay, steering, yaw_rate], dtype=np.float32)
 
 
-def _poses_to_ego_frame(pose: np.ndarray, anchor: np.ndarray) -> np.ndarray:
-    """Global poses [..., 3] -> ego-frame x, y, cos, sin [..., 4] (float64)."""
-    xy = points_to_ego_frame(pose[..., :2], anchor)
-    heading = pose[..., 2] - anchor[2]
-    return np.concatenate([xy, np.cos(heading)[..., None], np.sin(heading)[..., None]], axis=-1)
-
-
 def neighbor_slot_agents(scene: Scene, cfg: FeatureConfig) -> np.ndarray:
     """Rows of `scene.agents` in the neighbour slots of `build_features`, nearest first (same selection rule)."""
     agents = scene.agents
@@ -190,7 +183,7 @@ def future_targets(scene: Scene, features: Mapping[str, np.ndarray], cfg: Featur
     if ego_future is None or len(ego_future.rear_axle) < future_len:
         got = 0 if ego_future is None else len(ego_future.rear_axle)
         raise ValueError(f"scene {name!r}: expert ego future has {got} of {future_len} steps")
-    future[0] = _poses_to_ego_frame(np.asarray(ego_future.rear_axle[:future_len], np.float64), anchor)
+    future[0] = global_to_ego_cos_sin(np.asarray(ego_future.rear_axle[:future_len], np.float64), anchor)
     valid[0] = True
 
     rows = neighbor_slot_agents(scene, cfg)[:predicted_neighbor_num]
@@ -208,7 +201,7 @@ def future_targets(scene: Scene, features: Mapping[str, np.ndarray], cfg: Featur
         pose = np.asarray(agents_future.pose, np.float64)[rows, :future_len]
         seen = np.asarray(agents_future.valid, bool)[rows, :future_len]
         n = pose.shape[1]
-        future[1:1 + len(rows), :n] = np.where(seen[..., None], _poses_to_ego_frame(pose, anchor), 0.0)
+        future[1:1 + len(rows), :n] = np.where(seen[..., None], global_to_ego_cos_sin(pose, anchor), 0.0)
         valid[1:1 + len(rows), :n] = seen
     if not np.all(np.isfinite(future)):
         raise ValueError(f"scene {name!r}: non-finite future trajectory")

@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import random
 import time
 import warnings
@@ -48,6 +47,8 @@ import torch
 from torch import Tensor
 
 from rapid_planner.atomic_io import atomic_torch_save, atomic_write_text
+from rapid_planner.geometry.angles import wrap_angle_atan2
+from rapid_planner.geometry.frames import ego_to_global, global_to_ego
 
 SHARD_FORMAT = "rapid-replay-shard"
 BUFFER_FORMAT = "rapid-replay-buffer"
@@ -113,26 +114,6 @@ class BufferConfig:
         return d
 
 
-# ---------------------------------------------------------------------------------------------------- geometry
-def to_ego_frame(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
-    """Global poses [T, 3] (x, y, heading) -> the frame of `origin` [3] (x forward)."""
-    c, s = math.cos(origin[2]), math.sin(origin[2])
-    d = poses[:, :2] - origin[:2]
-    x = c * d[:, 0] + s * d[:, 1]
-    y = -s * d[:, 0] + c * d[:, 1]
-    h = np.arctan2(np.sin(poses[:, 2] - origin[2]), np.cos(poses[:, 2] - origin[2]))
-    return np.stack([x, y, h], -1)
-
-
-def to_global_frame(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
-    """Ego-frame poses [..., T, 3] -> global (inverse of `to_ego_frame`)."""
-    c, s = math.cos(origin[2]), math.sin(origin[2])
-    x = origin[0] + c * poses[..., 0] - s * poses[..., 1]
-    y = origin[1] + s * poses[..., 0] + c * poses[..., 1]
-    h = np.arctan2(np.sin(poses[..., 2] + origin[2]), np.cos(poses[..., 2] + origin[2]))
-    return np.stack([x, y, h], -1)
-
-
 def normalize_plan(plan_ego: np.ndarray, state_normalizer) -> np.ndarray:
     """Ego-frame plans [..., T, 3] (m, rad) -> the teacher's normalised [..., T, 4] (x, y, cos, sin; ego slot)."""
     mean = state_normalizer.mean[0, 0].numpy().astype(np.float64)
@@ -171,7 +152,7 @@ def _make_teacher_planner(teacher, feature_config, generator: torch.Generator):
             raw = to_torch({k: v[None] for k, v in build_features(scene, feature_config).items()}, teacher.device)
             noise = teacher.noise(1, generator)
             plan = teacher.plan(raw, noise=noise)[0].double().cpu().numpy()
-            return to_global_frame(plan, np.asarray(scene.ego.rear_axle[-1], dtype=np.float64))
+            return ego_to_global(plan, np.asarray(scene.ego.rear_axle[-1], dtype=np.float64), wrap_angle_atan2)
 
         def report(self) -> Dict[str, float]:
             return {}
@@ -235,7 +216,7 @@ class _ShardBuilder:
             scene = scenes[k]
             origin = np.asarray(scene.ego.rear_axle[-1], dtype=np.float64)
             plan = plans_global[k]
-            plan_ego = to_ego_frame(plan, origin)
+            plan_ego = global_to_ego(plan, origin, wrap_angle_atan2)
             ref = None if references is None else references.get(int(scene.iteration))
             r, subs = self.reward(scene, plan, ref)
             last = k + 1 >= n
@@ -636,5 +617,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 __all__ = ["BufferConfig", "ReplayBuffer", "ReplayBufferError", "build_buffer", "load_buffer", "read_shard",
-           "check_shard", "summarize_buffer", "plot_reward_histogram", "to_ego_frame", "to_global_frame",
-           "normalize_plan", "SOURCES", "SUBSCORES", "register"]
+           "check_shard", "summarize_buffer", "plot_reward_histogram", "normalize_plan", "SOURCES", "SUBSCORES",
+           "register"]

@@ -1,28 +1,11 @@
-"""Planar geometry for feature building: global → ego-frame transforms and fixed-size polyline resampling.
-
-All functions are vectorised numpy and work in float64; callers cast to float32 where the feature spec says so.
-The ego frame has its origin at the anchor pose (the current rear axle) and its x axis along the anchor heading:
-`p_ego = Rᵀ(θ) (p − t)`.
-"""
+"""Polylines: fixed-size resampling and vertex distances (numpy, float64; callers cast where a spec says so), and
+projection / distance onto a polyline (torch, batched)."""
 from __future__ import annotations
 
 from typing import List, Sequence
 
 import numpy as np
-
-
-def points_to_ego_frame(points: np.ndarray, anchor: np.ndarray) -> np.ndarray:
-    """Global [..., 2] points → ego frame of `anchor` = (x, y, heading)."""
-    c, s = np.cos(anchor[2]), np.sin(anchor[2])
-    dx = points[..., 0] - anchor[0]
-    dy = points[..., 1] - anchor[1]
-    return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
-
-
-def vectors_to_ego_frame(vectors: np.ndarray, anchor_heading: float) -> np.ndarray:
-    """Global free vectors [..., 2] (velocities) → ego frame: a rotation by −heading, no translation."""
-    c, s = np.cos(anchor_heading), np.sin(anchor_heading)
-    return np.stack([c * vectors[..., 0] + s * vectors[..., 1], c * vectors[..., 1] - s * vectors[..., 0]], axis=-1)
+import torch
 
 
 def concat_polylines(polylines: Sequence[np.ndarray]) -> tuple:
@@ -86,3 +69,31 @@ def polyline_min_distances(polylines: List[np.ndarray], point: np.ndarray) -> np
     points, starts, _ = concat_polylines(polylines)
     d = np.linalg.norm(points - point[None, :2], axis=-1)
     return np.minimum.reduceat(d, starts)
+
+
+def point_segment_distance(pt: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Distance [...] from points [..., 2] to segments a → b [..., 2] (broadcast)."""
+    ab = b - a
+    t = ((pt - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)
+    closest = a + t.clamp(0, 1)[..., None] * ab
+    return (pt - closest).norm(dim=-1)
+
+
+def project_on_polyline(points: torch.Tensor, polyline: torch.Tensor) -> torch.Tensor:
+    """Arc length [...] of the closest point on `polyline` [P, 2] to `points` [..., 2] (shapely `project`)."""
+    a, b = polyline[:-1], polyline[1:]
+    ab = b - a
+    seg_len = ab.norm(dim=-1)
+    start = torch.cat([torch.zeros_like(seg_len[:1]), torch.cumsum(seg_len, 0)[:-1]])
+    rel = points[..., None, :] - a
+    t = ((rel * ab).sum(-1) / (seg_len * seg_len).clamp_min(1e-12)).clamp(0, 1)
+    dist = (rel - t[..., None] * ab).norm(dim=-1)
+    best = dist.argmin(-1, keepdim=True)
+    return (start + t * seg_len).gather(-1, best)[..., 0] if points.ndim > 1 else (start + t * seg_len)[best[0]]
+
+
+def distance_to_polyline(points: torch.Tensor, polyline: torch.Tensor) -> torch.Tensor:
+    """Distance [...] from `points` [..., 2] to the polyline [P, 2]."""
+    if polyline.shape[0] == 1:
+        return (points - polyline[0]).norm(dim=-1)
+    return point_segment_distance(points[..., None, :], polyline[:-1], polyline[1:]).amin(-1)

@@ -16,14 +16,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import lru_cache
-import math
 from typing import Dict, Tuple
 
 import torch
 
-from rapid_planner.sim.kinematic_bicycle import principal_value
-from rapid_planner.sim.vehicle import EgoStateIndex as S
-from rapid_planner.sim.vehicle import VehicleParameters
+from rapid_planner.dynamics.vehicle import VehicleParameters
+from rapid_planner.geometry.angles import wrap_angle
 
 INITIAL_CURVATURE_PENALTY = 1e-10  # devkit's small weight on the initial curvature (conditioning at zero speed)
 
@@ -74,7 +72,7 @@ def fit_velocity_curvature_profiles(
         raise ValueError(f"need at least 3 reference poses to fit velocity and curvature, got {poses.shape[-2]}")
     poses = poses.to(torch.float64)
     diffs = poses[:, 1:] - poses[:, :-1]
-    heading_disp = principal_value(diffs[..., 2])
+    heading_disp = wrap_angle(diffs[..., 2])
     heading = poses[:, :-1, 2]
     m = diffs.shape[1]
     # Aᵀy: column 0 → dt·Σ_k s_k, column j ≥ 1 → dt²·Σ_{k ≥ j} s_k, s_k = displacement k along heading k
@@ -178,7 +176,7 @@ class BatchLQRTracker:
         c = self.config
         dx, dy = x - ref["x"][step], y - ref["y"][step]
         e1 = dy * ref["cos"][step] - dx * ref["sin"][step]
-        e2 = _wrap(heading - ref["heading"][step])
+        e2 = wrap_angle(heading - ref["heading"][step])
         v_ref = ref["v_ref"][step]
         accel = self._k_lon * (velocity - v_ref)
         ad = accel * c.discretization_time
@@ -186,7 +184,7 @@ class BatchLQRTracker:
         gains = mono @ ref["gain_columns"]  # [B, 5]: e1←e2_0, e1←δ0, e2←δ0, b1, b2
         aff = (mono[:, :, None] * ref["affine"][step]).sum(1)  # [B, 2]
         e1_n = e1 + e2 * gains[:, 0] + steering * gains[:, 1] + aff[:, 0]
-        e2_n = _wrap(e2 + steering * gains[:, 2] + aff[:, 1])
+        e2_n = wrap_angle(e2 + steering * gains[:, 2] + aff[:, 1])
         b1, b2, b3 = gains[:, 3], gains[:, 4], c.tracking_horizon * c.discretization_time
         q1, q2, q3 = c.q_lateral
         steering_rate = -(q1 * b1 * e1_n + q2 * b2 * e2_n + (q3 * b3) * steering) / (
@@ -195,8 +193,3 @@ class BatchLQRTracker:
         accel = xp.where(stop, -c.stopping_proportional_gain * (velocity - v_ref), accel)
         steering_rate = xp.where(stop, 0.0 * steering_rate, steering_rate)
         return accel, steering_rate
-
-
-def _wrap(angle):
-    """principal_value for torch tensors and numpy arrays alike (`%` is a floored modulo in both)."""
-    return (angle + math.pi) % (2 * math.pi) - math.pi

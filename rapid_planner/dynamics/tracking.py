@@ -11,10 +11,10 @@ from typing import Optional, Union
 import numpy as np
 import torch
 
-from rapid_planner.sim.kinematic_bicycle import BicycleConfig, stack_state, step
-from rapid_planner.sim.lqr import BatchLQRTracker, LQRConfig
-from rapid_planner.sim.vehicle import EGO_STATE_DIM
-from rapid_planner.sim.vehicle import EgoStateIndex as S
+from rapid_planner.dynamics.kinematic_bicycle import BicycleConfig, stack_state, step
+from rapid_planner.dynamics.lqr import BatchLQRTracker, LQRConfig
+from rapid_planner.dynamics.vehicle import EGO_STATE_DIM
+from rapid_planner.dynamics.vehicle import EgoStateIndex as S
 
 ArrayLike = Union[np.ndarray, torch.Tensor]
 

@@ -10,8 +10,9 @@ from typing import Tuple
 
 import torch
 
-from rapid_planner.sim.vehicle import EgoStateIndex as S
-from rapid_planner.sim.vehicle import VehicleParameters
+from rapid_planner.dynamics.vehicle import EgoStateIndex as S
+from rapid_planner.dynamics.vehicle import VehicleParameters
+from rapid_planner.geometry.angles import wrap_angle
 
 
 @dataclass
@@ -22,11 +23,6 @@ class BicycleConfig:
     accel_time_constant: float = 0.2  # [s] first-order lag of the acceleration command
     steering_angle_time_constant: float = 0.05  # [s] first-order lag of the steering angle
     vehicle: VehicleParameters = field(default_factory=VehicleParameters)  # geometry (wheel base)
-
-
-def principal_value(angle: torch.Tensor) -> torch.Tensor:
-    """Wrap angles to [-π, π) (nuPlan's `principal_value`)."""
-    return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
 def step(xp, x, y, heading, velocity, accel, steering, yaw_rate, accel_cmd, steering_rate_cmd, dt: float,
@@ -43,7 +39,7 @@ def step(xp, x, y, heading, velocity, accel, steering, yaw_rate, accel_cmd, stee
     speed_dt = velocity * dt
     next_x = x + speed_dt * xp.cos(heading)
     next_y = y + speed_dt * xp.sin(heading)
-    next_heading = principal_value(heading + speed_dt * xp.tan(steering) / wheel_base)
+    next_heading = wrap_angle(heading + speed_dt * xp.tan(steering) / wheel_base)
     next_velocity = velocity + accel_filtered * dt
     next_steering = xp.clip(steering + steering_rate * dt, -config.max_steering_angle, config.max_steering_angle)
     next_yaw_rate = next_velocity * xp.tan(next_steering) / wheel_base

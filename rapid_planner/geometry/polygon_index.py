@@ -1,9 +1,5 @@
-"""Batched 2-D geometry for the scorer, in torch: oriented boxes as corner tensors, separating-axis overlap tests,
-distances, polyline projection, and a point-in-polygon index (constrained-Delaunay triangles in a hash grid).
-
-Corner order everywhere: front-left, rear-left, rear-right, front-right (PDM's `BBCoordsIndex`), so corners 0 and 3
-are the front bumper.
-"""
+"""Point-in-polygon for many points against a fixed set of polygons, in torch (constrained-Delaunay triangles in a
+hash grid)."""
 from __future__ import annotations
 
 from typing import List, Optional, Sequence
@@ -12,96 +8,7 @@ import numpy as np
 import shapely
 import torch
 
-FRONT_LEFT, REAR_LEFT, REAR_RIGHT, FRONT_RIGHT = 0, 1, 2, 3
-_CORNER_SIGNS = ((1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0))  # (along length, along width)
 BOUNDARY_TOLERANCE = 1e-4  # [m] points this close outside a triangle count as inside (float32 rounding, shared edges)
-
-
-def box_corners(center: torch.Tensor, heading: torch.Tensor, length, width) -> torch.Tensor:
-    """Corners [..., 4, 2] of oriented boxes; `length` / `width` broadcast against `heading`."""
-    cos, sin = torch.cos(heading), torch.sin(heading)
-    hl = torch.as_tensor(length, dtype=center.dtype, device=center.device) / 2
-    hw = torch.as_tensor(width, dtype=center.dtype, device=center.device) / 2
-    signs = torch.tensor(_CORNER_SIGNS, dtype=center.dtype, device=center.device)  # [4, 2]
-    dl = signs[:, 0] * hl[..., None]  # [..., 4]
-    dw = signs[:, 1] * hw[..., None]
-    x = center[..., None, 0] + dl * cos[..., None] - dw * sin[..., None]
-    y = center[..., None, 1] + dl * sin[..., None] + dw * cos[..., None]
-    return torch.stack([x, y], -1)
-
-
-def _box_axes(corners: torch.Tensor) -> torch.Tensor:
-    """The two edge directions [..., 2, 2] of rectangles given by corners."""
-    return torch.stack([corners[..., FRONT_LEFT, :] - corners[..., REAR_LEFT, :],
-                        corners[..., FRONT_LEFT, :] - corners[..., FRONT_RIGHT, :]], -2)
-
-
-def _separated(axes: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """True where some axis [..., A, 2] separates point sets a [..., Na, 2] and b [..., Nb, 2] (strictly)."""
-    pa = torch.einsum("...ad,...nd->...an", axes, a)
-    pb = torch.einsum("...ad,...nd->...an", axes, b)
-    gap = (pa.amin(-1) > pb.amax(-1)) | (pb.amin(-1) > pa.amax(-1))
-    return gap.any(-1)
-
-
-def boxes_overlap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Separating-axis test of rectangles a, b [..., 4, 2] (touching counts as overlap, like shapely `intersects`)."""
-    axes = torch.cat([_box_axes(a), _box_axes(b)], -2)
-    return ~_separated(axes, a, b)
-
-
-def segment_overlaps_box(p: torch.Tensor, q: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
-    """Whether segments p→q [..., 2] intersect rectangles [..., 4, 2]."""
-    d = q - p
-    normal = torch.stack([-d[..., 1], d[..., 0]], -1)
-    axes = torch.cat([normal[..., None, :], _box_axes(box)], -2)
-    return ~_separated(axes, torch.stack([p, q], -2), box)
-
-
-def _point_segment_distance(pt: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    ab = b - a
-    t = ((pt - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)
-    closest = a + t.clamp(0, 1)[..., None] * ab
-    return (pt - closest).norm(dim=-1)
-
-
-def box_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Euclidean distance between rectangles a, b [..., 4, 2] (0 when they overlap)."""
-    a_edges0, a_edges1 = a, a.roll(-1, dims=-2)
-    b_edges0, b_edges1 = b, b.roll(-1, dims=-2)
-    d_ab = _point_segment_distance(a[..., :, None, :], b_edges0[..., None, :, :], b_edges1[..., None, :, :])
-    d_ba = _point_segment_distance(b[..., :, None, :], a_edges0[..., None, :, :], a_edges1[..., None, :, :])
-    dist = torch.minimum(d_ab.flatten(-2).amin(-1), d_ba.flatten(-2).amin(-1))
-    return torch.where(boxes_overlap(a, b), torch.zeros_like(dist), dist)
-
-
-def project_on_polyline(points: torch.Tensor, polyline: torch.Tensor) -> torch.Tensor:
-    """Arc length [...] of the closest point on `polyline` [P, 2] to `points` [..., 2] (shapely `project`)."""
-    a, b = polyline[:-1], polyline[1:]
-    ab = b - a
-    seg_len = ab.norm(dim=-1)
-    start = torch.cat([torch.zeros_like(seg_len[:1]), torch.cumsum(seg_len, 0)[:-1]])
-    rel = points[..., None, :] - a
-    t = ((rel * ab).sum(-1) / (seg_len * seg_len).clamp_min(1e-12)).clamp(0, 1)
-    dist = (rel - t[..., None] * ab).norm(dim=-1)
-    best = dist.argmin(-1, keepdim=True)
-    return (start + t * seg_len).gather(-1, best)[..., 0] if points.ndim > 1 else (start + t * seg_len)[best[0]]
-
-
-def distance_to_polyline(points: torch.Tensor, polyline: torch.Tensor) -> torch.Tensor:
-    """Distance [...] from `points` [..., 2] to the polyline [P, 2]."""
-    if polyline.shape[0] == 1:
-        return (points - polyline[0]).norm(dim=-1)
-    return _point_segment_distance(points[..., None, :], polyline[:-1], polyline[1:]).amin(-1)
-
-
-def point_box_distance(points: torch.Tensor, center: torch.Tensor, heading: torch.Tensor, length, width):
-    """Distance from points [..., 2] to oriented boxes (broadcast), 0 inside."""
-    rel = points - center
-    cos, sin = torch.cos(heading), torch.sin(heading)
-    u = (rel[..., 0] * cos + rel[..., 1] * sin).abs() - torch.as_tensor(length) / 2
-    v = (-rel[..., 0] * sin + rel[..., 1] * cos).abs() - torch.as_tensor(width) / 2
-    return torch.hypot(u.clamp_min(0), v.clamp_min(0))
 
 
 class PolygonIndex:
