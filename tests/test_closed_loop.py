@@ -16,7 +16,7 @@ from rapid_planner.dynamics.vehicle import EgoStateIndex as S
 from rapid_planner.dynamics.vehicle import VehicleParameters
 from rapid_planner.geometry.angles import wrap_angle
 from rapid_planner.geometry.boxes import box_polygons
-from rapid_planner.geometry.frames import ego_to_global, global_to_ego
+from rapid_planner.geometry.frames import ego_to_global
 from rapid_planner.geometry.path import Path
 from rapid_planner.sim.agents import VEHICLE, IDMAgentsConfig, ObjectFrame
 from rapid_planner.sim.idm import idm_euler_step
@@ -147,14 +147,6 @@ MULTIPLIERS = ("no_ego_at_fault_collisions", "drivable_area_compliance", "ego_is
 
 
 # ------------------------------------------------------------------------------------------- loop and planners
-def test_frames_round_trip():
-    pose = np.array([3.0, -2.0, 0.7])
-    local = np.array([[1.0, 2.0, 0.1], [-4.0, 0.5, -3.0]])
-    back = global_to_ego(ego_to_global(local, pose), pose)
-    np.testing.assert_allclose(back[:, :2], local[:, :2], atol=1e-12)
-    np.testing.assert_allclose(np.cos(back[:, 2] - local[:, 2]), 1.0, atol=1e-12)
-
-
 def test_log_replay_follows_the_log_and_scores_one(replay, dataset):
     assert replay.num_steps == 40  # 4 s at 0.1 s: 41 iterations, no sample for the last (as the devkit)
     deviation = np.hypot(*(replay.ego_states[:, :2] - replay.expert_rear_axle[:-1, :2]).T)

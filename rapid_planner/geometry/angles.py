@@ -16,6 +16,6 @@ def wrap_angle(angle):
 
 
 def wrap_angle_atan2(angle: np.ndarray) -> np.ndarray:
-    """`angle` wrapped to (-π, π] as atan2(sin, cos) (numpy): exact near 0, where the modulo form keeps only the
+    """`angle` wrapped to [-π, π] as atan2(sin, cos) (numpy): exact near 0, where the modulo form keeps only the
     precision of π. The replay buffer's frame transforms use it."""
     return np.arctan2(np.sin(angle), np.cos(angle))

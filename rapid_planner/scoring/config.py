@@ -22,6 +22,8 @@ class ComfortBounds:
     max_abs_lon_jerk: float = 3.0  # [m/s³] |longitudinal jerk| (nuPlan 4.13)
     max_abs_yaw_rate: float = 0.95  # [rad/s] |yaw rate|
     accel_at_center: bool = True  # shift longitudinal acceleration from the rear axle to the box centre
+    accel_window: Optional[int] = None  # SG window of the lon / lat accelerations (None: all states)
+    jerk_window: Optional[int] = None  # SG window of the jerk derivative (None: all states)
     lon_jerk_window: Optional[int] = 15  # SG window of the longitudinal-jerk derivative (None: all states)
 
 
@@ -83,6 +85,13 @@ class ScorerConfig:
     def area_shrink(self) -> float:
         """[m] length and width reduction of the ego box for area, progress and direction checks."""
         return self.max_drivable_area_violation * math.sqrt(2.0)
+
+
+def nuplan_comfort() -> ComfortBounds:
+    """nuPlan's `ego_is_comfortable` metric: its bounds, the devkit state extractors' windows (8 for the
+    accelerations, 15 for the jerks) and accelerations at the box centre."""
+    return ComfortBounds(max_lon_accel=2.40, min_lon_accel=-4.05, max_abs_lon_jerk=4.13, accel_window=8,
+                         jerk_window=15, lon_jerk_window=15)
 
 
 def diffusion_es() -> ScorerConfig:

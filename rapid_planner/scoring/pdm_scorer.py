@@ -13,12 +13,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from functools import lru_cache
 from typing import Dict, Optional
 
-import numpy as np
 import torch
-from scipy.signal import savgol_filter
 
 from rapid_planner.data.scene import Scene
 from rapid_planner.dynamics.tracking import ego_state_from_scene, track_trajectories
@@ -27,7 +24,8 @@ from rapid_planner.dynamics.vehicle import EgoStateIndex as S
 from rapid_planner.geometry.boxes import (
     FRONT_LEFT, FRONT_RIGHT, box_corners, box_distance, boxes_overlap, segment_overlaps_box)
 from rapid_planner.geometry.polylines import distance_to_polyline, project_on_polyline
-from rapid_planner.scoring.config import ComfortBounds, ScorerConfig
+from rapid_planner.scoring.comfort import comfort_within_bounds
+from rapid_planner.scoring.config import ScorerConfig
 from rapid_planner.scoring.observation import Observation, build_observation
 
 AHEAD_ANGLE = math.radians(30.0)  # devkit `is_agent_ahead` tolerance
@@ -314,51 +312,3 @@ def _lane_following(xy: torch.Tensor, heading: torch.Tensor, obs: Observation, c
     position = torch.clamp(cap - dmin, 0.0, cap) / cap
     agreement = (1.0 + torch.cos(lane_heading - head[..., None])) / 2.0
     return ((position + agreement) / 2.0).mean(1).amax(-1)
-
-
-# --- comfort ------------------------------------------------------------------------------------------------------
-@lru_cache(maxsize=64)
-def _savgol_operator(n: int, window: int, poly: int, deriv: int, delta: float) -> torch.Tensor:
-    """The Savitzky–Golay filter (scipy, mode 'interp') as a linear map [n, n]: filtered = op @ signal."""
-    window = min(window, n)
-    return torch.as_tensor(savgol_filter(np.eye(n), window, poly, deriv=deriv, delta=delta, axis=0))
-
-
-def _sg(signal: torch.Tensor, window: int, poly: int, deriv: int = 0, delta: float = 1.0) -> torch.Tensor:
-    op = _savgol_operator(signal.shape[-1], window, poly, deriv, float(delta)).to(signal.device)
-    return torch.round(signal @ op.T, decimals=8)
-
-
-def comfort_within_bounds(states: torch.Tensor, bounds: ComfortBounds, dt: float,
-                          vehicle: VehicleParameters = VehicleParameters()) -> torch.Tensor:
-    """The six nuPlan comfort checks [K, 6] (lon accel, lat accel, |jerk|, lon jerk, yaw accel, yaw rate) over the
-    simulated states, with PDM's Savitzky–Golay windows (accelerations optionally shifted to the box centre)."""
-    n = states.shape[1]
-    if n < 4:
-        raise ValueError(f"comfort needs at least 4 states, got {n}")
-    ax, ay = states[..., S.ACCELERATION_X], states[..., S.ACCELERATION_Y]
-    if bounds.accel_at_center:  # devkit get_acceleration_shifted with displacement (r, 0)
-        r = vehicle.rear_axle_to_center
-        ax = ax + r * states[..., S.ANGULAR_VELOCITY] ** 2 + r * states[..., S.ANGULAR_ACCELERATION]
-    lon_acc = _sg(ax, n, 2)
-    lat_acc = _sg(ay, n, 2)
-    magnitude = _sg(torch.hypot(states[..., S.ACCELERATION_X], states[..., S.ACCELERATION_Y]), 8, 2)
-    jerk = _sg(magnitude, n, 2, 1, dt)
-    lon_jerk = _sg(_sg(ax, 8, 2), bounds.lon_jerk_window or n, 2, 1, dt)
-    yaw = states[..., S.HEADING]
-    unwrapped = yaw.clone()
-    unwrapped[:, 1:] = yaw[:, 1:] - 2 * math.pi * torch.cumsum(torch.round(torch.diff(yaw, dim=-1) / (2 * math.pi)), -1)
-    yaw_accel = _sg(unwrapped, 5, 3, 2, dt)
-    yaw_rate = _sg(unwrapped, 5, 2, 1, dt)
-
-    def within(x, lo, hi):
-        return ((x > lo) & (x < hi)).all(-1)
-
-    return torch.stack([
-        within(lon_acc, bounds.min_lon_accel, bounds.max_lon_accel),
-        within(lat_acc, -bounds.max_abs_lat_accel, bounds.max_abs_lat_accel),
-        within(jerk, -bounds.max_abs_mag_jerk, bounds.max_abs_mag_jerk),
-        within(lon_jerk, -bounds.max_abs_lon_jerk, bounds.max_abs_lon_jerk),
-        within(yaw_accel, -bounds.max_abs_yaw_accel, bounds.max_abs_yaw_accel),
-        within(yaw_rate, -bounds.max_abs_yaw_rate, bounds.max_abs_yaw_rate),
-    ], -1)

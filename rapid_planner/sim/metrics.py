@@ -41,7 +41,6 @@ from typing import Dict, List, Optional, Sequence, Set, Tuple
 import numpy as np
 import shapely
 import torch
-from scipy.signal import savgol_filter
 
 from rapid_planner.data.nuplan_map import (
     DRIVABLE_AREA_LAYERS, INTERSECTIONS, LANE_CONNECTOR_POLYGONS, LANES, ROADBLOCK_CONNECTORS,
@@ -49,6 +48,8 @@ from rapid_planner.data.nuplan_map import (
 from rapid_planner.dynamics.vehicle import EgoStateIndex as S
 from rapid_planner.dynamics.vehicle import VehicleParameters
 from rapid_planner.geometry.boxes import FRONT_LEFT, FRONT_RIGHT, box_corners, boxes_overlap, segment_overlaps_box
+from rapid_planner.scoring.comfort import COMFORT_CHECKS, comfort_within_bounds
+from rapid_planner.scoring.config import ComfortBounds, nuplan_comfort
 from rapid_planner.sim.agents import BICYCLE, VEHICLE, VRU_TYPES, ObjectFrame
 
 Key = Tuple[str, str]  # ("L", lane id) or ("C", lane-connector id)
@@ -77,13 +78,7 @@ class MetricsConfig:
     least_min_ttc: float = 0.95  # [s] TTC must stay above this
     ttc_stopped_speed: float = 5e-3  # [m/s] no TTC while the ego is this slow
     max_overspeed_value_threshold: float = 2.23  # [m/s] overspeed normaliser
-    max_abs_mag_jerk: float = 8.37  # [m/s³]
-    max_abs_lat_accel: float = 4.89  # [m/s²]
-    max_lon_accel: float = 2.40  # [m/s²]
-    min_lon_accel: float = -4.05  # [m/s²]
-    max_abs_yaw_accel: float = 1.93  # [rad/s²]
-    max_abs_lon_jerk: float = 4.13  # [m/s³]
-    max_abs_yaw_rate: float = 0.95  # [rad/s]
+    comfort: ComfortBounds = field(default_factory=nuplan_comfort)  # ego_is_comfortable bounds and SG windows
     ahead_angle_deg: float = 30.0  # is_agent_ahead tolerance
     behind_angle_deg: float = 150.0  # is_agent_behind tolerance
 
@@ -610,35 +605,8 @@ def comfort_bounds(ego_states: np.ndarray, timestamps: np.ndarray, cfg: MetricsC
     if n < 4:
         raise ValueError(f"comfort needs at least 4 ego states, got {n}")
     dt = float(np.mean(np.diff(timestamps))) * 1e-6
-    r = vehicle.rear_axle_to_center
-    omega, alpha = ego_states[:, S.ANGULAR_VELOCITY], ego_states[:, S.ANGULAR_ACCELERATION]
-    ax = ego_states[:, S.ACCELERATION_X] + r * omega ** 2 + r * alpha  # at the box centre
-    ay = ego_states[:, S.ACCELERATION_Y]
-    mag = np.hypot(ego_states[:, S.ACCELERATION_X], ego_states[:, S.ACCELERATION_Y])
-
-    def sg(y, window, poly=2, deriv=0, delta=1.0):
-        return savgol_filter(y, polyorder=poly, window_length=min(window, len(y)), deriv=deriv, delta=delta)
-
-    lon = np.round(sg(ax, 8), 8)
-    lat = np.round(sg(ay, 8), 8)
-    jerk = np.round(sg(np.round(sg(mag, 8), 8), 15, deriv=1, delta=dt), 8)
-    lon_jerk = np.round(sg(lon, 15, deriv=1, delta=dt), 8)
-    yaw = ego_states[:, S.HEADING]
-    unwrapped = yaw - 2 * np.pi * np.concatenate([[0.0], np.cumsum(np.round(np.diff(yaw) / (2 * np.pi)))])
-    yaw_rate = np.round(sg(unwrapped, 5, 2, 1, dt), 8)
-    yaw_acc = np.round(sg(unwrapped, 5, 3, 2, dt), 8)
-
-    def within(x, lo, hi):
-        return bool(np.all((x > lo) & (x < hi)))
-
-    return {
-        "jerk": within(jerk, -cfg.max_abs_mag_jerk, cfg.max_abs_mag_jerk),
-        "lat_acceleration": within(lat, -cfg.max_abs_lat_accel, cfg.max_abs_lat_accel),
-        "lon_acceleration": within(lon, cfg.min_lon_accel, cfg.max_lon_accel),
-        "lon_jerk": within(lon_jerk, -cfg.max_abs_lon_jerk, cfg.max_abs_lon_jerk),
-        "yaw_acceleration": within(yaw_acc, -cfg.max_abs_yaw_accel, cfg.max_abs_yaw_accel),
-        "yaw_rate": within(yaw_rate, -cfg.max_abs_yaw_rate, cfg.max_abs_yaw_rate),
-    }
+    checks = comfort_within_bounds(torch.as_tensor(ego_states, dtype=torch.float64)[None], cfg.comfort, dt, vehicle)
+    return {name: bool(ok) for name, ok in sorted(zip(COMFORT_CHECKS, checks[0].tolist()))}
 
 
 def compute_metrics(ego_states: np.ndarray, timestamps_us: np.ndarray, observations: Sequence[ObjectFrame],
