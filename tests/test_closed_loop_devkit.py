@@ -24,7 +24,7 @@ from rapid_planner.benchmarks.simulate import (  # noqa: E402
 from rapid_planner.data.scenarios import DEVKIT_MAPPED_TYPES, ScenarioFilter  # noqa: E402
 from rapid_planner.data.scene_builder import NuPlanDataset  # noqa: E402
 from rapid_planner.sim.metrics import scenario_metrics  # noqa: E402
-from rapid_planner.sim.planner import build_planner  # noqa: E402
+from rapid_planner.sim.planners import build_planner  # noqa: E402
 from rapid_planner.sim.runner import SimulationConfig, run_scenario  # noqa: E402
 
 SYNTHETIC_SCENARIOS = 8  # scenarios of the synthetic comparison

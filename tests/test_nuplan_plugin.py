@@ -454,7 +454,7 @@ def test_harness_and_devkit_planners_give_the_same_plan(roots, small_teacher, ra
 
     from rapid_planner.data.scene_builder import NuPlanDataset
     from rapid_planner.nuplan import planners as devkit_planners
-    from rapid_planner.sim import planner as harness_planners
+    from rapid_planner.sim import learned_planner as harness_planners
 
     data, maps = roots
     (scenario,) = _devkit_scenarios(data, maps, SCENARIO_TOKENS[:1])

@@ -15,7 +15,7 @@ from rapid_planner.models.critic import Critic, CriticConfig, save_critic
 from rapid_planner.models.student import ConsistencyStudent, save_student
 from rapid_planner.policy import model_cache
 from rapid_planner.policy.policy_step import PolicyStep, TeacherStep, load_rapid_step
-from rapid_planner.sim.planner import RAPiDPlanner, TeacherPlanner
+from rapid_planner.sim.learned_planner import RAPiDPlanner, TeacherPlanner
 from rapid_planner.sim.runner import SimulationConfig, run_scenario
 from student_helpers import perturbed_teacher
 

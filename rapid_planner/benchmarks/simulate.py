@@ -134,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
 
     from rapid_planner.data.scene_builder import NuPlanDataset
     from rapid_planner.sim.metrics import scenario_metrics
-    from rapid_planner.sim.planner import build_planner
+    from rapid_planner.sim.planners import build_planner
     from rapid_planner.sim.runner import SimulationConfig, run_scenario
 
     torch.set_num_threads(1)

@@ -1,1 +1,2 @@
-"""Leaf package: boxes, polygon tests, ego / global frames, angle wrap — the one place for each."""
+"""Planar geometry (a leaf package): angle wrap, ego / global frames, oriented boxes and their overlap tests,
+polylines, point-in-polygon."""

@@ -70,7 +70,7 @@ class PlannerSpec:
     options: Dict[str, object] = field(default_factory=dict)  # seed (learned planners); RAPiD's DeployConfig fields
 
     def __call__(self):
-        from rapid_planner.sim.planner import build_planner
+        from rapid_planner.sim.planners import build_planner
 
         return build_planner(self.kind, self.checkpoint, self.checkpoints, self.device, self.options)
 

@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import random
 import time
 import warnings
@@ -48,7 +47,9 @@ import torch
 from torch import Tensor
 
 from rapid_planner.atomic_io import atomic_torch_save, atomic_write_text
-from rapid_planner.sim.planner import TeacherPlanner
+from rapid_planner.geometry.angles import wrap_angle_atan2
+from rapid_planner.geometry.frames import ego_to_global, global_to_ego
+from rapid_planner.sim.learned_planner import TeacherPlanner
 
 SHARD_FORMAT = "rapid-replay-shard"
 BUFFER_FORMAT = "rapid-replay-buffer"
@@ -112,26 +113,6 @@ class BufferConfig:
             d.pop(k)
         d["sources"] = list(self.sources)
         return d
-
-
-# ---------------------------------------------------------------------------------------------------- geometry
-def to_ego_frame(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
-    """Global poses [T, 3] (x, y, heading) -> the frame of `origin` [3] (x forward)."""
-    c, s = math.cos(origin[2]), math.sin(origin[2])
-    d = poses[:, :2] - origin[:2]
-    x = c * d[:, 0] + s * d[:, 1]
-    y = -s * d[:, 0] + c * d[:, 1]
-    h = np.arctan2(np.sin(poses[:, 2] - origin[2]), np.cos(poses[:, 2] - origin[2]))
-    return np.stack([x, y, h], -1)
-
-
-def to_global_frame(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
-    """Ego-frame poses [..., T, 3] -> global (inverse of `to_ego_frame`)."""
-    c, s = math.cos(origin[2]), math.sin(origin[2])
-    x = origin[0] + c * poses[..., 0] - s * poses[..., 1]
-    y = origin[1] + s * poses[..., 0] + c * poses[..., 1]
-    h = np.arctan2(np.sin(poses[..., 2] + origin[2]), np.cos(poses[..., 2] + origin[2]))
-    return np.stack([x, y, h], -1)
 
 
 def normalize_plan(plan_ego: np.ndarray, state_normalizer) -> np.ndarray:
@@ -212,7 +193,7 @@ class _ShardBuilder:
             scene = scenes[k]
             origin = np.asarray(scene.ego.rear_axle[-1], dtype=np.float64)
             plan = plans_global[k]
-            plan_ego = to_ego_frame(plan, origin)
+            plan_ego = global_to_ego(plan, origin, wrap_angle_atan2)
             ref = None if references is None else references.get(int(scene.iteration))
             r, subs = self.reward(scene, plan, ref)
             last = k + 1 >= n
@@ -613,5 +594,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 __all__ = ["BufferConfig", "ReplayBuffer", "ReplayBufferError", "build_buffer", "load_buffer", "read_shard",
-           "check_shard", "summarize_buffer", "plot_reward_histogram", "to_ego_frame", "to_global_frame",
-           "normalize_plan", "SOURCES", "SUBSCORES", "register"]
+           "check_shard", "summarize_buffer", "plot_reward_histogram", "normalize_plan", "SOURCES", "SUBSCORES",
+           "register"]
