@@ -18,8 +18,9 @@ from typing import Any, Callable, Dict, Mapping, Optional, Union
 import torch
 from torch import Tensor
 
-from rapid_planner.checkpoint import LoadedTeacher, PathLike, load_teacher, save_teacher
+from rapid_planner.checkpoint import PathLike
 from rapid_planner.features.normalization import ObservationNormalizer, StateNormalizer
+from rapid_planner.models.diffusion_planner.checkpoint_io import LoadedTeacher, load_teacher, save_teacher
 from rapid_planner.models.diffusion_planner.config import STATE_DIM, DiffusionPlannerConfig
 from rapid_planner.models.diffusion_planner.model import DiffusionPlanner
 

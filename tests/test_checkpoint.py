@@ -11,9 +11,9 @@ import pytest
 import torch
 
 from conftest import DP_FIXTURES, require_path
-from rapid_planner.checkpoint import (FORMAT_VERSION, CheckpointError, load_checkpoint, load_teacher, read_args_json,
-                                      save_checkpoint)
+from rapid_planner.checkpoint import FORMAT_VERSION, CheckpointError, load_checkpoint, save_checkpoint
 from rapid_planner.features.normalization import ObservationNormalizer, StateNormalizer
+from rapid_planner.models.diffusion_planner.checkpoint_io import load_teacher, read_args_json
 from rapid_planner.models.diffusion_planner.config import DiffusionPlannerConfig
 from rapid_planner.models.diffusion_planner.model import DiffusionPlanner
 from rapid_planner.teacher import Teacher
@@ -220,7 +220,7 @@ def test_generic_container_holds_other_kinds(tmp_path):
 def test_newer_format_version_is_refused(tmp_path):
     model = DiffusionPlanner(DiffusionPlannerConfig.tiny())
     path = save_checkpoint(tmp_path / "t.pt", model, model.config,
-                           (ObservationNormalizer.default(), StateNormalizer.default(3)))
+                           (ObservationNormalizer.default(), StateNormalizer.default(3)), kind="diffusion_planner")
     payload = torch.load(path, weights_only=True)
     payload["format_version"] = FORMAT_VERSION + 1
     torch.save(payload, path)

@@ -83,13 +83,7 @@ class FeatureConfig:
         their defaults. The pedestrian cap and the radius are fixed in the official code.
         """
         if isinstance(cfg, (str, Path)):
-            path = Path(cfg)
-            try:
-                cfg = json.loads(path.read_text())
-            except (OSError, json.JSONDecodeError) as err:
-                raise ValueError(f"{path}: cannot read the model config ({err})") from err
-            if not isinstance(cfg, dict):
-                raise ValueError(f"{path}: the model config is not a JSON object")
+            cfg = read_model_config_file(cfg)
         get = cfg.get if isinstance(cfg, Mapping) else (lambda k, d=None: getattr(cfg, k, d))
         values = {}
         for f in fields(cls):
@@ -100,6 +94,18 @@ class FeatureConfig:
                 raise ValueError(f"model config field {f.name!r} must be a positive number, got {v!r}")
             values[f.name] = type(f.default)(v)
         return cls(**values)
+
+
+def read_model_config_file(path: Union[str, Path]) -> Dict[str, Any]:
+    """The JSON object of a model config file (an official `args.json`); `ValueError` naming the file otherwise."""
+    path = Path(path)
+    try:
+        cfg = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: cannot read the model config ({err})") from err
+    if not isinstance(cfg, dict):
+        raise ValueError(f"{path}: the model config is not a JSON object")
+    return cfg
 
 
 def empty_features(cfg: FeatureConfig = FeatureConfig()) -> Dict[str, np.ndarray]:

@@ -41,6 +41,9 @@ import torch
 import torch.nn as nn
 from torch import Tensor
 
+from rapid_planner.checkpoint import (CheckpointError, config_from_dict, load_checkpoint, load_state_dict_strict,
+                                      save_checkpoint)
+
 NEAREST_AGENTS = 4  # fused tokens of the agents nearest to the ego kept verbatim in the state summary
 NEAREST_LANES = 2  # fused tokens of the lanes nearest to the ego kept verbatim in the state summary
 TOKEN_TYPES = ("neighbor", "static", "lane")  # encoder token blocks, in the order of the fused sequence
@@ -169,11 +172,7 @@ class CriticConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "CriticConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        extra = sorted(set(d) - names)
-        if extra:
-            raise ValueError(f"CriticConfig.from_dict: unexpected keys {extra}")
-        return cls(**dict(d))
+        return config_from_dict(cls, d)
 
 
 def _mlp(in_dim: int, hidden: int, layers: int, out_dim: Optional[int], layer_norm: bool, dropout: float) -> nn.Sequential:
@@ -298,24 +297,13 @@ class Critic(nn.Module):
 # ---------------------------------------------------------------------------------------------------- checkpoint
 def save_critic(path: Union[str, Path], critic: Critic, metadata: Optional[Mapping[str, Any]] = None) -> Path:
     """Write the critic with `save_checkpoint(kind="critic")` (weights under "critic", `CriticConfig` as config)."""
-    from rapid_planner.checkpoint import save_checkpoint
-
     return save_checkpoint(path, {"critic": critic}, critic.config, None, metadata, kind=CRITIC_KIND)
 
 
 def load_critic(path: Union[str, Path], device: Union[str, torch.device] = "cpu") -> Critic:
     """Load a critic checkpoint strictly (kind, config, every weight), in eval mode on `device`."""
-    from rapid_planner.checkpoint import CheckpointError, load_checkpoint, load_state_dict_strict
-
-    ckpt = load_checkpoint(path)
-    if ckpt.kind != CRITIC_KIND:
-        raise CheckpointError(f"{path}: holds a '{ckpt.kind}' network, not a critic ('{CRITIC_KIND}')")
-    if "critic" not in ckpt.state_dicts:
-        raise CheckpointError(f"{path}: no 'critic' state dict (has {sorted(ckpt.state_dicts)})")
-    try:
-        config = CriticConfig.from_dict(ckpt.config)
-    except (TypeError, ValueError) as e:
-        raise CheckpointError(f"{path}: bad critic config: {e}") from None
+    ckpt = load_checkpoint(path, kind=CRITIC_KIND, state_dicts=("critic",), what="a critic")
+    config = ckpt.config_as(CriticConfig, str(path), "critic")
     if config.state_layout_version != STATE_LAYOUT_VERSION:
         raise CheckpointError(f"{path}: the critic reads state layout v{config.state_layout_version}, this "
                               f"rapid-planner builds v{STATE_LAYOUT_VERSION}")

@@ -40,6 +40,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
+from rapid_planner.checkpoint import (CheckpointError, config_from_dict, load_checkpoint, load_state_dict_strict,
+                                      save_checkpoint)
 from rapid_planner.diffusion.schedule import DEFAULT_SCHEDULE, VPSchedule, append_dims
 from rapid_planner.models.diffusion_planner.config import (DIT_PREPROJ_HIDDEN, MLP_RATIO, STATE_DIM,
                                                            DiffusionPlannerConfig)
@@ -114,11 +116,7 @@ class StudentConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "StudentConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        extra = sorted(set(d) - names)
-        if extra:
-            raise ValueError(f"StudentConfig: unexpected keys {extra}")
-        return cls(**dict(d))
+        return config_from_dict(cls, d)
 
 
 # ---------------------------------------------------------------------------------------------- conditioning
@@ -170,8 +168,6 @@ class StudentNet(nn.Module):
     # -------------------------------------------------------------- weights from the teacher
     def load_teacher_dit(self, dit: nn.Module, source: str = "teacher DiT") -> None:
         """Copy the teacher DiT's weights (every key but the route encoder; the ego row of the agent embedding)."""
-        from rapid_planner.checkpoint import load_state_dict_strict
-
         sd = {k: v for k, v in dit.state_dict().items() if not k.startswith("route_encoder.")}
         sd["ego_embedding"] = sd.pop("agent_embedding.weight")[0]
         load_state_dict_strict(self, {k: v.detach().clone() for k, v in sd.items()}, source)
@@ -331,26 +327,18 @@ class ConsistencyStudent(nn.Module):
 def save_student(path, student: ConsistencyStudent, metadata: Optional[Mapping[str, Any]] = None,
                  normalizers: Any = None):
     """Write the student with `save_checkpoint(kind="student")` (weights + `StudentConfig` + metadata)."""
-    from rapid_planner.checkpoint import save_checkpoint
-
     return save_checkpoint(path, {"student": student}, student.config.to_dict(), normalizers, metadata,
                            kind=STUDENT_KIND)
 
 
 def load_student(path, device: Union[str, torch.device] = "cpu") -> ConsistencyStudent:
     """Read a student checkpoint strictly (wrong kind, keys, shapes or non-finite weights raise `CheckpointError`)."""
-    from rapid_planner.checkpoint import CheckpointError, load_checkpoint, load_state_dict_strict
-
-    ckpt = load_checkpoint(path)
-    if ckpt.kind != STUDENT_KIND:
-        raise CheckpointError(f"{path}: holds a '{ckpt.kind}' network, not a consistency student ('{STUDENT_KIND}')")
-    if "student" not in ckpt.state_dicts:
-        raise CheckpointError(f"{path}: no 'student' state dict (has {sorted(ckpt.state_dicts)})")
+    ckpt = load_checkpoint(path, kind=STUDENT_KIND, state_dicts=("student",), what="a consistency student")
+    config = ckpt.config_as(StudentConfig, str(path), "student")
     try:
-        config = StudentConfig.from_dict(ckpt.config)
         config.model_config
     except (TypeError, ValueError) as e:
-        raise CheckpointError(f"{path}: invalid student config: {e}") from None
+        raise CheckpointError(f"{path}: bad student config: {e}") from None
     student = ConsistencyStudent(config)
     load_state_dict_strict(student, ckpt.state_dicts["student"], str(path))
     student.metadata = dict(ckpt.metadata)

@@ -49,14 +49,17 @@ import torch
 from torch.utils.data import Dataset
 
 from rapid_planner.atomic_io import atomic_write
+from rapid_planner.checkpoint import load_checkpoint
 from rapid_planner.data.scene import AgentType, Scene
 from rapid_planner.features.diffusion_planner_features import (
     FEATURE_KEYS,
     FeatureConfig,
     build_features,
+    read_model_config_file,
     select_agents,
 )
 from rapid_planner.features.geometry import points_to_ego_frame
+from rapid_planner.models.diffusion_planner.checkpoint_io import config_from_args
 from rapid_planner.models.diffusion_planner.config import PRESETS, STATE_DIM, DiffusionPlannerConfig
 from rapid_planner.sim.vehicle import pacifica
 
@@ -115,17 +118,7 @@ def resolve_model_config(spec: Union[str, PathLike, DiffusionPlannerConfig, Mapp
         raise ValueError(f"model config {name!r} is neither a preset ({', '.join(PRESETS)}) nor an args.json file "
                          f"or a checkpoint folder with one")
     if path.suffix == ".json":
-        from rapid_planner.checkpoint import config_from_args
-
-        try:
-            args = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise ValueError(f"{path}: cannot read the model config ({e})") from None
-        if not isinstance(args, dict):
-            raise ValueError(f"{path}: the model config is not a JSON object")
-        return config_from_args(args, str(path))
-    from rapid_planner.checkpoint import load_checkpoint
-
+        return config_from_args(read_model_config_file(path), str(path))
     return DiffusionPlannerConfig.from_dict(load_checkpoint(path).config)
 
 

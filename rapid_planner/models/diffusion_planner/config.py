@@ -1,7 +1,7 @@
 """Configuration of the DiffusionPlanner teacher network (the model fields of the official `args.json`).
 
 The field names are exactly the official `args.json` keys, so a checkpoint's file maps onto this dataclass key by key
-(`rapid_planner.checkpoint.read_args_json`). Sizes that the official code fixes regardless of the file (mixer widths,
+(`checkpoint_io.read_args_json`). Sizes that the official code fixes regardless of the file (mixer widths,
 DiT input-projection width, time-embedding frequencies, MLP ratio) are module constants, not fields.
 """
 from __future__ import annotations
@@ -9,6 +9,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from typing import Any, Dict
+
+from rapid_planner.checkpoint import config_from_dict
 
 # Fixed in the official code regardless of args.json.
 AGENT_TOKENS_MLP_DIM = 64  # neighbour / lane mixer: tokens after the across-time (across-points) projection
@@ -87,12 +89,7 @@ class DiffusionPlannerConfig:
     @classmethod
     def from_dict(cls, d: Dict[str, Any]) -> "DiffusionPlannerConfig":
         """Build from a dict holding exactly the fields (extra or missing keys are an error)."""
-        names = set(cls.field_names())
-        extra = sorted(set(d) - names)
-        missing = sorted(names - set(d))
-        if extra or missing:
-            raise ValueError(f"DiffusionPlannerConfig.from_dict: missing {missing}, unexpected {extra}")
-        return cls(**d)
+        return config_from_dict(cls, d, require_all=True)
 
     # ------------------------------------------------------------------ presets
     @classmethod
