@@ -11,6 +11,8 @@ import tempfile
 from pathlib import Path
 from typing import Any, BinaryIO, Callable, Union
 
+import torch
+
 PathLike = Union[str, "os.PathLike[str]"]
 
 
@@ -34,8 +36,6 @@ def atomic_write(path: PathLike, write: Callable[[BinaryIO], None]) -> Path:
 
 def atomic_torch_save(obj: Any, path: PathLike) -> Path:
     """`torch.save(obj, path)`, atomically."""
-    import torch
-
     return atomic_write(path, lambda f: torch.save(obj, f))
 
 

@@ -16,16 +16,19 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 import traceback
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
+from functools import partial
+from multiprocessing import get_start_method
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
+from tqdm import tqdm
 
+from rapid_planner.atomic_io import atomic_write_json
+from rapid_planner.sharded_job import pending, remove_partial_writes, run_shards
 from rapid_planner.sim.metrics import MULTIPLIER_METRICS, WEIGHTED_METRICS
 from rapid_planner.sim.runner import SimulationConfig
 
@@ -85,12 +88,6 @@ def _dataset(spec: DatasetSpec):
     return _DATASETS[key]
 
 
-def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_suffix(f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1, default=float))
-    os.replace(tmp, path)
-
-
 def simulate_one(dataset_spec: DatasetSpec, token: str, planner_factory: Callable, config: SimulationConfig,
                  out_dir: str) -> dict:
     """Simulate and score one scenario; write and return its record (status 'ok' or 'failed')."""
@@ -122,21 +119,16 @@ def simulate_one(dataset_spec: DatasetSpec, token: str, planner_factory: Callabl
     except Exception as error:  # one failing scenario is recorded and does not stop the run
         record.update(status="failed", error=f"{type(error).__name__}: {error}", traceback=traceback.format_exc(),
                       simulation_s=time.perf_counter() - start)
-    _write_json(Path(out_dir) / "scenarios" / f"{token}.json", record)
+    atomic_write_json(Path(out_dir) / "scenarios" / f"{token}.json", record, default=float)
     return record
 
 
-def _finished(out_dir: Path, retry_failed: bool) -> Dict[str, dict]:
-    done = {}
-    for path in sorted((out_dir / "scenarios").glob("*.json")):
-        try:
-            record = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError):
-            continue  # a torn file: the scenario runs again
-        if retry_failed and record.get("status") != "ok":
-            continue
-        done[record.get("token", path.stem)] = record
-    return done
+def _read_record(path: Path) -> Optional[dict]:
+    """A scenario's record, or None for a torn or unreadable file (the scenario runs again)."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
 
 
 def simulate_scenarios(dataset_spec: DatasetSpec, tokens: Sequence[str], planner_factory: Callable,
@@ -148,42 +140,50 @@ def simulate_scenarios(dataset_spec: DatasetSpec, tokens: Sequence[str], planner
     :param workers: worker processes (1: in this process).
     :param backend: "processes" (concurrent.futures) or "ray".
     """
-    from tqdm import tqdm
-
     out = Path(out_dir)
-    (out / "scenarios").mkdir(parents=True, exist_ok=True)
-    done = _finished(out, retry_failed)
-    todo = [t for t in tokens if t not in done]
-    bar = tqdm(total=len(tokens), initial=len(tokens) - len(todo), desc="simulate", unit="scenario",
-               disable=not progress)
-    records = dict(done)
-    if todo and workers <= 1:
-        for token in todo:
-            records[token] = simulate_one(dataset_spec, token, planner_factory, config, str(out))
-            bar.update(1)
-    elif todo and backend == "ray":
-        try:
-            import ray
-        except ImportError as error:
-            raise RuntimeError("--backend ray needs ray (pip install ray)") from error
-        if not ray.is_initialized():
-            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
-        remote = ray.remote(num_cpus=1)(simulate_one)
-        pending = [remote.remote(dataset_spec, t, planner_factory, config, str(out)) for t in todo]
-        while pending:
-            ready, pending = ray.wait(pending, num_returns=1)
-            record = ray.get(ready[0])
-            records[record["token"]] = record
-            bar.update(1)
-    elif todo:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = [pool.submit(simulate_one, dataset_spec, t, planner_factory, config, str(out)) for t in todo]
-            for future in as_completed(futures):
-                record = future.result()
-                records[record["token"]] = record
-                bar.update(1)
-    bar.close()
+    scenario_dir = out / "scenarios"
+    scenario_dir.mkdir(parents=True, exist_ok=True)
+    remove_partial_writes(scenario_dir)
+    records: Dict[str, dict] = {}
+
+    def finished(path: Path) -> bool:
+        record = _read_record(path)
+        if record is None or (retry_failed and record.get("status") != "ok"):
+            return False
+        records[record.get("token", path.stem)] = record
+        return True
+
+    todo = pending(list(tokens), lambda token: scenario_dir / f"{token}.json", finished)
+    if todo and workers > 1 and backend == "ray":
+        records.update((r["token"], r) for r in _simulate_with_ray(dataset_spec, todo, planner_factory, config, out,
+                                                                   workers, len(tokens), progress))
+    else:
+        run_one = partial(simulate_one, dataset_spec, planner_factory=planner_factory, config=config,
+                          out_dir=str(out))
+        results = run_shards(run_one, todo, workers, start_method=get_start_method(), progress=progress,
+                             desc="simulate", unit="scenario", total=len(tokens), initial=len(tokens) - len(todo))
+        records.update((r["token"], r) for r in results)
     return [records[t] for t in tokens if t in records]
+
+
+def _simulate_with_ray(dataset_spec: DatasetSpec, todo: Sequence[str], planner_factory: Callable,
+                       config: SimulationConfig, out: Path, workers: int, total: int, progress: bool) -> List[dict]:
+    """`simulate_one` for every token of `todo` as ray tasks (ray is optional: imported here)."""
+    try:
+        import ray
+    except ImportError as error:
+        raise RuntimeError("--backend ray needs ray (pip install ray)") from error
+    if not ray.is_initialized():
+        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    remote = ray.remote(num_cpus=1)(simulate_one)
+    pending_refs = [remote.remote(dataset_spec, t, planner_factory, config, str(out)) for t in todo]
+    results = []
+    with tqdm(total=total, initial=total - len(todo), desc="simulate", unit="scenario", disable=not progress) as bar:
+        while pending_refs:
+            ready, pending_refs = ray.wait(pending_refs, num_returns=1)
+            results.append(ray.get(ready[0]))
+            bar.update(1)
+    return results
 
 
 def summarize(records: Sequence[dict]) -> Dict[str, float]:
@@ -278,7 +278,7 @@ def run(args: argparse.Namespace) -> int:
         if previous != run_info:
             raise SystemExit(f"{out} holds a run with other settings ({previous}); use another --out")
     else:
-        _write_json(info_path, run_info)
+        atomic_write_json(info_path, run_info, default=float)
     factory = PlannerSpec(args.planner, args.checkpoint, checkpoints, args.device, options)
     records = simulate_scenarios(spec, tokens, factory, config, out, args.workers, args.backend, args.retry_failed)
     title = f"{args.planner} planner, {'reactive IDM' if args.agents == 'idm' else 'non-reactive log'} agents"

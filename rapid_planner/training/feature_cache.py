@@ -38,9 +38,8 @@ import dataclasses
 import json
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
-from multiprocessing import get_all_start_methods, get_context
+from functools import partial
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
@@ -48,7 +47,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from rapid_planner.atomic_io import atomic_write
+from rapid_planner.atomic_io import atomic_torch_save, atomic_write_json
 from rapid_planner.checkpoint import load_checkpoint
 from rapid_planner.data.scene import AgentType, Scene
 from rapid_planner.features.diffusion_planner_features import (
@@ -61,6 +60,7 @@ from rapid_planner.features.diffusion_planner_features import (
 from rapid_planner.features.geometry import points_to_ego_frame
 from rapid_planner.models.diffusion_planner.checkpoint_io import config_from_args
 from rapid_planner.models.diffusion_planner.config import PRESETS, STATE_DIM, DiffusionPlannerConfig
+from rapid_planner.sharded_job import pending, remove_partial_writes, run_shards
 from rapid_planner.sim.vehicle import pacifica
 
 PathLike = Union[str, os.PathLike]
@@ -301,12 +301,12 @@ def plan_shards(dataset: Any, config: CacheConfig, model_config: DiffusionPlanne
 
 
 # ---------------------------------------------------------------------------------------------------- building
-def _write_json(path: Path, obj: Any) -> None:
-    atomic_write(path, lambda f: f.write(json.dumps(obj, indent=1, sort_keys=True).encode()))
-
-
 def _worker_init() -> None:
     torch.set_num_threads(1)
+
+
+def _build_shard_task(task: ShardTask, shard_dir: Path) -> Dict[str, Any]:
+    return build_shard(task, shard_dir / f"{task.name}.pt")
 
 
 def build_shard(task: ShardTask, out_path: PathLike) -> Dict[str, Any]:
@@ -332,7 +332,7 @@ def build_shard(task: ShardTask, out_path: PathLike) -> Dict[str, Any]:
             except ValueError as e:
                 raise CacheError(f"{task.log_path}: scenario {ref.token} iteration {i}: {e}") from e
     payload = {"format": SHARD_FORMAT, "format_version": CACHE_VERSION, "name": task.name, **stack_samples(samples)}
-    atomic_write(Path(out_path), lambda f: torch.save(payload, f))
+    atomic_torch_save(payload, out_path)
     db.close()
     return {"name": task.name, "steps": len(samples), "seconds": time.perf_counter() - start}
 
@@ -355,8 +355,6 @@ def build_cache(data_root: PathLike, maps_root: PathLike, split: Optional[str], 
     A rerun with the same configuration skips finished shards. A different configuration is an error unless `force`,
     which deletes the existing shards first.
     """
-    from tqdm import tqdm
-
     from rapid_planner.data.scene_builder import NuPlanDataset
 
     config = config or CacheConfig()
@@ -381,49 +379,25 @@ def build_cache(data_root: PathLike, maps_root: PathLike, split: Optional[str], 
                 stale.unlink()
     elif shard_dir.is_dir() and any(shard_dir.glob("*.pt")) and not force:
         raise CacheError(f"{shard_dir}: shards without a manifest (pass --force to rebuild)")
-    for tmp in shard_dir.glob(".*.tmp") if shard_dir.is_dir() else []:
-        tmp.unlink()  # left by an interrupted write
+    remove_partial_writes(shard_dir)
     manifest = {"format": CACHE_FORMAT, "format_version": CACHE_VERSION, "complete": False, "plan": plan,
                 "counts": counts, "data_root": str(data_root), "maps_root": str(maps_root),
                 "command": command or "", "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
-    _write_json(manifest_path, manifest)
+    atomic_write_json(manifest_path, manifest, sort_keys=True)
 
-    todo = [t for t in tasks if not (shard_dir / f"{t.name}.pt").is_file()]
+    todo = pending(tasks, lambda t: shard_dir / f"{t.name}.pt")
     done_steps = sum(t.num_steps for t in tasks) - sum(t.num_steps for t in todo)
-    bar = tqdm(total=counts["steps"], initial=done_steps, unit="step", desc="cache-features", disable=not progress,
-               dynamic_ncols=True)
-    build_s = 0.0
-    built = 0
     t_build = time.perf_counter()
-    try:
-        if config.workers <= 1:
-            for task in todo:
-                r = build_shard(task, shard_dir / f"{task.name}.pt")
-                build_s += r["seconds"]
-                built += r["steps"]
-                bar.update(r["steps"])
-        else:
-            # fork (as torch's DataLoader workers) where the platform has it: no re-import per worker
-            context = get_context("fork" if "fork" in get_all_start_methods() else "spawn")
-            with ProcessPoolExecutor(config.workers, mp_context=context, initializer=_worker_init) as pool:
-                futures = {pool.submit(build_shard, t, shard_dir / f"{t.name}.pt"): t for t in todo}
-                for fut in as_completed(futures):
-                    try:
-                        r = fut.result()
-                    except Exception as e:
-                        for other in futures:
-                            other.cancel()
-                        raise CacheError(f"shard {futures[fut].name} failed: {e}") from e
-                    build_s += r["seconds"]
-                    built += r["steps"]
-                    bar.update(r["steps"])
-    finally:
-        bar.close()
+    results = run_shards(partial(_build_shard_task, shard_dir=shard_dir), todo, config.workers,
+                         initializer=_worker_init, progress=progress, desc="cache-features", unit="step",
+                         total=counts["steps"], initial=done_steps, advance=lambda r: r["steps"],
+                         on_error=lambda t, e: CacheError(f"shard {t.name} failed: {e}"), dynamic_ncols=True)
+    built = sum(r["steps"] for r in results)
     wall = time.perf_counter() - t_build
     manifest.update(complete=True, seconds_total=time.perf_counter() - t0, seconds_building=wall,
                     steps_built_now=built, steps_per_s=(built / wall) if built and wall > 0 else None,
                     shards_skipped=len(tasks) - len(todo))
-    _write_json(manifest_path, manifest)
+    atomic_write_json(manifest_path, manifest, sort_keys=True)
     return manifest
 
 

@@ -47,7 +47,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from rapid_planner.atomic_io import atomic_torch_save, atomic_write_text
+from rapid_planner.atomic_io import atomic_torch_save, atomic_write_json
+from rapid_planner.sharded_job import pending, read_manifest, run_shards
 
 SHARD_FORMAT = "rapid-replay-shard"
 BUFFER_FORMAT = "rapid-replay-buffer"
@@ -405,44 +406,26 @@ def plan_shards(config: BufferConfig) -> List[List[str]]:
 
 def build_buffer(config: BufferConfig, progress: bool = True) -> Dict[str, Any]:
     """Build (or finish) the buffer in `config.out`; returns the summary (also written to summary.json)."""
-    from tqdm import tqdm
-
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     shards = plan_shards(config)
     manifest_path = out / "buffer.json"
     identity = config.identity()
-    if manifest_path.exists():
-        try:
-            old = json.loads(manifest_path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as e:
-            raise ReplayBufferError(f"{manifest_path}: not valid JSON ({e})") from None
-        if old.get("config") != identity or old.get("shards") != shards:
-            raise ReplayBufferError(f"{manifest_path}: the folder holds a buffer built with another configuration; "
-                                    f"use a new --out folder (or delete this one)")
+    old = read_manifest(manifest_path, ReplayBufferError)
+    if old is not None and (old.get("config") != identity or old.get("shards") != shards):
+        raise ReplayBufferError(f"{manifest_path}: the folder holds a buffer built with another configuration; "
+                                f"use a new --out folder (or delete this one)")
     t0 = time.perf_counter()
     builder = _ShardBuilder(config) if config.workers == 1 else None
     teacher_info = _teacher_info(config, builder)
     manifest = {"format": BUFFER_FORMAT, "format_version": FORMAT_VERSION, "config": identity, "shards": shards,
                 "sources": list(SOURCES), "subscores": list(SUBSCORES), **teacher_info}
-    atomic_write_text(manifest_path, json.dumps(manifest, indent=1))
-    todo = [(i, tokens, str(shard_path(out, i))) for i, tokens in enumerate(shards)
-            if not shard_path(out, i).exists()]
-    results = []
-    bar = tqdm(total=len(shards), initial=len(shards) - len(todo), desc="build-buffer", unit="shard",
-               disable=not progress)
-    if builder is not None:
-        for index, tokens, path in todo:
-            results.append(builder.build_shard(index, tokens, Path(path)))
-            bar.update(1)
-    elif todo:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(min(config.workers, len(todo)), _worker_init, (config,)) as pool:
-            for res in pool.imap_unordered(_worker_run, todo):
-                results.append(res)
-                bar.update(1)
-    bar.close()
+    atomic_write_json(manifest_path, manifest)
+    todo = pending([(i, tokens, str(shard_path(out, i))) for i, tokens in enumerate(shards)], lambda t: t[2])
+    run = _worker_run if builder is None else (lambda t: builder.build_shard(t[0], t[1], Path(t[2])))
+    results = run_shards(run, todo, config.workers, initializer=_worker_init, initargs=(config,),
+                         start_method="spawn", progress=progress, desc="build-buffer", total=len(shards),
+                         initial=len(shards) - len(todo))
     elapsed = time.perf_counter() - t0
     summary = summarize_buffer(out, built_now=sum(sum(r["counts"].values()) for r in results), seconds=elapsed)
     return summary
@@ -560,7 +543,7 @@ def summarize_buffer(folder: Union[str, Path], built_now: int = 0, seconds: floa
                "bytes_per_transition": total_bytes / max(len(buf), 1), "state_dim": int(buf.state.shape[1]),
                "state_dtype": str(buf.state.dtype).replace("torch.", ""), "built_now": built_now,
                "seconds": seconds, "transitions_per_s": built_now / seconds if seconds > 0 and built_now else None}
-    atomic_write_text(folder / "summary.json", json.dumps(summary, indent=1))
+    atomic_write_json(folder / "summary.json", summary)
     plot_reward_histogram(buf, folder / "rewards.png")
     return summary
 
