@@ -27,7 +27,6 @@ stage timers at the end (CUDA events; CPU perf_counter).
 """
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Any, Dict, List, Mapping, Optional, Tuple, Union
@@ -256,8 +255,3 @@ class RAPiDPolicy:
         c = self.config
         return (f"RAPiDPolicy(K={c.candidates}, nfe={c.nfe}, selection={c.selection!r}, device={self.device}, "
                 f"student={self.student.parameterization})")
-
-
-def deploy_config_fields() -> List[str]:
-    """Names of the `DeployConfig` fields (for command-line and planner-yaml overrides)."""
-    return [f.name for f in dataclasses.fields(DeployConfig)]

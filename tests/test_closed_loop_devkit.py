@@ -4,7 +4,7 @@ The devkit side is `Simulation` + `SimulationRunner` (what `run_simulation` runs
 or IDMPlanner, TracksObservation or IDMAgents, the default two-stage controller, scored by the devkit's metric
 classes with the `simulation_closed_loop_*_agents` settings. Whole scenarios (15 s) on two data sources:
 `official` (two tagged scenarios of the official_features logs, real nuPlan data) and `synthetic` (8 benchmark-type
-scenarios, 15 s apart, of a tiny generated synthetic dataset). Issue 5's bar on each: identical multiplier metrics on
+scenarios, 15 s apart, of a tiny generated synthetic dataset). The bar on each: identical multiplier metrics on
 >= 95 % of the scenarios and mean |ΔCLS| <= 0.03; where the multipliers agree, the ego paths are within 0.2 m
 (0.5 m with reactive agents) and the weighted metrics within 0.02. About a minute for `official`, several for
 `synthetic` (marked slow).
@@ -88,6 +88,6 @@ def test_harness_agrees_with_the_devkit(request, source, planner, agents):
                 assert ours[name] == pytest.approx(theirs[name], abs=0.02), (token, name, ours[name], theirs[name])
     print(f"{source} {planner}/{agents}: identical multipliers on {np.mean(same_multipliers):.0%} of {len(tokens)}, "
           f"mean |dCLS| {np.mean(cls_gaps):.4f}; (token, harness CLS, devkit CLS, max ego gap m, differing): {report}")
-    # Issue 5's bar: identical multiplier metrics on >= 95 % of the scenarios and mean |ΔCLS| <= 0.03.
+    # The bar: identical multiplier metrics on >= 95 % of the scenarios and mean |ΔCLS| <= 0.03.
     assert np.mean(same_multipliers) >= 0.95, report
     assert np.mean(cls_gaps) <= 0.03, report

@@ -1,4 +1,4 @@
-"""The VP schedule's identities and inverses, the time grids and the DDIM step (issue 2 item 3, issue 6)."""
+"""The VP schedule's identities and inverses, the time grids and the DDIM step."""
 from __future__ import annotations
 
 import pytest

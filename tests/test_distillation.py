@@ -207,8 +207,8 @@ def test_warm_start_reads_grid_nodes_and_regresses_onto_the_teacher_denoiser():
     start = gap()
     for _ in range(60):
         d.step(batch)
-    # measured 53 -> 33; the rest is mostly the skip path's copy of the noise at mid noise levels, which the network
-    # (one token per trajectory) cannot cancel (deploy.SKIP_NOISE)
+    # the gap shrinks but does not vanish: the rest is mostly the skip path's copy of the noise at mid noise levels,
+    # which the network (one token per trajectory) cannot cancel (deploy.SKIP_NOISE)
     assert gap() < 0.75 * start
 
 
@@ -368,8 +368,8 @@ def test_two_mode_distillation_approaches_the_teacher():
     assert near1 < 0.6 * near0, (near0, near1)
     assert 0.15 < plus < 0.85, plus  # both modes
     # the 1-step readout regresses towards the average of the modes, so the 2-step samples sit closer to a mode.
-    # Measured (seed 0, 400 steps): RMS to the nearest mode 0.097 (2 steps) vs 0.113 (1-step readout), with
-    # |m| ~ 0.3: the averaging is real but weak on this toy (the readout already lands near a mode).
+    # The averaging is real but weak on this toy (the readout already lands near a mode), hence only the order is
+    # asserted.
     assert near1 < near_readout, (near1, near_readout)
 
     # critic best-of-K picks the rewarded mode (+m); a random pick does not prefer it

@@ -265,7 +265,7 @@ def test_hydra_instantiates_both_planners(roots, small_teacher, monkeypatch):
     assert rapid._deploy == {"num_candidates": 32, "nfe": 1, "selection": "critic"}
     assert (rapid._teacher_checkpoint, rapid._student_checkpoint, rapid._critic_checkpoint) == ("t", "s", "c")
 
-    # Issue 5's single override: one bundle folder; an explicit path still wins over the bundle's file.
+    # The single override: one bundle folder; an explicit path still wins over the bundle's file.
     bundle = maps.parent / "bundle"
     bundle.mkdir(exist_ok=True)
     for name in ("teacher.pt", "student.pt", "critic.pt"):
@@ -473,7 +473,7 @@ def test_nuplan_run_simulation(roots, small_teacher, request, tmp_path, data, pl
     tokens = all_tokens if two else all_tokens[:1]
     if planner == "rapid":
         teacher, student, critic = request.getfixturevalue("rapid_checkpoints")
-        if data == "synthetic":  # issue 5's single override: the bundle folder
+        if data == "synthetic":  # the single override: the bundle folder
             overrides += ["planner=rapid", f"planner.rapid.checkpoint={Path(teacher).parent}"]
         else:
             overrides += ["planner=rapid", f"planner.rapid.teacher_checkpoint={teacher}",

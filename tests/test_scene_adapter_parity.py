@@ -179,7 +179,7 @@ def test_adapter_scene_equals_reader_scene(dataset, devkit_scenarios):
 
 
 def test_adapter_features_equal_reader_features(dataset, devkit_scenarios):
-    """Issue 4: the DiffusionPlanner tensors built through the devkit adapter equal the reader path's (≤ 1e-5),
+    """The DiffusionPlanner tensors built through the devkit adapter equal the reader path's (≤ 1e-5),
     on every scenario and iteration checked, and for both fixture model sizes."""
     from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features
     from rapid_planner.models.diffusion_planner.config import DiffusionPlannerConfig

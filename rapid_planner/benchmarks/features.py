@@ -12,15 +12,7 @@ import time
 
 import numpy as np
 
-from rapid_planner.data.scene import (
-    Agents,
-    EgoHistory,
-    MapContext,
-    MapLane,
-    Scene,
-    StaticObjects,
-    TrafficLight,
-)
+from rapid_planner.data.scene import Agents, EgoHistory, MapContext, MapLane, Scene, StaticObjects, TrafficLight
 
 HISTORY_FRAMES = 22  # nuPlan history buffer
 

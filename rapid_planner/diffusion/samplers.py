@@ -12,7 +12,7 @@
 """
 from __future__ import annotations
 
-from typing import Callable, Dict, Optional
+from typing import Callable, Dict, List, Optional
 
 import torch
 from torch import Tensor
@@ -37,6 +37,28 @@ def check_time_grid(ts: Tensor) -> None:
 
 def _model_time(t: Tensor, x: Tensor) -> Tensor:
     return t.to(x.dtype).expand(x.shape[0])
+
+
+def _ode_steps(denoiser: Denoiser, x: Tensor, ts: Tensor, step: Callable[[int, Tensor, Tensor], Tensor],
+               post_step: PostStep, callback: Callback, denoise_to_zero: bool) -> Tensor:
+    """The loop the ODE samplers share: for i < N, d_i = denoiser(x_i, t_i), x_{i+1} = step(i, x_i, d_i), then
+    `post_step` and `callback`; with `denoise_to_zero`, one more call at ts[N], whose x0 prediction is returned."""
+    n = ts.numel() - 1
+    t_model = ts.to(x.dtype)
+    for i in range(n):
+        d = denoiser(x, _model_time(t_model[i], x))
+        x = step(i, x, d)
+        if post_step is not None:
+            x = post_step(x)
+        if callback is not None:
+            callback({"i": i, "t": ts[i], "t_next": ts[i + 1], "x": x, "denoised": d})
+    if denoise_to_zero:
+        x = denoiser(x, _model_time(t_model[n], x))
+        if post_step is not None:
+            x = post_step(x)
+        if callback is not None:
+            callback({"i": n, "t": ts[n], "t_next": torch.zeros_like(ts[n]), "x": x, "denoised": x})
+    return x
 
 
 def sample_dpmpp_multistep(
@@ -74,27 +96,16 @@ def sample_dpmpp_multistep(
     w = torch.zeros_like(h)
     w[1:] = h[1:] / (2.0 * h[:-1])  # 1 / (2 r_i)
     w = w.to(x.dtype)
-    t_model = ts.to(x.dtype)
     first_order = [i == 0 or order == 1 or (lower_order_final and n < LOWER_ORDER_FINAL_BELOW and i == n - 1)
                    for i in range(n)]
+    d_prev: List[Tensor] = []  # d_{i-1}
 
-    d_prev: Optional[Tensor] = None
-    for i in range(n):
-        d = denoiser(x, _model_time(t_model[i], x))
-        d_eff = d if first_order[i] else d + w[i] * (d - d_prev)
-        x = c_x[i] * x + c_d[i] * d_eff
-        if post_step is not None:
-            x = post_step(x)
-        if callback is not None:
-            callback({"i": i, "t": ts[i], "t_next": ts[i + 1], "x": x, "denoised": d})
-        d_prev = d
-    if denoise_to_zero:
-        x = denoiser(x, _model_time(t_model[n], x))
-        if post_step is not None:
-            x = post_step(x)
-        if callback is not None:
-            callback({"i": n, "t": ts[n], "t_next": torch.zeros_like(ts[n]), "x": x, "denoised": x})
-    return x
+    def step(i: int, x: Tensor, d: Tensor) -> Tensor:
+        d_eff = d if first_order[i] else d + w[i] * (d - d_prev[0])
+        d_prev[:] = [d]
+        return c_x[i] * x + c_d[i] * d_eff
+
+    return _ode_steps(denoiser, x, ts, step, post_step, callback, denoise_to_zero)
 
 
 def sample_ddim(
@@ -109,25 +120,14 @@ def sample_ddim(
 ) -> Tensor:
     """DDIM, deterministic (Song et al. 2021, Eq. (12), η = 0): x_{i+1} = α_{i+1} d_i + σ_{i+1} (x_i - α_i d_i)/σ_i."""
     check_time_grid(ts)
-    n = ts.numel() - 1
     t64 = ts.to(torch.float64)
     alpha, sigma = schedule.alpha(t64).to(x.dtype), schedule.sigma(t64).to(x.dtype)
-    t_model = ts.to(x.dtype)
-    for i in range(n):
-        d = denoiser(x, _model_time(t_model[i], x))
+
+    def step(i: int, x: Tensor, d: Tensor) -> Tensor:
         eps = (x - alpha[i] * d) / sigma[i]
-        x = alpha[i + 1] * d + sigma[i + 1] * eps
-        if post_step is not None:
-            x = post_step(x)
-        if callback is not None:
-            callback({"i": i, "t": ts[i], "t_next": ts[i + 1], "x": x, "denoised": d})
-    if denoise_to_zero:
-        x = denoiser(x, _model_time(t_model[n], x))
-        if post_step is not None:
-            x = post_step(x)
-        if callback is not None:
-            callback({"i": n, "t": ts[n], "t_next": torch.zeros_like(ts[n]), "x": x, "denoised": x})
-    return x
+        return alpha[i + 1] * d + sigma[i + 1] * eps
+
+    return _ode_steps(denoiser, x, ts, step, post_step, callback, denoise_to_zero)
 
 
 def sample_consistency(

@@ -207,10 +207,7 @@ class RAPiDPlanner(_LearnedPlanner):
         self._deploy.update(num_candidates=int(num_candidates), nfe=int(nfe), selection=selection)
 
     def _load(self) -> None:
-        try:
-            from rapid_planner.deploy import RAPiDPolicy
-        except ImportError as err:  # pragma: no cover - only while the deploy module is missing
-            raise RuntimeError(f"RAPiDPlanner needs rapid_planner.deploy.RAPiDPolicy ({err})") from err
+        from rapid_planner.deploy import RAPiDPolicy
 
         paths = tuple(None if p is None else model_cache.path_key(p)
                       for p in (self._teacher_checkpoint, self._student_checkpoint, self._critic_checkpoint))

@@ -22,16 +22,8 @@ import numpy as np
 
 from rapid_planner.data.errors import NuPlanDataError
 from rapid_planner.data.route import correct_route
-from rapid_planner.data.scene import (
-    Agents,
-    EgoHistory,
-    MapContext,
-    MapLane,
-    Scene,
-    StaticObjects,
-    StaticObjectType,
-    TrafficLight,
-)
+from rapid_planner.data.scene import (Agents, EgoHistory, MapContext, MapLane, Scene, StaticObjects, StaticObjectType,
+                                       TrafficLight)
 
 # reader layer names (used by `route.correct_route`) → devkit SemanticMapLayer names
 _LAYER_NAMES = {"lane_groups_polygons": "ROADBLOCK", "lane_group_connectors": "ROADBLOCK_CONNECTOR"}
@@ -255,9 +247,3 @@ class SceneAdapter:
                      mission_goal=None if self.goal is None else self.goal.copy(),
                      map_name=str(getattr(self.map_api, "map_name", "")), iteration=int(current_input.iteration.index),
                      traffic_lights=lights, route_roadblock_ids_raw=list(self.route_raw))
-
-
-def scene_from_planner_input(current_input: Any, initialization: Any,
-                             config: Optional[SceneAdapterConfig] = None) -> Scene:
-    """One-shot conversion (a planner should keep a `SceneAdapter` to reuse its map caches)."""
-    return SceneAdapter(initialization, config).build(current_input)

@@ -521,7 +521,7 @@ class RAPiDPlanner(Planner):
             device = self.device or ("cuda" if torch.cuda.is_available() else "cpu")
             key = ("rapid", repr(sorted(self.paths.items())), device, repr(sorted(self.overrides.items())))
             if key not in _TEACHERS:
-                from rapid_planner.deploy import RAPiDPolicy  # written in parallel: imported only when asked
+                from rapid_planner.deploy import RAPiDPolicy
 
                 _TEACHERS[key] = RAPiDPolicy.from_checkpoints(device=device, **self.paths, **self.overrides)
             self._policy = _TEACHERS[key]

@@ -19,8 +19,8 @@ is f_θ ≈ c_out D_ψ ≈ ½ D_ψ at high noise. For the first `init_steps` ste
 
 and the EMA target copies the student (μ = 0), so that L_CD starts from a student that already is the teacher's
 denoiser on the grid (up to the noise its skip path copies, which no training removes: `deploy.SKIP_NOISE`).
-Measured, synthetic test split, 30 scenarios, NR, seed 0: CLS 0.606 with it vs 0.514 without at 3,000 steps, 0.339
-vs 0.457 at 1,000 steps; both within the scenario noise, so its benefit is not established.
+In closed loop its effect on the synthetic splits stays within the scenario noise (see results/), so `init_steps` is
+a choice, not an established gain.
 
 d is the per-dimension Huber loss (δ = 1) summed over the 80 x 4 trajectory dims (`distance`; "squared" and the iCT
 pseudo-Huber sqrt(||·||² + c²) - c are options). The teacher decodes the ego and its predicted neighbours jointly, so

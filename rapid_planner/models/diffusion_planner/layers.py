@@ -148,7 +148,7 @@ class MultiheadAttention(nn.Module):
             # keeps CPU float32 results within ~1 ulp-scale noise of the official model.
             scores = torch.matmul(q * (D // h) ** -0.5, k.transpose(-2, -1))
             if key_padding_mask is not None:
-                # adding 0 / -inf equals masked_fill(-inf) bit for bit, and a broadcast add is ~7x faster on CPU
+                # adding 0 / -inf equals masked_fill(-inf) bit for bit, and a broadcast add is cheaper on CPU
                 bias = scores.new_zeros(B, 1, 1, S).masked_fill_(key_padding_mask.view(B, 1, 1, S), float("-inf"))
                 scores = scores + bias
             weights = torch.softmax(scores, dim=-1)
