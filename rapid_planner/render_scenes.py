@@ -25,6 +25,8 @@ from typing import Any, Dict, Iterable, List, Optional, Sequence, Union
 import torch
 from torch import Tensor
 
+from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features, to_torch
+from rapid_planner.sim.simulate import _parse_checkpoints
 from rapid_planner.viz import save_scene_png
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -53,8 +55,6 @@ def plan_candidates(policy: Any, scene: Any, seed: int = 0, feature_config: Any 
     The candidates are turned into metres with the policy's own de-normalisation (`RAPiDPolicy.to_ego_plan`, the
     inverse of the teacher's state normaliser that produces `ego_plan`).
     """
-    from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features, to_torch
-
     cfg = feature_config if feature_config is not None else FeatureConfig.from_model_config(policy.teacher.config)
     raw = build_features(scene, cfg)
     inputs = to_torch({k: v[None] for k, v in raw.items()}, policy.device)
@@ -89,8 +89,6 @@ def render_scenes(dataset: Any, policy: Any, tokens_or_refs: Sequence[Any], out_
     Each scenario's `Scene` at `iteration` is planned once by `policy` (`plan_candidates`, generator seeded `seed`
     for every scenario) and written as `out_dir/<index:02d>_<scenario_type>.png`. Returns the paths in order.
     """
-    from rapid_planner.features.diffusion_planner_features import FeatureConfig
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     feature_config = FeatureConfig.from_model_config(policy.teacher.config)
@@ -121,8 +119,6 @@ def order_by_type(scenarios: Iterable[Any], scenario_types: Optional[Sequence[st
 # ------------------------------------------------------------------------------------------------------ CLI
 def checkpoint_paths(items: Optional[List[str]]) -> Dict[str, str]:
     """`--checkpoints name=path …` → {name: path}; teacher and student required, every path must exist."""
-    from rapid_planner.sim.simulate import _parse_checkpoints
-
     paths = _parse_checkpoints(items)
     unknown = sorted(set(paths) - set(CHECKPOINT_NAMES))
     if unknown:

@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from rapid_planner.checkpoint import PathLike
+from rapid_planner.diffusion.teacher_sampling import sample_teacher_x0
 from rapid_planner.features.normalization import ObservationNormalizer, StateNormalizer
 from rapid_planner.models.diffusion_planner.checkpoint_io import LoadedTeacher, load_teacher, save_teacher
 from rapid_planner.models.diffusion_planner.config import STATE_DIM, DiffusionPlannerConfig
@@ -126,8 +127,6 @@ class Teacher:
         Returns {"x0": normalised [B,P,F+1,4] (slot 0 = current states), "prediction": metres [B,P,F,4]
         (x, y, cos, sin), "encoded": the encoder outputs}. `noise` [B,P,F,4] unit Gaussian (drawn if None).
         """
-        from rapid_planner.diffusion.teacher_sampling import sample_teacher_x0
-
         if self.config.diffusion_model_type != "x_start":
             raise NotImplementedError(f"sampling supports diffusion_model_type 'x_start' only, this checkpoint is "
                                       f"'{self.config.diffusion_model_type}'")

@@ -14,6 +14,9 @@ import time
 from pathlib import Path
 from typing import List, Optional
 
+from rapid_planner.data.scenarios import DEVKIT_MAPPED_TYPES
+from rapid_planner.nuplan.scene_adapter import SceneAdapter
+
 DEFAULT_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "fixtures" / "official_features" / "data"
 
 
@@ -42,9 +45,6 @@ def _devkit(dataset, data_root: Path, maps_root: Path, tokens: List[str], max_it
     )
     from nuplan.planning.simulation.trajectory.interpolated_trajectory import InterpolatedTrajectory
     from nuplan.planning.utils.multithreading.worker_sequential import Sequential
-
-    from rapid_planner.data.scenarios import DEVKIT_MAPPED_TYPES
-    from rapid_planner.nuplan.scene_adapter import SceneAdapter
 
     mapping = ScenarioMapping({name: (15.0, -3.0) for name in DEVKIT_MAPPED_TYPES}, 0.5)
     builder = NuPlanScenarioBuilder(str(data_root), str(maps_root), str(data_root),

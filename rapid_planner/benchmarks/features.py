@@ -9,10 +9,12 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 
 from rapid_planner.data.scene import Agents, EgoHistory, MapContext, MapLane, Scene, StaticObjects, TrafficLight
+from rapid_planner.data.scene_builder import NuPlanDataset
 
 HISTORY_FRAMES = 22  # nuPlan history buffer
 
@@ -93,10 +95,6 @@ def busy_scene(seed: int = 0, origin=(664000.0, 3996000.0)) -> Scene:
 
 def fixture_scene(data_root: str) -> Scene:
     """The busiest scene (most agents, then most lanes) of the official_features cases, built by our reader."""
-    from pathlib import Path
-
-    from rapid_planner.data.scene_builder import NuPlanDataset
-
     root = Path(data_root)
     dataset = NuPlanDataset(root, root / "maps", "mini")
     best, best_key = None, (-1, -1)

@@ -25,8 +25,13 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import torch
 
+from rapid_planner.benchmarks.features import busy_scene
 from rapid_planner.benchmarks.teacher import synthetic_inputs
+from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features, to_torch
+from rapid_planner.models.critic import Critic, CriticConfig, load_critic
 from rapid_planner.models.diffusion_planner.config import PRESETS
+from rapid_planner.models.student import ConsistencyStudent, load_student
+from rapid_planner.teacher import Teacher
 
 NFE_SWEEP = (1, 2, 4, 8)
 K_SWEEP = (1, 4, 8, 16, 32, 64, 128)
@@ -73,8 +78,6 @@ def _medians(rows: List[Dict[str, float]]) -> Dict[str, float]:
 
 def feature_step(scene, feature_config, device: torch.device) -> float:
     """ms to build the raw features of one `Scene` and move them to the device."""
-    from rapid_planner.features.diffusion_planner_features import build_features, to_torch
-
     sync = _sync(device)
     t0 = time.perf_counter()
     raw = build_features(scene, feature_config)
@@ -86,9 +89,6 @@ def feature_step(scene, feature_config, device: torch.device) -> float:
 def side_by_side(teacher, policy, raw, repeats: int, warmup: int) -> Tuple[Dict[str, float], Dict[str, float]]:
     """Teacher and RAPiD steps interleaved (teacher, RAPiD, teacher, …) so that background load hits both alike;
     medians per stage of each, `step` = features + the model stages."""
-    from rapid_planner.benchmarks.features import busy_scene
-    from rapid_planner.features.diffusion_planner_features import FeatureConfig
-
     scene, fc = busy_scene(), FeatureConfig.from_model_config(teacher.config)
     noise = teacher.noise(1).to(teacher.device)
     t_rows, r_rows = [], []
@@ -114,10 +114,6 @@ def rapid_stages(policy, raw, repeats: int, warmup: int) -> Dict[str, float]:
 def build(config_name: str, device: str, teacher_path: Optional[str] = None, student_path: Optional[str] = None,
           critic_path: Optional[str] = None):
     """(teacher, student, critic) from checkpoints, or untrained on the preset (student from the teacher's DiT)."""
-    from rapid_planner.models.critic import Critic, CriticConfig, load_critic
-    from rapid_planner.models.student import ConsistencyStudent, load_student
-    from rapid_planner.teacher import Teacher
-
     if teacher_path:
         teacher = Teacher.from_checkpoint(teacher_path, device=device)
     else:

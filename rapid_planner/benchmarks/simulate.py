@@ -19,6 +19,9 @@ from typing import Dict, List
 
 import numpy as np
 
+from rapid_planner.data.scenarios import DEVKIT_MAPPED_TYPES
+from rapid_planner.sim.metrics import closed_loop_score
+
 IDM_AGENT_ARGS = dict(target_velocity=10, min_gap_to_lead_agent=1.0, headway_time=1.5, accel_max=1.0, decel_max=2.0,
                       open_loop_detections_types=["PEDESTRIAN", "BARRIER", "CZONE_SIGN", "TRAFFIC_CONE",
                                                   "GENERIC_OBJECT"], minimum_path_length=20, radius=100)
@@ -42,8 +45,6 @@ def devkit_scenarios(data_root, maps_root, log_files, tokens) -> Dict[str, objec
     from nuplan.planning.scenario_builder.nuplan_db.nuplan_scenario_utils import ScenarioMapping
     from nuplan.planning.scenario_builder.scenario_filter import ScenarioFilter
     from nuplan.planning.utils.multithreading.worker_sequential import Sequential
-
-    from rapid_planner.data.scenarios import DEVKIT_MAPPED_TYPES
 
     mapping = ScenarioMapping({name: (15.0, -3.0) for name in DEVKIT_MAPPED_TYPES}, 0.5)
     builder = NuPlanScenarioBuilder(str(data_root), str(maps_root), str(data_root), [str(p) for p in log_files],
@@ -93,8 +94,6 @@ def devkit_metrics(history, scenario) -> Dict[str, float]:
         ego_is_making_progress as mp, ego_jerk, ego_lane_change, ego_lat_acceleration, ego_lon_acceleration,
         ego_lon_jerk, ego_progress_along_expert_route as ep, ego_yaw_acceleration, ego_yaw_rate,
         no_ego_at_fault_collisions as nc, speed_limit_compliance as slc, time_to_collision_within_bound as ttc)
-
-    from rapid_planner.sim.metrics import closed_loop_score
 
     lane = ego_lane_change.EgoLaneChangeStatistics("ego_lane_change", "Planning", 0.3)
     jerk = ego_jerk.EgoJerkStatistics("ego_jerk", "Dynamics", max_abs_mag_jerk=8.37)

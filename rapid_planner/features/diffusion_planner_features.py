@@ -34,6 +34,7 @@ from typing import Any, Dict, List, Mapping, Sequence, Union
 
 import numpy as np
 import shapely
+import torch
 
 from rapid_planner.data.scene import AgentType, MapLane, Scene, TrafficLight
 from rapid_planner.features.geometry import (
@@ -145,8 +146,6 @@ def build_features_batch(scenes: Sequence[Scene], cfg: FeatureConfig = FeatureCo
 
 def to_torch(features: Mapping[str, np.ndarray], device: Any = "cpu") -> Dict[str, "Any"]:
     """numpy feature dict → torch tensors on `device` (bool stays bool, everything else float32)."""
-    import torch
-
     result = {}
     for k, v in features.items():
         arr = np.ascontiguousarray(v)

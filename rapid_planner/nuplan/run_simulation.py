@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import sys
+from importlib.resources import files
 from pathlib import Path
 from typing import List, Optional, Sequence
 
@@ -61,8 +62,6 @@ environment: NUPLAN_DATA_ROOT, NUPLAN_MAPS_ROOT (default $NUPLAN_DATA_ROOT/maps)
 def project_config_groups() -> str:
     """`group: name, name` of the yaml files shipped in `rapid_planner.config` (for the usage text)."""
     try:
-        from importlib.resources import files
-
         root = files("rapid_planner.config")
         parts = []
         for group in sorted((p for p in root.iterdir() if p.is_dir() and not p.name.startswith("_")),

@@ -19,6 +19,7 @@ from dataclasses import dataclass, replace
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+import shapely
 
 from rapid_planner.data.errors import NuPlanDataError
 from rapid_planner.data.route import correct_route
@@ -50,8 +51,6 @@ def _xy(points) -> np.ndarray:
 
 
 def _coords(geometry) -> np.ndarray:
-    import shapely
-
     if geometry.geom_type == "Polygon":
         geometry = geometry.exterior
     array = np.array(shapely.get_coordinates(geometry), dtype=np.float64)

@@ -18,11 +18,13 @@ from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence
 
 import numpy as np
+import shapely
 import torch
 
 from rapid_planner.data.scene import MapLane, Scene, TrafficLight
 from rapid_planner.scoring.config import ScorerConfig
-from rapid_planner.scoring.geometry import PolygonIndex, box_corners, box_distance, point_box_distance
+from rapid_planner.scoring.geometry import (PolygonIndex, box_corners, box_distance, boxes_overlap, point_box_distance,
+                                            project_on_polyline)
 from rapid_planner.sim.vehicle import VehicleParameters
 
 CONNECTOR_FALLBACK_SPEED_LIMIT = 100.0  # [m/s] Diffusion-ES' value for a connector with no speed limit around it
@@ -109,8 +111,6 @@ def _substring(polyline: np.ndarray, start: float, length: float, spacing: float
 
 def _starting_lane(lanes: Sequence[MapLane], polys: Sequence[np.ndarray], pose: np.ndarray) -> Optional[MapLane]:
     """On-route lane under the rear axle with the lowest heading error (else the closest one)."""
-    import shapely
-
     best, best_key = None, None
     point = shapely.Point(pose[0], pose[1])
     for lane, ring in zip(lanes, polys):
@@ -241,8 +241,6 @@ def build_observation(scene: Scene, config: ScorerConfig = ScorerConfig(), devic
     ego_heading_t = torch.tensor(ego_pose[2], **f64)
     ego_center_local = torch.as_tensor(ego_center - origin, **f64)
     ego_box = box_corners(ego_center_local, ego_heading_t, vehicle.length, vehicle.width)  # [4, 2]
-    from rapid_planner.scoring.geometry import boxes_overlap
-
     overlap0 = boxes_overlap(ego_box.expand(corners.shape[1], 4, 2), corners[0]) if corners.shape[1] else \
         torch.zeros(0, dtype=torch.bool, device=dev)
     collided = torch.zeros(len(object_ids), dtype=torch.bool, device=dev)
@@ -329,8 +327,6 @@ def _lead_agent(nearby, centers, corners, heading, length, width, poly_object, p
                 ego_box, vehicle, n_samples) -> Optional[int]:
     """Nearest agent (ratio-1.0 forecast at 0.2 s) whose box touches the ego-width corridor along the nearby
     centerline, with its centre ahead of the ego's projection."""
-    from rapid_planner.scoring.geometry import project_on_polyline
-
     sample = min(1, n_samples - 1)
     cand = torch.nonzero(poly_nominal & is_agent[poly_object] & ~collided[poly_object]).flatten()
     if len(cand) == 0:

@@ -19,7 +19,7 @@ import numpy as np
 
 from rapid_planner.data.route import correct_route
 from rapid_planner.data.scene import Agents, EgoHistory, Scene
-from rapid_planner.sim.agents import IDMAgentsConfig, ObjectFrame, build_agents
+from rapid_planner.sim.agents import IDMAgentsConfig, ObjectFrame, build_agents, log_frame
 from rapid_planner.sim.planner import Planner, PlannerInitialization, ScenarioLog
 from rapid_planner.sim.tracking import ego_state_from_scene, track_trajectories
 from rapid_planner.sim.vehicle import EgoStateIndex as S
@@ -115,8 +115,6 @@ class ClosedLoopSceneBuilder:
         self.past_ego = dict(rear_axle=list(ego.rear_axle[past]), velocity=list(ego.velocity[past]),
                              acceleration=list(ego.acceleration[past]), angular=[0.0] * len(past),
                              steering=[0.0] * len(past), timestamps=list(b.db.timestamps_us[past]))
-        from rapid_planner.sim.agents import log_frame
-
         self.past_frames: List[ObjectFrame] = [log_frame(b, f) for f in past]
 
     def scene(self, iteration: int, ego_states: List[np.ndarray], frames: List[ObjectFrame]) -> Scene:

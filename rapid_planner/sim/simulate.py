@@ -25,12 +25,16 @@ from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from rapid_planner.atomic_io import atomic_write_json
+from rapid_planner.data.scenarios import ScenarioFilter
+from rapid_planner.data.scene_builder import NuPlanDataset
 from rapid_planner.sharded_job import pending, remove_partial_writes, run_shards
-from rapid_planner.sim.metrics import MULTIPLIER_METRICS, WEIGHTED_METRICS
-from rapid_planner.sim.runner import SimulationConfig
+from rapid_planner.sim.metrics import MULTIPLIER_METRICS, WEIGHTED_METRICS, scenario_metrics
+from rapid_planner.sim.planner import build_planner
+from rapid_planner.sim.runner import SimulationConfig, run_scenario
 
 METRIC_COLUMNS = list(MULTIPLIER_METRICS) + list(WEIGHTED_METRICS) + ["score"]
 SHORT = {"no_ego_at_fault_collisions": "NC", "drivable_area_compliance": "DAC", "ego_is_making_progress": "MP",
@@ -51,9 +55,6 @@ class DatasetSpec:
     timestamp_threshold_s: Optional[float] = None  # min time between kept scenarios of one type (no overlap)
 
     def open(self):
-        from rapid_planner.data.scenarios import ScenarioFilter
-        from rapid_planner.data.scene_builder import NuPlanDataset
-
         flt = None
         if self.scenario_types or self.per_type or self.timestamp_threshold_s:
             flt = ScenarioFilter(scenario_types=list(self.scenario_types) if self.scenario_types else None,
@@ -73,8 +74,6 @@ class PlannerSpec:
     options: Dict[str, object] = field(default_factory=dict)  # seed (learned planners); RAPiD's DeployConfig fields
 
     def __call__(self):
-        from rapid_planner.sim.planner import build_planner
-
         return build_planner(self.kind, self.checkpoint, self.checkpoints, self.device, self.options)
 
 
@@ -91,11 +90,6 @@ def _dataset(spec: DatasetSpec):
 def simulate_one(dataset_spec: DatasetSpec, token: str, planner_factory: Callable, config: SimulationConfig,
                  out_dir: str) -> dict:
     """Simulate and score one scenario; write and return its record (status 'ok' or 'failed')."""
-    import torch
-
-    from rapid_planner.sim.metrics import scenario_metrics
-    from rapid_planner.sim.runner import run_scenario
-
     torch.set_num_threads(1)
     record: dict = {"token": token}
     start = time.perf_counter()

@@ -49,7 +49,11 @@ from torch.utils.data import Dataset
 
 from rapid_planner.atomic_io import atomic_torch_save, atomic_write_json
 from rapid_planner.checkpoint import load_checkpoint
+from rapid_planner.data.nuplan_db import NuPlanLogDB
+from rapid_planner.data.nuplan_map import load_map
+from rapid_planner.data.scenarios import DATABASE_ROW_INTERVAL_S, sample_indices_with_time_horizon, scenario_rows
 from rapid_planner.data.scene import AgentType, Scene
+from rapid_planner.data.scene_builder import NuPlanDataset, ScenarioSceneBuilder, SceneBuilderConfig
 from rapid_planner.features.diffusion_planner_features import (
     FEATURE_KEYS,
     FeatureConfig,
@@ -250,8 +254,6 @@ class ShardTask:
 def plan_shards(dataset: Any, config: CacheConfig, model_config: DiffusionPlannerConfig,
                 maps_root: PathLike) -> Tuple[List[ShardTask], Dict[str, int]]:
     """Which steps go into which shard (deterministic), and the counts of the selection."""
-    from rapid_planner.data.scenarios import DATABASE_ROW_INTERVAL_S, sample_indices_with_time_horizon, scenario_rows
-
     horizon = model_config.future_len * STEP_S
     last_offset = max(sample_indices_with_time_horizon(model_config.future_len, horizon, DATABASE_ROW_INTERVAL_S))
     bin_us = config.dedupe_interval_s * 1e6
@@ -311,10 +313,6 @@ def _build_shard_task(task: ShardTask, shard_dir: Path) -> Dict[str, Any]:
 
 def build_shard(task: ShardTask, out_path: PathLike) -> Dict[str, Any]:
     """Build one shard file (in any process): scenes from the log, features, targets; written atomically."""
-    from rapid_planner.data.nuplan_db import NuPlanLogDB
-    from rapid_planner.data.nuplan_map import load_map
-    from rapid_planner.data.scene_builder import SceneBuilderConfig, ScenarioSceneBuilder
-
     start = time.perf_counter()
     model_config = DiffusionPlannerConfig.from_dict(task.model_config)
     cfg = feature_config_of(model_config)
@@ -355,8 +353,6 @@ def build_cache(data_root: PathLike, maps_root: PathLike, split: Optional[str], 
     A rerun with the same configuration skips finished shards. A different configuration is an error unless `force`,
     which deletes the existing shards first.
     """
-    from rapid_planner.data.scene_builder import NuPlanDataset
-
     config = config or CacheConfig()
     model_config = resolve_model_config(config.model_config)
     out_dir = Path(out_dir)

@@ -48,7 +48,18 @@ import torch
 from torch import Tensor
 
 from rapid_planner.atomic_io import atomic_torch_save, atomic_write_json
+from rapid_planner.checkpoint import CheckpointError, safe_torch_load
+from rapid_planner.data.scene_builder import NuPlanDataset, SceneBuilderConfig
+from rapid_planner.features.diffusion_planner_features import (FeatureConfig, build_features, build_features_batch,
+                                                               to_torch)
+from rapid_planner.models.critic import critic_state, critic_state_dim
+from rapid_planner.models.diffusion_planner.config import PRESETS
+from rapid_planner.scoring.config import ScorerConfig, pdm_closed
+from rapid_planner.scoring.pdm_scorer import score
 from rapid_planner.sharded_job import pending, read_manifest, run_shards
+from rapid_planner.sim.planner import Planner
+from rapid_planner.sim.runner import SimulationConfig, run_scenario
+from rapid_planner.teacher import Teacher
 
 SHARD_FORMAT = "rapid-replay-shard"
 BUFFER_FORMAT = "rapid-replay-buffer"
@@ -144,11 +155,7 @@ def normalize_plan(plan_ego: np.ndarray, state_normalizer) -> np.ndarray:
 
 # ---------------------------------------------------------------------------------------------------- the worker
 def _load_teacher(spec: str, device: str, seed: int):
-    from rapid_planner.teacher import Teacher
-
     if spec.startswith("untrained:"):
-        from rapid_planner.models.diffusion_planner.config import PRESETS
-
         name = spec.split(":", 1)[1]
         if name not in PRESETS:
             raise ReplayBufferError(f"teacher '{spec}': unknown preset (choose from {sorted(PRESETS)})")
@@ -158,9 +165,6 @@ def _load_teacher(spec: str, device: str, seed: int):
 
 def _make_teacher_planner(teacher, feature_config, generator: torch.Generator):
     """A core `Planner` that drives with the teacher (official 10-step sampling, seeded noise)."""
-    from rapid_planner.features.diffusion_planner_features import build_features, to_torch
-    from rapid_planner.sim.planner import Planner
-
     class _TeacherRolloutPlanner(Planner):
         def name(self) -> str:
             return "diffusion_planner_teacher"
@@ -184,10 +188,6 @@ class _ShardBuilder:
     """Everything one process needs to build shards: the dataset, the frozen teacher, the scorer config."""
 
     def __init__(self, config: BufferConfig):
-        from rapid_planner.data.scene_builder import NuPlanDataset, SceneBuilderConfig
-        from rapid_planner.features.diffusion_planner_features import FeatureConfig
-        from rapid_planner.scoring.config import ScorerConfig, pdm_closed
-
         self.config = config
         self.dataset = NuPlanDataset(config.data_root, config.maps_root, split=config.split,
                                      config=SceneBuilderConfig(future_horizon_s=8.0, future_samples=FUTURE_LEN))
@@ -200,9 +200,6 @@ class _ShardBuilder:
     @torch.no_grad()
     def encode_states(self, scenes: Sequence) -> Tensor:
         """critic_state of each scene [n, Ds] (float32, CPU), in batches."""
-        from rapid_planner.features.diffusion_planner_features import build_features_batch, to_torch
-        from rapid_planner.models.critic import critic_state
-
         out = []
         for i in range(0, len(scenes), self.config.encode_batch):
             raw = to_torch(build_features_batch(scenes[i:i + self.config.encode_batch], self.feature_config),
@@ -217,8 +214,6 @@ class _ShardBuilder:
         With a `reference` plan [80, 3] both are scored as one candidate set (progress normalised over the two) and
         the plan's row is returned.
         """
-        from rapid_planner.scoring.pdm_scorer import score
-
         plans = plan_global[None] if reference is None else np.stack([plan_global, reference])
         result = score(scene, torch.as_tensor(plans, dtype=torch.float64), self.scorer_config)
         return float(result.total[0]), [float(getattr(result, k)[0]) for k in SUBSCORES]
@@ -267,11 +262,6 @@ class _ShardBuilder:
 
     def teacher_steps(self, scenario, generator: torch.Generator) -> Tuple[List, List[np.ndarray], List[int]]:
         """Scenes and plans of one closed-loop teacher rollout."""
-        try:
-            from rapid_planner.sim.runner import SimulationConfig, run_scenario
-        except ImportError as e:
-            raise ReplayBufferError(f"the 'teacher' source needs rapid_planner.sim.runner.run_scenario ({e}); "
-                                    f"build with --sources log until it exists") from None
         records: list = []
         planner = _make_teacher_planner(self.teacher, self.feature_config, generator)
         kwargs: Dict[str, Any] = {"agents": self.config.sim_agents}
@@ -324,8 +314,6 @@ class _ShardBuilder:
 
 
 def _stack_rows(parts: List[Dict[str, list]], state_dtype: torch.dtype, hidden_dim: int) -> Dict[str, Any]:
-    from rapid_planner.models.critic import critic_state_dim
-
     ds = critic_state_dim(hidden_dim)
     rows: Dict[str, list] = {k: sum((p[k] for p in parts), []) for k in _TENSOR_KEYS}
     n = len(rows["reward"])
@@ -387,8 +375,6 @@ def shard_path(out: Union[str, Path], index: int) -> Path:
 
 def plan_shards(config: BufferConfig) -> List[List[str]]:
     """Scenario tokens per shard: the filtered scenario list (seeded subset), in groups."""
-    from rapid_planner.data.scene_builder import NuPlanDataset
-
     tokens = [s.token for s in NuPlanDataset(config.data_root, config.maps_root, split=config.split).scenarios]
     if config.scenario_tokens is not None:
         wanted = set(config.scenario_tokens)
@@ -433,8 +419,6 @@ def build_buffer(config: BufferConfig, progress: bool = True) -> Dict[str, Any]:
 
 def _teacher_info(config: BufferConfig, builder: Optional[_ShardBuilder]) -> Dict[str, Any]:
     teacher = builder.teacher if builder is not None else _load_teacher(config.teacher, "cpu", config.seed)
-    from rapid_planner.models.critic import critic_state_dim
-
     sn = teacher.state_normalizer
     return {"teacher": {"source": teacher.source or config.teacher, "config": teacher.config.to_dict()},
             "state_dim": critic_state_dim(teacher.config.hidden_dim),
@@ -480,8 +464,6 @@ class ReplayBuffer:
 
 def read_shard(path: Union[str, Path]) -> Dict[str, Any]:
     """One shard, validated (`check_shard`)."""
-    from rapid_planner.checkpoint import CheckpointError, safe_torch_load
-
     try:
         shard = safe_torch_load(path)
     except CheckpointError as e:
