@@ -34,7 +34,7 @@ import numpy as np
 
 from rapid_planner.atomic_io import atomic_write, atomic_write_text
 from rapid_planner.sim.simulate import METRIC_COLUMNS, SHORT, summarize
-from rapid_planner.viz import save_figure_png
+from rapid_planner.viz import pyplot, save_figure_png
 
 PathLike = Union[str, "os.PathLike[str]"]
 PLANNERS = ("log_replay", "idm", "teacher", "rapid")
@@ -310,18 +310,9 @@ def _named(configs: Sequence[Config], name: Callable[[Config], str]) -> List[Tup
 
 
 # ------------------------------------------------------------------------------------------------ figures
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def plot_cls_vs_k(rows: Sequence[Tuple[int, Config]], path: Path) -> Path:
     """CLS against K (log scale), NR and R, error bars = std over seeds."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.0, 4.0))
     for agents, tag in AGENTS.items():
         pts = [(k, *c.groups[agents].stat("score")) for k, c in rows if agents in c.groups]
@@ -342,7 +333,7 @@ def plot_cls_vs_k(rows: Sequence[Tuple[int, Config]], path: Path) -> Path:
 
 def plot_submetric_bars(pairs: Sequence[Tuple[str, Config]], path: Path) -> Path:
     """Grouped bars of the closed-loop metric means per planner, one panel per agent mode."""
-    plt = _pyplot()
+    plt = pyplot()
     columns = [c for c in METRIC_COLUMNS if c != "score"] + ["score"]
     fig, axes = plt.subplots(1, 2, figsize=(11.0, 4.0), sharey=True)
     x = np.arange(len(columns))
@@ -366,7 +357,7 @@ def plot_submetric_bars(pairs: Sequence[Tuple[str, Config]], path: Path) -> Path
 
 def plot_latency_stack(latency: Dict[str, Any], path: Path) -> Path:
     """Horizontal stacked bars: the stages of one teacher and one RAPiD step (ms)."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7.0, 3.2))
     sides = [("teacher", "teacher"), ("rapid", "RAPiD")]
     left = np.zeros(len(sides))

@@ -56,7 +56,8 @@ AGENT_COLORS = {AgentType.VEHICLE: "vehicle_color", AgentType.PEDESTRIAN: "pedes
                 AgentType.BICYCLE: "bicycle_color"}
 
 
-def _pyplot():
+def pyplot():
+    """matplotlib.pyplot on the non-interactive Agg backend (matplotlib is imported only when a figure is drawn)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -117,7 +118,7 @@ def plot_scene(scene: Scene, candidates_m=None, selected: Optional[int] = None, 
     :param q: [K] values colouring the candidates (a colour bar is added).
     :param radius: [m] half-side of the square view around the ego.
     """
-    plt = _pyplot()
+    plt = pyplot()
     from matplotlib.collections import LineCollection, PolyCollection
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
@@ -240,14 +241,14 @@ def save_figure_png(fig: Any, path: PathLike, dpi: int = 100) -> Path:
         warnings.simplefilter("ignore", DeprecationWarning)
         fig.tight_layout()
         fig.savefig(buffer, format="png", dpi=dpi)
-    _pyplot().close(fig)
+    pyplot().close(fig)
     return atomic_write(path, lambda f: f.write(buffer.getvalue()))
 
 
 def save_scene_png(path: PathLike, scene: Scene, candidates_m=None, selected: Optional[int] = None, q=None,
                    radius: float = 60.0, title: str = "", dpi: int = 100, **plot_kwargs: Any) -> Path:
     """`plot_scene` on a new figure, written to `path` as a PNG atomically; returns the path."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7.0, 7.0))
     try:
         plot_scene(scene, candidates_m=candidates_m, selected=selected, q=q, ax=ax, radius=radius, title=title,
