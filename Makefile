@@ -137,7 +137,7 @@ ABL_scm             := --student scm
 ABL_scm-no-guidance := --student scm --w-q 0
 
 # The main comparison on a wider evaluation set (every non-overlapping scenario up to WIDE_PER_TYPE per type: 70 on the
-# synthetic test split), seed 0: 30 scenarios leave a paired scenario-level standard error of 0.07-0.12 CLS.
+# synthetic test split), seed 0: on 30 scenarios the paired scenario-level standard error is too wide (see results/).
 WIDE_PER_TYPE ?= 10
 evaluate-wide: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	@for agents in log idm; do \
