@@ -34,6 +34,7 @@ from typing import Any, Dict, List, Mapping, Sequence, Union
 
 import numpy as np
 import shapely
+import torch
 
 from rapid_planner.data.scene import AgentType, MapLane, Scene, TrafficLight
 from rapid_planner.geometry.frames import global_to_ego_cos_sin, points_to_ego_frame, vectors_to_ego_frame
@@ -78,13 +79,7 @@ class FeatureConfig:
         their defaults. The pedestrian cap and the radius are fixed in the official code.
         """
         if isinstance(cfg, (str, Path)):
-            path = Path(cfg)
-            try:
-                cfg = json.loads(path.read_text())
-            except (OSError, json.JSONDecodeError) as err:
-                raise ValueError(f"{path}: cannot read the model config ({err})") from err
-            if not isinstance(cfg, dict):
-                raise ValueError(f"{path}: the model config is not a JSON object")
+            cfg = read_model_config_file(cfg)
         get = cfg.get if isinstance(cfg, Mapping) else (lambda k, d=None: getattr(cfg, k, d))
         values = {}
         for f in fields(cls):
@@ -95,6 +90,18 @@ class FeatureConfig:
                 raise ValueError(f"model config field {f.name!r} must be a positive number, got {v!r}")
             values[f.name] = type(f.default)(v)
         return cls(**values)
+
+
+def read_model_config_file(path: Union[str, Path]) -> Dict[str, Any]:
+    """The JSON object of a model config file (an official `args.json`); `ValueError` naming the file otherwise."""
+    path = Path(path)
+    try:
+        cfg = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: cannot read the model config ({err})") from err
+    if not isinstance(cfg, dict):
+        raise ValueError(f"{path}: the model config is not a JSON object")
+    return cfg
 
 
 def empty_features(cfg: FeatureConfig = FeatureConfig()) -> Dict[str, np.ndarray]:
@@ -134,8 +141,6 @@ def build_features_batch(scenes: Sequence[Scene], cfg: FeatureConfig = FeatureCo
 
 def to_torch(features: Mapping[str, np.ndarray], device: Any = "cpu") -> Dict[str, "Any"]:
     """numpy feature dict → torch tensors on `device` (bool stays bool, everything else float32)."""
-    import torch
-
     result = {}
     for k, v in features.items():
         arr = np.ascontiguousarray(v)

@@ -19,19 +19,12 @@ from dataclasses import dataclass, replace
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+import shapely
 
 from rapid_planner.data.errors import NuPlanDataError
 from rapid_planner.data.route import correct_route
-from rapid_planner.data.scene import (
-    Agents,
-    EgoHistory,
-    MapContext,
-    MapLane,
-    Scene,
-    StaticObjects,
-    StaticObjectType,
-    TrafficLight,
-)
+from rapid_planner.data.scene import (Agents, EgoHistory, MapContext, MapLane, Scene, StaticObjects, StaticObjectType,
+                                       TrafficLight)
 
 # reader layer names (used by `route.correct_route`) → devkit SemanticMapLayer names
 _LAYER_NAMES = {"lane_groups_polygons": "ROADBLOCK", "lane_group_connectors": "ROADBLOCK_CONNECTOR"}
@@ -58,8 +51,6 @@ def _xy(points) -> np.ndarray:
 
 
 def _coords(geometry) -> np.ndarray:
-    import shapely
-
     if geometry.geom_type == "Polygon":
         geometry = geometry.exterior
     array = np.array(shapely.get_coordinates(geometry), dtype=np.float64)
@@ -255,9 +246,3 @@ class SceneAdapter:
                      mission_goal=None if self.goal is None else self.goal.copy(),
                      map_name=str(getattr(self.map_api, "map_name", "")), iteration=int(current_input.iteration.index),
                      traffic_lights=lights, route_roadblock_ids_raw=list(self.route_raw))
-
-
-def scene_from_planner_input(current_input: Any, initialization: Any,
-                             config: Optional[SceneAdapterConfig] = None) -> Scene:
-    """One-shot conversion (a planner should keep a `SceneAdapter` to reuse its map caches)."""
-    return SceneAdapter(initialization, config).build(current_input)

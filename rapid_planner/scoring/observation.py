@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence
 
 import numpy as np
+import shapely
 import torch
 
 from rapid_planner.data.scene import MapLane, Scene, TrafficLight
@@ -112,8 +113,6 @@ def _substring(polyline: np.ndarray, start: float, length: float, spacing: float
 
 def _starting_lane(lanes: Sequence[MapLane], polys: Sequence[np.ndarray], pose: np.ndarray) -> Optional[MapLane]:
     """On-route lane under the rear axle with the lowest heading error (else the closest one)."""
-    import shapely
-
     best, best_key = None, None
     point = shapely.Point(pose[0], pose[1])
     for lane, ring in zip(lanes, polys):

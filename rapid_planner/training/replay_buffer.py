@@ -37,7 +37,6 @@ import dataclasses
 import json
 import random
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
@@ -46,10 +45,21 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from rapid_planner.atomic_io import atomic_torch_save, atomic_write_text
+from rapid_planner.atomic_io import atomic_torch_save, atomic_write_json
+from rapid_planner.checkpoint import CheckpointError, safe_torch_load
+from rapid_planner.data.scene_builder import NuPlanDataset, SceneBuilderConfig
+from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features_batch, to_torch
 from rapid_planner.geometry.angles import wrap_angle_atan2
-from rapid_planner.geometry.frames import ego_to_global, global_to_ego
+from rapid_planner.geometry.frames import global_to_ego
+from rapid_planner.models.critic import critic_state, critic_state_dim
+from rapid_planner.models.diffusion_planner.config import PRESETS
+from rapid_planner.scoring.config import ScorerConfig, pdm_closed
+from rapid_planner.scoring.pdm_scorer import score
+from rapid_planner.sharded_job import pending, read_manifest, run_shards
 from rapid_planner.sim.learned_planner import TeacherPlanner
+from rapid_planner.sim.runner import SimulationConfig, run_scenario
+from rapid_planner.teacher import Teacher
+from rapid_planner.viz import pyplot, save_figure_png
 
 SHARD_FORMAT = "rapid-replay-shard"
 BUFFER_FORMAT = "rapid-replay-buffer"
@@ -125,11 +135,7 @@ def normalize_plan(plan_ego: np.ndarray, state_normalizer) -> np.ndarray:
 
 # ---------------------------------------------------------------------------------------------------- the worker
 def _load_teacher(spec: str, device: str, seed: int):
-    from rapid_planner.teacher import Teacher
-
     if spec.startswith("untrained:"):
-        from rapid_planner.models.diffusion_planner.config import PRESETS
-
         name = spec.split(":", 1)[1]
         if name not in PRESETS:
             raise ReplayBufferError(f"teacher '{spec}': unknown preset (choose from {sorted(PRESETS)})")
@@ -141,10 +147,6 @@ class _ShardBuilder:
     """Everything one process needs to build shards: the dataset, the frozen teacher, the scorer config."""
 
     def __init__(self, config: BufferConfig):
-        from rapid_planner.data.scene_builder import NuPlanDataset, SceneBuilderConfig
-        from rapid_planner.features.diffusion_planner_features import FeatureConfig
-        from rapid_planner.scoring.config import ScorerConfig, pdm_closed
-
         self.config = config
         self.dataset = NuPlanDataset(config.data_root, config.maps_root, split=config.split,
                                      config=SceneBuilderConfig(future_horizon_s=8.0, future_samples=FUTURE_LEN))
@@ -157,9 +159,6 @@ class _ShardBuilder:
     @torch.no_grad()
     def encode_states(self, scenes: Sequence) -> Tensor:
         """critic_state of each scene [n, Ds] (float32, CPU), in batches."""
-        from rapid_planner.features.diffusion_planner_features import build_features_batch, to_torch
-        from rapid_planner.models.critic import critic_state
-
         out = []
         for i in range(0, len(scenes), self.config.encode_batch):
             raw = to_torch(build_features_batch(scenes[i:i + self.config.encode_batch], self.feature_config),
@@ -174,8 +173,6 @@ class _ShardBuilder:
         With a `reference` plan [80, 3] both are scored as one candidate set (progress normalised over the two) and
         the plan's row is returned.
         """
-        from rapid_planner.scoring.pdm_scorer import score
-
         plans = plan_global[None] if reference is None else np.stack([plan_global, reference])
         result = score(scene, torch.as_tensor(plans, dtype=torch.float64), self.scorer_config)
         return float(result.total[0]), [float(getattr(result, k)[0]) for k in SUBSCORES]
@@ -224,11 +221,6 @@ class _ShardBuilder:
 
     def teacher_steps(self, scenario, generator: torch.Generator) -> Tuple[List, List[np.ndarray], List[int]]:
         """Scenes and plans of one closed-loop teacher rollout."""
-        try:
-            from rapid_planner.sim.runner import SimulationConfig, run_scenario
-        except ImportError as e:
-            raise ReplayBufferError(f"the 'teacher' source needs rapid_planner.sim.runner.run_scenario ({e}); "
-                                    f"build with --sources log until it exists") from None
         records: list = []
         planner = TeacherPlanner(teacher=self.teacher, generator=generator)  # one stream across the shard's rollouts
         kwargs: Dict[str, Any] = {"agents": self.config.sim_agents}
@@ -281,8 +273,6 @@ class _ShardBuilder:
 
 
 def _stack_rows(parts: List[Dict[str, list]], state_dtype: torch.dtype, hidden_dim: int) -> Dict[str, Any]:
-    from rapid_planner.models.critic import critic_state_dim
-
     ds = critic_state_dim(hidden_dim)
     rows: Dict[str, list] = {k: sum((p[k] for p in parts), []) for k in _TENSOR_KEYS}
     n = len(rows["reward"])
@@ -344,8 +334,6 @@ def shard_path(out: Union[str, Path], index: int) -> Path:
 
 def plan_shards(config: BufferConfig) -> List[List[str]]:
     """Scenario tokens per shard: the filtered scenario list (seeded subset), in groups."""
-    from rapid_planner.data.scene_builder import NuPlanDataset
-
     tokens = [s.token for s in NuPlanDataset(config.data_root, config.maps_root, split=config.split).scenarios]
     if config.scenario_tokens is not None:
         wanted = set(config.scenario_tokens)
@@ -363,44 +351,26 @@ def plan_shards(config: BufferConfig) -> List[List[str]]:
 
 def build_buffer(config: BufferConfig, progress: bool = True) -> Dict[str, Any]:
     """Build (or finish) the buffer in `config.out`; returns the summary (also written to summary.json)."""
-    from tqdm import tqdm
-
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     shards = plan_shards(config)
     manifest_path = out / "buffer.json"
     identity = config.identity()
-    if manifest_path.exists():
-        try:
-            old = json.loads(manifest_path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as e:
-            raise ReplayBufferError(f"{manifest_path}: not valid JSON ({e})") from None
-        if old.get("config") != identity or old.get("shards") != shards:
-            raise ReplayBufferError(f"{manifest_path}: the folder holds a buffer built with another configuration; "
-                                    f"use a new --out folder (or delete this one)")
+    old = read_manifest(manifest_path, ReplayBufferError)
+    if old is not None and (old.get("config") != identity or old.get("shards") != shards):
+        raise ReplayBufferError(f"{manifest_path}: the folder holds a buffer built with another configuration; "
+                                f"use a new --out folder (or delete this one)")
     t0 = time.perf_counter()
     builder = _ShardBuilder(config) if config.workers == 1 else None
     teacher_info = _teacher_info(config, builder)
     manifest = {"format": BUFFER_FORMAT, "format_version": FORMAT_VERSION, "config": identity, "shards": shards,
                 "sources": list(SOURCES), "subscores": list(SUBSCORES), **teacher_info}
-    atomic_write_text(manifest_path, json.dumps(manifest, indent=1))
-    todo = [(i, tokens, str(shard_path(out, i))) for i, tokens in enumerate(shards)
-            if not shard_path(out, i).exists()]
-    results = []
-    bar = tqdm(total=len(shards), initial=len(shards) - len(todo), desc="build-buffer", unit="shard",
-               disable=not progress)
-    if builder is not None:
-        for index, tokens, path in todo:
-            results.append(builder.build_shard(index, tokens, Path(path)))
-            bar.update(1)
-    elif todo:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(min(config.workers, len(todo)), _worker_init, (config,)) as pool:
-            for res in pool.imap_unordered(_worker_run, todo):
-                results.append(res)
-                bar.update(1)
-    bar.close()
+    atomic_write_json(manifest_path, manifest)
+    todo = pending([(i, tokens, str(shard_path(out, i))) for i, tokens in enumerate(shards)], lambda t: t[2])
+    run = _worker_run if builder is None else (lambda t: builder.build_shard(t[0], t[1], Path(t[2])))
+    results = run_shards(run, todo, config.workers, initializer=_worker_init, initargs=(config,),
+                         start_method="spawn", progress=progress, desc="build-buffer", total=len(shards),
+                         initial=len(shards) - len(todo))
     elapsed = time.perf_counter() - t0
     summary = summarize_buffer(out, built_now=sum(sum(r["counts"].values()) for r in results), seconds=elapsed)
     return summary
@@ -408,8 +378,6 @@ def build_buffer(config: BufferConfig, progress: bool = True) -> Dict[str, Any]:
 
 def _teacher_info(config: BufferConfig, builder: Optional[_ShardBuilder]) -> Dict[str, Any]:
     teacher = builder.teacher if builder is not None else _load_teacher(config.teacher, "cpu", config.seed)
-    from rapid_planner.models.critic import critic_state_dim
-
     sn = teacher.state_normalizer
     return {"teacher": {"source": teacher.source or config.teacher, "config": teacher.config.to_dict()},
             "state_dim": critic_state_dim(teacher.config.hidden_dim),
@@ -455,8 +423,6 @@ class ReplayBuffer:
 
 def read_shard(path: Union[str, Path]) -> Dict[str, Any]:
     """One shard, validated (`check_shard`)."""
-    from rapid_planner.checkpoint import CheckpointError, safe_torch_load
-
     try:
         shard = safe_torch_load(path)
     except CheckpointError as e:
@@ -518,19 +484,14 @@ def summarize_buffer(folder: Union[str, Path], built_now: int = 0, seconds: floa
                "bytes_per_transition": total_bytes / max(len(buf), 1), "state_dim": int(buf.state.shape[1]),
                "state_dtype": str(buf.state.dtype).replace("torch.", ""), "built_now": built_now,
                "seconds": seconds, "transitions_per_s": built_now / seconds if seconds > 0 and built_now else None}
-    atomic_write_text(folder / "summary.json", json.dumps(summary, indent=1))
+    atomic_write_json(folder / "summary.json", summary)
     plot_reward_histogram(buf, folder / "rewards.png")
     return summary
 
 
 def plot_reward_histogram(buf: ReplayBuffer, path: Union[str, Path]) -> Path:
     """Histogram of the rewards of each source (one picture)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    fig, ax = pyplot().subplots(figsize=(6.4, 4.0))
     bins = np.linspace(0.0, 1.0, 41)
     for i, name in enumerate(SOURCES):
         r = buf.reward[buf.source == i].numpy()
@@ -541,12 +502,7 @@ def plot_reward_histogram(buf: ReplayBuffer, path: Union[str, Path]) -> Path:
     ax.set_yscale("log")
     ax.set_title("Replay buffer rewards per source")
     ax.legend(loc="upper left")
-    fig.tight_layout()
-    with warnings.catch_warnings():  # matplotlib's mathtext tick labels trip pyparsing deprecation warnings
-        warnings.simplefilter("ignore", DeprecationWarning)
-        fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return Path(path)
+    return save_figure_png(fig, path)
 
 
 # ---------------------------------------------------------------------------------------------------- CLI
