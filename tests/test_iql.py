@@ -9,8 +9,9 @@ import torch
 import torch.nn as nn
 
 from rapid_planner.models.critic import Critic, CriticConfig, critic_state_dim, load_critic
-from rapid_planner.training.iql import (IQLConfig, ImplicitQLearning, asymmetric_l2_loss, polyak_update, spearman,
-                                        td_loss, td_target, train_critic)
+from rapid_planner.training.iql import (IQLConfig, ImplicitQLearning, asymmetric_l2_loss, spearman, td_loss,
+                                        td_target, train_critic)
+from rapid_planner.training.trainer import ema_update
 from rapid_planner.training.replay_buffer import FORMAT_VERSION, SHARD_FORMAT, SOURCES, SUBSCORES
 from rapid_planner.atomic_io import atomic_torch_save
 
@@ -61,7 +62,7 @@ def test_polyak_update_formula():
         target.bias.fill_(-1.0)
         source.weight.fill_(3.0)
         source.bias.fill_(1.0)
-    polyak_update(target, source, 0.25)
+    ema_update(target, source, 1.0 - 0.25)  # the Polyak target update with ρ = 0.25
     torch.testing.assert_close(target.weight, torch.full((2, 2), 0.75 * 1.0 + 0.25 * 3.0))
     torch.testing.assert_close(target.bias, torch.full((2,), 0.75 * -1.0 + 0.25 * 1.0))
     torch.testing.assert_close(source.weight, torch.full((2, 2), 3.0))  # the source is untouched

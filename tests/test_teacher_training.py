@@ -17,13 +17,8 @@ from rapid_planner.models.diffusion_planner.config import DiffusionPlannerConfig
 from rapid_planner.models.diffusion_planner.model import DiffusionPlanner
 from rapid_planner.teacher import Teacher
 from rapid_planner.training.feature_cache import CacheConfig, FeatureCache, build_cache
-from rapid_planner.training.teacher_training import (
-    TeacherTrainConfig,
-    ema_update,
-    lr_factor,
-    teacher_loss,
-    train_teacher,
-)
+from rapid_planner.training.teacher_training import TeacherTrainConfig, lr_factor, teacher_loss, train_teacher
+from rapid_planner.training.trainer import ema_update
 
 TINY = DiffusionPlannerConfig.tiny()
 

@@ -40,13 +40,13 @@ future targets (the cache's "future" [P, F, 4]: ego + neighbour slots, ego frame
 accepted keys). The critic is optional (no critic: w_q has no effect).
 
 Everything is seeded: the data order and every noise draw of step k derive from (seed, k), so a run resumed from
-`last.pt` (written atomically every `save_every` steps) continues exactly as if never stopped.
+`last.pt` (written atomically every `save_every` steps) continues exactly as if never stopped. The loop, snapshots,
+resume (refused when the configuration changed) and data parallelism are `trainer.Trainer`'s.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,10 +56,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from rapid_planner.checkpoint import load_state_dict_strict
 from rapid_planner.diffusion import ddim_step, eps_from_x0, time_grid
 from rapid_planner.deploy import ACTION_CLIP
 from rapid_planner.diffusion.schedule import VPSchedule
 from rapid_planner.features.diffusion_planner_features import FEATURE_KEYS
+from rapid_planner.figures import pyplot, save_figure
 from rapid_planner.models.student import (
     ConsistencyStudent,
     StudentContext,
@@ -67,10 +69,12 @@ from rapid_planner.models.student import (
     trigflow_time,
     vp_time,
 )
+from rapid_planner.training.trainer import Distributed, Stage, Trainer, columns, ema_update
 
 DISTANCES = ("huber", "squared", "pseudo_huber")
 WEIGHTINGS = ("uniform", "snr")
-TRAINING_KIND = "student_training"  # kind of the resumable `last.pt`
+# Fields that may differ when a run is continued from last.pt (everything else must match).
+RESUMABLE_FIELDS = frozenset({"out", "steps", "device", "num_workers", "log_every", "save_every", "progress"})
 
 
 # ---------------------------------------------------------------------------------------------- configuration
@@ -179,13 +183,6 @@ class RunningAbsMean:
         return None if self.value is None else float(self.value)
 
 
-@torch.no_grad()
-def ema_update(target: torch.nn.Module, online: torch.nn.Module, decay: float) -> None:
-    """θ⁻ ← μ θ⁻ + (1 - μ) θ."""
-    t_params, o_params = list(target.parameters()), list(online.parameters())
-    torch._foreach_lerp_(t_params, o_params, 1.0 - decay)
-
-
 def sample_scm_times(batch: int, p_mean: float, p_std: float, t_min: float, t_max: float,
                      generator: Optional[torch.Generator], device, dtype) -> Tensor:
     """TrigFlow times with log tan t ~ N(P_mean, P_std), clamped to [t_min, t_max]."""
@@ -250,12 +247,15 @@ def future_targets(batch: Mapping[str, Tensor], num_agents: int, future_len: int
 
 class StepBatches:
     """Batch index lists for steps start, start+1, …: step k draws `batch_size` indices without replacement from a
-    generator seeded by (seed, k), so any step's batch is reproducible without replaying the ones before."""
+    generator seeded by (seed, k), so any step's batch is reproducible without replaying the ones before; with
+    `dist`, each process gets its rank-strided share."""
 
-    def __init__(self, size: int, batch_size: int, seed: int, start: int, steps: int):
+    def __init__(self, size: int, batch_size: int, seed: int, start: int, steps: int,
+                 dist: Optional[Distributed] = None):
         if size < 1:
             raise ValueError("the dataset is empty")
         self.size, self.batch_size, self.seed, self.start, self.steps = size, batch_size, seed, start, steps
+        self.dist = dist or Distributed()
 
     def __len__(self) -> int:
         return max(self.steps - self.start, 0)
@@ -264,15 +264,18 @@ class StepBatches:
         for k in range(self.start, self.steps):
             g = torch.Generator().manual_seed(self.seed * 1_000_003 + k)
             n = min(self.batch_size, self.size)
-            yield torch.randperm(self.size, generator=g)[:n].tolist()
+            yield self.dist.share(torch.randperm(self.size, generator=g)[:n].tolist())
 
 
 # ---------------------------------------------------------------------------------------------- the trainer
 class Distiller:
-    """One optimiser step of Stage 3 at a time: `step(batch)` -> detached losses."""
+    """One optimiser step of Stage 3 at a time: `step(batch)` -> detached losses (gradients averaged over the
+    processes of a data-parallel run, `dist`)."""
 
-    def __init__(self, teacher: Any, student: ConsistencyStudent, config: DistillConfig, critic: Optional[Any] = None):
+    def __init__(self, teacher: Any, student: ConsistencyStudent, config: DistillConfig, critic: Optional[Any] = None,
+                 dist: Optional[Distributed] = None):
         self.config = cfg = config
+        self.dist = dist or Distributed()
         self.teacher = teacher
         self.device = teacher.device
         self.student = student.to(self.device).train()
@@ -434,7 +437,7 @@ class Distiller:
     def step(self, batch: Mapping[str, Tensor]) -> Dict[str, Tensor]:
         """One optimiser step (+ EMA update); noise of step k seeded by (seed, k). Returns detached losses."""
         cfg = self.config
-        seed = cfg.seed * 1_000_003 + self.step_count + 7
+        seed = self.dist.seed(cfg.seed * 1_000_003 + self.step_count + 7)
         g = torch.Generator(device=self.device).manual_seed(seed)
         for group in self.optimizer.param_groups:
             group["lr"] = self.learning_rate(self.step_count)
@@ -445,6 +448,7 @@ class Distiller:
             out = self.losses(batch, g)
             self.optimizer.zero_grad(set_to_none=True)
             out["loss"].backward()
+        self.dist.average_gradients(self.student.parameters())
         if cfg.grad_clip > 0:
             out["grad_norm"] = torch.nn.utils.clip_grad_norm_(self.student.parameters(), cfg.grad_clip)
         self.optimizer.step()
@@ -454,33 +458,21 @@ class Distiller:
         return {k: v.detach() for k, v in out.items()}
 
     # -------------------------------------------------------------- resume
-    def training_state(self) -> Dict[str, Any]:
-        """(state dicts, metadata) for `save_checkpoint`: student, EMA target, flattened optimizer."""
-        sd = self.optimizer.state_dict()
-        opt = {f"{pid}.{name}": v for pid, st in sd["state"].items() for name, v in st.items()
-               if isinstance(v, Tensor)}
-        models: Dict[str, Any] = {"student": self.student}
+    def state_dict(self) -> Dict[str, Any]:
+        """Student, EMA target, optimiser, step and running mean |Q|: everything `load_state_dict` continues from."""
+        state = {"student": self.student.state_dict(), "optimizer": self.optimizer.state_dict(),
+                 "step": self.step_count, "q_scale": self.q_scale.state()}
         if self.target is not None:
-            models["target"] = self.target
-        if opt:
-            models["optimizer"] = opt
-        meta = {"step": self.step_count, "q_scale": self.q_scale.state(), "param_groups": sd["param_groups"]}
-        return {"models": models, "metadata": meta}
+            state["target"] = self.target.state_dict()
+        return state
 
-    def load_training_state(self, state_dicts: Mapping[str, Mapping[str, Tensor]], metadata: Mapping[str, Any],
-                            source: str) -> None:
-        from rapid_planner.checkpoint import load_state_dict_strict
-
-        load_state_dict_strict(self.student, state_dicts["student"], f"{source} (student)")
+    def load_state_dict(self, state: Mapping[str, Any], source: str) -> None:
+        load_state_dict_strict(self.student, state["student"], f"{source} (student)")
         if self.target is not None:
-            load_state_dict_strict(self.target, state_dicts["target"], f"{source} (EMA target)")
-        state: Dict[int, Dict[str, Tensor]] = {}
-        for key, v in state_dicts.get("optimizer", {}).items():
-            pid, name = key.split(".", 1)
-            state.setdefault(int(pid), {})[name] = v.to(self.device) if name != "step" else v
-        self.optimizer.load_state_dict({"state": state, "param_groups": list(metadata["param_groups"])})
-        self.step_count = int(metadata["step"])
-        q = metadata.get("q_scale")
+            load_state_dict_strict(self.target, state["target"], f"{source} (EMA target)")
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step_count = int(state["step"])
+        q = state["q_scale"]
         self.q_scale.value = None if q is None else torch.tensor(float(q), device=self.device)
 
 
@@ -505,15 +497,10 @@ def collate(samples: Sequence[Mapping[str, Any]]) -> Dict[str, Tensor]:
 
 def plot_history(history: Mapping[str, Sequence[float]], steps: Sequence[int], path: Path) -> Path:
     """Loss curves (one panel per logged series, log-scale where positive) as a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     names = [k for k in history if history[k]]
     cols = min(3, max(len(names), 1))
     rows = max(1, math.ceil(len(names) / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(4.5 * cols, 3.2 * rows), squeeze=False)
+    fig, axes = pyplot().subplots(rows, cols, figsize=(4.5 * cols, 3.2 * rows), squeeze=False)
     for ax, name in zip(axes.flat, names):
         values = history[name]
         ax.plot(steps[: len(values)], values, lw=1)
@@ -523,11 +510,51 @@ def plot_history(history: Mapping[str, Sequence[float]], steps: Sequence[int], p
         ax.set_xlabel("step")
     for ax in list(axes.flat)[len(names):]:
         ax.axis("off")
-    fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)
+
+
+class DistillStage(Stage):
+    """Stage 3 as a `trainer.Stage`: step k's batch from `StepBatches`, one `Distiller.step` per step."""
+
+    name = "distill"
+
+    def __init__(self, distiller: Distiller, dataset: Any, out: Path, dist: Distributed):
+        self.distiller, self.dataset, self.out, self.dist = distiller, dataset, out, dist
+        self.label = f"distill ({distiller.config.student})"
+        self._batches: Optional[Iterator[Any]] = None
+
+    def _loader(self, start: int) -> Iterator[Any]:
+        cfg, dataset = self.distiller.config, self.dataset
+        batches = StepBatches(len(dataset), cfg.batch_size, cfg.seed, start, cfg.steps, self.dist)
+        if hasattr(dataset, "batch") and cfg.num_workers == 0:  # FeatureCache: gather whole batches from its shards
+            keys = tuple(k for k in FEATURE_KEYS + ("future",) if k in dataset[0])
+            return (dataset.batch(indices, keys) for indices in batches)
+        return iter(torch.utils.data.DataLoader(dataset, batch_sampler=batches, collate_fn=collate,
+                                                num_workers=cfg.num_workers))
+
+    def batch(self, step: int) -> Any:
+        if self._batches is None:  # one loader from the first step of this run on (workers prefetch ahead)
+            self._batches = self._loader(step)
+        return next(self._batches)
+
+    def train_step(self, batch: Any) -> Dict[str, Tensor]:
+        return self.distiller.step(batch)
+
+    def postfix(self, means: Mapping[str, float]) -> Dict[str, str]:
+        return {k: f"{v:.3g}" for k, v in means.items() if k in ("loss", "init", "cd", "scm", "q_mean")}
+
+    def state_dict(self) -> Dict[str, Any]:
+        return self.distiller.state_dict()
+
+    def load_state_dict(self, state: Mapping[str, Any], source: str) -> None:
+        self.distiller.load_state_dict(state, source)
+
+    def history(self, points: List[Dict[str, Any]]) -> Dict[str, Any]:
+        return {"steps": [p["step"] for p in points], **columns(points)}
+
+    def plot(self, points: List[Dict[str, Any]]) -> None:
+        plot_history(columns(points), [p["step"] for p in points], self.out / "loss_curves.png")
 
 
 def distill(config: DistillConfig, dataset: Optional[Any] = None, teacher: Optional[Any] = None,
@@ -535,12 +562,9 @@ def distill(config: DistillConfig, dataset: Optional[Any] = None, teacher: Optio
             resume: bool = True) -> Path:
     """Run Stage 3 and write `<out>/student.pt`; returns its path. `dataset`, `teacher`, `critic` and `student` default
     to the config's paths (FeatureCache, teacher and critic checkpoints, a student initialised from the teacher)."""
-    from tqdm import tqdm
-
-    from rapid_planner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-
     cfg = config
-    device = resolve_device(cfg.device)
+    dist = Distributed.from_env(resolve_device(cfg.device))
+    device = dist.device(resolve_device(cfg.device))
     torch.manual_seed(cfg.seed)
     if teacher is None:
         from rapid_planner.teacher import Teacher
@@ -561,67 +585,25 @@ def distill(config: DistillConfig, dataset: Optional[Any] = None, teacher: Optio
     if student is None:
         dropout = cfg.dropout if cfg.dropout is not None else (None if cfg.student == "discrete" else 0.0)
         student = ConsistencyStudent.from_teacher(teacher, cfg.student, dropout=dropout)
-    trainer = Distiller(teacher, student, cfg, critic)
+    distiller = Distiller(teacher, student, cfg, critic, dist)
 
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    last = out / "last.pt"
-    history: Dict[str, List[float]] = {}
-    logged_steps: List[int] = []
-    if resume and last.exists():
-        ckpt = load_checkpoint(last)
-        if ckpt.kind != TRAINING_KIND:
-            raise CheckpointError(f"{last}: not a distillation state ('{ckpt.kind}')")
-        if ckpt.config.get("student") != cfg.student:
-            raise CheckpointError(f"{last}: was written by a '{ckpt.config.get('student')}' run, this run is "
-                                  f"'{cfg.student}' (use another --out)")
-        trainer.load_training_state(ckpt.state_dicts, ckpt.metadata, str(last))
-        history = {k: list(v) for k, v in ckpt.metadata.get("history", {}).items()}
-        logged_steps = list(ckpt.metadata.get("logged_steps", []))
-
+    stage = DistillStage(distiller, dataset, out, dist)
+    trainer = Trainer(stage, out, total_steps=cfg.steps, config=cfg.to_dict(), resumable=RESUMABLE_FIELDS,
+                      history_file="history.json", log_every=cfg.log_every, save_every=cfg.save_every,
+                      progress=cfg.progress, device=distiller.device, dist=dist, restart_hint="--restart")
+    if resume:
+        trainer.resume()
+    trainer.run()
+    if not dist.main:
+        return out / "student.pt"
+    history = columns(trainer.points)
     teacher_info = {"teacher": str(cfg.teacher or getattr(teacher, "source", "") or ""),
                     "teacher_config": teacher.config.to_dict()}
-
-    def save_last() -> None:
-        state = trainer.training_state()
-        meta = {**state["metadata"], "history": history, "logged_steps": logged_steps, **teacher_info}
-        save_checkpoint(last, state["models"], cfg.to_dict(), None, meta, kind=TRAINING_KIND)
-
-    batches = StepBatches(len(dataset), cfg.batch_size, cfg.seed, trainer.step_count, cfg.steps)
-    if hasattr(dataset, "batch") and cfg.num_workers == 0:  # FeatureCache: gather whole batches from its shards
-        keys = tuple(k for k in FEATURE_KEYS + ("future",) if k in dataset[0])
-        loader: Any = (dataset.batch(indices, keys) for indices in batches)
-    else:
-        loader = torch.utils.data.DataLoader(dataset, batch_sampler=batches, collate_fn=collate,
-                                             num_workers=cfg.num_workers)
-    bar = tqdm(total=cfg.steps, initial=trainer.step_count, desc=f"distill ({cfg.student})", unit="step",
-               disable=not cfg.progress)
-    pending: Dict[str, List[Tensor]] = {}
-    for batch in loader:
-        losses = trainer.step(batch)
-        for k, v in losses.items():
-            pending.setdefault(k, []).append(v)
-        step = trainer.step_count
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            means = {k: float(torch.stack(v).float().mean()) for k, v in pending.items()}
-            if not all(math.isfinite(v) for v in means.values()):
-                raise FloatingPointError(f"distill: non-finite loss at step {step}: {means}")
-            for k, v in means.items():
-                history.setdefault(k, []).append(v)
-            logged_steps.append(step)
-            pending = {}
-            bar.set_postfix({k: f"{v:.3g}" for k, v in means.items() if k in ("loss", "init", "cd", "scm", "q_mean")})
-        if step % cfg.save_every == 0 or step == cfg.steps:
-            save_last()
-        bar.update(1)
-    bar.close()
-
-    plot_history(history, logged_steps, out / "loss_curves.png")
-    (out / "history.json").write_text(json.dumps({"steps": logged_steps, **history}))
-    metadata = {**teacher_info, "critic": cfg.critic, "steps": trainer.step_count, "distill_config": cfg.to_dict(),
+    metadata = {**teacher_info, "critic": cfg.critic, "steps": distiller.step_count, "distill_config": cfg.to_dict(),
                 "final_losses": {k: v[-1] for k, v in history.items() if v}}
     normalizers = (teacher.observation_normalizer, teacher.state_normalizer)
-    return save_student(out / "student.pt", trainer.student, metadata, normalizers)
+    return save_student(out / "student.pt", distiller.student, metadata, normalizers)
 
 
 def _cli(args: argparse.Namespace) -> int:

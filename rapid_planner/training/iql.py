@@ -20,8 +20,9 @@ of ~10 steps = 1 s) keeps r at ~10 % of Q while the value still sees where the e
 
 Batches are drawn with replacement, 50/50 from the two sources when the buffer has both (`balance_sources`), from
 the training scenarios; whole scenarios (`held_out_fraction`) are held out to measure the ranking quality:
-Spearman's ρ between Q̄(s, a) and r on held-out transitions. Training resumes from `OUT/train_state.pt` (written
-atomically every `save_every` steps); `OUT/losses.png` plots the curves, `OUT/metrics.json` the numbers.
+Spearman's ρ between Q̄(s, a) and r on held-out transitions. The loop, snapshots, resume and data parallelism are
+`trainer.Trainer`'s: training resumes from `OUT/train_state.pt` (written atomically every `save_every` steps; a changed
+configuration is refused); `OUT/losses.png` plots the curves, `OUT/metrics.json` the numbers.
 """
 from __future__ import annotations
 
@@ -31,7 +32,6 @@ import dataclasses
 import json
 import math
 import time
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Union
@@ -41,9 +41,12 @@ import torch
 import torch.nn as nn
 from torch import Tensor
 
-from rapid_planner.atomic_io import atomic_torch_save
+from rapid_planner.atomic_io import atomic_write_json
+from rapid_planner.checkpoint import load_state_dict_strict
+from rapid_planner.figures import pyplot, save_figure
 from rapid_planner.models.critic import Critic, CriticConfig, save_critic
 from rapid_planner.training.replay_buffer import SOURCES, ReplayBuffer, ReplayBufferError, load_buffer
+from rapid_planner.training.trainer import Distributed, Stage, Trainer, ema_update
 
 TRAIN_STATE_FILE = "train_state.pt"
 CRITIC_FILE = "critic.pt"
@@ -89,10 +92,11 @@ class IQLConfig:
 
     def identity(self) -> Dict[str, Any]:
         """Fields that must match to resume (steps may grow; device and cadences may change)."""
-        d = dataclasses.asdict(self)
-        for k in ("out", "steps", "device", "eval_every", "save_every", "log_every"):
-            d.pop(k)
-        return d
+        return {k: v for k, v in dataclasses.asdict(self).items() if k not in RESUMABLE_FIELDS}
+
+
+# Fields that may differ when a run is continued from train_state.pt (everything else must match).
+RESUMABLE_FIELDS = frozenset({"out", "steps", "device", "eval_every", "save_every", "log_every"})
 
 
 # ---------------------------------------------------------------------------------------------------- the losses
@@ -111,15 +115,6 @@ def td_loss(q1: Tensor, q2: Tensor, y: Tensor) -> Tensor:
     return torch.mean((y - q1).square() + (y - q2).square())
 
 
-@torch.no_grad()
-def polyak_update(target: nn.Module, source: nn.Module, rate: float) -> None:
-    """θ⁻ ← (1 − ρ) θ⁻ + ρ θ, parameter by parameter (buffers are copied)."""
-    for t, s in zip(target.parameters(), source.parameters()):
-        t.mul_(1.0 - rate).add_(s, alpha=rate)
-    for t, s in zip(target.buffers(), source.buffers()):
-        t.copy_(s)
-
-
 def spearman(x: Tensor, y: Tensor) -> float:
     """Spearman's rank correlation (average ranks for ties); nan when either side is constant."""
     from scipy.stats import spearmanr
@@ -133,10 +128,12 @@ def spearman(x: Tensor, y: Tensor) -> float:
 
 # ---------------------------------------------------------------------------------------------------- the learner
 class ImplicitQLearning:
-    """V, twin Q, target twin Q and their optimisers; `train_step(batch)` is one step of Alg. 1 Stage 2."""
+    """V, twin Q, target twin Q and their optimisers; `train_step(batch)` is one step of Alg. 1 Stage 2 (gradients
+    averaged over the processes of a data-parallel run, `dist`)."""
 
-    def __init__(self, critic: Critic, config: IQLConfig):
+    def __init__(self, critic: Critic, config: IQLConfig, dist: Optional[Distributed] = None):
         self.config = config
+        self.dist = dist or Distributed()
         self.critic = critic
         self.target_q = copy.deepcopy(critic.q_nets).requires_grad_(False)
         self.q_optimizer = torch.optim.Adam(critic.q_nets.parameters(), lr=config.lr)
@@ -149,9 +146,11 @@ class ImplicitQLearning:
         q1, q2 = self.target_q[0](s, f), self.target_q[1](s, f)
         return 0.5 * (q1 + q2) if self.config.v_target == "mean" else torch.minimum(q1, q2)
 
-    def _clip(self, params: Iterable[nn.Parameter]) -> None:
+    def _reduce_and_clip(self, params: Iterable[nn.Parameter]) -> None:
+        params = list(params)
+        self.dist.average_gradients(params)
         if self.config.grad_clip is not None:
-            nn.utils.clip_grad_norm_(list(params), self.config.grad_clip)
+            nn.utils.clip_grad_norm_(params, self.config.grad_clip)
 
     def _update_v(self, s: Tensor, a: Tensor, log: Dict[str, float]) -> Tensor:
         """Expectile regression of V(s) towards the target Q (L_V); s standardised."""
@@ -162,7 +161,7 @@ class ImplicitQLearning:
         v_loss = asymmetric_l2_loss(adv, self.config.expectile)
         self.v_optimizer.zero_grad(set_to_none=True)
         v_loss.backward()
-        self._clip(self.critic.value.parameters())
+        self._reduce_and_clip(self.critic.value.parameters())
         self.v_optimizer.step()
         log["v_loss"] = float(v_loss.detach())
         log["v_mean"] = float(v.detach().mean())
@@ -178,13 +177,14 @@ class ImplicitQLearning:
         q_loss = td_loss(q1, q2, y)
         self.q_optimizer.zero_grad(set_to_none=True)
         q_loss.backward()
-        self._clip(self.critic.q_nets.parameters())
+        self._reduce_and_clip(self.critic.q_nets.parameters())
         self.q_optimizer.step()
         log["q_loss"] = float(q_loss.detach())
         log["q_mean"] = float((0.5 * (q1 + q2)).detach().mean())
 
     def _update_target(self) -> None:
-        polyak_update(self.target_q, self.critic.q_nets, self.config.polyak)
+        """φ⁻ ← (1 − ρ) φ⁻ + ρ φ."""
+        ema_update(self.target_q, self.critic.q_nets, 1.0 - self.config.polyak)
 
     def train_step(self, batch: Mapping[str, Tensor]) -> Dict[str, float]:
         """One IQL step on a batch {state, action, reward, next_state, done} (float32 on the critic's device)."""
@@ -210,8 +210,6 @@ class ImplicitQLearning:
                 "step": self.step}
 
     def load_state_dict(self, d: Mapping[str, Any], source: str) -> None:
-        from rapid_planner.checkpoint import load_state_dict_strict
-
         load_state_dict_strict(self.critic, d["critic"], f"{source} (critic)")
         load_state_dict_strict(self.target_q, d["target_q"], f"{source} (target_q)")
         self.q_optimizer.load_state_dict(d["q_optimizer"])
@@ -234,10 +232,13 @@ class BatchSampler:
         groups = [g for g in groups if len(g)]
         self.groups = groups if balance_sources and len(groups) > 1 else [torch.arange(len(buffer))]
 
-    def sample(self, batch_size: int) -> Dict[str, Tensor]:
+    def sample(self, batch_size: int, dist: Optional[Distributed] = None) -> Dict[str, Tensor]:
+        """A batch of `batch_size` (with `dist`: this process's share of it; every process draws the same one)."""
         sizes = [batch_size // len(self.groups)] * len(self.groups)
         sizes[0] += batch_size - sum(sizes)
         idx = torch.cat([g[torch.randint(len(g), (n,), generator=self.generator)] for g, n in zip(self.groups, sizes)])
+        if dist is not None:
+            idx = dist.share(idx)
         idx = idx.to(self.device)
         out = {k: v[idx] for k, v in self.data.items()}
         for k in ("state", "next_state", "action", "reward"):
@@ -280,72 +281,87 @@ def critic_config_for(buffer: ReplayBuffer, config: IQLConfig) -> CriticConfig:
     return cfg
 
 
+class CriticStage(Stage):
+    """IQL as a `trainer.Stage`: batches from the sampler, held-out evaluations every `eval_every` steps."""
+
+    name = "train-critic"
+    HISTORY_KEYS = ("v_loss", "q_loss", "q_mean", "v_mean")
+
+    def __init__(self, learner: ImplicitQLearning, sampler: BatchSampler, held_buf: ReplayBuffer, config: IQLConfig,
+                 dist: Distributed):
+        self.learner, self.sampler, self.held_buf, self.config, self.dist = learner, sampler, held_buf, config, dist
+        self.device = torch.device(config.device)
+        self.evals: List[Dict[str, float]] = []
+
+    def batch(self, step: int) -> Dict[str, Tensor]:
+        return self.sampler.sample(self.config.batch_size, self.dist)
+
+    def train_step(self, batch: Mapping[str, Tensor]) -> Dict[str, float]:
+        return self.learner.train_step(batch)
+
+    def postfix(self, means: Mapping[str, float]) -> Dict[str, str]:
+        return {"q_loss": f"{means['q_loss']:.4f}", "v_loss": f"{means['v_loss']:.4f}"}
+
+    def run_eval(self) -> None:
+        if len(self.held_buf) and self.dist.main:
+            self.evals.append({"step": self.learner.step,
+                               **evaluate(self.learner.frozen_critic(), self.held_buf, self.device)})
+
+    def after_step(self, step: int, trainer: Trainer) -> None:
+        if self.config.eval_every and step % self.config.eval_every == 0:
+            self.run_eval()
+
+    def finish(self, trainer: Trainer) -> None:
+        if not self.evals or self.evals[-1]["step"] != self.learner.step:
+            self.run_eval()
+            trainer.save()
+
+    def state_dict(self) -> Dict[str, Any]:
+        return {"learner": self.learner.state_dict(), "generator": self.sampler.generator.get_state(),
+                "evals": self.evals}
+
+    def load_state_dict(self, state: Mapping[str, Any], source: str) -> None:
+        self.learner.load_state_dict(state["learner"], source)
+        self.sampler.generator.set_state(state["generator"])
+        self.evals = list(state["evals"])
+
+    def history(self, points: List[Dict[str, Any]]) -> Optional[Dict[str, Any]]:
+        return None  # the curve goes into metrics.json at the end
+
+    def curves(self, points: List[Dict[str, Any]]) -> Dict[str, List[float]]:
+        return {"step": [p["step"] for p in points], **{k: [p[k] for p in points] for k in self.HISTORY_KEYS}}
+
+    def plot(self, points: List[Dict[str, Any]]) -> None:
+        plot_losses(self.curves(points), self.evals, Path(self.config.out) / "losses.png")
+
+
 def train_critic(config: IQLConfig, progress: bool = True, buffer: Optional[ReplayBuffer] = None) -> Dict[str, Any]:
     """Train (or resume) the IQL critic; writes critic.pt, losses.png and metrics.json to `config.out`."""
-    from tqdm import tqdm
-
     out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
+    dist = Distributed.from_env(config.device)
+    device = dist.device(config.device)
+    config = dataclasses.replace(config, device=str(device))
     buffer = buffer if buffer is not None else load_buffer(config.buffer)
     train_buf, held_buf = buffer.split_by_scenario(config.held_out_fraction, config.seed)
-    device = torch.device(config.device)
     torch.manual_seed(config.seed)
     critic = Critic(critic_config_for(buffer, config))
     critic.set_state_statistics(train_buf.state[::max(1, len(train_buf) // 50_000)])
     critic = critic.to(device)
-    learner = ImplicitQLearning(critic, config)
-    generator = torch.Generator().manual_seed(config.seed)
-    history: Dict[str, List[float]] = {"step": [], "v_loss": [], "q_loss": [], "q_mean": [], "v_mean": []}
-    evals: List[Dict[str, float]] = []
-    state_path = out / TRAIN_STATE_FILE
-    if state_path.exists():
-        from rapid_planner.checkpoint import safe_torch_load
-
-        st = safe_torch_load(state_path)
-        if st.get("config") != config.identity():
-            raise ReplayBufferError(f"{state_path}: training state of another configuration; use a new --out "
-                                    f"folder (or delete it)")
-        learner.load_state_dict(st["learner"], str(state_path))
-        generator.set_state(st["generator"])
-        history = {k: list(v) for k, v in st["history"].items()}
-        evals = list(st["evals"])
-    sampler = BatchSampler(train_buf, device, config.balance_sources, generator)
-
-    def snapshot() -> None:
-        atomic_torch_save({"config": config.identity(), "learner": learner.state_dict(),
-                            "generator": generator.get_state(), "history": history, "evals": evals}, state_path)
-
-    def run_eval() -> None:
-        if len(held_buf):
-            evals.append({"step": learner.step, **evaluate(learner.frozen_critic(), held_buf, device)})
-
+    learner = ImplicitQLearning(critic, config, dist)
+    sampler = BatchSampler(train_buf, device, config.balance_sources, torch.Generator().manual_seed(config.seed))
+    stage = CriticStage(learner, sampler, held_buf, config, dist)
+    trainer = Trainer(stage, out, total_steps=config.steps, config=dataclasses.asdict(config),
+                      resumable=RESUMABLE_FIELDS, snapshot_file=TRAIN_STATE_FILE, log_every=config.log_every,
+                      save_every=config.save_every, progress=progress, device=device, dist=dist,
+                      restart_hint="delete it")
+    trainer.resume()
     t0, start = time.perf_counter(), learner.step
-    bar = tqdm(total=config.steps, initial=min(learner.step, config.steps), desc="train-critic", unit="step",
-               disable=not progress)
-    acc: Dict[str, List[float]] = {}
-    while learner.step < config.steps:
-        log = learner.train_step(sampler.sample(config.batch_size))
-        for k, v in log.items():
-            acc.setdefault(k, []).append(v)
-        if not all(math.isfinite(v) for v in log.values()):
-            raise FloatingPointError(f"train-critic: non-finite loss at step {learner.step}: {log}")
-        if learner.step % config.log_every == 0 or learner.step == config.steps:
-            history["step"].append(learner.step)
-            for k in ("v_loss", "q_loss", "q_mean", "v_mean"):
-                history[k].append(float(np.mean(acc.get(k, [float("nan")]))))
-            acc = {}
-            bar.set_postfix(q_loss=f"{history['q_loss'][-1]:.4f}", v_loss=f"{history['v_loss'][-1]:.4f}")
-        if config.eval_every and learner.step % config.eval_every == 0:
-            run_eval()
-        if config.save_every and learner.step % config.save_every == 0:
-            snapshot()
-        bar.update(1)
-    bar.close()
+    trainer.run()
     seconds = time.perf_counter() - t0
-    if not evals or evals[-1]["step"] != learner.step:
-        run_eval()
-    snapshot()
     frozen = learner.frozen_critic()
+    if not dist.main:
+        return {"steps": learner.step}
+    history, evals = stage.curves(trainer.points), stage.evals
     final_eval = evals[-1] if evals else {}
     train_eval = evaluate(frozen, train_buf.subset(torch.arange(len(train_buf)) % max(1, len(train_buf) // 20000) == 0),
                           device)
@@ -356,9 +372,7 @@ def train_critic(config: IQLConfig, progress: bool = True, buffer: Optional[Repl
     meta = {"stage": "iql", "iql_config": dataclasses.asdict(config), "buffer_teacher": buffer.manifest.get("teacher"),
             "buffer_config": buffer.manifest.get("config"), "metrics": _json_safe(metrics)}
     save_critic(out / CRITIC_FILE, frozen.cpu(), meta)
-    (out / "metrics.json").write_text(json.dumps(_json_safe({**metrics, "history": history, "evals": evals}),
-                                                 indent=1), encoding="utf-8")
-    plot_losses(history, evals, out / "losses.png")
+    atomic_write_json(out / "metrics.json", _json_safe({**metrics, "history": history, "evals": evals}))
     return metrics
 
 
@@ -374,12 +388,7 @@ def _json_safe(x: Any) -> Any:
 
 def plot_losses(history: Mapping[str, List[float]], evals: List[Mapping[str, float]], path: Union[str, Path]) -> Path:
     """V and Q losses, mean Q̄ / V and the held-out Spearman ρ over training steps."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    fig, axes = pyplot().subplots(1, 3, figsize=(13, 3.6))
     steps = history.get("step", [])
     axes[0].plot(steps, history.get("v_loss", []), label="L_V (expectile)")
     axes[0].plot(steps, history.get("q_loss", []), label="L_Q (TD, both heads)")
@@ -401,12 +410,7 @@ def plot_losses(history: Mapping[str, List[float]], evals: List[Mapping[str, flo
         axes[2].legend()
     axes[2].set_xlabel("step")
     axes[2].set_title("ranking quality")
-    fig.tight_layout()
-    with warnings.catch_warnings():  # matplotlib's mathtext tick labels trip pyparsing deprecation warnings
-        warnings.simplefilter("ignore", DeprecationWarning)
-        fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path, dpi=100)
 
 
 # ---------------------------------------------------------------------------------------------------- CLI
@@ -446,5 +450,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cli)
 
 
-__all__ = ["IQLConfig", "ImplicitQLearning", "asymmetric_l2_loss", "td_target", "td_loss", "polyak_update",
-           "spearman", "evaluate", "train_critic", "BatchSampler", "plot_losses", "register"]
+__all__ = ["IQLConfig", "ImplicitQLearning", "CriticStage", "asymmetric_l2_loss", "td_target", "td_loss", "spearman",
+           "evaluate", "train_critic", "BatchSampler", "plot_losses", "register"]

@@ -22,38 +22,40 @@ Outputs in `out_dir`: `teacher.pt` (our checkpoint format, `Teacher.from_checkpo
 with the model config, normalisers and metadata: command, seed, data, steps, losses), `last.pt` (everything needed to
 continue: model, EMA, optimiser, scheduler, epoch / step, RNG states; written atomically at the end of every epoch and
 when a step or time limit stops the run), `history.json` and `loss_curve.png`. A rerun with the same configuration
-continues from `last.pt` and ends with the same weights as a run that was never interrupted.
+continues from `last.pt` and ends with the same weights and loss curve as a run that was never interrupted; a rerun
+with another configuration is refused. The loop, snapshots, resume and data parallelism are `trainer.Trainer`'s.
 """
 from __future__ import annotations
 
 import argparse
 import copy
 import dataclasses
-import json
 import math
 import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Union
+from typing import Any, Dict, List, Mapping, Optional, Tuple, Union
 
 import torch
 from torch import Tensor, nn
 
-from rapid_planner.atomic_io import atomic_torch_save, atomic_write_text
 from rapid_planner.diffusion.schedule import DEFAULT_SCHEDULE, VPSchedule, append_dims
 from rapid_planner.features.diffusion_planner_features import FEATURE_KEYS
 from rapid_planner.features.normalization import ObservationNormalizer, StateNormalizer
+from rapid_planner.figures import pyplot, save_figure
+from rapid_planner.models.diffusion_planner.config import DiffusionPlannerConfig
 from rapid_planner.models.diffusion_planner.model import DiffusionPlanner
+from rapid_planner.teacher import Teacher
 from rapid_planner.training.augmentation import StatePerturbationConfig, perturb_state
 from rapid_planner.training.feature_cache import FeatureCache, resolve_model_config
+from rapid_planner.training.trainer import Distributed, Stage, Trainer, ema_update
 
 PathLike = Union[str, os.PathLike]
 LAST_FILE = "last.pt"
 TEACHER_FILE = "teacher.pt"
 HISTORY_FILE = "history.json"
 CURVE_FILE = "loss_curve.png"
-STATE_FORMAT = "rapid-teacher-training-state"
 TRAIN_KEYS = FEATURE_KEYS + ("ego_dynamics", "future", "future_valid")
 
 
@@ -142,16 +144,6 @@ def teacher_loss(model: DiffusionPlanner, inputs: Mapping[str, Tensor], future: 
             "neighbor_prediction_loss": neighbor}
 
 
-@torch.no_grad()
-def ema_update(ema: nn.Module, model: nn.Module, decay: float) -> None:
-    """e ← decay · e + (1 - decay) · θ for every parameter and floating buffer (timm `ModelEma`)."""
-    for e, p in zip(ema.state_dict().values(), model.state_dict().values()):
-        if e.is_floating_point():
-            e.mul_(decay).add_(p.detach(), alpha=1.0 - decay)
-        else:
-            e.copy_(p)
-
-
 def lr_factor(step: int, warmup_steps: int, total_steps: int, schedule: str = "cosine",
               start_factor: float = 0.1) -> float:
     """Learning-rate multiplier at optimiser step `step` (0-based): linear warm-up from `start_factor` to 1 over
@@ -172,8 +164,6 @@ def evaluate(model: DiffusionPlanner, cache: FeatureCache, observation_normalize
     """Ego ADE / FDE (m) of the official 10-step sampling and the training loss (fixed t and ε) on `num_samples`
     steps spread evenly over `cache` (every log, not one log's first seconds); every draw comes from generators
     seeded with `seed` (the global RNG is untouched)."""
-    from rapid_planner.teacher import Teacher
-
     was_training = model.training
     teacher = Teacher(model, observation_normalizer, state_normalizer, device)
     n = min(num_samples, len(cache))
@@ -201,14 +191,9 @@ def evaluate(model: DiffusionPlanner, cache: FeatureCache, observation_normalize
 
 def plot_history(history: Mapping[str, List[Dict[str, Any]]], path: PathLike) -> Path:
     """Loss curve (train loss per logged step, val loss per evaluation) and val ego ADE, as a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     steps = history.get("steps", [])
     evals = history.get("evals", [])
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig, axes = pyplot().subplots(1, 2, figsize=(11, 4))
     ax = axes[0]
     if steps:
         x = [s["step"] for s in steps]
@@ -230,25 +215,7 @@ def plot_history(history: Mapping[str, List[Dict[str, Any]]], path: PathLike) ->
     ax.set_xlabel("optimiser step")
     ax.set_ylabel("m (10-step sampling, EMA weights)")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-# ---------------------------------------------------------------------------------------------------- state files
-def _rng_state(device: torch.device) -> Dict[str, Any]:
-    state = {"torch": torch.get_rng_state()}
-    if device.type == "cuda":
-        state["cuda"] = torch.cuda.get_rng_state(device)
-    return state
-
-
-def _set_rng_state(state: Mapping[str, Any], device: torch.device) -> None:
-    torch.set_rng_state(state["torch"])
-    if device.type == "cuda" and "cuda" in state:
-        torch.cuda.set_rng_state(state["cuda"], device)
+    return save_figure(fig, path, dpi=110)
 
 
 @dataclass
@@ -265,32 +232,186 @@ class TrainResult:
 
 
 # ---------------------------------------------------------------------------------------------------- training
+def model_and_normalizers(config: TeacherTrainConfig
+                          ) -> Tuple[DiffusionPlannerConfig, ObservationNormalizer, StateNormalizer, Optional[Teacher]]:
+    """Model size and normalisers: from `init_checkpoint` (also returned, for its weights) or the official defaults."""
+    init = Teacher.from_checkpoint(config.init_checkpoint) if config.init_checkpoint else None
+    if init is not None:
+        return init.config, init.observation_normalizer, init.state_normalizer, init
+    model_config = resolve_model_config(config.model)
+    return (model_config, ObservationNormalizer.default(), StateNormalizer.default(model_config.predicted_neighbor_num),
+            None)
+
+
+class TeacherStage(Stage):
+    """DiffusionPlanner training as a `trainer.Stage`: epochs over a seeded permutation of the cache, AdamW with the
+    warm-up / cosine schedule, gradient clipping, the EMA, validation of the EMA weights, epoch records."""
+
+    name = "train-teacher"
+
+    def __init__(self, config: TeacherTrainConfig, cache: FeatureCache, val_cache: Optional[FeatureCache],
+                 model: DiffusionPlanner, observation_normalizer: ObservationNormalizer,
+                 state_normalizer: StateNormalizer, out_dir: Path, device: torch.device, dist: Distributed,
+                 t_start: float):
+        self.config, self.cache, self.val_cache, self.out_dir = config, cache, val_cache, out_dir
+        self.observation_normalizer, self.state_normalizer = observation_normalizer, state_normalizer
+        self.device, self.dist, self.t_start = device, dist, t_start
+        self.model = model
+        self.ema = copy.deepcopy(model).eval()
+        for p in self.ema.parameters():
+            p.requires_grad_(False)
+        self.n = len(cache)
+        self.batch_size = min(config.batch_size, self.n)
+        self.steps_per_epoch = self.n // self.batch_size
+        self.total_steps = config.epochs * self.steps_per_epoch
+        warmup_steps = int(round(config.warmup_epochs * self.steps_per_epoch))
+        self.optimizer = torch.optim.AdamW(model.parameters(), lr=config.learning_rate,
+                                           weight_decay=config.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lambda s: lr_factor(s, warmup_steps, self.total_steps, config.lr_schedule))
+        self.augmentation = StatePerturbationConfig(probability=config.augment_probability)
+        self.epoch = 0  # epochs done
+        self.epoch_losses: List[Any] = []  # train losses of the current epoch's steps
+        self.epochs: List[Dict[str, Any]] = []  # one record per epoch
+        self.evals: List[Dict[str, Any]] = []  # validations
+        self.step = 0  # global step of the batch in hand
+        self._order: Tuple[int, Optional[Tensor]] = (-1, None)
+
+    # -------------------------------------------------------------- one step
+    def batch(self, step: int) -> Dict[str, Tensor]:
+        epoch, k = divmod(step, self.steps_per_epoch)
+        if self._order[0] != epoch:
+            gen = torch.Generator().manual_seed(self.config.seed + 1000003 * epoch)
+            self._order = (epoch, torch.randperm(self.n, generator=gen))
+        idx = self.dist.share(self._order[1][k * self.batch_size:(k + 1) * self.batch_size])
+        self.step = step
+        batch = {key: v.to(self.device, non_blocking=True) for key, v in self.cache.batch(idx, TRAIN_KEYS).items()}
+        return perturb_state(batch, self.augmentation) if self.config.augment else batch
+
+    def train_step(self, batch: Mapping[str, Tensor]) -> Dict[str, Tensor]:
+        config = self.config
+        inputs = self.observation_normalizer.normalize({k: batch[k] for k in FEATURE_KEYS})
+        losses = teacher_loss(self.model, inputs, batch["future"], batch["future_valid"], self.state_normalizer,
+                              alpha_planning_loss=config.alpha_planning_loss)
+        self.optimizer.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        self.dist.average_gradients(self.model.parameters())
+        nn.utils.clip_grad_norm_(self.model.parameters(), config.grad_clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        decay = config.ema_decay
+        if config.ema_warmup:
+            decay = min(decay, (1.0 + self.step) / (10.0 + self.step))
+        ema_update(self.ema, self.model, decay)
+        losses = {k: v.detach() for k, v in losses.items()}
+        self.epoch_losses.append(losses["loss"])
+        return losses
+
+    # -------------------------------------------------------------- the curve, validation, epochs
+    def _step_in_epoch(self, step: int) -> int:
+        return step - self.epoch * self.steps_per_epoch
+
+    def log_due(self, step: int, log_every: int, total_steps: int) -> bool:
+        k = self._step_in_epoch(step)  # every log_every steps of an epoch, and its last step
+        return k % log_every == 0 or k == self.steps_per_epoch
+
+    def log_fields(self, step: int) -> Dict[str, Any]:
+        return {"epoch": self.epoch, "lr": self.optimizer.param_groups[0]["lr"]}
+
+    def postfix(self, means: Mapping[str, float]) -> Dict[str, str]:
+        return {"loss": f"{means['loss']:.4f}", "ego": f"{means['ego_planning_loss']:.4f}"}
+
+    def validate(self, step: int, trainer: Trainer) -> Dict[str, Any]:
+        """Score the EMA weights on the val cache; the result goes onto the curve."""
+        config = self.config
+        result = {"step": step, "epoch": self.epoch + self._step_in_epoch(step) / self.steps_per_epoch,
+                  **evaluate(self.ema, self.val_cache, self.observation_normalizer, self.state_normalizer,
+                             config.val_samples, config.val_batch_size, seed=config.seed, device=self.device)}
+        self.evals.append(result)
+        trainer.log(f"step {step} (epoch {result['epoch']:.2f}): val loss {result['val_loss']:.4f}, "
+                    f"val ego ADE {result['val_ade']:.2f} m, FDE {result['val_fde']:.2f} m")
+        self.plot(trainer.points)
+        return result
+
+    def after_step(self, step: int, trainer: Trainer) -> None:
+        config = self.config
+        validating = self.val_cache is not None and self.dist.main
+        k = self._step_in_epoch(step)
+        if validating and config.val_every_steps and step % config.val_every_steps == 0 and k < self.steps_per_epoch:
+            self.validate(step, trainer)
+        if k < self.steps_per_epoch:
+            return
+        record: Dict[str, Any] = {"epoch": self.epoch + 1, "step": step,
+                                  "train_loss": sum(float(x) for x in self.epoch_losses) / max(len(self.epoch_losses), 1),
+                                  "seconds": time.perf_counter() - self.t_start}
+        self.epoch_losses = []
+        if validating and ((self.epoch + 1) % config.val_every == 0 or self.epoch + 1 == config.epochs):
+            record.update({key: v for key, v in self.validate(step, trainer).items() if key.startswith("val_")})
+        self.epochs.append(record)
+        self.epoch += 1
+
+    def snapshot_due(self, step: int) -> bool:
+        return step == self.epoch * self.steps_per_epoch  # every epoch end
+
+    # -------------------------------------------------------------- files
+    def history(self, points: List[Dict[str, Any]]) -> Dict[str, Any]:
+        return {"steps": points, "epochs": self.epochs, "evals": self.evals}
+
+    def plot(self, points: List[Dict[str, Any]]) -> None:
+        plot_history(self.history(points), self.out_dir / CURVE_FILE)
+
+    def state_dict(self) -> Dict[str, Any]:
+        return {"model_config": self.model.config.to_dict(), "train_steps": self.n,
+                "model": self.model.state_dict(), "ema": self.ema.state_dict(),
+                "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                "epoch": self.epoch, "epoch_losses": [float(x) for x in self.epoch_losses],
+                "epochs": self.epochs, "evals": self.evals}
+
+    def load_state_dict(self, state: Mapping[str, Any], source: str) -> None:
+        if state["model_config"] != self.model.config.to_dict() or state["train_steps"] != self.n:
+            raise RuntimeError(f"{source}: was written for another model size or cache")
+        self.model.load_state_dict(state["model"])
+        self.ema.load_state_dict(state["ema"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.epoch = int(state["epoch"])
+        self.epoch_losses = list(state["epoch_losses"])
+        self.epochs, self.evals = list(state["epochs"]), list(state["evals"])
+
+    def metadata(self, trainer: Trainer, command: Optional[str], from_init: bool) -> Dict[str, Any]:
+        """What teacher.pt records of the run."""
+        config, cache, val_cache = self.config, self.cache, self.val_cache
+        points = trainer.points
+        last_eval = self.evals[-1] if self.evals else {}
+        manifest = cache.manifest
+        return {
+            "stage": "teacher", "command": command or "", "seed": config.seed,
+            "finished": self.epoch >= config.epochs, "train_config": dataclasses.asdict(config),
+            "weights": config.export, "epochs_done": self.epoch, "global_step": trainer.step,
+            "steps_per_epoch": self.steps_per_epoch,
+            "data": {"cache": str(cache.path), "split": manifest["plan"].get("split"), "steps": self.n,
+                     "data_root": manifest.get("data_root"), "counts": manifest.get("counts"),
+                     "val_cache": str(val_cache.path) if val_cache is not None else None},
+            "normalizers": f"from {config.init_checkpoint}" if from_init else "official args.json defaults",
+            "final": {"train_loss": points[-1]["loss"] if points else None,
+                      **{k: v for k, v in last_eval.items() if k.startswith("val_") or k == "step"}},
+            "torch": torch.__version__,
+        }
+
+
 def train_teacher(config: TeacherTrainConfig, cache_dir: PathLike, out_dir: PathLike,
                   val_cache_dir: Optional[PathLike] = None, progress: bool = True,
                   command: Optional[str] = None) -> TrainResult:
     """Train (or continue training) a DiffusionPlanner teacher on a feature cache; see the module docstring."""
-    from tqdm import tqdm
-
-    from rapid_planner.teacher import Teacher
-
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    device = torch.device(config.device)
+    dist = Distributed.from_env(config.device)
+    device = dist.device(config.device)
     if config.num_threads > 0:
         torch.set_num_threads(config.num_threads)
     cache = FeatureCache(cache_dir)
     val_cache = FeatureCache(val_cache_dir) if val_cache_dir is not None and config.val_samples > 0 else None
-
-    # model size and normalisers
-    init = Teacher.from_checkpoint(config.init_checkpoint) if config.init_checkpoint else None
-    if init is not None:
-        model_config = init.config
-        observation_normalizer, state_normalizer = init.observation_normalizer, init.state_normalizer
-    else:
-        model_config = resolve_model_config(config.model)
-        observation_normalizer = ObservationNormalizer.default()
-        state_normalizer = StateNormalizer.default(model_config.predicted_neighbor_num)
+    model_config, observation_normalizer, state_normalizer, init = model_and_normalizers(config)
     cache.check_compatible(model_config)
     if val_cache is not None:
         val_cache.check_compatible(model_config)
@@ -300,166 +421,30 @@ def train_teacher(config: TeacherTrainConfig, cache_dir: PathLike, out_dir: Path
     if init is not None:
         model.load_state_dict(init.model.state_dict())
     model.to(device).train()
-    ema = copy.deepcopy(model).eval()
-    for p in ema.parameters():
-        p.requires_grad_(False)
-
-    n = len(cache)
-    batch_size = min(config.batch_size, n)
-    steps_per_epoch = n // batch_size
-    total_steps = config.epochs * steps_per_epoch
-    warmup_steps = int(round(config.warmup_epochs * steps_per_epoch))
-    optimizer = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: lr_factor(s, warmup_steps, total_steps, config.lr_schedule))
-    augmentation = StatePerturbationConfig(probability=config.augment_probability)
-
-    epoch, step_in_epoch, global_step = 0, 0, 0
-    history: Dict[str, List[Dict[str, Any]]] = {"steps": [], "epochs": [], "evals": []}
-    epoch_losses: List[float] = []  # train losses of the current epoch's logged steps
-    last_path = out_dir / LAST_FILE
-    if config.resume and last_path.is_file():
-        state = torch.load(last_path, map_location="cpu", weights_only=True)
-        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
-            raise RuntimeError(f"{last_path}: not a teacher-training state file")
-        old = state["config"]
-        changed = [k for k, v in dataclasses.asdict(config).items()
-                   if k not in RESUMABLE_FIELDS and old.get(k) != v]
-        if changed:
-            raise RuntimeError(f"{last_path}: was written with another configuration ({', '.join(changed)} differ); "
-                               f"use another --out, or --no-resume to start over")
-        if state["model_config"] != model_config.to_dict() or state["train_steps"] != n:
-            raise RuntimeError(f"{last_path}: was written for another model size or cache")
-        model.load_state_dict(state["model"])
-        ema.load_state_dict(state["ema"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        epoch, step_in_epoch, global_step = state["epoch"], state["step_in_epoch"], state["global_step"]
-        history = json.loads(state["history"])
-        epoch_losses = list(state["epoch_losses"])
-        _set_rng_state(state["rng"], device)
-
-    def save_state() -> None:
-        atomic_torch_save({
-            "format": STATE_FORMAT, "config": dataclasses.asdict(config), "model_config": model_config.to_dict(),
-            "train_steps": n, "model": model.state_dict(), "ema": ema.state_dict(),
-            "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "epoch": epoch,
-            "step_in_epoch": step_in_epoch, "global_step": global_step, "rng": _rng_state(device),
-            "history": json.dumps(history), "epoch_losses": list(epoch_losses),
-        }, last_path)
-        atomic_write_text(out_dir / HISTORY_FILE, json.dumps(history, indent=1))
-
-    def flush() -> Dict[str, float]:
-        """Move the losses of the steps since the last point onto the loss curve."""
-        means = {k: float(torch.stack([p[k] for p in pending]).mean()) for k in pending[0]}
-        epoch_losses.extend(float(p["loss"]) for p in pending)
-        history["steps"].append({"step": global_step, "epoch": epoch, "lr": optimizer.param_groups[0]["lr"],
-                                 **means})
-        pending.clear()
-        return means
-
-    def validate() -> Dict[str, Any]:
-        """Score the EMA weights on the val cache; the result goes onto the curve."""
-        result = {"step": global_step, "epoch": epoch + step_in_epoch / steps_per_epoch,
-                  **evaluate(ema, val_cache, observation_normalizer, state_normalizer, config.val_samples,
-                             config.val_batch_size, seed=config.seed, device=device)}
-        history.setdefault("evals", []).append(result)
-        bar.write(f"step {global_step} (epoch {result['epoch']:.2f}): val loss {result['val_loss']:.4f}, "
-                  f"val ego ADE {result['val_ade']:.2f} m, FDE {result['val_fde']:.2f} m")
-        plot_history(history, out_dir / CURVE_FILE)
-        return result
-
-    bar = tqdm(total=total_steps, initial=global_step, unit="step", desc="train-teacher", disable=not progress,
-               dynamic_ncols=True)
-    run_steps = 0
-    stopped = False
-    pending: List[Dict[str, Tensor]] = []
+    stage = TeacherStage(config, cache, val_cache, model, observation_normalizer, state_normalizer, out_dir, device,
+                         dist, t_start)
+    if dist.world_size > 1:  # the same initial weights everywhere, each process its own noise from here on
+        torch.manual_seed(dist.seed(config.seed))
+    trainer = Trainer(stage, out_dir, total_steps=stage.total_steps, config=dataclasses.asdict(config),
+                      resumable=RESUMABLE_FIELDS, snapshot_file=LAST_FILE, history_file=HISTORY_FILE,
+                      log_every=config.log_every, max_steps=config.max_steps, max_minutes=config.max_minutes,
+                      progress=progress, device=device, dist=dist, restart_hint="--no-resume to start over")
+    if config.resume:
+        trainer.resume()
     t_loop = time.perf_counter()
-    try:
-        while epoch < config.epochs and not stopped:
-            order = torch.randperm(n, generator=torch.Generator().manual_seed(config.seed + 1000003 * epoch))
-            while step_in_epoch < steps_per_epoch:
-                if (config.max_steps and global_step >= config.max_steps) or \
-                        (config.max_minutes and time.perf_counter() - t_start >= 60.0 * config.max_minutes):
-                    stopped = True
-                    break
-                idx = order[step_in_epoch * batch_size:(step_in_epoch + 1) * batch_size]
-                batch = {k: v.to(device, non_blocking=True) for k, v in cache.batch(idx, TRAIN_KEYS).items()}
-                if config.augment:
-                    batch = perturb_state(batch, augmentation)
-                inputs = observation_normalizer.normalize({k: batch[k] for k in FEATURE_KEYS})
-                losses = teacher_loss(model, inputs, batch["future"], batch["future_valid"], state_normalizer,
-                                      alpha_planning_loss=config.alpha_planning_loss)
-                optimizer.zero_grad(set_to_none=True)
-                losses["loss"].backward()
-                nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-                optimizer.step()
-                scheduler.step()
-                decay = config.ema_decay
-                if config.ema_warmup:
-                    decay = min(decay, (1.0 + global_step) / (10.0 + global_step))
-                ema_update(ema, model, decay)
-                global_step += 1
-                step_in_epoch += 1
-                run_steps += 1
-                pending.append({k: v.detach() for k, v in losses.items()})
-                if len(pending) >= config.log_every or step_in_epoch == steps_per_epoch:
-                    means = flush()
-                    bar.set_postfix(loss=f"{means['loss']:.4f}", ego=f"{means['ego_planning_loss']:.4f}")
-                bar.update(1)
-                if val_cache is not None and config.val_every_steps and global_step % config.val_every_steps == 0 \
-                        and step_in_epoch < steps_per_epoch:
-                    validate()
-            if step_in_epoch < steps_per_epoch:
-                break
-            record: Dict[str, Any] = {"epoch": epoch + 1, "step": global_step,
-                                      "train_loss": sum(epoch_losses) / max(len(epoch_losses), 1),
-                                      "seconds": time.perf_counter() - t_start}
-            epoch_losses = []
-            if val_cache is not None and ((epoch + 1) % config.val_every == 0 or epoch + 1 == config.epochs):
-                record.update({k: v for k, v in validate().items() if k.startswith("val_")})
-            history["epochs"].append(record)
-            epoch += 1
-            step_in_epoch = 0
-            save_state()
-            plot_history(history, out_dir / CURVE_FILE)
-    except KeyboardInterrupt:
-        if pending:
-            flush()
-        save_state()
-        bar.close()
-        raise
-    bar.close()
-    if pending:
-        flush()
-    if stopped or step_in_epoch:
-        save_state()
-    if history["steps"]:
-        plot_history(history, out_dir / CURVE_FILE)
+    finished = trainer.run(start_time=t_start)
     loop_s = time.perf_counter() - t_loop
-    finished = epoch >= config.epochs
 
-    exported = ema if config.export == "ema" else model
-    last_eval = history["evals"][-1] if history.get("evals") else {}
-    manifest = cache.manifest
-    metadata = {
-        "stage": "teacher", "command": command or "", "seed": config.seed, "finished": finished,
-        "train_config": dataclasses.asdict(config), "weights": config.export, "epochs_done": epoch,
-        "global_step": global_step, "steps_per_epoch": steps_per_epoch,
-        "data": {"cache": str(cache.path), "split": manifest["plan"].get("split"), "steps": n,
-                 "data_root": manifest.get("data_root"), "counts": manifest.get("counts"),
-                 "val_cache": str(val_cache.path) if val_cache is not None else None},
-        "normalizers": "official args.json defaults" if init is None else f"from {config.init_checkpoint}",
-        "final": {"train_loss": history["steps"][-1]["loss"] if history["steps"] else None,
-                  **{k: v for k, v in last_eval.items() if k.startswith("val_") or k == "step"}},
-        "torch": torch.__version__,
-    }
-    teacher = Teacher(copy.deepcopy(exported).cpu(), observation_normalizer, state_normalizer, "cpu",
-                      metadata=metadata)
-    teacher_path = teacher.save(out_dir / TEACHER_FILE)
-    return TrainResult(teacher_path=teacher_path, last_path=last_path, finished=finished, global_step=global_step,
-                       history=history, seconds=time.perf_counter() - t_start,
-                       steps_per_s=run_steps / loop_s if loop_s > 0 else 0.0)
+    teacher_path = None
+    if dist.main:
+        exported = stage.ema if config.export == "ema" else model
+        teacher = Teacher(copy.deepcopy(exported).cpu(), observation_normalizer, state_normalizer, "cpu",
+                          metadata=stage.metadata(trainer, command, init is not None))
+        teacher_path = teacher.save(out_dir / TEACHER_FILE)
+    return TrainResult(teacher_path=teacher_path, last_path=trainer.snapshot_path, finished=finished,
+                       global_step=trainer.step, history=stage.history(trainer.points),
+                       seconds=time.perf_counter() - t_start,
+                       steps_per_s=trainer.run_steps / loop_s if loop_s > 0 else 0.0)
 
 
 # ---------------------------------------------------------------------------------------------------- CLI
@@ -517,5 +502,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cli)
 
 
-__all__ = ["TeacherTrainConfig", "TrainResult", "train_teacher", "teacher_loss", "ema_update", "lr_factor",
+__all__ = ["TeacherTrainConfig", "TrainResult", "TeacherStage", "train_teacher", "teacher_loss", "lr_factor",
            "evaluate", "plot_history", "register", "add_config_arguments", "command_line"]
