@@ -38,7 +38,6 @@ import json
 import math
 import random
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
@@ -48,6 +47,7 @@ import torch
 from torch import Tensor
 
 from rapid_planner.atomic_io import atomic_torch_save, atomic_write_text
+from rapid_planner.figures import pyplot, save_figure
 
 SHARD_FORMAT = "rapid-replay-shard"
 BUFFER_FORMAT = "rapid-replay-buffer"
@@ -567,12 +567,7 @@ def summarize_buffer(folder: Union[str, Path], built_now: int = 0, seconds: floa
 
 def plot_reward_histogram(buf: ReplayBuffer, path: Union[str, Path]) -> Path:
     """Histogram of the rewards of each source (one picture)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    fig, ax = pyplot().subplots(figsize=(6.4, 4.0))
     bins = np.linspace(0.0, 1.0, 41)
     for i, name in enumerate(SOURCES):
         r = buf.reward[buf.source == i].numpy()
@@ -583,12 +578,7 @@ def plot_reward_histogram(buf: ReplayBuffer, path: Union[str, Path]) -> Path:
     ax.set_yscale("log")
     ax.set_title("Replay buffer rewards per source")
     ax.legend(loc="upper left")
-    fig.tight_layout()
-    with warnings.catch_warnings():  # matplotlib's mathtext tick labels trip pyparsing deprecation warnings
-        warnings.simplefilter("ignore", DeprecationWarning)
-        fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path, dpi=100)
 
 
 # ---------------------------------------------------------------------------------------------------- CLI
