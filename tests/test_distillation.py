@@ -2,6 +2,7 @@
 critic guidance through the clip, the sCM tangent, a tiny two-mode distillation, and the command's files / resume."""
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -18,6 +19,7 @@ from rapid_planner.training.distillation import (
     future_targets,
     scm_tangent,
 )
+from rapid_planner.training.trainer import ConfigurationChanged
 from student_helpers import (
     LinearCritic,
     TwoModeTeacher,
@@ -394,14 +396,19 @@ def test_distill_writes_files_and_resumes_exactly(tmp_path):
         data.append({k: v[0] for k, v in b.items()})
     w = torch.randn(80, 4, generator=torch.Generator().manual_seed(0))
 
-    def run(out, steps, resume=True):
-        cfg = DistillConfig(out=str(out), steps=steps, batch_size=2, log_every=1, save_every=2, device="cpu",
-                            progress=False, warmup_steps=1, teacher="tiny-teacher", init_steps=3)
+    def run(out, steps, resume=True, **changes):
+        cfg = DistillConfig(out=str(out), steps=steps, batch_size=2, log_every=2, save_every=2, device="cpu",
+                            progress=False, warmup_steps=1, teacher="tiny-teacher", init_steps=3, **changes)
         return distill(cfg, dataset=data, teacher=teacher, critic=LinearCritic(w), resume=resume)
 
     straight = run(tmp_path / "a", 4)
     run(tmp_path / "b", 2)
+    with pytest.raises(ConfigurationChanged, match=r"\(grid, w_q differ\)"):  # not a silent continuation
+        run(tmp_path / "b", 4, w_q=0.5, grid="uniform")
     resumed = run(tmp_path / "b", 4)
+    history = json.loads((tmp_path / "a" / "history.json").read_text())
+    assert history == json.loads((tmp_path / "b" / "history.json").read_text())  # the same curve
+    assert history["steps"] == [2, 4] and set(history) >= {"init", "cd", "q_loss"}
     for name in ("last.pt", "loss_curves.png", "history.json", "student.pt"):
         assert (tmp_path / "a" / name).exists(), name
     s1, s2 = load_student(straight), load_student(resumed)

@@ -182,5 +182,8 @@ def test_train_critic_writes_a_loadable_critic_and_resumes_exactly(tmp_path):
     metrics = json.loads((tmp_path / "a" / "metrics.json").read_text())
     assert len(metrics["history"]["step"]) == 6 and metrics["history"]["step"][-1] == 60
     # a different configuration in the same folder is refused
-    with pytest.raises(RuntimeError, match="another configuration"):
-        train_critic(IQLConfig(out=str(tmp_path / "b"), steps=80, **{**common, "batch_size": 32}), progress=False)
+    assert metrics["history"] == json.loads((tmp_path / "b" / "metrics.json").read_text())["history"]
+    assert metrics["evals"] == json.loads((tmp_path / "b" / "metrics.json").read_text())["evals"]
+    with pytest.raises(RuntimeError, match=r"another configuration \(batch_size, gamma differ\)"):
+        train_critic(IQLConfig(out=str(tmp_path / "b"), steps=80, gamma=0.5, **{**common, "batch_size": 32}),
+                     progress=False)

@@ -195,6 +195,8 @@ def test_resume_is_bit_identical_and_the_teacher_loads_strictly(cache_dir, tmp_p
     for k in o1["state"]:
         assert torch.equal(o1["state"][k]["exp_avg_sq"], o2["state"][k]["exp_avg_sq"])
     assert not all(torch.equal(m1[k], e1[k]) for k in m1)  # EMA and raw weights differ
+    h1, h2 = (json.loads((folder / "history.json").read_text()) for folder in (straight, split))
+    assert h1["steps"] == h2["steps"] and h1["evals"] == h2["evals"]  # the same curve
 
     # the exported teacher: EMA weights, loads strictly, carries config, normalisers and metadata
     teacher = Teacher.from_checkpoint(straight / "teacher.pt")
