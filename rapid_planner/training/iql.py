@@ -290,7 +290,7 @@ class CriticStage(Stage):
     def __init__(self, learner: ImplicitQLearning, sampler: BatchSampler, held_buf: ReplayBuffer, config: IQLConfig,
                  dist: Distributed):
         self.learner, self.sampler, self.held_buf, self.config, self.dist = learner, sampler, held_buf, config, dist
-        self.device = torch.device(config.device)
+        self.device = sampler.device
         self.evals: List[Dict[str, float]] = []
 
     def batch(self, step: int) -> Dict[str, Tensor]:
@@ -340,7 +340,6 @@ def train_critic(config: IQLConfig, progress: bool = True, buffer: Optional[Repl
     out = Path(config.out)
     dist = Distributed.from_env(config.device)
     device = dist.device(config.device)
-    config = dataclasses.replace(config, device=str(device))
     buffer = buffer if buffer is not None else load_buffer(config.buffer)
     train_buf, held_buf = buffer.split_by_scenario(config.held_out_fraction, config.seed)
     torch.manual_seed(config.seed)

@@ -6,22 +6,23 @@ is; `Trainer` owns everything around it:
 - the loop over global steps, with resumable stops (a step limit, a time limit, Ctrl-C);
 - the loss curve: the losses of the steps since the last point, averaged (over steps, then over processes), one
   point every `log_every` steps and wherever the stage asks (epoch ends); a non-finite mean stops the run;
-- snapshots (`every save_every` steps, where the stage asks, and at the end): one atomic file holding the stage's
+- snapshots (every `save_every` steps, where the stage asks, and at the end): one atomic file holding the stage's
   state, the loss curve, the losses not yet on it and every process's RNG state, so that a resumed run continues
   the curve and the weights exactly as if never stopped;
 - resume: from the snapshot in the output folder, refused with a message naming the configuration fields that
   differ (except those the stage declares safe to change: step counts, devices, cadences);
 - the tqdm progress bar, the history JSON (atomic) and the loss plots (the stage draws them).
 
-Data parallel (`Distributed`): started by `torchrun --nproc-per-node N rapid ...`, every process builds the same
-model from the same seed, takes a rank-strided share of each global batch (per-process batch = global batch / N),
-and the gradients are averaged over the processes (an all-reduce after each backward pass, as DDP does; done
-explicitly because the stages call their networks through several methods, not one `forward`) before clipping and
-the optimiser step, so N processes take the same steps as one process with the same global batch. Backend NCCL on
-CUDA, gloo on CPU. Only rank 0 writes files and shows progress.
+Data parallel (`Distributed`), started by `torchrun --nproc-per-node N --no-python rapid train-teacher ...` (likewise
+`train-critic` and `distill`; `--batch-size` stays the global batch): every process builds the same model from the
+same seed and takes a rank-strided share of each global batch (global batch / N), and the gradients are averaged over
+the processes after each backward pass, before clipping and the optimiser step, as DDP does (an explicit all-reduce:
+the stages call their networks through several methods, not one `forward` a DDP wrapper could hook). N processes so
+take the steps of one process with the global batch, up to the noise the stages draw per process (`Distributed.seed`).
+Backend NCCL on CUDA, gloo on CPU. Only rank 0 writes files and shows progress.
 
-`ema_update` is the one exponential moving average of the stages (the teacher's EMA, the student's target θ⁻, the
-critic's target heads φ⁻).
+`ema_update` is the one exponential moving average of the stages (the teacher's EMA weights, the student's target
+θ⁻, the critic's target heads φ⁻).
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Union
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -334,8 +335,9 @@ class Trainer:
 
         t0 = time.perf_counter() if start_time is None else start_time
         stage = self.stage
-        self.bar = tqdm(total=self.total_steps, initial=min(self.step, self.total_steps), desc=stage.label or stage.name,
-                        unit="step", disable=not (self.progress and self.dist.main), dynamic_ncols=True)
+        self.bar = tqdm(total=self.total_steps, initial=min(self.step, self.total_steps),
+                        desc=stage.label or stage.name, unit="step", disable=not (self.progress and self.dist.main),
+                        dynamic_ncols=True)
         try:
             while self.step < self.total_steps and not self._limit_reached(t0):
                 losses = stage.train_step(stage.batch(self.step))
