@@ -34,7 +34,7 @@ import numpy as np
 
 from rapid_planner.atomic_io import atomic_write, atomic_write_text
 from rapid_planner.sim.simulate import METRIC_COLUMNS, SHORT, summarize
-from rapid_planner.viz import pyplot, save_figure_png
+from rapid_planner.figures import pyplot, save_figure
 
 PathLike = Union[str, "os.PathLike[str]"]
 PLANNERS = ("log_replay", "idm", "teacher", "rapid")
@@ -328,7 +328,7 @@ def plot_cls_vs_k(rows: Sequence[Tuple[int, Config]], path: Path) -> Path:
     ax.set_title("RAPiD best-of-K (critic selection, NFE 2)")
     ax.grid(alpha=0.3)
     ax.legend()
-    return save_figure_png(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_submetric_bars(pairs: Sequence[Tuple[str, Config]], path: Path) -> Path:
@@ -352,7 +352,7 @@ def plot_submetric_bars(pairs: Sequence[Tuple[str, Config]], path: Path) -> Path
         ax.grid(axis="y", alpha=0.3)
     axes[0].set_ylabel("mean over scenarios")
     axes[0].legend(loc="lower left", fontsize=8)
-    return save_figure_png(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_latency_stack(latency: Dict[str, Any], path: Path) -> Path:
@@ -373,7 +373,7 @@ def plot_latency_stack(latency: Dict[str, Any], path: Path) -> Path:
     ax.set_xlabel("ms per planning step (median)")
     ax.set_title(f"Latency per stage ({latency.get('device', 'unknown device')})")
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.3), fontsize=8, ncol=len(STACKED_STAGES), frameon=False)
-    return save_figure_png(fig, path)
+    return save_figure(fig, path)
 
 
 def _copy_png(source: Path, target: Path) -> Path:

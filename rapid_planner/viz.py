@@ -13,19 +13,17 @@ matplotlib is imported inside the functions (Agg backend), so importing this mod
 """
 from __future__ import annotations
 
-import io
 import os
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, List, Optional, Sequence, Union
 
 import numpy as np
 
-from rapid_planner.atomic_io import atomic_write
 from rapid_planner.data.scene import AgentType, Scene
 from rapid_planner.dynamics.vehicle import VehicleParameters
 from rapid_planner.geometry.boxes import FRONT_LEFT, FRONT_RIGHT, box_corners
+from rapid_planner.figures import pyplot, save_figure
 from rapid_planner.geometry.frames import points_to_ego_frame
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -55,16 +53,6 @@ class SceneStyle:
 
 AGENT_COLORS = {AgentType.VEHICLE: "vehicle_color", AgentType.PEDESTRIAN: "pedestrian_color",
                 AgentType.BICYCLE: "bicycle_color"}
-
-
-def pyplot():
-    """matplotlib.pyplot on the non-interactive Agg backend (matplotlib is imported only when a figure is drawn)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def _near(points: np.ndarray, reach: float) -> bool:
@@ -220,17 +208,6 @@ def plot_scene(scene: Scene, candidates_m=None, selected: Optional[int] = None, 
     return ax
 
 
-def save_figure_png(fig: Any, path: PathLike, dpi: int = 100) -> Path:
-    """Lay out a matplotlib figure (tight), write it as PNG atomically (temporary file + rename) and close it."""
-    buffer = io.BytesIO()
-    with warnings.catch_warnings():  # matplotlib's mathtext tick labels trip pyparsing deprecation warnings
-        warnings.simplefilter("ignore", DeprecationWarning)
-        fig.tight_layout()
-        fig.savefig(buffer, format="png", dpi=dpi)
-    pyplot().close(fig)
-    return atomic_write(path, lambda f: f.write(buffer.getvalue()))
-
-
 def save_scene_png(path: PathLike, scene: Scene, candidates_m=None, selected: Optional[int] = None, q=None,
                    radius: float = 60.0, title: str = "", dpi: int = 100, **plot_kwargs: Any) -> Path:
     """`plot_scene` on a new figure, written to `path` as a PNG atomically; returns the path."""
@@ -242,4 +219,4 @@ def save_scene_png(path: PathLike, scene: Scene, candidates_m=None, selected: Op
     except BaseException:
         plt.close(fig)
         raise
-    return save_figure_png(fig, path, dpi=dpi)
+    return save_figure(fig, path, dpi=dpi)

@@ -17,13 +17,8 @@ from rapid_planner.models.diffusion_planner.config import DiffusionPlannerConfig
 from rapid_planner.models.diffusion_planner.model import DiffusionPlanner
 from rapid_planner.teacher import Teacher
 from rapid_planner.training.feature_cache import CacheConfig, FeatureCache, build_cache
-from rapid_planner.training.teacher_training import (
-    TeacherTrainConfig,
-    ema_update,
-    lr_factor,
-    teacher_loss,
-    train_teacher,
-)
+from rapid_planner.training.teacher_training import TeacherTrainConfig, lr_factor, teacher_loss, train_teacher
+from rapid_planner.training.trainer import ema_update
 
 TINY = DiffusionPlannerConfig.tiny()
 
@@ -200,6 +195,8 @@ def test_resume_is_bit_identical_and_the_teacher_loads_strictly(cache_dir, tmp_p
     for k in o1["state"]:
         assert torch.equal(o1["state"][k]["exp_avg_sq"], o2["state"][k]["exp_avg_sq"])
     assert not all(torch.equal(m1[k], e1[k]) for k in m1)  # EMA and raw weights differ
+    h1, h2 = (json.loads((folder / "history.json").read_text()) for folder in (straight, split))
+    assert h1["steps"] == h2["steps"] and h1["evals"] == h2["evals"]  # the same curve
 
     # the exported teacher: EMA weights, loads strictly, carries config, normalisers and metadata
     teacher = Teacher.from_checkpoint(straight / "teacher.pt")

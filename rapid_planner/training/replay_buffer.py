@@ -47,6 +47,7 @@ from torch import Tensor
 
 from rapid_planner.atomic_io import atomic_torch_save, atomic_write_json
 from rapid_planner.checkpoint import CheckpointError, safe_torch_load
+from rapid_planner.figures import pyplot, save_figure
 from rapid_planner.data.scene_builder import NuPlanDataset, SceneBuilderConfig
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features_batch, to_torch
 from rapid_planner.geometry.angles import wrap_angle_atan2
@@ -59,7 +60,6 @@ from rapid_planner.sharded_job import pending, read_manifest, run_shards
 from rapid_planner.sim.learned_planner import TeacherPlanner
 from rapid_planner.sim.runner import SimulationConfig, run_scenario
 from rapid_planner.teacher import Teacher
-from rapid_planner.viz import pyplot, save_figure_png
 
 SHARD_FORMAT = "rapid-replay-shard"
 BUFFER_FORMAT = "rapid-replay-buffer"
@@ -502,7 +502,7 @@ def plot_reward_histogram(buf: ReplayBuffer, path: Union[str, Path]) -> Path:
     ax.set_yscale("log")
     ax.set_title("Replay buffer rewards per source")
     ax.legend(loc="upper left")
-    return save_figure_png(fig, path)
+    return save_figure(fig, path, dpi=100)
 
 
 # ---------------------------------------------------------------------------------------------------- CLI
