@@ -49,6 +49,7 @@ import torch
 from torch.utils.data import Dataset
 
 from rapid_planner.atomic_io import atomic_write
+from rapid_planner.training.feature_cache_config import CacheConfig
 from rapid_planner.data.scene import AgentType, Scene
 from rapid_planner.features.diffusion_planner_features import (
     FEATURE_KEYS,
@@ -83,19 +84,6 @@ class CacheError(RuntimeError):
 
 
 # ---------------------------------------------------------------------------------------------------- config
-@dataclass
-class CacheConfig:
-    """What `rapid cache-features` builds."""
-
-    model_config: str = "default"  # model preset (default | small | tiny) or an args.json / checkpoint folder
-    stride: int = 1  # take every stride-th 10 Hz iteration of each scenario
-    dedupe_interval_s: float = 0.1  # [s] steps of one log in the same time bin are one step (0: keep repeats)
-    shard_steps: int = 500  # at most this many steps per shard file
-    workers: int = 2  # parallel processes building shards (0 or 1: in this process)
-
-    def __post_init__(self) -> None:
-        if self.stride < 1 or self.shard_steps < 1 or self.workers < 0 or self.dedupe_interval_s < 0:
-            raise ValueError(f"invalid CacheConfig {self}")
 
 
 def resolve_model_config(spec: Union[str, PathLike, DiffusionPlannerConfig, Mapping[str, Any]]

@@ -48,11 +48,11 @@ import torch
 from torch import Tensor
 
 from rapid_planner.atomic_io import atomic_torch_save, atomic_write_text
+from rapid_planner.training.replay_buffer_config import SOURCES, BufferConfig
 
 SHARD_FORMAT = "rapid-replay-shard"
 BUFFER_FORMAT = "rapid-replay-buffer"
 FORMAT_VERSION = 1
-SOURCES = ("log", "teacher")  # source ids are the positions in this tuple
 SUBSCORES = ("multiplicative", "no_collision", "drivable_area", "driving_direction", "speed_limit", "centerline",
              "progress", "progress_raw", "ttc", "comfort", "lane_following", "proximity")
 FUTURE_LEN = 80  # poses per plan (8 s at 10 Hz)
@@ -62,55 +62,6 @@ _TENSOR_KEYS = ("state", "next_state", "action", "action_m", "reward", "subscore
 
 class ReplayBufferError(RuntimeError):
     """A replay buffer (or one of its shards) cannot be built or used; the message names the file and the problem."""
-
-
-# ---------------------------------------------------------------------------------------------------- config
-@dataclass
-class BufferConfig:
-    """What `rapid build-buffer` builds."""
-
-    data_root: str  # NUPLAN_DATA_ROOT-style folder (with nuplan-v1.1/splits/<split>/) or a folder of .db files
-    maps_root: str  # maps folder with nuplan-maps-v1.0.json
-    teacher: str  # teacher checkpoint (official folder / .pth, or ours), or "untrained:<preset>" for smoke tests
-    out: str  # output folder
-    split: Optional[str] = None  # split folder name ("mini", "train", ...); None = data_root holds the .db files
-    sources: Tuple[str, ...] = SOURCES  # which sources to record: "log", "teacher"
-    max_scenarios: Optional[int] = None  # a seeded random subset of this many scenarios (None = all)
-    scenario_tokens: Optional[List[str]] = None  # only these scenarios (applied before max_scenarios)
-    scenarios_per_shard: int = 1  # scenarios per shard file (the unit of parallel work and of resuming)
-    step_stride: int = 1  # keep every n-th planning step of each source
-    balance: bool = True  # equal step counts per source and scenario (50/50 buffer)
-    seed: int = 0  # seed of the scenario subset and of the teacher's sampling noise
-    workers: int = 1  # parallel processes (1 = in this process)
-    device: str = "cpu"  # device of the teacher (encoder and rollout sampling); scoring runs on CPU
-    state_dtype: str = "float16"  # storage dtype of s and s' ("float16" halves the buffer, "float32")
-    encode_batch: int = 64  # scenes per encoder call
-    sim_agents: str = "log"  # teacher rollouts: "log" (non-reactive) or "idm" agents
-    sim_duration_s: Optional[float] = None  # teacher rollout length (None = the simulation's default)
-    scorer: str = "diffusion_es"  # reward: "diffusion_es" (the paper's modified PDM) or "pdm_closed"
-    progress_reference: str = "log"  # progress normalised against the expert's plan ("log") or not at all ("none")
-
-    def __post_init__(self) -> None:
-        self.sources = tuple(self.sources)
-        bad = [s for s in self.sources if s not in SOURCES]
-        if bad or not self.sources:
-            raise ValueError(f"sources must be a non-empty subset of {SOURCES}, got {self.sources}")
-        if self.step_stride < 1 or self.scenarios_per_shard < 1 or self.workers < 1 or self.encode_batch < 1:
-            raise ValueError("step_stride, scenarios_per_shard, workers and encode_batch must be >= 1")
-        if self.state_dtype not in ("float16", "float32"):
-            raise ValueError(f"state_dtype must be 'float16' or 'float32', got {self.state_dtype!r}")
-        if self.progress_reference not in ("log", "none"):
-            raise ValueError(f"progress_reference must be 'log' or 'none', got {self.progress_reference!r}")
-        if self.scorer not in ("diffusion_es", "pdm_closed"):
-            raise ValueError(f"scorer must be 'diffusion_es' or 'pdm_closed', got {self.scorer!r}")
-
-    def identity(self) -> Dict[str, Any]:
-        """The fields that decide the buffer's content (resuming requires them to be equal)."""
-        d = dataclasses.asdict(self)
-        for k in ("out", "workers", "device", "encode_batch"):
-            d.pop(k)
-        d["sources"] = list(self.sources)
-        return d
 
 
 # ---------------------------------------------------------------------------------------------------- geometry

@@ -47,6 +47,7 @@ from rapid_planner.features.normalization import ObservationNormalizer, StateNor
 from rapid_planner.models.diffusion_planner.model import DiffusionPlanner
 from rapid_planner.training.augmentation import StatePerturbationConfig, perturb_state
 from rapid_planner.training.feature_cache import FeatureCache, resolve_model_config
+from rapid_planner.training.teacher_training_config import TeacherTrainConfig
 
 PathLike = Union[str, os.PathLike]
 LAST_FILE = "last.pt"
@@ -55,46 +56,6 @@ HISTORY_FILE = "history.json"
 CURVE_FILE = "loss_curve.png"
 STATE_FORMAT = "rapid-teacher-training-state"
 TRAIN_KEYS = FEATURE_KEYS + ("ego_dynamics", "future", "future_valid")
-
-
-@dataclass
-class TeacherTrainConfig:
-    """How `rapid train-teacher` trains (official values unless noted)."""
-
-    model: str = "small"  # model size: preset default | small | tiny, or an official args.json / checkpoint folder
-    init_checkpoint: str = ""  # start from these teacher weights (official folder or ours; sets size + normalisers)
-    epochs: int = 20  # passes over the cache (official: 500 over ~1M samples)
-    batch_size: int = 64  # samples per optimiser step (official: 2048 on 8 GPUs)
-    learning_rate: float = 5e-4  # AdamW peak learning rate
-    weight_decay: float = 0.01  # AdamW weight decay (the torch default the official script uses)
-    warmup_epochs: float = 1.0  # linear warm-up from 0.1 x lr over this many epochs (official: 5 of 500)
-    lr_schedule: str = "cosine"  # after warm-up: "cosine" decay to 0, or "constant" (what the official code does)
-    ema_decay: float = 0.999  # EMA of the weights, updated every step; the saved teacher holds the EMA weights
-    ema_warmup: bool = False  # decay min(ema_decay, (1 + n) / (10 + n)) at step n, for short runs (official: off)
-    grad_clip: float = 5.0  # maximum global gradient norm
-    alpha_planning_loss: float = 1.0  # weight of the ego loss (the neighbour loss has weight 1)
-    augment: bool = True  # the state-perturbation augmentation
-    augment_probability: float = 0.5  # chance that a sample is perturbed
-    seed: int = 3407  # seeds initialisation, data order, noise, augmentation and dropout
-    device: str = "cpu"  # torch device ("cpu", "cuda", "cuda:1", ...)
-    num_threads: int = 0  # torch CPU threads (0: torch's default)
-    max_steps: int = 0  # stop (resumably) after this many optimiser steps in all (0: no limit)
-    max_minutes: float = 0.0  # stop (resumably) after this much wall time in this run (0: no limit)
-    log_every: int = 10  # optimiser steps per point of the loss curve
-    val_samples: int = 256  # validation steps scored each evaluation (ego ADE / FDE, loss); 0: none
-    val_batch_size: int = 64  # batch of the validation sampling
-    val_every: int = 1  # epochs between validations (the last epoch is always validated)
-    val_every_steps: int = 0  # also validate every this many optimiser steps (0: only at epoch ends)
-    export: str = "ema"  # weights written to teacher.pt: "ema" or "model" (the raw optimised weights)
-    resume: bool = True  # continue from out_dir/last.pt when it exists
-
-    def __post_init__(self) -> None:
-        if self.lr_schedule not in ("cosine", "constant"):
-            raise ValueError(f"lr_schedule must be 'cosine' or 'constant', got {self.lr_schedule!r}")
-        if self.export not in ("ema", "model"):
-            raise ValueError(f"export must be 'ema' or 'model', got {self.export!r}")
-        if self.epochs < 1 or self.batch_size < 1 or not 0.0 <= self.ema_decay <= 1.0:
-            raise ValueError(f"invalid TeacherTrainConfig: {self}")
 
 
 # Fields that may differ when a run is continued from last.pt (everything else must match).

@@ -1,0 +1,70 @@
+"""The deployment settings of RAPiD (paper Alg. 2): K, NFE, the selection rule, the clip, the sampler's noise.
+
+Torch-free at import (the command line reads these defaults without loading torch); `deploy.py` holds the sampler.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Optional
+
+if TYPE_CHECKING:
+    import torch
+    from torch import Tensor
+
+SELECTIONS = ("critic", "random", "none")
+
+
+# The paper clips actions to ±1 in the normalised space. With DiffusionPlanner's state normaliser (x = 10 + 20 a) that
+# bound is x <= 30 m: 8 s plans of an ego faster than ~3 m/s are cut off (measured on the synthetic train split: 10-30 %
+# of the expert's future poses have |a_x| > 1), and the closed loop stalls. We keep the clip as a guard against outlier
+# readouts and set it where no real plan reaches: ±10 is x in [-190, 210] m, y in ±200 m.
+ACTION_CLIP = 10.0
+
+# The student's output is f = s(t) x_t + (network term), s(t) = c_skip / α_t. After a re-noise x_t = α_t a + σ_t z the
+# skip path copies s(t) σ_t z into the readout (0.076 z at the 2-step interior node t = 0.49: 1.5 m of white noise per
+# pose in x), which the network has to cancel. DiffusionPlanner's DiT reads a whole 80-pose trajectory as one token
+# (width 64-192 < 324 numbers), so it cannot reproduce per-pose noise and the copy stays: measured on the synthetic
+# val split, pose-to-pose accelerations of ~465 m/s² at NFE 2 (NFE 1: ~50-80; the expert: 0.5) and comfort 0 closed
+# loop. "cancel" subtracts the known copy, x0 = f(x_t, t) - s(t) σ_t z; the readout from pure noise is unchanged.
+# Closed loop (synthetic test split, 30 scenarios, NR, seed 0, the shipped student): CLS 0.61 with "cancel" (comfort
+# 0.87) vs 0.26 with "keep" (comfort 0.00). "keep" is the paper's Alg. 2 and stays available as the ablation.
+SKIP_NOISE = ("keep", "cancel")
+
+@dataclass
+class DeployConfig:
+    """The deployment sampler and selection rule (defaults: the paper's deployment, K = 32, NFE = 2)."""
+
+    num_candidates: int = 32  # K, candidates drawn per planning step (ignored by selection "none": K = 1)
+    nfe: int = 2  # student calls per candidate: readout at T, then NFE - 1 re-noise + readout steps
+    selection: str = "critic"  # "critic" (argmax Q̄), "random" (uniform pick), "none" (single candidate)
+    clip: float = ACTION_CLIP  # final readout clamped to [-clip, clip] (normalised action space; see ACTION_CLIP)
+    seed: int = 0  # seed of the policy's noise generator (same seed and inputs -> same plan)
+    t_max: float = 0.98  # T, the time of the first readout (the student's maximum time)
+    t_floor: float = 1e-3  # the floor of linspace(T, t_floor, NFE + 1); it is never evaluated
+    noise_scale: float = 1.0  # z ~ N(0, noise_scale² I); 1 is the paper's (the teacher's own sampler uses 0.5)
+    skip_noise: str = "cancel"  # re-noise copied by the student's skip path: "cancel" (ours) or "keep" (Alg. 2); SKIP_NOISE
+    check_finite: bool = True  # raise on NaN / inf inputs (one host sync per step, before the encoder)
+    measure_time: bool = True  # fill `PlanOutput.timings` (reading the timers syncs once, at the end)
+
+    def __post_init__(self) -> None:
+        if self.selection not in SELECTIONS:
+            raise ValueError(f"selection must be one of {SELECTIONS}, got {self.selection!r}")
+        if int(self.num_candidates) < 1 or int(self.nfe) < 1:
+            raise ValueError(f"num_candidates and nfe must be >= 1, got {self.num_candidates}, {self.nfe}")
+        if not (0.0 <= self.t_floor < self.t_max <= 1.0):
+            raise ValueError(f"need 0 <= t_floor < t_max <= 1, got t_floor={self.t_floor}, t_max={self.t_max}")
+        if self.skip_noise not in SKIP_NOISE:
+            raise ValueError(f"skip_noise must be one of {SKIP_NOISE}, got {self.skip_noise!r}")
+        if self.clip <= 0:
+            raise ValueError(f"clip must be positive, got {self.clip}")
+
+    @property
+    def candidates(self) -> int:
+        """K actually decoded."""
+        return 1 if self.selection == "none" else int(self.num_candidates)
+
+    def time_grid(self, device: Optional[torch.device] = None) -> Tensor:
+        """linspace(T, t_floor, NFE + 1): the NFE readout times are the first NFE nodes (float64)."""
+        import torch
+
+        return torch.linspace(self.t_max, self.t_floor, int(self.nfe) + 1, dtype=torch.float64, device=device)

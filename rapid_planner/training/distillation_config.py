@@ -1,0 +1,80 @@
+"""The settings of `rapid distill` (torch-free: the command line reads them without loading torch)."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Dict, Optional
+
+from rapid_planner.policy.deploy_config import ACTION_CLIP
+
+DISTANCES = ("huber", "squared", "pseudo_huber")
+WEIGHTINGS = ("uniform", "snr")
+
+
+@dataclass
+class DistillConfig:
+    """Stage 3 settings (defaults: the paper's where it states them, ours otherwise)."""
+
+    # --- inputs / outputs
+    teacher: str = ""  # teacher checkpoint (official folder or our .pt)
+    cache: str = ""  # feature-cache folder (`rapid cache-features`)
+    critic: Optional[str] = None  # critic checkpoint (`rapid train-critic`); None = no guidance
+    out: str = "runs/distill"  # output folder: last.pt, student.pt, loss_curves.png, history.json
+    student: str = "discrete"  # "discrete" (EDM on VP, deployed) or "scm" (TrigFlow sibling)
+    # --- discrete consistency distillation
+    num_intervals: int = 20  # N, grid intervals (N + 1 nodes)
+    grid: str = "logSNR"  # grid spacing: "logSNR" (default) or "uniform" (in t; the ablation)
+    t_max: float = 0.98  # T, the largest student time
+    t_eps: float = 1e-3  # t_ε, the smallest grid time
+    ema_decay: float = 0.999  # μ of the EMA target θ⁻
+    weighting: str = "uniform"  # w(t_n): "uniform" (1) or "snr" (α_n² / σ_n²)
+    distance: str = "huber"  # d: "huber" (summed), "squared" (summed), "pseudo_huber"
+    huber_delta: float = 1.0  # δ of the Huber distance
+    pseudo_huber_c: Optional[float] = None  # c of the pseudo-Huber distance; None = 0.00054 sqrt(dims) (iCT)
+    anchor_t_max: float = 0.1  # t_max of the low-noise data anchor: t_d ~ U(t_ε, anchor_t_max)
+    w_cd: float = 1.0  # λ, weight of L_CD
+    w_dsm: float = 1.0  # w_dsm (λ_anc), weight of the data anchor
+    init_steps: int = 500  # warm start: the first steps regress f_θ onto the teacher's denoiser D_ψ (0 = off)
+    # --- critic guidance (both students)
+    w_q: float = 0.05  # w_q (β), weight of the normalised critic term (small: distillation dominates)
+    readout_clip: float = ACTION_CLIP  # the guided readout is clip(f, ±readout_clip): the paper's ±1 cuts plans at x = 30 m
+    q_scale_momentum: float = 0.99  # momentum of the running mean |Q| (initialised with the first batch)
+    # --- sCM
+    scm_p_mean: float = -1.0  # P_mean of log tan t
+    scm_p_std: float = 1.4  # P_std of log tan t
+    scm_tangent_c: float = 0.1  # c of the tangent normalisation g / (||g|| + c)
+    w_cons: float = 1.0  # weight of L_sCM
+    w_diff: float = 1.0  # weight of the velocity anchor L_diff
+    # --- optimisation
+    steps: int = 20000  # optimiser steps
+    batch_size: int = 64  # scenes per step
+    lr: float = 1e-4  # AdamW learning rate (the student starts from the teacher's decoder)
+    weight_decay: float = 0.0  # AdamW weight decay
+    warmup_steps: int = 500  # linear learning-rate warm-up
+    grad_clip: float = 1.0  # max global gradient norm (0 = off)
+    dropout: Optional[float] = None  # student attention dropout; None = teacher's (discrete), 0 (scm)
+    seed: int = 0  # master seed (data order and every noise draw)
+    device: str = "auto"  # "auto" (cuda if available), "cpu", "cuda", "cuda:1", ...
+    num_workers: int = 0  # DataLoader worker processes
+    log_every: int = 10  # steps between logged loss values
+    save_every: int = 500  # steps between `last.pt` writes
+    progress: bool = True  # tqdm progress bar
+
+    def __post_init__(self) -> None:
+        if self.student not in ("discrete", "scm"):
+            raise ValueError(f"student must be 'discrete' or 'scm', got {self.student!r}")
+        if self.grid not in ("logSNR", "uniform"):
+            raise ValueError(f"grid must be 'logSNR' or 'uniform', got {self.grid!r}")
+        if self.distance not in DISTANCES:
+            raise ValueError(f"distance must be one of {DISTANCES}, got {self.distance!r}")
+        if self.weighting not in WEIGHTINGS:
+            raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {self.weighting!r}")
+        if not (0.0 < self.t_eps < self.anchor_t_max <= self.t_max <= 1.0):
+            raise ValueError(f"need 0 < t_eps < anchor_t_max <= t_max <= 1, got {self.t_eps}, {self.anchor_t_max}, "
+                             f"{self.t_max}")
+        if self.num_intervals < 1 or not (0.0 <= self.ema_decay < 1.0):
+            raise ValueError(f"need num_intervals >= 1 and 0 <= ema_decay < 1, got {self.num_intervals}, "
+                             f"{self.ema_decay}")
+
+    def to_dict(self) -> Dict[str, Any]:
+        return dataclasses.asdict(self)

@@ -1,0 +1,19 @@
+"""The settings of `rapid cache-features` (torch-free: the command line reads them without loading torch)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class CacheConfig:
+    """What `rapid cache-features` builds."""
+
+    model_config: str = "default"  # model preset (default | small | tiny) or an args.json / checkpoint folder
+    stride: int = 1  # take every stride-th 10 Hz iteration of each scenario
+    dedupe_interval_s: float = 0.1  # [s] steps of one log in the same time bin are one step (0: keep repeats)
+    shard_steps: int = 500  # at most this many steps per shard file
+    workers: int = 2  # parallel processes building shards (0 or 1: in this process)
+
+    def __post_init__(self) -> None:
+        if self.stride < 1 or self.shard_steps < 1 or self.workers < 0 or self.dedupe_interval_s < 0:
+            raise ValueError(f"invalid CacheConfig {self}")

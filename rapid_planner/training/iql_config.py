@@ -1,0 +1,52 @@
+"""The settings of `rapid train-critic` (torch-free: the command line reads them without loading torch)."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Dict, Optional
+
+
+@dataclass
+class IQLConfig:
+    """Stage 2 hyper-parameters (offline-RL reference values unless documented above)."""
+
+    buffer: str = ""  # replay buffer folder (`rapid build-buffer --out`)
+    out: str = ""  # output folder: critic.pt, train_state.pt, losses.png, metrics.json
+    steps: int = 20_000  # gradient steps (V and Q each once per step)
+    batch_size: int = 256  # transitions per step
+    lr: float = 3e-4  # Adam learning rate of V and of the twin Q
+    gamma: float = 0.9  # discount per 0.1 s step (see the module docstring; 0.99 = offline-RL reference)
+    expectile: float = 0.7  # τ of the expectile regression of V (0.5 = mean; → 1 = max over the data's actions)
+    polyak: float = 0.005  # ρ of the target update φ⁻ ← (1 − ρ) φ⁻ + ρ φ
+    v_target: str = "mean"  # how the twin target heads combine in L_V: "mean" (paper) or "min" (CORL)
+    reward_scale: float = 1.0  # r is multiplied by this before the TD target
+    grad_clip: Optional[float] = None  # max global grad norm per optimiser (None = no clipping)
+    balance_sources: bool = True  # draw each batch 50/50 from log and teacher transitions
+    held_out_fraction: float = 0.1  # scenarios held out for the ranking metric (0 = none)
+    hidden_dim: int = 256  # critic width
+    num_layers: int = 2  # critic depth (see CriticConfig)
+    dropout: float = 0.0  # critic dropout
+    eval_every: int = 1000  # steps between held-out evaluations
+    save_every: int = 1000  # steps between training-state snapshots
+    log_every: int = 50  # steps between loss-curve points
+    seed: int = 0  # seed of initialisation, held-out split and batch sampling
+    device: str = "cpu"  # training device
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.expectile < 1.0:
+            raise ValueError(f"expectile must be in (0, 1), got {self.expectile}")
+        if not 0.0 <= self.gamma < 1.0:
+            raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
+        if not 0.0 < self.polyak <= 1.0:
+            raise ValueError(f"polyak must be in (0, 1], got {self.polyak}")
+        if self.v_target not in ("mean", "min"):
+            raise ValueError(f"v_target must be 'mean' or 'min', got {self.v_target!r}")
+        if self.steps < 0 or self.batch_size < 1:
+            raise ValueError("steps must be >= 0 and batch_size >= 1")
+
+    def identity(self) -> Dict[str, Any]:
+        """Fields that must match to resume (steps may grow; device and cadences may change)."""
+        d = dataclasses.asdict(self)
+        for k in ("out", "steps", "device", "eval_every", "save_every", "log_every"):
+            d.pop(k)
+        return d
