@@ -34,7 +34,6 @@ DEMO_PER_TYPE ?= 2
 EVAL_PER_TYPE ?= 3
 SIM         = $(RAPID) simulate --data-root $(DATA) --maps-root $(DATA)/maps --split test --workers $(WORKERS) \
               --scenario-types $(EVAL_TYPES) --timestamp-threshold 15
-BUNDLE      = teacher=$(1)/teacher.pt student=$(1)/student.pt critic=$(1)/critic.pt
 
 $(DATA)/synthetic_manifest.json: | $(VENV)/.installed
 	$(RAPID) generate-data --out $(DATA) --size default
@@ -44,9 +43,9 @@ define main_table
 	for agents in log idm; do \
 	  $(SIM) --per-type $(3) --planner log_replay --agents $$agents --out $(2)/sim/log_replay-$$agents || exit 1; \
 	  $(SIM) --per-type $(3) --planner idm --agents $$agents --out $(2)/sim/idm-$$agents || exit 1; \
-	  $(SIM) --per-type $(3) --planner teacher --checkpoint $(1)/teacher.pt --seed $(4) --agents $$agents \
+	  $(SIM) --per-type $(3) --planner teacher --checkpoint $(1) --seed $(4) --agents $$agents \
 	    --out $(2)/sim/teacher-$$agents-s$(4) || exit 1; \
-	  $(SIM) --per-type $(3) --planner rapid --checkpoints $(call BUNDLE,$(1)) --seed $(4) --agents $$agents \
+	  $(SIM) --per-type $(3) --planner rapid --checkpoint $(1) --seed $(4) --agents $$agents \
 	    --out $(2)/sim/rapid-$$agents-s$(4) || exit 1; \
 	done
 endef
@@ -57,30 +56,27 @@ demo: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	@cat $(DEMO_OUT)/report/report.md | sed -n '1,/^## 2/p'
 
 # ---------------------------------------------------------------------------------------------------------------
-# `make reproduce`: every stage from scratch with the recorded commands and seeds, then the evaluation and the report.
+# `make reproduce`: every stage from scratch with the recorded settings (one recipe file per stage under $(RECIPE),
+# passed with --config; a flag after it overrides one setting) and seeds, then the evaluation and the report.
 # The shipped $(CKPT) and results/ were made by these commands (SEED=0); the report's section 7 sets the retrained
 # numbers against $(SHIPPED), configuration by configuration.
 REPRO      ?= runs/reproduce
 SHIPPED    ?= results
 SEED       ?= 0
-TEACHER_ARGS ?= --model small --epochs 6 --batch-size 32 --ema-warmup --val-every-steps 500 --seed 3407
-BUFFER_ARGS  ?= --split train --max-scenarios 64 --step-stride 5 --sim-agents log
-CRITIC_ARGS  ?= --steps 4000 --hidden-dim 128
-DISTILL_STEPS ?= 3000
-DISTILL_ARGS ?= --batch-size 32
+RECIPE     ?= recipes/synthetic-small
 
 reproduce: $(VENV)/.installed $(DATA)/synthetic_manifest.json
-	$(RAPID) cache-features --data-root $(DATA) --maps-root $(DATA)/maps --split train --model-config small \
-	  --workers $(WORKERS) --out $(REPRO)/cache/train
-	$(RAPID) cache-features --data-root $(DATA) --maps-root $(DATA)/maps --split val --model-config small \
-	  --workers $(WORKERS) --stride 10 --out $(REPRO)/cache/val
+	$(RAPID) cache-features --data-root $(DATA) --maps-root $(DATA)/maps --split train \
+	  --config $(RECIPE)/cache.yaml --workers $(WORKERS) --out $(REPRO)/cache/train
+	$(RAPID) cache-features --data-root $(DATA) --maps-root $(DATA)/maps --split val \
+	  --config $(RECIPE)/cache.yaml --workers $(WORKERS) --stride 10 --out $(REPRO)/cache/val
 	$(RAPID) train-teacher --cache $(REPRO)/cache/train --val-cache $(REPRO)/cache/val --out $(REPRO)/teacher \
-	  $(TEACHER_ARGS)
-	$(RAPID) build-buffer --data-root $(DATA) --maps-root $(DATA)/maps $(BUFFER_ARGS) --seed $(SEED) \
+	  --config $(RECIPE)/teacher.yaml
+	$(RAPID) build-buffer --data-root $(DATA) --maps-root $(DATA)/maps --config $(RECIPE)/buffer.yaml --seed $(SEED) \
 	  --workers $(WORKERS) --teacher $(REPRO)/teacher/teacher.pt --out $(REPRO)/buffer
-	$(RAPID) train-critic --buffer $(REPRO)/buffer --out $(REPRO)/critic $(CRITIC_ARGS) --seed $(SEED)
+	$(RAPID) train-critic --buffer $(REPRO)/buffer --out $(REPRO)/critic --config $(RECIPE)/critic.yaml --seed $(SEED)
 	$(RAPID) distill --teacher $(REPRO)/teacher/teacher.pt --cache $(REPRO)/cache/train \
-	  --critic $(REPRO)/critic/critic.pt --out $(REPRO)/student --steps $(DISTILL_STEPS) $(DISTILL_ARGS) --seed $(SEED)
+	  --critic $(REPRO)/critic/critic.pt --out $(REPRO)/student --config $(RECIPE)/distill.yaml --seed $(SEED)
 	mkdir -p $(REPRO)/bundle && cp $(REPRO)/teacher/teacher.pt $(REPRO)/student/student.pt \
 	  $(REPRO)/critic/critic.pt $(REPRO)/bundle/
 	$(MAKE) evaluate evaluate-wide distill-ablations CKPT=$(REPRO)/bundle RESULTS=$(REPRO)/results BUFFER=$(REPRO)/buffer \
@@ -97,27 +93,27 @@ evaluate: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	@for seed in $(EVAL_SEEDS); do $(call main_table,$(CKPT),$(RESULTS),$(EVAL_PER_TYPE),$$seed); done
 	@for agents in log idm; do \
 	  for sel in random none; do \
-	    $(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoints $(call BUNDLE,$(CKPT)) --selection $$sel \
+	    $(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoint $(CKPT) --selection $$sel \
 	      --agents $$agents --out $(RESULTS)/sim/rapid-$$sel-$$agents || exit 1; done; \
-	  $(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoints $(call BUNDLE,$(CKPT)) --nfe 1 \
+	  $(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoint $(CKPT) --nfe 1 \
 	    --agents $$agents --out $(RESULTS)/sim/rapid-nfe1-$$agents || exit 1; \
 	done
 	@for k in 4 8 16 64 128; do \
-	  $(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoints $(call BUNDLE,$(CKPT)) --num-candidates $$k \
+	  $(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoint $(CKPT) --num-candidates $$k \
 	    --agents log --out $(RESULTS)/sim/rapid-k$$k-log || exit 1; done
 	@for nfe in 4 8; do \
-	  $(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoints $(call BUNDLE,$(CKPT)) --nfe $$nfe \
+	  $(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoint $(CKPT) --nfe $$nfe \
 	    --agents log --out $(RESULTS)/sim/rapid-nfe$$nfe-log || exit 1; done
 	@for agents in log idm; do \
-	  $(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoints $(call BUNDLE,$(CKPT)) --skip-noise keep \
+	  $(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoint $(CKPT) --skip-noise keep \
 	    --label paper-sampler-skip-noise-kept --agents $$agents --out $(RESULTS)/sim/rapid-keep-$$agents || exit 1; done
-	$(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoints $(call BUNDLE,$(CKPT)) --clip 1 \
+	$(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoint $(CKPT) --clip 1 \
 	  --label paper-clip-1 --agents log --out $(RESULTS)/sim/rapid-clip1-log
 	mkdir -p $(RESULTS)/bench $(RESULTS)/buffer
 	$(RAPID) bench latency --threads 1 --json $(RESULTS)/bench/latency.json
 	if [ -n "$(BUFFER)" ]; then cp $(BUFFER)/summary.json $(BUFFER)/rewards.png $(RESULTS)/buffer/; fi
 	$(RAPID) render-scenes --data-root $(DATA) --maps-root $(DATA)/maps --split test \
-	  --checkpoints $(call BUNDLE,$(CKPT)) --per-type 1 --iteration 20 --out $(RESULTS)/scenes \
+	  --checkpoint $(CKPT) --per-type 1 --iteration 20 --out $(RESULTS)/scenes \
 	  --scenario-types following_lane_with_lead stopping_with_lead starting_left_turn changing_lane \
 	  waiting_for_pedestrian_to_cross near_multiple_vehicles
 	$(RAPID) report --results $(RESULTS) --out $(RESULTS) --title "RAPiD on the synthetic nuPlan-format dataset"
@@ -141,19 +137,18 @@ ABL_scm-no-guidance := --student scm --w-q 0
 WIDE_PER_TYPE ?= 10
 evaluate-wide: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	@for agents in log idm; do \
-	  $(SIM) --per-type $(WIDE_PER_TYPE) --planner teacher --checkpoint $(CKPT)/teacher.pt --seed 0 --agents $$agents \
+	  $(SIM) --per-type $(WIDE_PER_TYPE) --planner teacher --checkpoint $(CKPT) --seed 0 --agents $$agents \
 	    --label per-type-$(WIDE_PER_TYPE) --out $(RESULTS)/sim/teacher-wide-$$agents || exit 1; \
-	  $(SIM) --per-type $(WIDE_PER_TYPE) --planner rapid --checkpoints $(call BUNDLE,$(CKPT)) --seed 0 --agents $$agents \
+	  $(SIM) --per-type $(WIDE_PER_TYPE) --planner rapid --checkpoint $(CKPT) --seed 0 --agents $$agents \
 	    --label per-type-$(WIDE_PER_TYPE) --out $(RESULTS)/sim/rapid-wide-$$agents || exit 1; \
 	done
 
 # $(call distill_ablation,NAME)
 define distill_ablation
-	$(RAPID) distill --teacher $(CKPT)/teacher.pt --cache $(REPRO)/cache/train --critic $(CKPT)/critic.pt \
-	  $(DISTILL_ARGS) --steps $(ABL_STEPS) --seed $(SEED) $(ABL_$(1)) --out $(ABL)/$(1) --no-progress
+	$(RAPID) distill --checkpoint $(CKPT) --cache $(REPRO)/cache/train --config $(RECIPE)/distill.yaml \
+	  --steps $(ABL_STEPS) --seed $(SEED) $(ABL_$(1)) --out $(ABL)/$(1) --no-progress
 	$(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --label distill-$(1)-$(ABL_STEPS)-steps --agents log \
-	  --checkpoints teacher=$(CKPT)/teacher.pt student=$(ABL)/$(1)/student.pt critic=$(CKPT)/critic.pt \
-	  --out $(RESULTS)/sim/rapid-distill-$(1)-log
+	  --checkpoint $(CKPT) --student $(ABL)/$(1)/student.pt --out $(RESULTS)/sim/rapid-distill-$(1)-log
 
 endef
 

@@ -1,49 +1,279 @@
 """`rapid …` console commands.
 
-Each command lives in the module that implements it; that module exposes `register(subparsers)`, which adds its
-sub-parser and sets `func`. Benchmarks go under `rapid bench <what>` the same way.
+The parser is built here, from light modules only (no torch, matplotlib, shapely or pandas at import: `rapid --help`
+stays fast): each command's options are generated from its config dataclass (`cli_options`) next to the few options
+that are not settings of a stage. The module that implements a command is imported only when that command runs:
+`COMMANDS` names, per command, its options and the "module:function" that maps the parsed arguments to a run.
+Benchmarks go under `rapid bench <what>` the same way.
 """
 from __future__ import annotations
 
 import argparse
 import importlib
 import sys
-from typing import List, Optional
+from dataclasses import dataclass
+from typing import Callable, List, Optional, Tuple
 
-# Modules that register a top-level `rapid <command>`.
-COMMAND_MODULES: List[str] = [
-    "rapid_planner.data.synthetic.generate",
-    "rapid_planner.training.feature_cache",
-    "rapid_planner.training.teacher_training",
-    "rapid_planner.training.replay_buffer",
-    "rapid_planner.training.iql",
-    "rapid_planner.sim.simulate",
-    "rapid_planner.training.distillation",
-    "rapid_planner.report",
-    "rapid_planner.render_scenes",
+from rapid_planner.cli_options import (
+    add_checkpoint_arguments,
+    add_config_arguments,
+    add_machine_arguments,
+    add_max_scenarios,
+)
+from rapid_planner.policy.deploy_config import SELECTIONS, SKIP_NOISE, DeployConfig
+from rapid_planner.training.distillation_config import DISTANCES, WEIGHTINGS, DistillConfig
+from rapid_planner.training.feature_cache_config import CacheConfig
+from rapid_planner.training.iql_config import IQLConfig
+from rapid_planner.training.replay_buffer_config import SOURCES, BufferConfig
+from rapid_planner.training.teacher_training_config import TeacherTrainConfig
+
+DATA_HELP = "NUPLAN_DATA_ROOT: folder with nuplan-v1.1/splits/<split>/"
+MAPS_HELP = "NUPLAN_MAPS_ROOT: maps folder with nuplan-maps-v1.0.json"
+MODEL_HELP = "model preset (default, small, tiny; random weights)"
+SAMPLER_FIELDS = ("num_candidates", "nfe")  # the DeployConfig fields of every command that samples RAPiD
+
+
+# ---------------------------------------------------------------------------------------------------- commands
+def _generate_data(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, help="output folder (gets maps/ and nuplan-v1.1/)")
+    p.add_argument("--size", default="default", choices=["default", "tiny"], help="dataset size preset")
+    p.add_argument("--seed", type=int, default=0, help="master seed (same seed, same bytes)")
+    p.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    add_machine_arguments(p, device=False, progress=True)
+
+
+def _scenario_filters(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario-types", nargs="*", default=None, help="only these scenario types")
+
+
+def _cache_features(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-root", required=True, help=DATA_HELP)
+    p.add_argument("--maps-root", required=True, help=MAPS_HELP)
+    p.add_argument("--split", default="train", help="split folder name (train, val, test, mini, ...)")
+    p.add_argument("--out", required=True, help="cache folder (created; reruns resume)")
+    add_config_arguments(p, CacheConfig)
+    add_max_scenarios(p, "the first ones")
+    _scenario_filters(p)
+    p.add_argument("--scenario-tokens", nargs="*", default=None, help="only these scenarios (tokens)")
+    p.add_argument("--force", action="store_true", help="rebuild a cache made with another configuration")
+    add_machine_arguments(p, device=False, workers=True, progress=True)
+
+
+def _train_teacher(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--cache", required=True, help="feature cache of the train split (rapid cache-features)")
+    p.add_argument("--out", required=True, help="output folder (teacher.pt, last.pt, loss_curve.png)")
+    p.add_argument("--val-cache", default=None, help="feature cache of the val split (ego ADE per epoch)")
+    add_config_arguments(p, TeacherTrainConfig, choices={"lr_schedule": ("cosine", "constant"),
+                                                         "export": ("ema", "model")})
+    add_machine_arguments(p, progress=True)
+
+
+def _build_buffer(p: argparse.ArgumentParser) -> None:
+    add_config_arguments(p, BufferConfig, choices={
+        "sources": SOURCES, "state_dtype": ("float16", "float32"), "sim_agents": ("log", "idm"),
+        "scorer": ("diffusion_es", "pdm_closed"), "progress_reference": ("log", "none")})
+    add_checkpoint_arguments(p, roles=())
+    add_machine_arguments(p, workers=True, progress=True)
+
+
+def _train_critic(p: argparse.ArgumentParser) -> None:
+    add_config_arguments(p, IQLConfig, choices={"v_target": ("mean", "min")}, required=("buffer", "out"))
+    add_machine_arguments(p, progress=True)
+
+
+def _distill(p: argparse.ArgumentParser) -> None:
+    add_config_arguments(p, DistillConfig, required=("cache",), choices={
+        "student": ("discrete", "scm"), "grid": ("logSNR", "uniform"), "distance": DISTANCES,
+        "weighting": WEIGHTINGS})
+    add_checkpoint_arguments(p, roles=())
+    p.add_argument("--restart", action="store_true", help="ignore an existing last.pt in --out")
+    add_machine_arguments(p, progress=True)
+
+
+def _simulate(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-root", required=True, help=DATA_HELP)
+    p.add_argument("--maps-root", required=True, help=MAPS_HELP)
+    p.add_argument("--split", default=None, help="split folder (mini, val, …); none: data-root holds the .db files")
+    p.add_argument("--planner", required=True, choices=["log_replay", "idm", "teacher", "rapid"])
+    add_checkpoint_arguments(p)
+    p.add_argument("--agents", default="log", choices=["log", "idm"], help="non-reactive log or reactive IDM")
+    p.add_argument("--out", required=True, help="output folder (resumable)")
+    p.add_argument("--backend", default="processes", choices=["processes", "ray"], help="parallel engine")
+    add_max_scenarios(p, "the first ones in token order")
+    _scenario_filters(p)
+    p.add_argument("--per-type", type=int, default=None, help="at most N scenarios per type (first in time order)")
+    p.add_argument("--timestamp-threshold", type=float, default=None,
+                   help="[s] min time between kept scenarios of one type (e.g. 15: no overlapping scenarios)")
+    p.add_argument("--duration", type=float, default=15.0, help="[s] simulated time per scenario (≤ 0: all)")
+    p.add_argument("--retry-failed", action="store_true", help="re-run scenarios recorded as failed")
+    p.add_argument("--label", default=None, help="free-form name of this run (kept in run.json; `rapid report` shows it)")
+    p.add_argument("--seed", type=int, default=0, help="noise seed of learned planners (reset for every scenario)")
+    add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS + ("selection", "clip", "noise_scale", "skip_noise"),
+                         choices={"selection": SELECTIONS, "skip_noise": SKIP_NOISE})
+    add_machine_arguments(p, workers=True)
+
+
+def _report(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--results", required=True, help="results folder (sim/, bench/latency.json, buffer/, scenes/)")
+    p.add_argument("--out", required=True, help="output folder (report.md, figures/)")
+    p.add_argument("--title", default="RAPiD results", help="title of the report")
+    p.add_argument("--reference", default=None,
+                   help="another results folder made by the same commands (e.g. the shipped results/): section 7 "
+                        "compares every configuration both ran, with its noise")
+
+
+def _render_scenes(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-root", required=True, help=DATA_HELP)
+    p.add_argument("--maps-root", required=True, help=MAPS_HELP)
+    p.add_argument("--split", default="test", help="split folder (default test; none: data-root holds the .db files)")
+    add_checkpoint_arguments(p)
+    p.add_argument("--out", required=True, help="output folder (gets <index>_<scenario_type>.png)")
+    _scenario_filters(p)
+    p.add_argument("--per-type", type=int, default=1, help="scenarios per type (the first ones)")
+    p.add_argument("--iteration", type=int, default=20, help="scenario iteration to plan at")
+    add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS, recipe=False)
+    p.add_argument("--selection", default=None, choices=SELECTIONS,
+                   help="selection rule (default: critic when a critic is given, else random)")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (the same for every scenario)")
+    p.add_argument("--radius", type=float, default=60.0, help="[m] half-side of the view around the ego")
+    add_machine_arguments(p)
+
+
+# ---------------------------------------------------------------------------------------------------- benchmarks
+def _bench_features(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--repeats", type=int, default=200, help="timed runs")
+    p.add_argument("--warmup", type=int, default=10, help="untimed runs first")
+    p.add_argument("--seed", type=int, default=0, help="scene seed")
+    p.add_argument("--fixture", default=None, metavar="DATA",
+                   help="time the busiest scene of a nuPlan-layout dataset (e.g. the official_features data folder) "
+                        "instead of the hand-built one")
+
+
+def _bench_teacher(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", default="default", help=MODEL_HELP)
+    add_checkpoint_arguments(p, roles=("teacher",))
+    p.add_argument("--repeats", type=int, default=20, help="timed repetitions per stage (median reported)")
+    p.add_argument("--warmup", type=int, default=3, help="untimed repetitions before timing")
+    p.add_argument("--threads", type=int, nargs="+", default=None,
+                   help="CPU thread counts to measure (default: torch's current setting)")
+    p.add_argument("--devices", nargs="+", choices=["cpu", "cuda"], default=None,
+                   help="devices to measure (default: cpu, and cuda when available)")
+
+
+def _bench_reader(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-root", default=None,
+                   help="folder with nuplan-v1.1/splits/<split> (default: the official_features fixture)")
+    p.add_argument("--maps-root", default=None, help="maps folder (default: <data-root>/maps)")
+    p.add_argument("--split", default="mini", help="split folder name")
+    p.add_argument("--scenarios", type=int, default=6, help="number of scenarios timed (tagged first)")
+    p.add_argument("--max-iterations", type=int, default=None, help="iterations per scenario (default all)")
+
+
+def _bench_scorer(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--k", type=int, nargs="+", default=[32, 128], help="candidate counts")
+    p.add_argument("--repeats", type=int, default=20, help="timed repetitions (median reported)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--pdm-closed", action="store_true", help="plain PDM weights instead of Diffusion-ES")
+    add_machine_arguments(p)
+
+
+def _bench_latency(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", default="default", help=MODEL_HELP + "; checkpoints given below replace it")
+    add_checkpoint_arguments(p)
+    add_machine_arguments(p)
+    p.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's current setting)")
+    p.add_argument("--repeats", type=int, default=20, help="timed repetitions (median reported)")
+    p.add_argument("--warmup", type=int, default=3, help="untimed repetitions before timing")
+    add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS, recipe=False)
+    p.add_argument("--nfe-sweep", type=int, nargs="*", default=None, help="NFE values of the sweep (default: 1 2 4 8)")
+    p.add_argument("--k-sweep", type=int, nargs="*", default=None,
+                   help="K values of the sweep (default: 1 4 8 16 32 64 128)")
+    p.add_argument("--json", default=None, help="also write the numbers to this JSON file")
+
+
+def _bench_simulate(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-root", required=True, help=DATA_HELP)
+    p.add_argument("--maps-root", required=True, help=MAPS_HELP)
+    p.add_argument("--split", default=None, help="split folder (none: data-root holds the .db files)")
+    p.add_argument("--planner", default="log_replay", choices=["log_replay", "idm"])
+    p.add_argument("--scenarios", type=int, default=4, help="scenarios timed (after one warm-up scenario)")
+    p.add_argument("--no-devkit", action="store_true", help="time the harness only")
+
+
+@dataclass(frozen=True)
+class Command:
+    """One `rapid` (or `rapid bench`) command: its options, and the function that runs it (imported on use)."""
+
+    name: str
+    help: str
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    run: str  # "module:function" taking the parsed arguments
+    aliases: Tuple[str, ...] = ()
+
+
+COMMANDS: List[Command] = [
+    Command("generate-data", "write the synthetic town dataset in the nuPlan format", _generate_data,
+            "rapid_planner.data.synthetic.generate:_cli"),
+    Command("cache-features", "features + training targets of every planning step of a split", _cache_features,
+            "rapid_planner.training.feature_cache:_cli"),
+    Command("train-teacher", "train the DiffusionPlanner teacher on a feature cache", _train_teacher,
+            "rapid_planner.training.teacher_training:_cli"),
+    Command("build-buffer", "Stage 1: PDM-scored replay buffer (log replay + teacher rollouts)", _build_buffer,
+            "rapid_planner.training.replay_buffer:_cli"),
+    Command("train-critic", "Stage 2: IQL critic (twin Q, V) on a replay buffer", _train_critic,
+            "rapid_planner.training.iql:_cli"),
+    Command("simulate", "closed-loop simulation with nuPlan's metrics (CLS)", _simulate,
+            "rapid_planner.sim.simulate:run"),
+    Command("distill", "Stage 3: reward-guided consistency distillation of the teacher", _distill,
+            "rapid_planner.training.distillation:_cli"),
+    Command("report", "markdown report + figures from a folder of results", _report, "rapid_planner.report:_cli"),
+    Command("render-scenes", "bird's-eye pictures of RAPiD's K candidates (for the report)", _render_scenes,
+            "rapid_planner.render_scenes:_cli"),
 ]
 
-# Modules that register a `rapid bench <what>` benchmark.
-BENCH_MODULES: List[str] = [
-    "rapid_planner.benchmarks.features",
-    "rapid_planner.benchmarks.teacher",
-    "rapid_planner.benchmarks.data",
-    "rapid_planner.benchmarks.scorer",
-    "rapid_planner.benchmarks.rapid",
-    "rapid_planner.benchmarks.simulate",
+BENCHMARKS: List[Command] = [
+    Command("features", "DiffusionPlanner feature building per planning step (busy scene)", _bench_features,
+            "rapid_planner.benchmarks.features:run"),
+    Command("teacher", "latency of the DiffusionPlanner teacher (encoder, DiT call, sampling)", _bench_teacher,
+            "rapid_planner.benchmarks.teacher:_main"),
+    Command("reader", "nuPlan reader throughput (Scenes/s, one core) vs the devkit", _bench_reader,
+            "rapid_planner.benchmarks.data:run"),
+    Command("scorer", "track + score K candidates with the batched PDM scorer", _bench_scorer,
+            "rapid_planner.benchmarks.scorer:run"),
+    Command("latency", "latency of a RAPiD planning step per stage, beside the teacher's", _bench_latency,
+            "rapid_planner.benchmarks.rapid:_main", aliases=("rapid",)),
+    Command("simulate", "closed-loop steps/s of the harness (and of the devkit if installed)", _bench_simulate,
+            "rapid_planner.benchmarks.simulate:run"),
 ]
+
+
+def _runner(target: str) -> Callable[[argparse.Namespace], int]:
+    """The function `module:function`, imported when called."""
+    module, function = target.split(":")
+
+    def run(args: argparse.Namespace) -> int:
+        return getattr(importlib.import_module(module), function)(args)
+
+    run.__qualname__ = target
+    return run
+
+
+def _add(sub: argparse._SubParsersAction, command: Command) -> None:
+    p = sub.add_parser(command.name, aliases=list(command.aliases), help=command.help, description=command.help)
+    command.add_arguments(p)
+    p.set_defaults(func=_runner(command.run))
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The full `rapid` argument parser."""
+    """The full `rapid` argument parser (imports no command module)."""
     parser = argparse.ArgumentParser(prog="rapid", description="RAPiD: a real-time learned planner for nuPlan")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).register(sub)
+    for command in COMMANDS:
+        _add(sub, command)
     bench = sub.add_parser("bench", help="latency benchmarks (medians; compare ratios measured in one run)")
     bench_sub = bench.add_subparsers(dest="bench_command", required=True, metavar="WHAT")
-    for name in BENCH_MODULES:
-        importlib.import_module(name).register(bench_sub)
+    for command in BENCHMARKS:
+        _add(bench_sub, command)
     return parser
 
 

@@ -1,7 +1,7 @@
 """`rapid render-scenes`: bird's-eye pictures of RAPiD's K candidates, one scenario per picture, for the report.
 
     rapid render-scenes --data-root D --maps-root M --split test \
-        --checkpoints teacher=ckpt/teacher.pt student=ckpt/student.pt critic=ckpt/critic.pt --out results/scenes
+        --checkpoint ckpt --out results/scenes       # ckpt: a RAPiD bundle (teacher.pt, student.pt, critic.pt)
 
 For each chosen scenario the `Scene` at `--iteration` is built, the policy plans once (K candidates from one seeded
 `torch.Generator`, so the same seed gives the same candidates), and `OUT/<index:02d>_<scenario_type>.png` shows the
@@ -25,6 +25,8 @@ from typing import Any, Dict, Iterable, List, Optional, Sequence, Union
 import torch
 from torch import Tensor
 
+from rapid_planner.cli_options import checkpoint_paths, config_from_args, resolve_device
+from rapid_planner.policy.deploy_config import DeployConfig
 from rapid_planner.viz import save_scene_png
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -119,36 +121,19 @@ def order_by_type(scenarios: Iterable[Any], scenario_types: Optional[Sequence[st
 
 
 # ------------------------------------------------------------------------------------------------------ CLI
-def checkpoint_paths(items: Optional[List[str]]) -> Dict[str, str]:
-    """`--checkpoints name=path …` → {name: path}; teacher and student required, every path must exist."""
-    from rapid_planner.sim.simulate import _parse_checkpoints
-
-    paths = _parse_checkpoints(items)
-    unknown = sorted(set(paths) - set(CHECKPOINT_NAMES))
-    if unknown:
-        raise SystemExit(f"rapid render-scenes: unknown checkpoint name(s) {unknown} (expected teacher, student, "
-                         f"critic)")
-    missing = [n for n in ("teacher", "student") if n not in paths]
-    if missing:
-        raise SystemExit(f"rapid render-scenes: --checkpoints needs {' and '.join(f'{n}=PATH' for n in missing)} "
-                         f"(teacher=… student=… [critic=…])")
-    for name in CHECKPOINT_NAMES:
-        if name in paths and not Path(paths[name]).exists():
-            raise SystemExit(f"rapid render-scenes: {name} checkpoint {paths[name]} does not exist")
-    return paths
-
-
 def _cli(args: argparse.Namespace) -> int:
     from rapid_planner.data.scenarios import ScenarioFilter
     from rapid_planner.data.scene_builder import NuPlanDataset
     from rapid_planner.deploy import RAPiDPolicy
 
-    paths = checkpoint_paths(args.checkpoints)
+    paths = checkpoint_paths("render-scenes", args.checkpoint, {r: getattr(args, r) for r in CHECKPOINT_NAMES},
+                             ("teacher", "student"), must_exist=True)
     if args.per_type < 1:
         raise SystemExit(f"rapid render-scenes: --per-type must be >= 1, got {args.per_type}")
-    selection = args.selection or ("critic" if "critic" in paths else "random")
-    if selection == "critic" and "critic" not in paths:
-        raise SystemExit("rapid render-scenes: --selection critic needs --checkpoints critic=PATH")
+    selection = args.selection or ("critic" if paths["critic"] else "random")
+    if selection == "critic" and not paths["critic"]:
+        raise SystemExit("rapid render-scenes: --selection critic needs --critic PATH or a --checkpoint bundle with "
+                         "critic.pt")
     flt = ScenarioFilter(scenario_types=list(args.scenario_types) if args.scenario_types else None,
                          num_scenarios_per_type=args.per_type)
     dataset = NuPlanDataset(args.data_root, args.maps_root, args.split, scenario_filter=flt)
@@ -159,10 +144,10 @@ def _cli(args: argparse.Namespace) -> int:
             print(f"rapid render-scenes: no scenario of type(s) {absent} in split {args.split!r}")
     if not scenarios:
         raise SystemExit(f"rapid render-scenes: no scenarios to render in split {args.split!r}")
-    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    sampler = config_from_args(DeployConfig, args, "render-scenes")
     policy = RAPiDPolicy.from_checkpoints(teacher=paths["teacher"], student=paths["student"],
-                                          critic=paths.get("critic"), device=device,
-                                          num_candidates=args.num_candidates, nfe=args.nfe, selection=selection,
+                                          critic=paths["critic"], device=resolve_device(args.device),
+                                          num_candidates=sampler.num_candidates, nfe=sampler.nfe, selection=selection,
                                           seed=args.seed, measure_time=False)
     written = render_scenes(dataset, policy, scenarios, args.out, iteration=args.iteration, seed=args.seed,
                             radius=args.radius)
@@ -171,27 +156,4 @@ def _cli(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add `rapid render-scenes`."""
-    p = subparsers.add_parser("render-scenes", help="bird's-eye pictures of RAPiD's K candidates (for the report)")
-    p.add_argument("--data-root", required=True, help="NUPLAN_DATA_ROOT (holds nuplan-v1.1/splits/<split>)")
-    p.add_argument("--maps-root", required=True, help="NUPLAN_MAPS_ROOT")
-    p.add_argument("--split", default="test", help="split folder (default test; none: data-root holds the .db files)")
-    p.add_argument("--checkpoints", nargs="+", required=True, metavar="NAME=PATH",
-                   help="RAPiD checkpoints: teacher=… student=… [critic=…]")
-    p.add_argument("--out", required=True, help="output folder (gets <index>_<scenario_type>.png)")
-    p.add_argument("--scenario-types", nargs="*", default=None, help="these scenario types (default: every type)")
-    p.add_argument("--per-type", type=int, default=1, help="scenarios per type (the first ones)")
-    p.add_argument("--iteration", type=int, default=20, help="scenario iteration to plan at")
-    p.add_argument("--num-candidates", type=int, default=32, help="K candidates drawn")
-    p.add_argument("--nfe", type=int, default=2, help="student calls per candidate")
-    p.add_argument("--selection", default=None, choices=["critic", "random", "none"],
-                   help="selection rule (default: critic when a critic is given, else random)")
-    p.add_argument("--seed", type=int, default=0, help="noise seed (the same for every scenario)")
-    p.add_argument("--radius", type=float, default=60.0, help="[m] half-side of the view around the ego")
-    p.add_argument("--device", default=None, help="torch device (default: cuda if available)")
-    p.set_defaults(func=_cli)
-
-
-__all__ = ["SceneCandidates", "plan_candidates", "picture_name", "picture_title", "render_scenes", "order_by_type",
-           "checkpoint_paths", "register"]
+__all__ = ["SceneCandidates", "plan_candidates", "picture_name", "picture_title", "render_scenes", "order_by_type"]

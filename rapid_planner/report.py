@@ -33,6 +33,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from rapid_planner.atomic_io import atomic_write, atomic_write_text
+from rapid_planner.policy.deploy_config import DeployConfig
 from rapid_planner.sim.simulate import METRIC_COLUMNS, SHORT, summarize
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -40,7 +41,7 @@ PLANNERS = ("log_replay", "idm", "teacher", "rapid")
 AGENTS = {"log": "NR", "idm": "R"}  # run.json agents → table label (non-reactive / reactive)
 # Table columns: CLS first, then nuPlan's metrics in their aggregator order.
 COLUMNS = ["score"] + [c for c in METRIC_COLUMNS if c != "score"]
-RAPID_DEFAULTS = {"num_candidates": 32, "nfe": 2, "selection": "critic"}  # DeployConfig's deployment defaults
+RAPID_DEFAULTS = {name: getattr(DeployConfig(), name) for name in ("num_candidates", "nfe", "selection")}  # deployed
 STAGES = [("features", "features"), ("normalize", "normalize"), ("encoder", "encoder"),
           ("sampler", "decoder (sampler)"), ("critic", "critic"), ("total", "model (total)"),
           ("step", "complete step (features + model)")]
@@ -779,15 +780,3 @@ def _cli(args: argparse.Namespace) -> int:
         raise SystemExit(f"rapid report: {error}") from error
     print(f"wrote {path} and {len(figures)} figures under {path.parent / 'figures'}")
     return 0
-
-
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add `rapid report`."""
-    p = subparsers.add_parser("report", help="markdown report + figures from a folder of results")
-    p.add_argument("--results", required=True, help="results folder (sim/, bench/latency.json, buffer/, scenes/)")
-    p.add_argument("--out", required=True, help="output folder (report.md, figures/)")
-    p.add_argument("--title", default="RAPiD results", help="title of the report")
-    p.add_argument("--reference", default=None,
-                   help="another results folder made by the same commands (e.g. the shipped results/): section 7 "
-                        "compares every configuration both ran, with its noise")
-    p.set_defaults(func=_cli)

@@ -1,1 +1,1 @@
-"""`rapid bench …` benchmarks: each module exposes `register(subparsers)`."""
+"""`rapid bench …` benchmarks: `rapid_planner.cli` builds their options, each module runs one."""

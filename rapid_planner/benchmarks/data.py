@@ -75,7 +75,7 @@ def _devkit(dataset, data_root: Path, maps_root: Path, tokens: List[str], max_it
 def run(args: argparse.Namespace) -> int:
     from rapid_planner.data.scene_builder import NuPlanDataset
 
-    data_root = Path(args.data_root)
+    data_root = Path(args.data_root or DEFAULT_DATA)
     maps_root = Path(args.maps_root) if args.maps_root else data_root / "maps"
     dataset = NuPlanDataset(data_root, maps_root, args.split)
     tagged = [s for s in dataset.scenarios if s.scenario_type != "unknown"]
@@ -101,14 +101,3 @@ def run(args: argparse.Namespace) -> int:
     print(f"devkit   : {scenes} scenes in {seconds:.2f} s -> {scenes / seconds:.0f} scenes/s "
           "(log-playback Simulation + SceneAdapter)")
     return 0
-
-
-def register(subparsers) -> None:
-    """Add `rapid bench reader`."""
-    parser = subparsers.add_parser("reader", help="nuPlan reader throughput (Scenes/s, one core) vs the devkit")
-    parser.add_argument("--data-root", default=str(DEFAULT_DATA), help="folder with nuplan-v1.1/splits/<split>")
-    parser.add_argument("--maps-root", default=None, help="maps folder (default: <data-root>/maps)")
-    parser.add_argument("--split", default="mini", help="split folder name")
-    parser.add_argument("--scenarios", type=int, default=6, help="number of scenarios (tagged first)")
-    parser.add_argument("--max-iterations", type=int, default=None, help="iterations per scenario (default all)")
-    parser.set_defaults(func=run)

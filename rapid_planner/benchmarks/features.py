@@ -143,14 +143,3 @@ def run(args: argparse.Namespace) -> int:
     print(f"feature building per step: median {np.median(times):.2f} ms  (p10 {np.percentile(times, 10):.2f}, "
           f"p90 {np.percentile(times, 90):.2f}; {args.repeats} runs, one core)  target ≤ 5 ms")
     return 0
-
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser("features", help="DiffusionPlanner feature building per planning step (busy scene)")
-    p.add_argument("--repeats", type=int, default=200, help="timed runs")
-    p.add_argument("--warmup", type=int, default=10, help="untimed runs first")
-    p.add_argument("--seed", type=int, default=0, help="scene seed")
-    p.add_argument("--fixture", default=None, metavar="DATA",
-                   help="time the busiest scene of a nuPlan-layout dataset (e.g. the official_features data folder) "
-                        "instead of the hand-built one")
-    p.set_defaults(func=run)

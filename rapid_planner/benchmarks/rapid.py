@@ -26,7 +26,9 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 import torch
 
 from rapid_planner.benchmarks.teacher import synthetic_inputs
+from rapid_planner.cli_options import checkpoint_paths, config_from_args, resolve_device
 from rapid_planner.models.diffusion_planner.config import PRESETS
+from rapid_planner.policy.deploy_config import DeployConfig
 
 NFE_SWEEP = (1, 2, 4, 8)
 K_SWEEP = (1, 4, 8, 16, 32, 64, 128)
@@ -192,29 +194,15 @@ def run(config_name: str = "default", repeats: int = 20, warmup: int = 3, device
 
 
 def _main(args: argparse.Namespace) -> int:
-    result = run(args.config, repeats=args.repeats, warmup=args.warmup, device=args.device, threads=args.threads,
-                 num_candidates=args.num_candidates, nfe=args.nfe, teacher_path=args.teacher,
-                 student_path=args.student, critic_path=args.critic,
-                 nfe_sweep=args.nfe_sweep, k_sweep=args.k_sweep)
+    paths = checkpoint_paths("bench latency", args.checkpoint, {r: getattr(args, r) for r in ("teacher", "student",
+                                                                                              "critic")})
+    sampler = config_from_args(DeployConfig, args, "bench latency")
+    result = run(args.model, repeats=args.repeats, warmup=args.warmup, device=resolve_device(args.device),
+                 threads=args.threads, num_candidates=sampler.num_candidates, nfe=sampler.nfe,
+                 teacher_path=paths["teacher"], student_path=paths["student"], critic_path=paths["critic"],
+                 nfe_sweep=NFE_SWEEP if args.nfe_sweep is None else args.nfe_sweep,
+                 k_sweep=K_SWEEP if args.k_sweep is None else args.k_sweep)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=1)
     return 0
-
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser("latency", aliases=["rapid"], help="latency of a RAPiD planning step per stage, beside the teacher's")
-    p.add_argument("--config", choices=sorted(PRESETS), default="default", help="model preset (random weights)")
-    p.add_argument("--teacher", default=None, help="teacher checkpoint instead of the preset")
-    p.add_argument("--student", default=None, help="student checkpoint (default: initialised from the teacher)")
-    p.add_argument("--critic", default=None, help="critic checkpoint (default: an untrained default critic)")
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu | cuda[:i]")
-    p.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's current setting)")
-    p.add_argument("--repeats", type=int, default=20, help="timed repetitions (median reported)")
-    p.add_argument("--warmup", type=int, default=3, help="untimed repetitions before timing")
-    p.add_argument("--num-candidates", type=int, default=32, help="K of the main comparison")
-    p.add_argument("--nfe", type=int, default=2, help="NFE of the main comparison")
-    p.add_argument("--nfe-sweep", type=int, nargs="*", default=list(NFE_SWEEP), help="NFE values of the sweep")
-    p.add_argument("--k-sweep", type=int, nargs="*", default=list(K_SWEEP), help="K values of the sweep")
-    p.add_argument("--json", default=None, help="also write the numbers to this JSON file")
-    p.set_defaults(func=_main)

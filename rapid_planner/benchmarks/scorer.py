@@ -28,13 +28,14 @@ def _median_ms(fn: Callable[[], object], repeats: int, warmup: int = 2) -> float
 
 def run(args: argparse.Namespace) -> int:
     from rapid_planner.benchmarks.features import busy_scene
+    from rapid_planner.cli_options import resolve_device
     from rapid_planner.scoring.config import ScorerConfig, pdm_closed
     from rapid_planner.scoring.observation import build_observation
     from rapid_planner.scoring.pdm_scorer import score_states, simulate_candidates
     from rapid_planner.scoring.synthetic import candidate_fan
 
     torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
+    device = torch.device(resolve_device(args.device))
     config = pdm_closed() if args.pdm_closed else ScorerConfig()
     scene = busy_scene()
     obs_ms = _median_ms(lambda: build_observation(scene, config, device), args.repeats)
@@ -66,13 +67,3 @@ def run(args: argparse.Namespace) -> int:
         print(f"{k:>5} {_median_ms(track, args.repeats):>10.2f} {_median_ms(scored, args.repeats):>10.2f} "
               f"{_median_ms(both, args.repeats):>15.2f}")
     return 0
-
-
-def register(subparsers) -> None:
-    parser = subparsers.add_parser("scorer", help="track + score K candidates with the batched PDM scorer")
-    parser.add_argument("--k", type=int, nargs="+", default=[32, 128], help="candidate counts")
-    parser.add_argument("--repeats", type=int, default=20, help="timed repetitions (median reported)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads")
-    parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
-    parser.add_argument("--pdm-closed", action="store_true", help="plain PDM weights instead of Diffusion-ES")
-    parser.set_defaults(func=run)

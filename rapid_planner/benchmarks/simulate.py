@@ -179,14 +179,3 @@ def run(args: argparse.Namespace) -> int:
         rows.append(row)
         print(" ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
     return 0
-
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser("simulate", help="closed-loop steps/s of the harness (and of the devkit if installed)")
-    p.add_argument("--data-root", required=True)
-    p.add_argument("--maps-root", required=True)
-    p.add_argument("--split", default=None)
-    p.add_argument("--planner", default="log_replay", choices=["log_replay", "idm"])
-    p.add_argument("--scenarios", type=int, default=4, help="scenarios timed (after one warm-up scenario)")
-    p.add_argument("--no-devkit", action="store_true", help="time the harness only")
-    p.set_defaults(func=run)

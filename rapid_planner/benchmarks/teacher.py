@@ -15,6 +15,7 @@ from typing import Callable, Dict, List, Optional
 
 import torch
 
+from rapid_planner.cli_options import checkpoint_paths
 from rapid_planner.models.diffusion_planner.config import PRESETS, DiffusionPlannerConfig
 
 STAGES = ("encoder", "denoiser_call", "sampling_11_calls", "forward")
@@ -115,19 +116,7 @@ def run(config_name: str = "default", repeats: int = 20, threads: Optional[List[
 
 
 def _main(args: argparse.Namespace) -> int:
-    run(args.config, repeats=args.repeats, threads=args.threads, devices=args.device, checkpoint=args.checkpoint,
+    teacher = checkpoint_paths("bench teacher", args.checkpoint, {"teacher": args.teacher})["teacher"]
+    run(args.model, repeats=args.repeats, threads=args.threads, devices=args.devices, checkpoint=teacher,
         warmup=args.warmup)
     return 0
-
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser("teacher", help="latency of the DiffusionPlanner teacher (encoder, DiT call, sampling)")
-    p.add_argument("--config", choices=sorted(PRESETS), default="default", help="model preset (random weights)")
-    p.add_argument("--checkpoint", default=None, help="load this checkpoint instead of a preset")
-    p.add_argument("--repeats", type=int, default=20, help="timed repetitions per stage (median reported)")
-    p.add_argument("--warmup", type=int, default=3, help="untimed repetitions before timing")
-    p.add_argument("--threads", type=int, nargs="+", default=None,
-                   help="CPU thread counts to measure (default: torch's current setting)")
-    p.add_argument("--device", nargs="+", choices=["cpu", "cuda"], default=None,
-                   help="devices (default: cpu, and cuda when available)")
-    p.set_defaults(func=_main)

@@ -1,7 +1,7 @@
 """`rapid simulate`: closed-loop evaluation of a planner over the scenarios of a split, with nuPlan's metrics.
 
     rapid simulate --data-root D --maps-root M --split mini --planner idm --agents log --out runs/idm_nr \\
-        [--workers 4] [--limit 50] [--scenario-types a b] [--duration 15] [--backend processes|ray]
+        [--workers 4] [--max-scenarios 50] [--scenario-types a b] [--duration 15] [--backend processes|ray]
 
 Output folder:
 - `run.json` — what was simulated (planner, agents, duration); a rerun with other settings into it is refused;
@@ -26,6 +26,8 @@ from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
+from rapid_planner.cli_options import checkpoint_paths, config_from_args, resolve_device
+from rapid_planner.policy.deploy_config import DeployConfig
 from rapid_planner.sim.metrics import MULTIPLIER_METRICS, WEIGHTED_METRICS
 from rapid_planner.sim.runner import SimulationConfig
 
@@ -228,46 +230,32 @@ def write_outputs(records: Sequence[dict], out_dir, title: str = "") -> str:
     return text
 
 
-def _parse_checkpoints(items: Optional[List[str]]) -> Dict[str, str]:
-    out = {}
-    for item in items or []:
-        if "=" not in item:
-            raise SystemExit(f"--checkpoints takes name=path items (teacher=…, student=…, critic=…), got {item!r}")
-        name, path = item.split("=", 1)
-        out[name] = path
-    return out
-
-
 def run(args: argparse.Namespace) -> int:
-    if args.planner == "teacher" and not args.checkpoint:
-        raise SystemExit("--planner teacher needs --checkpoint")
-    checkpoints = _parse_checkpoints(args.checkpoints)
-    if args.planner == "rapid" and not {"teacher", "student"} <= set(checkpoints):
-        raise SystemExit("--planner rapid needs --checkpoints teacher=PATH student=PATH [critic=PATH]")
+    deploy = config_from_args(DeployConfig, args, "simulate")
+    roles = {"teacher": ("teacher",), "rapid": ("teacher", "student", "critic")}.get(args.planner, ())
+    required = roles if args.planner != "rapid" or deploy.selection == "critic" else roles[:2]
+    paths = checkpoint_paths("simulate", args.checkpoint, {r: getattr(args, r) for r in roles}, required)
+    teacher_checkpoint = paths["teacher"] if args.planner == "teacher" else None
+    checkpoints = {r: p for r, p in paths.items() if p is not None} if args.planner == "rapid" else {}
     spec = DatasetSpec(str(args.data_root), str(args.maps_root), args.split, args.scenario_types, args.per_type,
                        args.timestamp_threshold)
     dataset = spec.open()
     tokens = [s.token for s in dataset.scenarios]
-    if args.limit is not None:
-        tokens = tokens[:args.limit]
+    if args.max_scenarios is not None:
+        tokens = tokens[:args.max_scenarios]
     config = SimulationConfig(agents=args.agents, duration_s=None if args.duration <= 0 else args.duration)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     options: Dict[str, object] = {}
     if args.planner in ("teacher", "rapid"):
         options["seed"] = args.seed
-    if args.planner == "rapid":
-        from rapid_planner.deploy import DeployConfig
-
-        defaults = DeployConfig()  # recorded resolved, so that a changed default cannot pass for an old run
-        options.update(num_candidates=args.num_candidates, nfe=args.nfe, selection=args.selection)
-        for name in ("clip", "noise_scale", "skip_noise"):
-            value = getattr(args, name)
-            options[name] = getattr(defaults, name) if value is None else value
-    run_info = {"planner": args.planner, "checkpoint": args.checkpoint, "checkpoints": checkpoints,
+    if args.planner == "rapid":  # recorded resolved, so that a changed default cannot pass for an old run
+        options.update({name: getattr(deploy, name) for name in ("num_candidates", "nfe", "selection", "clip",
+                                                                 "noise_scale", "skip_noise")})
+    run_info = {"planner": args.planner, "checkpoint": teacher_checkpoint, "checkpoints": checkpoints,
                 "agents": args.agents, "duration_s": config.duration_s, "split": args.split,
                 "scenarios": {"types": args.scenario_types, "per_type": args.per_type,
-                              "timestamp_threshold_s": args.timestamp_threshold, "limit": args.limit}}
+                              "timestamp_threshold_s": args.timestamp_threshold, "limit": args.max_scenarios}}
     if options:
         run_info["options"] = options
     if args.label:
@@ -279,42 +267,8 @@ def run(args: argparse.Namespace) -> int:
             raise SystemExit(f"{out} holds a run with other settings ({previous}); use another --out")
     else:
         _write_json(info_path, run_info)
-    factory = PlannerSpec(args.planner, args.checkpoint, checkpoints, args.device, options)
+    factory = PlannerSpec(args.planner, teacher_checkpoint, checkpoints, resolve_device(args.device), options)
     records = simulate_scenarios(spec, tokens, factory, config, out, args.workers, args.backend, args.retry_failed)
     title = f"{args.planner} planner, {'reactive IDM' if args.agents == 'idm' else 'non-reactive log'} agents"
     print(write_outputs(records, out, title))
     return 0
-
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser("simulate", help="closed-loop simulation with nuPlan's metrics (CLS)")
-    p.add_argument("--data-root", required=True, help="NUPLAN_DATA_ROOT (holds nuplan-v1.1/splits/<split>)")
-    p.add_argument("--maps-root", required=True, help="NUPLAN_MAPS_ROOT")
-    p.add_argument("--split", default=None, help="split folder (mini, val, …); none: data-root holds the .db files")
-    p.add_argument("--planner", required=True, choices=["log_replay", "idm", "teacher", "rapid"])
-    p.add_argument("--checkpoint", default=None, help="teacher checkpoint (--planner teacher)")
-    p.add_argument("--checkpoints", nargs="*", default=None, metavar="NAME=PATH",
-                   help="RAPiD checkpoints: teacher=… student=… [critic=…] (--planner rapid)")
-    p.add_argument("--agents", default="log", choices=["log", "idm"], help="non-reactive log or reactive IDM")
-    p.add_argument("--out", required=True, help="output folder (resumable)")
-    p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
-    p.add_argument("--backend", default="processes", choices=["processes", "ray"], help="parallel engine")
-    p.add_argument("--limit", type=int, default=None, help="first N scenarios (token order)")
-    p.add_argument("--scenario-types", nargs="*", default=None, help="only these scenario types")
-    p.add_argument("--per-type", type=int, default=None, help="at most N scenarios per type (first in time order)")
-    p.add_argument("--timestamp-threshold", type=float, default=None,
-                   help="[s] min time between kept scenarios of one type (e.g. 15: no overlapping scenarios)")
-    p.add_argument("--duration", type=float, default=15.0, help="[s] simulated time per scenario (≤ 0: all)")
-    p.add_argument("--device", default=None, help="torch device of learned planners (default: cuda if available)")
-    p.add_argument("--retry-failed", action="store_true", help="re-run scenarios recorded as failed")
-    p.add_argument("--label", default=None, help="free-form name of this run (kept in run.json; `rapid report` shows it)")
-    p.add_argument("--seed", type=int, default=0, help="noise seed of learned planners (reset for every scenario)")
-    p.add_argument("--num-candidates", type=int, default=32, help="RAPiD: K candidates per step")
-    p.add_argument("--nfe", type=int, default=2, help="RAPiD: student calls per candidate")
-    p.add_argument("--clip", type=float, default=None, help="RAPiD: action clip (default DeployConfig's)")
-    p.add_argument("--noise-scale", type=float, default=None,
-                   help="RAPiD: z ~ N(0, s² I) of the sampler (default DeployConfig's, 1 as in the paper)")
-    p.add_argument("--skip-noise", default=None, choices=["keep", "cancel"],
-                   help="RAPiD: re-noise copied by the student's skip path (default DeployConfig's; see deploy.SKIP_NOISE)")
-    p.add_argument("--selection", default="critic", choices=["critic", "random", "none"], help="RAPiD: selection rule")
-    p.set_defaults(func=run)

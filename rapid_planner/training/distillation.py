@@ -45,7 +45,6 @@ Everything is seeded: the data order and every noise draw of step k derive from 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 from pathlib import Path
@@ -58,6 +57,7 @@ from torch import Tensor
 from rapid_planner.diffusion import ddim_step, eps_from_x0, time_grid
 from rapid_planner.diffusion.schedule import VPSchedule
 from rapid_planner.features.diffusion_planner_features import FEATURE_KEYS
+from rapid_planner.cli_options import checkpoint_paths, config_from_args, config_values, resolve_device
 from rapid_planner.training.distillation_config import DISTANCES, WEIGHTINGS, DistillConfig
 from rapid_planner.models.student import (
     ConsistencyStudent,
@@ -552,38 +552,11 @@ def distill(config: DistillConfig, dataset: Optional[Any] = None, teacher: Optio
 
 
 def _cli(args: argparse.Namespace) -> int:
-    fields = {f.name for f in dataclasses.fields(DistillConfig)}
-    overrides = {k: v for k, v in vars(args).items() if k in fields and v is not None}
-    if args.no_progress:
-        overrides["progress"] = False
-    cfg = DistillConfig(**overrides)
+    given = config_values(DistillConfig, args)
+    paths = checkpoint_paths("distill", args.checkpoint, {"teacher": given.get("teacher"), "critic": given.get("critic")},
+                             ("teacher",))
+    cfg = config_from_args(DistillConfig, args, "distill", **paths, device=resolve_device(args.device),
+                           progress=args.progress)
     path = distill(cfg, resume=not args.restart)
     print(f"student written to {path}")
     return 0
-
-
-def register(subparsers) -> None:
-    """Add `rapid distill`."""
-    p = subparsers.add_parser("distill", help="Stage 3: reward-guided consistency distillation of the teacher")
-    defaults = DistillConfig()
-    p.add_argument("--teacher", required=True, help="teacher checkpoint (official folder or .pt)")
-    p.add_argument("--cache", required=True, help="feature-cache folder (rapid cache-features)")
-    p.add_argument("--critic", default=None, help="critic checkpoint (omit: no critic guidance)")
-    p.add_argument("--out", default=defaults.out, help="output folder")
-    p.add_argument("--student", choices=["discrete", "scm"], default=defaults.student, help="student type")
-    for name, typ in (("num_intervals", int), ("t_max", float), ("t_eps", float), ("ema_decay", float),
-                      ("huber_delta", float), ("pseudo_huber_c", float), ("anchor_t_max", float), ("w_cd", float),
-                      ("w_dsm", float), ("init_steps", int), ("w_q", float), ("readout_clip", float), ("q_scale_momentum", float), ("scm_p_mean", float),
-                      ("scm_p_std", float), ("scm_tangent_c", float), ("w_cons", float), ("w_diff", float),
-                      ("steps", int), ("batch_size", int), ("lr", float), ("weight_decay", float),
-                      ("warmup_steps", int), ("grad_clip", float), ("dropout", float), ("seed", int),
-                      ("num_workers", int), ("log_every", int), ("save_every", int)):
-        p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=typ, default=None,
-                       help=f"default {getattr(defaults, name)}")
-    p.add_argument("--grid", choices=["logSNR", "uniform"], default=None, help=f"default {defaults.grid}")
-    p.add_argument("--distance", choices=list(DISTANCES), default=None, help=f"default {defaults.distance}")
-    p.add_argument("--weighting", choices=list(WEIGHTINGS), default=None, help=f"default {defaults.weighting}")
-    p.add_argument("--device", default=None, help="auto | cpu | cuda[:i] (default auto)")
-    p.add_argument("--restart", action="store_true", help="ignore an existing last.pt in --out")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cli)

@@ -49,6 +49,7 @@ import torch
 from torch.utils.data import Dataset
 
 from rapid_planner.atomic_io import atomic_write
+from rapid_planner.cli_options import config_command_line, config_from_args
 from rapid_planner.training.feature_cache_config import CacheConfig
 from rapid_planner.data.scene import AgentType, Scene
 from rapid_planner.features.diffusion_planner_features import (
@@ -592,33 +593,21 @@ class FeatureCache(Dataset):
 
 
 # ---------------------------------------------------------------------------------------------------- CLI
-def _command_line(args: argparse.Namespace) -> str:
-    """The `rapid cache-features` command of these arguments (every option spelled out)."""
-    parts = ["rapid", "cache-features"]
-    for key, value in vars(args).items():
-        if key in ("func", "command") or value is None or value is False:
-            continue
-        flag = "--" + key.replace("_", "-")
-        if value is True:
-            parts.append(flag)
-        elif isinstance(value, list):
-            parts += [flag, *map(str, value)] if value else []
-        else:
-            parts += [flag, str(value)]
-    return " ".join(parts)
-
-
 def _cli(args: argparse.Namespace) -> int:
     from rapid_planner.data.scenarios import ScenarioFilter
 
-    config = CacheConfig(model_config=args.model_config, stride=args.stride, dedupe_interval_s=args.dedupe_interval,
-                         shard_steps=args.shard_steps, workers=args.workers)
+    config = config_from_args(CacheConfig, args, "cache-features", workers=args.workers)
     flt = None
-    if args.limit_scenarios or args.scenario_types or args.scenario_tokens:
-        flt = ScenarioFilter(limit_total_scenarios=args.limit_scenarios or None,
+    if args.max_scenarios or args.scenario_types or args.scenario_tokens:
+        flt = ScenarioFilter(limit_total_scenarios=args.max_scenarios or None,
                              scenario_types=args.scenario_types or None, scenario_tokens=args.scenario_tokens or None)
+    command = config_command_line("cache-features", config, data_root=args.data_root, maps_root=args.maps_root,
+                                  split=args.split, out=args.out, max_scenarios=args.max_scenarios)
+    for name in ("scenario_types", "scenario_tokens"):
+        if getattr(args, name):
+            command += f" --{name.replace('_', '-')} " + " ".join(getattr(args, name))
     manifest = build_cache(args.data_root, args.maps_root, args.split, args.out, config, scenario_filter=flt,
-                           progress=not args.quiet, force=args.force, command=_command_line(args))
+                           progress=args.progress, force=args.force, command=command)
     c = manifest["counts"]
     rate = manifest.get("steps_per_s")
     print(f"{args.out}: {c['steps']} steps in {len(manifest['plan']['shards'])} shards from {c['scenarios']} "
@@ -628,28 +617,6 @@ def _cli(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add `rapid cache-features`."""
-    p = subparsers.add_parser("cache-features", help="features + training targets of every planning step of a split")
-    p.add_argument("--data-root", required=True, help="folder with nuplan-v1.1/splits/<split>/ (NUPLAN_DATA_ROOT)")
-    p.add_argument("--maps-root", required=True, help="maps folder with nuplan-maps-v1.0.json (NUPLAN_MAPS_ROOT)")
-    p.add_argument("--split", default="train", help="split folder name (train, val, test, mini, ...)")
-    p.add_argument("--out", required=True, help="cache folder (created; reruns resume)")
-    p.add_argument("--model-config", default="default",
-                   help="feature sizes: a model preset (default, small, tiny) or an args.json / checkpoint folder")
-    p.add_argument("--workers", type=int, default=2, help="parallel processes (0 or 1: in this process)")
-    p.add_argument("--stride", type=int, default=1, help="every stride-th 10 Hz iteration of each scenario")
-    p.add_argument("--dedupe-interval", type=float, default=0.1,
-                   help="[s] steps of one log in the same time bin are cached once (0: keep repeats)")
-    p.add_argument("--shard-steps", type=int, default=500, help="at most this many steps per shard file")
-    p.add_argument("--limit-scenarios", type=int, default=0, help="use only this many scenarios (0: all)")
-    p.add_argument("--scenario-types", nargs="*", default=None, help="use only these scenario types")
-    p.add_argument("--scenario-tokens", nargs="*", default=None, help="use only these scenarios (tokens)")
-    p.add_argument("--force", action="store_true", help="rebuild a cache made with another configuration")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cli)
-
-
 __all__ = ["CacheConfig", "CacheError", "FeatureCache", "build_cache", "build_shard", "collate_samples",
-           "ego_dynamics", "future_targets", "make_sample", "neighbor_slot_agents", "plan_shards", "register",
+           "ego_dynamics", "future_targets", "make_sample", "neighbor_slot_agents", "plan_shards",
            "resolve_model_config", "stack_samples", "TENSOR_KEYS", "STRING_KEYS"]

@@ -41,6 +41,7 @@ import torch.nn as nn
 from torch import Tensor
 
 from rapid_planner.atomic_io import atomic_torch_save
+from rapid_planner.cli_options import config_from_args, resolve_device
 from rapid_planner.models.critic import Critic, CriticConfig, save_critic
 from rapid_planner.training.replay_buffer import SOURCES, ReplayBuffer, ReplayBufferError, load_buffer
 from rapid_planner.training.iql_config import IQLConfig
@@ -365,40 +366,12 @@ def plot_losses(history: Mapping[str, List[float]], evals: List[Mapping[str, flo
 
 # ---------------------------------------------------------------------------------------------------- CLI
 def _cli(args: argparse.Namespace) -> int:
-    config = IQLConfig(buffer=args.buffer, out=args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                       gamma=args.gamma, expectile=args.expectile, polyak=args.polyak, v_target=args.v_target,
-                       balance_sources=not args.no_balance, held_out_fraction=args.held_out,
-                       hidden_dim=args.hidden_dim, eval_every=args.eval_every, save_every=args.save_every,
-                       seed=args.seed, device=args.device)
-    metrics = train_critic(config, progress=not args.quiet)
+    config = config_from_args(IQLConfig, args, "train-critic", device=resolve_device(args.device))
+    metrics = train_critic(config, progress=args.progress)
     print(json.dumps(_json_safe({k: metrics[k] for k in ("steps", "steps_per_s", "held_out", "train")}), indent=1))
     print(f"wrote {Path(config.out) / CRITIC_FILE}")
     return 0
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add `rapid train-critic`."""
-    d = IQLConfig()
-    p = subparsers.add_parser("train-critic", help="Stage 2: IQL critic (twin Q, V) on a replay buffer")
-    p.add_argument("--buffer", required=True, help="replay buffer folder (rapid build-buffer --out)")
-    p.add_argument("--out", required=True, help="output folder (resumes from its train_state.pt)")
-    p.add_argument("--steps", type=int, default=d.steps, help="gradient steps")
-    p.add_argument("--batch-size", type=int, default=d.batch_size, help="batch size")
-    p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
-    p.add_argument("--gamma", type=float, default=d.gamma, help="discount per 0.1 s step")
-    p.add_argument("--expectile", type=float, default=d.expectile, help="IQL expectile tau")
-    p.add_argument("--polyak", type=float, default=d.polyak, help="target update rate")
-    p.add_argument("--v-target", default=d.v_target, choices=["mean", "min"], help="twin target in L_V")
-    p.add_argument("--no-balance", action="store_true", help="sample batches uniformly, not 50/50 by source")
-    p.add_argument("--held-out", type=float, default=d.held_out_fraction, help="fraction of scenarios held out")
-    p.add_argument("--hidden-dim", type=int, default=d.hidden_dim, help="critic width")
-    p.add_argument("--eval-every", type=int, default=d.eval_every, help="steps between held-out evaluations")
-    p.add_argument("--save-every", type=int, default=d.save_every, help="steps between resumable snapshots")
-    p.add_argument("--seed", type=int, default=d.seed, help="seed")
-    p.add_argument("--device", default=d.device, help="cpu or cuda")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cli)
-
-
 __all__ = ["IQLConfig", "ImplicitQLearning", "asymmetric_l2_loss", "td_target", "td_loss", "polyak_update",
-           "spearman", "evaluate", "train_critic", "BatchSampler", "plot_losses", "register"]
+           "spearman", "evaluate", "train_critic", "BatchSampler", "plot_losses"]

@@ -48,6 +48,7 @@ import torch
 from torch import Tensor
 
 from rapid_planner.atomic_io import atomic_torch_save, atomic_write_text
+from rapid_planner.cli_options import checkpoint_paths, config_from_args, config_values, resolve_device
 from rapid_planner.training.replay_buffer_config import SOURCES, BufferConfig
 
 SHARD_FORMAT = "rapid-replay-shard"
@@ -544,14 +545,11 @@ def plot_reward_histogram(buf: ReplayBuffer, path: Union[str, Path]) -> Path:
 
 # ---------------------------------------------------------------------------------------------------- CLI
 def _cli(args: argparse.Namespace) -> int:
-    config = BufferConfig(
-        data_root=args.data_root, maps_root=args.maps_root, teacher=args.teacher, out=args.out, split=args.split,
-        sources=tuple(s.strip() for s in args.sources.split(",") if s.strip()), max_scenarios=args.max_scenarios,
-        scenarios_per_shard=args.scenarios_per_shard, step_stride=args.step_stride, balance=not args.no_balance,
-        seed=args.seed, workers=args.workers, device=args.device, state_dtype=args.state_dtype,
-        sim_agents=args.sim_agents, sim_duration_s=args.sim_duration, scorer=args.scorer,
-        progress_reference=args.progress_reference)
-    summary = build_buffer(config, progress=not args.quiet)
+    given = config_values(BufferConfig, args)
+    teacher = checkpoint_paths("build-buffer", args.checkpoint, {"teacher": given.get("teacher")}, ("teacher",))
+    config = config_from_args(BufferConfig, args, "build-buffer", teacher=teacher["teacher"], workers=args.workers,
+                              device=resolve_device(args.device))
+    summary = build_buffer(config, progress=args.progress)
     print(json.dumps({k: summary[k] for k in ("transitions", "scenarios", "bytes_per_transition",
                                               "transitions_per_s")}, indent=1))
     for name, s in summary["per_source"].items():
@@ -560,32 +558,6 @@ def _cli(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add `rapid build-buffer`."""
-    p = subparsers.add_parser("build-buffer", help="Stage 1: PDM-scored replay buffer (log replay + teacher rollouts)")
-    p.add_argument("--data-root", required=True, help="nuPlan data root (with nuplan-v1.1/splits/<split>/)")
-    p.add_argument("--maps-root", required=True, help="nuPlan maps root")
-    p.add_argument("--split", default=None, help="split folder name (mini, train, ...)")
-    p.add_argument("--teacher", required=True, help="teacher checkpoint (official folder or ours), or untrained:<preset>")
-    p.add_argument("--out", required=True, help="output folder (resumes when it holds the same build)")
-    p.add_argument("--sources", default="log,teacher", help="comma-separated: log, teacher")
-    p.add_argument("--max-scenarios", type=int, default=None, help="seeded random subset of scenarios")
-    p.add_argument("--scenarios-per-shard", type=int, default=1, help="scenarios per shard file")
-    p.add_argument("--step-stride", type=int, default=1, help="keep every n-th planning step")
-    p.add_argument("--no-balance", action="store_true", help="keep all steps of each source (not 50/50)")
-    p.add_argument("--seed", type=int, default=0, help="seed (scenario subset, teacher noise)")
-    p.add_argument("--workers", type=int, default=1, help="parallel processes")
-    p.add_argument("--device", default="cpu", help="teacher device (cpu, cuda)")
-    p.add_argument("--state-dtype", default="float16", choices=["float16", "float32"], help="storage dtype of s, s'")
-    p.add_argument("--sim-agents", default="log", choices=["log", "idm"], help="agents in the teacher rollouts")
-    p.add_argument("--sim-duration", type=float, default=None, help="teacher rollout length (s)")
-    p.add_argument("--scorer", default="diffusion_es", choices=["diffusion_es", "pdm_closed"], help="reward")
-    p.add_argument("--progress-reference", default="log", choices=["log", "none"],
-                   help="normalise the progress term against the expert's plan (log) or score the action alone")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cli)
-
-
 __all__ = ["BufferConfig", "ReplayBuffer", "ReplayBufferError", "build_buffer", "load_buffer", "read_shard",
            "check_shard", "summarize_buffer", "plot_reward_histogram", "to_ego_frame", "to_global_frame",
-           "normalize_plan", "SOURCES", "SUBSCORES", "register"]
+           "normalize_plan", "SOURCES", "SUBSCORES"]

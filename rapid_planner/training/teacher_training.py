@@ -41,6 +41,7 @@ import torch
 from torch import Tensor, nn
 
 from rapid_planner.atomic_io import atomic_torch_save, atomic_write_text
+from rapid_planner.cli_options import config_command_line, config_from_args, resolve_device
 from rapid_planner.diffusion.schedule import DEFAULT_SCHEDULE, VPSchedule, append_dims
 from rapid_planner.features.diffusion_planner_features import FEATURE_KEYS
 from rapid_planner.features.normalization import ObservationNormalizer, StateNormalizer
@@ -424,39 +425,15 @@ def train_teacher(config: TeacherTrainConfig, cache_dir: PathLike, out_dir: Path
 
 
 # ---------------------------------------------------------------------------------------------------- CLI
-def add_config_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple = ()) -> None:
-    """One `--field-name` option per dataclass field (booleans as --x / --no-x), defaults from the dataclass."""
-    for f in dataclasses.fields(cls):
-        if f.name in skip:
-            continue
-        flag = "--" + f.name.replace("_", "-")
-        default = f.default
-        if isinstance(default, bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, dest=f.name)
-        else:
-            parser.add_argument(flag, type=type(default), default=default, dest=f.name, metavar=f.name.upper())
-
-
 def command_line(config: TeacherTrainConfig, cache: PathLike, out: PathLike,
                  val_cache: Optional[PathLike] = None) -> str:
     """The `rapid train-teacher` command that reproduces a run (every option spelled out)."""
-    parts = ["rapid", "train-teacher", "--cache", str(cache), "--out", str(out)]
-    if val_cache is not None:
-        parts += ["--val-cache", str(val_cache)]
-    for f in dataclasses.fields(config):
-        value = getattr(config, f.name)
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(value, bool):
-            parts.append(flag if value else "--no-" + f.name.replace("_", "-"))
-        elif value != "":
-            parts += [flag, str(value)]
-    return " ".join(parts)
+    return config_command_line("train-teacher", config, cache=cache, out=out, val_cache=val_cache)
 
 
 def _cli(args: argparse.Namespace) -> int:
-    fields = {f.name for f in dataclasses.fields(TeacherTrainConfig)}
-    config = TeacherTrainConfig(**{k: v for k, v in vars(args).items() if k in fields})
-    result = train_teacher(config, args.cache, args.out, val_cache_dir=args.val_cache, progress=not args.quiet,
+    config = config_from_args(TeacherTrainConfig, args, "train-teacher", device=resolve_device(args.device))
+    result = train_teacher(config, args.cache, args.out, val_cache_dir=args.val_cache, progress=args.progress,
                            command=command_line(config, args.cache, args.out, args.val_cache))
     last = result.history["evals"][-1] if result.history.get("evals") else {}
     state = "finished" if result.finished else "stopped (rerun the command to continue)"
@@ -466,17 +443,5 @@ def _cli(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add `rapid train-teacher`."""
-    p = subparsers.add_parser("train-teacher", help="train the DiffusionPlanner teacher on a feature cache",
-                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--cache", required=True, help="feature cache of the train split (rapid cache-features)")
-    p.add_argument("--out", required=True, help="output folder (teacher.pt, last.pt, loss_curve.png)")
-    p.add_argument("--val-cache", default=None, help="feature cache of the val split (ego ADE per epoch)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_config_arguments(p, TeacherTrainConfig)
-    p.set_defaults(func=_cli)
-
-
 __all__ = ["TeacherTrainConfig", "TrainResult", "train_teacher", "teacher_loss", "ema_update", "lr_factor",
-           "evaluate", "plot_history", "register", "add_config_arguments", "command_line"]
+           "evaluate", "plot_history", "command_line"]

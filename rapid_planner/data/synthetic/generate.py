@@ -158,7 +158,7 @@ def _cli(args: argparse.Namespace) -> int:
     cfg = GenerateConfig.preset(args.size, seed=args.seed)
     t0 = time.perf_counter()
     try:
-        manifest = generate(cfg, Path(args.out), force=args.force, progress=not args.quiet)
+        manifest = generate(cfg, Path(args.out), force=args.force, progress=args.progress)
     except FileExistsError as exc:
         print(f"rapid generate-data: {exc}")
         return 2
@@ -169,15 +169,4 @@ def _cli(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add `rapid generate-data`."""
-    p = subparsers.add_parser("generate-data", help="write the synthetic town dataset in the nuPlan format")
-    p.add_argument("--out", required=True, help="output folder (gets maps/ and nuplan-v1.1/)")
-    p.add_argument("--size", default="default", choices=["default", "tiny"], help="dataset size preset")
-    p.add_argument("--seed", type=int, default=0, help="master seed (same seed, same bytes)")
-    p.add_argument("--force", action="store_true", help="replace OUT if it exists")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cli)
-
-
-__all__ = ["GenerateConfig", "generate", "register", "SPLITS"]
+__all__ = ["GenerateConfig", "generate", "SPLITS"]
