@@ -14,5 +14,5 @@ def test_bench_teacher_reports_every_stage():
 
 
 def test_bench_teacher_is_registered():
-    args = build_parser().parse_args(["bench", "teacher", "--config", "small", "--threads", "1", "2"])
-    assert args.config == "small" and args.threads == [1, 2] and callable(args.func)
+    args = build_parser().parse_args(["bench", "teacher", "--model", "small", "--threads", "1", "2"])
+    assert args.model == "small" and args.threads == [1, 2] and callable(args.func)

@@ -377,7 +377,7 @@ def test_rapid_simulate_cli(tmp_path):
     data = require_path(OFFICIAL_FEATURES / "data")
     out = tmp_path / "run"
     args = ["simulate", "--data-root", str(data), "--maps-root", str(data / "maps"), "--split", "mini",
-            "--planner", "idm", "--agents", "log", "--out", str(out), "--limit", "2", "--duration", "2",
+            "--planner", "idm", "--agents", "log", "--out", str(out), "--max-scenarios", "2", "--duration", "2",
             "--workers", "2", "--scenario-types", "starting_right_turn", "on_intersection"]
     assert main(args) == 0
     records = [json.loads(p.read_text()) for p in (out / "scenarios").glob("*.json")]

@@ -186,7 +186,7 @@ def test_parallel_build_via_cli_equals_sequential(tmp_path, cache_dir, tokens):
     out = tmp_path / "p"
     rc = main(["cache-features", "--data-root", str(data), "--maps-root", str(maps), "--split", SPLIT,
                "--out", str(out), "--model-config", "tiny", "--stride", "10", "--shard-steps", "8", "--workers", "2",
-               "--quiet", "--scenario-tokens", *tokens])
+               "--no-progress", "--scenario-tokens", *tokens])
     assert rc == 0
     a, b = FeatureCache(out), FeatureCache(cache_dir)
     assert a.manifest["plan"] == b.manifest["plan"]

@@ -152,8 +152,10 @@ def test_picture_name_is_safe_and_ordered():
 
 
 def _args(root, out, *checkpoints, extra=()):
+    """`checkpoints`: "role=path" items, each becomes --role path (or --checkpoint BUNDLE for "bundle=...")."""
+    flags = [part for item in checkpoints for part in (f"--{item.split('=', 1)[0]}", item.split("=", 1)[1])]
     return ["render-scenes", "--data-root", str(root), "--maps-root", str(root / "maps"), "--split", "test",
-            "--out", str(out), "--checkpoints", *checkpoints, *extra]
+            "--out", str(out), *[f if f != "--bundle" else "--checkpoint" for f in flags], *extra]
 
 
 @pytest.fixture(scope="module")

@@ -226,8 +226,8 @@ def test_two_workers_and_the_cli_give_the_same_log_buffer(tmp_path, teacher_path
     build_buffer(config(tmp_path / "one", teacher_path, **kw), progress=False)
     assert main(["build-buffer", "--data-root", str(DATA), "--maps-root", str(DATA / "maps"), "--split", "mini",
                  "--teacher", str(teacher_path), "--out", str(tmp_path / "two"), "--sources", "log",
-                 "--max-scenarios", "2", "--step-stride", "50", "--sim-duration", "3", "--workers", "2",
-                 "--quiet"]) == 0
+                 "--max-scenarios", "2", "--step-stride", "50", "--sim-duration-s", "3", "--workers", "2",
+                 "--no-progress"]) == 0
     a, b = load_buffer(tmp_path / "one"), load_buffer(tmp_path / "two")
     assert len(a) > 0 and set(a.source.tolist()) == {0}
     for key in ("reward", "action", "state", "next_state", "done", "iteration"):

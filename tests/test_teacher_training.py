@@ -184,7 +184,7 @@ def test_resume_is_bit_identical_and_the_teacher_loads_strictly(cache_dir, tmp_p
     rc = main(["train-teacher", "--cache", str(cache_dir), "--val-cache", str(cache_dir), "--out", str(straight),
                "--model", "tiny", "--epochs", "2", "--batch-size", "16", "--warmup-epochs", "0.5",
                "--log-every", "1", "--val-samples", "8", "--val-batch-size", "8", "--seed", "7",
-               "--num-threads", "1", "--val-every-steps", "3", "--ema-warmup", "--quiet"])
+               "--num-threads", "1", "--val-every-steps", "3", "--ema-warmup", "--no-progress"])
     assert rc == 0
     first = train_teacher(_config(max_steps=3), cache_dir, split, val_cache_dir=cache_dir, progress=False)
     assert not first.finished and first.global_step == 3
