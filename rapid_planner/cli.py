@@ -3,7 +3,8 @@
 The parser is built here, from light modules only (no torch, matplotlib, shapely or pandas at import: `rapid --help`
 stays fast): each command's options are generated from its config dataclass (`cli_options`) next to the few options
 that are not settings of a stage. The module that implements a command is imported only when that command runs:
-`COMMANDS` names, per command, its options and the "module:function" that maps the parsed arguments to a run.
+`COMMANDS` names, per command, its options and the "module:function" that maps the parsed arguments to a run (the
+pipeline stages' in `commands`).
 Benchmarks go under `rapid bench <what>` the same way.
 """
 from __future__ import annotations
@@ -215,20 +216,20 @@ COMMANDS: List[Command] = [
     Command("generate-data", "write the synthetic town dataset in the nuPlan format", _generate_data,
             "rapid_planner.data.synthetic.generate:_cli"),
     Command("cache-features", "features + training targets of every planning step of a split", _cache_features,
-            "rapid_planner.training.feature_cache:_cli"),
+            "rapid_planner.commands:cache_features"),
     Command("train-teacher", "train the DiffusionPlanner teacher on a feature cache", _train_teacher,
-            "rapid_planner.training.teacher_training:_cli"),
+            "rapid_planner.commands:train_teacher"),
     Command("build-buffer", "Stage 1: PDM-scored replay buffer (log replay + teacher rollouts)", _build_buffer,
-            "rapid_planner.training.replay_buffer:_cli"),
+            "rapid_planner.commands:build_buffer"),
     Command("train-critic", "Stage 2: IQL critic (twin Q, V) on a replay buffer", _train_critic,
-            "rapid_planner.training.iql:_cli"),
+            "rapid_planner.commands:train_critic"),
     Command("simulate", "closed-loop simulation with nuPlan's metrics (CLS)", _simulate,
-            "rapid_planner.sim.simulate:run"),
+            "rapid_planner.commands:simulate"),
     Command("distill", "Stage 3: reward-guided consistency distillation of the teacher", _distill,
-            "rapid_planner.training.distillation:_cli"),
+            "rapid_planner.commands:distill"),
     Command("report", "markdown report + figures from a folder of results", _report, "rapid_planner.report:_cli"),
     Command("render-scenes", "bird's-eye pictures of RAPiD's K candidates (for the report)", _render_scenes,
-            "rapid_planner.render_scenes:_cli"),
+            "rapid_planner.commands:render_scenes"),
 ]
 
 BENCHMARKS: List[Command] = [

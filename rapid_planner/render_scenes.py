@@ -15,18 +15,15 @@ by time. Without a critic checkpoint the selection falls back to "random" (the p
 """
 from __future__ import annotations
 
-import argparse
 import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Optional, Sequence, Union
+from typing import Any, Iterable, List, Optional, Sequence, Union
 
 import torch
 from torch import Tensor
 
-from rapid_planner.cli_options import checkpoint_paths, config_from_args, resolve_device
-from rapid_planner.policy.deploy_config import DeployConfig
 from rapid_planner.viz import save_scene_png
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -118,42 +115,6 @@ def order_by_type(scenarios: Iterable[Any], scenario_types: Optional[Sequence[st
     rank = {t: i for i, t in enumerate(types)}
     kept = [s for s in scenarios if s.scenario_type in rank]
     return sorted(kept, key=lambda s: (rank[s.scenario_type], s.timestamp_us, s.token))
-
-
-# ------------------------------------------------------------------------------------------------------ CLI
-def _cli(args: argparse.Namespace) -> int:
-    from rapid_planner.data.scenarios import ScenarioFilter
-    from rapid_planner.data.scene_builder import NuPlanDataset
-    from rapid_planner.deploy import RAPiDPolicy
-
-    paths = checkpoint_paths("render-scenes", args.checkpoint, {r: getattr(args, r) for r in CHECKPOINT_NAMES},
-                             ("teacher", "student"), must_exist=True)
-    if args.per_type < 1:
-        raise SystemExit(f"rapid render-scenes: --per-type must be >= 1, got {args.per_type}")
-    selection = args.selection or ("critic" if paths["critic"] else "random")
-    if selection == "critic" and not paths["critic"]:
-        raise SystemExit("rapid render-scenes: --selection critic needs --critic PATH or a --checkpoint bundle with "
-                         "critic.pt")
-    flt = ScenarioFilter(scenario_types=list(args.scenario_types) if args.scenario_types else None,
-                         num_scenarios_per_type=args.per_type)
-    dataset = NuPlanDataset(args.data_root, args.maps_root, args.split, scenario_filter=flt)
-    scenarios = order_by_type(dataset.scenarios, args.scenario_types)
-    if args.scenario_types:
-        absent = [t for t in dict.fromkeys(args.scenario_types) if t not in {s.scenario_type for s in scenarios}]
-        if absent:
-            print(f"rapid render-scenes: no scenario of type(s) {absent} in split {args.split!r}")
-    if not scenarios:
-        raise SystemExit(f"rapid render-scenes: no scenarios to render in split {args.split!r}")
-    sampler = config_from_args(DeployConfig, args, "render-scenes")
-    policy = RAPiDPolicy.from_checkpoints(teacher=paths["teacher"], student=paths["student"],
-                                          critic=paths["critic"], device=resolve_device(args.device),
-                                          num_candidates=sampler.num_candidates, nfe=sampler.nfe, selection=selection,
-                                          seed=args.seed, measure_time=False)
-    written = render_scenes(dataset, policy, scenarios, args.out, iteration=args.iteration, seed=args.seed,
-                            radius=args.radius)
-    for path in written:
-        print(f"wrote {path}")
-    return 0
 
 
 __all__ = ["SceneCandidates", "plan_candidates", "picture_name", "picture_title", "render_scenes", "order_by_type"]

@@ -14,7 +14,6 @@ recorded and the others go on.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import time
@@ -26,8 +25,6 @@ from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from rapid_planner.cli_options import checkpoint_paths, config_from_args, resolve_device
-from rapid_planner.policy.deploy_config import DeployConfig
 from rapid_planner.sim.metrics import MULTIPLIER_METRICS, WEIGHTED_METRICS
 from rapid_planner.sim.runner import SimulationConfig
 
@@ -230,45 +227,12 @@ def write_outputs(records: Sequence[dict], out_dir, title: str = "") -> str:
     return text
 
 
-def run(args: argparse.Namespace) -> int:
-    deploy = config_from_args(DeployConfig, args, "simulate")
-    roles = {"teacher": ("teacher",), "rapid": ("teacher", "student", "critic")}.get(args.planner, ())
-    required = roles if args.planner != "rapid" or deploy.selection == "critic" else roles[:2]
-    paths = checkpoint_paths("simulate", args.checkpoint, {r: getattr(args, r) for r in roles}, required)
-    teacher_checkpoint = paths["teacher"] if args.planner == "teacher" else None
-    checkpoints = {r: p for r, p in paths.items() if p is not None} if args.planner == "rapid" else {}
-    spec = DatasetSpec(str(args.data_root), str(args.maps_root), args.split, args.scenario_types, args.per_type,
-                       args.timestamp_threshold)
-    dataset = spec.open()
-    tokens = [s.token for s in dataset.scenarios]
-    if args.max_scenarios is not None:
-        tokens = tokens[:args.max_scenarios]
-    config = SimulationConfig(agents=args.agents, duration_s=None if args.duration <= 0 else args.duration)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    options: Dict[str, object] = {}
-    if args.planner in ("teacher", "rapid"):
-        options["seed"] = args.seed
-    if args.planner == "rapid":  # recorded resolved, so that a changed default cannot pass for an old run
-        options.update({name: getattr(deploy, name) for name in ("num_candidates", "nfe", "selection", "clip",
-                                                                 "noise_scale", "skip_noise")})
-    run_info = {"planner": args.planner, "checkpoint": teacher_checkpoint, "checkpoints": checkpoints,
-                "agents": args.agents, "duration_s": config.duration_s, "split": args.split,
-                "scenarios": {"types": args.scenario_types, "per_type": args.per_type,
-                              "timestamp_threshold_s": args.timestamp_threshold, "limit": args.max_scenarios}}
-    if options:
-        run_info["options"] = options
-    if args.label:
-        run_info["label"] = args.label
-    info_path = out / "run.json"
+def record_run(out: Path, run_info: dict) -> None:
+    """Write `run.json`, or refuse a folder that holds a run with other settings (a rerun with the same ones resumes)."""
+    info_path = Path(out) / "run.json"
     if info_path.exists():
         previous = json.loads(info_path.read_text())
         if previous != run_info:
             raise SystemExit(f"{out} holds a run with other settings ({previous}); use another --out")
     else:
         _write_json(info_path, run_info)
-    factory = PlannerSpec(args.planner, teacher_checkpoint, checkpoints, resolve_device(args.device), options)
-    records = simulate_scenarios(spec, tokens, factory, config, out, args.workers, args.backend, args.retry_failed)
-    title = f"{args.planner} planner, {'reactive IDM' if args.agents == 'idm' else 'non-reactive log'} agents"
-    print(write_outputs(records, out, title))
-    return 0

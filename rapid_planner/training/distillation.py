@@ -44,7 +44,6 @@ Everything is seeded: the data order and every noise draw of step k derive from 
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from pathlib import Path
@@ -57,8 +56,7 @@ from torch import Tensor
 from rapid_planner.diffusion import ddim_step, eps_from_x0, time_grid
 from rapid_planner.diffusion.schedule import VPSchedule
 from rapid_planner.features.diffusion_planner_features import FEATURE_KEYS
-from rapid_planner.cli_options import checkpoint_paths, config_from_args, config_values, resolve_device
-from rapid_planner.training.distillation_config import DISTANCES, WEIGHTINGS, DistillConfig
+from rapid_planner.training.distillation_config import DISTANCES, DistillConfig
 from rapid_planner.models.student import (
     ConsistencyStudent,
     StudentContext,
@@ -549,14 +547,3 @@ def distill(config: DistillConfig, dataset: Optional[Any] = None, teacher: Optio
                 "final_losses": {k: v[-1] for k, v in history.items() if v}}
     normalizers = (teacher.observation_normalizer, teacher.state_normalizer)
     return save_student(out / "student.pt", trainer.student, metadata, normalizers)
-
-
-def _cli(args: argparse.Namespace) -> int:
-    given = config_values(DistillConfig, args)
-    paths = checkpoint_paths("distill", args.checkpoint, {"teacher": given.get("teacher"), "critic": given.get("critic")},
-                             ("teacher",))
-    cfg = config_from_args(DistillConfig, args, "distill", **paths, device=resolve_device(args.device),
-                           progress=args.progress)
-    path = distill(cfg, resume=not args.restart)
-    print(f"student written to {path}")
-    return 0

@@ -33,7 +33,6 @@ shards that exist, so an interrupted build resumes where it stopped.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -49,7 +48,6 @@ import torch
 from torch.utils.data import Dataset
 
 from rapid_planner.atomic_io import atomic_write
-from rapid_planner.cli_options import config_command_line, config_from_args
 from rapid_planner.training.feature_cache_config import CacheConfig
 from rapid_planner.data.scene import AgentType, Scene
 from rapid_planner.features.diffusion_planner_features import (
@@ -590,31 +588,6 @@ class FeatureCache(Dataset):
 
     def __repr__(self) -> str:
         return f"FeatureCache({str(self.path)!r}, steps={len(self)}, shards={len(self._shards)})"
-
-
-# ---------------------------------------------------------------------------------------------------- CLI
-def _cli(args: argparse.Namespace) -> int:
-    from rapid_planner.data.scenarios import ScenarioFilter
-
-    config = config_from_args(CacheConfig, args, "cache-features", workers=args.workers)
-    flt = None
-    if args.max_scenarios or args.scenario_types or args.scenario_tokens:
-        flt = ScenarioFilter(limit_total_scenarios=args.max_scenarios or None,
-                             scenario_types=args.scenario_types or None, scenario_tokens=args.scenario_tokens or None)
-    command = config_command_line("cache-features", config, data_root=args.data_root, maps_root=args.maps_root,
-                                  split=args.split, out=args.out, max_scenarios=args.max_scenarios)
-    for name in ("scenario_types", "scenario_tokens"):
-        if getattr(args, name):
-            command += f" --{name.replace('_', '-')} " + " ".join(getattr(args, name))
-    manifest = build_cache(args.data_root, args.maps_root, args.split, args.out, config, scenario_filter=flt,
-                           progress=args.progress, force=args.force, command=command)
-    c = manifest["counts"]
-    rate = manifest.get("steps_per_s")
-    print(f"{args.out}: {c['steps']} steps in {len(manifest['plan']['shards'])} shards from {c['scenarios']} "
-          f"scenarios ({c['skipped_duplicate']} repeated steps, {c['skipped_no_future']} without a full future "
-          f"dropped); built {manifest['steps_built_now']} now"
-          + (f" at {rate:.1f} steps/s" if rate else "") + f" ({manifest['shards_skipped']} shards were done)")
-    return 0
 
 
 __all__ = ["CacheConfig", "CacheError", "FeatureCache", "build_cache", "build_shard", "collate_samples",

@@ -25,7 +25,6 @@ atomically every `save_every` steps); `OUT/losses.png` plots the curves, `OUT/me
 """
 from __future__ import annotations
 
-import argparse
 import copy
 import dataclasses
 import json
@@ -41,7 +40,6 @@ import torch.nn as nn
 from torch import Tensor
 
 from rapid_planner.atomic_io import atomic_torch_save
-from rapid_planner.cli_options import config_from_args, resolve_device
 from rapid_planner.models.critic import Critic, CriticConfig, save_critic
 from rapid_planner.training.replay_buffer import SOURCES, ReplayBuffer, ReplayBufferError, load_buffer
 from rapid_planner.training.iql_config import IQLConfig
@@ -362,15 +360,6 @@ def plot_losses(history: Mapping[str, List[float]], evals: List[Mapping[str, flo
         fig.savefig(path, dpi=100)
     plt.close(fig)
     return Path(path)
-
-
-# ---------------------------------------------------------------------------------------------------- CLI
-def _cli(args: argparse.Namespace) -> int:
-    config = config_from_args(IQLConfig, args, "train-critic", device=resolve_device(args.device))
-    metrics = train_critic(config, progress=args.progress)
-    print(json.dumps(_json_safe({k: metrics[k] for k in ("steps", "steps_per_s", "held_out", "train")}), indent=1))
-    print(f"wrote {Path(config.out) / CRITIC_FILE}")
-    return 0
 
 
 __all__ = ["IQLConfig", "ImplicitQLearning", "asymmetric_l2_loss", "td_target", "td_loss", "polyak_update",

@@ -32,7 +32,6 @@ the number of workers.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -48,7 +47,6 @@ import torch
 from torch import Tensor
 
 from rapid_planner.atomic_io import atomic_torch_save, atomic_write_text
-from rapid_planner.cli_options import checkpoint_paths, config_from_args, config_values, resolve_device
 from rapid_planner.training.replay_buffer_config import SOURCES, BufferConfig
 
 SHARD_FORMAT = "rapid-replay-shard"
@@ -541,21 +539,6 @@ def plot_reward_histogram(buf: ReplayBuffer, path: Union[str, Path]) -> Path:
         fig.savefig(path, dpi=100)
     plt.close(fig)
     return Path(path)
-
-
-# ---------------------------------------------------------------------------------------------------- CLI
-def _cli(args: argparse.Namespace) -> int:
-    given = config_values(BufferConfig, args)
-    teacher = checkpoint_paths("build-buffer", args.checkpoint, {"teacher": given.get("teacher")}, ("teacher",))
-    config = config_from_args(BufferConfig, args, "build-buffer", teacher=teacher["teacher"], workers=args.workers,
-                              device=resolve_device(args.device))
-    summary = build_buffer(config, progress=args.progress)
-    print(json.dumps({k: summary[k] for k in ("transitions", "scenarios", "bytes_per_transition",
-                                              "transitions_per_s")}, indent=1))
-    for name, s in summary["per_source"].items():
-        print(f"{name}: {s['count']} transitions, reward mean {s['reward_mean']:.4f}, min {s['reward_min']:.4f}")
-    print(f"wrote {Path(config.out) / 'rewards.png'}")
-    return 0
 
 
 __all__ = ["BufferConfig", "ReplayBuffer", "ReplayBufferError", "build_buffer", "load_buffer", "read_shard",

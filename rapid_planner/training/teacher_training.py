@@ -26,7 +26,6 @@ continues from `last.pt` and ends with the same weights as a run that was never 
 """
 from __future__ import annotations
 
-import argparse
 import copy
 import dataclasses
 import json
@@ -41,7 +40,6 @@ import torch
 from torch import Tensor, nn
 
 from rapid_planner.atomic_io import atomic_torch_save, atomic_write_text
-from rapid_planner.cli_options import config_command_line, config_from_args, resolve_device
 from rapid_planner.diffusion.schedule import DEFAULT_SCHEDULE, VPSchedule, append_dims
 from rapid_planner.features.diffusion_planner_features import FEATURE_KEYS
 from rapid_planner.features.normalization import ObservationNormalizer, StateNormalizer
@@ -424,24 +422,5 @@ def train_teacher(config: TeacherTrainConfig, cache_dir: PathLike, out_dir: Path
                        steps_per_s=run_steps / loop_s if loop_s > 0 else 0.0)
 
 
-# ---------------------------------------------------------------------------------------------------- CLI
-def command_line(config: TeacherTrainConfig, cache: PathLike, out: PathLike,
-                 val_cache: Optional[PathLike] = None) -> str:
-    """The `rapid train-teacher` command that reproduces a run (every option spelled out)."""
-    return config_command_line("train-teacher", config, cache=cache, out=out, val_cache=val_cache)
-
-
-def _cli(args: argparse.Namespace) -> int:
-    config = config_from_args(TeacherTrainConfig, args, "train-teacher", device=resolve_device(args.device))
-    result = train_teacher(config, args.cache, args.out, val_cache_dir=args.val_cache, progress=args.progress,
-                           command=command_line(config, args.cache, args.out, args.val_cache))
-    last = result.history["evals"][-1] if result.history.get("evals") else {}
-    state = "finished" if result.finished else "stopped (rerun the command to continue)"
-    print(f"{state} after {result.global_step} steps ({result.steps_per_s:.2f} steps/s this run); "
-          f"teacher: {result.teacher_path}"
-          + (f"; val ego ADE {last['val_ade']:.2f} m" if "val_ade" in last else ""))
-    return 0
-
-
 __all__ = ["TeacherTrainConfig", "TrainResult", "train_teacher", "teacher_loss", "ema_update", "lr_factor",
-           "evaluate", "plot_history", "command_line"]
+           "evaluate", "plot_history"]

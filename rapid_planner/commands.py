@@ -1,0 +1,197 @@
+"""What the `rapid` commands of the pipeline stages run: parsed arguments → the stage's config → the stage.
+
+One function per command (`cli.COMMANDS` names it). Each imports its stage where it runs (function-level, so that
+`rapid --help` and every other command stay free of it) and builds the stage's config with `cli_options`: dataclass
+defaults ← the `--config` recipe ← the typed flags, the machine settings (`--device`, `--workers`, `--progress`) and
+the checkpoints of a `--checkpoint` bundle.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any, Dict, Optional
+
+from rapid_planner.cli_options import (
+    checkpoint_paths,
+    config_command_line,
+    config_from_args,
+    config_values,
+    resolve_device,
+)
+from rapid_planner.policy.deploy_config import DeployConfig
+from rapid_planner.training.distillation_config import DistillConfig
+from rapid_planner.training.feature_cache_config import CacheConfig
+from rapid_planner.training.iql_config import IQLConfig
+from rapid_planner.training.replay_buffer_config import BufferConfig
+from rapid_planner.training.teacher_training_config import TeacherTrainConfig
+
+DEPLOY_OPTIONS = ("num_candidates", "nfe", "selection", "clip", "noise_scale", "skip_noise")  # recorded in run.json
+
+
+def cache_features(args: argparse.Namespace) -> int:
+    """`rapid cache-features`."""
+    from rapid_planner.data.scenarios import ScenarioFilter
+    from rapid_planner.training.feature_cache import build_cache
+
+    config = config_from_args(CacheConfig, args, "cache-features", workers=args.workers)
+    flt = None
+    if args.max_scenarios or args.scenario_types or args.scenario_tokens:
+        flt = ScenarioFilter(limit_total_scenarios=args.max_scenarios or None,
+                             scenario_types=args.scenario_types or None, scenario_tokens=args.scenario_tokens or None)
+    command = config_command_line("cache-features", config, data_root=args.data_root, maps_root=args.maps_root,
+                                  split=args.split, out=args.out, max_scenarios=args.max_scenarios)
+    for name in ("scenario_types", "scenario_tokens"):
+        if getattr(args, name):
+            command += f" --{name.replace('_', '-')} " + " ".join(getattr(args, name))
+    manifest = build_cache(args.data_root, args.maps_root, args.split, args.out, config, scenario_filter=flt,
+                           progress=args.progress, force=args.force, command=command)
+    c = manifest["counts"]
+    rate = manifest.get("steps_per_s")
+    print(f"{args.out}: {c['steps']} steps in {len(manifest['plan']['shards'])} shards from {c['scenarios']} "
+          f"scenarios ({c['skipped_duplicate']} repeated steps, {c['skipped_no_future']} without a full future "
+          f"dropped); built {manifest['steps_built_now']} now"
+          + (f" at {rate:.1f} steps/s" if rate else "") + f" ({manifest['shards_skipped']} shards were done)")
+    return 0
+
+
+def teacher_command_line(config: TeacherTrainConfig, cache: Any, out: Any, val_cache: Optional[Any] = None) -> str:
+    """The `rapid train-teacher` command that reproduces a run (every option spelled out)."""
+    return config_command_line("train-teacher", config, cache=cache, out=out, val_cache=val_cache)
+
+
+def train_teacher(args: argparse.Namespace) -> int:
+    """`rapid train-teacher`."""
+    from rapid_planner.training.teacher_training import train_teacher as train
+
+    config = config_from_args(TeacherTrainConfig, args, "train-teacher", device=resolve_device(args.device))
+    result = train(config, args.cache, args.out, val_cache_dir=args.val_cache, progress=args.progress,
+                   command=teacher_command_line(config, args.cache, args.out, args.val_cache))
+    last = result.history["evals"][-1] if result.history.get("evals") else {}
+    state = "finished" if result.finished else "stopped (rerun the command to continue)"
+    print(f"{state} after {result.global_step} steps ({result.steps_per_s:.2f} steps/s this run); "
+          f"teacher: {result.teacher_path}"
+          + (f"; val ego ADE {last['val_ade']:.2f} m" if "val_ade" in last else ""))
+    return 0
+
+
+def build_buffer(args: argparse.Namespace) -> int:
+    """`rapid build-buffer` (the teacher: --teacher, else the --checkpoint bundle's)."""
+    from rapid_planner.training.replay_buffer import build_buffer as build
+
+    given = config_values(BufferConfig, args)
+    teacher = checkpoint_paths("build-buffer", args.checkpoint, {"teacher": given.get("teacher")}, ("teacher",))
+    config = config_from_args(BufferConfig, args, "build-buffer", teacher=teacher["teacher"], workers=args.workers,
+                              device=resolve_device(args.device))
+    summary = build(config, progress=args.progress)
+    print(json.dumps({k: summary[k] for k in ("transitions", "scenarios", "bytes_per_transition",
+                                              "transitions_per_s")}, indent=1))
+    for name, s in summary["per_source"].items():
+        print(f"{name}: {s['count']} transitions, reward mean {s['reward_mean']:.4f}, min {s['reward_min']:.4f}")
+    print(f"wrote {Path(config.out) / 'rewards.png'}")
+    return 0
+
+
+def train_critic(args: argparse.Namespace) -> int:
+    """`rapid train-critic`."""
+    from rapid_planner.training.iql import CRITIC_FILE, _json_safe
+    from rapid_planner.training.iql import train_critic as train
+
+    config = config_from_args(IQLConfig, args, "train-critic", device=resolve_device(args.device))
+    metrics = train(config, progress=args.progress)
+    print(json.dumps(_json_safe({k: metrics[k] for k in ("steps", "steps_per_s", "held_out", "train")}), indent=1))
+    print(f"wrote {Path(config.out) / CRITIC_FILE}")
+    return 0
+
+
+def distill(args: argparse.Namespace) -> int:
+    """`rapid distill` (teacher and critic: --teacher / --critic, else the --checkpoint bundle's)."""
+    from rapid_planner.training.distillation import distill as run
+
+    given = config_values(DistillConfig, args)
+    paths = checkpoint_paths("distill", args.checkpoint, {"teacher": given.get("teacher"),
+                                                          "critic": given.get("critic")}, ("teacher",))
+    cfg = config_from_args(DistillConfig, args, "distill", **paths, device=resolve_device(args.device),
+                           progress=args.progress)
+    path = run(cfg, resume=not args.restart)
+    print(f"student written to {path}")
+    return 0
+
+
+def simulate(args: argparse.Namespace) -> int:
+    """`rapid simulate`: `run.json` records what was simulated, with the checkpoints resolved."""
+    from rapid_planner.sim.runner import SimulationConfig
+    from rapid_planner.sim.simulate import DatasetSpec, PlannerSpec, record_run, simulate_scenarios, write_outputs
+
+    deploy = config_from_args(DeployConfig, args, "simulate")
+    roles = {"teacher": ("teacher",), "rapid": ("teacher", "student", "critic")}.get(args.planner, ())
+    required = roles if args.planner != "rapid" or deploy.selection == "critic" else roles[:2]
+    paths = checkpoint_paths("simulate", args.checkpoint, {r: getattr(args, r) for r in roles}, required)
+    teacher_checkpoint = paths["teacher"] if args.planner == "teacher" else None
+    checkpoints = {r: p for r, p in paths.items() if p is not None} if args.planner == "rapid" else {}
+    spec = DatasetSpec(str(args.data_root), str(args.maps_root), args.split, args.scenario_types, args.per_type,
+                       args.timestamp_threshold)
+    tokens = [s.token for s in spec.open().scenarios]
+    if args.max_scenarios is not None:
+        tokens = tokens[:args.max_scenarios]
+    config = SimulationConfig(agents=args.agents, duration_s=None if args.duration <= 0 else args.duration)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    options: Dict[str, object] = {}
+    if args.planner in ("teacher", "rapid"):
+        options["seed"] = args.seed
+    if args.planner == "rapid":  # recorded resolved, so that a changed default cannot pass for an old run
+        options.update({name: getattr(deploy, name) for name in DEPLOY_OPTIONS})
+    run_info: Dict[str, Any] = {
+        "planner": args.planner, "checkpoint": teacher_checkpoint, "checkpoints": checkpoints,
+        "agents": args.agents, "duration_s": config.duration_s, "split": args.split,
+        "scenarios": {"types": args.scenario_types, "per_type": args.per_type,
+                      "timestamp_threshold_s": args.timestamp_threshold, "limit": args.max_scenarios}}
+    if options:
+        run_info["options"] = options
+    if args.label:
+        run_info["label"] = args.label
+    record_run(out, run_info)
+    factory = PlannerSpec(args.planner, teacher_checkpoint, checkpoints, resolve_device(args.device), options)
+    records = simulate_scenarios(spec, tokens, factory, config, out, args.workers, args.backend, args.retry_failed)
+    title = f"{args.planner} planner, {'reactive IDM' if args.agents == 'idm' else 'non-reactive log'} agents"
+    print(write_outputs(records, out, title))
+    return 0
+
+
+def render_scenes(args: argparse.Namespace) -> int:
+    """`rapid render-scenes` (checkpoints: --teacher / --student / --critic, else the --checkpoint bundle's)."""
+    from rapid_planner.data.scenarios import ScenarioFilter
+    from rapid_planner.data.scene_builder import NuPlanDataset
+    from rapid_planner.deploy import RAPiDPolicy
+    from rapid_planner.render_scenes import CHECKPOINT_NAMES, order_by_type
+    from rapid_planner.render_scenes import render_scenes as render
+
+    paths = checkpoint_paths("render-scenes", args.checkpoint, {r: getattr(args, r) for r in CHECKPOINT_NAMES},
+                             ("teacher", "student"), must_exist=True)
+    if args.per_type < 1:
+        raise SystemExit(f"rapid render-scenes: --per-type must be >= 1, got {args.per_type}")
+    selection = args.selection or ("critic" if paths["critic"] else "random")
+    if selection == "critic" and not paths["critic"]:
+        raise SystemExit("rapid render-scenes: --selection critic needs --critic PATH or a --checkpoint bundle with "
+                         "critic.pt")
+    flt = ScenarioFilter(scenario_types=list(args.scenario_types) if args.scenario_types else None,
+                         num_scenarios_per_type=args.per_type)
+    dataset = NuPlanDataset(args.data_root, args.maps_root, args.split, scenario_filter=flt)
+    scenarios = order_by_type(dataset.scenarios, args.scenario_types)
+    if args.scenario_types:
+        absent = [t for t in dict.fromkeys(args.scenario_types) if t not in {s.scenario_type for s in scenarios}]
+        if absent:
+            print(f"rapid render-scenes: no scenario of type(s) {absent} in split {args.split!r}")
+    if not scenarios:
+        raise SystemExit(f"rapid render-scenes: no scenarios to render in split {args.split!r}")
+    sampler = config_from_args(DeployConfig, args, "render-scenes")
+    policy = RAPiDPolicy.from_checkpoints(teacher=paths["teacher"], student=paths["student"],
+                                          critic=paths["critic"], device=resolve_device(args.device),
+                                          num_candidates=sampler.num_candidates, nfe=sampler.nfe, selection=selection,
+                                          seed=args.seed, measure_time=False)
+    written = render(dataset, policy, scenarios, args.out, iteration=args.iteration, seed=args.seed,
+                     radius=args.radius)
+    for path in written:
+        print(f"wrote {path}")
+    return 0
