@@ -230,7 +230,7 @@ def add_machine_arguments(parser: argparse.ArgumentParser, device: bool = True, 
                             help="torch device: auto (cuda when available, else cpu), cpu, cuda, cuda:1, ... "
                                  "(default: %(default)s)")
     if workers:
-        parser.add_argument("--workers", type=int, default=WORKERS_DEFAULT,
+        parser.add_argument("--workers", type=int, default=WORKERS_DEFAULT, metavar="N",
                             help="parallel worker processes (1: in this process; default: %(default)s)")
     if progress:
         parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,

@@ -222,3 +222,10 @@ def test_simulate_takes_a_bundle_folder(synthetic_tiny, tmp_path):
     assert len(records) == 1 and records[0]["status"] == "ok", records
     # the three files named one by one are the same run (the folder is accepted, nothing re-simulated)
     assert main(common + [f"--{role}={path}" for role, path in paths.items()]) == 0
+
+
+def test_latency_sweep_help_names_the_benchmark_defaults(capsys):
+    from rapid_planner.benchmarks.rapid import K_SWEEP, NFE_SWEEP
+
+    text = " ".join(_help(capsys, "bench", "latency").split())
+    assert f"(default: {' '.join(map(str, NFE_SWEEP))})" in text and f"(default: {' '.join(map(str, K_SWEEP))})" in text
