@@ -107,7 +107,8 @@ def _simulate(p: argparse.ArgumentParser) -> None:
                    help="[s] min time between kept scenarios of one type (e.g. 15: no overlapping scenarios)")
     p.add_argument("--duration", type=float, default=15.0, help="[s] simulated time per scenario (≤ 0: all)")
     p.add_argument("--retry-failed", action="store_true", help="re-run scenarios recorded as failed")
-    p.add_argument("--label", default=None, help="free-form name of this run (kept in run.json; `rapid report` shows it)")
+    p.add_argument("--label", default=None,
+                   help="free-form name of this run (kept in run.json; `rapid report` shows it)")
     p.add_argument("--seed", type=int, default=0, help="noise seed of learned planners (reset for every scenario)")
     add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS + ("selection", "clip", "noise_scale", "skip_noise"),
                          choices={"selection": SELECTIONS, "skip_noise": SKIP_NOISE})

@@ -228,7 +228,7 @@ def write_outputs(records: Sequence[dict], out_dir, title: str = "") -> str:
 
 
 def record_run(out: Path, run_info: dict) -> None:
-    """Write `run.json`, or refuse a folder that holds a run with other settings (a rerun with the same ones resumes)."""
+    """Write `run.json`, or refuse a folder that holds a run with other settings (the same settings resume)."""
     info_path = Path(out) / "run.json"
     if info_path.exists():
         previous = json.loads(info_path.read_text())
