@@ -5,7 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from rapid_planner.deploy import DeployConfig, RAPiDPolicy
+from rapid_planner.deploy import RAPiDPolicy
+
+from rapid_planner.policy.deploy_config import DeployConfig
 from rapid_planner.models.critic import Critic, CriticConfig, save_critic
 from rapid_planner.models.student import ConsistencyStudent, save_student
 from student_helpers import LinearCritic, perturbed_teacher, raw_batch, sparse_raw_batch

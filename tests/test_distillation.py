@@ -210,7 +210,7 @@ def test_warm_start_reads_grid_nodes_and_regresses_onto_the_teacher_denoiser():
     for _ in range(60):
         d.step(batch)
     # the gap shrinks but does not vanish: the rest is mostly the skip path's copy of the noise at mid noise levels,
-    # which the network (one token per trajectory) cannot cancel (deploy.SKIP_NOISE)
+    # which the network (one token per trajectory) cannot cancel (policy.deploy_config.SKIP_NOISE)
     assert gap() < 0.75 * start
 
 
@@ -375,7 +375,8 @@ def test_two_mode_distillation_approaches_the_teacher():
     assert near1 < near_readout, (near1, near_readout)
 
     # critic best-of-K picks the rewarded mode (+m); a random pick does not prefer it
-    from rapid_planner.deploy import DeployConfig, RAPiDPolicy
+    from rapid_planner.deploy import RAPiDPolicy
+    from rapid_planner.policy.deploy_config import DeployConfig
 
     scenes8 = {k: v[:8] for k, v in scenes.items()}
     best = RAPiDPolicy(teacher, student, LinearCritic(m), DeployConfig(num_candidates=32, seed=1)).plan(scenes8)

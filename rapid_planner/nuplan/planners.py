@@ -32,12 +32,15 @@ from nuplan.planning.simulation.planner.planner_report import MLPlannerReport, P
 from nuplan.planning.simulation.trajectory.abstract_trajectory import AbstractTrajectory
 from nuplan.planning.simulation.trajectory.interpolated_trajectory import InterpolatedTrajectory
 
-from rapid_planner.deploy import SELECTIONS
+from rapid_planner.policy.deploy_config import SELECTIONS, DeployConfig
 from rapid_planner.nuplan.scene_adapter import SceneAdapter, SceneAdapterConfig
 from rapid_planner.policy import model_cache
 from rapid_planner.policy.bundle import resolve_checkpoints
 from rapid_planner.policy.policy_step import PolicyStep, load_rapid_step, load_teacher_step
 from rapid_planner.timing import PLAN_DT_S
+
+
+DEPLOY_DEFAULTS = DeployConfig()  # K, NFE and selection: defined once, in DeployConfig
 
 
 class _LearnedPlanner(AbstractPlanner):
@@ -176,8 +179,8 @@ class RAPiDPlanner(_LearnedPlanner):
     """
 
     def __init__(self, teacher_checkpoint: Optional[str] = None, student_checkpoint: Optional[str] = None,
-                 critic_checkpoint: Optional[str] = None, num_candidates: int = 32, nfe: int = 2,
-                 selection: str = "critic", device: str = "auto", num_threads: Optional[int] = None,
+                 critic_checkpoint: Optional[str] = None, num_candidates: int = DEPLOY_DEFAULTS.num_candidates,
+                 nfe: int = DEPLOY_DEFAULTS.nfe, selection: str = DEPLOY_DEFAULTS.selection, device: str = "auto", num_threads: Optional[int] = None,
                  deploy_overrides: Optional[Dict[str, Any]] = None, map_half_size_m: float = 120.0,
                  checkpoint: Optional[str] = None, seed: int = 0) -> None:
         super().__init__(device=device, num_threads=num_threads, map_half_size_m=map_half_size_m, seed=int(seed))

@@ -18,7 +18,7 @@ is f_θ ≈ c_out D_ψ ≈ ½ D_ψ at high noise. For the first `init_steps` ste
     L_init = d( f_θ(x_n, t_n, s), D_ψ(x_n, t_n, s) ),  n ~ U{1..N},  x_n = α_n a0 + σ_n ε        (+ w_dsm L_DSM)
 
 and the EMA target copies the student (μ = 0), so that L_CD starts from a student that already is the teacher's
-denoiser on the grid (up to the noise its skip path copies, which no training removes: `deploy.SKIP_NOISE`).
+denoiser on the grid (up to the noise its skip path copies, which no training removes: `policy.deploy_config.SKIP_NOISE`).
 In closed loop its effect on the synthetic splits stays within the scenario noise (see results/), so `init_steps` is
 a choice, not an established gain.
 
@@ -45,10 +45,7 @@ resume (refused when the configuration changed) and data parallelism are `traine
 """
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
@@ -58,10 +55,10 @@ from torch import Tensor
 
 from rapid_planner.checkpoint import load_state_dict_strict
 from rapid_planner.diffusion import ddim_step, eps_from_x0, time_grid
-from rapid_planner.deploy import ACTION_CLIP
 from rapid_planner.diffusion.schedule import VPSchedule
 from rapid_planner.features.diffusion_planner_features import FEATURE_KEYS
 from rapid_planner.figures import pyplot, save_figure
+from rapid_planner.training.distillation_config import DISTANCES, DistillConfig
 from rapid_planner.models.student import (
     ConsistencyStudent,
     StudentContext,
@@ -71,80 +68,8 @@ from rapid_planner.models.student import (
 )
 from rapid_planner.training.trainer import Distributed, Stage, Trainer, columns, ema_update
 
-DISTANCES = ("huber", "squared", "pseudo_huber")
-WEIGHTINGS = ("uniform", "snr")
 # Fields that may differ when a run is continued from last.pt (everything else must match).
 RESUMABLE_FIELDS = frozenset({"out", "steps", "device", "num_workers", "log_every", "save_every", "progress"})
-
-
-# ---------------------------------------------------------------------------------------------- configuration
-@dataclass
-class DistillConfig:
-    """Stage 3 settings (defaults: the paper's where it states them, ours otherwise)."""
-
-    # --- inputs / outputs
-    teacher: str = ""  # teacher checkpoint (official folder or our .pt)
-    cache: str = ""  # feature-cache folder (`rapid cache-features`)
-    critic: Optional[str] = None  # critic checkpoint (`rapid train-critic`); None = no guidance
-    out: str = "runs/distill"  # output folder: last.pt, student.pt, loss_curves.png, history.json
-    student: str = "discrete"  # "discrete" (EDM on VP, deployed) or "scm" (TrigFlow sibling)
-    # --- discrete consistency distillation
-    num_intervals: int = 20  # N, grid intervals (N + 1 nodes)
-    grid: str = "logSNR"  # grid spacing: "logSNR" (default) or "uniform" (in t; the ablation)
-    t_max: float = 0.98  # T, the largest student time
-    t_eps: float = 1e-3  # t_ε, the smallest grid time
-    ema_decay: float = 0.999  # μ of the EMA target θ⁻
-    weighting: str = "uniform"  # w(t_n): "uniform" (1) or "snr" (α_n² / σ_n²)
-    distance: str = "huber"  # d: "huber" (summed), "squared" (summed), "pseudo_huber"
-    huber_delta: float = 1.0  # δ of the Huber distance
-    pseudo_huber_c: Optional[float] = None  # c of the pseudo-Huber distance; None = 0.00054 sqrt(dims) (iCT)
-    anchor_t_max: float = 0.1  # t_max of the low-noise data anchor: t_d ~ U(t_ε, anchor_t_max)
-    w_cd: float = 1.0  # λ, weight of L_CD
-    w_dsm: float = 1.0  # w_dsm (λ_anc), weight of the data anchor
-    init_steps: int = 500  # warm start: the first steps regress f_θ onto the teacher's denoiser D_ψ (0 = off)
-    # --- critic guidance (both students)
-    w_q: float = 0.05  # w_q (β), weight of the normalised critic term (small: distillation dominates)
-    readout_clip: float = ACTION_CLIP  # the guided readout is clip(f, ±readout_clip): the paper's ±1 cuts plans at x = 30 m
-    q_scale_momentum: float = 0.99  # momentum of the running mean |Q| (initialised with the first batch)
-    # --- sCM
-    scm_p_mean: float = -1.0  # P_mean of log tan t
-    scm_p_std: float = 1.4  # P_std of log tan t
-    scm_tangent_c: float = 0.1  # c of the tangent normalisation g / (||g|| + c)
-    w_cons: float = 1.0  # weight of L_sCM
-    w_diff: float = 1.0  # weight of the velocity anchor L_diff
-    # --- optimisation
-    steps: int = 20000  # optimiser steps
-    batch_size: int = 64  # scenes per step
-    lr: float = 1e-4  # AdamW learning rate (the student starts from the teacher's decoder)
-    weight_decay: float = 0.0  # AdamW weight decay
-    warmup_steps: int = 500  # linear learning-rate warm-up
-    grad_clip: float = 1.0  # max global gradient norm (0 = off)
-    dropout: Optional[float] = None  # student attention dropout; None = teacher's (discrete), 0 (scm)
-    seed: int = 0  # master seed (data order and every noise draw)
-    device: str = "auto"  # "auto" (cuda if available), "cpu", "cuda", "cuda:1", ...
-    num_workers: int = 0  # DataLoader worker processes
-    log_every: int = 10  # steps between logged loss values
-    save_every: int = 500  # steps between `last.pt` writes
-    progress: bool = True  # tqdm progress bar
-
-    def __post_init__(self) -> None:
-        if self.student not in ("discrete", "scm"):
-            raise ValueError(f"student must be 'discrete' or 'scm', got {self.student!r}")
-        if self.grid not in ("logSNR", "uniform"):
-            raise ValueError(f"grid must be 'logSNR' or 'uniform', got {self.grid!r}")
-        if self.distance not in DISTANCES:
-            raise ValueError(f"distance must be one of {DISTANCES}, got {self.distance!r}")
-        if self.weighting not in WEIGHTINGS:
-            raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {self.weighting!r}")
-        if not (0.0 < self.t_eps < self.anchor_t_max <= self.t_max <= 1.0):
-            raise ValueError(f"need 0 < t_eps < anchor_t_max <= t_max <= 1, got {self.t_eps}, {self.anchor_t_max}, "
-                             f"{self.t_max}")
-        if self.num_intervals < 1 or not (0.0 <= self.ema_decay < 1.0):
-            raise ValueError(f"need num_intervals >= 1 and 0 <= ema_decay < 1, got {self.num_intervals}, "
-                             f"{self.ema_decay}")
-
-    def to_dict(self) -> Dict[str, Any]:
-        return dataclasses.asdict(self)
 
 
 # ---------------------------------------------------------------------------------------------- pieces of the loss
@@ -356,7 +281,7 @@ class Distiller:
         return self._d(self.student(x_d, t_d.to(a0_ego.dtype), ctx), a0_ego).mean()
 
     def one_step_readout(self, ctx: StudentContext, shape: Sequence[int], g: torch.Generator) -> Tensor:
-        """clip(f_θ(σ_T z, T, s), ±c) with c = `readout_clip` (the paper's ±1; see `deploy.ACTION_CLIP` for why ours
+        """clip(f_θ(σ_T z, T, s), ±c) with c = `readout_clip` (the paper's ±1; see `policy.deploy_config.ACTION_CLIP` for why ours
         is wider), differentiable (zero gradient where the clip is active)."""
         z = torch.randn(tuple(shape), generator=g, device=self.device)
         t_max = torch.tensor(self.config.t_max, dtype=torch.float64, device=self.device)
@@ -604,41 +529,3 @@ def distill(config: DistillConfig, dataset: Optional[Any] = None, teacher: Optio
                 "final_losses": {k: v[-1] for k, v in history.items() if v}}
     normalizers = (teacher.observation_normalizer, teacher.state_normalizer)
     return save_student(out / "student.pt", distiller.student, metadata, normalizers)
-
-
-def _cli(args: argparse.Namespace) -> int:
-    fields = {f.name for f in dataclasses.fields(DistillConfig)}
-    overrides = {k: v for k, v in vars(args).items() if k in fields and v is not None}
-    if args.no_progress:
-        overrides["progress"] = False
-    cfg = DistillConfig(**overrides)
-    path = distill(cfg, resume=not args.restart)
-    print(f"student written to {path}")
-    return 0
-
-
-def register(subparsers) -> None:
-    """Add `rapid distill`."""
-    p = subparsers.add_parser("distill", help="Stage 3: reward-guided consistency distillation of the teacher")
-    defaults = DistillConfig()
-    p.add_argument("--teacher", required=True, help="teacher checkpoint (official folder or .pt)")
-    p.add_argument("--cache", required=True, help="feature-cache folder (rapid cache-features)")
-    p.add_argument("--critic", default=None, help="critic checkpoint (omit: no critic guidance)")
-    p.add_argument("--out", default=defaults.out, help="output folder")
-    p.add_argument("--student", choices=["discrete", "scm"], default=defaults.student, help="student type")
-    for name, typ in (("num_intervals", int), ("t_max", float), ("t_eps", float), ("ema_decay", float),
-                      ("huber_delta", float), ("pseudo_huber_c", float), ("anchor_t_max", float), ("w_cd", float),
-                      ("w_dsm", float), ("init_steps", int), ("w_q", float), ("readout_clip", float), ("q_scale_momentum", float), ("scm_p_mean", float),
-                      ("scm_p_std", float), ("scm_tangent_c", float), ("w_cons", float), ("w_diff", float),
-                      ("steps", int), ("batch_size", int), ("lr", float), ("weight_decay", float),
-                      ("warmup_steps", int), ("grad_clip", float), ("dropout", float), ("seed", int),
-                      ("num_workers", int), ("log_every", int), ("save_every", int)):
-        p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=typ, default=None,
-                       help=f"default {getattr(defaults, name)}")
-    p.add_argument("--grid", choices=["logSNR", "uniform"], default=None, help=f"default {defaults.grid}")
-    p.add_argument("--distance", choices=list(DISTANCES), default=None, help=f"default {defaults.distance}")
-    p.add_argument("--weighting", choices=list(WEIGHTINGS), default=None, help=f"default {defaults.weighting}")
-    p.add_argument("--device", default=None, help="auto | cpu | cuda[:i] (default auto)")
-    p.add_argument("--restart", action="store_true", help="ignore an existing last.pt in --out")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cli)

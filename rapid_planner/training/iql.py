@@ -26,13 +26,10 @@ configuration is refused); `OUT/losses.png` plots the curves, `OUT/metrics.json`
 """
 from __future__ import annotations
 
-import argparse
 import copy
 import dataclasses
-import json
 import math
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Union
 
@@ -46,57 +43,11 @@ from rapid_planner.checkpoint import load_state_dict_strict
 from rapid_planner.figures import pyplot, save_figure
 from rapid_planner.models.critic import Critic, CriticConfig, save_critic
 from rapid_planner.training.replay_buffer import SOURCES, ReplayBuffer, ReplayBufferError, load_buffer
+from rapid_planner.training.iql_config import RESUMABLE_FIELDS, IQLConfig
 from rapid_planner.training.trainer import Distributed, Stage, Trainer, ema_update
 
 TRAIN_STATE_FILE = "train_state.pt"
 CRITIC_FILE = "critic.pt"
-
-
-@dataclass
-class IQLConfig:
-    """Stage 2 hyper-parameters (offline-RL reference values unless documented above)."""
-
-    buffer: str = ""  # replay buffer folder (`rapid build-buffer --out`)
-    out: str = ""  # output folder: critic.pt, train_state.pt, losses.png, metrics.json
-    steps: int = 20_000  # gradient steps (V and Q each once per step)
-    batch_size: int = 256  # transitions per step
-    lr: float = 3e-4  # Adam learning rate of V and of the twin Q
-    gamma: float = 0.9  # discount per 0.1 s step (see the module docstring; 0.99 = offline-RL reference)
-    expectile: float = 0.7  # τ of the expectile regression of V (0.5 = mean; → 1 = max over the data's actions)
-    polyak: float = 0.005  # ρ of the target update φ⁻ ← (1 − ρ) φ⁻ + ρ φ
-    v_target: str = "mean"  # how the twin target heads combine in L_V: "mean" (paper) or "min" (CORL)
-    reward_scale: float = 1.0  # r is multiplied by this before the TD target
-    grad_clip: Optional[float] = None  # max global grad norm per optimiser (None = no clipping)
-    balance_sources: bool = True  # draw each batch 50/50 from log and teacher transitions
-    held_out_fraction: float = 0.1  # scenarios held out for the ranking metric (0 = none)
-    hidden_dim: int = 256  # critic width
-    num_layers: int = 2  # critic depth (see CriticConfig)
-    dropout: float = 0.0  # critic dropout
-    eval_every: int = 1000  # steps between held-out evaluations
-    save_every: int = 1000  # steps between training-state snapshots
-    log_every: int = 50  # steps between loss-curve points
-    seed: int = 0  # seed of initialisation, held-out split and batch sampling
-    device: str = "cpu"  # training device
-
-    def __post_init__(self) -> None:
-        if not 0.0 < self.expectile < 1.0:
-            raise ValueError(f"expectile must be in (0, 1), got {self.expectile}")
-        if not 0.0 <= self.gamma < 1.0:
-            raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
-        if not 0.0 < self.polyak <= 1.0:
-            raise ValueError(f"polyak must be in (0, 1], got {self.polyak}")
-        if self.v_target not in ("mean", "min"):
-            raise ValueError(f"v_target must be 'mean' or 'min', got {self.v_target!r}")
-        if self.steps < 0 or self.batch_size < 1:
-            raise ValueError("steps must be >= 0 and batch_size >= 1")
-
-    def identity(self) -> Dict[str, Any]:
-        """Fields that must match to resume (steps may grow; device and cadences may change)."""
-        return {k: v for k, v in dataclasses.asdict(self).items() if k not in RESUMABLE_FIELDS}
-
-
-# Fields that may differ when a run is continued from train_state.pt (everything else must match).
-RESUMABLE_FIELDS = frozenset({"out", "steps", "device", "eval_every", "save_every", "log_every"})
 
 
 # ---------------------------------------------------------------------------------------------------- the losses
@@ -412,42 +363,5 @@ def plot_losses(history: Mapping[str, List[float]], evals: List[Mapping[str, flo
     return save_figure(fig, path, dpi=100)
 
 
-# ---------------------------------------------------------------------------------------------------- CLI
-def _cli(args: argparse.Namespace) -> int:
-    config = IQLConfig(buffer=args.buffer, out=args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                       gamma=args.gamma, expectile=args.expectile, polyak=args.polyak, v_target=args.v_target,
-                       balance_sources=not args.no_balance, held_out_fraction=args.held_out,
-                       hidden_dim=args.hidden_dim, eval_every=args.eval_every, save_every=args.save_every,
-                       seed=args.seed, device=args.device)
-    metrics = train_critic(config, progress=not args.quiet)
-    print(json.dumps(_json_safe({k: metrics[k] for k in ("steps", "steps_per_s", "held_out", "train")}), indent=1))
-    print(f"wrote {Path(config.out) / CRITIC_FILE}")
-    return 0
-
-
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add `rapid train-critic`."""
-    d = IQLConfig()
-    p = subparsers.add_parser("train-critic", help="Stage 2: IQL critic (twin Q, V) on a replay buffer")
-    p.add_argument("--buffer", required=True, help="replay buffer folder (rapid build-buffer --out)")
-    p.add_argument("--out", required=True, help="output folder (resumes from its train_state.pt)")
-    p.add_argument("--steps", type=int, default=d.steps, help="gradient steps")
-    p.add_argument("--batch-size", type=int, default=d.batch_size, help="batch size")
-    p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
-    p.add_argument("--gamma", type=float, default=d.gamma, help="discount per 0.1 s step")
-    p.add_argument("--expectile", type=float, default=d.expectile, help="IQL expectile tau")
-    p.add_argument("--polyak", type=float, default=d.polyak, help="target update rate")
-    p.add_argument("--v-target", default=d.v_target, choices=["mean", "min"], help="twin target in L_V")
-    p.add_argument("--no-balance", action="store_true", help="sample batches uniformly, not 50/50 by source")
-    p.add_argument("--held-out", type=float, default=d.held_out_fraction, help="fraction of scenarios held out")
-    p.add_argument("--hidden-dim", type=int, default=d.hidden_dim, help="critic width")
-    p.add_argument("--eval-every", type=int, default=d.eval_every, help="steps between held-out evaluations")
-    p.add_argument("--save-every", type=int, default=d.save_every, help="steps between resumable snapshots")
-    p.add_argument("--seed", type=int, default=d.seed, help="seed")
-    p.add_argument("--device", default=d.device, help="cpu or cuda")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cli)
-
-
 __all__ = ["IQLConfig", "ImplicitQLearning", "CriticStage", "asymmetric_l2_loss", "td_target", "td_loss", "spearman",
-           "evaluate", "train_critic", "BatchSampler", "plot_losses", "register"]
+           "evaluate", "train_critic", "BatchSampler", "plot_losses"]

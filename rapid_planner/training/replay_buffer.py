@@ -32,7 +32,6 @@ the number of workers.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import random
@@ -60,11 +59,11 @@ from rapid_planner.sharded_job import pending, read_manifest, run_shards
 from rapid_planner.sim.learned_planner import TeacherPlanner
 from rapid_planner.sim.runner import SimulationConfig, run_scenario
 from rapid_planner.teacher import Teacher
+from rapid_planner.training.replay_buffer_config import SOURCES, BufferConfig
 
 SHARD_FORMAT = "rapid-replay-shard"
 BUFFER_FORMAT = "rapid-replay-buffer"
 FORMAT_VERSION = 1
-SOURCES = ("log", "teacher")  # source ids are the positions in this tuple
 SUBSCORES = ("multiplicative", "no_collision", "drivable_area", "driving_direction", "speed_limit", "centerline",
              "progress", "progress_raw", "ttc", "comfort", "lane_following", "proximity")
 FUTURE_LEN = 80  # poses per plan (8 s at 10 Hz)
@@ -76,53 +75,6 @@ class ReplayBufferError(RuntimeError):
     """A replay buffer (or one of its shards) cannot be built or used; the message names the file and the problem."""
 
 
-# ---------------------------------------------------------------------------------------------------- config
-@dataclass
-class BufferConfig:
-    """What `rapid build-buffer` builds."""
-
-    data_root: str  # NUPLAN_DATA_ROOT-style folder (with nuplan-v1.1/splits/<split>/) or a folder of .db files
-    maps_root: str  # maps folder with nuplan-maps-v1.0.json
-    teacher: str  # teacher checkpoint (official folder / .pth, or ours), or "untrained:<preset>" for smoke tests
-    out: str  # output folder
-    split: Optional[str] = None  # split folder name ("mini", "train", ...); None = data_root holds the .db files
-    sources: Tuple[str, ...] = SOURCES  # which sources to record: "log", "teacher"
-    max_scenarios: Optional[int] = None  # a seeded random subset of this many scenarios (None = all)
-    scenario_tokens: Optional[List[str]] = None  # only these scenarios (applied before max_scenarios)
-    scenarios_per_shard: int = 1  # scenarios per shard file (the unit of parallel work and of resuming)
-    step_stride: int = 1  # keep every n-th planning step of each source
-    balance: bool = True  # equal step counts per source and scenario (50/50 buffer)
-    seed: int = 0  # seed of the scenario subset and of the teacher's sampling noise
-    workers: int = 1  # parallel processes (1 = in this process)
-    device: str = "cpu"  # device of the teacher (encoder and rollout sampling); scoring runs on CPU
-    state_dtype: str = "float16"  # storage dtype of s and s' ("float16" halves the buffer, "float32")
-    encode_batch: int = 64  # scenes per encoder call
-    sim_agents: str = "log"  # teacher rollouts: "log" (non-reactive) or "idm" agents
-    sim_duration_s: Optional[float] = None  # teacher rollout length (None = the simulation's default)
-    scorer: str = "diffusion_es"  # reward: "diffusion_es" (the paper's modified PDM) or "pdm_closed"
-    progress_reference: str = "log"  # progress normalised against the expert's plan ("log") or not at all ("none")
-
-    def __post_init__(self) -> None:
-        self.sources = tuple(self.sources)
-        bad = [s for s in self.sources if s not in SOURCES]
-        if bad or not self.sources:
-            raise ValueError(f"sources must be a non-empty subset of {SOURCES}, got {self.sources}")
-        if self.step_stride < 1 or self.scenarios_per_shard < 1 or self.workers < 1 or self.encode_batch < 1:
-            raise ValueError("step_stride, scenarios_per_shard, workers and encode_batch must be >= 1")
-        if self.state_dtype not in ("float16", "float32"):
-            raise ValueError(f"state_dtype must be 'float16' or 'float32', got {self.state_dtype!r}")
-        if self.progress_reference not in ("log", "none"):
-            raise ValueError(f"progress_reference must be 'log' or 'none', got {self.progress_reference!r}")
-        if self.scorer not in ("diffusion_es", "pdm_closed"):
-            raise ValueError(f"scorer must be 'diffusion_es' or 'pdm_closed', got {self.scorer!r}")
-
-    def identity(self) -> Dict[str, Any]:
-        """The fields that decide the buffer's content (resuming requires them to be equal)."""
-        d = dataclasses.asdict(self)
-        for k in ("out", "workers", "device", "encode_batch"):
-            d.pop(k)
-        d["sources"] = list(self.sources)
-        return d
 
 
 def normalize_plan(plan_ego: np.ndarray, state_normalizer) -> np.ndarray:
@@ -505,50 +457,5 @@ def plot_reward_histogram(buf: ReplayBuffer, path: Union[str, Path]) -> Path:
     return save_figure(fig, path, dpi=100)
 
 
-# ---------------------------------------------------------------------------------------------------- CLI
-def _cli(args: argparse.Namespace) -> int:
-    config = BufferConfig(
-        data_root=args.data_root, maps_root=args.maps_root, teacher=args.teacher, out=args.out, split=args.split,
-        sources=tuple(s.strip() for s in args.sources.split(",") if s.strip()), max_scenarios=args.max_scenarios,
-        scenarios_per_shard=args.scenarios_per_shard, step_stride=args.step_stride, balance=not args.no_balance,
-        seed=args.seed, workers=args.workers, device=args.device, state_dtype=args.state_dtype,
-        sim_agents=args.sim_agents, sim_duration_s=args.sim_duration, scorer=args.scorer,
-        progress_reference=args.progress_reference)
-    summary = build_buffer(config, progress=not args.quiet)
-    print(json.dumps({k: summary[k] for k in ("transitions", "scenarios", "bytes_per_transition",
-                                              "transitions_per_s")}, indent=1))
-    for name, s in summary["per_source"].items():
-        print(f"{name}: {s['count']} transitions, reward mean {s['reward_mean']:.4f}, min {s['reward_min']:.4f}")
-    print(f"wrote {Path(config.out) / 'rewards.png'}")
-    return 0
-
-
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add `rapid build-buffer`."""
-    p = subparsers.add_parser("build-buffer", help="Stage 1: PDM-scored replay buffer (log replay + teacher rollouts)")
-    p.add_argument("--data-root", required=True, help="nuPlan data root (with nuplan-v1.1/splits/<split>/)")
-    p.add_argument("--maps-root", required=True, help="nuPlan maps root")
-    p.add_argument("--split", default=None, help="split folder name (mini, train, ...)")
-    p.add_argument("--teacher", required=True, help="teacher checkpoint (official folder or ours), or untrained:<preset>")
-    p.add_argument("--out", required=True, help="output folder (resumes when it holds the same build)")
-    p.add_argument("--sources", default="log,teacher", help="comma-separated: log, teacher")
-    p.add_argument("--max-scenarios", type=int, default=None, help="seeded random subset of scenarios")
-    p.add_argument("--scenarios-per-shard", type=int, default=1, help="scenarios per shard file")
-    p.add_argument("--step-stride", type=int, default=1, help="keep every n-th planning step")
-    p.add_argument("--no-balance", action="store_true", help="keep all steps of each source (not 50/50)")
-    p.add_argument("--seed", type=int, default=0, help="seed (scenario subset, teacher noise)")
-    p.add_argument("--workers", type=int, default=1, help="parallel processes")
-    p.add_argument("--device", default="cpu", help="teacher device (cpu, cuda)")
-    p.add_argument("--state-dtype", default="float16", choices=["float16", "float32"], help="storage dtype of s, s'")
-    p.add_argument("--sim-agents", default="log", choices=["log", "idm"], help="agents in the teacher rollouts")
-    p.add_argument("--sim-duration", type=float, default=None, help="teacher rollout length (s)")
-    p.add_argument("--scorer", default="diffusion_es", choices=["diffusion_es", "pdm_closed"], help="reward")
-    p.add_argument("--progress-reference", default="log", choices=["log", "none"],
-                   help="normalise the progress term against the expert's plan (log) or score the action alone")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cli)
-
-
 __all__ = ["BufferConfig", "ReplayBuffer", "ReplayBufferError", "build_buffer", "load_buffer", "read_shard",
-           "check_shard", "summarize_buffer", "plot_reward_histogram", "normalize_plan", "SOURCES", "SUBSCORES",
-           "register"]
+           "check_shard", "summarize_buffer", "plot_reward_histogram", "normalize_plan", "SOURCES", "SUBSCORES"]

@@ -27,7 +27,6 @@ with another configuration is refused. The loop, snapshots, resume and data para
 """
 from __future__ import annotations
 
-import argparse
 import copy
 import dataclasses
 import math
@@ -49,6 +48,7 @@ from rapid_planner.models.diffusion_planner.model import DiffusionPlanner
 from rapid_planner.teacher import Teacher
 from rapid_planner.training.augmentation import StatePerturbationConfig, perturb_state
 from rapid_planner.training.feature_cache import FeatureCache, resolve_model_config
+from rapid_planner.training.teacher_training_config import TeacherTrainConfig
 from rapid_planner.training.trainer import Distributed, Stage, Trainer, ema_update
 
 PathLike = Union[str, os.PathLike]
@@ -57,46 +57,6 @@ TEACHER_FILE = "teacher.pt"
 HISTORY_FILE = "history.json"
 CURVE_FILE = "loss_curve.png"
 TRAIN_KEYS = FEATURE_KEYS + ("ego_dynamics", "future", "future_valid")
-
-
-@dataclass
-class TeacherTrainConfig:
-    """How `rapid train-teacher` trains (official values unless noted)."""
-
-    model: str = "small"  # model size: preset default | small | tiny, or an official args.json / checkpoint folder
-    init_checkpoint: str = ""  # start from these teacher weights (official folder or ours; sets size + normalisers)
-    epochs: int = 20  # passes over the cache (official: 500 over ~1M samples)
-    batch_size: int = 64  # samples per optimiser step (official: 2048 on 8 GPUs)
-    learning_rate: float = 5e-4  # AdamW peak learning rate
-    weight_decay: float = 0.01  # AdamW weight decay (the torch default the official script uses)
-    warmup_epochs: float = 1.0  # linear warm-up from 0.1 x lr over this many epochs (official: 5 of 500)
-    lr_schedule: str = "cosine"  # after warm-up: "cosine" decay to 0, or "constant" (what the official code does)
-    ema_decay: float = 0.999  # EMA of the weights, updated every step; the saved teacher holds the EMA weights
-    ema_warmup: bool = False  # decay min(ema_decay, (1 + n) / (10 + n)) at step n, for short runs (official: off)
-    grad_clip: float = 5.0  # maximum global gradient norm
-    alpha_planning_loss: float = 1.0  # weight of the ego loss (the neighbour loss has weight 1)
-    augment: bool = True  # the state-perturbation augmentation
-    augment_probability: float = 0.5  # chance that a sample is perturbed
-    seed: int = 3407  # seeds initialisation, data order, noise, augmentation and dropout
-    device: str = "cpu"  # torch device ("cpu", "cuda", "cuda:1", ...)
-    num_threads: int = 0  # torch CPU threads (0: torch's default)
-    max_steps: int = 0  # stop (resumably) after this many optimiser steps in all (0: no limit)
-    max_minutes: float = 0.0  # stop (resumably) after this much wall time in this run (0: no limit)
-    log_every: int = 10  # optimiser steps per point of the loss curve
-    val_samples: int = 256  # validation steps scored each evaluation (ego ADE / FDE, loss); 0: none
-    val_batch_size: int = 64  # batch of the validation sampling
-    val_every: int = 1  # epochs between validations (the last epoch is always validated)
-    val_every_steps: int = 0  # also validate every this many optimiser steps (0: only at epoch ends)
-    export: str = "ema"  # weights written to teacher.pt: "ema" or "model" (the raw optimised weights)
-    resume: bool = True  # continue from out_dir/last.pt when it exists
-
-    def __post_init__(self) -> None:
-        if self.lr_schedule not in ("cosine", "constant"):
-            raise ValueError(f"lr_schedule must be 'cosine' or 'constant', got {self.lr_schedule!r}")
-        if self.export not in ("ema", "model"):
-            raise ValueError(f"export must be 'ema' or 'model', got {self.export!r}")
-        if self.epochs < 1 or self.batch_size < 1 or not 0.0 <= self.ema_decay <= 1.0:
-            raise ValueError(f"invalid TeacherTrainConfig: {self}")
 
 
 # Fields that may differ when a run is continued from last.pt (everything else must match).
@@ -447,60 +407,5 @@ def train_teacher(config: TeacherTrainConfig, cache_dir: PathLike, out_dir: Path
                        steps_per_s=trainer.run_steps / loop_s if loop_s > 0 else 0.0)
 
 
-# ---------------------------------------------------------------------------------------------------- CLI
-def add_config_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple = ()) -> None:
-    """One `--field-name` option per dataclass field (booleans as --x / --no-x), defaults from the dataclass."""
-    for f in dataclasses.fields(cls):
-        if f.name in skip:
-            continue
-        flag = "--" + f.name.replace("_", "-")
-        default = f.default
-        if isinstance(default, bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, dest=f.name)
-        else:
-            parser.add_argument(flag, type=type(default), default=default, dest=f.name, metavar=f.name.upper())
-
-
-def command_line(config: TeacherTrainConfig, cache: PathLike, out: PathLike,
-                 val_cache: Optional[PathLike] = None) -> str:
-    """The `rapid train-teacher` command that reproduces a run (every option spelled out)."""
-    parts = ["rapid", "train-teacher", "--cache", str(cache), "--out", str(out)]
-    if val_cache is not None:
-        parts += ["--val-cache", str(val_cache)]
-    for f in dataclasses.fields(config):
-        value = getattr(config, f.name)
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(value, bool):
-            parts.append(flag if value else "--no-" + f.name.replace("_", "-"))
-        elif value != "":
-            parts += [flag, str(value)]
-    return " ".join(parts)
-
-
-def _cli(args: argparse.Namespace) -> int:
-    fields = {f.name for f in dataclasses.fields(TeacherTrainConfig)}
-    config = TeacherTrainConfig(**{k: v for k, v in vars(args).items() if k in fields})
-    result = train_teacher(config, args.cache, args.out, val_cache_dir=args.val_cache, progress=not args.quiet,
-                           command=command_line(config, args.cache, args.out, args.val_cache))
-    last = result.history["evals"][-1] if result.history.get("evals") else {}
-    state = "finished" if result.finished else "stopped (rerun the command to continue)"
-    print(f"{state} after {result.global_step} steps ({result.steps_per_s:.2f} steps/s this run); "
-          f"teacher: {result.teacher_path}"
-          + (f"; val ego ADE {last['val_ade']:.2f} m" if "val_ade" in last else ""))
-    return 0
-
-
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add `rapid train-teacher`."""
-    p = subparsers.add_parser("train-teacher", help="train the DiffusionPlanner teacher on a feature cache",
-                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--cache", required=True, help="feature cache of the train split (rapid cache-features)")
-    p.add_argument("--out", required=True, help="output folder (teacher.pt, last.pt, loss_curve.png)")
-    p.add_argument("--val-cache", default=None, help="feature cache of the val split (ego ADE per epoch)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_config_arguments(p, TeacherTrainConfig)
-    p.set_defaults(func=_cli)
-
-
 __all__ = ["TeacherTrainConfig", "TrainResult", "TeacherStage", "train_teacher", "teacher_loss", "lr_factor",
-           "evaluate", "plot_history", "register", "add_config_arguments", "command_line"]
+           "evaluate", "plot_history"]
