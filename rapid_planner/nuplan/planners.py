@@ -180,7 +180,8 @@ class RAPiDPlanner(_LearnedPlanner):
 
     def __init__(self, teacher_checkpoint: Optional[str] = None, student_checkpoint: Optional[str] = None,
                  critic_checkpoint: Optional[str] = None, num_candidates: int = DEPLOY_DEFAULTS.num_candidates,
-                 nfe: int = DEPLOY_DEFAULTS.nfe, selection: str = DEPLOY_DEFAULTS.selection, device: str = "auto", num_threads: Optional[int] = None,
+                 nfe: int = DEPLOY_DEFAULTS.nfe, selection: str = DEPLOY_DEFAULTS.selection, device: str = "auto",
+                 num_threads: Optional[int] = None,
                  deploy_overrides: Optional[Dict[str, Any]] = None, map_half_size_m: float = 120.0,
                  checkpoint: Optional[str] = None, seed: int = 0) -> None:
         super().__init__(device=device, num_threads=num_threads, map_half_size_m=map_half_size_m, seed=int(seed))

@@ -15,20 +15,18 @@ SELECTIONS = ("critic", "random", "none")
 
 
 # The paper clips actions to ±1 in the normalised space. With DiffusionPlanner's state normaliser (x = 10 + 20 a) that
-# bound is x <= 30 m: 8 s plans of an ego faster than ~3 m/s are cut off (measured on the synthetic train split: 10-30 %
-# of the expert's future poses have |a_x| > 1), and the closed loop stalls. We keep the clip as a guard against outlier
-# readouts and set it where no real plan reaches: ±10 is x in [-190, 210] m, y in ±200 m.
+# bound is x <= 30 m, which cuts off the 8 s plans of any ego faster than ~3.75 m/s and stalls the closed loop. We keep
+# the clip as a guard against outlier readouts and set it where no real plan reaches: ±10 is x in [-190, 210] m,
+# y in ±200 m. `clip=1` is the paper's value (an ablation; results/ has its closed-loop effect).
 ACTION_CLIP = 10.0
 
 # The student's output is f = s(t) x_t + (network term), s(t) = c_skip / α_t. After a re-noise x_t = α_t a + σ_t z the
-# skip path copies s(t) σ_t z into the readout (0.076 z at the 2-step interior node t = 0.49: 1.5 m of white noise per
-# pose in x), which the network has to cancel. DiffusionPlanner's DiT reads a whole 80-pose trajectory as one token
-# (width 64-192 < 324 numbers), so it cannot reproduce per-pose noise and the copy stays: measured on the synthetic
-# val split, pose-to-pose accelerations of ~465 m/s² at NFE 2 (NFE 1: ~50-80; the expert: 0.5) and comfort 0 closed
-# loop. "cancel" subtracts the known copy, x0 = f(x_t, t) - s(t) σ_t z; the readout from pure noise is unchanged.
-# Closed loop (synthetic test split, 30 scenarios, NR, seed 0, the shipped student): CLS 0.61 with "cancel" (comfort
-# 0.87) vs 0.26 with "keep" (comfort 0.00). "keep" is the paper's Alg. 2 and stays available as the ablation.
+# skip path copies s(t) σ_t z into the readout, white noise per pose that the network has to cancel. DiffusionPlanner's
+# DiT reads a whole trajectory as one token, so it cannot reproduce per-pose noise and the copy stays in the plan.
+# "cancel" subtracts the known copy, x0 = f(x_t, t) - s(t) σ_t z; the readout from pure noise is unchanged. "keep" is
+# the paper's Alg. 2 and stays available as the ablation (results/ compares the two closed loop).
 SKIP_NOISE = ("keep", "cancel")
+
 
 @dataclass
 class DeployConfig:
