@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip
 TORCH  := torch==2.13.0
 
-.PHONY: venv install test demo bench clean reproduce evaluate evaluate-wide distill-ablations
+.PHONY: venv install test test-quick demo bench clean reproduce evaluate evaluate-wide distill-ablations
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,6 +17,10 @@ venv install: $(VENV)/.installed
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q
+
+# The quick tier for iteration: everything but the tests marked `slow` (CI runs `make test`, all of them).
+test-quick: $(VENV)/.installed
+	$(PY) -m pytest -q -m "not slow"
 
 # ---------------------------------------------------------------------------------------------------------------
 # The main job on the embedded default: the synthetic nuPlan-format dataset (generated once, ~1.5 min), then RAPiD
