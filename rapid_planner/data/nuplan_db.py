@@ -295,18 +295,22 @@ class NuPlanLogDB:
         return self._tags
 
     # ---------------------------------------------------------------------------------- per-frame large tables
+    def _frame_rows(self, sql: str, frames: Sequence[int]) -> List[tuple]:
+        """Rows of `sql` (its `IN ({})` filled with the frames' lidar_pc tokens), one query per chunk of frames."""
+        rows: List[tuple] = []
+        for chunk in _chunks(sorted({int(f) for f in frames})):
+            blobs = [self._frame_blobs[f] for f in chunk]
+            rows += self._query(sql.format(",".join("?" * len(blobs))), blobs)
+        return rows
+
     def boxes(self, frames: Sequence[int]) -> BoxTable:
         """All boxes (agents and static objects) of the given frames, one query per chunk of frames."""
-        frames = sorted({int(f) for f in frames})
-        rows: List[tuple] = []
-        for chunk in _chunks(frames):
-            blobs = [self._frame_blobs[f] for f in chunk]
-            rows += self._query(
-                "SELECT lb.lidar_pc_token, lb.track_token, c.name, lb.x, lb.y, lb.yaw, lb.width, lb.length, "
-                "lb.vx, lb.vy, lb.rowid FROM lidar_box AS lb "
-                "INNER JOIN track AS t ON t.token = lb.track_token "
-                "INNER JOIN category AS c ON c.token = t.category_token "
-                f"WHERE lb.lidar_pc_token IN ({','.join('?' * len(blobs))})", blobs)
+        rows = self._frame_rows(
+            "SELECT lb.lidar_pc_token, lb.track_token, c.name, lb.x, lb.y, lb.yaw, lb.width, lb.length, "
+            "lb.vx, lb.vy, lb.rowid FROM lidar_box AS lb "
+            "INNER JOIN track AS t ON t.token = lb.track_token "
+            "INNER JOIN category AS c ON c.token = t.category_token "
+            "WHERE lb.lidar_pc_token IN ({})", frames)
         if not rows:
             return BoxTable(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64),
                             np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)), [])
@@ -335,12 +339,8 @@ class NuPlanLogDB:
     def traffic_lights(self, frames: Sequence[int]) -> TrafficLightTable:
         """Traffic-light status rows of the given frames."""
         frames = sorted({int(f) for f in frames})
-        rows: List[tuple] = []
-        for chunk in _chunks(frames):
-            blobs = [self._frame_blobs[f] for f in chunk]
-            rows += self._query(
-                "SELECT lidar_pc_token, lane_connector_id, status FROM traffic_light_status "
-                f"WHERE lidar_pc_token IN ({','.join('?' * len(blobs))}) ORDER BY rowid", blobs)
+        rows = self._frame_rows("SELECT lidar_pc_token, lane_connector_id, status FROM traffic_light_status "
+                                "WHERE lidar_pc_token IN ({}) ORDER BY rowid", frames)
         frame = np.array([self._blob_index[bytes(row[0])] for row in rows], dtype=np.int64)
         ids = [str(int(row[1])) if isinstance(row[1], (int, float)) else str(row[1]) for row in rows]
         status = np.array([TRAFFIC_LIGHT_STATUS.get(str(row[2]), 3) for row in rows], dtype=np.int64)

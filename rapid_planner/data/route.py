@@ -202,3 +202,12 @@ def correct_route(vector_map: VectorMap, ego_pose: Sequence[float], route_roadbl
 
     # Fix 3: cut loops
     return remove_route_loops(vector_map, route_ids)
+
+
+def route_at_pose(vector_map: VectorMap, ego_pose: Sequence[float], route_roadblock_ids: Sequence[str],
+                  correct: bool = True, search_depth_backward: int = 15, search_depth_forward: int = 30
+                  ) -> List[str]:
+    """The route a planner sees at `ego_pose`: `correct_route` when `correct`, else the route as given."""
+    if not correct:
+        return list(route_roadblock_ids)
+    return correct_route(vector_map, ego_pose, route_roadblock_ids, search_depth_backward, search_depth_forward)

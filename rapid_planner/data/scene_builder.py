@@ -27,7 +27,7 @@ import numpy as np
 from rapid_planner.data.errors import NuPlanDataError
 from rapid_planner.data.nuplan_db import BoxTable, NuPlanLogDB, find_log_files
 from rapid_planner.data.nuplan_map import VectorMap, load_map
-from rapid_planner.data.route import correct_route
+from rapid_planner.data.route import route_at_pose
 from rapid_planner.data.scenarios import (
     DATABASE_ROW_INTERVAL_S,
     ScenarioFilter,
@@ -216,11 +216,8 @@ class ScenarioSceneBuilder:
         agents = self._agents(frames)
         lights = dict(self._lights.get(current, {}))
         pose = ego.rear_axle[-1]
-        if self.config.correct_route:
-            route = correct_route(self.map, pose, self.route_raw, self.config.route_search_depth_backward,
-                                  self.config.route_search_depth_forward)
-        else:
-            route = list(self.route_raw)
+        route = route_at_pose(self.map, pose, self.route_raw, self.config.correct_route,
+                              self.config.route_search_depth_backward, self.config.route_search_depth_forward)
         map_context = self.map.map_context(float(pose[0]), float(pose[1]), self.config.map_half_size_m, lights,
                                            extra_roadblock_ids=route)
         ego_future = agents_future = None

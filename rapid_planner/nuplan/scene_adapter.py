@@ -22,7 +22,7 @@ import numpy as np
 import shapely
 
 from rapid_planner.data.errors import NuPlanDataError
-from rapid_planner.data.route import correct_route
+from rapid_planner.data.route import route_at_pose
 from rapid_planner.data.scene import (Agents, EgoHistory, MapContext, MapLane, Scene, StaticObjects, StaticObjectType,
                                        TrafficLight)
 
@@ -236,11 +236,8 @@ class SceneAdapter:
             if key not in lights or _LIGHT_RANK[status] > _LIGHT_RANK[lights[key]]:
                 lights[key] = status
         pose = ego.rear_axle[-1]
-        if self.config.correct_route:
-            route = correct_route(self.graph, pose, self.route_raw, self.config.route_search_depth_backward,
-                                  self.config.route_search_depth_forward)
-        else:
-            route = list(self.route_raw)
+        route = route_at_pose(self.graph, pose, self.route_raw, self.config.correct_route,
+                              self.config.route_search_depth_backward, self.config.route_search_depth_forward)
         return Scene(ego=ego, agents=self._agents(observations), static_objects=self._static_objects(observations[-1]),
                      map=self.map_context(float(pose[0]), float(pose[1]), lights, route), route_roadblock_ids=route,
                      mission_goal=None if self.goal is None else self.goal.copy(),

@@ -176,18 +176,19 @@ class MapQueries:
         return self.connector_polys.geometries[self.map.connector_polygon_row[oid]]
 
     def outgoing(self, key: Key) -> List[Key]:
-        kind, oid = key
-        if kind == "L":
-            return [("C", c) for c in self.map.lane_successors.get(oid, [])]
-        entry = self.map.connector_entry.get(oid)
-        return [("L", entry)] if entry else []
+        return self._links(key, self.map.lane_successors, self.map.connector_entry)
 
     def incoming(self, key: Key) -> List[Key]:
+        return self._links(key, self.map.lane_predecessors, self.map.connector_exit)
+
+    @staticmethod
+    def _links(key: Key, lane_links, connector_end) -> List[Key]:
+        """A lane's connectors (`lane_links`), or a connector's lane at the end `connector_end`."""
         kind, oid = key
         if kind == "L":
-            return [("C", c) for c in self.map.lane_predecessors.get(oid, [])]
-        exit_ = self.map.connector_exit.get(oid)
-        return [("L", exit_)] if exit_ else []
+            return [("C", c) for c in lane_links.get(oid, [])]
+        lane = connector_end.get(oid)
+        return [("L", lane)] if lane else []
 
     def baseline(self, key: Key):
         if key not in self._baseline:

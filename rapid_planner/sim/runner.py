@@ -17,7 +17,7 @@ from typing import Callable, Dict, List, Optional
 
 import numpy as np
 
-from rapid_planner.data.route import correct_route
+from rapid_planner.data.route import route_at_pose
 from rapid_planner.data.scene import Agents, EgoHistory, Scene
 from rapid_planner.dynamics.tracking import ego_state_from_scene, track_trajectories
 from rapid_planner.dynamics.vehicle import EgoStateIndex as S
@@ -145,8 +145,8 @@ class ClosedLoopSceneBuilder:
         current = int(b.rows[iteration])
         lights = dict(b._lights.get(current, {}))
         pose = ego.rear_axle[-1]
-        route = correct_route(b.map, pose, b.route_raw, b.config.route_search_depth_backward,
-                              b.config.route_search_depth_forward) if b.config.correct_route else list(b.route_raw)
+        route = route_at_pose(b.map, pose, b.route_raw, b.config.correct_route, b.config.route_search_depth_backward,
+                              b.config.route_search_depth_forward)
         map_context = b.map.map_context(float(pose[0]), float(pose[1]), b.config.map_half_size_m, lights,
                                         extra_roadblock_ids=route)
         return Scene(ego=ego, agents=agents, static_objects=b._static_objects(current), map=map_context,
