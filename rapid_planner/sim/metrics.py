@@ -358,7 +358,6 @@ class _Collisions:
 def _collisions(ego_center: np.ndarray, speed: np.ndarray, rear_axle: np.ndarray, frames: Sequence[ObjectFrame],
                 in_lanes: np.ndarray, cfg: MetricsConfig, vehicle: VehicleParameters) -> _Collisions:
     """First overlaps per track and their at-fault classification (devkit `find_new_collisions`)."""
-    t_num = len(frames)
     steps, objs = [], []
     for t, f in enumerate(frames):
         if len(f):

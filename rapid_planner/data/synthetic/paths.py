@@ -11,7 +11,7 @@ map segment it is on, whether it is inside a lane change, and the speed a driver
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Sequence, Tuple
 
 import numpy as np
 

@@ -15,7 +15,7 @@ Several egos drive in one simulation; each ego's log records the others as vehic
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Dict, List, Tuple
 
 import numpy as np
