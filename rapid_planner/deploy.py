@@ -36,9 +36,10 @@ from torch import Tensor
 
 from rapid_planner.diffusion import sample_consistency
 from rapid_planner.diffusion.schedule import VPSchedule
-from rapid_planner.models.critic import critic_state
-from rapid_planner.models.student import ConsistencyStudent, StudentContext
+from rapid_planner.models.critic import critic_state, load_critic
+from rapid_planner.models.student import ConsistencyStudent, StudentContext, load_student
 from rapid_planner.policy.deploy_config import DeployConfig
+from rapid_planner.teacher import Teacher
 
 STAGES = ("normalize", "encoder", "sampler", "critic", "total")
 
@@ -146,14 +147,9 @@ class RAPiDPolicy:
     def from_checkpoints(cls, teacher: Any, student: Any, critic: Any = None,
                          device: Union[str, torch.device] = "cpu", **deploy_overrides: Any) -> "RAPiDPolicy":
         """Load the three networks (paths; `teacher` may also be a `Teacher`) and build the policy."""
-        from rapid_planner.models.student import load_student
-        from rapid_planner.teacher import Teacher
-
         teacher = teacher if isinstance(teacher, Teacher) else Teacher.from_checkpoint(teacher, device=device)
         student = student if isinstance(student, ConsistencyStudent) else load_student(student, device=device)
         if critic is not None and not isinstance(critic, torch.nn.Module):
-            from rapid_planner.models.critic import load_critic
-
             critic = load_critic(critic, device=device)
         return cls(teacher, student, critic, DeployConfig(**deploy_overrides))
 

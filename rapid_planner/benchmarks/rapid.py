@@ -28,6 +28,7 @@ import torch
 from rapid_planner.benchmarks.features import busy_scene
 from rapid_planner.benchmarks.teacher import synthetic_inputs
 from rapid_planner.cli_options import checkpoint_paths, config_from_args, resolve_device
+from rapid_planner.deploy import RAPiDPolicy
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features, to_torch
 from rapid_planner.models.critic import Critic, CriticConfig, load_critic
 from rapid_planner.models.diffusion_planner.config import PRESETS
@@ -131,14 +132,11 @@ def build(config_name: str, device: str, teacher_path: Optional[str] = None, stu
 
 
 def run(config_name: str = "default", repeats: int = 20, warmup: int = 3, device: str = "cpu",
-        threads: Optional[int] = None, num_candidates: int = 32, nfe: int = 2,
+        threads: Optional[int] = None, num_candidates: int = DeployConfig.num_candidates, nfe: int = DeployConfig.nfe,
         nfe_sweep: Sequence[int] = NFE_SWEEP, k_sweep: Sequence[int] = K_SWEEP,
         teacher_path: Optional[str] = None, student_path: Optional[str] = None, critic_path: Optional[str] = None,
         print_fn: Callable[[str], None] = print) -> Dict[str, object]:
     """Run the benchmark; returns every median (ms) and the ratios."""
-    from rapid_planner.deploy import RAPiDPolicy
-    from rapid_planner.policy.deploy_config import DeployConfig
-
     previous = torch.get_num_threads()
     if threads:
         torch.set_num_threads(int(threads))

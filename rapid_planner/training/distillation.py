@@ -58,7 +58,7 @@ from rapid_planner.diffusion import ddim_step, eps_from_x0, time_grid
 from rapid_planner.diffusion.schedule import VPSchedule
 from rapid_planner.features.diffusion_planner_features import FEATURE_KEYS
 from rapid_planner.figures import pyplot, save_figure
-from rapid_planner.training.distillation_config import DISTANCES, DistillConfig
+from rapid_planner.models.critic import critic_state, load_critic
 from rapid_planner.models.student import (
     ConsistencyStudent,
     StudentContext,
@@ -66,6 +66,9 @@ from rapid_planner.models.student import (
     trigflow_time,
     vp_time,
 )
+from rapid_planner.teacher import Teacher
+from rapid_planner.training.distillation_config import DISTANCES, DistillConfig
+from rapid_planner.training.feature_cache import FeatureCache
 from rapid_planner.training.trainer import Distributed, Stage, Trainer, columns, ema_update
 
 # Fields that may differ when a run is continued from last.pt (everything else must match).
@@ -292,7 +295,6 @@ class Distiller:
     def loss_q(self, ctx: StudentContext, encoded: Mapping[str, Tensor], shape: Sequence[int],
                g: torch.Generator) -> Tuple[Tensor, Tensor]:
         """(L_Q, mean Q̄): -Q̄(s, a_gen) / running mean |Q̄| on the one-step readout."""
-        from rapid_planner.models.critic import critic_state
 
         a_gen = self.one_step_readout(ctx, shape, g)
         with torch.no_grad():
@@ -492,17 +494,14 @@ def distill(config: DistillConfig, dataset: Optional[Any] = None, teacher: Optio
     device = dist.device(resolve_device(cfg.device))
     torch.manual_seed(cfg.seed)
     if teacher is None:
-        from rapid_planner.teacher import Teacher
 
         if not cfg.teacher:
             raise ValueError("distill: no teacher checkpoint given (--teacher)")
         teacher = Teacher.from_checkpoint(cfg.teacher, device=device)
     if critic is None and cfg.critic:
-        from rapid_planner.models.critic import load_critic
 
         critic = load_critic(cfg.critic, device=teacher.device)
     if dataset is None:
-        from rapid_planner.training.feature_cache import FeatureCache
 
         if not cfg.cache:
             raise ValueError("distill: no feature cache given (--cache)")
