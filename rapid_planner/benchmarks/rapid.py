@@ -132,7 +132,8 @@ def build(config_name: str, device: str, teacher_path: Optional[str] = None, stu
 
 
 def run(config_name: str = "default", repeats: int = 20, warmup: int = 3, device: str = "cpu",
-        threads: Optional[int] = None, num_candidates: int = DeployConfig.num_candidates, nfe: int = DeployConfig.nfe,
+        threads: Optional[int] = None, num_candidates: int = DeployConfig.num_candidates,
+        nfe: int = DeployConfig.nfe,
         nfe_sweep: Sequence[int] = NFE_SWEEP, k_sweep: Sequence[int] = K_SWEEP,
         teacher_path: Optional[str] = None, student_path: Optional[str] = None, critic_path: Optional[str] = None,
         print_fn: Callable[[str], None] = print) -> Dict[str, object]:
