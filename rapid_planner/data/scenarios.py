@@ -27,11 +27,12 @@ from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 from rapid_planner.data.errors import NuPlanDataError
 from rapid_planner.data.nuplan_db import NuPlanLogDB
+from rapid_planner.timing import LOG_DT_S
 
 DEFAULT_SCENARIO_TYPE = "unknown"
 FIRST_VALID_SCENE = 2  # scenes before this index (by name) are dropped
 LAST_VALID_SCENE = -2  # scenes from this index on (by name) are dropped
-DATABASE_ROW_INTERVAL_S = 0.05  # [s] nuPlan logs are 20 Hz
+DATABASE_ROW_INTERVAL_S = LOG_DT_S  # [s] between rows of a nuPlan log (20 Hz)
 
 # The scenario types of the devkit's nuplan_scenario_mapping.yaml (each [15.0 s, -3.0 s]).
 DEVKIT_MAPPED_TYPES = (

@@ -9,7 +9,7 @@ import numpy as np
 from rapid_planner.data.scene import Scene
 from rapid_planner.geometry.interpolation import interpolate_poses
 from rapid_planner.sim.planner import Planner, PlannerInitialization, ScenarioLog
-from rapid_planner.timing import plan_times
+from rapid_planner.timing import LOG_DT_S, plan_times
 
 
 class LogReplayPlanner(Planner):
@@ -43,7 +43,7 @@ class LogReplayPlanner(Planner):
         if not 0 <= scene.iteration < len(log.iteration_frames):
             raise ValueError(f"iteration {scene.iteration} outside the scenario's {len(log.iteration_frames)}")
         frame = int(log.iteration_frames[scene.iteration])
-        step = int(round(self.horizon_s / self.num_poses / 0.05))  # log rows between poses (20 Hz log)
+        step = int(round(self.horizon_s / self.num_poses / LOG_DT_S))  # log rows between poses
         frames = frame + step * np.arange(0, self.num_poses + 1)
         if frames[-1] < len(log.rear_axle):
             self._last = (log.timestamps_us[frames].astype(np.int64), log.rear_axle[frames].copy())

@@ -65,6 +65,7 @@ from rapid_planner.geometry.frames import global_to_ego_cos_sin, points_to_ego_f
 from rapid_planner.models.diffusion_planner.checkpoint_io import config_from_args
 from rapid_planner.models.diffusion_planner.config import PRESETS, STATE_DIM, DiffusionPlannerConfig
 from rapid_planner.sharded_job import pending, remove_partial_writes, run_shards
+from rapid_planner.timing import PLAN_DT_S
 from rapid_planner.training.feature_cache_config import CacheConfig
 
 PathLike = Union[str, os.PathLike]
@@ -74,7 +75,6 @@ SHARD_FORMAT = "rapid-feature-shard"
 CACHE_VERSION = 1
 MANIFEST_FILE = "manifest.json"
 SHARD_DIR = "shards"
-STEP_S = 0.1  # DiffusionPlanner's trajectory step (10 Hz)
 EGO_DYNAMICS_DIM = 6  # vx, vy, ax, ay, steering angle, yaw rate
 TENSOR_KEYS = FEATURE_KEYS + ("ego_dynamics", "future", "future_valid", "ego_pose", "iteration", "timestamp_us")
 STRING_KEYS = ("scenario_token", "token", "log_name", "scenario_type")
@@ -234,7 +234,7 @@ class ShardTask:
 def plan_shards(dataset: Any, config: CacheConfig, model_config: DiffusionPlannerConfig,
                 maps_root: PathLike) -> Tuple[List[ShardTask], Dict[str, int]]:
     """Which steps go into which shard (deterministic), and the counts of the selection."""
-    horizon = model_config.future_len * STEP_S
+    horizon = model_config.future_len * PLAN_DT_S
     last_offset = max(sample_indices_with_time_horizon(model_config.future_len, horizon, DATABASE_ROW_INTERVAL_S))
     bin_us = config.dedupe_interval_s * 1e6
     counts = {"scenarios": len(dataset.scenarios), "candidate_steps": 0, "skipped_no_future": 0,
@@ -296,7 +296,7 @@ def build_shard(task: ShardTask, out_path: PathLike) -> Dict[str, Any]:
     start = time.perf_counter()
     model_config = DiffusionPlannerConfig.from_dict(task.model_config)
     cfg = feature_config_of(model_config)
-    builder_config = SceneBuilderConfig(future_horizon_s=model_config.future_len * STEP_S,
+    builder_config = SceneBuilderConfig(future_horizon_s=model_config.future_len * PLAN_DT_S,
                                         future_samples=model_config.future_len)
     db = NuPlanLogDB(task.log_path)
     vector_map = load_map(task.maps_root, db.map_name)

@@ -59,6 +59,7 @@ from rapid_planner.sharded_job import pending, read_manifest, run_shards
 from rapid_planner.sim.learned_planner import TeacherPlanner
 from rapid_planner.sim.runner import SimulationConfig, run_scenario
 from rapid_planner.teacher import Teacher
+from rapid_planner.timing import PLAN_DT_S
 from rapid_planner.training.replay_buffer_config import SOURCES, BufferConfig
 
 SHARD_FORMAT = "rapid-replay-shard"
@@ -66,7 +67,6 @@ BUFFER_FORMAT = "rapid-replay-buffer"
 FORMAT_VERSION = 1
 SUBSCORES = ("multiplicative", "no_collision", "drivable_area", "driving_direction", "speed_limit", "centerline",
              "progress", "progress_raw", "ttc", "comfort", "lane_following", "proximity")
-FUTURE_LEN = 80  # poses per plan (8 s at 10 Hz)
 _TENSOR_KEYS = ("state", "next_state", "action", "action_m", "reward", "subscores", "done", "source", "scenario",
                 "iteration")
 
@@ -100,9 +100,11 @@ class _ShardBuilder:
 
     def __init__(self, config: BufferConfig):
         self.config = config
-        self.dataset = NuPlanDataset(config.data_root, config.maps_root, split=config.split,
-                                     config=SceneBuilderConfig(future_horizon_s=8.0, future_samples=FUTURE_LEN))
         self.teacher = _load_teacher(config.teacher, config.device, config.seed)
+        self.future_len = int(self.teacher.config.future_len)  # poses per plan, at timing.PLAN_DT_S
+        self.dataset = NuPlanDataset(config.data_root, config.maps_root, split=config.split,
+                                     config=SceneBuilderConfig(future_horizon_s=self.future_len * PLAN_DT_S,
+                                                               future_samples=self.future_len))
         self.feature_config = FeatureConfig.from_model_config(self.teacher.config)
         self.scorer_config = pdm_closed() if config.scorer == "pdm_closed" else ScorerConfig()
         self.state_dtype = getattr(torch, config.state_dtype)
@@ -166,8 +168,8 @@ class _ShardBuilder:
         plans: List[Optional[np.ndarray]] = []
         for scene in scenes:
             fut = scene.ego_future
-            ok = fut is not None and len(fut.rear_axle) >= FUTURE_LEN and np.isfinite(fut.rear_axle).all()
-            plans.append(np.asarray(fut.rear_axle[:FUTURE_LEN], dtype=np.float64) if ok else None)
+            ok = fut is not None and len(fut.rear_axle) >= self.future_len and np.isfinite(fut.rear_axle).all()
+            plans.append(np.asarray(fut.rear_axle[:self.future_len], dtype=np.float64) if ok else None)
         usable = [k for k, p in enumerate(plans) if p is not None]
         return scenes, plans, usable
 
@@ -215,7 +217,7 @@ class _ShardBuilder:
                 if name != "log" and log_run is not None and c.progress_reference == "log":
                     refs = {int(sc.iteration): p for sc, p in zip(log_run[0], log_run[1])}
                 parts.append(self._transitions(scenes, plans, steps, states, SOURCES.index(name), j, refs))
-        shard = _stack_rows(parts, self.state_dtype, self.teacher.config.hidden_dim)
+        shard = _stack_rows(parts, self.state_dtype, self.teacher.config.hidden_dim, self.future_len)
         shard.update({"format": SHARD_FORMAT, "format_version": FORMAT_VERSION, "shard": index,
                       "scenario_tokens": list(scenario_tokens)})
         check_shard(shard, str(path))
@@ -224,7 +226,8 @@ class _ShardBuilder:
         return {"shard": index, "counts": counts, "seconds": time.perf_counter() - t0}
 
 
-def _stack_rows(parts: List[Dict[str, list]], state_dtype: torch.dtype, hidden_dim: int) -> Dict[str, Any]:
+def _stack_rows(parts: List[Dict[str, list]], state_dtype: torch.dtype, hidden_dim: int,
+                future_len: int) -> Dict[str, Any]:
     ds = critic_state_dim(hidden_dim)
     rows: Dict[str, list] = {k: sum((p[k] for p in parts), []) for k in _TENSOR_KEYS}
     n = len(rows["reward"])
@@ -235,8 +238,8 @@ def _stack_rows(parts: List[Dict[str, list]], state_dtype: torch.dtype, hidden_d
     return {
         "state": stack("state", (ds,), state_dtype),
         "next_state": stack("next_state", (ds,), state_dtype),
-        "action": stack("action", (FUTURE_LEN, 4), torch.float32),
-        "action_m": stack("action_m", (FUTURE_LEN, 3), torch.float32),
+        "action": stack("action", (future_len, 4), torch.float32),
+        "action_m": stack("action_m", (future_len, 3), torch.float32),
         "reward": torch.tensor(rows["reward"], dtype=torch.float32),
         "subscores": torch.tensor(rows["subscores"], dtype=torch.float32).reshape(n, len(SUBSCORES)),
         "done": torch.tensor(rows["done"], dtype=torch.bool),

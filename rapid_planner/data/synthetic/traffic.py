@@ -24,6 +24,7 @@ from rapid_planner.data.synthetic import geometry as geo
 from rapid_planner.data.synthetic.paths import Path, PathBank, build_path, random_walk, route_with_lane_changes, \
     speed_cap
 from rapid_planner.data.synthetic.town import ROAD_HALF_WIDTH, Town
+from rapid_planner.timing import LOG_DT_S
 
 # Ego vehicle (nuPlan Pacifica): the ego pose is the rear axle.
 EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = 5.176, 2.297, 1.777
@@ -44,7 +45,7 @@ FREE, FOLLOW, YIELD_PED, LIGHT, ROUTE_END = range(5)
 class TrafficConfig:
     """Traffic of one simulation."""
 
-    dt: float = 0.05  # step (s), the 20 Hz of nuPlan logs
+    dt: float = LOG_DT_S  # step (s), the 20 Hz of nuPlan logs
     warmup_s: float = 8.0  # simulated before recording starts (s)
     duration_s: float = 85.0  # recorded (s)
     num_egos: int = 8  # expert egos driving at once (one log each)
