@@ -196,6 +196,7 @@ def test_bundle_needs_a_folder_and_names_the_missing_file(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow
 def test_simulate_takes_a_bundle_folder(synthetic_tiny, tmp_path):
     import torch
 

@@ -70,7 +70,8 @@ CASES = [("log_replay", "log"), ("idm", "log"), ("idm", "idm")]  # (planner, age
 EGO_GAP_M = {"log": 0.2, "idm": 0.5}
 
 
-@pytest.mark.parametrize("source", ["official", pytest.param("synthetic", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("source", ["official", "synthetic"])
 @pytest.mark.parametrize("planner,agents", CASES)
 def test_harness_agrees_with_the_devkit(request, source, planner, agents):
     dataset, devkit, tokens = request.getfixturevalue(source)

@@ -318,6 +318,7 @@ def test_training_step_is_finite_with_critic(kind):
 
 
 # ---------------------------------------------------------------------------------------------- a tiny problem
+@pytest.mark.slow
 def test_two_mode_distillation_approaches_the_teacher():
     """Exact two-mode teacher, future_len 8: distillation brings the student's 1-step readout towards the teacher's
     PF-ODE solution and its 2-step samples onto the two modes (both covered)."""
@@ -389,6 +390,7 @@ def test_two_mode_distillation_approaches_the_teacher():
 
 
 # ---------------------------------------------------------------------------------------------- the command
+@pytest.mark.slow
 def test_distill_writes_files_and_resumes_exactly(tmp_path):
     teacher = perturbed_teacher()
     data = []

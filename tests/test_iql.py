@@ -93,6 +93,7 @@ def fit(learner: ImplicitQLearning, data: dict, steps: int, batch: int, seed: in
         learner.train_step({k: v[idx] for k, v in data.items()})
 
 
+@pytest.mark.slow
 def test_iql_ranks_actions_of_a_contextual_bandit():
     """One-step problem (done = 1): r(s, a_j) = j/3 when s₀ > 0, else 1 − j/3; Q must rank the actions by reward."""
     g = torch.Generator().manual_seed(0)
@@ -113,6 +114,7 @@ def test_iql_ranks_actions_of_a_contextual_bandit():
     assert spearman(q.flatten(), r_test.flatten()) > 0.8
 
 
+@pytest.mark.slow
 def test_iql_value_converges_to_the_expectile_on_a_chain():
     """Chain s₀ → s₁ → s₂ → s₃ (terminal), both actions in the data at every state, r = 1 for a₁ and 0 for a₀.
     V(s) is the τ-expectile of {Q(s, a₀), Q(s, a₁)} = τ + γ V(s'), so V(s_k) = τ (1 − γ^{4−k}) / (1 − γ)."""

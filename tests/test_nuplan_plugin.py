@@ -252,6 +252,7 @@ def _compose(overrides):
         return compose(config_name="default_simulation", overrides=hydra_overrides(overrides))
 
 
+@pytest.mark.slow
 @needs_devkit
 @pytest.mark.nuplan
 def test_hydra_instantiates_both_planners(roots, small_teacher, monkeypatch):

@@ -221,6 +221,7 @@ def test_missing_shard_and_folder_errors(tmp_path, built):
         load_buffer(out)
 
 
+@pytest.mark.slow
 def test_two_workers_and_the_cli_give_the_same_log_buffer(tmp_path, teacher_path):
     from rapid_planner.cli import main
 

@@ -179,6 +179,7 @@ def test_routes_turn_somewhere(tiny):
 
 
 # ---------------------------------------------------------------------------------------------------- determinism
+@pytest.mark.slow
 def test_same_seed_same_bytes_other_seed_differs(tiny, tmp_path):
     again = tmp_path / "again"
     generate(GenerateConfig.preset("tiny", seed=SEED), again, progress=False)
@@ -291,6 +292,7 @@ def test_default_size_has_every_required_type_in_every_split(tmp_path):
 
 
 # --------------------------------------------------------------------------------------------------- safe writes
+@pytest.mark.slow
 def test_refuses_to_overwrite_and_writes_atomically(tiny, tmp_path, monkeypatch):
     with pytest.raises(FileExistsError):
         generate(GenerateConfig.preset("tiny", seed=SEED), tiny, progress=False)
@@ -369,6 +371,7 @@ def test_devkit_loads_the_dataset_and_answers_map_queries(tiny, monkeypatch):
 
 
 # ------------------------------------------------------------------------------------------ round trip via the reader
+@pytest.mark.slow
 def test_reader_reads_back_what_the_generator_wrote(tmp_path):
     """What one simulation recorded (in memory) equals what the devkit-free reader reads from the written log and
     map: ego states, boxes, traffic lights, route, goal and lane objects."""

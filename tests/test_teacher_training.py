@@ -124,6 +124,7 @@ def test_lr_schedule():
     assert lr_factor(70, 10, 100, "constant") == 1.0
 
 
+@pytest.mark.slow
 def test_loss_decreases_on_a_tiny_overfit_set(cache_dir):
     cache = FeatureCache(cache_dir)
     batch = cache.batch(range(4))
@@ -170,6 +171,7 @@ def _weights(path):
     return state["model"], state["ema"], state["optimizer"]
 
 
+@pytest.mark.slow
 def test_resume_is_bit_identical_and_the_teacher_loads_strictly(cache_dir, tmp_path):
     from rapid_planner.cli import main
 
