@@ -26,3 +26,13 @@ def synthetic_tiny(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("synthetic_tiny") / "data"
     generate(GenerateConfig.preset("tiny"), root, progress=False)
     return root
+
+
+@pytest.fixture(scope="session")
+def official_mini():
+    """The reader's dataset of the official_features mini split (shared fixture; skipped when absent)."""
+    from rapid_planner.data.scene_builder import NuPlanDataset
+
+    data = require_path(OFFICIAL_FEATURES / "data")
+    return NuPlanDataset(data, data / "maps", "mini")
+

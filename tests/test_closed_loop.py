@@ -33,11 +33,8 @@ SHORT = SimulationConfig(agents="log", duration_s=4.0)
 
 
 @pytest.fixture(scope="module")
-def dataset():
-    from rapid_planner.data.scene_builder import NuPlanDataset
-
-    data = require_path(OFFICIAL_FEATURES / "data")
-    return NuPlanDataset(data, data / "maps", "mini")
+def dataset(official_mini):
+    return official_mini
 
 
 @pytest.fixture(scope="module")

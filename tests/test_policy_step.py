@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import OFFICIAL_FEATURES, require_path
 from rapid_planner.deploy import RAPiDPolicy
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features_batch, to_torch
 from rapid_planner.geometry.frames import ego_to_global
@@ -21,11 +20,8 @@ from student_helpers import perturbed_teacher
 
 
 @pytest.fixture(scope="module")
-def dataset():
-    from rapid_planner.data.scene_builder import NuPlanDataset
-
-    data = require_path(OFFICIAL_FEATURES / "data")
-    return NuPlanDataset(data, data / "maps", "mini")
+def dataset(official_mini):
+    return official_mini
 
 
 @pytest.fixture(scope="module")

@@ -17,9 +17,8 @@ CATEGORY_AGENT = {"vehicle": AgentType.VEHICLE, "pedestrian": AgentType.PEDESTRI
 
 
 @pytest.fixture(scope="module")
-def dataset():
-    data = require_path(OFFICIAL_FEATURES / "data")
-    return NuPlanDataset(data, data / "maps", "mini")
+def dataset(official_mini):
+    return official_mini
 
 
 @pytest.fixture(scope="module")
