@@ -160,6 +160,7 @@ def test_log_rows_follow_the_devkit_rules(tiny):
             ids = [int(x) for x in route.split(" ")]
             assert all(i in rb_ids or i in rbc_fids for i in ids)
             assert all((a, b) in edges for a, b in zip(ids[:-1], ids[1:])), route  # driving order
+            assert len(ids) >= 2, f"{db.name}: one-roadblock route {route}"  # the devkit's IDMPlanner needs >= 2
         tl = _query(db, "SELECT DISTINCT lane_connector_id, status FROM traffic_light_status")
         assert {c for c, _ in tl} <= conn_ids and {s for _, s in tl} <= {"green", "yellow", "red"}
         n_tracks = _query(db, "SELECT COUNT(*) FROM lidar_box lb LEFT JOIN track t ON t.token = lb.track_token "

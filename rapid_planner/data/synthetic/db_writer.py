@@ -17,6 +17,7 @@ from typing import List, Sequence
 import numpy as np
 
 from rapid_planner.data.synthetic.tags import ego_tags
+from rapid_planner.data.synthetic.paths import Path as RoutePath
 from rapid_planner.data.synthetic.town import Town
 from rapid_planner.data.synthetic.traffic import CATEGORIES, SimRecord
 
@@ -111,6 +112,24 @@ def _route_roadblocks(town: Town, segments: Sequence[int]) -> List[int]:
     return out
 
 
+def scene_route(town: Town, path: RoutePath, s0: float) -> List[int]:
+    """A scene's route: the roadblocks and roadblock connectors of the expert's route in driving order, from the one
+    under the ego at arc length `s0` to the route's end (which lies past the log's last pose, as a nuPlan mission
+    goes on past its log).
+
+    nuPlan routes span several roadblocks, and the devkit's IDM planner needs ≥ 2 (it looks for the ego in the first
+    two). A scene that starts on the route's last roadblock (a map exit) therefore keeps the roadblock before it.
+    """
+    first = max(int(np.searchsorted(path.s, s0 + 1e-6, side="right")) - 1, 0)
+    route = _route_roadblocks(town, path.segment[first:])
+    if len(route) < 2:
+        whole = _route_roadblocks(town, path.segment)
+        route = whole[-2:]
+    if len(route) < 2:
+        raise ValueError(f"the expert route {path.sequence} spans one roadblock ({route}); a scene route needs ≥ 2")
+    return route
+
+
 def write_log_db(path: Path, town: Town, record: SimRecord, ego_index: int, meta: LogMeta,
                  rng: np.random.Generator, record_radius: float = 70.0, light_radius: float = 80.0) -> dict:
     """Write ego `ego_index` of `record` as the log DB `path`. Returns counts for reporting."""
@@ -140,13 +159,9 @@ def write_log_db(path: Path, town: Town, record: SimRecord, ego_index: int, meta
                  f"{meta.name}/MergedPointCloud/{f:06d}.pcd", int(ts[f])) for f in range(F)]
     # Scenes: route from the ego's roadblock at the scene start to the goal (the ego's pose at the end of the log).
     route_path = record.ego_paths[ego_index]
-    s_end = float(ego["s"][-1])
     scene_rows = []
     for s in range(n_scenes):
-        s0 = float(ego["s"][edges[s]])
-        keep = (route_path.s >= s0 - 1e-6) & (route_path.s <= s_end + 1e-6)
-        segs = route_path.segment[keep] if keep.any() else route_path.segment[-1:]
-        route = _route_roadblocks(town, segs)
+        route = scene_route(town, route_path, float(ego["s"][edges[s]]))
         scene_rows.append((scene_tok[s], log_tok, f"scene-{s:04d}", ep[F - 1], " ".join(map(str, route))))
 
     # Tracked objects within the radius of the ego.
