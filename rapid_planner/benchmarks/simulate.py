@@ -53,8 +53,12 @@ def devkit_scenarios(data_root, maps_root, log_files, tokens) -> Dict[str, objec
     return {s.token: s for s in builder.get_scenarios(flt, Sequential())}
 
 
-def devkit_simulate(scenario, planner: str = "log_replay", agents: str = "log"):
-    """(SimulationHistory, wall seconds) of a devkit closed-loop run (`run_simulation`'s loop without callbacks)."""
+def devkit_simulate(scenario, planner="log_replay", agents: str = "log"):
+    """(SimulationHistory, wall seconds) of a devkit closed-loop run (`run_simulation`'s loop without callbacks).
+
+    :param planner: "log_replay", "idm" (the devkit's own planners) or a devkit `AbstractPlanner` instance (e.g. this
+        project's `rapid_planner.nuplan.planners.RAPiDPlanner`).
+    """
     from nuplan.common.actor_state.vehicle_parameters import get_pacifica_parameters
     from nuplan.planning.simulation.controller.motion_model.kinematic_bicycle import KinematicBicycleModel
     from nuplan.planning.simulation.controller.tracker.lqr import LQRTracker
@@ -80,8 +84,10 @@ def devkit_simulate(scenario, planner: str = "log_replay", agents: str = "log"):
         chosen = LogFuturePlanner(scenario, 16, 8.0)
     elif planner == "idm":
         chosen = IDMPlanner(10.0, 1.0, 1.5, 1.0, 3.0, 16, 0.5, 40.0)
+    elif not isinstance(planner, str):
+        chosen = planner
     else:
-        raise ValueError(f"devkit comparison supports log_replay and idm, not {planner!r}")
+        raise ValueError(f"devkit comparison supports log_replay, idm or a planner instance, not {planner!r}")
     start = time.perf_counter()
     SimulationRunner(simulation, chosen).run()
     return simulation.history, time.perf_counter() - start

@@ -1,4 +1,4 @@
-"""Agents of the closed loop: non-reactive log replay, and reactive IDM vehicles along lanes (vectorised over agents).
+"""Agents of the closed loop: non-reactive log replay, and reactive IDM vehicles along lanes.
 
 Both produce, per iteration, an `ObjectFrame`: every box the devkit's observation holds at that iteration
 (`DetectionsTracks`): the metrics score against it and the scene builder turns its agents into the `Scene`'s history.
@@ -14,8 +14,9 @@ Both produce, per iteration, an `ObjectFrame`: every box the devkit's observatio
   up to v·T) and the stop lines of red connectors on its route. Agents farther than `radius` from the ego are dropped
   for good. Bicycles are not simulated and not observed (as in the devkit).
 
-Difference from the devkit, by design: all agents take their lead from the footprints of the previous step (one
-vectorised update), where the devkit updates agents one after another in track order.
+Agents are updated one after another in the devkit's order (the order they were built in): an agent's lead is
+taken from the footprints of the agents before it as they are after their update this step, of the agents after it as
+they were before, exactly as the devkit's occupancy map holds them, so that closed-loop runs of the two agree.
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 import shapely
+import shapely.ops
 
 from rapid_planner.data.nuplan_map import INTERSECTIONS, LANE_CONNECTORS, LANES, STOP_LINES
 from rapid_planner.data.scene import TrafficLight
@@ -114,53 +116,92 @@ class IDMAgentsConfig:
     curvature_distance: float = 2.0  # [m] point spacing of the curvature estimate at a segment's start
 
 
+def _polyline_headings(points: np.ndarray) -> np.ndarray:
+    """Heading of every vertex towards the next, the last repeating the one before (devkit
+    `compute_linestring_heading`, the headings of a baseline's `discrete_path`)."""
+    d = np.diff(points[:, :2], axis=0)
+    angles = np.arctan2(d[:, 1], d[:, 0])
+    return np.append(angles, angles[-1])
+
+
 @dataclass
 class _AgentPath:
-    points: np.ndarray  # [P, 2]
-    progress: np.ndarray  # [P] arc length
-    heading: np.ndarray  # [P] unwrapped heading per point
+    """An agent's path as the devkit's IDM agent holds it: `create_path_from_se2` into an `InterpolatedPath`.
+
+    Like the devkit, building drops every vertex followed by a repeated one and, because it zips the states with
+    their successor differences, the last vertex; the arc lengths stay those of the full polyline.
+    """
+
+    points: np.ndarray  # [P, 2] the kept vertices
+    progress: np.ndarray  # [P] arc length of each
+    heading: np.ndarray  # [P] heading of each, as given (principal or not)
 
     @staticmethod
-    def build(points: np.ndarray) -> "_AgentPath":
+    def build(points: np.ndarray, heading: np.ndarray) -> "_AgentPath":
         pts = np.asarray(points, dtype=np.float64)[:, :2]
-        keep = np.ones(len(pts), bool)
-        keep[1:] = ~np.isclose(np.hypot(*np.diff(pts, axis=0).T), 0.0)
-        pts = pts[keep]
-        if len(pts) == 1:
-            pts = np.concatenate([pts, pts + 1e-3])
-        seg = np.diff(pts, axis=0)
-        heading = np.arctan2(seg[:, 1], seg[:, 0])
-        return _AgentPath(pts, np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))]),
-                          np.unwrap(np.concatenate([heading, heading[-1:]])))
+        heading = np.asarray(heading, dtype=np.float64)
+        progress = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        keep = np.nonzero(~np.isclose(np.diff(progress), 0.0))[0]
+        if len(keep) < 2:  # the devkit refuses a path of < 2 states; keep the polyline's two ends instead
+            keep = np.array([0, len(pts) - 1])
+        return _AgentPath(pts[keep], progress[keep], heading[keep])
+
+    @property
+    def start(self) -> float:
+        return float(self.progress[0])
 
     @property
     def length(self) -> float:
+        """End progress (the devkit's `get_end_progress`)."""
         return float(self.progress[-1])
 
-    def state(self, s: float) -> np.ndarray:
-        s = min(max(s, 0.0), self.length)
-        return np.array([np.interp(s, self.progress, self.points[:, 0]), np.interp(s, self.progress, self.points[:, 1]),
-                         float(wrap_angle(np.interp(s, self.progress, self.heading)))])
+    def clamp(self, s: float) -> float:
+        return max(self.start, min(s, self.length))
 
-    def sub_points(self, start: float, end: float) -> np.ndarray:
-        start, end = min(max(start, 0.0), self.length), min(max(end, 0.0), self.length)
-        inside = (self.progress > start) & (self.progress < end)
-        pts = np.concatenate([self.state(start)[None, :2], self.points[inside], self.state(end)[None, :2]])
-        if end - start < 1e-6:
-            pts = np.concatenate([pts[:1], pts[:1] + 1e-6])
-        return pts
+    def state(self, s: float) -> np.ndarray:
+        """x, y, heading at progress `s` (clamped): linear in x, y and in the unwrapped heading."""
+        s = self.clamp(s)
+        return np.array([np.interp(s, self.progress, self.points[:, 0]), np.interp(s, self.progress, self.points[:, 1]),
+                         float(wrap_angle(np.interp(s, self.progress, np.unwrap(self.heading))))])
+
+    def to_go(self, s: float) -> tuple:
+        """(points [Q, 2], headings [Q]) from progress `s` on (devkit `trim_path_up_to_progress`: the state at `s`,
+        then the vertices beyond it; at the path's end its last two vertices)."""
+        s = self.clamp(s)
+        beyond = self.progress > s
+        if not beyond.any():
+            return self.points[-2:], self.heading[-2:]
+        first = self.state(s)
+        return (np.concatenate([first[None, :2], self.points[beyond]]),
+                np.concatenate([[first[2]], self.heading[beyond]]))
+
+    def between(self, start: float, end: float) -> np.ndarray:
+        """Points [Q, 2] from progress `start` to `end`, both clamped (devkit `trim_path`)."""
+        start, end = self.clamp(start), self.clamp(end)
+        after, before = np.nonzero(self.progress > start)[0], np.nonzero(self.progress < end)[0]
+        if len(after) == 0:
+            return self.points[-2:]
+        if len(before) == 0:
+            return self.points[:2]
+        return np.concatenate([self.state(start)[None, :2], self.points[after[0]:before[-1] + 1],
+                               self.state(end)[None, :2]])
 
 
 def _curvature_at_start(line: np.ndarray, d: float) -> float:
-    """Three-point (circumscribed circle) curvature at a polyline's start (devkit `estimate_curvature_along_path`)."""
-    path = _AgentPath.build(line)
-    length = path.length
+    """Curvature at a baseline's start from three points d apart (devkit `estimate_curvature_along_path` and
+    `compute_curvature`: Heron's formula, 0 for nearly aligned points)."""
+    ls = shapely.LineString(line)
+    length = ls.length
     s = (0.0, length / 2, length) if length < 2 * d else (0.0, d, 2 * d)
-    p = np.stack([path.state(v)[:2] for v in s])
-    a, b, c = np.hypot(*(p[1] - p[0])), np.hypot(*(p[2] - p[1])), np.hypot(*(p[2] - p[0]))
-    area2 = abs((p[1, 0] - p[0, 0]) * (p[2, 1] - p[0, 1]) - (p[1, 1] - p[0, 1]) * (p[2, 0] - p[0, 0]))
-    denom = a * b * c
-    return 0.0 if denom < 1e-12 else 2.0 * area2 / denom
+    p1, p2, p3 = (ls.interpolate(v) for v in s)
+    a, b, c = p1.distance(p2), p2.distance(p3), p3.distance(p1)
+    surface_2 = (a + (b + c)) * (c - (a - b)) * (c + (a - b)) * (a + (b - c))
+    if surface_2 < 1e-6:
+        return 0.0
+    den = a * b * c
+    curvature = 4 * (np.sqrt(surface_2) / 4) / den if not np.isclose(den, 0.0) else 0.0
+    side = np.sign((p2.x - p1.x) * (p3.y - p1.y) - (p2.y - p1.y) * (p3.x - p1.x))
+    return float(side * curvature)
 
 
 def _nearest_pose_on(line: np.ndarray, point: np.ndarray, heading_delta: float = 0.5):
@@ -229,6 +270,7 @@ class IDMAgents:
         _, ego_poly = self._ego_box(ego_state)
         occupied = list(box_polygons(open_loop.pose, open_loop.size[:, 1], open_loop.size[:, 0])) + [ego_poly]
         ids, types, widths, lengths, routes, paths, progress, velocity, v0 = [], [], [], [], [], [], [], [], []
+        snapped_boxes = []
         ego_speed = float(np.hypot(ego_state[S.VELOCITY_X], ego_state[S.VELOCITY_Y]))
         for k in np.nonzero(frame0.types == VEHICLE)[0]:
             token = frame0.track_ids[k]
@@ -251,7 +293,8 @@ class IDMAgents:
             widths.append(float(width))
             lengths.append(float(length))
             routes.append([segment])
-            paths.append(_AgentPath.build(lane.centerline))
+            paths.append(_AgentPath.build(lane.centerline, _polyline_headings(lane.centerline)))
+            snapped_boxes.append(box)
             progress.append(float(s0))
             velocity.append(speed)
             v0.append(lane.speed_limit_mps or cfg.target_velocity)
@@ -263,13 +306,13 @@ class IDMAgents:
         self.progress, self.velocity = np.array(progress, dtype=np.float64), np.array(velocity, dtype=np.float64)
         self.target_velocity = np.array(v0, dtype=np.float64)
         self.alive = np.ones(len(ids), bool)
-        # occupancy geometry of each agent: its snapped box until it has moved once, then its projected footprint
-        self.footprint = np.array([box_polygons(self._pose(i)[None], self.length[i], self.width[i])[0]
-                                   for i in range(len(ids))], dtype=object)
+        # occupancy geometry of each agent: its box snapped onto the baseline until it has moved once, then its
+        # projected footprint
+        self.footprint = np.array(snapped_boxes, dtype=object)
 
     # -------------------------------------------------------------------------------------- state
     def _bounded(self, i: int) -> float:
-        return min(max(self.progress[i], 0.0), self.paths[i].length)
+        return self.paths[i].clamp(self.progress[i])
 
     def _pose(self, i: int) -> np.ndarray:
         return self.paths[i].state(self._bounded(i))
@@ -311,24 +354,31 @@ class IDMAgents:
                 curvature = [abs(_curvature_at_start(vm.lane(e).centerline, cfg.curvature_distance)) for e in allowed]
                 new = allowed[int(np.argmin(curvature))]
                 self.routes[i] = (self.routes[i] + [new])[-cfg.max_route_len:]
-                to_go_points = self.paths[i].sub_points(self._bounded(i), self.paths[i].length)
-                self.paths[i] = _AgentPath.build(np.concatenate([to_go_points, vm.lane(new).centerline]))
+                points, heading = self.paths[i].to_go(self.progress[i])
+                line = vm.lane(new).centerline
+                self.paths[i] = _AgentPath.build(np.concatenate([points, line[:, :2]]),
+                                                 np.concatenate([heading, _polyline_headings(line)]))
                 self.progress[i] = 0.0
 
     def _stop_lines(self, lights: Dict[str, TrafficLight]) -> Dict[str, object]:
-        """Stop-line polygons (id → shapely) of red connectors, crossing their baselines."""
+        """Stop lines ((id, polygon) lists) of the red connectors: those crossing the connector's baseline, else the one
+        nearest to its start (devkit `NuPlanLaneConnector.stop_lines`)."""
         vm = self.map
         out = {}
         layer = vm.layers[STOP_LINES]
         for connector, status in lights.items():
             if status != TrafficLight.RED or connector not in vm.connector_entry:
                 continue
-            baseline = shapely.LineString(vm.lane(connector).centerline)
-            for sid in vm.connector_stop_lines(connector):
-                if sid in layer.index:
-                    polygon = layer.geometries[layer.index[sid]]
-                    if polygon.intersects(baseline):
-                        out.setdefault(connector, []).append((f"stop_line_{sid}", polygon))
+            centerline = vm.lane(connector).centerline
+            baseline = shapely.LineString(centerline)
+            candidates = [(f"stop_line_{sid}", layer.geometries[layer.index[sid]])
+                          for sid in vm.connector_stop_lines(connector) if sid in layer.index]
+            crossing = [c for c in candidates if c[1].intersects(baseline)]
+            if not crossing and candidates:  # none crosses the baseline: the one nearest to its start (as the devkit)
+                start = shapely.Point(float(centerline[0, 0]), float(centerline[0, 1]))
+                crossing = [candidates[int(np.argmin([start.distance(g) for _, g in candidates]))]]
+            if crossing:
+                out[connector] = crossing
         return out
 
     # -------------------------------------------------------------------------------------- propagation
@@ -357,69 +407,67 @@ class IDMAgents:
             return
         frame = log_frame(self.builder, self.builder.rows[nxt])
         open_loop = frame.select(np.isin(frame.types, cfg.open_loop_types))
-        # occupancy: ego, open-loop objects, the agents' current footprints (kind 0 ego, 1 agent, 2 other)
-        geoms = [ego_poly] + list(box_polygons(open_loop.pose, open_loop.size[:, 1], open_loop.size[:, 0])) \
-            + list(self.footprint[alive])
-        kind = np.array([0] + [2] * len(open_loop) + [1] * len(alive))
-        owner = np.array([-1] * (1 + len(open_loop)) + alive.tolist())
+        # The devkit's occupancy map, in its insertion order: the agents (build order), the ego, the open-loop
+        # objects; each agent adds the stop lines of the red connectors on its route while it is updated.
+        others = [ego_poly] + list(box_polygons(open_loop.pose, open_loop.size[:, 1], open_loop.size[:, 0]))
+        other_is_ego = np.zeros(len(others), bool)
+        other_is_ego[0] = True
         stop_lines = self._stop_lines(lights)
-        agent_stops: List[List] = []
-        extra_geoms, extra_owner = [], []
-        for i in alive:
-            lines = [g for c in set(self.routes[i]) & set(stop_lines) for g in stop_lines[c]]
-            for _, polygon in lines:
-                extra_geoms.append(polygon)
-                extra_owner.append(i)
-            agent_stops.append(lines)
-        geoms = np.array(geoms + extra_geoms, dtype=object)
-        kind = np.concatenate([kind, np.full(len(extra_geoms), 3)])
-        owner = np.concatenate([owner, np.array(extra_owner, dtype=np.int64)]).astype(np.int64)
-        # path corridors of all agents (path to go, buffered by half the width, flat caps)
         corridors = shapely.buffer(
-            _lines([self.paths[i].sub_points(self._bounded(i), self.paths[i].length) for i in alive]),
+            _lines([self.paths[i].to_go(self.progress[i])[0] for i in alive]),
             self.width[alive] / 2, cap_style="flat")
-        tree = shapely.STRtree(geoms)
-        a_idx, g_idx = tree.query(corridors, predicate="intersects")
-        agent_of = alive[a_idx]
-        own = (kind[g_idx] == 1) & (owner[g_idx] == agent_of)
-        foreign_stop = (kind[g_idx] == 3) & (owner[g_idx] != agent_of)  # stop lines are per agent
-        keep = ~own & ~foreign_stop
-        a_idx, g_idx = a_idx[keep], g_idx[keep]
-        gap = np.array([p.length for p in self.paths])[alive] - self.progress[alive]
-        v_lead = np.zeros(len(alive))
-        l_rear = self.length[alive] / 2
-        if len(a_idx):
-            dist = shapely.distance(self.footprint[alive[a_idx]], geoms[g_idx])
-            order = np.lexsort((dist, a_idx))
-            first = np.ones(len(order), bool)
-            first[1:] = a_idx[order][1:] != a_idx[order][:-1]
-            lead_a, lead_g, lead_d = a_idx[order][first], g_idx[order][first], dist[order][first]
-            heading = np.array([self._pose(i)[2] for i in alive])
-            lead_v = np.zeros(len(lead_a))
-            is_ego = kind[lead_g] == 0
-            ego_speed = float(np.hypot(ego_state[S.VELOCITY_X], ego_state[S.VELOCITY_Y]))
-            lead_v[is_ego] = ego_speed * np.cos(wrap_angle(ego_state[S.HEADING] - heading[lead_a[is_ego]]))
-            is_agent = kind[lead_g] == 1
-            other = owner[lead_g[is_agent]]
-            other_heading = np.array([self._pose(j)[2] for j in other])
-            lead_v[is_agent] = self.velocity[other] * np.cos(wrap_angle(other_heading - heading[lead_a[is_agent]]))
-            gap[lead_a], v_lead[lead_a], l_rear[lead_a] = lead_d, lead_v, 0.0
         # target velocity: the speed limit of the route's last segment when it has one
-        for k, i in enumerate(alive):
+        for i in alive:
             limit = self.map.lane(self.routes[i][-1]).speed_limit_mps
             if limit is not None and limit > 0.0:
                 self.target_velocity[i] = limit
-        ds, v_new = idm_euler_step(self.velocity[alive], gap, v_lead, l_rear, dt, self.target_velocity[alive],
-                                   cfg.min_gap_to_lead_agent, cfg.headway_time, cfg.accel_max, cfg.decel_max)
-        self.progress[alive] += ds
-        self.velocity[alive] = v_new
-        self.footprint[alive] = self._projected_footprints(alive)
+        ego_speed = float(np.hypot(ego_state[S.VELOCITY_X], ego_state[S.VELOCITY_Y]))
+        for k, i in enumerate(alive):
+            seen = []  # stop lines of this agent, once each (the devkit keys them by id)
+            for c in self.routes[i]:
+                for sid, polygon in stop_lines.get(c, []):
+                    if sid not in (x for x, _ in seen):
+                        seen.append((sid, polygon))
+            geoms = list(self.footprint[alive]) + others + [g for _, g in seen]
+            lead = self._nearest_lead(k, geoms, corridors[k])
+            heading = self._pose(i)[2]
+            if lead is None:  # free road: the end of the path
+                gap, v_lead, l_rear = self.paths[i].length - self.progress[i], 0.0, self.length[i] / 2
+            else:
+                index, gap = lead
+                l_rear = 0.0
+                if index < len(alive):  # another agent (already updated this step when it comes earlier)
+                    j = alive[index]
+                    v_lead = self.velocity[j] * math.cos(wrap_angle(self._pose(j)[2] - heading))
+                elif index < len(alive) + len(others) and other_is_ego[index - len(alive)]:
+                    v_lead = ego_speed * math.cos(wrap_angle(ego_state[S.HEADING] - heading))
+                else:  # open-loop object or stop line
+                    v_lead = 0.0
+            ds, v_new = idm_euler_step(self.velocity[i], gap, v_lead, l_rear, dt, self.target_velocity[i],
+                                       cfg.min_gap_to_lead_agent, cfg.headway_time, cfg.accel_max, cfg.decel_max)
+            self.progress[i] += float(ds)
+            self.velocity[i] = float(v_new)
+            self.footprint[i] = self._projected_footprints(np.array([i]))[0]
+
+    @staticmethod
+    def _nearest_lead(k: int, geoms: List, corridor) -> Optional[tuple]:
+        """(index into `geoms`, distance) of the lead of the agent whose footprint is `geoms[k]`: the geometry nearest
+        to its footprint among those its path corridor intersects (devkit `STRTreeOccupancyMap.intersects` then
+        `get_nearest_entry_to`, with the same trees, so ties resolve the same way); None on a free road."""
+        tree = shapely.STRtree(geoms)
+        hits = [int(h) for h in tree.query(corridor) if geoms[int(h)].intersects(corridor)]
+        hits = [h for h in hits if h != k]
+        if not hits:
+            return None
+        nearest = hits[int(shapely.STRtree([geoms[h] for h in hits]).nearest(geoms[k]))]
+        p1, p2 = shapely.ops.nearest_points(geoms[k], geoms[nearest])
+        return nearest, float(p1.distance(p2))
 
     def _projected_footprints(self, agents: np.ndarray) -> np.ndarray:
         """Box ∪ (path from progress − L/2 to progress + L/2 + v·T, buffered by half the width, flat caps)."""
         headway = self.config.headway_time
-        lines = [self.paths[i].sub_points(self.progress[i] - self.length[i] / 2,
-                                          self.progress[i] + self.length[i] / 2 + self.velocity[i] * headway)
+        lines = [self.paths[i].between(self.progress[i] - self.length[i] / 2,
+                                       self.progress[i] + self.length[i] / 2 + self.velocity[i] * headway)
                  for i in agents]
         corridor = shapely.buffer(_lines(lines), self.width[agents] / 2, cap_style="flat")
         poses = np.stack([self._pose(i) for i in agents])
