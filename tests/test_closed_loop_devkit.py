@@ -1,15 +1,18 @@
 """With nuplan-devkit installed: the harness and the devkit's own closed loop agree, scenario by scenario.
 
-The devkit side is `Simulation` + `SimulationRunner` (what `run_simulation` runs per scenario) with LogFuturePlanner
-or IDMPlanner, TracksObservation or IDMAgents, the default two-stage controller, scored by the devkit's metric
-classes with the `simulation_closed_loop_*_agents` settings. Whole scenarios (15 s) on two data sources:
-`official` (two tagged scenarios of the official_features logs, real nuPlan data) and `synthetic` (8 benchmark-type
-scenarios, 15 s apart, of a tiny generated synthetic dataset). The bar on each: identical multiplier metrics on
->= 95 % of the scenarios and mean |ΔCLS| <= 0.03; where the multipliers agree, the ego paths are within 0.2 m
-(0.5 m with reactive agents) and the weighted metrics within 0.02. About a minute for `official`, several for
+The devkit side is `Simulation` + `SimulationRunner` (what `run_simulation` runs per scenario) with LogFuturePlanner,
+IDMPlanner or this project's devkit planners (`DiffusionPlannerPlanner`, `RAPiDPlanner` on the shipped bundle),
+TracksObservation or IDMAgents, the default two-stage controller, scored by the devkit's metric classes with the
+`simulation_closed_loop_*_agents` settings. Whole scenarios (15 s) on two data sources: `official` (two tagged
+scenarios of the official_features logs, real nuPlan data) and `synthetic` (the 7 benchmark-type scenarios, 15 s
+apart, of the tiny generated synthetic test split); the learned planners run reactive, on `synthetic`. The bar on
+each: identical multiplier metrics on >= 95 % of the scenarios and mean |ΔCLS| <= 0.03; where the multipliers agree,
+the ego paths are within 0.2 m and the weighted metrics within 0.02. About a minute for `official`, several for
 `synthetic` (marked slow).
 """
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -27,10 +30,9 @@ from rapid_planner.sim.metrics import scenario_metrics  # noqa: E402
 from rapid_planner.sim.planners import build_planner  # noqa: E402
 from rapid_planner.sim.runner import SimulationConfig, run_scenario  # noqa: E402
 
-SYNTHETIC_SCENARIOS = 8  # scenarios of the synthetic comparison
-# The synthetic town's train split: every benchmark-type scenario of its tiny preset has a route of >= 2 roadblocks,
-# which the devkit's IDMPlanner asserts (about a third of the tiny val / test scenarios have a one-roadblock route).
-SYNTHETIC_SPLIT = "train"
+SYNTHETIC_SCENARIOS = 7  # scenarios of the synthetic comparison (the benchmark-type scenarios of the tiny test split)
+SYNTHETIC_SPLIT = "test"
+BUNDLE = Path(__file__).resolve().parents[1] / "checkpoints" / "synthetic-small"  # the shipped RAPiD bundle
 
 
 @pytest.fixture(scope="module")
@@ -51,11 +53,28 @@ def synthetic(synthetic_tiny):
     return dataset, devkit_scenarios(synthetic_tiny, synthetic_tiny / "maps", dataset.log_files, tokens), tokens
 
 
+def _planners(name):
+    """(devkit side, harness planner) of a planner name: the devkit's own log-future / IDM planners, or this
+    project's devkit plugin (`rapid_planner.nuplan.planners`) and harness planner on the shipped bundle, seed 0."""
+    if name in ("log_replay", "idm"):
+        return name, build_planner(name)
+    from rapid_planner.nuplan.planners import DiffusionPlannerPlanner, RAPiDPlanner
+
+    teacher = str(BUNDLE / "teacher.pt")
+    if name == "teacher":
+        return (DiffusionPlannerPlanner(checkpoint_path=teacher, device="cpu", seed=0),
+                build_planner("teacher", checkpoint=teacher, device="cpu", options={"seed": 0}))
+    files = {role: str(BUNDLE / f"{role}.pt") for role in ("teacher", "student", "critic")}
+    return (RAPiDPlanner(checkpoint=str(BUNDLE), device="cpu", seed=0),
+            build_planner("rapid", checkpoints=files, device="cpu", options={"seed": 0}))
+
+
 def _compare(dataset, scenario, token, planner, agents):
     """(harness metrics, devkit metrics, max ego position gap [m], harness steps, devkit steps) of one scenario."""
-    history, _ = devkit_simulate(scenario, planner, agents)
+    theirs_planner, ours_planner = _planners(planner)
+    history, _ = devkit_simulate(scenario, theirs_planner, agents)
     theirs = devkit_metrics(history, scenario)
-    result = run_scenario(dataset, token, build_planner(planner), SimulationConfig(agents=agents, duration_s=None))
+    result = run_scenario(dataset, token, ours_planner, SimulationConfig(agents=agents, duration_s=None))
     ours = scenario_metrics(result, dataset.map(result.map_name)).as_dict()
     ego = np.array([[s.ego_state.rear_axle.x, s.ego_state.rear_axle.y] for s in history.data])
     n = min(len(ego), len(result.ego_states))
@@ -64,16 +83,18 @@ def _compare(dataset, scenario, token, planner, agents):
 
 
 CASES = [("log_replay", "log"), ("idm", "log"), ("idm", "idm")]  # (planner, agents)
-# [m] largest ego position gap over a scenario where the multipliers agree. With reactive agents the two IDM
-# implementations feed back into each other: behind a braking reactive lead the ego's speed differs by ~0.03 m/s and
-# the gap grows smoothly to 0.24 m over 15 s on one synthetic scenario (0.013 m on the official ones).
-EGO_GAP_M = {"log": 0.2, "idm": 0.5}
+LEARNED_CASES = [("teacher", "idm"), ("rapid", "idm")]  # learned planners with reactive agents (synthetic only)
+# [m] largest ego position gap over a scenario where the multipliers agree.
+EGO_GAP_M = {"log": 0.2, "idm": 0.2}
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("source", ["official", "synthetic"])
-@pytest.mark.parametrize("planner,agents", CASES)
+@pytest.mark.parametrize("source,planner,agents",
+                         [(src, p, a) for src in ("official", "synthetic") for p, a in CASES]
+                         + [("synthetic", p, a) for p, a in LEARNED_CASES])
 def test_harness_agrees_with_the_devkit(request, source, planner, agents):
+    if planner in ("teacher", "rapid") and not (BUNDLE / "student.pt").exists():
+        pytest.skip(f"the shipped bundle {BUNDLE} is missing")
     dataset, devkit, tokens = request.getfixturevalue(source)
     same_multipliers, cls_gaps, report = [], [], []
     for token in tokens:
