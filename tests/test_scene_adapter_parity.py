@@ -205,3 +205,31 @@ def test_adapter_features_equal_reader_features(dataset, devkit_scenarios):
                 assert np.abs(ours["lanes"]).sum() > 0
                 compared += 1
     assert compared == len(devkit_scenarios) * len(ITERATIONS) * len(configs)
+
+
+def test_adapter_map_queries_raise_no_runtime_warning(devkit_scenarios):
+    """The devkit's own `baseline_path` lookup warns ("invalid value encountered in cast": a float id column with NaN
+    cast to int); the adapter reads baselines once per map instead, so building Scenes raises no RuntimeWarning.
+    A fresh map API (the devkit caches maps and their objects) makes every lane new to both checks."""
+    import warnings
+
+    from nuplan.common.maps.maps_datatypes import SemanticMapLayer
+    from nuplan.common.maps.nuplan_map.map_factory import get_maps_api
+
+    scenario = next(iter(devkit_scenarios.values()))
+    get_maps_api.cache_clear()
+    try:
+        fresh = scenario.map_api
+        connector = fresh.get_proximal_map_objects(scenario.initial_ego_state.center.point, 60.0,
+                                                   [SemanticMapLayer.LANE_CONNECTOR])[SemanticMapLayer.LANE_CONNECTOR]
+        with warnings.catch_warnings(record=True) as caught:  # the devkit's lookup warns: the check can fail
+            warnings.simplefilter("always", RuntimeWarning)
+            connector[0].baseline_path
+        assert any(issubclass(w.category, RuntimeWarning) for w in caught)
+        get_maps_api.cache_clear()
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RuntimeWarning)
+            scenes = _adapter_scenes(scenario, (0, 20))
+        assert all(len(scene.map.lanes) > 0 for scene in scenes.values())
+    finally:
+        get_maps_api.cache_clear()

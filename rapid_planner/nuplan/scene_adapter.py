@@ -11,10 +11,15 @@ Mapping (devkit v1.2.2 objects → `rapid_planner.data.scene`):
 - route: `PlannerInitialization.route_roadblock_ids`, corrected with the current ego pose by the same
   `rapid_planner.data.route.correct_route`, run on the devkit map API through `DevkitMapGraph`; goal: `mission_goal`;
 - map: `get_proximal_map_objects` (a square of half size `map_half_size_m`) for lanes and lane connectors, car parks,
-  crosswalks, intersections and stop lines; roadblock polygons of the selected lanes and of the route.
+  crosswalks, intersections and stop lines; roadblock polygons of the selected lanes and of the route. Centerlines
+  come from `MapBaselines`, read once per map: the devkit's `Lane.baseline_path` / `LaneConnector.baseline_path` look
+  their row up by casting a float id column holding NaN to int, which warns (`RuntimeWarning: invalid value
+  encountered in cast`) for every lane.
 """
 from __future__ import annotations
 
+import threading
+import weakref
 from dataclasses import dataclass, replace
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
@@ -58,6 +63,48 @@ def _coords(geometry) -> np.ndarray:
     return array
 
 
+class MapBaselines:
+    """The baseline (centerline) coordinates of every lane and lane connector of one devkit map, read once.
+
+    `NuPlanMap` keeps its `baseline_paths` layer as a GeoDataFrame with float `lane_fid` / `lane_connector_fid`
+    columns (NaN where a row belongs to the other kind); the devkit's per-object lookup casts them to int, which
+    warns on the NaNs. Here the non-NaN ids are converted once. A map API without that layer (another `AbstractMap`
+    implementation) falls back to the object's own `baseline_path`.
+    """
+
+    _cache: "weakref.WeakKeyDictionary[Any, MapBaselines]" = weakref.WeakKeyDictionary()
+    _lock = threading.Lock()
+
+    def __init__(self, map_api: Any) -> None:
+        self._paths: Optional[Dict[Tuple[bool, str], np.ndarray]] = None
+        get_layer = getattr(map_api, "_get_vector_map_layer", None)
+        if get_layer is None:
+            return
+        from nuplan.common.maps.maps_datatypes import SemanticMapLayer
+
+        frame = get_layer(SemanticMapLayer.BASELINE_PATHS)
+        paths: Dict[Tuple[bool, str], np.ndarray] = {}
+        for is_connector, column in ((False, "lane_fid"), (True, "lane_connector_fid")):
+            ids = frame[column].to_numpy(dtype=np.float64)
+            for row in np.flatnonzero(np.isfinite(ids)):
+                paths[(is_connector, str(int(ids[row])))] = _coords(frame.geometry.iloc[row])
+        self._paths = paths
+
+    @classmethod
+    def of(cls, map_api: Any) -> "MapBaselines":
+        """The (shared) baselines of `map_api`, built on first use."""
+        with cls._lock:
+            baselines = cls._cache.get(map_api)
+            if baselines is None:
+                baselines = cls._cache[map_api] = cls(map_api)
+            return baselines
+
+    def get(self, obj: Any, is_connector: bool) -> np.ndarray:
+        """The [N, 2] baseline of the lane (connector) `obj`."""
+        path = None if self._paths is None else self._paths.get((is_connector, str(obj.id)))
+        return _coords(obj.baseline_path.linestring) if path is None else path
+
+
 class DevkitMapGraph:
     """The roadblock-graph queries `route.correct_route` needs, answered by a devkit `AbstractMap`."""
 
@@ -68,6 +115,7 @@ class DevkitMapGraph:
         self.path = f"<devkit map {getattr(map_api, 'map_name', '?')}>"
         self._layer = SemanticMapLayer
         self._blocks: Dict[str, Any] = {}
+        self.baselines = MapBaselines.of(map_api)
 
     def _block(self, block_id: str):
         if block_id not in self._blocks:
@@ -109,7 +157,7 @@ class DevkitMapGraph:
 
     def baseline(self, lane_id: str, is_connector: bool) -> np.ndarray:
         layer = self._layer.LANE_CONNECTOR if is_connector else self._layer.LANE
-        return _coords(self.map_api.get_map_object(lane_id, layer).baseline_path.linestring)
+        return self.baselines.get(self.map_api.get_map_object(lane_id, layer), is_connector)
 
 
 class SceneAdapter:
@@ -140,7 +188,7 @@ class SceneAdapter:
                 right = None if right_edge is None else right_edge.id
             lane = MapLane(
                 id=obj.id, is_connector=is_connector, roadblock_id=str(obj.get_roadblock_id()),
-                centerline=_xy(obj.baseline_path.discrete_path), left_boundary=_xy(obj.left_boundary.discrete_path),
+                centerline=self.graph.baselines.get(obj, is_connector), left_boundary=_xy(obj.left_boundary.discrete_path),
                 right_boundary=_xy(obj.right_boundary.discrete_path), speed_limit_mps=obj.speed_limit_mps,
                 polygon=_coords(obj.polygon), successors=[e.id for e in obj.outgoing_edges],
                 predecessors=[e.id for e in obj.incoming_edges], left_neighbor=left, right_neighbor=right)
