@@ -136,18 +136,50 @@ def test_missing_devkit_says_what_to_install():
 
 def test_a_gpu_fraction_without_a_gpu_is_refused():
     """Ray would wait forever for a GPU node; the bridge refuses before starting anything (devkit or not)."""
-    from rapid_planner.nuplan.run_simulation import unavailable_gpu_request
+    from rapid_planner.nuplan.run_simulation import composed_gpu_refusal, unavailable_gpu_request
 
     asked = ["planner=rapid", "worker=ray_distributed", "number_of_gpus_allocated_per_simulation=0.25"]
     assert "no CUDA device is visible" in unavailable_gpu_request(asked, cuda_available=False)
     assert unavailable_gpu_request(asked, cuda_available=True) is None
     assert unavailable_gpu_request(["number_of_gpus_allocated_per_simulation=0"], cuda_available=False) is None
     assert unavailable_gpu_request(["planner=rapid"], cuda_available=False) is None
-    assert "takes a number" in unavailable_gpu_request(["number_of_gpus_allocated_per_simulation=x"])
+    for spelling in ("+", "++"):  # append / force-add overrides are the same request
+        assert "no CUDA device" in unavailable_gpu_request([f"{spelling}{asked[-1]}"], cuda_available=False)
+    # a sweep or a non-number is left to the composed configuration's check, which sees every source (yaml too)
+    assert unavailable_gpu_request(["number_of_gpus_allocated_per_simulation=0,0.25"], cuda_available=False) is None
+    cfg = {"number_of_gpus_allocated_per_simulation": 0.5}
+    message = composed_gpu_refusal(cfg, cuda_available=False)
+    assert "0.5 GPU per simulation" in message and "no CUDA device is visible" in message
+    assert "number_of_gpus_allocated_per_simulation=0 to run on the CPU" in message
+    assert composed_gpu_refusal(cfg, cuda_available=True) is None
+    assert composed_gpu_refusal({"number_of_gpus_allocated_per_simulation": None}, cuda_available=False) is None
+    assert "takes a number" in composed_gpu_refusal({"number_of_gpus_allocated_per_simulation": "x"}, False)
     out = _run_python("import torch; torch.cuda.is_available = lambda: False\n"
                       "from rapid_planner.nuplan.run_simulation import main\n"
                       "raise SystemExit(main(['run_simulation', 'number_of_gpus_allocated_per_simulation=0.25']))")
     assert out.returncode == 2 and "no CUDA device is visible" in out.stderr and "Traceback" not in out.stderr
+
+
+@needs_devkit
+@pytest.mark.nuplan
+def test_a_gpu_fraction_from_a_config_file_is_refused(tmp_path):
+    """The composed configuration is checked too: a fraction set in a yaml (here an experiment on a user search path
+    entry) is refused with exit code 2 before the devkit builds anything."""
+    from rapid_planner.nuplan.run_simulation import SEARCH_PATH
+
+    (tmp_path / "resources").mkdir()
+    (tmp_path / "resources" / "gpu_quarter.yaml").write_text(
+        "# @package _global_\nnumber_of_gpus_allocated_per_simulation: 0.25\n")
+    search = f"hydra.searchpath=[file://{tmp_path},{','.join(SEARCH_PATH)}]"
+    overrides = ["+simulation=closed_loop_nonreactive_agents", "+resources=gpu_quarter",
+                 "planner=idm_planner", "worker=ray_distributed", search]
+    env = dict(os.environ, NUPLAN_DATA_ROOT=str(tmp_path / "data"), NUPLAN_EXP_ROOT=str(tmp_path / "exp"))
+    out = _run_python("import torch; torch.cuda.is_available = lambda: False\n"
+                      "from rapid_planner.nuplan.run_simulation import main\n"
+                      f"raise SystemExit(main(['run_simulation', *{overrides!r}]))", env=env, timeout=300)
+    assert out.returncode == 2, out.stdout[-2000:] + out.stderr[-2000:]
+    assert "number_of_gpus_allocated_per_simulation=0.25 asks for 0.25 GPU per simulation" in out.stderr
+    assert "Traceback" not in out.stderr
 
 
 def test_search_path_and_env_defaults():

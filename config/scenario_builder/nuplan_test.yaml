@@ -1,4 +1,4 @@
-# nuPlan's test split (Test14-hard / Test14-random are drawn from it).
+# nuPlan's test split ($NUPLAN_DATA_ROOT/nuplan-v1.1/splits/test; Test14-hard / Test14-random are drawn from it).
 _target_: nuplan.planning.scenario_builder.nuplan_db.nuplan_scenario_builder.NuPlanScenarioBuilder
 _convert_: 'all'
 

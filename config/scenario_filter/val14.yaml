@@ -1,5 +1,5 @@
 # Val14 (Dauner et al., PDM, 2023): 1,118 scenarios of nuPlan's val logs, 14 types, 15 s apart.
-# The token list is the public one (tuplan_garage's val14_split). Use with scenario_builder=nuplan (trainval).
+# The token list is the public one (tuplan_garage's val14_split). Use with scenario_builder=nuplan_trainval.
 _target_: nuplan.planning.scenario_builder.scenario_filter.ScenarioFilter
 _convert_: 'all'
 

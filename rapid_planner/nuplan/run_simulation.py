@@ -3,13 +3,19 @@
 It runs nuplan-devkit's `nuplan/planning/script/run_simulation.py:main` unchanged; the only additions are
 - the full replacement hydra search path (the project's configs first, then the devkit's own two entries), so that
   `planner=rapid`, `planner=diffusion_planner`, `scenario_filter=val14 | test14-hard | test14-random | synthetic_*`,
-  `scenario_builder=synthetic_* | nuplan_test` and `+simulation=synthetic_closed_loop_*` resolve after
-  `pip install -e .` (an explicit `hydra.searchpath=…` override is left as given);
+  `scenario_builder=nuplan_trainval | nuplan_test | synthetic_*` and `+simulation=synthetic_closed_loop_*` resolve
+  after `pip install -e .` (an explicit `hydra.searchpath=…` override is left as given);
 - environment defaults, each set only when unset: NUPLAN_MAPS_ROOT = $NUPLAN_DATA_ROOT/maps,
   NUPLAN_MAP_VERSION = nuplan-maps-v1.0 (the devkit itself defaults NUPLAN_DATA_ROOT and NUPLAN_EXP_ROOT);
 - a plain message and exit code 2 when nuplan-devkit (or one of its dependencies) is not installed, and when
   `number_of_gpus_allocated_per_simulation` asks for a GPU that torch does not see (ray would otherwise wait
-  forever for a GPU node: "No available node types can fulfill resource request").
+  forever for a GPU node: "No available node types can fulfill resource request"): checked on the command line
+  before the devkit loads, and on the composed configuration (a value set in a yaml, `+`/`++` overrides) before
+  anything is built;
+- a note when a benchmark filter is paired with a builder of another split (`scenario_filter=test14-hard` with the
+  default `scenario_builder=nuplan_mini` finds no scenarios);
+- `--help` ends with this project's config groups, which hydra's own help (listing the primary search path only)
+  leaves out.
 Workers are the devkit's: `worker=sequential`, `worker=single_machine_thread_pool` and `worker=ray_distributed`
 (`number_of_gpus_allocated_per_simulation=0.25` shares one GPU between four simulations).
 """
@@ -19,7 +25,8 @@ import os
 import sys
 from importlib.resources import files
 from pathlib import Path
-from typing import List, Optional, Sequence
+from contextlib import contextmanager
+from typing import Any, Iterator, List, Optional, Sequence
 
 PROG = "nuplan"
 SEARCH_PATH = (
@@ -47,7 +54,7 @@ Runs nuplan-devkit's run_simulation with rapid-planner's configs on the hydra se
 examples:
   {PROG} run_simulation +simulation=closed_loop_nonreactive_agents planner=diffusion_planner \\
       planner.diffusion_planner.checkpoint_path=checkpoints/diffusion_planner \\
-      scenario_builder=nuplan scenario_filter=val14 worker=sequential
+      scenario_builder=nuplan_trainval scenario_filter=val14 worker=sequential
   {PROG} run_simulation +simulation=closed_loop_reactive_agents planner=rapid \\
       planner.rapid.checkpoint=BUNDLE \\
       scenario_builder=nuplan_test scenario_filter=test14-hard \\
@@ -56,7 +63,12 @@ examples:
       planner.rapid.teacher_checkpoint=T planner.rapid.student_checkpoint=S planner.rapid.critic_checkpoint=C
   (BUNDLE: a folder holding teacher.pt, student.pt, critic.pt; an explicit *_checkpoint path wins over its file)
 
-project configs: {{groups}}
+splits: scenario_filter=val14 with scenario_builder=nuplan_trainval ($NUPLAN_DATA_ROOT/nuplan-v1.1/splits/trainval),
+        test14-hard | test14-random with nuplan_test (.../splits/test); the devkit's own builders: nuplan_mini
+        (.../splits/mini, the default), nuplan (.../nuplan-v1.1/trainval), nuplan_challenge (.../nuplan-v1.1/test)
+
+project configs (pkg://rapid_planner.config; hydra's --help does not list them):
+                 {{groups}}
 environment: NUPLAN_DATA_ROOT, NUPLAN_MAPS_ROOT (default $NUPLAN_DATA_ROOT/maps), NUPLAN_EXP_ROOT,
              NUPLAN_MAP_VERSION (default {MAP_VERSION})"""
 
@@ -96,26 +108,97 @@ def hydra_overrides(overrides: Sequence[str]) -> List[str]:
 GPU_OVERRIDE = "number_of_gpus_allocated_per_simulation"
 
 
+def gpu_refusal(value: Any, source: str, cuda_available: Optional[bool] = None) -> Optional[str]:
+    """The message refusing a GPU fraction `value` (> 0) when no CUDA device is visible, else None."""
+    try:
+        fraction = float(value) if value is not None else 0.0
+    except (TypeError, ValueError):
+        return f"{PROG}: {source}: {GPU_OVERRIDE} takes a number (GPUs per simulation, e.g. 0.25), not {value!r}"
+    if fraction <= 0:
+        return None
+    if cuda_available is None:
+        import torch
+
+        cuda_available = torch.cuda.is_available()
+    if cuda_available:
+        return None
+    return (f"{PROG}: {source} asks for {fraction:g} GPU per simulation, but no CUDA device is visible here "
+            f"(ray would wait for one forever). Drop it or set {GPU_OVERRIDE}=0 to run on the CPU.")
+
+
 def unavailable_gpu_request(overrides: Sequence[str], cuda_available: Optional[bool] = None) -> Optional[str]:
-    """The message refusing a GPU fraction > 0 when no CUDA device is visible, else None."""
+    """`gpu_refusal` of a numeric `number_of_gpus_allocated_per_simulation=…` override (`+` / `++` too), else None.
+
+    Anything else (a sweep `=0,0.25`, a value from a yaml) is left to `composed_gpu_refusal`.
+    """
     for override in overrides:
         key, _, value = override.lstrip("+~").partition("=")
         if key != GPU_OVERRIDE:
             continue
         try:
-            fraction = float(value)
+            float(value)
         except ValueError:
-            return f"{PROG}: {override!r}: {GPU_OVERRIDE} takes a number (GPUs per simulation, e.g. 0.25)"
-        if fraction <= 0:
-            return None
-        if cuda_available is None:
-            import torch
-
-            cuda_available = torch.cuda.is_available()
-        if not cuda_available:
-            return (f"{PROG}: {override!r} asks for a GPU per simulation, but no CUDA device is visible here "
-                    f"(ray would wait for one forever). Drop it or set {GPU_OVERRIDE}=0 to run on the CPU.")
+            continue
+        refusal = gpu_refusal(value, repr(override), cuda_available)
+        if refusal is not None:
+            return refusal
     return None
+
+
+def composed_gpu_refusal(cfg: Any, cuda_available: Optional[bool] = None) -> Optional[str]:
+    """`gpu_refusal` of the composed configuration's `number_of_gpus_allocated_per_simulation`."""
+    value = cfg.get(GPU_OVERRIDE) if hasattr(cfg, "get") else None
+    return gpu_refusal(value, f"the configuration's {GPU_OVERRIDE}={value}", cuda_available)
+
+
+# benchmark filter → the project builder of its split (the default builder, nuplan_mini, holds none of its logs)
+FILTER_BUILDERS = {"val14": "nuplan_trainval", "test14-hard": "nuplan_test", "test14-random": "nuplan_test"}
+
+
+def split_mismatch_note(scenario_filter: Optional[str], scenario_builder: Optional[str],
+                        data_root: Optional[str] = None) -> Optional[str]:
+    """A note when a benchmark filter is composed with the builder of another split, else None."""
+    expected = FILTER_BUILDERS.get(str(scenario_filter))
+    if expected is None or scenario_builder == expected:
+        return None
+    where = f" (reading {data_root})" if data_root else ""
+    return (f"{PROG}: note: scenario_filter={scenario_filter} lists scenarios of another split than "
+            f"scenario_builder={scenario_builder}{where}; add scenario_builder={expected} unless that builder points "
+            f"at those logs, or the devkit will stop with 'No scenarios found to simulate!'")
+
+
+@contextmanager
+def checked_devkit_run(devkit_module: Any) -> Iterator[None]:
+    """Check the composed configuration before the devkit's `run_simulation(cfg)` builds anything.
+
+    The devkit's hydra `main` calls its module-level `run_simulation`; it is wrapped for the duration of the call.
+    A refused GPU fraction exits with code 2 (SystemExit passes through hydra's error handling).
+    """
+    original = devkit_module.run_simulation
+
+    def run_simulation(cfg: Any, *args: Any, **kwargs: Any) -> Any:
+        refusal = composed_gpu_refusal(cfg)
+        if refusal is not None:
+            print(refusal, file=sys.stderr)
+            raise SystemExit(2)
+        try:
+            from hydra.core.hydra_config import HydraConfig
+
+            choices = HydraConfig.get().runtime.choices
+            builder = cfg.get("scenario_builder")
+            note = split_mismatch_note(choices.get("scenario_filter"), choices.get("scenario_builder"),
+                                       builder.get("data_root") if builder is not None else None)
+        except (ImportError, ValueError, AttributeError):  # no hydra run context: nothing to compare
+            note = None
+        if note is not None:
+            print(note, file=sys.stderr)
+        return original(cfg, *args, **kwargs)
+
+    devkit_module.run_simulation = run_simulation
+    try:
+        yield
+    finally:
+        devkit_module.run_simulation = original
 
 
 def _devkit_missing(err: ImportError) -> int:
@@ -140,9 +223,12 @@ def run_simulation(overrides: Sequence[str]) -> int:
     saved = sys.argv
     sys.argv = [f"{PROG} run_simulation", *hydra_overrides(overrides)]
     try:
-        devkit_run_simulation.main()  # hydra parses sys.argv; on error it prints and raises SystemExit(1)
+        with checked_devkit_run(devkit_run_simulation):
+            devkit_run_simulation.main()  # hydra parses sys.argv; on error it prints and raises SystemExit(1)
     finally:
         sys.argv = saved
+        if any(o in ("-h", "--help") for o in overrides):
+            print(f"\n== rapid-planner configs (on the search path; not listed above) ==\n{project_config_groups()}")
     return 0
 
 
