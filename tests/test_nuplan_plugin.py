@@ -126,6 +126,19 @@ def test_help_lists_the_project_configs():
     assert main(["no_such_command"]) == 2
 
 
+@needs_devkit
+@pytest.mark.nuplan
+def test_hydra_help_ends_with_the_project_configs(tmp_path):
+    """Hydra's own --help lists the devkit's groups only; `nuplan run_simulation --help` appends ours."""
+    env = dict(os.environ, NUPLAN_DATA_ROOT=str(tmp_path / "data"), NUPLAN_EXP_ROOT=str(tmp_path / "exp"))
+    out = _run_python("from rapid_planner.nuplan.run_simulation import main\n"
+                      "raise SystemExit(main(['run_simulation', '--help']))", env=env, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    hydra_part, _, ours = out.stdout.partition("== rapid-planner configs")
+    assert "== Configuration groups ==" in hydra_part
+    assert "planner=diffusion_planner|rapid" in ours and "test14-hard" in ours and "nuplan_trainval" in ours
+
+
 def test_missing_devkit_says_what_to_install():
     out = _run_python(BLOCK_DEVKIT + "from rapid_planner.nuplan.run_simulation import main\n"
                       "raise SystemExit(main(['run_simulation', 'planner=rapid']))")

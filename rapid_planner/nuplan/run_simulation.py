@@ -73,8 +73,8 @@ environment: NUPLAN_DATA_ROOT, NUPLAN_MAPS_ROOT (default $NUPLAN_DATA_ROOT/maps)
              NUPLAN_MAP_VERSION (default {MAP_VERSION})"""
 
 
-def project_config_groups() -> str:
-    """`group: name, name` of the yaml files shipped in `rapid_planner.config` (for the usage text)."""
+def project_config_groups(indent: str = " " * 17) -> str:
+    """`group=name|name` of the yaml files shipped in `rapid_planner.config`, one a line (for the usage texts)."""
     try:
         root = files("rapid_planner.config")
         parts = []
@@ -84,7 +84,7 @@ def project_config_groups() -> str:
             if names:
                 prefix = "+simulation" if group.name == "simulation" else group.name
                 parts.append(f"{prefix}={'|'.join(names)}")
-        return "\n                 ".join(parts) or "(none found)"
+        return f"\n{indent}".join(parts) or "(none found)"
     except (ImportError, OSError) as err:  # pragma: no cover - a broken install
         return f"(cannot list rapid_planner.config: {err})"
 
@@ -228,7 +228,8 @@ def run_simulation(overrides: Sequence[str]) -> int:
     finally:
         sys.argv = saved
         if any(o in ("-h", "--help") for o in overrides):
-            print(f"\n== rapid-planner configs (on the search path; not listed above) ==\n{project_config_groups()}")
+            print("\n== rapid-planner configs (on the search path; not listed above) ==\n"
+                  + project_config_groups(indent=""))
     return 0
 
 
