@@ -136,7 +136,10 @@ def test_hydra_help_ends_with_the_project_configs(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     hydra_part, _, ours = out.stdout.partition("== rapid-planner configs")
     assert "== Configuration groups ==" in hydra_part
-    assert "planner=diffusion_planner|rapid" in ours and "test14-hard" in ours and "nuplan_trainval" in ours
+    from rapid_planner.nuplan.run_simulation import project_config_groups
+
+    assert "planner=diffusion_planner|rapid" in ours and "test14-hard" in ours
+    assert project_config_groups(indent="") in ours  # every shipped group, as the installed package has them
 
 
 def test_missing_devkit_says_what_to_install():
