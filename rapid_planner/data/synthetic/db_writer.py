@@ -196,8 +196,10 @@ def write_log_db(path: Path, town: Town, record: SimRecord, ego_index: int, meta
 
     # Traffic lights of the connectors whose start lies near the ego.
     starts = np.array([town.lanes[int(c)].centerline[0] for c in record.light_connectors])
+    signalised = np.array([town.lanes[int(c)].signalised for c in record.light_connectors])  # not stop / yield
     tl_rows = []
     near = np.hypot(starts[None, :, 0] - ego["x"][:, None], starts[None, :, 1] - ego["y"][:, None]) < light_radius
+    near &= signalised[None, :]
     ff, cc = np.nonzero(near)
     tl_tok = tok.take(len(ff))
     for r, (f, c) in enumerate(zip(ff, cc)):

@@ -1,11 +1,18 @@
-"""`rapid generate-data`: the synthetic town dataset in the nuPlan layout.
+"""`rapid generate-data`: the synthetic world dataset in the nuPlan layout.
 
 ```
 OUT/maps/nuplan-maps-v1.0.json
-OUT/maps/<location>/<version>/map.gpkg                 (the four locations the devkit opens)
-OUT/nuplan-v1.1/splits/{train,val,test}/<log>.db
+OUT/maps/<location>/<version>/map.gpkg                 (one town per location, `layouts.py`)
+OUT/nuplan-v1.1/splits/{train,val,test}/<log>.db       (logs of the four seen towns)
+OUT/nuplan-v1.1/splits/test_heldout/<log>.db           (logs of the held-out town only)
 OUT/synthetic_manifest.json                            (config and counts per split and scenario type)
 ```
+Towns: each of the four nuPlan locations holds its own seen town, and every split (train / val / test) spreads its
+logs evenly over the four (nuPlan splits by log, not by city). The held-out town lives at a fifth location,
+`xx-synthetic-heldout`, listed in `nuplan-maps-v1.0.json` beside the four: the devkit's `GPKGMapsDB` opens the
+four nuPlan locations on start-up and any other location the json lists when a map of that name is asked for (its
+map factory and the log's `map_version` only name the location), so the held-out town loads like the others
+without pretending to be a city; its logs go only to the `test_heldout` split, which no training reads.
 Deterministic for a seed (same bytes). Written into a temporary folder beside OUT and renamed at the end, so an
 interrupted run leaves nothing half-written; an existing OUT is only replaced with `force`.
 Each split has its own simulations, so train, val and test never share a log (nor a simulated world).
@@ -21,19 +28,22 @@ import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Dict
+from typing import Dict, List, Tuple
 
 import numpy as np
 from tqdm import tqdm
 
 from rapid_planner.data.synthetic.db_writer import LogMeta, write_log_db
 from rapid_planner.data.synthetic.gpkg_writer import MAP_LOCATIONS, write_maps_root
+from rapid_planner.data.synthetic.layouts import HELD_OUT_TOWNS, SEEN_TOWNS, TOWNS
 from rapid_planner.data.synthetic.town import Town, TownConfig
 from rapid_planner.data.synthetic.traffic import TownSimulation, TrafficConfig
 
-SPLITS = ("train", "val", "test")
+SPLITS = ("train", "val", "test")  # logs of the seen towns
+HELDOUT_SPLIT = "test_heldout"  # logs of the held-out town
+ALL_SPLITS = SPLITS + (HELDOUT_SPLIT,)
 LOCATION_SHORT = {"sg-one-north": "singapore", "us-ma-boston": "boston", "us-nv-las-vegas-strip": "las_vegas",
-                  "us-pa-pittsburgh-hazelwood": "pittsburgh"}
+                  "us-pa-pittsburgh-hazelwood": "pittsburgh", "xx-synthetic-heldout": "heldout"}
 
 
 @dataclass
@@ -44,11 +54,12 @@ class GenerateConfig:
     train_logs: int = 40  # logs in the train split
     val_logs: int = 10  # logs in the val split
     test_logs: int = 20  # logs in the test split
+    heldout_logs: int = 10  # logs of the held-out town (test_heldout split)
     log_duration_s: float = 85.0  # recorded length of every log (≥ 45 s: five scenes)
     egos_per_sim: int = 10  # experts driving together in one simulation (one log each)
     lane_gap_m: float = 70.0  # mean initial gap between vehicles on a lane (traffic density)
     record_radius_m: float = 70.0  # objects within this distance of the ego are written to its log
-    town: TownConfig = field(default_factory=TownConfig)  # the road network's size and placement
+    town: TownConfig = field(default_factory=TownConfig)  # sizes shared by the towns
 
     @staticmethod
     def preset(size: str, seed: int = 0) -> "GenerateConfig":
@@ -56,12 +67,14 @@ class GenerateConfig:
         if size == "default":
             return GenerateConfig(seed=seed)
         if size == "tiny":
-            return GenerateConfig(seed=seed, train_logs=2, val_logs=2, test_logs=2, log_duration_s=45.0,
+            return GenerateConfig(seed=seed, train_logs=4, val_logs=2, test_logs=2, heldout_logs=1,
+                                  log_duration_s=45.0,
                                   egos_per_sim=2, lane_gap_m=110.0)
         raise ValueError(f"unknown dataset size {size!r} (expected 'default' or 'tiny')")
 
     def logs(self, split: str) -> int:
-        return {"train": self.train_logs, "val": self.val_logs, "test": self.test_logs}[split]
+        return {"train": self.train_logs, "val": self.val_logs, "test": self.test_logs,
+                HELDOUT_SPLIT: self.heldout_logs}[split]
 
 
 def _traffic_config(cfg: GenerateConfig, egos: int) -> TrafficConfig:
@@ -94,34 +107,48 @@ def generate(cfg: GenerateConfig, out: Path, force: bool = False, progress: bool
     return manifest
 
 
+def logs_per_town(n_logs: int, locations: List[str], first: int = 0) -> List[Tuple[str, int]]:
+    """(location, number of logs) spreading `n_logs` evenly over `locations`; the remainder goes to the locations
+    from index `first` on (cyclically), so that splits smaller than the number of towns cover different towns."""
+    k = len(locations)
+    return [(loc, n_logs // k + ((i - first) % k < n_logs % k)) for i, loc in enumerate(locations)]
+
+
+def _split_jobs(cfg: GenerateConfig, split: str) -> List[Tuple[int, str, int, int]]:
+    """(town index, location, simulation index, egos) of the simulations of one split."""
+    towns = list(HELD_OUT_TOWNS) if split == HELDOUT_SPLIT else list(SEEN_TOWNS)
+    jobs = []
+    for loc, n in logs_per_town(cfg.logs(split), towns, first=2 * ALL_SPLITS.index(split)):
+        for sim_idx, done in enumerate(range(0, n, cfg.egos_per_sim)):
+            jobs.append((list(TOWNS).index(loc), loc, sim_idx, min(cfg.egos_per_sim, n - done)))
+    return jobs
+
+
 def _generate_into(cfg: GenerateConfig, root: Path, progress: bool) -> Dict[str, object]:
-    town = Town(cfg.town)
-    write_maps_root(town, root / "maps")
-    locations = list(MAP_LOCATIONS)
+    towns = {loc: Town(layout, cfg.town) for loc, layout in TOWNS.items()}
+    write_maps_root(towns, root / "maps")
     base = dt.datetime(2021, 7, 1, 8, 0, 0)
     counts: Dict[str, Dict[str, object]] = {}
-    total_logs = sum(cfg.logs(s) for s in SPLITS)
+    total_logs = sum(cfg.logs(s) for s in ALL_SPLITS)
     bar = tqdm(total=total_logs, desc="synthetic logs", unit="log", disable=not progress)
     log_index = 0
-    for split_idx, split in enumerate(SPLITS):
+    for split_idx, split in enumerate(ALL_SPLITS):
         folder = root / "nuplan-v1.1" / "splits" / split
         folder.mkdir(parents=True, exist_ok=True)
         n_logs = cfg.logs(split)
         per_type: Counter = Counter()
         events: Counter = Counter()
+        per_town: Counter = Counter()
         frames = kept = 0
-        sim_idx = 0
-        done = 0
-        while done < n_logs:
-            egos = min(cfg.egos_per_sim, n_logs - done)
-            seq = np.random.SeedSequence([cfg.seed, split_idx, sim_idx])
+        for town_idx, loc, sim_idx, egos in _split_jobs(cfg, split):
+            town = towns[loc]
+            seq = np.random.SeedSequence([cfg.seed, split_idx, town_idx, sim_idx])
             sim_rng, db_rng = [np.random.default_rng(s) for s in seq.spawn(2)]
             record = TownSimulation(town, _traffic_config(cfg, egos), sim_rng).run()
             for e in range(len(record.ego_vehicle)):
                 start = base + dt.timedelta(minutes=10 * log_index)
                 frames_n = len(record.times_s)
                 name = f"{start:%Y.%m.%d.%H.%M.%S}_veh-{11 + split_idx:02d}_{log_index:05d}_{log_index + frames_n:05d}"
-                loc = locations[log_index % len(locations)]
                 meta = LogMeta(name=name, location=loc, location_short=LOCATION_SHORT[loc],
                                epsg=MAP_LOCATIONS[loc][1], start_us=int(start.timestamp()) * 1_000_000,
                                vehicle=f"veh-{11 + split_idx:02d}", date=f"{start:%Y-%m-%d}")
@@ -137,10 +164,9 @@ def _generate_into(cfg: GenerateConfig, root: Path, progress: bool) -> Dict[str,
                 frames += stats["frames"]
                 kept += stats["kept_frames"]
                 log_index += 1
-                done += 1
+                per_town[loc] += 1
                 bar.update(1)
-            sim_idx += 1
-        counts[split] = {"logs": n_logs, "frames_20hz": frames, "kept_scenario_frames_20hz": kept,
+        counts[split] = {"logs": n_logs, "logs_per_location": dict(sorted(per_town.items())), "frames_20hz": frames, "kept_scenario_frames_20hz": kept,
                          "planning_steps_10hz": kept // 2, "tagged_frames_per_type": dict(sorted(per_type.items())),
                          "events_per_type_15s": dict(sorted(events.items()))}
     bar.close()
@@ -169,4 +195,4 @@ def _cli(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["GenerateConfig", "generate", "SPLITS"]
+__all__ = ["GenerateConfig", "generate", "SPLITS", "HELDOUT_SPLIT", "ALL_SPLITS"]

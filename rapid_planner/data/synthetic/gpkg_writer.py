@@ -1,4 +1,5 @@
-"""Write the town as a nuPlan GPKG map (`map.gpkg`) and the maps-root layout with `nuplan-maps-v1.0.json`.
+"""Write a town as a nuPlan GPKG map (`map.gpkg`) and the maps-root layout with `nuplan-maps-v1.0.json` (one town per
+location).
 
 Layers and columns follow the nuPlan map schema that `GPKGMapsDB` / `NuPlanMap` read (object id = GPKG fid):
 lanes_polygons, lane_connectors, gen_lane_connectors_scaled_width_polygons, baseline_paths, boundaries,
@@ -10,22 +11,26 @@ from __future__ import annotations
 import json
 
 from pathlib import Path
-from typing import Dict, List, Sequence
+from typing import Dict, List, Mapping, Sequence
 
 import numpy as np
 import pyogrio
 import shapely
 from pyogrio.raw import write
 
+from rapid_planner.data.synthetic.layouts import HELD_OUT_LOCATION
 from rapid_planner.data.synthetic.town import TURN_TYPES, Town
 
 # The four locations the devkit's GPKGMapsDB always opens: location -> (map version, EPSG of its UTM zone).
-MAP_LOCATIONS: Dict[str, tuple] = {
+NUPLAN_LOCATIONS: Dict[str, tuple] = {
     "sg-one-north": ("9.17.1964", 32648),
     "us-ma-boston": ("9.12.1817", 32619),
     "us-nv-las-vegas-strip": ("9.15.1915", 32611),
     "us-pa-pittsburgh-hazelwood": ("9.17.1937", 32617),
 }
+# Every location written: the four, plus the held-out town's own location (the devkit opens any location listed in
+# nuplan-maps-v1.0.json by name; it only insists on finding the four).
+MAP_LOCATIONS: Dict[str, tuple] = {**NUPLAN_LOCATIONS, HELD_OUT_LOCATION: ("1.0.0", 32632)}
 MAP_VERSION = "nuplan-maps-v1.0"
 # A fixed GPKG "last_change" stamp so that the same town gives the same bytes.
 _FIXED_DATE = "2021-06-01T00:00:00.000Z"
@@ -75,7 +80,8 @@ def write_map_gpkg(town: Town, path: Path, epsg: int) -> None:
         "exit_lane_group_fid": [town.lanes[c.exit_lane].roadblock for c in conns],
         "entry_lane_group_fid": [town.lanes[c.entry_lane].roadblock for c in conns],
         "lane_group_connector_fid": [c.roadblock for c in conns], "intersection_fid": [c.intersection for c in conns],
-        "traffic_light_stop_line_fids": np.array([",".join(map(str, c.stop_lines)) for c in conns], dtype=object),
+        "traffic_light_stop_line_fids": np.array([",".join(map(str, c.stop_lines)) if c.signalised else ""
+                                                  for c in conns], dtype=object),
         "speed_limit_mps": [float(c.speed_limit) for c in conns],
         "turn_type_fid": [TURN_TYPES[c.turn] for c in conns]}, "LineString", epsg)
     _layer(path, "gen_lane_connectors_scaled_width_polygons", [poly(c.polygon) for c in conns],
@@ -107,14 +113,17 @@ def write_map_gpkg(town: Town, path: Path, epsg: int) -> None:
           layer="meta", driver="GPKG", append=True)
 
 
-def write_maps_root(town: Town, maps_root: Path, locations: Sequence[str] = tuple(MAP_LOCATIONS)) -> List[Path]:
-    """Write `nuplan-maps-v1.0.json` and one `map.gpkg` per location (the same town, each with its zone's EPSG).
+def write_maps_root(towns: Mapping[str, Town], maps_root: Path) -> List[Path]:
+    """Write `nuplan-maps-v1.0.json` and one `map.gpkg` per location of `towns` (location -> its town, in its zone's
+    EPSG).
 
     Returns the written gpkg paths."""
     maps_root.mkdir(parents=True, exist_ok=True)
     meta = {}
     written = []
-    for loc in locations:
+    for loc, town in towns.items():
+        if loc not in MAP_LOCATIONS:
+            raise ValueError(f"no map version / EPSG known for location {loc!r} (known: {sorted(MAP_LOCATIONS)})")
         version, epsg = MAP_LOCATIONS[loc]
         out = maps_root / loc / version / "map.gpkg"
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -175,11 +175,23 @@ def roadblock_walk(town: Town, rng: np.random.Generator, start_rb: int, min_leng
     return rbs, turns + [""]
 
 
+def _lanes_for(town: Town, rb_fid: int, turn: str, next_rb: int) -> List[int]:
+    """Lane indices of roadblock `rb_fid` from which connectors of `turn` lead into `next_rb` (all lanes at the
+    route's end)."""
+    rb = town.roadblocks[rb_fid]
+    if not turn:
+        return list(range(len(rb.lanes)))
+    return [i for i, f in enumerate(rb.lanes) if any(
+        town.lanes[c].turn == turn and town.lanes[town.lanes[c].entry_lane].roadblock == next_rb
+        for c in town.lanes[f].successors)]
+
+
 def route_with_lane_changes(town: Town, rng: np.random.Generator, start_lane: int, start_s: float,
                             min_length: float, optional_change_p: float = 0.5,
                             blend_time_s: float = 3.6) -> Tuple[List[int], float, List[Tuple[float, float]]]:
-    """An expert route: a random roadblock walk, then the lanes each turn needs (left turns from lane 0, right
-    turns from lane 1), with the lane changes that requires (and some optional ones on straight stretches).
+    """An expert route: a random roadblock walk, then the lanes each turn needs (left turns from the leftmost lane,
+    right turns from the rightmost: whichever lanes have the connector), reached by lane changes to the neighbour
+    lane one at a time, and some discretionary changes to a legal neighbour on straight stretches.
 
     Returns (sequence, start_s, changes) for `build_path`.
     """
@@ -188,20 +200,32 @@ def route_with_lane_changes(town: Town, rng: np.random.Generator, start_lane: in
     changes: List[Tuple[float, float]] = []
     cur = town.lanes[start_lane].lane_index
     s_entry = start_s
+    gap = 15.0  # straight driving between two consecutive lane changes (m)
     for k, (rb_fid, turn) in enumerate(zip(rbs, turns)):
         rb = town.roadblocks[rb_fid]
-        need = {"left": 0, "right": 1}.get(turn, cur)
+        legal = _lanes_for(town, rb_fid, turn, rbs[k + 1] if turn else -1)
+        if not legal:  # cannot happen in a consistent town: the walk only takes movements some lane allows
+            break
+        need = min(legal, key=lambda i: (abs(i - cur), i))
         if need == cur and turn == "straight" and rng.random() < optional_change_p:
-            need = 1 - cur
+            near = [i for i in (cur - 1, cur + 1) if i in legal]
+            if near:
+                need = near[int(rng.integers(len(near)))]
         length = town.lanes[rb.lanes[cur]].length
         limit = town.lanes[rb.lanes[cur]].speed_limit
         lb = max(35.0, blend_time_s * limit)
-        lo, hi = s_entry + 10.0, length - lb - 35.0
+        steps = abs(need - cur)
+        lo, hi = s_entry + 10.0, length - steps * lb - (steps - 1) * gap - 35.0
         if need != cur:
             if hi > lo:
                 s1 = float(rng.uniform(lo, hi))
-                seq += [rb.lanes[cur], rb.lanes[need]]
-                changes.append((s1, lb))
+                direction = 1 if need > cur else -1
+                seq.append(rb.lanes[cur])
+                for i in range(cur, need, direction):
+                    changes.append((s1, lb))
+                    seq.append(rb.lanes[i + direction])
+                    ratio = town.lanes[rb.lanes[i + direction]].length / town.lanes[rb.lanes[i]].length
+                    s1 = (s1 + lb) * ratio + gap  # on the lane just reached
             elif k == 0:  # no room on the first roadblock: start on the lane the turn needs
                 seq += [rb.lanes[need]]
             else:  # no room for the change: keep the lane (the turn below is then not possible: route ends)
@@ -216,7 +240,7 @@ def route_with_lane_changes(town: Town, rng: np.random.Generator, start_lane: in
                      and town.lanes[town.lanes[c].entry_lane].roadblock == rbs[k + 1]]
             if not conns:  # cannot make this turn from the current lane: stop the route here
                 break
-            c = conns[0]
+            c = conns[int(rng.integers(len(conns)))] if len(conns) > 1 else conns[0]
             seq.append(c)
             cur = town.lanes[town.lanes[c].entry_lane].lane_index
         s_entry = 0.0

@@ -33,7 +33,7 @@ def ego_tags(town: Town, ego: Dict[str, np.ndarray], first: int, last: int) -> L
     v, a = ego["v"], ego["a"]
     seg = ego["segment"].astype(int)
     conn = np.array([town.lanes[s].is_connector for s in seg])
-    signal = np.array([bool(town.lanes[s].stop_lines) for s in seg])
+    signal = np.array([town.lanes[s].signalised for s in seg])
     lead_kind, gap, lead_v, reason = ego["lead_kind"], ego["lead_gap"], ego["lead_v"], ego["reason"]
     lead_id = ego["lead_id"]
     veh_lead = (lead_kind == VEHICLE) | (lead_kind == BICYCLE)
@@ -65,7 +65,7 @@ def ego_tags(town: Town, ego: Dict[str, np.ndarray], first: int, last: int) -> L
     for f in entering:
         lane = town.lanes[seg[f]]
         name = {"left": "starting_left_turn", "right": "starting_right_turn"}.get(lane.turn)
-        if name is None and lane.stop_lines:
+        if name is None and lane.signalised:
             name = "starting_straight_traffic_light_intersection_traversal"
         if name:
             rules[name][max(0, f - STARTING_WINDOW):f + STARTING_WINDOW + 1] = True

@@ -23,7 +23,7 @@ import numpy as np
 from rapid_planner.data.synthetic import geometry as geo
 from rapid_planner.data.synthetic.paths import Path, PathBank, build_path, random_walk, route_with_lane_changes, \
     speed_cap
-from rapid_planner.data.synthetic.town import ROAD_HALF_WIDTH, Town
+from rapid_planner.data.synthetic.town import Town
 from rapid_planner.timing import LOG_DT_S
 
 # Ego vehicle (nuPlan Pacifica): the ego pose is the rear axle.
@@ -144,8 +144,8 @@ class TownSimulation:
                 continue
             used_rb.add(lane.roadblock)
             first_lane = seq[0]
-            occupied.setdefault(first_lane, []).append(start_s)
-            occupied.setdefault(self._neighbour(first_lane), []).append(start_s)
+            for f in town.lanes_of(first_lane):  # the ego's lane and the lanes it may change to
+                occupied.setdefault(f, []).append(start_s)
             self.ego_vehicle.append(len(veh))
             paths.append(path); caps.append(speed_cap(path, 1.0))
             veh.append(dict(t=0.0, length=EGO_LENGTH, width=EGO_WIDTH, height=EGO_HEIGHT, cat=VEHICLE, ego=True,
@@ -201,15 +201,10 @@ class TownSimulation:
         self.idm_s0 = np.where(self.v_ego, 2.5, 2.0)
         self.ego_vehicle = np.array(self.ego_vehicle)
 
-    def _neighbour(self, fid: int) -> int:
-        lane = self.town.lanes[fid]
-        rb = self.town.roadblocks[lane.roadblock]
-        return rb.lanes[1 - lane.lane_index]
-
     def _add_agent(self, fid: int, s: float, t: float, paths, caps, veh, initial: bool) -> None:
         town, rng = self.town, self.rng
         lane = town.lanes[fid]
-        bike = lane.lane_index == 1 and rng.random() < self.cfg.bicycle_p
+        bike = lane.lane_index == len(town.lanes_of(fid)) - 1 and rng.random() < self.cfg.bicycle_p
         seq = random_walk(town, rng, fid, 0.0, 3000.0)
         path = build_path(town, seq, s, [], lat_acc_max=self.cfg.lat_acc_max)
         paths.append(path)
@@ -236,8 +231,8 @@ class TownSimulation:
             while t < total_s:
                 side = 1.0 if rng.random() < 0.5 else -1.0
                 lat = float(rng.uniform(-1.2, 1.2))
-                start = c.centre + side * (ROAD_HALF_WIDTH + 1.6) * c.across + lat * along
-                goal = c.centre - side * (ROAD_HALF_WIDTH + 1.6) * c.across + lat * along
+                start = c.centre + side * (c.half_width + 1.6) * c.across + lat * along
+                goal = c.centre - side * (c.half_width + 1.6) * c.across + lat * along
                 peds.append(dict(t=t, start=start, goal=goal, speed=float(rng.uniform(1.1, 1.6)),
                                  wait=float(rng.uniform(1.0, 4.0)), away=along * (1 if rng.random() < 0.5 else -1),
                                  away_s=float(rng.uniform(5.0, 9.0)), cw=c))
@@ -248,7 +243,7 @@ class TownSimulation:
             e = int(rng.integers(len(town.edge_centrelines)))
             cl = town.edge_centrelines[e]
             side = 1.0 if rng.random() < 0.5 else -1.0
-            line = geo.offset(cl, side * (ROAD_HALF_WIDTH + 2.0))
+            line = geo.offset(cl, side * (town.edge_half_widths[e] + 2.0))
             s = geo.arc_length(line)
             walkers.append(dict(line=line, s=s, lo=0.2 * s[-1], hi=0.8 * s[-1], pos=float(rng.uniform(0.2, 0.8)) *
                                 s[-1], speed=float(rng.uniform(0.9, 1.5)) * (1 if rng.random() < 0.5 else -1)))
@@ -258,6 +253,7 @@ class TownSimulation:
         self.p_pos = np.zeros((n, 2))
         self.p_vel = np.zeros((n, 2))
         self.p_h = np.zeros(n)
+        self.p_road_half = np.array([p["cw"].half_width for p in peds] + [0.0] * len(walkers))  # crossers' road
         self.p_state = np.zeros(n, dtype=int)  # 0 pending, 1 waiting, 2 crossing, 3 leaving, 4 gone, 5 walking
         self.p_timer = np.zeros(n)
         self.p_size = np.stack([rng.uniform(0.55, 0.8, n), rng.uniform(0.55, 0.8, n), rng.uniform(1.5, 1.9, n)], 1)
@@ -345,7 +341,7 @@ class TownSimulation:
         oid = np.concatenate([act, self.nv + pa, self.nv + self.np_ + np.arange(len(self.statics))])
         # Pedestrians get room; those crossing the road are yielded to wherever they are on the crosswalk.
         margin = np.where(okind == PEDESTRIAN, 1.2, 0.35)
-        margin[n:n + len(pa)] = np.where(self.p_state[pa] == 2, ROAD_HALF_WIDTH + 1.0, 1.2)
+        margin[n:n + len(pa)] = np.where(self.p_state[pa] == 2, self.p_road_half[pa] + 1.0, 1.2)
         # --- path samples ahead of each vehicle's front
         K = int(cfg.lookahead_m / cfg.lookahead_step_m) + 1
         d = self.v_front_off[act][:, None] + np.arange(K)[None, :] * cfg.lookahead_step_m
@@ -536,7 +532,7 @@ class TownSimulation:
         lat = np.abs(-rx * np.sin(ch) + ry * np.cos(ch))
         v = self.v[act]
         dist = lon - 2.5
-        unsafe = (lat < ROAD_HALF_WIDTH + 2.0) & (dist > -(self.v_len[act] + 3.0)) & \
+        unsafe = (lat < cw.half_width + 2.0) & (dist > -(self.v_len[act] + 3.0)) & \
                  (dist < v ** 2 / (2 * 2.0) + 1.5 * v + 3.0)
         return not bool(unsafe.any())
 
