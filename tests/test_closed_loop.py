@@ -397,6 +397,35 @@ def test_log_replay_scores_one_on_generated_data(tiny):
         assert metrics.score > 0.95
 
 
+def test_reader_features_and_harness_run_on_every_town(synthetic_tiny):
+    """One scenario of each town of the synthetic world (the held-out one included): the reader builds its scenes,
+    the features build from them, and a log-replay run through the harness scores one."""
+    from rapid_planner.data.scene_builder import NuPlanDataset
+    from rapid_planner.data.synthetic.generate import ALL_SPLITS
+    from rapid_planner.data.synthetic.layouts import TOWNS
+    from rapid_planner.features.diffusion_planner_features import build_features
+
+    seen = set()
+    for split in ALL_SPLITS:
+        data = NuPlanDataset(synthetic_tiny, synthetic_tiny / "maps", split)
+        first = {}
+        for scenario in data.scenarios:
+            first.setdefault(scenario.map_name, scenario)
+        for town, scenario in first.items():
+            if town in seen:
+                continue
+            seen.add(town)
+            scenes = data.build_scenes(scenario, [0, 10])
+            assert len(scenes) == 2
+            feats = build_features(scenes[0])
+            assert all(np.all(np.isfinite(v)) for v in feats.values() if np.issubdtype(v.dtype, np.floating))
+            assert np.any(feats["lanes"] != 0), town
+            result = run_scenario(data, scenario, LogReplayPlanner(), SimulationConfig(duration_s=8.0))
+            metrics = scenario_metrics(result, data.map(result.map_name))
+            assert all(getattr(metrics, k) == 1.0 for k in MULTIPLIERS), (town, metrics)
+    assert seen == set(TOWNS)
+
+
 def test_teacher_planner_runs_closed_loop(dataset, tagged):
     from rapid_planner.models.diffusion_planner import DiffusionPlannerConfig
     from rapid_planner.sim.learned_planner import TeacherPlanner

@@ -1,5 +1,6 @@
-"""`rapid generate-data`: the synthetic town in the real nuPlan format (layout, schema, determinism, a plausible
-expert, scenario tags, disjoint splits, atomic writes; devkit loading where nuplan-devkit is installed)."""
+"""`rapid generate-data`: the synthetic world in the real nuPlan format (every town's structure as its layout
+declares, layout, schema, determinism, a plausible expert in every town, scenario tags, disjoint splits, atomic
+writes; devkit loading of every town where nuplan-devkit is installed)."""
 from __future__ import annotations
 
 import json
@@ -15,9 +16,13 @@ import shapely
 
 from rapid_planner.data.synthetic import generate as gen
 from rapid_planner.data.synthetic.db_writer import REQUIRED_TABLES
-from rapid_planner.data.synthetic.generate import SPLITS, GenerateConfig, generate
-from rapid_planner.data.synthetic.gpkg_writer import MAP_LOCATIONS
+from rapid_planner.data.synthetic.generate import ALL_SPLITS, HELDOUT_SPLIT, SPLITS, GenerateConfig, generate
+from rapid_planner.data.synthetic.gpkg_writer import MAP_LOCATIONS, NUPLAN_LOCATIONS
+from rapid_planner.data.synthetic.layouts import HELD_OUT_TOWNS, SEEN_TOWNS, TOWNS
 from rapid_planner.data.synthetic.tags import REQUIRED_TYPES
+from rapid_planner.data.synthetic.town import (ARM_VECTORS, JUNCTION_KINDS, LANE_WIDTH, STOP_PED_CROSSING,
+                                               STOP_TYPE_OF_KIND, TURN_TYPES, JunctionSpec, RoadSpec, Town,
+                                               TownLayout)
 from rapid_planner.data.synthetic.traffic import EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WIDTH
 
 SEED = 3
@@ -51,7 +56,7 @@ def tiny(tmp_path_factory) -> Path:
 
 
 def _dbs(root: Path, split: str = None):
-    splits = [split] if split else SPLITS
+    splits = [split] if split else ALL_SPLITS
     return sorted(p for s in splits for p in (root / "nuplan-v1.1" / "splits" / s).glob("*.db"))
 
 
@@ -63,14 +68,144 @@ def _query(db: Path, sql: str, args=()):
         con.close()
 
 
-def _gpkg(root: Path, location: str = "us-nv-las-vegas-strip") -> Path:
+def _gpkg(root: Path, location: str) -> Path:
     return root / "maps" / location / MAP_LOCATIONS[location][0] / "map.gpkg"
+
+
+def _location(db: Path) -> str:
+    return _query(db, "SELECT map_version FROM log")[0][0]
 
 
 def _layer(path: Path, name: str):
     """(fids, shapely geometries, {column: values}) of a GPKG layer."""
     meta, fids, geoms, values = pyogrio.raw.read(str(path), layer=name, return_fids=True)
     return fids, shapely.from_wkb(geoms), dict(zip(meta["fields"], values))
+
+
+# ------------------------------------------------------------------------------------------- every town's structure
+@pytest.fixture(scope="module", params=list(TOWNS))
+def town(request) -> Town:
+    return Town(TOWNS[request.param])
+
+
+def test_world_has_four_seen_towns_of_the_nuplan_locations_and_a_held_out_one():
+    assert set(SEEN_TOWNS) == set(NUPLAN_LOCATIONS) and len(HELD_OUT_TOWNS) >= 1
+    assert not set(SEEN_TOWNS) & set(HELD_OUT_TOWNS) and set(TOWNS) == set(MAP_LOCATIONS)
+    assert len({t.name for t in TOWNS.values()}) == len(TOWNS)  # each town its own layout
+    kinds = {j.kind for t in TOWNS.values() for j in t.junctions}
+    lanes = {r.lanes for t in TOWNS.values() for r in t.roads}
+    assert kinds == set(JUNCTION_KINDS) and lanes == {1, 2, 3}
+
+
+def test_town_lanes_and_limits_are_as_declared(town):
+    lay = town.layout
+    for rb in town.roadblocks.values():
+        if rb.is_connector:
+            continue
+        road = lay.roads[rb.road]
+        lanes = [town.lanes[f] for f in rb.lanes]
+        assert [l.lane_index for l in lanes] == list(range(road.lanes)), (lay.name, rb.road)
+        assert all(l.speed_limit == road.speed_limit for l in lanes)
+        # neighbouring lanes share a boundary, and lanes are a lane width apart
+        assert all(a.right_boundary == b.left_boundary for a, b in zip(lanes[:-1], lanes[1:]))
+        for a, b in zip(lanes[:-1], lanes[1:]):
+            assert np.linalg.norm(a.centerline[0] - b.centerline[0]) == pytest.approx(LANE_WIDTH, abs=1e-6)
+    # every road has two roadblocks, one per direction, each of the declared lanes
+    per_road = defaultdict(list)
+    for rb in town.roadblocks.values():
+        if not rb.is_connector:
+            per_road[rb.road].append(len(rb.lanes))
+    assert {r: sorted(n) for r, n in per_road.items()} == {r: [road.lanes] * 2 for r, road in enumerate(lay.roads)}
+    # connectors: straight ones take the lower limit of the lanes they join, turns a lower limit
+    for c in town.connectors():
+        lim = min(town.lanes[c.exit_lane].speed_limit, town.lanes[c.entry_lane].speed_limit)
+        assert c.speed_limit <= lim and (c.turn != "straight" or c.speed_limit == lim)
+
+
+def test_town_graph_is_connected_and_consistent(town):
+    ids = [*town.boundaries, *town.lanes, *town.roadblocks, *(j.fid for j in town.junctions),
+           *(c.fid for c in town.crosswalks), *(a.fid for a in town.stop_lines + town.walkways + town.carparks +
+                                                 town.road_segments + town.generic_areas),
+           *(l.baseline_fid for l in town.lanes.values()), *(c.polygon_fid for c in town.connectors())]
+    assert len(ids) == len(set(ids)), town.layout.name  # distinct ids across every layer
+    for c in town.connectors():  # every connector joins two lanes, its roadblock connector their roadblocks
+        ex, en = town.lanes[c.exit_lane], town.lanes[c.entry_lane]
+        assert not ex.is_connector and not en.is_connector
+        assert c.successors == [en.fid] and c.predecessors == [ex.fid]
+        assert c.fid in ex.successors and c.fid in en.predecessors
+        rbc = town.roadblocks[c.roadblock]
+        assert (rbc.from_roadblock, rbc.to_roadblock) == (ex.roadblock, en.roadblock)
+        assert np.linalg.norm(c.centerline[0] - ex.centerline[-1]) < 1e-6
+        assert np.linalg.norm(c.centerline[-1] - en.centerline[0]) < 1e-6
+        # left turns from the leftmost lane, right turns from the rightmost, into the same side
+        if c.turn == "left":
+            assert ex.lane_index == 0 and en.lane_index == 0
+        if c.turn == "right":
+            assert ex.lane_index == len(town.lanes_of(ex.fid)) - 1 and en.lane_index == len(town.lanes_of(en.fid)) - 1
+    # every lane inside the town leads somewhere; only lanes at the map edge have no successor
+    for lane in town.plain_lanes():
+        rb = town.roadblocks[lane.roadblock]
+        assert bool(lane.successors) == (rb.end_junction >= 0), (town.layout.name, lane.fid)
+    # every lane can be reached from an entry, and from every lane an exit can be reached
+    succ = {f: set(l.successors) for f, l in town.lanes.items()}
+    for f, l in town.lanes.items():  # lane changes inside a roadblock
+        if not l.is_connector:
+            succ[f] |= set(town.lanes_of(f)) - {f}
+    seen, todo = set(town.entry_lanes()), list(town.entry_lanes())
+    while todo:
+        for n in succ[todo.pop()] - seen:
+            seen.add(n)
+            todo.append(n)
+    assert seen == set(town.lanes), town.layout.name
+    exits = {f for f, l in town.lanes.items() if not l.is_connector and not l.successors}
+    pred = defaultdict(set)
+    for f, nxt in succ.items():
+        for n in nxt:
+            pred[n].add(f)
+    back, todo = set(exits), list(exits)
+    while todo:
+        for n in pred[todo.pop()] - back:
+            back.add(n)
+            todo.append(n)
+    assert back == set(town.lanes), town.layout.name
+
+
+def test_town_stop_lines_crosswalks_and_turns_are_where_declared(town):
+    lay = town.layout
+    stop_type = {a.fid: a.attrs["stop_polygon_type_fid"] for a in town.stop_lines}
+    for j in town.junctions:
+        conns = [c for c in town.connectors() if c.junction == j.index]
+        assert len({c.approach_arm for c in conns}) == len(j.arms)  # every approach has connectors
+        for c in conns:  # each has one stop line of its junction's kind; only signals make traffic lights
+            assert len(c.stop_lines) == 1 and stop_type[c.stop_lines[0]] == STOP_TYPE_OF_KIND[j.kind]
+            assert c.signalised == (j.kind == "signal")
+        turns = {c.turn for c in conns}
+        assert ("left" in turns) == (j.kind != "merge") and {"straight", "right"} <= turns
+        n_cross = sum(1 for cw in town.crosswalks if not cw.midblock and
+                      np.max(np.abs(cw.centre - j.centre)) <= town.config.junction_half)
+        assert n_cross == len(j.arms)  # a crosswalk across every arm
+    midblock = [c for c in town.crosswalks if c.midblock]
+    declared = [r for r in lay.roads if r.crosswalk is not None]
+    assert len(midblock) == len(declared) and len(declared) >= 1
+    assert sum(1 for t in stop_type.values() if t == STOP_PED_CROSSING) == 2 * len(declared)
+    for cw, road in zip(midblock, declared):
+        assert cw.half_width == LANE_WIDTH * road.lanes
+    assert len(town.carparks) == 1 and shapely.Polygon(town.carparks[0].polygon).area > 1000.0
+    # drivable area: every lane and connector lies inside it
+    drivable = town.drivable_area().buffer(0.05)
+    for lane in town.lanes.values():
+        assert drivable.contains(shapely.LineString(lane.centerline)), (lay.name, lane.fid, lane.turn)
+
+
+def test_layout_errors_name_the_problem():
+    good = TOWNS["us-ma-boston"]
+    bad_end = TownLayout("bad", "", good.junctions, (RoadSpec("J1.X", None),), 0)
+    with pytest.raises(ValueError, match="J1.X"):
+        Town(bad_end)
+    too_many = TownLayout("bad", "", (JunctionSpec("A", (0.0, 0.0)),),
+                          (RoadSpec("A.E", None, lanes=4), RoadSpec("A.W", None)), 0)
+    with pytest.raises(ValueError, match="4 lanes"):
+        Town(too_many)
 
 
 # ---------------------------------------------------------------------------------------------------------- layout
@@ -88,19 +223,35 @@ def test_layout_schema_and_layers(tiny):
             assert info["crs"] == f"EPSG:{epsg}" and info["features"] > 0, (loc, name)
         keys, vals = pyogrio.raw.read(str(path), layer="meta")[3]
         assert dict(zip(keys, vals))["projectedCoordSystem"] == f"EPSG:{epsg}"
-    for split in SPLITS:
+    cfg = GenerateConfig.preset("tiny", seed=SEED)
+    for split in ALL_SPLITS:
         dbs = _dbs(tiny, split)
-        assert len(dbs) == 2
+        assert len(dbs) == cfg.logs(split)
         for db in dbs:
             tables = {r[0] for r in _query(db, "SELECT name FROM sqlite_master WHERE type='table'")}
             assert set(REQUIRED_TABLES) <= tables
             log = _query(db, "SELECT logfile, map_version FROM log")
             assert len(log) == 1 and log[0][0] == db.stem and log[0][1] in meta
             assert _query(db, "SELECT DISTINCT channel FROM lidar") == [("MergedPointCloud",)]
+    # every seen town has logs (all of them in train), the held-out town only in its own split
+    locs = {s: {_location(db) for db in _dbs(tiny, s)} for s in ALL_SPLITS}
+    assert locs["train"] == set(SEEN_TOWNS) and locs[HELDOUT_SPLIT] == set(HELD_OUT_TOWNS)
+    assert all(locs[s] <= set(SEEN_TOWNS) for s in SPLITS)
 
 
-def test_map_graph_is_consistent(tiny):
-    path = _gpkg(tiny)
+def test_every_split_of_the_default_preset_spreads_over_the_seen_towns():
+    cfg = GenerateConfig.preset("default", seed=0)
+    for split in ALL_SPLITS:
+        jobs = gen._split_jobs(cfg, split)
+        towns = {loc for _, loc, _, _ in jobs}
+        assert towns == (set(HELD_OUT_TOWNS) if split == HELDOUT_SPLIT else set(SEEN_TOWNS)), split
+        assert sum(e for *_, e in jobs) == cfg.logs(split)
+
+
+@pytest.mark.parametrize("location", list(MAP_LOCATIONS))
+def test_map_graph_is_consistent(tiny, location):
+    path = _gpkg(tiny, location)
+    layout = TOWNS[location]
     lane_fids, lane_polys, lanes = _layer(path, "lanes_polygons")
     conn_fids, _, conns = _layer(path, "lane_connectors")
     rb_fids = set(_layer(path, "lane_groups_polygons")[0].tolist())
@@ -114,20 +265,26 @@ def test_map_graph_is_consistent(tiny):
     for fid, g, i, lb, rb in zip(lane_fids, lanes["lane_group_fid"], lanes["lane_index"], lanes["left_boundary_fid"],
                                  lanes["right_boundary_fid"]):
         by_group[g][int(i)] = (lb, rb)
+    assert sorted(len(idx) for idx in by_group.values()) == sorted(r.lanes for r in layout.roads for _ in (0, 1))
     for g, idx in by_group.items():
-        assert sorted(idx) == [0, 1]
-        assert idx[0][1] == idx[1][0]  # lane 0's right boundary is lane 1's left boundary
+        assert sorted(idx) == list(range(len(idx)))
+        assert all(idx[i][1] == idx[i + 1][0] for i in range(len(idx) - 1))  # lane i's right = lane i+1's left
     # Every connector joins two lanes, and its roadblock connector joins their roadblocks.
     lane_group = dict(zip(lane_fids.tolist(), lanes["lane_group_fid"].tolist()))
     rbc = {f: (a, b) for f, a, b in zip(rbc_fids, rbcs["from_lane_group_fid"], rbcs["to_lane_group_fid"])}
+    stop_fids, _, stops = _layer(path, "stop_polygons")
+    light_stops = set(stop_fids[stops["stop_polygon_type_fid"] == 2].tolist())
     for f, ex, en, g, sl in zip(conn_fids, conns["exit_lane_fid"], conns["entry_lane_fid"],
                                 conns["lane_group_connector_fid"], conns["traffic_light_stop_line_fids"]):
         assert rbc[g] == (lane_group[ex], lane_group[en])
-        assert sl is not None
+        assert sl is not None and {int(x) for x in sl.split(",") if x} <= light_stops
     turns = set(conns["turn_type_fid"].tolist())
-    assert turns == {0, 1, 2}  # straight, right and left connectors
+    assert turns == set(TURN_TYPES.values())  # straight, right and left connectors
     limits = np.concatenate([lanes["speed_limit_mps"], conns["speed_limit_mps"]])
     assert limits.min() >= 8.0 - 1e-9 and limits.max() <= 20.0
+    assert set(lanes["speed_limit_mps"].tolist()) == {r.speed_limit for r in layout.roads}
+    signals = sum(1 for j in layout.junctions if j.kind == "signal")
+    assert bool(light_stops) == (signals > 0)
     # Every lane connector has a polygon with boundaries, and baseline paths cover lanes and connectors once.
     _, _, cpoly = _layer(path, "gen_lane_connectors_scaled_width_polygons")
     assert sorted(cpoly["lane_connector_fid"]) == sorted(conn_fids)
@@ -141,13 +298,14 @@ def test_map_graph_is_consistent(tiny):
 
 
 def test_log_rows_follow_the_devkit_rules(tiny):
-    path = _gpkg(tiny)
-    rb_ids = set(_layer(path, "lane_groups_polygons")[0].tolist())
-    rbc_fids, _, rbcs = _layer(path, "lane_group_connectors")
-    edges = {(a, f) for f, a in zip(rbc_fids, rbcs["from_lane_group_fid"])} | \
-        {(f, b) for f, b in zip(rbc_fids, rbcs["to_lane_group_fid"])}
-    conn_ids = set(_layer(path, "lane_connectors")[0].tolist())
     for db in _dbs(tiny):
+        path = _gpkg(tiny, _location(db))
+        rb_ids = set(_layer(path, "lane_groups_polygons")[0].tolist())
+        rbc_fids, _, rbcs = _layer(path, "lane_group_connectors")
+        edges = {(a, f) for f, a in zip(rbc_fids, rbcs["from_lane_group_fid"])} | \
+            {(f, b) for f, b in zip(rbc_fids, rbcs["to_lane_group_fid"])}
+        conn_ids, _, conns = _layer(path, "lane_connectors")
+        light_ids = {int(c) for c, sl in zip(conn_ids, conns["traffic_light_stop_line_fids"]) if sl}
         ts = np.array([r[0] for r in _query(db, "SELECT timestamp FROM lidar_pc ORDER BY timestamp")])
         assert np.all(np.diff(ts) == 50_000)
         assert _query(db, "SELECT COUNT(*) FROM lidar_pc WHERE next_token IS NULL OR prev_token IS NULL") == [(0,)]
@@ -162,7 +320,7 @@ def test_log_rows_follow_the_devkit_rules(tiny):
             assert all((a, b) in edges for a, b in zip(ids[:-1], ids[1:])), route  # driving order
             assert len(ids) >= 2, f"{db.name}: one-roadblock route {route}"  # the devkit's IDMPlanner needs >= 2
         tl = _query(db, "SELECT DISTINCT lane_connector_id, status FROM traffic_light_status")
-        assert {c for c, _ in tl} <= conn_ids and {s for _, s in tl} <= {"green", "yellow", "red"}
+        assert {c for c, _ in tl} <= light_ids and {s for _, s in tl} <= {"green", "yellow", "red"}
         n_tracks = _query(db, "SELECT COUNT(*) FROM lidar_box lb LEFT JOIN track t ON t.token = lb.track_token "
                               "WHERE t.token IS NULL")
         assert n_tracks == [(0,)]
@@ -170,13 +328,13 @@ def test_log_rows_follow_the_devkit_rules(tiny):
 
 def test_routes_turn_somewhere(tiny):
     """Across the tiny dataset some expert route contains a turning lane connector."""
-    path = _gpkg(tiny)
-    rbc_fids, _, _ = _layer(path, "lane_group_connectors")
-    cfids, _, conns = _layer(path, "lane_connectors")
-    turning_rbc = {g for g, t in zip(conns["lane_group_connector_fid"], conns["turn_type_fid"]) if t != 0}
-    routes = [int(x) for db in _dbs(tiny) for (r,) in _query(db, "SELECT roadblock_ids FROM scene")
-              for x in r.split(" ")]
-    assert turning_rbc & set(routes)
+    turning = False
+    for db in _dbs(tiny):
+        cfids, _, conns = _layer(_gpkg(tiny, _location(db)), "lane_connectors")
+        turning_rbc = {g for g, t in zip(conns["lane_group_connector_fid"], conns["turn_type_fid"]) if t != 0}
+        routes = {int(x) for (r,) in _query(db, "SELECT roadblock_ids FROM scene") for x in r.split(" ")}
+        turning |= bool(turning_rbc & routes)
+    assert turning
 
 
 # ---------------------------------------------------------------------------------------------------- determinism
@@ -208,10 +366,8 @@ def _box(x, y, h, length, width):
                      y[..., None] + lx * s[..., None] + ly * c[..., None]], axis=-1)
 
 
-def test_expert_is_physically_plausible(tiny):
-    """On every step of every log: speed ≤ limit + 1 m/s, nuPlan comfort bounds, no overlap with any object, ego
-    inside the drivable area, and the logged velocity matches the motion."""
-    path = _gpkg(tiny)
+def _assert_expert_is_plausible(root: Path, db: Path) -> None:
+    path = _gpkg(root, _location(db))
     drivable = shapely.unary_union(np.concatenate(
         [_layer(path, n)[1] for n in ("road_segments", "intersections", "carpark_areas", "generic_drivable_areas")]))
     drivable = drivable.buffer(0.05)
@@ -223,7 +379,7 @@ def test_expert_is_physically_plausible(tiny):
     polys = np.concatenate([lane_polys, conn_polys])
     limits = np.concatenate([lanes["speed_limit_mps"], [conn_limit[c] for c in cpoly["lane_connector_fid"]]])
     tree = shapely.STRtree(polys)
-    for db in _dbs(tiny):
+    if True:
         ep = np.array(_query(db, "SELECT ep.x, ep.y, ep.qw, ep.qz, ep.vx, ep.vy, ep.acceleration_x, "
                                  "ep.acceleration_y, ep.angular_rate_z, lp.timestamp FROM lidar_pc lp JOIN ego_pose ep "
                                  "ON ep.token = lp.ego_pose_token ORDER BY lp.timestamp"))
@@ -258,6 +414,34 @@ def test_expert_is_physically_plausible(tiny):
         assert not np.any(shapely.intersects(mine, other)), db.name
 
 
+def test_expert_is_physically_plausible(tiny):
+    """On every step of every log (of every town): speed ≤ limit + 1 m/s, nuPlan comfort bounds, no overlap with any
+    object, ego inside the drivable area, and the logged velocity matches the motion."""
+    for db in _dbs(tiny):
+        _assert_expert_is_plausible(tiny, db)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("location", list(TOWNS))
+def test_expert_is_physically_plausible_in_every_town(tmp_path, location):
+    """The same checks on a simulation of each town with several experts (more routes than the tiny preset)."""
+    from rapid_planner.data.synthetic.db_writer import LogMeta, write_log_db
+    from rapid_planner.data.synthetic.gpkg_writer import write_maps_root
+    from rapid_planner.data.synthetic.traffic import TownSimulation, TrafficConfig
+
+    town = Town(TOWNS[location])
+    record = TownSimulation(town, TrafficConfig(duration_s=45.0, num_egos=4, lane_gap_m=70.0),
+                            np.random.default_rng(5)).run()
+    assert len(record.ego_vehicle) >= 3, location
+    write_maps_root({location: town}, tmp_path / "maps")
+    for e in range(len(record.ego_vehicle)):
+        meta = LogMeta(f"2021.07.01.08.{e:02d}.00_veh-11_00000_00900", location, location, MAP_LOCATIONS[location][1],
+                       1_625_126_400_000_000, "veh-11", "2021-07-01")
+        db = tmp_path / f"{meta.name}.db"
+        write_log_db(db, town, record, e, meta, np.random.default_rng(e))
+        _assert_expert_is_plausible(tmp_path, db)
+
+
 # ----------------------------------------------------------------------------------------------- scenario types
 def _types(root: Path, split: str) -> set:
     return {t for db in _dbs(root, split) for (t,) in _query(db, "SELECT DISTINCT type FROM scenario_tag")}
@@ -266,7 +450,7 @@ def _types(root: Path, split: str) -> set:
 def test_tags_are_nuplan_types_inside_the_scenario_window(tiny):
     mapping = Path(__file__).resolve().parents[1].parent / "nuplan-devkit" / "nuplan" / "planning" / "script" / \
         "config" / "common" / "scenario_builder" / "scenario_mapping" / "nuplan_challenge_scenario_mapping.yaml"
-    for split in SPLITS:
+    for split in ALL_SPLITS:
         types = _types(tiny, split)
         assert len(types) >= 3, (split, types)
         if mapping.exists():
@@ -297,7 +481,7 @@ def test_default_size_has_every_required_type_in_every_split(tmp_path):
 def test_refuses_to_overwrite_and_writes_atomically(tiny, tmp_path, monkeypatch):
     with pytest.raises(FileExistsError):
         generate(GenerateConfig.preset("tiny", seed=SEED), tiny, progress=False)
-    assert len(_dbs(tiny)) == 6  # untouched
+    assert len(_dbs(tiny)) == sum(GenerateConfig.preset("tiny").logs(s) for s in ALL_SPLITS)  # untouched
     calls = {"n": 0}
     real = gen.write_log_db
 
@@ -329,6 +513,8 @@ def test_cli_registers_generate_data(tmp_path, capsys):
 
 # ---------------------------------------------------------------------------------------------------- the devkit
 def test_devkit_loads_the_dataset_and_answers_map_queries(tiny, monkeypatch):
+    """Scenarios of every town (the held-out one included) build in the devkit, and its map API answers queries
+    on each town's GPKG."""
     pytest.importorskip("nuplan", reason="nuplan-devkit is not installed (optional dependency)")
     from nuplan.common.actor_state.state_representation import Point2D
     from nuplan.common.actor_state.vehicle_parameters import get_pacifica_parameters
@@ -340,7 +526,7 @@ def test_devkit_loads_the_dataset_and_answers_map_queries(tiny, monkeypatch):
     monkeypatch.setenv("NUPLAN_MAPS_ROOT", str(tiny / "maps"))
     splits = tiny / "nuplan-v1.1" / "splits"
     builder = NuPlanScenarioBuilder(data_root=str(splits), map_root=str(tiny / "maps"), sensor_root=None,
-                                    db_files=[str(splits / s) for s in SPLITS], map_version="nuplan-maps-v1.0",
+                                    db_files=[str(splits / s) for s in ALL_SPLITS], map_version="nuplan-maps-v1.0",
                                     vehicle_parameters=get_pacifica_parameters())
     flt = ScenarioFilter(scenario_types=None, scenario_tokens=None, log_names=None, map_names=None,
                          num_scenarios_per_type=None, limit_total_scenarios=None, timestamp_threshold_s=None,
@@ -353,7 +539,12 @@ def test_devkit_loads_the_dataset_and_answers_map_queries(tiny, monkeypatch):
     layers = [SemanticMapLayer.LANE, SemanticMapLayer.LANE_CONNECTOR, SemanticMapLayer.ROADBLOCK,
               SemanticMapLayer.ROADBLOCK_CONNECTOR, SemanticMapLayer.STOP_LINE, SemanticMapLayer.CROSSWALK,
               SemanticMapLayer.INTERSECTION]
-    for s in scenarios[:: max(1, len(scenarios) // 4)]:
+    first_of_log = {}
+    for s in scenarios:
+        first_of_log.setdefault(s.log_name, s)
+    assert {s.map_api.map_name for s in first_of_log.values()} == set(MAP_LOCATIONS)
+    lights = set()
+    for s in first_of_log.values():
         ego = s.initial_ego_state
         m = s.map_api
         p = Point2D(ego.rear_axle.x, ego.rear_axle.y)
@@ -362,13 +553,17 @@ def test_devkit_loads_the_dataset_and_answers_map_queries(tiny, monkeypatch):
         assert near[SemanticMapLayer.LANE] and near[SemanticMapLayer.ROADBLOCK]
         for lane in near[SemanticMapLayer.LANE][:4]:
             assert lane.speed_limit_mps and len(lane.left_boundary.discrete_path) > 1 and lane.outgoing_edges is not None
-        for c in near[SemanticMapLayer.LANE_CONNECTOR][:4]:
-            assert c.has_traffic_lights() and c.stop_lines and c.parent.id == c.get_roadblock_id()
+        for c in near[SemanticMapLayer.LANE_CONNECTOR][:6]:
+            assert c.parent.id == c.get_roadblock_id()
+            if c.has_traffic_lights():
+                assert c.stop_lines
+                lights.add(m.map_name)
         route = s.get_route_roadblock_ids()
         assert all(m.get_map_object(r, SemanticMapLayer.ROADBLOCK) or
                    m.get_map_object(r, SemanticMapLayer.ROADBLOCK_CONNECTOR) for r in route)
         assert s.get_mission_goal() is not None
         assert len(list(s.get_ego_future_trajectory(0, 8.0))) > 0
+    assert lights  # signalised connectors answer with their stop lines
 
 
 # ------------------------------------------------------------------------------------------ round trip via the reader
@@ -383,11 +578,11 @@ def test_reader_reads_back_what_the_generator_wrote(tmp_path):
     from rapid_planner.data.synthetic.town import Town
     from rapid_planner.data.synthetic.traffic import TownSimulation, TrafficConfig
 
-    town = Town()
+    loc = "us-nv-las-vegas-strip"  # three-lane roads
+    town = Town(TOWNS[loc])
     record = TownSimulation(town, TrafficConfig(duration_s=45.0, num_egos=2, lane_gap_m=110.0),
                             np.random.default_rng(11)).run()
-    loc = "us-ma-boston"
-    write_maps_root(town, tmp_path / "maps", [loc])
+    write_maps_root({loc: town}, tmp_path / "maps")
     meta = LogMeta("2021.07.01.08.00.00_veh-11_00000_00900", loc, "boston", MAP_LOCATIONS[loc][1],
                    1_625_126_400_000_000, "veh-11", "2021-07-01")
     db_path = tmp_path / f"{meta.name}.db"
@@ -434,9 +629,10 @@ def test_reader_reads_back_what_the_generator_wrote(tmp_path):
         assert all(r in rbs for r in sc.roadblock_ids)
     # map objects: a lane's speed limit and neighbours as built
     vmap = nuplan_map.load_map(tmp_path / "maps", loc)
-    lane = next(l for l in town.plain_lanes() if l.lane_index == 0)
+    lane = next(l for l in town.plain_lanes() if l.lane_index == 1 and len(town.lanes_of(l.fid)) == 3)
     ml = vmap.lane(str(lane.fid))
     assert ml.speed_limit_mps == pytest.approx(lane.speed_limit)
-    assert ml.right_neighbor == str(town.roadblocks[lane.roadblock].lanes[1]) and ml.left_neighbor is None
+    group = town.lanes_of(lane.fid)
+    assert ml.right_neighbor == str(group[2]) and ml.left_neighbor == str(group[0])
     assert sorted(ml.successors) == sorted(map(str, lane.successors))
     np.testing.assert_allclose(ml.centerline, town.to_global(lane.centerline), atol=1e-6)

@@ -11,7 +11,7 @@ map segment it is on, whether it is inside a lane change, and the speed a driver
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -186,12 +186,30 @@ def _lanes_for(town: Town, rb_fid: int, turn: str, next_rb: int) -> List[int]:
         for c in town.lanes[f].successors)]
 
 
+def _change_start(town: Town, rng: np.random.Generator, fid: int, lo: float, hi: float, span: float,
+                  max_curvature: float) -> Optional[float]:
+    """A random start in [lo, hi] on lane `fid` for lane changes covering `span` metres where the lane bends less
+    than `max_curvature` (1/m): a lane change blended over a tight curve would jerk. None when there is none."""
+    if hi <= lo:
+        return None
+    cl = town.lanes[fid].centerline
+    s, kappa = geo.arc_length(cl), np.abs(geo.curvature(cl))
+    if kappa.max() < max_curvature:  # a straight lane: anywhere
+        return float(rng.uniform(lo, hi))
+    bends = s[kappa >= max_curvature]
+    cand = np.arange(lo, hi, 1.0)
+    ok = cand[[not np.any((bends >= c - 5.0) & (bends <= c + span + 5.0)) for c in cand]]
+    return float(ok[int(rng.integers(len(ok)))]) if len(ok) else None
+
+
 def route_with_lane_changes(town: Town, rng: np.random.Generator, start_lane: int, start_s: float,
                             min_length: float, optional_change_p: float = 0.5,
-                            blend_time_s: float = 3.6) -> Tuple[List[int], float, List[Tuple[float, float]]]:
+                            blend_time_s: float = 3.6, change_max_curvature: float = 0.004
+                            ) -> Tuple[List[int], float, List[Tuple[float, float]]]:
     """An expert route: a random roadblock walk, then the lanes each turn needs (left turns from the leftmost lane,
     right turns from the rightmost: whichever lanes have the connector), reached by lane changes to the neighbour
-    lane one at a time, and some discretionary changes to a legal neighbour on straight stretches.
+    lane one at a time where the lane bends little, and some discretionary changes to a legal neighbour on
+    straight-on stretches.
 
     Returns (sequence, start_s, changes) for `build_path`.
     """
@@ -217,8 +235,8 @@ def route_with_lane_changes(town: Town, rng: np.random.Generator, start_lane: in
         steps = abs(need - cur)
         lo, hi = s_entry + 10.0, length - steps * lb - (steps - 1) * gap - 35.0
         if need != cur:
-            if hi > lo:
-                s1 = float(rng.uniform(lo, hi))
+            s1 = _change_start(town, rng, rb.lanes[cur], lo, hi, steps * (lb + gap), change_max_curvature)
+            if s1 is not None:
                 direction = 1 if need > cur else -1
                 seq.append(rb.lanes[cur])
                 for i in range(cur, need, direction):
