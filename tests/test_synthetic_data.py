@@ -20,7 +20,7 @@ from rapid_planner.data.synthetic.generate import ALL_SPLITS, HELDOUT_SPLIT, SPL
 from rapid_planner.data.synthetic.gpkg_writer import MAP_LOCATIONS, NUPLAN_LOCATIONS
 from rapid_planner.data.synthetic.layouts import HELD_OUT_TOWNS, SEEN_TOWNS, TOWNS
 from rapid_planner.data.synthetic.tags import REQUIRED_TYPES
-from rapid_planner.data.synthetic.town import (ARM_VECTORS, JUNCTION_KINDS, LANE_WIDTH, STOP_PED_CROSSING,
+from rapid_planner.data.synthetic.town import (JUNCTION_KINDS, LANE_WIDTH, STOP_PED_CROSSING,
                                                STOP_TYPE_OF_KIND, TURN_TYPES, JunctionSpec, RoadSpec, Town,
                                                TownLayout)
 from rapid_planner.data.synthetic.traffic import EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WIDTH
@@ -242,10 +242,10 @@ def test_layout_schema_and_layers(tiny):
 def test_every_split_of_the_default_preset_spreads_over_the_seen_towns():
     cfg = GenerateConfig.preset("default", seed=0)
     for split in ALL_SPLITS:
-        jobs = gen._split_jobs(cfg, split)
-        towns = {loc for _, loc, _, _ in jobs}
-        assert towns == (set(HELD_OUT_TOWNS) if split == HELDOUT_SPLIT else set(SEEN_TOWNS)), split
-        assert sum(e for *_, e in jobs) == cfg.logs(split)
+        plan = gen.split_towns(cfg, split)
+        assert {loc for _, loc, _ in plan} == (set(HELD_OUT_TOWNS) if split == HELDOUT_SPLIT else set(SEEN_TOWNS))
+        assert sum(n for *_, n in plan) == cfg.logs(split)
+        assert max(n for *_, n in plan) - min(n for *_, n in plan) <= 1  # evenly
 
 
 @pytest.mark.parametrize("location", list(MAP_LOCATIONS))

@@ -114,14 +114,12 @@ def logs_per_town(n_logs: int, locations: List[str], first: int = 0) -> List[Tup
     return [(loc, n_logs // k + ((i - first) % k < n_logs % k)) for i, loc in enumerate(locations)]
 
 
-def _split_jobs(cfg: GenerateConfig, split: str) -> List[Tuple[int, str, int, int]]:
-    """(town index, location, simulation index, egos) of the simulations of one split."""
+def split_towns(cfg: GenerateConfig, split: str) -> List[Tuple[int, str, int]]:
+    """(town index in `TOWNS`, location, number of logs) of one split: the seen towns for train / val / test, the
+    held-out town for `test_heldout`."""
     towns = list(HELD_OUT_TOWNS) if split == HELDOUT_SPLIT else list(SEEN_TOWNS)
-    jobs = []
-    for loc, n in logs_per_town(cfg.logs(split), towns, first=2 * ALL_SPLITS.index(split)):
-        for sim_idx, done in enumerate(range(0, n, cfg.egos_per_sim)):
-            jobs.append((list(TOWNS).index(loc), loc, sim_idx, min(cfg.egos_per_sim, n - done)))
-    return jobs
+    return [(list(TOWNS).index(loc), loc, n)
+            for loc, n in logs_per_town(cfg.logs(split), towns, first=2 * ALL_SPLITS.index(split)) if n > 0]
 
 
 def _generate_into(cfg: GenerateConfig, root: Path, progress: bool) -> Dict[str, object]:
@@ -140,33 +138,42 @@ def _generate_into(cfg: GenerateConfig, root: Path, progress: bool) -> Dict[str,
         events: Counter = Counter()
         per_town: Counter = Counter()
         frames = kept = 0
-        for town_idx, loc, sim_idx, egos in _split_jobs(cfg, split):
+        for town_idx, loc, n_town in split_towns(cfg, split):
             town = towns[loc]
-            seq = np.random.SeedSequence([cfg.seed, split_idx, town_idx, sim_idx])
-            sim_rng, db_rng = [np.random.default_rng(s) for s in seq.spawn(2)]
-            record = TownSimulation(town, _traffic_config(cfg, egos), sim_rng).run()
-            for e in range(len(record.ego_vehicle)):
-                start = base + dt.timedelta(minutes=10 * log_index)
-                frames_n = len(record.times_s)
-                name = f"{start:%Y.%m.%d.%H.%M.%S}_veh-{11 + split_idx:02d}_{log_index:05d}_{log_index + frames_n:05d}"
-                meta = LogMeta(name=name, location=loc, location_short=LOCATION_SHORT[loc],
-                               epsg=MAP_LOCATIONS[loc][1], start_us=int(start.timestamp()) * 1_000_000,
-                               vehicle=f"veh-{11 + split_idx:02d}", date=f"{start:%Y-%m-%d}")
-                stats = write_log_db(folder / f"{name}.db", town, record, e, meta, db_rng,
-                                     record_radius=cfg.record_radius_m)
-                per_type.update(stats["tags"])
-                # Distinct events: tagged frames of one type at least 15 s apart (a scenario filter's spacing).
-                last: Dict[str, int] = {}
-                for f, t in zip(stats["tag_frames"], stats["tags"]):
-                    if t not in last or f - last[t] >= 300:
-                        events[t] += 1
-                        last[t] = f
-                frames += stats["frames"]
-                kept += stats["kept_frames"]
-                log_index += 1
-                per_town[loc] += 1
-                bar.update(1)
-        counts[split] = {"logs": n_logs, "logs_per_location": dict(sorted(per_town.items())), "frames_20hz": frames, "kept_scenario_frames_20hz": kept,
+            done = sim_idx = 0
+            while done < n_town:  # a simulation may place fewer experts than asked: simulate again until enough
+                seq = np.random.SeedSequence([cfg.seed, split_idx, town_idx, sim_idx])
+                sim_rng, db_rng = [np.random.default_rng(s) for s in seq.spawn(2)]
+                egos = min(cfg.egos_per_sim, n_town - done)
+                record = TownSimulation(town, _traffic_config(cfg, egos), sim_rng).run()
+                if len(record.ego_vehicle) == 0:
+                    raise RuntimeError(f"town {loc!r} ({town.layout.name}): a simulation found no route for an expert")
+                sim_idx += 1
+                for e in range(len(record.ego_vehicle)):
+                    start = base + dt.timedelta(minutes=10 * log_index)
+                    frames_n = len(record.times_s)
+                    vehicle = f"veh-{11 + split_idx:02d}"
+                    name = f"{start:%Y.%m.%d.%H.%M.%S}_{vehicle}_{log_index:05d}_{log_index + frames_n:05d}"
+                    meta = LogMeta(name=name, location=loc, location_short=LOCATION_SHORT[loc],
+                                   epsg=MAP_LOCATIONS[loc][1], start_us=int(start.timestamp()) * 1_000_000,
+                                   vehicle=vehicle, date=f"{start:%Y-%m-%d}")
+                    stats = write_log_db(folder / f"{name}.db", town, record, e, meta, db_rng,
+                                         record_radius=cfg.record_radius_m)
+                    per_type.update(stats["tags"])
+                    # Distinct events: tagged frames of one type at least 15 s apart (a scenario filter's spacing).
+                    last: Dict[str, int] = {}
+                    for f, t in zip(stats["tag_frames"], stats["tags"]):
+                        if t not in last or f - last[t] >= 300:
+                            events[t] += 1
+                            last[t] = f
+                    frames += stats["frames"]
+                    kept += stats["kept_frames"]
+                    log_index += 1
+                    done += 1
+                    per_town[loc] += 1
+                    bar.update(1)
+        counts[split] = {"logs": n_logs, "logs_per_location": dict(sorted(per_town.items())), "frames_20hz": frames,
+                         "kept_scenario_frames_20hz": kept,
                          "planning_steps_10hz": kept // 2, "tagged_frames_per_type": dict(sorted(per_type.items())),
                          "events_per_type_15s": dict(sorted(events.items()))}
     bar.close()

@@ -298,8 +298,8 @@ class Town:
                     line = geo.resample(np.stack([p0, p1]), 1.0)
                     t = geo.arc_length(line) / max(geo.arc_length(line)[-1], 1e-9)
                     normal = np.array([-u0[1], u0[0]])
-                    # A bulge 64·t³(1−t)³ (peak 1 at t = ½) with zero slope and curvature at both ends, so the road
-                    # meets the junctions square on and joins their straight-ended connectors without a kink.
+                    # A bulge 64·t³(1−t)³ (peak 1 at t = ½) with zero slope and curvature at both ends, so the
+                    # road meets the junctions square on and joins their straight-ended connectors without a kink.
                     bulge = 64.0 * t ** 3 * (1.0 - t) ** 3
                     centre = geo.resample(line + road.bend * bulge[:, None] * normal, 1.0)
                 else:
