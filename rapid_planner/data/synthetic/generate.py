@@ -48,6 +48,8 @@ class GenerateConfig:
     egos_per_sim: int = 10  # experts driving together in one simulation (one log each)
     lane_gap_m: float = 70.0  # mean initial gap between vehicles on a lane (traffic density)
     record_radius_m: float = 70.0  # objects within this distance of the ego are written to its log
+    variety: float = 1.0  # spread of driver styles (`TrafficConfig.variety`; 0: every driver nominal)
+    permissive_left: bool = True  # opposite approaches share green, left turns yield to oncoming traffic
     town: TownConfig = field(default_factory=TownConfig)  # the road network's size and placement
 
     @staticmethod
@@ -65,7 +67,8 @@ class GenerateConfig:
 
 
 def _traffic_config(cfg: GenerateConfig, egos: int) -> TrafficConfig:
-    return TrafficConfig(duration_s=cfg.log_duration_s, num_egos=egos, lane_gap_m=cfg.lane_gap_m)
+    return TrafficConfig(duration_s=cfg.log_duration_s, num_egos=egos, lane_gap_m=cfg.lane_gap_m,
+                         variety=cfg.variety, permissive_left=cfg.permissive_left)
 
 
 def generate(cfg: GenerateConfig, out: Path, force: bool = False, progress: bool = True) -> Dict[str, object]:

@@ -8,15 +8,25 @@ route. v0 comes from the path's speed cap (speed limit and curvature, braked for
 limited (acceleration bounds and a jerk limit); near standstill every vehicle brakes proportionally to its speed so
 that it stops without a jerk spike.
 
-Traffic lights: each junction gives its approaches green in turn (green, yellow, all-red), with a random offset.
+Traffic lights: each junction gives its approaches green in turn (green, yellow, all-red), with a random offset;
+with `permissive_left` opposite approaches share their green, so left turns are unprotected: a left-turning vehicle
+waits at the stop line while an oncoming vehicle (one going straight or right from the opposite approach) would
+reach the junction sooner than the driver's accepted gap, or is inside it.
+
+Drivers differ (`DriverStyle`, drawn per vehicle from ranges scaled by `TrafficConfig.variety`): desired speed, time
+headway, standstill gap, acceleration, braking, accepted gap at unprotected turns, the braking they accept to stop
+at a yellow light, the room they leave pedestrians and how readily experts make optional lane changes; pedestrians
+differ in when they accept a gap to cross. Styles come from a stream of their own (spawned from the simulation's
+generator), so the same world can be driven by other drivers, and `variety = 0` gives every driver the nominal
+style. Ego comfort limits (`ego_accel`, `ego_jerk`) stay hard bounds whatever the style.
 Pedestrians cross at mid-block crosswalks once approaching vehicles can stop comfortably (vehicles then yield to
 them because they are on their path); others walk along walkways. Vehicles enter at the map edges and leave there.
 Several egos drive in one simulation; each ego's log records the others as vehicles.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Dict, List, Tuple
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -64,6 +74,85 @@ class TrafficConfig:
     ego_jerk: float = 3.0  # ego jerk limit (m/s³)
     agent_accel: Tuple[float, float] = (-7.0, 2.5)  # other vehicles' acceleration bounds (m/s²)
     lat_acc_max: float = 2.0  # lateral acceleration drivers allow in curves (m/s²)
+    variety: float = 1.0  # scale of the driver-style spread (0: every driver has the nominal style)
+    style_spread: "StyleSpread" = field(default_factory=lambda: StyleSpread())  # relative range of each style field
+    style_correlation: float = 0.6  # share of each style field driven by one common assertiveness (0..1)
+    permissive_left: bool = False  # opposite approaches share green: left turns yield to oncoming traffic
+
+
+@dataclass
+class StyleSpread:
+    """Half-width of each style field's range, relative to its nominal value, at `variety = 1`."""
+
+    speed: float = 0.06  # desired-speed factor
+    headway: float = 0.3  # time headway
+    min_gap: float = 0.3  # standstill gap
+    accel: float = 0.25  # comfortable acceleration
+    brake: float = 0.25  # comfortable braking
+    gap_accept: float = 0.3  # accepted gap at unprotected turns
+    yellow: float = 0.3  # braking accepted to stop at yellow
+    ped_margin: float = 0.5  # extra standstill room before pedestrians
+    lane_change: float = 0.8  # probability of an optional lane change (experts)
+    ped_crossing: float = 0.3  # a pedestrian's assumed vehicle braking and wanted time gap before crossing
+
+
+@dataclass
+class DriverStyle:
+    """How one driver drives (the IDM parameters of the module docstring and the decisions around them)."""
+
+    speed_factor: float = 1.0  # multiplies the driver's desired fraction of the speed cap (experts stay ≤ 0.99)
+    headway_s: float = 1.5  # IDM time headway T (s)
+    min_gap_m: float = 2.5  # IDM standstill gap s0 (m)
+    accel: float = 1.2  # IDM comfortable acceleration a (m/s²), clipped by the vehicle's bounds
+    brake: float = 1.8  # IDM comfortable braking b (m/s²)
+    gap_accept_s: float = 6.0  # oncoming time-to-arrival below which it yields at an unprotected left turn (s)
+    yellow_decel: float = 2.5  # braking it accepts to stop at a yellow light; it goes when stopping needs more (m/s²)
+    ped_margin_m: float = 2.0  # extra standstill distance before a pedestrian (m)
+    lane_change_p: float = 0.5  # probability of an optional lane change per straight roadblock (experts)
+
+
+# A pedestrian crosses when every approaching vehicle could stop with this braking (m/s²) and this time gap (s).
+PED_GAP_DECEL, PED_GAP_TIME = 2.0, 1.5
+
+# Nominal styles (today's drivers) of egos, other cars and cyclists.
+NOMINAL_STYLE = {"ego": DriverStyle(),
+                 "car": DriverStyle(headway_s=1.3, min_gap_m=2.0, accel=1.5, brake=2.0),
+                 "bike": DriverStyle(headway_s=1.3, min_gap_m=2.0, accel=0.9, brake=2.0)}
+# Sign of each field for an assertive driver (faster, closer, quicker, accepting shorter gaps, going at yellow).
+_ASSERTIVE = {"speed_factor": 1, "headway_s": -1, "min_gap_m": -1, "accel": 1, "brake": 1, "gap_accept_s": -1,
+              "yellow_decel": -1, "ped_margin_m": -1, "lane_change_p": 1}
+_SPREAD_FIELD = {"speed_factor": "speed", "headway_s": "headway", "min_gap_m": "min_gap", "accel": "accel",
+                 "brake": "brake", "gap_accept_s": "gap_accept", "yellow_decel": "yellow", "ped_margin_m": "ped_margin",
+                 "lane_change_p": "lane_change"}
+
+
+def style_bounds(kind: str, cfg: "TrafficConfig") -> Dict[str, Tuple[float, float]]:
+    """(low, high) of every style field for a driver of `kind` ("ego", "car", "bike") under `cfg`."""
+    nominal = NOMINAL_STYLE[kind]
+    out = {}
+    for name, rel in _SPREAD_FIELD.items():
+        v0, w = getattr(nominal, name), cfg.variety * getattr(cfg.style_spread, rel)
+        out[name] = (v0 * (1 - w), v0 * (1 + w))
+    out["lane_change_p"] = tuple(float(np.clip(b, 0.0, 1.0)) for b in out["lane_change_p"])
+    return out
+
+
+def draw_style(kind: str, cfg: "TrafficConfig", rng: np.random.Generator) -> DriverStyle:
+    """A driver of `kind`: each field uniform in `style_bounds`, mixed with one common assertiveness so that fast
+    drivers also tend to follow closer and accept shorter gaps (`style_correlation`). `variety = 0`: the nominal."""
+    if cfg.variety == 0:
+        return NOMINAL_STYLE[kind]
+    rho = float(np.clip(cfg.style_correlation, 0.0, 1.0))
+    z = rng.uniform(-1.0, 1.0)
+    noise = rng.uniform(-1.0, 1.0, size=len(_ASSERTIVE))
+    nominal = NOMINAL_STYLE[kind]
+    values = {}
+    for (name, sign), e in zip(_ASSERTIVE.items(), noise):
+        u = rho * sign * z + (1 - rho) * e  # in [-1, 1]
+        w = cfg.variety * getattr(cfg.style_spread, _SPREAD_FIELD[name])
+        values[name] = getattr(nominal, name) * (1 + w * u)
+    values["lane_change_p"] = float(np.clip(values["lane_change_p"], 0.0, 1.0))
+    return DriverStyle(**values)
 
 
 @dataclass
@@ -82,8 +171,13 @@ class SimRecord:
 class TownSimulation:
     """One traffic simulation with `config.num_egos` experts (see the module docstring)."""
 
-    def __init__(self, town: Town, config: TrafficConfig, rng: np.random.Generator):
+    def __init__(self, town: Town, config: TrafficConfig, rng: np.random.Generator,
+                 style_rng: Optional[np.random.Generator] = None):
+        """`rng` draws the world (routes, vehicles, pedestrians, lights); `style_rng` (default: spawned from `rng`,
+        which leaves `rng`'s stream untouched) draws how every driver and pedestrian behaves in it."""
         self.town, self.cfg, self.rng = town, config, rng
+        self.style_rng = rng.spawn(1)[0] if style_rng is None else style_rng
+        self.styles: List[DriverStyle] = []  # per vehicle
         self.dt = config.dt
         self.n_warm = int(round(config.warmup_s / config.dt))
         self.n_rec = int(round(config.duration_s / config.dt))
@@ -102,8 +196,13 @@ class TownSimulation:
         self._slot = slot
         self._light_junction = np.array([c.junction for c in conns])
         j_arms = {j.index: j.arms for j in self.town.junctions}
-        self._light_order = np.array([j_arms[c.junction].index(c.approach_arm) for c in conns])
-        self._light_cycle = np.array([len(j_arms[c.junction]) * slot for c in conns])
+        if cfg.permissive_left:  # one green slot per road axis: opposite approaches (arms a and a + 2) share it
+            groups = {j: sorted({a % 2 for a in arms}) for j, arms in j_arms.items()}
+            self._light_order = np.array([groups[c.junction].index(c.approach_arm % 2) for c in conns])
+            self._light_cycle = np.array([len(groups[c.junction]) * slot for c in conns])
+        else:
+            self._light_order = np.array([j_arms[c.junction].index(c.approach_arm) for c in conns])
+            self._light_cycle = np.array([len(j_arms[c.junction]) * slot for c in conns])
         offsets = self.rng.uniform(0, 4 * slot, size=len(self.town.junctions))
         self._light_offset = offsets[self._light_junction]
 
@@ -138,7 +237,9 @@ class TownSimulation:
                 continue
             start_s = float(rng.uniform(10.0, lane.length - 90.0))
             need = total_s * 12.0
-            seq, s0, changes = route_with_lane_changes(town, rng, lane.fid, start_s, min_length=need)
+            style = draw_style("ego", cfg, self.style_rng)
+            seq, s0, changes = route_with_lane_changes(town, rng, lane.fid, start_s, min_length=need,
+                                                       optional_change_p=style.lane_change_p)
             path = build_path(town, seq, s0, changes, lat_acc_max=cfg.lat_acc_max)
             if path.length < need:
                 continue
@@ -149,7 +250,8 @@ class TownSimulation:
             self.ego_vehicle.append(len(veh))
             paths.append(path); caps.append(speed_cap(path, 1.0))
             veh.append(dict(t=0.0, length=EGO_LENGTH, width=EGO_WIDTH, height=EGO_HEIGHT, cat=VEHICLE, ego=True,
-                            desire=float(rng.uniform(0.93, 0.99)), v=0.5))
+                            desire=min(float(rng.uniform(0.93, 0.99)) * style.speed_factor, 0.99), v=0.5))
+            self.styles.append(style)
         # Vehicles along every lane at the start.
         for lane in lanes:
             s = float(rng.uniform(0, cfg.lane_gap_m))
@@ -174,6 +276,7 @@ class TownSimulation:
         self.v_cat = np.array([d["cat"] for d in veh])
         self.v_ego = np.array([d["ego"] for d in veh])
         self.v_desire = np.array([d["desire"] for d in veh])
+        st = {name: np.array([getattr(x, name) for x in self.styles]) for name in _ASSERTIVE}
         self.v_center_off = np.where(self.v_ego, EGO_REAR_TO_CENTER, 0.0)
         self.v_front_off = np.where(self.v_ego, EGO_REAR_TO_FRONT, self.v_len / 2)
         start_s = np.array([float(p.s[0]) for p in paths])
@@ -194,12 +297,53 @@ class TownSimulation:
         emin, emax = cfg.ego_accel
         self.a_lo = np.where(self.v_ego, emin, amin)
         self.a_hi = np.where(self.v_ego, emax, amax)
-        bike = self.v_cat == BICYCLE
-        self.idm_a = np.where(self.v_ego, 1.2, np.where(bike, 0.9, 1.5))
-        self.idm_b = np.where(self.v_ego, 1.8, 2.0)
-        self.idm_T = np.where(self.v_ego, 1.5, 1.3)
-        self.idm_s0 = np.where(self.v_ego, 2.5, 2.0)
+        self.idm_a, self.idm_b, self.idm_T, self.idm_s0 = st["accel"], st["brake"], st["headway_s"], st["min_gap_m"]
+        self.gap_accept, self.yellow_decel, self.ped_margin = st["gap_accept_s"], st["yellow_decel"], st["ped_margin_m"]
         self.ego_vehicle = np.array(self.ego_vehicle)
+        self._plan_left_turns(paths)
+
+    def _plan_left_turns(self, paths: List[Path]) -> None:
+        """Lookup tables for unprotected left turns: per signalised connector column its junction, approach arm and
+        whether it turns left; per segment fid the same for connectors (−1 junction: not a connector)."""
+        conns = [self.town.lanes[int(f)] for f in self.light_fids]
+        self._col_junction = np.array([c.junction for c in conns], dtype=int)
+        self._col_arm = np.array([c.approach_arm for c in conns], dtype=int)
+        self._col_left = np.array([c.turn == "left" for c in conns])
+        top = max(self.town.lanes) + 1
+        self._seg_junction = np.full(top, -1)
+        self._seg_arm = np.zeros(top, dtype=int)
+        self._seg_left = np.zeros(top, dtype=bool)
+        for c in self.town.connectors():
+            self._seg_junction[c.fid], self._seg_arm[c.fid], self._seg_left[c.fid] = c.junction, c.approach_arm, \
+                c.turn == "left"
+        self.left_committed = np.full(self.nv, -1)  # light pointer at which a left-turner decided to go
+
+    def _yield_left(self, act, ptr, ls, st, lgap, v, stop, can_stop) -> np.ndarray:
+        """[n] True where an active vehicle waits at the stop line of an unprotected (green) left turn because an
+        oncoming vehicle (straight or right from the opposite approach) is inside the junction or would reach its
+        stop line within the driver's accepted gap. A driver who can no longer stop comfortably commits to go."""
+        has = np.isfinite(ls)
+        col = np.where(has, self.light_c[act, ptr], 0)
+        junction = np.where(has, self._col_junction[col], -1)
+        # every vehicle's approach: the junction ahead of it (or the one it is inside) and time to reach it
+        seg = self.bank.label("segment", self.v_path[act], self.s[act]).astype(int)
+        inside = self._seg_junction[seg] >= 0
+        oj = np.where(inside, self._seg_junction[seg], np.where(stop, -1, junction))
+        oarm = np.where(inside, self._seg_arm[seg], self._col_arm[col])
+        oleft = np.where(inside, self._seg_left[seg], self._col_left[col])
+        tta = np.where(inside, 0.0, np.maximum(lgap, 0.0) / np.maximum(v, 0.5))
+        n_j = len(self.town.junctions)
+        earliest = np.full(n_j * 4, np.inf)
+        m = (oj >= 0) & ~oleft
+        np.minimum.at(earliest, oj[m] * 4 + oarm[m], tta[m])
+        turner = has & self._col_left[col] & (st == GREEN) & ~inside & (lgap > -0.5)
+        key = np.where(turner, junction * 4 + (self._col_arm[col] + 2) % 4, 0)
+        oncoming = np.where(turner, earliest[key], np.inf)
+        go = self.left_committed[act] == ptr
+        wait = turner & ~go & (oncoming < self.gap_accept[act])
+        decided = turner & ~go & ~wait & ~can_stop
+        self.left_committed[act[decided]] = ptr[decided]
+        return wait & can_stop
 
     def _neighbour(self, fid: int) -> int:
         lane = self.town.lanes[fid]
@@ -210,18 +354,21 @@ class TownSimulation:
         town, rng = self.town, self.rng
         lane = town.lanes[fid]
         bike = lane.lane_index == 1 and rng.random() < self.cfg.bicycle_p
+        style = draw_style("bike" if bike else "car", self.cfg, self.style_rng)
+        self.styles.append(style)
         seq = random_walk(town, rng, fid, 0.0, 3000.0)
         path = build_path(town, seq, s, [], lat_acc_max=self.cfg.lat_acc_max)
         paths.append(path)
         caps.append(speed_cap(path, 1.5))
         if bike:
             veh.append(dict(t=t, length=1.8, width=0.7, height=1.6, cat=BICYCLE, ego=False,
-                            desire=float(rng.uniform(4.0, 6.0)) / max(lane.speed_limit, 1.0), v=0.6))
+                            desire=float(rng.uniform(4.0, 6.0)) / max(lane.speed_limit, 1.0) * style.speed_factor,
+                            v=0.6))
         else:
             length = float(rng.choice([4.4, 4.7, 5.0, 5.4, 6.5], p=[0.3, 0.3, 0.2, 0.15, 0.05]))
             veh.append(dict(t=t, length=length, width=float(rng.uniform(1.8, 2.1)),
                             height=float(rng.uniform(1.4, 2.0)), cat=VEHICLE, ego=False,
-                            desire=float(rng.uniform(0.8, 1.05)), v=0.6 if initial else 0.7))
+                            desire=float(rng.uniform(0.8, 1.05)) * style.speed_factor, v=0.6 if initial else 0.7))
 
     def _plan_pedestrians(self) -> None:
         """Crossing pedestrians (scheduled per mid-block crosswalk) and walkers (along walkways)."""
@@ -242,6 +389,10 @@ class TownSimulation:
                                  wait=float(rng.uniform(1.0, 4.0)), away=along * (1 if rng.random() < 0.5 else -1),
                                  away_s=float(rng.uniform(5.0, 9.0)), cw=c))
                 t += 4.0 + float(rng.exponential(cfg.crossing_interval_s))
+        w = self.cfg.variety * self.cfg.style_spread.ped_crossing
+        for p in peds:  # how much room each pedestrian wants before stepping onto the road
+            p["gap_decel"] = PED_GAP_DECEL * (1 + w * self.style_rng.uniform(-1, 1)) if w else PED_GAP_DECEL
+            p["gap_time"] = PED_GAP_TIME * (1 + w * self.style_rng.uniform(-1, 1)) if w else PED_GAP_TIME
         self.crossers = peds
         walkers = []
         for _ in range(cfg.walkers):
@@ -383,7 +534,7 @@ class TownSimulation:
             g = (d[pi, k0] - self.v_front_off[act][pi]) + lon[r, k0] - e_t[r, k0]
             spd = ovx[pj] * cph[r, k0] + ovy[pj] * sph[r, k0]
             # static obstacles and pedestrians get a larger standstill distance: fold it into the gap
-            g = g - np.where(okind[pj] == PEDESTRIAN, 2.0, 0.0)
+            g = g - np.where(okind[pj] == PEDESTRIAN, self.ped_margin[act][pi], 0.0)
             g = np.where(anyhit, g, np.inf)
             order = np.lexsort((g, pi))
             first = np.ones(len(order), bool)
@@ -403,11 +554,13 @@ class TownSimulation:
         ls = self.light_s[act, ptr]
         st = np.where(np.isfinite(ls), lights[self.light_c[act, ptr]], GREEN)
         lgap = ls - 1.0 - s_front
-        can_stop = lgap > v ** 2 / (2 * 2.5) + 0.4 * v
+        can_stop = lgap > v ** 2 / (2 * self.yellow_decel[act]) + 0.4 * v
         yellow_go = (st == YELLOW) & ~can_stop
         self.committed[act[yellow_go]] = ptr[yellow_go]
         committed = self.committed[act] == ptr
         stop = ((st == RED) | ((st == YELLOW) & can_stop)) & ~committed & (lgap > -0.5)
+        if self.cfg.permissive_left:
+            stop |= self._yield_left(act, ptr, ls, st, lgap, v, stop, can_stop)
         # --- IDM
         a_max, b, T, s0 = self.idm_a[act], self.idm_b[act], self.idm_T[act], self.idm_s0[act]
         cap = self.bank.field("cap", self.v_path[act], self.s[act])
@@ -486,7 +639,7 @@ class TownSimulation:
                 self.p_h[k] = np.arctan2(d[1], d[0])
             elif st == 1:
                 self.p_timer[k] -= dt
-                if self.p_timer[k] <= 0 and self._crossing_safe(p["cw"]):
+                if self.p_timer[k] <= 0 and self._crossing_safe(p["cw"], p["gap_decel"], p["gap_time"]):
                     self.p_state[k] = 2
             elif st == 2:
                 d = p["goal"] - self.p_pos[k]
@@ -523,8 +676,9 @@ class TownSimulation:
             self.p_vel[i] = tang * abs(w["speed"])
             self.p_h[i] = np.arctan2(tang[1], tang[0])
 
-    def _crossing_safe(self, cw) -> bool:
-        """True when no vehicle is on the crosswalk or too close to it to stop comfortably (2 m/s²)."""
+    def _crossing_safe(self, cw, decel: float, time_gap: float) -> bool:
+        """True when no vehicle is on the crosswalk or too close to it to stop with `decel` (m/s²) after
+        `time_gap` (s): the pedestrian's own judgement of a safe gap."""
         act = np.nonzero(self.state == 1)[0]
         if len(act) == 0:
             return True
@@ -537,7 +691,7 @@ class TownSimulation:
         v = self.v[act]
         dist = lon - 2.5
         unsafe = (lat < ROAD_HALF_WIDTH + 2.0) & (dist > -(self.v_len[act] + 3.0)) & \
-                 (dist < v ** 2 / (2 * 2.0) + 1.5 * v + 3.0)
+                 (dist < v ** 2 / (2 * decel) + time_gap * v + 3.0)
         return not bool(unsafe.any())
 
     def _snapshot(self) -> Dict[str, np.ndarray]:
