@@ -37,10 +37,10 @@ SAMPLER_FIELDS = ("num_candidates", "nfe")  # the DeployConfig fields of every c
 # ---------------------------------------------------------------------------------------------------- commands
 def _generate_data(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder (gets maps/ and nuplan-v1.1/)")
-    p.add_argument("--size", default="default", choices=["default", "tiny"], help="dataset size preset")
+    p.add_argument("--size", default="default", choices=["default", "tiny", "large"], help="dataset size preset")
     p.add_argument("--seed", type=int, default=0, help="master seed (same seed, same bytes)")
     p.add_argument("--force", action="store_true", help="replace OUT if it exists")
-    add_machine_arguments(p, device=False, progress=True)
+    add_machine_arguments(p, device=False, workers=True, progress=True)
 
 
 def _scenario_filters(p: argparse.ArgumentParser) -> None:

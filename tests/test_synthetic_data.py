@@ -180,14 +180,18 @@ def test_routes_turn_somewhere(tiny):
 
 
 # ---------------------------------------------------------------------------------------------------- determinism
+def _assert_same_files(a: Path, b: Path) -> None:
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    for rel in files:
+        assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+
+
 @pytest.mark.slow
 def test_same_seed_same_bytes_other_seed_differs(tiny, tmp_path):
     again = tmp_path / "again"
     generate(GenerateConfig.preset("tiny", seed=SEED), again, progress=False)
-    files = sorted(p.relative_to(tiny) for p in tiny.rglob("*") if p.is_file())
-    assert files == sorted(p.relative_to(again) for p in again.rglob("*") if p.is_file())
-    for rel in files:
-        assert (tiny / rel).read_bytes() == (again / rel).read_bytes(), rel
+    _assert_same_files(tiny, again)
 
 
 def test_splits_share_no_log(tiny):
@@ -311,7 +315,8 @@ def test_refuses_to_overwrite_and_writes_atomically(tiny, tmp_path, monkeypatch)
     out = tmp_path / "interrupted"
     with pytest.raises(KeyboardInterrupt):
         generate(GenerateConfig.preset("tiny", seed=SEED), out, progress=False)
-    assert not out.exists() and list(tmp_path.iterdir()) == []
+    # nothing at OUT; the work folder stays for a rerun to resume (here: no simulation had finished)
+    assert not out.exists() and [p.name for p in tmp_path.iterdir()] == [".interrupted.partial"]
     # with --force an existing folder is replaced only once the new one is complete
     (tmp_path / "interrupted").mkdir()
     (tmp_path / "interrupted" / "stale.txt").write_text("old")
@@ -319,6 +324,55 @@ def test_refuses_to_overwrite_and_writes_atomically(tiny, tmp_path, monkeypatch)
         calls["n"] = 0
         generate(GenerateConfig.preset("tiny", seed=SEED), out, force=True, progress=False)
     assert (out / "stale.txt").read_text() == "old"
+
+
+@pytest.mark.slow
+def test_interrupted_generation_resumes_to_the_same_bytes(tiny, tmp_path, monkeypatch):
+    """A rerun after an interruption skips the simulations already finished and writes the same dataset; a work
+    folder left by another config is discarded."""
+    real = gen.TownSimulation
+    sims = {"n": 0, "fail_at": 2}
+
+    def counting(*args, **kwargs):
+        sims["n"] += 1
+        if sims["n"] == sims["fail_at"]:
+            raise KeyboardInterrupt("interrupted")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(gen, "TownSimulation", counting)
+    out = tmp_path / "resumed"
+    with pytest.raises(KeyboardInterrupt):
+        generate(GenerateConfig.preset("tiny", seed=SEED), out, progress=False)
+    assert len(list((tmp_path / ".resumed.partial" / "done").glob("*.json"))) == 1
+    sims.update(n=0, fail_at=-1)
+    generate(GenerateConfig.preset("tiny", seed=SEED), out, progress=False)
+    assert sims["n"] == len(gen.plan(GenerateConfig.preset("tiny"))) - 1  # the finished one was skipped
+    _assert_same_files(tiny, out)
+    # a work folder of another config is not resumed
+    sims.update(n=0, fail_at=2)
+    other = tmp_path / "other"
+    with pytest.raises(KeyboardInterrupt):
+        generate(GenerateConfig.preset("tiny", seed=SEED + 1), other, progress=False)
+    sims.update(n=0, fail_at=-1)
+    generate(GenerateConfig.preset("tiny", seed=SEED), other, progress=False)
+    assert sims["n"] == len(gen.plan(GenerateConfig.preset("tiny")))
+    _assert_same_files(tiny, other)
+
+
+@pytest.mark.slow
+def test_two_workers_write_the_same_bytes(tiny, tmp_path):
+    out = tmp_path / "two"
+    generate(GenerateConfig.preset("tiny", seed=SEED), out, progress=False, workers=2)
+    _assert_same_files(tiny, out)
+
+
+def test_large_preset_is_ten_times_the_default():
+    large, default = GenerateConfig.preset("large"), GenerateConfig.preset("default")
+    assert large.log_duration_s == default.log_duration_s and large.egos_per_sim == default.egos_per_sim
+    assert large.train_logs >= 10 * default.train_logs * 1.05  # ≥ 10× the planning steps with a margin
+    assert 0.1 * large.train_logs <= large.val_logs <= 0.2 * large.train_logs
+    assert [j.first_log for j in gen.plan(large)] == list(range(0, large.train_logs + large.val_logs
+                                                                  + large.test_logs, large.egos_per_sim))
 
 
 def test_cli_registers_generate_data(tmp_path, capsys):

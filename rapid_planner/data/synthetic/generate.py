@@ -6,25 +6,31 @@ OUT/maps/<location>/<version>/map.gpkg                 (the four locations the d
 OUT/nuplan-v1.1/splits/{train,val,test}/<log>.db
 OUT/synthetic_manifest.json                            (config and counts per split and scenario type)
 ```
-Deterministic for a seed (same bytes). Written into a temporary folder beside OUT and renamed at the end, so an
-interrupted run leaves nothing half-written; an existing OUT is only replaced with `force`.
+Deterministic for a seed (same bytes), whatever the number of workers: every simulation draws from its own
+`SeedSequence([seed, split, sim])`, and the plan (which simulation writes which logs) is fixed before any runs.
+Written into a work folder beside OUT (`.OUT.partial`) and renamed onto OUT at the end, so OUT is never
+half-written; an existing OUT is only replaced with `force`. Each simulation writes its logs atomically and then a
+small record of their statistics, so an interrupted run resumes where it stopped: a rerun with the same config
+(same config hash) skips the simulations already recorded; one with another config starts the work folder afresh.
 Each split has its own simulations, so train, val and test never share a log (nor a simulated world).
 """
 from __future__ import annotations
 
 import argparse
 import datetime as dt
+import hashlib
 import json
-import os
 import shutil
 import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Dict
+from typing import Dict, List, Optional
 
 import numpy as np
-from tqdm import tqdm
+
+from rapid_planner.atomic_io import atomic_write_json
+from rapid_planner.sharded_job import read_manifest, remove_partial_writes, run_shards
 
 from rapid_planner.data.synthetic.db_writer import LogMeta, write_log_db
 from rapid_planner.data.synthetic.gpkg_writer import MAP_LOCATIONS, write_maps_root
@@ -32,6 +38,7 @@ from rapid_planner.data.synthetic.town import Town, TownConfig
 from rapid_planner.data.synthetic.traffic import TownSimulation, TrafficConfig
 
 SPLITS = ("train", "val", "test")
+PRESETS = ("default", "tiny", "large")
 LOCATION_SHORT = {"sg-one-north": "singapore", "us-ma-boston": "boston", "us-nv-las-vegas-strip": "las_vegas",
                   "us-pa-pittsburgh-hazelwood": "pittsburgh"}
 
@@ -54,13 +61,16 @@ class GenerateConfig:
 
     @staticmethod
     def preset(size: str, seed: int = 0) -> "GenerateConfig":
-        """`default` (what the demo trains and evaluates on) or `tiny` (tests: seconds)."""
+        """`default` (what the demo trains and evaluates on), `tiny` (tests: seconds) or `large` (more than ten times
+        the default's train planning steps; generate it with several workers)."""
         if size == "default":
             return GenerateConfig(seed=seed)
         if size == "tiny":
             return GenerateConfig(seed=seed, train_logs=2, val_logs=2, test_logs=2, log_duration_s=45.0,
                                   egos_per_sim=2, lane_gap_m=110.0)
-        raise ValueError(f"unknown dataset size {size!r} (expected 'default' or 'tiny')")
+        if size == "large":
+            return GenerateConfig(seed=seed, train_logs=440, val_logs=60, test_logs=60)
+        raise ValueError(f"unknown dataset size {size!r} (expected one of {', '.join(PRESETS)})")
 
     def logs(self, split: str) -> int:
         return {"train": self.train_logs, "val": self.val_logs, "test": self.test_logs}[split]
@@ -71,86 +81,172 @@ def _traffic_config(cfg: GenerateConfig, egos: int) -> TrafficConfig:
                          variety=cfg.variety, permissive_left=cfg.permissive_left)
 
 
-def generate(cfg: GenerateConfig, out: Path, force: bool = False, progress: bool = True) -> Dict[str, object]:
-    """Write the dataset to `out` (see the module docstring). Returns the manifest."""
+def config_hash(cfg: GenerateConfig) -> str:
+    """A short hash of everything that decides the bytes written (the config and this generator's format)."""
+    text = json.dumps({"format": FORMAT_VERSION, "config": asdict(cfg)}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+FORMAT_VERSION = 1  # bump when the generator writes other bytes for the same config
+
+
+@dataclass(frozen=True)
+class SimJob:
+    """One simulation of the plan: which split, which of its simulations, which logs it writes."""
+
+    split_idx: int  # index into SPLITS
+    sim_idx: int  # simulation index within the split (its seed)
+    first_log: int  # global index of its first log (names, start times, locations)
+    egos: int  # logs it writes
+
+
+def plan(cfg: GenerateConfig) -> List[SimJob]:
+    """Every simulation of the dataset, in split order (the same config gives the same plan)."""
+    jobs, log_index = [], 0
+    for split_idx, split in enumerate(SPLITS):
+        done, sim_idx = 0, 0
+        while done < cfg.logs(split):
+            egos = min(cfg.egos_per_sim, cfg.logs(split) - done)
+            jobs.append(SimJob(split_idx, sim_idx, log_index, egos))
+            log_index += egos
+            done += egos
+            sim_idx += 1
+    return jobs
+
+
+def generate(cfg: GenerateConfig, out: Path, force: bool = False, progress: bool = True,
+             workers: int = 1) -> Dict[str, object]:
+    """Write the dataset to `out` (see the module docstring) with `workers` processes. Returns the manifest."""
     out = Path(out)
     if out.exists() and not force:
         raise FileExistsError(f"{out} exists; pass --force to replace it")
     if cfg.log_duration_s < 45.0:
         raise ValueError(f"log_duration_s={cfg.log_duration_s} is too short: logs need ≥ 45 s for five scenes")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    try:
-        manifest = _generate_into(cfg, tmp, progress)
-        if out.exists():
-            old = out.parent / f".{out.name}.old-{os.getpid()}"
-            out.rename(old)
-            tmp.rename(out)
-            shutil.rmtree(old)
-        else:
-            tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    work = out.parent / f".{out.name}.partial"
+    stamp = {"config_hash": config_hash(cfg)}
+    if work.exists() and read_manifest(work / _STAMP, error=lambda m: None) != stamp:
+        shutil.rmtree(work)  # another config (or an unreadable stamp): start afresh
+    work.mkdir(exist_ok=True)
+    atomic_write_json(work / _STAMP, stamp)
+    manifest = _generate_into(cfg, work, progress, workers)
+    shutil.rmtree(work / _DONE)
+    (work / _STAMP).unlink()
+    if out.exists():
+        old = out.parent / f".{out.name}.old"
+        shutil.rmtree(old, ignore_errors=True)
+        out.rename(old)
+        work.rename(out)
+        shutil.rmtree(old)
+    else:
+        work.rename(out)
     return manifest
 
 
-def _generate_into(cfg: GenerateConfig, root: Path, progress: bool) -> Dict[str, object]:
-    town = Town(cfg.town)
-    write_maps_root(town, root / "maps")
+_STAMP = "generate_stamp.json"  # in the work folder: the config hash it is being built for
+_DONE = "done"  # in the work folder: one statistics record per finished simulation
+_TOWN: Optional[Town] = None  # the town of this process (workers build it once)
+
+
+def _init_worker(town_cfg: TownConfig) -> None:
+    global _TOWN
+    _TOWN = Town(town_cfg)
+
+
+def _done_path(root: Path, job: SimJob) -> Path:
+    return root / _DONE / f"{SPLITS[job.split_idx]}-{job.sim_idx:05d}.json"
+
+
+def _run_sim(cfg: GenerateConfig, root: Path, job: SimJob) -> Dict[str, object]:
+    """Simulate `job`, write its logs (each atomically) and then its statistics record; returns the record."""
+    town = _TOWN
     locations = list(MAP_LOCATIONS)
     base = dt.datetime(2021, 7, 1, 8, 0, 0)
-    counts: Dict[str, Dict[str, object]] = {}
-    total_logs = sum(cfg.logs(s) for s in SPLITS)
-    bar = tqdm(total=total_logs, desc="synthetic logs", unit="log", disable=not progress)
-    log_index = 0
-    for split_idx, split in enumerate(SPLITS):
+    split_idx, split = job.split_idx, SPLITS[job.split_idx]
+    folder = root / "nuplan-v1.1" / "splits" / split
+    seq = np.random.SeedSequence([cfg.seed, split_idx, job.sim_idx])
+    sim_rng, db_rng = [np.random.default_rng(s) for s in seq.spawn(2)]
+    record = TownSimulation(town, _traffic_config(cfg, job.egos), sim_rng).run()
+    per_type: Counter = Counter()
+    events: Counter = Counter()
+    frames = kept = 0
+    for e in range(len(record.ego_vehicle)):
+        log_index = job.first_log + e
+        start = base + dt.timedelta(minutes=10 * log_index)
+        frames_n = len(record.times_s)
+        name = f"{start:%Y.%m.%d.%H.%M.%S}_veh-{11 + split_idx:02d}_{log_index:05d}_{log_index + frames_n:05d}"
+        loc = locations[log_index % len(locations)]
+        meta = LogMeta(name=name, location=loc, location_short=LOCATION_SHORT[loc],
+                       epsg=MAP_LOCATIONS[loc][1], start_us=int(start.timestamp()) * 1_000_000,
+                       vehicle=f"veh-{11 + split_idx:02d}", date=f"{start:%Y-%m-%d}")
+        tmp = folder / f".{name}.db.tmp"
+        tmp.unlink(missing_ok=True)
+        stats = write_log_db(tmp, town, record, e, meta, db_rng, record_radius=cfg.record_radius_m)
+        tmp.rename(folder / f"{name}.db")
+        per_type.update(stats["tags"])
+        # Distinct events: tagged frames of one type at least 15 s apart (a scenario filter's spacing).
+        last: Dict[str, int] = {}
+        for f, t in zip(stats["tag_frames"], stats["tags"]):
+            if t not in last or f - last[t] >= 300:
+                events[t] += 1
+                last[t] = f
+        frames += stats["frames"]
+        kept += stats["kept_frames"]
+    done = {"split": split, "sim": job.sim_idx, "logs": job.egos, "frames": frames, "kept": kept,
+            "per_type": dict(per_type), "events": dict(events)}
+    atomic_write_json(_done_path(root, job), done)
+    return done
+
+
+def _generate_into(cfg: GenerateConfig, root: Path, progress: bool, workers: int) -> Dict[str, object]:
+    global _TOWN
+    _TOWN = Town(cfg.town)
+    write_maps_root(_TOWN, root / "maps")
+    for split in SPLITS:
         folder = root / "nuplan-v1.1" / "splits" / split
         folder.mkdir(parents=True, exist_ok=True)
-        n_logs = cfg.logs(split)
-        per_type: Counter = Counter()
-        events: Counter = Counter()
-        frames = kept = 0
-        sim_idx = 0
-        done = 0
-        while done < n_logs:
-            egos = min(cfg.egos_per_sim, n_logs - done)
-            seq = np.random.SeedSequence([cfg.seed, split_idx, sim_idx])
-            sim_rng, db_rng = [np.random.default_rng(s) for s in seq.spawn(2)]
-            record = TownSimulation(town, _traffic_config(cfg, egos), sim_rng).run()
-            for e in range(len(record.ego_vehicle)):
-                start = base + dt.timedelta(minutes=10 * log_index)
-                frames_n = len(record.times_s)
-                name = f"{start:%Y.%m.%d.%H.%M.%S}_veh-{11 + split_idx:02d}_{log_index:05d}_{log_index + frames_n:05d}"
-                loc = locations[log_index % len(locations)]
-                meta = LogMeta(name=name, location=loc, location_short=LOCATION_SHORT[loc],
-                               epsg=MAP_LOCATIONS[loc][1], start_us=int(start.timestamp()) * 1_000_000,
-                               vehicle=f"veh-{11 + split_idx:02d}", date=f"{start:%Y-%m-%d}")
-                stats = write_log_db(folder / f"{name}.db", town, record, e, meta, db_rng,
-                                     record_radius=cfg.record_radius_m)
-                per_type.update(stats["tags"])
-                # Distinct events: tagged frames of one type at least 15 s apart (a scenario filter's spacing).
-                last: Dict[str, int] = {}
-                for f, t in zip(stats["tag_frames"], stats["tags"]):
-                    if t not in last or f - last[t] >= 300:
-                        events[t] += 1
-                        last[t] = f
-                frames += stats["frames"]
-                kept += stats["kept_frames"]
-                log_index += 1
-                done += 1
-                bar.update(1)
-            sim_idx += 1
-        counts[split] = {"logs": n_logs, "frames_20hz": frames, "kept_scenario_frames_20hz": kept,
-                         "planning_steps_10hz": kept // 2, "tagged_frames_per_type": dict(sorted(per_type.items())),
+        remove_partial_writes(folder)
+    (root / _DONE).mkdir(exist_ok=True)
+    remove_partial_writes(root / _DONE)
+    jobs = plan(cfg)
+    records = {}
+    for job in jobs:
+        record = read_manifest(_done_path(root, job), error=lambda m: None)
+        if record is not None:
+            records[(job.split_idx, job.sim_idx)] = record
+    todo = [j for j in jobs if (j.split_idx, j.sim_idx) not in records]
+    total_logs = sum(cfg.logs(s) for s in SPLITS)
+    results = run_shards(_SimTask(cfg, root), todo, workers=workers, initializer=_init_worker,
+                         initargs=(cfg.town,), progress=progress, desc="synthetic logs", unit="log",
+                         total=total_logs, initial=total_logs - sum(j.egos for j in todo),
+                         advance=lambda r: r["logs"])
+    for r in results:
+        records[(SPLITS.index(r["split"]), r["sim"])] = r
+    counts: Dict[str, Dict[str, object]] = {}
+    for split_idx, split in enumerate(SPLITS):
+        mine = [records[(j.split_idx, j.sim_idx)] for j in jobs if j.split_idx == split_idx]
+        per_type = sum((Counter(r["per_type"]) for r in mine), Counter())
+        events = sum((Counter(r["events"]) for r in mine), Counter())
+        kept = sum(r["kept"] for r in mine)
+        counts[split] = {"logs": cfg.logs(split), "frames_20hz": sum(r["frames"] for r in mine),
+                         "kept_scenario_frames_20hz": kept, "planning_steps_10hz": kept // 2,
+                         "tagged_frames_per_type": dict(sorted(per_type.items())),
                          "events_per_type_15s": dict(sorted(events.items()))}
-    bar.close()
     cfg_dict = asdict(cfg)
     manifest = {"generator": "rapid_planner.data.synthetic", "config": cfg_dict, "splits": counts}
     (root / "synthetic_manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
     return manifest
+
+
+@dataclass(frozen=True)
+class _SimTask:
+    """`_run_sim` bound to the config and the work folder (picklable for the worker pool)."""
+
+    cfg: GenerateConfig
+    root: Path
+
+    def __call__(self, job: SimJob) -> Dict[str, object]:
+        return _run_sim(self.cfg, self.root, job)
 
 
 def _dir_size(path: Path) -> int:
@@ -161,7 +257,7 @@ def _cli(args: argparse.Namespace) -> int:
     cfg = GenerateConfig.preset(args.size, seed=args.seed)
     t0 = time.perf_counter()
     try:
-        manifest = generate(cfg, Path(args.out), force=args.force, progress=args.progress)
+        manifest = generate(cfg, Path(args.out), force=args.force, progress=args.progress, workers=args.workers)
     except FileExistsError as exc:
         print(f"rapid generate-data: {exc}")
         return 2
