@@ -494,3 +494,70 @@ def test_reader_reads_back_what_the_generator_wrote(tmp_path):
     assert ml.right_neighbor == str(town.roadblocks[lane.roadblock].lanes[1]) and ml.left_neighbor is None
     assert sorted(ml.successors) == sorted(map(str, lane.successors))
     np.testing.assert_allclose(ml.centerline, town.to_global(lane.centerline), atol=1e-6)
+
+
+# -------------------------------------------------------------------------------------------------- driver styles
+def _small_sim(style_seed=None, **overrides):
+    from rapid_planner.data.synthetic.town import Town, TownConfig
+    from rapid_planner.data.synthetic.traffic import TownSimulation, TrafficConfig
+    kw = dict(duration_s=12.0, warmup_s=4.0, num_egos=3, lane_gap_m=90.0)
+    kw.update(overrides)
+    style_rng = None if style_seed is None else np.random.default_rng(style_seed)
+    sim = TownSimulation(Town(TownConfig()), TrafficConfig(**kw), np.random.default_rng(7), style_rng)
+    return sim, sim.run()
+
+
+def test_variety_zero_drives_as_before_driver_styles():
+    """variety = 0 gives every driver the nominal style: the same floats as the generator before driver styles
+    (numbers recorded from it for this town; re-record them when the town itself changes)."""
+    sim, rec = _small_sim(variety=0.0)
+    assert rec.ego["x"][:, -1].tolist() == [-29.895659359834283, -1.75, 426.1864054284174]
+    assert rec.ego["y"][:, -1].tolist() == [-5.25, 23.34381195416222, 114.00955211365185]
+    assert rec.ego["v"][:, -1].tolist() == [0.0726799933931731, 0.21601597860582597, 10.161961817195937]
+    assert sum(len(o["id"]) for o in rec.objects) == 41272
+    assert float(sum(o["x"].sum() for o in rec.objects)) == 6175850.416052656
+
+
+def test_style_draws_stay_inside_their_bounds_and_spread():
+    from rapid_planner.data.synthetic.traffic import NOMINAL_STYLE, TrafficConfig, draw_style, style_bounds
+    rng = np.random.default_rng(0)
+    for variety in (0.5, 1.0):
+        cfg = TrafficConfig(variety=variety)
+        for kind in NOMINAL_STYLE:
+            bounds = style_bounds(kind, cfg)
+            draws = [draw_style(kind, cfg, rng) for _ in range(300)]
+            for name, (lo, hi) in bounds.items():
+                values = np.array([getattr(d, name) for d in draws])
+                assert lo < hi and np.all(values >= lo) and np.all(values <= hi), (kind, name)
+                assert values.max() - values.min() > 0.5 * (hi - lo), (kind, name)  # the range is used
+            # assertive drivers: faster ones follow closer (the common factor)
+            speed = np.array([d.speed_factor for d in draws])
+            headway = np.array([d.headway_s for d in draws])
+            assert np.corrcoef(speed, headway)[0, 1] < -0.3
+    cfg = TrafficConfig(variety=0.0)
+    assert all(draw_style(k, cfg, rng) == NOMINAL_STYLE[k] for k in NOMINAL_STYLE)
+    sim, _ = _small_sim(duration_s=0.05, warmup_s=0.0)
+    assert np.all(sim.v_desire[sim.v_ego] <= 0.99)  # experts never above the limit
+    ego = style_bounds("ego", sim.cfg)
+    assert all(ego["headway_s"][0] <= sim.idm_T[i] <= ego["headway_s"][1] for i in sim.ego_vehicle)
+
+
+def test_other_drivers_in_the_same_state_drive_other_futures():
+    """The same world (routes, vehicles, pedestrians, lights) driven by two draws of driver styles: the first frame
+    is the same state, the futures differ."""
+    from rapid_planner.data.synthetic.traffic import StyleSpread
+    spread = StyleSpread(lane_change=0.0)  # the same routes (optional lane changes are drawn from the world)
+    _, a = _small_sim(style_seed=1, warmup_s=0.0, style_spread=spread)
+    _, b = _small_sim(style_seed=2, warmup_s=0.0, style_spread=spread)
+    for k in ("x", "y", "v"):
+        assert np.array_equal(a.ego[k][:, 0], b.ego[k][:, 0]), k
+    assert np.array_equal(a.objects[0]["x"], b.objects[0]["x"])
+    moved = np.hypot(a.ego["x"][:, -1] - b.ego["x"][:, -1], a.ego["y"][:, -1] - b.ego["y"][:, -1])
+    assert moved.max() > 1.0
+
+
+def test_unprotected_left_turns_wait_for_an_oncoming_gap():
+    sim, rec = _small_sim(duration_s=60.0, num_egos=2, permissive_left=True)
+    assert sim.left_wait_steps.sum() > 0
+    waited = np.nonzero(sim.left_wait_steps)[0]
+    assert all(any(sim.town.lanes[f].turn == "left" for _, f in sim.bank.paths[i].lights) for i in waited)

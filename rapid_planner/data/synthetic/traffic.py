@@ -317,6 +317,7 @@ class TownSimulation:
             self._seg_junction[c.fid], self._seg_arm[c.fid], self._seg_left[c.fid] = c.junction, c.approach_arm, \
                 c.turn == "left"
         self.left_committed = np.full(self.nv, -1)  # light pointer at which a left-turner decided to go
+        self.left_wait_steps = np.zeros(self.nv, dtype=int)  # steps each vehicle waited for an oncoming gap
 
     def _yield_left(self, act, ptr, ls, st, lgap, v, stop, can_stop) -> np.ndarray:
         """[n] True where an active vehicle waits at the stop line of an unprotected (green) left turn because an
@@ -343,6 +344,7 @@ class TownSimulation:
         wait = turner & ~go & (oncoming < self.gap_accept[act])
         decided = turner & ~go & ~wait & ~can_stop
         self.left_committed[act[decided]] = ptr[decided]
+        self.left_wait_steps[act[wait & can_stop]] += 1
         return wait & can_stop
 
     def _neighbour(self, fid: int) -> int:
