@@ -52,7 +52,7 @@ def _cache_features(p: argparse.ArgumentParser) -> None:
     p.add_argument("--maps-root", required=True, help=MAPS_HELP)
     p.add_argument("--split", default="train", help="split folder name (train, val, test, mini, ...)")
     p.add_argument("--out", required=True, help="cache folder (created; reruns resume)")
-    add_config_arguments(p, CacheConfig)
+    add_config_arguments(p, CacheConfig, choices={"storage_dtype": ("float32", "float16")})
     add_max_scenarios(p, "the first ones")
     _scenario_filters(p)
     p.add_argument("--scenario-tokens", nargs="*", default=None, help="only these scenarios (tokens)")

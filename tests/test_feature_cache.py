@@ -223,3 +223,27 @@ def test_compatibility_check_and_model_config_specs(cache_dir):
     assert resolve_model_config(args.parent) == DiffusionPlannerConfig.default()
     with pytest.raises(ValueError, match="neither a preset"):
         resolve_model_config("huge")
+
+
+def test_float16_storage_halves_the_shards_and_reads_back_float32(tmp_path, cache_dir, tokens):
+    out = tmp_path / "half"
+    _build(out, tokens, storage_dtype="float16")
+    full, half = FeatureCache(cache_dir), FeatureCache(out)
+    assert len(full) == len(half)
+    a, b = full.batch(range(len(full))), half.batch(range(len(half)))
+    for key, value in a.items():
+        assert b[key].dtype == value.dtype and b[key].shape == value.shape, key
+        if value.dtype == torch.float32:
+            assert torch.allclose(b[key], value, rtol=1e-3, atol=1e-3), key
+            assert torch.equal(b[key], value.half().float()), key
+        else:
+            assert torch.equal(b[key], value), key
+    for key, value in half[0].items():
+        if isinstance(value, torch.Tensor):
+            assert value.dtype == full[0][key].dtype, key
+    stored = torch.load(next((out / "shards").glob("*.pt")), weights_only=True)
+    assert stored["lanes"].dtype == torch.float16 and stored["ego_pose"].dtype == torch.float64
+    size = lambda d: sum(p.stat().st_size for p in (d / "shards").glob("*.pt"))  # noqa: E731
+    assert size(out) < 0.6 * size(cache_dir)
+    with pytest.raises(ValueError):
+        CacheConfig(storage_dtype="int8")

@@ -29,7 +29,9 @@ Scenarios overlap (the devkit lists one per tagged frame), so steps of one log t
 On disk: `DIR/manifest.json` (config, plan, counts) and shards `DIR/shards/<log>.<k>.pt` of at most `shard_steps`
 steps of one log, each a `torch.save` dict of stacked tensors and string lists (loadable with `weights_only=True`),
 written atomically. Shards are built in parallel processes (`workers`); a rerun with the same configuration skips the
-shards that exist, so an interrupted build resumes where it stopped.
+shards that exist, so an interrupted build resumes where it stopped. With `storage_dtype = float16` the float32
+tensors are stored as float16 (half the bytes; about three significant digits, so positions some 100 m from the ego
+round to a few centimetres) and read back as float32: every reader sees the dtypes of the table above.
 """
 from __future__ import annotations
 
@@ -205,11 +207,13 @@ def make_sample(scene: Scene, cfg: FeatureConfig, predicted_neighbor_num: int, f
     return sample
 
 
-def stack_samples(samples: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
-    """Samples (numpy) -> one shard payload: stacked tensors and string lists."""
+def stack_samples(samples: Sequence[Mapping[str, Any]], storage_dtype: str = "float32") -> Dict[str, Any]:
+    """Samples (numpy) -> one shard payload: stacked tensors (float32 ones as `storage_dtype`) and string lists."""
     out: Dict[str, Any] = {}
     for key in TENSOR_KEYS:
         out[key] = torch.from_numpy(np.ascontiguousarray(np.stack([np.asarray(s[key]) for s in samples])))
+        if out[key].dtype == torch.float32 and storage_dtype != "float32":
+            out[key] = out[key].to(getattr(torch, storage_dtype))
     for key in STRING_KEYS:
         out[key] = [str(s[key]) for s in samples]
     return out
@@ -225,6 +229,7 @@ class ShardTask:
     maps_root: str  # NUPLAN_MAPS_ROOT
     items: List[Tuple[Any, List[int]]]  # (ScenarioRef, iterations) in order
     model_config: Dict[str, Any]  # DiffusionPlannerConfig.to_dict()
+    storage_dtype: str = "float32"  # on-disk dtype of the float32 tensors (CacheConfig.storage_dtype)
 
     @property
     def num_steps(self) -> int:
@@ -274,10 +279,11 @@ def plan_shards(dataset: Any, config: CacheConfig, model_config: DiffusionPlanne
                 size += len(take)
                 if size == config.shard_steps:
                     tasks.append(ShardTask(f"{log_name}.{k:03d}", log_path, str(maps_root), chunk,
-                                           model_config.to_dict()))
+                                           model_config.to_dict(), config.storage_dtype))
                     chunk, size, k = [], 0, k + 1
         if chunk:
-            tasks.append(ShardTask(f"{log_name}.{k:03d}", log_path, str(maps_root), chunk, model_config.to_dict()))
+            tasks.append(ShardTask(f"{log_name}.{k:03d}", log_path, str(maps_root), chunk, model_config.to_dict(),
+                                   config.storage_dtype))
     counts["steps"] = sum(t.num_steps for t in tasks)
     return tasks, counts
 
@@ -309,7 +315,7 @@ def build_shard(task: ShardTask, out_path: PathLike) -> Dict[str, Any]:
                                            model_config.future_len))
             except ValueError as e:
                 raise CacheError(f"{task.log_path}: scenario {ref.token} iteration {i}: {e}") from e
-    payload = {"format": SHARD_FORMAT, "format_version": CACHE_VERSION, "name": task.name, **stack_samples(samples)}
+    payload = {"format": SHARD_FORMAT, "format_version": CACHE_VERSION, "name": task.name, **stack_samples(samples, task.storage_dtype)}
     atomic_torch_save(payload, out_path)
     db.close()
     return {"name": task.name, "steps": len(samples), "seconds": time.perf_counter() - start}
@@ -424,6 +430,8 @@ class FeatureCache(Dataset):
         plan = self.manifest["plan"]
         self.model_config = DiffusionPlannerConfig.from_dict(plan["model_config"])
         self.feature_config = FeatureConfig(**plan["feature_config"])
+        storage = plan["cache_config"].get("storage_dtype", "float32")
+        self._stored = {torch.float32: getattr(torch, storage)}  # dtype read -> dtype on disk
         self._shards: List[Dict[str, Any]] = []
         sizes = []
         for entry in plan["shards"]:
@@ -467,8 +475,9 @@ class FeatureCache(Dataset):
             v = shard.get(key)
             if not isinstance(v, torch.Tensor):
                 raise CacheError(f"{path}: missing tensor '{key}'")
-            if tuple(v.shape) != (steps,) + shape or v.dtype != dtype:
-                raise CacheError(f"{path}: '{key}' is {tuple(v.shape)} {v.dtype}, expected {(steps,) + shape} {dtype}")
+            if tuple(v.shape) != (steps,) + shape or v.dtype != self._stored.get(dtype, dtype):
+                raise CacheError(f"{path}: '{key}' is {tuple(v.shape)} {v.dtype}, expected {(steps,) + shape} "
+                                 f"{self._stored.get(dtype, dtype)}")
         for key in STRING_KEYS:
             if not isinstance(shard.get(key), list) or len(shard[key]) != steps:
                 raise CacheError(f"{path}: '{key}' must be a list of {steps} strings")
@@ -489,7 +498,7 @@ class FeatureCache(Dataset):
     def __getitem__(self, index: int) -> Dict[str, Any]:
         s, i = self._locate(int(index))
         shard = self._shards[s]
-        item: Dict[str, Any] = {k: shard[k][i].clone() for k in TENSOR_KEYS}
+        item: Dict[str, Any] = {k: self._read(k, shard[k][i]).clone() for k in TENSOR_KEYS}
         item.update({k: shard[k][i] for k in STRING_KEYS})
         return item
 
@@ -517,8 +526,13 @@ class FeatureCache(Dataset):
                 continue
             parts = [self._shards[s][key].index_select(0, local) for s, local in groups]
             gathered = parts[0] if len(parts) == 1 else torch.cat(parts)
-            out[key] = gathered.index_select(0, restore)
+            out[key] = self._read(key, gathered.index_select(0, restore))
         return out
+
+    def _read(self, key: str, stored: torch.Tensor) -> torch.Tensor:
+        """A stored tensor in the dtype readers expect (float16 storage comes back as float32)."""
+        want = self._expected_shapes()[key][1]
+        return stored if stored.dtype == want else stored.to(want)
 
     def strings(self, index: int) -> Dict[str, str]:
         """Where step `index` comes from (scenario token, lidar_pc token, log, scenario type)."""
