@@ -35,7 +35,7 @@ from rapid_planner.sharded_job import read_manifest, remove_partial_writes, run_
 from rapid_planner.data.synthetic.db_writer import LogMeta, write_log_db
 from rapid_planner.data.synthetic.gpkg_writer import MAP_LOCATIONS, write_maps_root
 from rapid_planner.data.synthetic.town import Town, TownConfig
-from rapid_planner.data.synthetic.traffic import TownSimulation, TrafficConfig
+from rapid_planner.data.synthetic.traffic import FOLLOW, TownSimulation, TrafficConfig
 
 SPLITS = ("train", "val", "test")
 PRESETS = ("default", "tiny", "large")
@@ -170,6 +170,7 @@ def _run_sim(cfg: GenerateConfig, root: Path, job: SimJob) -> Dict[str, object]:
     per_type: Counter = Counter()
     events: Counter = Counter()
     frames = kept = 0
+    speeds, headways = [], []
     for e in range(len(record.ego_vehicle)):
         log_index = job.first_log + e
         start = base + dt.timedelta(minutes=10 * log_index)
@@ -192,8 +193,12 @@ def _run_sim(cfg: GenerateConfig, root: Path, job: SimJob) -> Dict[str, object]:
                 last[t] = f
         frames += stats["frames"]
         kept += stats["kept_frames"]
+        speeds.append(float(np.mean(record.ego["v"][e])))
+        v, gap = record.ego["v"][e], record.ego["lead_gap"][e]
+        following = (record.ego["reason"][e] == FOLLOW) & np.isfinite(gap) & (v > 3.0)
+        headways.append(float(np.median(gap[following] / v[following])) if following.any() else None)
     done = {"split": split, "sim": job.sim_idx, "logs": job.egos, "frames": frames, "kept": kept,
-            "per_type": dict(per_type), "events": dict(events)}
+            "per_type": dict(per_type), "events": dict(events), "speeds": speeds, "headways": headways}
     atomic_write_json(_done_path(root, job), done)
     return done
 
@@ -228,14 +233,25 @@ def _generate_into(cfg: GenerateConfig, root: Path, progress: bool, workers: int
         per_type = sum((Counter(r["per_type"]) for r in mine), Counter())
         events = sum((Counter(r["events"]) for r in mine), Counter())
         kept = sum(r["kept"] for r in mine)
+        speeds = [x for r in mine for x in r["speeds"]]
+        headways = [x for r in mine for x in r["headways"] if x is not None]
         counts[split] = {"logs": cfg.logs(split), "frames_20hz": sum(r["frames"] for r in mine),
                          "kept_scenario_frames_20hz": kept, "planning_steps_10hz": kept // 2,
                          "tagged_frames_per_type": dict(sorted(per_type.items())),
-                         "events_per_type_15s": dict(sorted(events.items()))}
+                         "events_per_type_15s": dict(sorted(events.items())),
+                         # spread across logs of each expert's mean speed and median time headway when following
+                         "expert_mean_speed_mps_p10_p50_p90": _percentiles(speeds),
+                         "expert_following_headway_s_p10_p50_p90": _percentiles(headways)}
     cfg_dict = asdict(cfg)
     manifest = {"generator": "rapid_planner.data.synthetic", "config": cfg_dict, "splits": counts}
     (root / "synthetic_manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
     return manifest
+
+
+def _percentiles(values: List[float]) -> List[Optional[float]]:
+    if not values:
+        return [None, None, None]
+    return [round(float(x), 3) for x in np.percentile(values, [10, 50, 90])]
 
 
 @dataclass(frozen=True)
