@@ -415,7 +415,7 @@ def test_teacher_planner_runs_closed_loop(dataset, tagged):
 # Scenarios of the tiny generated dataset (deterministic): picked by token, checked by type.
 STOPPED_LEAD = "ebd4ca541d7679e1"  # stopping_with_lead: a stopped car 31 m ahead in the ego lane, a faster car
 #                                    22 m behind in the lane to the right
-FREE_LANE = "ec0a0e5b3e66fd90"  # following_lane_with_lead: nothing within 40 m ahead, speed-limited lane
+FREE_LANE = "4433deb0aa56cbe7"  # following_lane_with_lead: nothing within 40 m ahead, speed-limited lane
 SLOW_START = "ec2c74aec51008b6"  # low_magnitude_speed: the ego starts at 2.7 m/s and drives 23 m in 8 s
 METRICS = MULTIPLIERS + ("ego_progress_along_expert_route", "time_to_collision_within_bound",
                          "speed_limit_compliance", "ego_is_comfortable")
