@@ -37,10 +37,10 @@ SAMPLER_FIELDS = ("num_candidates", "nfe")  # the DeployConfig fields of every c
 # ---------------------------------------------------------------------------------------------------- commands
 def _generate_data(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder (gets maps/ and nuplan-v1.1/)")
-    p.add_argument("--size", default="default", choices=["default", "tiny"], help="dataset size preset")
+    p.add_argument("--size", default="default", choices=["default", "tiny", "large"], help="dataset size preset")
     p.add_argument("--seed", type=int, default=0, help="master seed (same seed, same bytes)")
     p.add_argument("--force", action="store_true", help="replace OUT if it exists")
-    add_machine_arguments(p, device=False, progress=True)
+    add_machine_arguments(p, device=False, workers=True, progress=True)
 
 
 def _scenario_filters(p: argparse.ArgumentParser) -> None:
@@ -52,7 +52,7 @@ def _cache_features(p: argparse.ArgumentParser) -> None:
     p.add_argument("--maps-root", required=True, help=MAPS_HELP)
     p.add_argument("--split", default="train", help="split folder name (train, val, test, mini, ...)")
     p.add_argument("--out", required=True, help="cache folder (created; reruns resume)")
-    add_config_arguments(p, CacheConfig)
+    add_config_arguments(p, CacheConfig, choices={"storage_dtype": ("float32", "float16")})
     add_max_scenarios(p, "the first ones")
     _scenario_filters(p)
     p.add_argument("--scenario-tokens", nargs="*", default=None, help="only these scenarios (tokens)")
