@@ -75,3 +75,14 @@ def polygon_from_boundaries(left: np.ndarray, right: np.ndarray) -> np.ndarray:
     """Closed polygon exterior [Q, 2] from a left and a right boundary in driving direction."""
     ring = np.concatenate([left, right[::-1]], axis=0)
     return np.concatenate([ring, ring[:1]], axis=0)
+
+
+def frenet(points: np.ndarray, line: np.ndarray, line_s: np.ndarray) -> tuple:
+    """(arc length, signed lateral offset (left positive), tangent heading), each [...], of points [..., 2] relative
+    to a densely sampled polyline [P, 2] with arc length `line_s` [P]: the nearest vertex and its tangent, extended
+    along the end tangents beyond the line's ends."""
+    h = headings(line)
+    k = np.argmin(((points[..., None, :] - line) ** 2).sum(-1), axis=-1)
+    d = points - line[k]
+    c, s = np.cos(h[k]), np.sin(h[k])
+    return line_s[k] + d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c, h[k]

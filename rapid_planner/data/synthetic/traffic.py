@@ -13,6 +13,13 @@ with `permissive_left` opposite approaches share their green, so left turns are 
 waits at the stop line while an oncoming vehicle (one going straight or right from the opposite approach) would
 reach the junction sooner than the driver's accepted gap, or is inside it.
 
+Lane changes (experts' routes) are blends fixed in advance, so a driver changes lanes only into a gap: before its
+box would leave its lane (the hold point) and until its centre is more in the target lane than in its own, it
+checks every vehicle whose box reaches into the target lane (or that has just been granted a change into it), and
+waits at the hold point while one is beside it, ahead closer than its standstill gap, or behind closer than that
+follower's standstill gap plus `change_gap_s` of its speed and `change_closing_s` of its closing speed. Once past,
+the followers on the target lane see it on their path and let it in.
+
 Drivers differ (`DriverStyle`, drawn per vehicle from ranges scaled by `TrafficConfig.variety`): desired speed, time
 headway, standstill gap, acceleration, braking, accepted gap at unprotected turns, the braking they accept to stop
 at a yellow light, the room they leave pedestrians and how readily experts make optional lane changes; pedestrians
@@ -33,7 +40,8 @@ import numpy as np
 from rapid_planner.data.synthetic import geometry as geo
 from rapid_planner.data.synthetic.paths import Path, PathBank, build_path, random_walk, route_with_lane_changes, \
     speed_cap
-from rapid_planner.data.synthetic.town import Town
+from rapid_planner.data.synthetic.town import LANE_WIDTH, Town
+from rapid_planner.geometry.boxes import box_corners
 from rapid_planner.timing import LOG_DT_S
 
 # Ego vehicle (nuPlan Pacifica): the ego pose is the rear axle.
@@ -48,7 +56,7 @@ VEHICLE, BICYCLE, PEDESTRIAN, CONE, BARRIER, CZONE, GENERIC = range(7)
 GREEN, YELLOW, RED = 0, 1, 2  # TrafficLightStatusType values
 
 # Why an ego brakes (the binding term of its IDM law).
-FREE, FOLLOW, YIELD_PED, LIGHT, ROUTE_END = range(5)
+FREE, FOLLOW, YIELD_PED, LIGHT, ROUTE_END, YIELD_CHANGE = range(6)
 
 
 @dataclass
@@ -78,6 +86,8 @@ class TrafficConfig:
     style_spread: "StyleSpread" = field(default_factory=lambda: StyleSpread())  # relative range of each style field
     style_correlation: float = 0.6  # share of each style field driven by one common assertiveness (0..1)
     permissive_left: bool = False  # opposite approaches share green: left turns yield to oncoming traffic
+    change_gap_s: float = 1.0  # lane changes leave a follower on the target lane this time gap at its speed (s)
+    change_closing_s: float = 2.5  # and this much more gap per m/s it closes in on the changing vehicle (s)
 
 
 @dataclass
@@ -301,6 +311,7 @@ class TownSimulation:
         self.gap_accept, self.yellow_decel, self.ped_margin = st["gap_accept_s"], st["yellow_decel"], st["ped_margin_m"]
         self.ego_vehicle = np.array(self.ego_vehicle)
         self._plan_left_turns(paths)
+        self._plan_lane_changes(paths)
 
     def _plan_left_turns(self, paths: List[Path]) -> None:
         """Lookup tables for unprotected left turns: per signalised connector column its junction, approach arm and
@@ -326,8 +337,11 @@ class TownSimulation:
         has = np.isfinite(ls)
         col = np.where(has, self.light_c[act, ptr], 0)
         junction = np.where(has, self._col_junction[col], -1)
-        # every vehicle's approach: the junction ahead of it (or the one it is inside) and time to reach it
+        # every vehicle's approach: the junction ahead of it (or the one it is inside: from when its front passes the
+        # stop line, where its light pointer moves on, until its pose leaves the connector) and time to reach it
         seg = self.bank.label("segment", self.v_path[act], self.s[act]).astype(int)
+        seg_front = self.bank.label("segment", self.v_path[act], self.s[act] + self.v_front_off[act]).astype(int)
+        seg = np.where(self._seg_junction[seg_front] >= 0, seg_front, seg)
         inside = self._seg_junction[seg] >= 0
         oj = np.where(inside, self._seg_junction[seg], np.where(stop, -1, junction))
         oarm = np.where(inside, self._seg_arm[seg], self._col_arm[col])
@@ -346,6 +360,84 @@ class TownSimulation:
         self.left_committed[act[decided]] = ptr[decided]
         self.left_wait_steps[act[wait & can_stop]] += 1
         return wait & can_stop
+
+    def _plan_lane_changes(self, paths: List[Path]) -> None:
+        """Per vehicle and lane change (in path order): the path s where its box would first reach into the target
+        lane (`change_hold`), the s where its segment label turns to the target lane (`change_seen`, the blend's
+        middle) and the target lane fid; the target lanes' centre lines (resampled) for the gap check."""
+        self._lane_lines: Dict[int, Tuple[np.ndarray, np.ndarray]] = {}
+        changes = []
+        for i, p in enumerate(paths):
+            ch = p.changing
+            starts = np.nonzero(ch & ~np.concatenate([[False], ch[:-1]]))[0]
+            mine = []
+            for a in starts:
+                b = a + int(np.argmin(ch[a:])) if not ch[a:].all() else len(ch)
+                target = int(p.segment[b - 1])
+                line, line_s = self._lane_line(target)
+                h = p.heading[a:b]
+                centre = p.points[a:b] + self.v_center_off[i] * np.stack([np.cos(h), np.sin(h)], -1)
+                corners = box_corners(centre, h, self.v_len[i], self.v_wid[i])
+                _, lat, _ = geo.frenet(corners, line, line_s)
+                inside = np.abs(lat).min(axis=1) < LANE_WIDTH / 2
+                hold = float(p.s[a + int(np.argmax(inside))]) if inside.any() else float(p.s[a])
+                seen = float(p.s[a + int(np.argmax(p.segment[a:b] == target))])
+                mine.append((max(hold - 0.5, float(p.s[a])), max(seen, hold), target))
+            changes.append(mine)
+        mc = max(1, max(len(c) for c in changes))
+        self.change_hold = np.full((self.nv, mc + 1), np.inf)
+        self.change_seen = np.full((self.nv, mc + 1), np.inf)
+        self.change_target = np.full((self.nv, mc + 1), -1)
+        for i, mine in enumerate(changes):
+            for k, (hold, seen, target) in enumerate(mine):
+                self.change_hold[i, k], self.change_seen[i, k], self.change_target[i, k] = hold, seen, target
+        self.change_ptr = np.zeros(self.nv, dtype=int)  # the lane change each vehicle checks next
+        self.change_wait_steps = np.zeros(self.nv, dtype=int)  # steps each vehicle waited for a gap to change
+
+    def _lane_line(self, fid: int):
+        """Centre line of lane `fid` resampled every metre and its arc length (cached)."""
+        if fid not in self._lane_lines:
+            line = geo.resample(self.town.lanes[fid].centerline, 1.0)
+            self._lane_lines[fid] = (line, geo.arc_length(line))
+        return self._lane_lines[fid]
+
+    def _yield_lane_change(self, act, cx, cy, ch, v) -> Tuple[np.ndarray, np.ndarray]:
+        """([n] bool, [n] distance to the hold point): True where an active vehicle waits at the hold point of its next lane change because the target lane
+        has no gap for it (see the module docstring). Vehicles are checked one after another: one granted a change
+        counts as on the target lane for the next."""
+        s = self.s[act]
+        for _ in range(2):
+            ptr = self.change_ptr[act]
+            passed = s >= self.change_seen[act, ptr]
+            self.change_ptr[act[passed]] += 1
+        ptr = self.change_ptr[act]
+        hold = self.change_hold[act, ptr]
+        reach = v ** 2 / 2.0 + 2.0 * v + 15.0  # from where it could still stop comfortably before the hold point
+        wait = np.zeros(len(act), bool)
+        granted = np.full(len(act), -1)  # target lane of each vehicle granted a change this step
+        for k in np.nonzero(np.isfinite(hold) & (s > hold - reach))[0]:
+            target = self.change_target[act[k], ptr[k]]
+            line, line_s = self._lane_line(target)
+            near = np.nonzero(np.hypot(cx - cx[k], cy - cy[k]) < 100.0)[0]
+            near = near[near != k]
+            lon, lat, th = geo.frenet(np.stack([cx[near], cy[near]], -1), line, line_s)
+            lon_e = geo.frenet(np.array([cx[k], cy[k]]), line, line_s)[0]
+            dh = ch[near] - th
+            j = act[near]
+            reach_in = self.v_wid[j] / 2 * np.abs(np.cos(dh)) + self.v_len[j] / 2 * np.abs(np.sin(dh))
+            on_target = ((np.cos(dh) > 0.5) & (np.abs(lat) < LANE_WIDTH / 2 + reach_in)) | (granted[near] == target)
+            rel = lon - lon_e
+            clear = np.where(rel >= 0, rel, -rel) - (self.v_len[j] + self.v_len[act[k]]) / 2
+            closing = np.where(rel >= 0, v[k] - v[near], v[near] - v[k])
+            need = np.where(rel >= 0, self.idm_s0[act[k]] + np.maximum(closing, 0.0),
+                            self.idm_s0[j] + self.cfg.change_gap_s * v[near] +
+                            self.cfg.change_closing_s * np.maximum(closing, 0.0))
+            if np.any(on_target & (clear < need)):
+                wait[k] = True
+            else:
+                granted[k] = target
+        self.change_wait_steps[act[wait]] += 1
+        return wait, np.where(wait, hold - s, np.inf)
 
     def _add_agent(self, fid: int, s: float, t: float, paths, caps, veh, initial: bool) -> None:
         town, rng = self.town, self.rng
@@ -495,12 +587,14 @@ class TownSimulation:
         # Pedestrians get room; those crossing the road are yielded to wherever they are on the crosswalk.
         margin = np.where(okind == PEDESTRIAN, 1.2, 0.35)
         margin[n:n + len(pa)] = np.where(self.p_state[pa] == 2, self.p_road_half[pa] + 1.0, 1.2)
-        # --- path samples ahead of each vehicle's front
+        # --- samples of where each vehicle's front will be: its pose k steps further along its path, moved forward by
+        # its front overhang along its heading there (in a curve the front swings out of the path it follows)
         K = int(cfg.lookahead_m / cfg.lookahead_step_m) + 1
-        d = self.v_front_off[act][:, None] + np.arange(K)[None, :] * cfg.lookahead_step_m
-        ss = self.s[act][:, None] + d
-        valid = ss <= self.bank.length[self.v_path[act]][:, None]
-        px, py, ph = self.bank.pose(self.v_path[act][:, None], ss)
+        front = self.v_front_off[act][:, None]
+        d = front + np.arange(K)[None, :] * cfg.lookahead_step_m
+        valid = self.s[act][:, None] + d <= self.bank.length[self.v_path[act]][:, None]
+        px, py, ph = self.bank.pose(self.v_path[act][:, None], self.s[act][:, None] + d - front)
+        px, py = px + front * np.cos(ph), py + front * np.sin(ph)
         # candidate pairs
         pad = 4.0  # bounding box of each vehicle's path samples, grown by the largest obstacle reach
         bx0, bx1 = np.where(valid, px, np.inf).min(1) - pad, np.where(valid, px, -np.inf).max(1) + pad
@@ -559,6 +653,7 @@ class TownSimulation:
         stop = ((st == RED) | ((st == YELLOW) & can_stop)) & ~committed & (lgap > -0.5)
         if self.cfg.permissive_left:
             stop |= self._yield_left(act, ptr, ls, st, lgap, v, stop, can_stop)
+        change_wait, change_gap = self._yield_lane_change(act, cx, cy, ch, v)
         # --- IDM
         a_max, b, T, s0 = self.idm_a[act], self.idm_b[act], self.idm_T[act], self.idm_s0[act]
         cap = self.bank.field("cap", self.v_path[act], self.s[act])
@@ -575,7 +670,8 @@ class TownSimulation:
         is_ego = self.v_ego[act]
         end_gap = self.bank.length[self.v_path[act]] - s_front - 1.0
         t_end = np.where(is_ego & (end_gap < 120.0), term(np.maximum(end_gap, 0.0), v, np.full(n, 0.5)), 0.0)
-        terms = np.stack([np.zeros(n), t_lead, t_light, t_end], axis=1)
+        t_change = np.where(change_wait, term(np.maximum(change_gap, 0.0), v, np.full(n, 0.5)), 0.0)
+        terms = np.stack([np.zeros(n), t_lead, t_light, t_end, t_change], axis=1)
         worst = np.argmax(terms, axis=1)
         a_cmd = a_max * (free - terms.max(axis=1))
         a_cmd = np.maximum(a_cmd, -1.2 * v - 0.0)  # proportional braking near standstill (smooth stop)
@@ -594,7 +690,8 @@ class TownSimulation:
         ok = (pos < len(act)) & (act[np.minimum(pos, len(act) - 1)] == e)
         pos = np.minimum(pos, len(act) - 1)
         kind = np.where(worst == 1, np.where(lead_kind == PEDESTRIAN, YIELD_PED, FOLLOW),
-                        np.where(worst == 2, LIGHT, np.where(worst == 3, ROUTE_END, FREE)))
+                        np.where(worst == 2, LIGHT, np.where(worst == 3, ROUTE_END,
+                                                             np.where(worst == 4, YIELD_CHANGE, FREE))))
         ex, ey, eh = self.bank.pose(self.v_path[e], self.s[e])
         kap = self.bank.field("k", self.v_path[e], self.s[e])
         ve = self.v[e]
