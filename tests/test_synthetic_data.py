@@ -555,8 +555,10 @@ def test_large_preset_is_ten_times_the_default():
     assert large.log_duration_s == default.log_duration_s and large.egos_per_sim == default.egos_per_sim
     assert large.train_logs >= 10 * default.train_logs * 1.05  # ≥ 10× the planning steps with a margin
     assert 0.1 * large.train_logs <= large.val_logs <= 0.2 * large.train_logs
-    assert [j.first_log for j in gen.plan(large)] == list(range(0, large.train_logs + large.val_logs
-                                                                  + large.test_logs, large.egos_per_sim))
+    jobs = gen.plan(large)  # every log once, in order, in simulations of at most egos_per_sim experts
+    assert [j.first_log for j in jobs] == np.cumsum([0] + [j.egos for j in jobs])[:-1].tolist()
+    assert sum(j.egos for j in jobs) == sum(large.logs(s) for s in gen.ALL_SPLITS)
+    assert all(1 <= j.egos <= large.egos_per_sim for j in jobs)
 
 
 def test_cli_registers_generate_data(tmp_path, capsys):
@@ -694,24 +696,24 @@ def test_reader_reads_back_what_the_generator_wrote(tmp_path):
 
 # -------------------------------------------------------------------------------------------------- driver styles
 def _small_sim(style_seed=None, **overrides):
-    from rapid_planner.data.synthetic.town import Town, TownConfig
     from rapid_planner.data.synthetic.traffic import TownSimulation, TrafficConfig
     kw = dict(duration_s=12.0, warmup_s=4.0, num_egos=3, lane_gap_m=90.0)
     kw.update(overrides)
     style_rng = None if style_seed is None else np.random.default_rng(style_seed)
-    sim = TownSimulation(Town(TownConfig()), TrafficConfig(**kw), np.random.default_rng(7), style_rng)
+    sim = TownSimulation(Town(TOWNS["sg-one-north"]), TrafficConfig(**kw), np.random.default_rng(7), style_rng)
     return sim, sim.run()
 
 
 def test_variety_zero_drives_as_before_driver_styles():
-    """variety = 0 gives every driver the nominal style: the same floats as the generator before driver styles
-    (numbers recorded from it for this town; re-record them when the town itself changes)."""
+    """variety = 0 gives every driver the nominal style: the same floats as the generator without driver styles
+    (numbers recorded from it for this town; re-record them when the town or the traffic rules change: last
+    recorded on the grid town with lane changes waiting for a gap)."""
     sim, rec = _small_sim(variety=0.0)
-    assert rec.ego["x"][:, -1].tolist() == [-29.895659359834283, -1.75, 426.1864054284174]
-    assert rec.ego["y"][:, -1].tolist() == [-5.25, 23.34381195416222, 114.00955211365185]
-    assert rec.ego["v"][:, -1].tolist() == [0.0726799933931731, 0.21601597860582597, 10.161961817195937]
-    assert sum(len(o["id"]) for o in rec.objects) == 41272
-    assert float(sum(o["x"].sum() for o in rec.objects)) == 6175850.416052656
+    assert rec.ego["x"][:, -1].tolist() == [1.75, 168.25, 133.07822839923438]
+    assert rec.ego["y"][:, -1].tolist() == [132.33243336840428, 24.133110647384683, -5.25]
+    assert rec.ego["v"][:, -1].tolist() == [1.327329814649172, 0.7942666043399237, 0.15099929086350436]
+    assert sum(len(o["id"]) for o in rec.objects) == 32337
+    assert float(sum(o["x"].sum() for o in rec.objects)) == 4323373.853003541
 
 
 def test_style_draws_stay_inside_their_bounds_and_spread():
