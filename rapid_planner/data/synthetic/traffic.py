@@ -596,11 +596,13 @@ class TownSimulation:
         px, py, ph = self.bank.pose(self.v_path[act][:, None], self.s[act][:, None] + d - front)
         px, py = px + front * np.cos(ph), py + front * np.sin(ph)
         # candidate pairs
-        pad = 4.0  # bounding box of each vehicle's path samples, grown by the largest obstacle reach
-        bx0, bx1 = np.where(valid, px, np.inf).min(1) - pad, np.where(valid, px, -np.inf).max(1) + pad
-        by0, by1 = np.where(valid, py, np.inf).min(1) - pad, np.where(valid, py, -np.inf).max(1) + pad
-        close = (ox[None, :] > bx0[:, None]) & (ox[None, :] < bx1[:, None]) & \
-                (oy[None, :] > by0[:, None]) & (oy[None, :] < by1[:, None])
+        # bounding box of each vehicle's path samples, grown by each obstacle's reach and lateral margin (a crossing
+        # pedestrian's spans the road: one still far to the side must already be found)
+        pad = 4.0 + margin[None, :]
+        bx0, bx1 = np.where(valid, px, np.inf).min(1), np.where(valid, px, -np.inf).max(1)
+        by0, by1 = np.where(valid, py, np.inf).min(1), np.where(valid, py, -np.inf).max(1)
+        close = (ox[None, :] > bx0[:, None] - pad) & (ox[None, :] < bx1[:, None] + pad) & \
+                (oy[None, :] > by0[:, None] - pad) & (oy[None, :] < by1[:, None] + pad)
         close[np.arange(n), np.arange(n)] = False
         pi, pj = np.nonzero(close)
         gap = np.full(n, np.inf)
