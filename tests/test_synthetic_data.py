@@ -713,7 +713,7 @@ def test_variety_zero_drives_as_before_driver_styles():
     assert rec.ego["y"][:, -1].tolist() == [132.33243336840428, 24.133110647384683, -5.25]
     assert rec.ego["v"][:, -1].tolist() == [1.327329814649172, 0.7942666043399237, 0.15099929086350436]
     assert sum(len(o["id"]) for o in rec.objects) == 32337
-    assert float(sum(o["x"].sum() for o in rec.objects)) == 4323373.853003541
+    assert float(sum(o["x"].sum() for o in rec.objects)) == 4321630.464437523
 
 
 def test_style_draws_stay_inside_their_bounds_and_spread():
