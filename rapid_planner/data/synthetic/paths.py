@@ -47,8 +47,12 @@ def lane_point(town: Town, fid: int, s: float) -> np.ndarray:
 
 
 def build_path(town: Town, sequence: Sequence[int], start_s: float, changes: Sequence[Tuple[float, float]],
-               lat_acc_max: float = 2.0, yaw_rate_max: float = 0.6) -> Path:
+               lat_acc_max: float = 2.0, yaw_rate_max: float = 0.6, lat_jerk_max: float = 4.0) -> Path:
     """Path along `sequence` starting `start_s` metres into its first lane.
+
+    The allowed speed at each point keeps the lateral acceleration v²κ ≤ `lat_acc_max`, the yaw rate vκ ≤
+    `yaw_rate_max` and the lateral jerk at constant speed v³|dκ/ds| ≤ `lat_jerk_max` (where a curve starts without a
+    transition the curvature steps, and only a lower speed keeps the onset comfortable).
 
     `changes[k] = (s1, blend_length)` gives, for the k-th lane change in the sequence (in order), where it starts on
     the departing lane and over how many metres it blends into the target lane.
@@ -99,7 +103,8 @@ def build_path(town: Town, sequence: Sequence[int], start_s: float, changes: Seq
     kappa = np.convolve(np.pad(kappa, 2, mode="edge"), np.ones(5) / 5, mode="valid")
     limit = np.array([town.lanes[int(f)].speed_limit for f in sg])
     ak = np.maximum(np.abs(kappa), 1e-6)
-    v_allow = np.minimum(limit, np.minimum(np.sqrt(lat_acc_max / ak), yaw_rate_max / ak))
+    dk = np.maximum(np.abs(np.gradient(kappa, s)), 1e-9)
+    v_allow = np.minimum.reduce([limit, np.sqrt(lat_acc_max / ak), yaw_rate_max / ak, np.cbrt(lat_jerk_max / dk)])
     lights = []
     seen = set()
     for k, f in enumerate(sg):
