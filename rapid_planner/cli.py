@@ -21,6 +21,7 @@ from rapid_planner.cli_options import (
     add_machine_arguments,
     add_max_scenarios,
 )
+from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
 from rapid_planner.policy.deploy_config import SELECTIONS, SKIP_NOISE, DeployConfig
 from rapid_planner.training.distillation_config import DISTANCES, WEIGHTINGS, DistillConfig
 from rapid_planner.training.feature_cache_config import CacheConfig
@@ -141,6 +142,16 @@ def _render_scenes(p: argparse.ArgumentParser) -> None:
     add_machine_arguments(p)
 
 
+# ---------------------------------------------------------------------------------------------------- diagnostics
+def _diagnose_teacher(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-root", required=True, help=DATA_HELP)
+    p.add_argument("--maps-root", required=True, help=MAPS_HELP)
+    add_checkpoint_arguments(p, roles=("teacher",))
+    add_config_arguments(p, DiagnoseConfig)
+    p.add_argument("--out", required=True, help="output folder (diagnose.md, diagnose.json)")
+    add_machine_arguments(p, progress=True)
+
+
 # ---------------------------------------------------------------------------------------------------- benchmarks
 def _bench_features(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeats", type=int, default=200, help="timed runs")
@@ -249,6 +260,12 @@ BENCHMARKS: List[Command] = [
 ]
 
 
+DIAGNOSTICS: List[Command] = [
+    Command("teacher", "diversity of the teacher's K samples per scene: spread, oracle gain, manoeuvre disagreement",
+            _diagnose_teacher, "rapid_planner.commands:diagnose_teacher"),
+]
+
+
 def _runner(target: str) -> Callable[[argparse.Namespace], int]:
     """The function `module:function`, imported when called."""
     module, function = target.split(":")
@@ -272,6 +289,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for command in COMMANDS:
         _add(sub, command)
+    diagnose = sub.add_parser("diagnose", help="does a learned part do its job (before any closed loop)")
+    diagnose_sub = diagnose.add_subparsers(dest="diagnose_command", required=True, metavar="PART")
+    for command in DIAGNOSTICS:
+        _add(diagnose_sub, command)
     bench = sub.add_parser("bench", help="latency benchmarks (medians; compare ratios measured in one run)")
     bench_sub = bench.add_subparsers(dest="bench_command", required=True, metavar="WHAT")
     for command in BENCHMARKS:

@@ -75,6 +75,25 @@ def train_teacher(args: argparse.Namespace) -> int:
     return 0
 
 
+def diagnose_teacher(args: argparse.Namespace) -> int:
+    """`rapid diagnose teacher` (the teacher: --teacher, else the --checkpoint bundle's)."""
+    from rapid_planner.diagnostics import sampler_diversity as sd
+    from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
+    from rapid_planner.policy.policy_step import load_teacher_step
+
+    path = checkpoint_paths("diagnose teacher", args.checkpoint, {"teacher": args.teacher}, ("teacher",),
+                            must_exist=True)["teacher"]
+    config = config_from_args(DiagnoseConfig, args, "diagnose teacher")
+    step = load_teacher_step(path, device=resolve_device(args.device))
+    scenes = sd.load_scenes(args.data_root, args.maps_root, config)
+    draws = {f"teacher T={t:g}": sd.teacher_draw(step, config.num_samples, t) for t in config.temperatures}
+    rows = sd.run(draws, scenes, config.seed, progress=args.progress)
+    sd.write(Path(args.out), config, rows, f"Teacher diversity: {len(scenes)} scenes of split {config.split}, "
+             f"K = {config.num_samples}", {"teacher": path, "data_root": str(args.data_root)})
+    print((Path(args.out) / "diagnose.md").read_text())
+    return 0
+
+
 def build_buffer(args: argparse.Namespace) -> int:
     """`rapid build-buffer` (the teacher: --teacher, else the --checkpoint bundle's)."""
     from rapid_planner.training.replay_buffer import build_buffer as build

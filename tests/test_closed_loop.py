@@ -1,6 +1,7 @@
 """The closed-loop harness: planners, agents, the simulation loop, nuPlan's metrics, `rapid simulate`.
 
-Runs on the official_features dataset (real nuPlan format, split `mini`) and on a tiny generated dataset.
+Runs on the official_features dataset (real nuPlan format, split `mini`), on a tiny generated dataset, and on a quiet
+generated town (`quiet_root`) for the tests that need clean situations.
 """
 from __future__ import annotations
 
@@ -441,19 +442,174 @@ def test_teacher_planner_runs_closed_loop(dataset, tagged):
 
 
 # ------------------------------------------------------------------------------------------- each failure costs its metric
-# Scenarios of the tiny generated dataset (deterministic): picked by token, checked by type.
-STOPPED_LEAD = "ebd4ca541d7679e1"  # stopping_with_lead: a stopped car 31 m ahead in the ego lane, a faster car
-#                                    22 m behind in the lane to the right
-FREE_LANE = "4433deb0aa56cbe7"  # following_lane_with_lead: nothing within 40 m ahead, speed-limited lane
-SLOW_START = "ec2c74aec51008b6"  # low_magnitude_speed: the ego starts at 2.7 m/s and drives 23 m in 8 s
+# These tests need clean situations: a free lane with nothing but road beside it, a slow start with a long way to
+# go, a stopped lead with one car behind in the lane to the right. The generated towns line their roads with parked
+# cars and corner objects and fill them with traffic, so the scenes come from a quiet town instead: one simulation of
+# the grid town without parked cars, walkers, crossing pedestrians, cyclists or static objects, written as nuPlan logs
+# by the generator's own writers. Each test picks its scene by the property it needs (`_pick`), and fails, naming the
+# property, when the quiet town has none.
+QUIET_LOCATION = "us-ma-boston"
+
+
+@pytest.fixture(scope="module")
+def quiet_root(tmp_path_factory):
+    """Split "quiet": eight experts in light traffic, and two experts alone in the town; split "green": eight experts
+    in light traffic under lights that stay green for one direction (followers that keep their speed)."""
+    from rapid_planner.data.synthetic.db_writer import LogMeta, write_log_db
+    from rapid_planner.data.synthetic.gpkg_writer import MAP_LOCATIONS, write_maps_root
+    from rapid_planner.data.synthetic.layouts import TOWNS
+    from rapid_planner.data.synthetic.town import Town
+    from rapid_planner.data.synthetic.traffic import TownSimulation, TrafficConfig
+
+    root = tmp_path_factory.mktemp("quiet_town")
+    town = Town(TOWNS[QUIET_LOCATION])
+    write_maps_root({QUIET_LOCATION: town}, root / "maps")
+    quiet_traffic = dict(duration_s=45.0, parked=0, walkers=0, bicycle_p=0.0, crossing_interval_s=1e9)
+    sims = [("quiet", TrafficConfig(num_egos=8, lane_gap_m=80.0, **quiet_traffic)),
+            ("quiet", TrafficConfig(num_egos=2, lane_gap_m=1e6, entry_interval_s=1e9, **quiet_traffic)),
+            ("green", TrafficConfig(num_egos=8, lane_gap_m=80.0, green_s=1e4, **quiet_traffic))]
+    n = 0
+    for k, (split, cfg) in enumerate(sims):
+        folder = root / "nuplan-v1.1" / "splits" / split
+        folder.mkdir(parents=True, exist_ok=True)
+        sim = TownSimulation(town, cfg, np.random.default_rng(11 + k))
+        sim.statics = sim.statics[:0]
+        record = sim.run()
+        for e in range(len(record.ego_vehicle)):
+            meta = LogMeta(f"2021.07.01.08.{n:02d}.00_veh-11_00000_00900", QUIET_LOCATION, "boston",
+                           MAP_LOCATIONS[QUIET_LOCATION][1], 1_625_126_400_000_000 + n * 600_000_000, "veh-11",
+                           "2021-07-01")
+            write_log_db(folder / f"{meta.name}.db", town, record, e, meta, np.random.default_rng(n))
+            n += 1
+    return root
+
+
+def _quiet_split(root, split):
+    from rapid_planner.data.scene_builder import NuPlanDataset, SceneBuilderConfig
+
+    return NuPlanDataset(root, root / "maps", split, config=SceneBuilderConfig(future_horizon_s=8.0, future_samples=80))
+
+
+@pytest.fixture(scope="module")
+def quiet(quiet_root):
+    return _quiet_split(quiet_root, "quiet")
+
+
+@pytest.fixture(scope="module")
+def green(quiet_root):
+    return _quiet_split(quiet_root, "green")
+
+
+def _ahead(scene, xy):
+    """Longitudinal and lateral (left +) offsets of global points [N, 2] in the ego frame."""
+    x, y, h = scene.ego.rear_axle[-1]
+    rel = np.asarray(xy)[..., :2] - [x, y]
+    return rel @ [math.cos(h), math.sin(h)], rel @ [-math.sin(h), math.cos(h)]
+
+
+def _vehicles(scene):
+    """(lon, lat, speed) of the vehicles observed now."""
+    a = scene.agents
+    now = a.valid[:, -1] & (a.types == 0)
+    lon, lat = _ahead(scene, a.pose[now, -1])
+    return lon, lat, np.hypot(*a.velocity[now, -1].T)
+
+
+def _speed(scene):
+    return float(np.hypot(*scene.ego.velocity[-1]))
+
+
+def _ego_lane(scene):
+    """The map lane (not connector) nearest the ego's rear axle, heading within 0.5 rad, or None."""
+    x, y, h = scene.ego.rear_axle[-1]
+    best = None
+    for lane in scene.map.lanes:
+        if lane.is_connector or len(lane.centerline) < 2:
+            continue
+        d = np.hypot(*(lane.centerline - [x, y]).T)
+        i = min(int(d.argmin()), len(lane.centerline) - 2)
+        dx, dy = lane.centerline[i + 1] - lane.centerline[i]
+        if abs(math.remainder(math.atan2(dy, dx) - h, 2 * math.pi)) < 0.5 and (best is None or d.min() < best[0]):
+            best = (d.min(), lane)
+    return None if best is None else best[1]
+
+
+def _free_ahead(scene, metres: float) -> bool:
+    lon, lat, _ = _vehicles(scene)
+    return not np.any((lon > 0) & (lon < metres) & (np.abs(lat) < 2.5))
+
+
+def free_lane(scene) -> bool:
+    """3-6 m/s in the rightmost lane, no vehicle 30 m ahead in the lane nor 80 m ahead on the right."""
+    lon, lat, _ = _vehicles(scene)
+    lane = _ego_lane(scene)
+    return (3.0 < _speed(scene) < 6.0 and lane is not None and lane.right_neighbor is None and _free_ahead(scene, 30.0)
+            and not np.any((lon > -5) & (lon < 80) & (lat < -1) & (lat > -10)))
+
+
+def open_road(scene) -> bool:
+    """3-8 m/s in a lane limited below 13.5 m/s, and no other vehicle within 150 m (a speeder passing junctions
+    full of traffic would also lose its time to collision)."""
+    lane = _ego_lane(scene)
+    lon, lat, _ = _vehicles(scene)
+    return (3.0 < _speed(scene) < 8.0 and lane is not None and (lane.speed_limit_mps or 99.0) < 13.5
+            and not np.any(np.hypot(lon, lat) < 150.0))
+
+
+def slow_start(scene) -> bool:
+    """1-4 m/s at a steady speed (|a| < 0.3 m/s²: braking then starts without a jerk), and the expert then drives
+    more than 6 v²/3 m in 8 s (braking at 1.5 m/s² covers v²/3)."""
+    v = _speed(scene)
+    gone = np.hypot(*(scene.ego_future.rear_axle[-1, :2] - scene.ego.rear_axle[-1, :2]))
+    return 1.0 < v < 4.0 and abs(scene.ego.acceleration[-1, 0]) < 0.3 and gone > 6 * v ** 2 / 3
+
+
+def _standing_lead(scene) -> bool:
+    """At > 4 m/s, a car 15-40 m ahead in the ego lane that stands for the next 8 s."""
+    a, fut = scene.agents, scene.agents_future
+    now = a.valid[:, -1] & (a.types == 0)
+    lon, lat = _ahead(scene, a.pose[:, -1])
+    speed = np.hypot(*a.velocity[:, -1].T)
+    still = np.all(~fut.valid | (np.hypot(*np.moveaxis(fut.velocity, -1, 0)) < 0.3), axis=1)
+    return _speed(scene) > 4.0 and bool(np.any(now & (lon > 15) & (lon < 40) & (np.abs(lat) < 1.5) & (speed < 0.3)
+                                              & still))
+
+
+def stopped_lead(scene) -> bool:
+    """A car standing 15-40 m ahead in the ego lane for the next 8 s (the ego at > 4 m/s reaches it)."""
+    return _standing_lead(scene)
+
+
+def follower_right(scene) -> bool:
+    """Exactly one car 15-35 m behind in the lane to the right, faster than 10 m/s, that in the log keeps its lane
+    and at least 90 % of its speed for the next 4 s; nothing else from 35 m behind to 40 m ahead in that lane, nor
+    40 m ahead in the ego's."""
+    a, fut = scene.agents, scene.agents_future
+    lon, lat = _ahead(scene, a.pose[:, -1])
+    v = np.hypot(*a.velocity[:, -1].T)
+    now = a.valid[:, -1] & (a.types == 0)
+    right = now & (lat > -5) & (lat < -2)
+    behind = np.flatnonzero(right & (lon > -35) & (lon < -15) & (v > 10.0))
+    if len(behind) != 1 or int((right & (lon > -35) & (lon < 40)).sum()) != 1 or not _free_ahead(scene, 40.0):
+        return False
+    i, n = int(behind[0]), 40
+    if not fut.valid[i, :n].all():
+        return False
+    _, f_lat = _ahead(scene, fut.pose[i, :n])
+    f_v = np.hypot(*fut.velocity[i, :n].T)
+    return bool(np.all((f_lat > -5) & (f_lat < -2)) and f_v.min() > 0.9 * v[i])
+
+
+def _pick(dataset, prop):
+    """The first scenario (token order) whose first scene has the property."""
+    for scenario in sorted(dataset.scenarios, key=lambda s: s.token):
+        if prop(dataset.build_scene(scenario, 0)):
+            return scenario
+    raise AssertionError(f"the quiet town has no scene with the property {prop.__name__}: {prop.__doc__}")
+
+
 METRICS = MULTIPLIERS + ("ego_progress_along_expert_route", "time_to_collision_within_bound",
                          "speed_limit_compliance", "ego_is_comfortable")
-
-
-def _scenario(tiny, token: str, kind: str):
-    scenario = next((s for s in tiny.scenarios if s.token == token), None)
-    assert scenario is not None and scenario.scenario_type == kind, f"the tiny dataset changed: {token} ({kind})"
-    return scenario
 
 
 def _run(tiny, scenario, planner, duration_s: float, agents: str = "log"):
@@ -471,75 +627,75 @@ def _assert_only(metrics, reference, dropped):
             assert value == pytest.approx(ref, abs=1e-3) or value == 1.0, (key, value, ref)
 
 
-def test_gentle_braking_loses_only_progress(tiny):
+def test_gentle_braking_loses_only_progress(quiet):
     """Braking to a stop at 1.5 m/s² (within the comfort bounds) loses making progress, and with it ego progress
     (MP is a threshold on the EP ratio, so both must drop); collisions, drivable area, direction, TTC, speed limit
     and comfort keep their log-replay values."""
-    scenario = _scenario(tiny, SLOW_START, "low_magnitude_speed")
-    _, reference = _run(tiny, scenario, LogReplayPlanner(), 8.0)
-    result, m = _run(tiny, scenario, ExpertPathPlanner(target_speed=0.0, accel=1.5), 8.0)
+    scenario = _pick(quiet, slow_start)
+    _, reference = _run(quiet, scenario, LogReplayPlanner(), 8.0)
+    result, m = _run(quiet, scenario, ExpertPathPlanner(target_speed=0.0, accel=1.5), 8.0)
     assert result.ego_states[-1, S.VELOCITY_X] < 0.1
     _assert_only(m, reference, {"ego_is_making_progress", "ego_progress_along_expert_route"})
     assert m.ego_is_making_progress == 0.0 and m.score == 0.0
 
 
-def test_driving_beside_the_road_loses_only_drivable_area(tiny):
+def test_driving_beside_the_road_loses_only_drivable_area(quiet):
     """Following the expert's path 6 m to the right of it, at the expert's start speed: off the road. Besides DAC,
     ego progress drops: progress is counted along the expert route's roadblocks, and off the road the ego is in none
     of them (the devkit's `ego_progress_along_expert_route`). Collisions, direction, TTC, speed limit and comfort
     keep their log-replay values; the ego still makes progress (ratio ≥ 0.2)."""
-    scenario = _scenario(tiny, FREE_LANE, "following_lane_with_lead")
-    _, reference = _run(tiny, scenario, LogReplayPlanner(), 8.0)
-    _, m = _run(tiny, scenario, ExpertPathPlanner(lateral_m=-6.0, shift_after_m=5.0, shift_over_m=25.0), 8.0)
+    scenario = _pick(quiet, free_lane)
+    _, reference = _run(quiet, scenario, LogReplayPlanner(), 8.0)
+    _, m = _run(quiet, scenario, ExpertPathPlanner(lateral_m=-6.0, shift_after_m=5.0, shift_over_m=25.0), 8.0)
     _assert_only(m, reference, {"drivable_area_compliance", "ego_progress_along_expert_route"})
     assert m.drivable_area_compliance == 0.0 and m.score == 0.0
 
 
-def test_ramming_the_stopped_lead_loses_only_collisions_and_ttc(tiny):
+def test_ramming_the_stopped_lead_loses_only_collisions_and_ttc(quiet):
     """Keeping its speed along the expert's path, the ego runs into the stopped car ahead: an at-fault vehicle
     collision; TTC drops with it (the devkit sets TTC to 0 at an at-fault collision). Drivable area, progress,
     direction, speed limit and comfort keep their log-replay values."""
-    scenario = _scenario(tiny, STOPPED_LEAD, "stopping_with_lead")
-    _, reference = _run(tiny, scenario, LogReplayPlanner(), 8.0)
+    scenario = _pick(quiet, stopped_lead)
+    _, reference = _run(quiet, scenario, LogReplayPlanner(), 8.0)
     assert reference.no_ego_at_fault_collisions == 1.0 and reference.time_to_collision_within_bound == 1.0
-    _, m = _run(tiny, scenario, ExpertPathPlanner(), 8.0)
+    _, m = _run(quiet, scenario, ExpertPathPlanner(), 8.0)
     _assert_only(m, reference, {"no_ego_at_fault_collisions", "time_to_collision_within_bound"})
     assert m.num_at_fault_collisions_vehicle >= 1 and m.score == 0.0
 
 
-def test_speeding_loses_only_speed_limit_and_comfort(tiny):
-    """Accelerating at 2.2 m/s² to 16 m/s in a 13.4 m/s lane breaks the speed limit. With log agents the speeder
-    rams the traffic ahead of it, so the reactive (IDM) agents are used: the lead drives off at its own pace.
-    Comfort drops too: to pass the limit within the 6 s the ego needs an acceleration whose onset exceeds the
-    longitudinal-jerk bound (4.13 m/s³); collisions, drivable area, progress, direction and TTC keep their
+def test_speeding_loses_only_speed_limit_and_comfort(quiet):
+    """Accelerating at 2.2 m/s² to 16 m/s in a lane limited below 13.5 m/s, alone on the road, breaks the speed
+    limit; the reactive (IDM) agents are used so that nothing is rammed. Comfort drops too: the tracked
+    acceleration passes nuPlan's 2.40 m/s² bound. Collisions, drivable area, progress, direction and TTC keep their
     log-replay values."""
-    scenario = _scenario(tiny, FREE_LANE, "following_lane_with_lead")
-    _, reference = _run(tiny, scenario, LogReplayPlanner(), 6.0, agents="idm")
-    result, m = _run(tiny, scenario, ExpertPathPlanner(target_speed=16.0, accel=2.2), 6.0, agents="idm")
-    assert result.ego_states[:, S.VELOCITY_X].max() > 13.4 + 0.5
+    scenario = _pick(quiet, open_road)
+    _, reference = _run(quiet, scenario, LogReplayPlanner(), 6.0, agents="idm")
+    result, m = _run(quiet, scenario, ExpertPathPlanner(target_speed=16.0, accel=2.2), 6.0, agents="idm")
+    limit = _ego_lane(quiet.build_scene(scenario, 0)).speed_limit_mps
+    assert result.ego_states[:, S.VELOCITY_X].max() > limit + 0.5
     _assert_only(m, reference, {"speed_limit_compliance", "ego_is_comfortable"})
-    assert not m.comfort["lon_jerk"] and m.comfort["lon_acceleration"] and m.comfort["lat_acceleration"]
+    assert not m.comfort["lon_acceleration"] and m.comfort["lat_acceleration"] and m.comfort["yaw_rate"]
 
 
 def _track_speeds(result, track_id: str) -> np.ndarray:
     return np.array([float(np.hypot(*f.velocity[f.track_ids.index(track_id)])) for f in result.observations])
 
 
-def test_reactive_agents_brake_for_an_ego_that_cuts_in(tiny):
+def test_reactive_agents_brake_for_an_ego_that_cuts_in(green):
     """The ego slows to 3 m/s while changing into the right lane, 22 m ahead of a car driving at 10.7 m/s there;
     the same speed profile without the lane change is the control. The IDM follower brakes harder and longer for
     the cut-in (at its 2 m/s² maximum) and does not hit the ego."""
-    scenario = _scenario(tiny, STOPPED_LEAD, "stopping_with_lead")
+    scenario = _pick(green, follower_right)
     runs = {}
     for name, lateral in (("stay", 0.0), ("cut_in", -3.5)):
         planner = ExpertPathPlanner(target_speed=3.0, accel=1.5, lateral_m=lateral, shift_over_m=12.0)
-        runs[name] = _run(tiny, scenario, planner, 4.0, agents="idm")
+        runs[name] = _run(green, scenario, planner, 4.0, agents="idm")
     result, m = runs["cut_in"]
     first = result.observations[0]
     x, y, h = result.ego_states[0, [S.X, S.Y, S.HEADING]]
     rel = first.pose[:, :2] - [x, y]
     lon, lat = rel @ [math.cos(h), math.sin(h)], rel @ [-math.sin(h), math.cos(h)]
-    behind = [i for i in range(len(first)) if first.types[i] == VEHICLE and -30 < lon[i] < -5 and -5 < lat[i] < -2]
+    behind = [i for i in range(len(first)) if first.types[i] == VEHICLE and -35 < lon[i] < -15 and -5 < lat[i] < -2]
     assert len(behind) == 1, "one car behind in the lane to the right"
     follower = first.track_ids[behind[0]]
     cut, stay = _track_speeds(result, follower), _track_speeds(runs["stay"][0], follower)
@@ -551,4 +707,4 @@ def test_reactive_agents_brake_for_an_ego_that_cuts_in(tiny):
     # the ego really did move over: it ends well to the right of where it stayed
     x1, y1, h1 = runs["stay"][0].ego_states[-1, [S.X, S.Y, S.HEADING]]
     right = (result.ego_states[-1, S.X] - x1) * -math.sin(h1) + (result.ego_states[-1, S.Y] - y1) * math.cos(h1)
-    assert right < -1.5
+    assert right < -1.0

@@ -1,0 +1,128 @@
+"""`rapid diagnose teacher`: diversity and best-of-K headroom of a sampler's K plans on held-out scenes.
+
+    rapid diagnose teacher --checkpoint checkpoints/synthetic-small --data-root D --maps-root D/maps \
+        --split test --temperatures 0.5 1.0 --out results/diagnose/teacher
+
+For each chosen scene (iteration `iteration` of the first `per_type` scenarios of every type) the sampler draws K
+plans from one seeded generator, and the table reports, as mean ± standard error over scenes:
+- spread: `diversity.cross_sample_spread` (m);
+- oracle gain: best minus mean PDM score of the K plans (`scoring.pdm_scorer.score`, the Diffusion-ES weights the
+  replay buffer uses), with the mean and best scores beside it;
+- disagreement of the manoeuvre labels (path, stop, junction and any; `diversity.manoeuvre_disagreement`);
+- ADE / FDE to the expert's 8 s future, of the average sample and of the closest one (minADE).
+The teacher's temperature scales its initial noise: x_T = (current, temperature · z), 0.5 being the official
+sampler's (`teacher_sampling.NOISE_SCALE`).
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable, Dict, List, Sequence
+
+import numpy as np
+import torch
+
+from rapid_planner.data.scenarios import ScenarioFilter
+from rapid_planner.data.scene import Scene
+from rapid_planner.data.scene_builder import NuPlanDataset, SceneBuilderConfig
+from rapid_planner.diagnostics import diversity
+from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
+from rapid_planner.diffusion.teacher_sampling import NOISE_SCALE
+from rapid_planner.geometry.frames import ego_to_global
+from rapid_planner.policy.policy_step import TeacherStep
+from rapid_planner.scoring.pdm_scorer import score
+
+# draw(scenes, generator) -> ego-frame plans [K, F, 3] of the one scene
+Draw = Callable[[Scene, torch.Generator], np.ndarray]
+METRICS = ("spread_m", "oracle_gain", "score_mean", "score_best", "disagree_path", "disagree_stop",
+           "disagree_junction", "disagree_any", "ade_mean_m", "min_ade_m", "fde_mean_m")
+
+
+def teacher_draw(step: TeacherStep, k: int, temperature: float) -> Draw:
+    """K teacher plans of one scene at `temperature` (features once, repeated along the batch)."""
+    def draw(scene: Scene, generator: torch.Generator) -> np.ndarray:
+        raw = step.features([scene])
+        raw = {name: t.expand(k, *t.shape[1:]).contiguous() for name, t in raw.items()}
+        noise = step.teacher.noise(k, generator) * (temperature / NOISE_SCALE)
+        return step.teacher.plan(raw, noise=noise).detach().to("cpu", torch.float64).numpy()
+    return draw
+
+
+def scene_row(scene: Scene, plans: np.ndarray) -> Dict[str, float]:
+    """Every metric of one scene's K ego-frame plans [K, F, 3]."""
+    glob = np.stack([ego_to_global(p, scene.ego.current) for p in plans])
+    result = score(scene, torch.as_tensor(glob))
+    s = result.total.detach().to("cpu", torch.float64).numpy()
+    row = {"spread_m": diversity.cross_sample_spread(plans), "oracle_gain": diversity.oracle_gain(s),
+           "score_mean": float(s.mean()), "score_best": float(s.max())}
+    dis = diversity.manoeuvre_disagreement(plans, glob, scene.map.intersections, scene.ego.current)
+    row.update({f"disagree_{k}": v for k, v in dis.items()})
+    if scene.ego_future is not None:
+        fut = scene.ego_future.rear_axle[:, :2]
+        n = min(len(fut), glob.shape[1])
+        err = np.linalg.norm(glob[:, :n, :2] - fut[None, :n], axis=-1)  # [K, n]
+        ade = err.mean(1)
+        row.update({"ade_mean_m": float(ade.mean()), "min_ade_m": float(ade.min()), "fde_mean_m": float(err[:, -1].mean())})
+    return row
+
+
+def summarize(rows: Sequence[Dict[str, float]]) -> Dict[str, Dict[str, float]]:
+    """mean and standard error over scenes of every metric."""
+    out = {}
+    for m in METRICS:
+        v = np.array([r[m] for r in rows if m in r and np.isfinite(r[m])])
+        if len(v):
+            out[m] = {"mean": float(v.mean()), "se": float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else 0.0,
+                      "n": int(len(v))}
+    return out
+
+
+def load_scenes(data_root: str, maps_root: str, cfg: DiagnoseConfig) -> List[Scene]:
+    """The diagnosed scenes, each with the expert's 8 s future."""
+    flt = ScenarioFilter(num_scenarios_per_type=cfg.per_type, limit_total_scenarios=cfg.max_scenarios)
+    dataset = NuPlanDataset(data_root, maps_root, cfg.split, scenario_filter=flt,
+                            config=SceneBuilderConfig(future_horizon_s=8.0, future_samples=80))
+    if not dataset.scenarios:
+        raise SystemExit(f"rapid diagnose: no scenarios in split {cfg.split!r} of {data_root}")
+    return [dataset.build_scene(s, cfg.iteration) for s in dataset.scenarios]
+
+
+def run(draws: Dict[str, Draw], scenes: Sequence[Scene], seed: int, progress: bool = True
+        ) -> Dict[str, List[Dict[str, float]]]:
+    """Per sampler name, one row per scene (each scene's generator seeded `seed`: every sampler sees the same noise)."""
+    from tqdm import tqdm
+
+    rows: Dict[str, List[Dict[str, float]]] = {name: [] for name in draws}
+    for scene in tqdm(scenes, desc="diagnose", unit="scene", disable=not progress):
+        for name, draw in draws.items():
+            plans = draw(scene, torch.Generator().manual_seed(seed))
+            row = scene_row(scene, plans)
+            row.update({"scenario_token": scene.scenario_token, "scenario_type": scene.scenario_type,
+                        "map_name": scene.map_name})
+            rows[name].append(row)
+    return rows
+
+
+def markdown_table(summaries: Dict[str, Dict[str, Dict[str, float]]], title: str) -> str:
+    """One row per sampler: mean ± s.e. of each metric."""
+    cols = [m for m in METRICS if any(m in s for s in summaries.values())]
+    lines = [f"## {title}", "", "| sampler | scenes | " + " | ".join(cols) + " |",
+             "|---|---|" + "---|" * len(cols)]
+    for name, s in summaries.items():
+        n = max((v["n"] for v in s.values()), default=0)
+        cells = [f"{s[m]['mean']:.3f} ± {s[m]['se']:.3f}" if m in s else "—" for m in cols]
+        lines.append(f"| {name} | {n} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write(out: Path, cfg: DiagnoseConfig, rows: Dict[str, List[Dict[str, float]]], title: str,
+          source: Dict[str, str]) -> Dict[str, Dict[str, Dict[str, float]]]:
+    """out/diagnose.json (config, per-scene rows, summaries) and out/diagnose.md."""
+    out.mkdir(parents=True, exist_ok=True)
+    summaries = {name: summarize(r) for name, r in rows.items()}
+    (out / "diagnose.json").write_text(json.dumps({"config": asdict(cfg), "source": source, "summary": summaries,
+                                                   "rows": rows}, indent=1))
+    (out / "diagnose.md").write_text(markdown_table(summaries, title))
+    return summaries

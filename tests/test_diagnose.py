@@ -1,0 +1,104 @@
+"""`rapid diagnose`: the diversity metrics on plans with known answers, and the teacher diagnosis end to end."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from rapid_planner.diagnostics import diversity as dv
+
+T = np.arange(1, 81) * 0.1  # 8 s at 10 Hz
+
+
+def _plan(speed=10.0, lateral=0.0, change_at_s=2.0, stop_at_s=None):
+    """Ego-frame poses [80, 3]: straight at `speed`, a smooth `lateral` move over 3 s from `change_at_s`, and a
+    linear brake to standstill ending at `stop_at_s`."""
+    v = np.full_like(T, speed)
+    if stop_at_s is not None:
+        v = np.clip(speed * (stop_at_s - T) / stop_at_s, 0.0, None)
+    x = np.cumsum(v * 0.1)
+    u = np.clip((T - change_at_s) / 3.0, 0.0, 1.0)
+    y = lateral * (10 * u ** 3 - 15 * u ** 4 + 6 * u ** 5)
+    return np.stack([x, y, np.zeros_like(x)], axis=1)
+
+
+def test_spread_is_zero_for_equal_plans_and_half_the_gap_for_two():
+    p = _plan()
+    assert dv.cross_sample_spread(np.stack([p, p, p])) == 0.0
+    shifted = p + [0.0, 2.0, 0.0]
+    assert dv.cross_sample_spread(np.stack([p, shifted])) == pytest.approx(1.0)
+
+
+def test_oracle_gain_and_disagreement():
+    assert dv.oracle_gain(np.array([0.2, 0.4, 0.9])) == pytest.approx(0.9 - 0.5)
+    assert dv.disagreement([1, 1, 1, 1]) == 0.0
+    assert dv.disagreement([0, 1]) == 1.0
+    assert dv.disagreement([0, 0, 1, 1]) == pytest.approx(4 / 6)  # 4 of the 6 pairs differ
+    assert dv.disagreement([3]) == 0.0
+    assert dv.disagreement(np.array([[0, 1], [0, 1], [0, 0]])) == pytest.approx(2 / 3)  # rows are joint labels
+
+
+def test_path_labels_split_a_lane_change_from_keeping_the_lane_not_a_slower_car():
+    keep, slow, change = _plan(10.0), _plan(6.0), _plan(10.0, lateral=3.5)
+    labels = dv.path_labels(np.stack([keep, slow, change, keep]))
+    assert labels[0] == labels[1] == labels[3] != labels[2]
+    # a plan standing still shares its (empty) path with anyone
+    assert len(set(dv.path_labels(np.stack([_plan(0.0), change])))) == 1
+
+
+def test_stop_labels_tell_yielding_from_going():
+    labels = dv.stop_labels(np.stack([_plan(8.0), _plan(8.0, stop_at_s=5.0), _plan(0.0)]))
+    assert labels.tolist() == [False, True, True]
+
+
+def test_junction_labels_count_entering_a_junction_the_ego_is_not_in():
+    box = np.array([[40.0, -5.0], [50.0, -5.0], [50.0, 5.0], [40.0, 5.0]])
+    around_ego = np.array([[-5.0, -5.0], [5.0, -5.0], [5.0, 5.0], [-5.0, 5.0]])
+    go, stop = _plan(8.0), _plan(8.0, stop_at_s=4.0)  # 64 m vs 16 m
+    labels = dv.junction_labels(np.stack([go, stop]), [box, around_ego], np.zeros(3))
+    assert labels.tolist() == [True, False]
+    out = dv.manoeuvre_disagreement(np.stack([go, stop]), np.stack([go, stop]), [box], np.zeros(3))
+    assert out == {"path": 0.0, "stop": 1.0, "junction": 1.0, "any": 1.0}
+
+
+def test_diagnose_teacher_writes_the_table(synthetic_tiny, tmp_path, capsys):
+    from rapid_planner.cli import main
+    from rapid_planner.models.diffusion_planner import DiffusionPlannerConfig
+    from rapid_planner.teacher import Teacher
+
+    import torch
+
+    teacher = Teacher.untrained(DiffusionPlannerConfig.tiny(), seed=0)
+    torch.manual_seed(0)
+    with torch.no_grad():  # an untrained DiT's zero-initialised output ignores the noise: give every weight some
+        for p in teacher.model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    ckpt = teacher.save(tmp_path / "teacher.pt")
+    out = tmp_path / "diag"
+    argv = ["diagnose", "teacher", "--teacher", str(ckpt), "--data-root", str(synthetic_tiny), "--maps-root",
+            str(synthetic_tiny / "maps"), "--split", "val", "--per-type", "1", "--max-scenarios", "3",
+            "--num-samples", "4", "--temperatures", "0.5", "1.0", "--out", str(out), "--no-progress",
+            "--device", "cpu"]
+    assert main(argv) == 0
+    result = json.loads((out / "diagnose.json").read_text())
+    assert set(result["summary"]) == {"teacher T=0.5", "teacher T=1"}
+    rows = result["rows"]["teacher T=1"]
+    assert len(rows) == 3 and all(0.0 <= r["oracle_gain"] <= 1.0 and r["spread_m"] > 0.0 for r in rows)
+    # a hotter sampler spreads its samples wider (same noise, scaled)
+    hot = result["summary"]["teacher T=1"]["spread_m"]["mean"]
+    cold = result["summary"]["teacher T=0.5"]["spread_m"]["mean"]
+    assert hot > cold
+    assert "| teacher T=0.5 | 3 |" in capsys.readouterr().out
+    # the same seed gives the same rows
+    assert main(argv[:-5] + ["--out", str(tmp_path / "again"), "--no-progress", "--device", "cpu"]) == 0
+    again = json.loads((tmp_path / "again" / "diagnose.json").read_text())
+    assert again["rows"] == result["rows"]
+
+
+def test_diagnose_teacher_names_a_missing_checkpoint(synthetic_tiny, tmp_path):
+    from rapid_planner.cli import main
+
+    with pytest.raises(SystemExit, match="does not exist"):
+        main(["diagnose", "teacher", "--teacher", str(tmp_path / "nope.pt"), "--data-root", str(synthetic_tiny),
+              "--maps-root", str(synthetic_tiny / "maps"), "--out", str(tmp_path / "d")])
