@@ -198,7 +198,11 @@ def test_resume_is_bit_identical_and_the_teacher_loads_strictly(cache_dir, tmp_p
         assert torch.equal(o1["state"][k]["exp_avg_sq"], o2["state"][k]["exp_avg_sq"])
     assert not all(torch.equal(m1[k], e1[k]) for k in m1)  # EMA and raw weights differ
     h1, h2 = (json.loads((folder / "history.json").read_text()) for folder in (straight, split))
-    assert h1["steps"] == h2["steps"] and h1["evals"] == h2["evals"]  # the same curve
+    untimed = [[{k: v for k, v in e.items() if k != "hours"} for e in h["evals"]] for h in (h1, h2)]
+    assert h1["steps"] == h2["steps"] and untimed[0] == untimed[1]  # the same curve
+    # the wall-time clock runs on over the resume: the val loss per hour of training counts both runs
+    hours = [e["hours"] for e in h2["evals"]]
+    assert all(b > a for a, b in zip(hours, hours[1:])) and hours[0] > 0
 
     # the exported teacher: EMA weights, loads strictly, carries config, normalisers and metadata
     teacher = Teacher.from_checkpoint(straight / "teacher.pt")

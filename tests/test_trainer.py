@@ -132,6 +132,34 @@ def test_resume_mid_run_continues_the_curve_and_the_weights_exactly(tmp_path):
         assert torch.equal(a, b)
 
 
+def test_sigterm_writes_the_snapshot_and_the_run_resumes_exactly(tmp_path):
+    """A process ended with SIGTERM (a session or scheduler stopping it) saves where it is, like Ctrl-C."""
+    import os
+    import signal
+
+    straight = toy_trainer(tmp_path / "a", steps=7, log_every=3, save_every=0)
+    straight.run()
+    first = toy_trainer(tmp_path / "b", steps=7, log_every=3, save_every=0)
+    step = first.stage.train_step
+
+    def terminated_at_step_5(batch):
+        out = step(batch)
+        if first.step == 4:  # step 5 is computed: the run stops after it
+            os.kill(os.getpid(), signal.SIGTERM)
+        return out
+
+    first.stage.train_step = terminated_at_step_5
+    with pytest.raises(KeyboardInterrupt):
+        first.run()
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is put back
+    saved = torch.load(tmp_path / "b" / "last.pt", weights_only=True)["trainer"]["step"]
+    assert saved == 5
+    second = toy_trainer(tmp_path / "b", steps=7, log_every=3, save_every=0)
+    assert second.resume() and second.step == saved
+    assert second.run()
+    assert second.points == straight.points
+
+
 def test_resume_refuses_another_configuration_naming_the_fields(tmp_path):
     toy_trainer(tmp_path, steps=2).run()
     with pytest.raises(ConfigurationChanged, match=r"\(lr, seed differ\)"):

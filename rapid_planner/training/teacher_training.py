@@ -62,7 +62,7 @@ TRAIN_KEYS = FEATURE_KEYS + ("ego_dynamics", "future", "future_valid")
 # Fields that may differ when a run is continued from last.pt (everything else must match).
 RESUMABLE_FIELDS = frozenset({"epochs", "device", "num_threads", "max_steps", "max_minutes", "log_every",
                               "val_samples", "val_batch_size", "val_every", "val_every_steps", "export",
-                              "resume"})
+                              "resume", "save_every_steps"})
 
 
 # ---------------------------------------------------------------------------------------------------- the objective
@@ -150,10 +150,11 @@ def evaluate(model: DiffusionPlanner, cache: FeatureCache, observation_normalize
 
 
 def plot_history(history: Mapping[str, List[Dict[str, Any]]], path: PathLike) -> Path:
-    """Loss curve (train loss per logged step, val loss per evaluation) and val ego ADE, as a PNG."""
+    """Loss curve (train loss per logged step, val loss per evaluation), val ego ADE, and val loss against the
+    training's wall time, as a PNG."""
     steps = history.get("steps", [])
     evals = history.get("evals", [])
-    fig, axes = pyplot().subplots(1, 2, figsize=(11, 4))
+    fig, axes = pyplot().subplots(1, 3, figsize=(16, 4))
     ax = axes[0]
     if steps:
         x = [s["step"] for s in steps]
@@ -174,6 +175,15 @@ def plot_history(history: Mapping[str, List[Dict[str, Any]]], path: PathLike) ->
         ax.legend()
     ax.set_xlabel("optimiser step")
     ax.set_ylabel("m (10-step sampling, EMA weights)")
+    ax.grid(alpha=0.3)
+    ax = axes[2]
+    timed = [e for e in evals if "hours" in e]
+    if timed:
+        ax.plot([e["hours"] for e in timed], [e["val_loss"] for e in timed], "o-", label="val loss (EMA)")
+        ax.set_yscale("log")
+        ax.legend()
+    ax.set_xlabel("training wall time (h, every resumed run)")
+    ax.set_ylabel("val loss")
     ax.grid(alpha=0.3)
     return save_figure(fig, path, dpi=110)
 
@@ -216,6 +226,7 @@ class TeacherStage(Stage):
         self.config, self.cache, self.val_cache, self.out_dir = config, cache, val_cache, out_dir
         self.observation_normalizer, self.state_normalizer = observation_normalizer, state_normalizer
         self.device, self.dist, self.t_start = device, dist, t_start
+        self.seconds_before = 0.0  # wall time of the runs before this one (from last.pt)
         self.model = model
         self.ema = copy.deepcopy(model).eval()
         for p in self.ema.parameters():
@@ -285,6 +296,7 @@ class TeacherStage(Stage):
         """Score the EMA weights on the val cache; the result goes onto the curve."""
         config = self.config
         result = {"step": step, "epoch": self.epoch + self._step_in_epoch(step) / self.steps_per_epoch,
+                  "hours": self.hours(),
                   **evaluate(self.ema, self.val_cache, self.observation_normalizer, self.state_normalizer,
                              config.val_samples, config.val_batch_size, seed=config.seed, device=self.device)}
         self.evals.append(result)
@@ -320,8 +332,12 @@ class TeacherStage(Stage):
     def plot(self, points: List[Dict[str, Any]]) -> None:
         plot_history(self.history(points), self.out_dir / CURVE_FILE)
 
+    def hours(self) -> float:
+        """Wall time of the whole training so far, over every resumed run (hours)."""
+        return (self.seconds_before + time.perf_counter() - self.t_start) / 3600.0
+
     def state_dict(self) -> Dict[str, Any]:
-        return {"model_config": self.model.config.to_dict(), "train_steps": self.n,
+        return {"model_config": self.model.config.to_dict(), "train_steps": self.n, "seconds": 3600.0 * self.hours(),
                 "model": self.model.state_dict(), "ema": self.ema.state_dict(),
                 "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
                 "epoch": self.epoch, "epoch_losses": [float(x) for x in self.epoch_losses],
@@ -337,6 +353,7 @@ class TeacherStage(Stage):
         self.epoch = int(state["epoch"])
         self.epoch_losses = list(state["epoch_losses"])
         self.epochs, self.evals = list(state["epochs"]), list(state["evals"])
+        self.seconds_before = float(state.get("seconds", 0.0))  # snapshots before the clock was kept: 0
 
     def metadata(self, trainer: Trainer, command: Optional[str], from_init: bool) -> Dict[str, Any]:
         """What teacher.pt records of the run."""
@@ -387,8 +404,9 @@ def train_teacher(config: TeacherTrainConfig, cache_dir: PathLike, out_dir: Path
         torch.manual_seed(dist.seed(config.seed))
     trainer = Trainer(stage, out_dir, total_steps=stage.total_steps, config=dataclasses.asdict(config),
                       resumable=RESUMABLE_FIELDS, snapshot_file=LAST_FILE, history_file=HISTORY_FILE,
-                      log_every=config.log_every, max_steps=config.max_steps, max_minutes=config.max_minutes,
-                      progress=progress, device=device, dist=dist, restart_hint="--no-resume to start over")
+                      log_every=config.log_every, save_every=config.save_every_steps, max_steps=config.max_steps,
+                      max_minutes=config.max_minutes, progress=progress, device=device, dist=dist,
+                      restart_hint="--no-resume to start over")
     if config.resume:
         trainer.resume()
     t_loop = time.perf_counter()

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 class TeacherTrainConfig:
     """How `rapid train-teacher` trains (official values unless noted)."""
 
-    model: str = "small"  # model size: preset default | small | tiny, or an official args.json / checkpoint folder
+    model: str = "small"  # model size: preset default | medium | small | tiny, or an official args.json / checkpoint folder
     init_checkpoint: str = ""  # start from these teacher weights (official folder or ours; sets size + normalisers)
     epochs: int = 20  # passes over the cache (official: 500 over ~1M samples)
     batch_size: int = 64  # samples per optimiser step (official: 2048 on 8 GPUs)
@@ -34,6 +34,7 @@ class TeacherTrainConfig:
     val_every_steps: int = 0  # also validate every this many optimiser steps (0: only at epoch ends)
     export: str = "ema"  # weights written to teacher.pt: "ema" or "model" (the raw optimised weights)
     resume: bool = True  # continue from out_dir/last.pt when it exists
+    save_every_steps: int = 500  # optimiser steps between last.pt writes (besides every epoch end and the stop)
 
     def __post_init__(self) -> None:
         if self.lr_schedule not in ("cosine", "constant"):

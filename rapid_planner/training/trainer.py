@@ -29,6 +29,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -328,6 +330,17 @@ class Trainer:
         if self.bar is not None:
             self.bar.set_postfix(self.stage.postfix(means))
 
+    def _stop_on_sigterm(self):
+        """On SIGTERM (a session or job scheduler ending the process) finish the step in hand, write the snapshot
+        and raise KeyboardInterrupt, as Ctrl-C does. Returns the previous handler (None off the main thread)."""
+        if threading.current_thread() is not threading.main_thread():
+            return None
+
+        def handler(signum, frame):
+            self._terminated = signum
+
+        return signal.signal(signal.SIGTERM, handler)
+
     def run(self, start_time: Optional[float] = None) -> bool:
         """Train up to `total_steps` (or a limit); True when every step is done. A snapshot is written at the end
         (and on Ctrl-C, which is raised again); the stage's plots are drawn."""
@@ -338,6 +351,8 @@ class Trainer:
         self.bar = tqdm(total=self.total_steps, initial=min(self.step, self.total_steps),
                         desc=stage.label or stage.name, unit="step", disable=not (self.progress and self.dist.main),
                         dynamic_ncols=True)
+        self._terminated = None
+        previous = self._stop_on_sigterm()
         try:
             while self.step < self.total_steps and not self._limit_reached(t0):
                 losses = stage.train_step(stage.batch(self.step))
@@ -351,10 +366,15 @@ class Trainer:
                 stage.after_step(self.step, self)
                 if (self.save_every and self.step % self.save_every == 0) or stage.snapshot_due(self.step):
                     self.save()
+                if self._terminated is not None:  # SIGTERM: stop after the step in hand, exactly resumable
+                    raise KeyboardInterrupt(f"signal {self._terminated}")
         except KeyboardInterrupt:
             self.save()
             self.bar.close()
             raise
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGTERM, previous)
         stage.finish(self)
         self.bar.close()
         self.bar = None

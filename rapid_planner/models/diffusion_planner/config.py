@@ -121,5 +121,13 @@ class DiffusionPlannerConfig:
         )
 
 
+    @classmethod
+    def medium(cls) -> "DiffusionPlannerConfig":
+        """`small`'s scene slots (a feature cache of either serves both) at twice the width and depth: width 128,
+        4 heads, two blocks everywhere, dropout off (the candidate against `small` in the val-loss-per-hour
+        comparison of results/world/)."""
+        return dataclasses.replace(cls.small(), encoder_depth=2, decoder_depth=2, hidden_dim=128)
+
+
 PRESETS = {"default": DiffusionPlannerConfig.default, "tiny": DiffusionPlannerConfig.tiny,
-           "small": DiffusionPlannerConfig.small}
+           "small": DiffusionPlannerConfig.small, "medium": DiffusionPlannerConfig.medium}
