@@ -40,7 +40,7 @@ SIM         = $(RAPID) simulate --data-root $(DATA) --maps-root $(DATA)/maps --s
               --scenario-types $(EVAL_TYPES) --timestamp-threshold 15
 
 $(DATA)/synthetic_manifest.json: | $(VENV)/.installed
-	$(RAPID) generate-data --out $(DATA) --size default
+	$(RAPID) generate-data --out $(DATA) --size default --workers $(WORKERS)
 
 # $(call main_table,CHECKPOINT_FOLDER,RESULTS_FOLDER,PER_TYPE,SEED)
 define main_table

@@ -152,6 +152,17 @@ def _diagnose_teacher(p: argparse.ArgumentParser) -> None:
     add_machine_arguments(p, progress=True)
 
 
+def _diagnose_student(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-root", required=True, help=DATA_HELP)
+    p.add_argument("--maps-root", required=True, help=MAPS_HELP)
+    add_checkpoint_arguments(p)
+    add_config_arguments(p, DiagnoseConfig, skip=("num_samples", "temperatures"))
+    add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS + ("selection", "noise_scale"),
+                         choices={"selection": SELECTIONS}, recipe=False)
+    p.add_argument("--out", required=True, help="output folder (diagnose.md, diagnose.json)")
+    add_machine_arguments(p, progress=True)
+
+
 # ---------------------------------------------------------------------------------------------------- benchmarks
 def _bench_features(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeats", type=int, default=200, help="timed runs")
@@ -263,6 +274,8 @@ BENCHMARKS: List[Command] = [
 DIAGNOSTICS: List[Command] = [
     Command("teacher", "diversity of the teacher's K samples per scene: spread, oracle gain, manoeuvre disagreement",
             _diagnose_teacher, "rapid_planner.commands:diagnose_teacher"),
+    Command("student", "the same for RAPiD's K candidates, and what its selection rule picks of them",
+            _diagnose_student, "rapid_planner.commands:diagnose_student"),
 ]
 
 

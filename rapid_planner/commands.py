@@ -94,6 +94,34 @@ def diagnose_teacher(args: argparse.Namespace) -> int:
     return 0
 
 
+def diagnose_student(args: argparse.Namespace) -> int:
+    """`rapid diagnose student` (checkpoints: --teacher / --student / --critic, else the --checkpoint bundle's)."""
+    from rapid_planner.deploy import RAPiDPolicy
+    from rapid_planner.diagnostics import sampler_diversity as sd
+    from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
+
+    paths = checkpoint_paths("diagnose student", args.checkpoint, {r: getattr(args, r) for r in
+                                                                   ("teacher", "student", "critic")},
+                             ("teacher", "student"), must_exist=True)
+    sampler = config_from_args(DeployConfig, args, "diagnose student")
+    if sampler.selection == "critic" and not paths["critic"]:
+        raise SystemExit("rapid diagnose student: --selection critic needs --critic PATH or a --checkpoint bundle "
+                         "with critic.pt (or pass --selection random)")
+    config = config_from_args(DiagnoseConfig, args, "diagnose student", num_samples=sampler.num_candidates,
+                              temperatures=[sampler.noise_scale])
+    policy = RAPiDPolicy.from_checkpoints(teacher=paths["teacher"], student=paths["student"], critic=paths["critic"],
+                                          device=resolve_device(args.device), num_candidates=sampler.num_candidates,
+                                          nfe=sampler.nfe, selection=sampler.selection,
+                                          noise_scale=sampler.noise_scale, seed=config.seed, measure_time=False)
+    scenes = sd.load_scenes(args.data_root, args.maps_root, config)
+    name = f"RAPiD K={sampler.num_candidates} NFE={sampler.nfe} {sampler.selection}"
+    rows = sd.run({name: sd.policy_draw(policy)}, scenes, config.seed, progress=args.progress)
+    sd.write(Path(args.out), config, rows, f"Student diversity: {len(scenes)} scenes of split {config.split}",
+             {**{k: v for k, v in paths.items() if v}, "data_root": str(args.data_root)})
+    print((Path(args.out) / "diagnose.md").read_text())
+    return 0
+
+
 def build_buffer(args: argparse.Namespace) -> int:
     """`rapid build-buffer` (the teacher: --teacher, else the --checkpoint bundle's)."""
     from rapid_planner.training.replay_buffer import build_buffer as build

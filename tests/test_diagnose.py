@@ -62,19 +62,30 @@ def test_junction_labels_count_entering_a_junction_the_ego_is_not_in():
     assert out == {"path": 0.0, "stop": 1.0, "junction": 1.0, "any": 1.0}
 
 
-def test_diagnose_teacher_writes_the_table(synthetic_tiny, tmp_path, capsys):
-    from rapid_planner.cli import main
-    from rapid_planner.models.diffusion_planner import DiffusionPlannerConfig
-    from rapid_planner.teacher import Teacher
-
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    """teacher.pt (its DiT perturbed: plans depend on the noise), student.pt, critic.pt, untrained, tiny."""
     import torch
 
-    teacher = Teacher.untrained(DiffusionPlannerConfig.tiny(), seed=0)
+    from rapid_planner.models.critic import Critic, CriticConfig, save_critic
+    from rapid_planner.models.student import ConsistencyStudent, save_student
+    from student_helpers import perturbed_teacher
+
+    folder = tmp_path_factory.mktemp("bundle")
+    teacher = perturbed_teacher()
+    teacher.save(folder / "teacher.pt")
     torch.manual_seed(0)
-    with torch.no_grad():  # an untrained DiT's zero-initialised output ignores the noise: give every weight some
-        for p in teacher.model.parameters():
-            p.add_(0.05 * torch.randn_like(p))
-    ckpt = teacher.save(tmp_path / "teacher.pt")
+    save_student(folder / "student.pt", ConsistencyStudent.from_teacher(teacher))
+    ego = teacher.state_normalizer
+    save_critic(folder / "critic.pt", Critic(CriticConfig.for_teacher(
+        teacher.config.hidden_dim, state_mean=ego.mean[0, 0].tolist(), state_std=ego.std[0, 0].tolist())))
+    return folder
+
+
+def test_diagnose_teacher_writes_the_table(synthetic_tiny, bundle, tmp_path, capsys):
+    from rapid_planner.cli import main
+
+    ckpt = bundle / "teacher.pt"
     out = tmp_path / "diag"
     argv = ["diagnose", "teacher", "--teacher", str(ckpt), "--data-root", str(synthetic_tiny), "--maps-root",
             str(synthetic_tiny / "maps"), "--split", "val", "--per-type", "1", "--max-scenarios", "3",
@@ -102,3 +113,21 @@ def test_diagnose_teacher_names_a_missing_checkpoint(synthetic_tiny, tmp_path):
     with pytest.raises(SystemExit, match="does not exist"):
         main(["diagnose", "teacher", "--teacher", str(tmp_path / "nope.pt"), "--data-root", str(synthetic_tiny),
               "--maps-root", str(synthetic_tiny / "maps"), "--out", str(tmp_path / "d")])
+
+
+def test_diagnose_student_scores_the_candidate_its_critic_picks(synthetic_tiny, bundle, tmp_path):
+    from rapid_planner.cli import main
+
+    out = tmp_path / "student"
+    assert main(["diagnose", "student", "--checkpoint", str(bundle), "--data-root", str(synthetic_tiny),
+                 "--maps-root", str(synthetic_tiny / "maps"), "--split", "val", "--per-type", "1", "--max-scenarios",
+                 "2", "--num-candidates", "6", "--out", str(out), "--no-progress", "--device", "cpu"]) == 0
+    result = json.loads((out / "diagnose.json").read_text())
+    (name, rows), = result["rows"].items()
+    assert name == "RAPiD K=6 NFE=2 critic" and len(rows) == 2
+    for r in rows:
+        assert r["score_mean"] <= r["score_best"] and r["score_chosen"] <= r["score_best"] + 1e-12
+        assert r["chosen_gain"] == pytest.approx(r["score_chosen"] - r["score_mean"])
+    with pytest.raises(SystemExit, match="needs --critic"):
+        main(["diagnose", "student", "--teacher", str(bundle / "teacher.pt"), "--student", str(bundle / "student.pt"),
+              "--data-root", str(synthetic_tiny), "--maps-root", str(synthetic_tiny / "maps"), "--out", str(out)])

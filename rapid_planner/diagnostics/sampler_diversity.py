@@ -1,7 +1,8 @@
-"""`rapid diagnose teacher`: diversity and best-of-K headroom of a sampler's K plans on held-out scenes.
+"""`rapid diagnose teacher` / `student`: diversity and best-of-K headroom of a sampler's K plans on held-out scenes.
 
     rapid diagnose teacher --checkpoint checkpoints/synthetic-small --data-root D --maps-root D/maps \
         --split test --temperatures 0.5 1.0 --out results/diagnose/teacher
+    rapid diagnose student --checkpoint checkpoints/synthetic-small --data-root D --maps-root D/maps --out …
 
 For each chosen scene (iteration `iteration` of the first `per_type` scenarios of every type) the sampler draws K
 plans from one seeded generator, and the table reports, as mean ± standard error over scenes:
@@ -9,7 +10,9 @@ plans from one seeded generator, and the table reports, as mean ± standard erro
 - oracle gain: best minus mean PDM score of the K plans (`scoring.pdm_scorer.score`, the Diffusion-ES weights the
   replay buffer uses), with the mean and best scores beside it;
 - disagreement of the manoeuvre labels (path, stop, junction and any; `diversity.manoeuvre_disagreement`);
-- ADE / FDE to the expert's 8 s future, of the average sample and of the closest one (minADE).
+- ADE / FDE to the expert's 8 s future, of the average sample and of the closest one (minADE);
+- for a policy with a selection rule (`rapid diagnose student`): the score of the candidate it picks, and that
+  minus the mean (what the selection buys of the oracle gain).
 The teacher's temperature scales its initial noise: x_T = (current, temperature · z), 0.5 being the official
 sampler's (`teacher_sampling.NOISE_SCALE`).
 """
@@ -19,7 +22,7 @@ import json
 import math
 from dataclasses import asdict
 from pathlib import Path
-from typing import Callable, Dict, List, Sequence
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -34,9 +37,9 @@ from rapid_planner.geometry.frames import ego_to_global
 from rapid_planner.policy.policy_step import TeacherStep
 from rapid_planner.scoring.pdm_scorer import score
 
-# draw(scenes, generator) -> ego-frame plans [K, F, 3] of the one scene
-Draw = Callable[[Scene, torch.Generator], np.ndarray]
-METRICS = ("spread_m", "oracle_gain", "score_mean", "score_best", "disagree_path", "disagree_stop",
+# draw(scene, generator) -> (ego-frame plans [K, F, 3] of the one scene, the index a selection rule picks or None)
+Draw = Callable[[Scene, torch.Generator], Tuple[np.ndarray, Optional[int]]]
+METRICS = ("spread_m", "oracle_gain", "score_mean", "score_best", "score_chosen", "chosen_gain", "disagree_path", "disagree_stop",
            "disagree_junction", "disagree_any", "ade_mean_m", "min_ade_m", "fde_mean_m")
 
 
@@ -46,17 +49,34 @@ def teacher_draw(step: TeacherStep, k: int, temperature: float) -> Draw:
         raw = step.features([scene])
         raw = {name: t.expand(k, *t.shape[1:]).contiguous() for name, t in raw.items()}
         noise = step.teacher.noise(k, generator) * (temperature / NOISE_SCALE)
-        return step.teacher.plan(raw, noise=noise).detach().to("cpu", torch.float64).numpy()
+        return step.teacher.plan(raw, noise=noise).detach().to("cpu", torch.float64).numpy(), None
     return draw
 
 
-def scene_row(scene: Scene, plans: np.ndarray) -> Dict[str, float]:
-    """Every metric of one scene's K ego-frame plans [K, F, 3]."""
+def policy_draw(policy: Any) -> Draw:
+    """The K candidates of a `RAPiDPolicy` step (student samples, one batched pass) and the one its selection
+    rule picks (the critic's argmax, a random one, or the single candidate)."""
+    from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features, to_torch
+
+    cfg = FeatureConfig.from_model_config(policy.teacher.config)
+
+    def draw(scene: Scene, generator: torch.Generator) -> Tuple[np.ndarray, Optional[int]]:
+        raw = build_features(scene, cfg)
+        out = policy.plan(to_torch({k: v[None] for k, v in raw.items()}, policy.device), generator=generator)
+        plans = policy.to_ego_plan(out.candidates[0]).detach().to("cpu", torch.float64).numpy()
+        return plans, int(out.index[0])
+    return draw
+
+
+def scene_row(scene: Scene, plans: np.ndarray, chosen: Optional[int] = None) -> Dict[str, float]:
+    """Every metric of one scene's K ego-frame plans [K, F, 3] (and of the one a selection rule picked)."""
     glob = np.stack([ego_to_global(p, scene.ego.current) for p in plans])
     result = score(scene, torch.as_tensor(glob))
     s = result.total.detach().to("cpu", torch.float64).numpy()
     row = {"spread_m": diversity.cross_sample_spread(plans), "oracle_gain": diversity.oracle_gain(s),
            "score_mean": float(s.mean()), "score_best": float(s.max())}
+    if chosen is not None:
+        row.update({"score_chosen": float(s[chosen]), "chosen_gain": float(s[chosen] - s.mean())})
     dis = diversity.manoeuvre_disagreement(plans, glob, scene.map.intersections, scene.ego.current)
     row.update({f"disagree_{k}": v for k, v in dis.items()})
     if scene.ego_future is not None:
@@ -97,8 +117,8 @@ def run(draws: Dict[str, Draw], scenes: Sequence[Scene], seed: int, progress: bo
     rows: Dict[str, List[Dict[str, float]]] = {name: [] for name in draws}
     for scene in tqdm(scenes, desc="diagnose", unit="scene", disable=not progress):
         for name, draw in draws.items():
-            plans = draw(scene, torch.Generator().manual_seed(seed))
-            row = scene_row(scene, plans)
+            plans, chosen = draw(scene, torch.Generator().manual_seed(seed))
+            row = scene_row(scene, plans, chosen)
             row.update({"scenario_token": scene.scenario_token, "scenario_type": scene.scenario_type,
                         "map_name": scene.map_name})
             rows[name].append(row)
