@@ -707,13 +707,13 @@ def _small_sim(style_seed=None, **overrides):
 def test_variety_zero_drives_as_before_driver_styles():
     """variety = 0 gives every driver the nominal style: the same floats as the generator without driver styles
     (numbers recorded from it for this town; re-record them when the town or the traffic rules change: last
-    recorded on the grid town with lane changes waiting for a gap)."""
+    recorded on the grid town with lane changes waiting for a gap and the lateral-jerk speed cap)."""
     sim, rec = _small_sim(variety=0.0)
     assert rec.ego["x"][:, -1].tolist() == [1.75, 168.25, 133.07822839923438]
     assert rec.ego["y"][:, -1].tolist() == [132.33243336840428, 24.133110647384683, -5.25]
     assert rec.ego["v"][:, -1].tolist() == [1.327329814649172, 0.7942666043399237, 0.15099929086350436]
     assert sum(len(o["id"]) for o in rec.objects) == 32337
-    assert float(sum(o["x"].sum() for o in rec.objects)) == 4321630.464437523
+    assert float(sum(o["x"].sum() for o in rec.objects)) == 4321630.465391188
 
 
 def test_style_draws_stay_inside_their_bounds_and_spread():
