@@ -21,6 +21,7 @@ from rapid_planner.cli_options import (
     add_machine_arguments,
     add_max_scenarios,
 )
+from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
 from rapid_planner.policy.deploy_config import SELECTIONS, SKIP_NOISE, DeployConfig
 from rapid_planner.training.distillation_config import DISTANCES, WEIGHTINGS, DistillConfig
 from rapid_planner.training.feature_cache_config import CacheConfig
@@ -37,10 +38,10 @@ SAMPLER_FIELDS = ("num_candidates", "nfe")  # the DeployConfig fields of every c
 # ---------------------------------------------------------------------------------------------------- commands
 def _generate_data(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder (gets maps/ and nuplan-v1.1/)")
-    p.add_argument("--size", default="default", choices=["default", "tiny"], help="dataset size preset")
+    p.add_argument("--size", default="default", choices=["default", "tiny", "large"], help="dataset size preset")
     p.add_argument("--seed", type=int, default=0, help="master seed (same seed, same bytes)")
     p.add_argument("--force", action="store_true", help="replace OUT if it exists")
-    add_machine_arguments(p, device=False, progress=True)
+    add_machine_arguments(p, device=False, workers=True, progress=True)
 
 
 def _scenario_filters(p: argparse.ArgumentParser) -> None:
@@ -52,7 +53,7 @@ def _cache_features(p: argparse.ArgumentParser) -> None:
     p.add_argument("--maps-root", required=True, help=MAPS_HELP)
     p.add_argument("--split", default="train", help="split folder name (train, val, test, mini, ...)")
     p.add_argument("--out", required=True, help="cache folder (created; reruns resume)")
-    add_config_arguments(p, CacheConfig)
+    add_config_arguments(p, CacheConfig, choices={"storage_dtype": ("float32", "float16")})
     add_max_scenarios(p, "the first ones")
     _scenario_filters(p)
     p.add_argument("--scenario-tokens", nargs="*", default=None, help="only these scenarios (tokens)")
@@ -139,6 +140,27 @@ def _render_scenes(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="noise seed (the same for every scenario)")
     p.add_argument("--radius", type=float, default=60.0, help="[m] half-side of the view around the ego")
     add_machine_arguments(p)
+
+
+# ---------------------------------------------------------------------------------------------------- diagnostics
+def _diagnose_teacher(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-root", required=True, help=DATA_HELP)
+    p.add_argument("--maps-root", required=True, help=MAPS_HELP)
+    add_checkpoint_arguments(p, roles=("teacher",))
+    add_config_arguments(p, DiagnoseConfig)
+    p.add_argument("--out", required=True, help="output folder (diagnose.md, diagnose.json)")
+    add_machine_arguments(p, progress=True)
+
+
+def _diagnose_student(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-root", required=True, help=DATA_HELP)
+    p.add_argument("--maps-root", required=True, help=MAPS_HELP)
+    add_checkpoint_arguments(p)
+    add_config_arguments(p, DiagnoseConfig, skip=("num_samples", "temperatures"))
+    add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS + ("selection", "noise_scale"),
+                         choices={"selection": SELECTIONS}, recipe=False)
+    p.add_argument("--out", required=True, help="output folder (diagnose.md, diagnose.json)")
+    add_machine_arguments(p, progress=True)
 
 
 # ---------------------------------------------------------------------------------------------------- benchmarks
@@ -249,6 +271,14 @@ BENCHMARKS: List[Command] = [
 ]
 
 
+DIAGNOSTICS: List[Command] = [
+    Command("teacher", "diversity of the teacher's K samples per scene: spread, oracle gain, manoeuvre disagreement",
+            _diagnose_teacher, "rapid_planner.commands:diagnose_teacher"),
+    Command("student", "the same for RAPiD's K candidates, and what its selection rule picks of them",
+            _diagnose_student, "rapid_planner.commands:diagnose_student"),
+]
+
+
 def _runner(target: str) -> Callable[[argparse.Namespace], int]:
     """The function `module:function`, imported when called."""
     module, function = target.split(":")
@@ -272,6 +302,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for command in COMMANDS:
         _add(sub, command)
+    diagnose = sub.add_parser("diagnose", help="does a learned part do its job (before any closed loop)")
+    diagnose_sub = diagnose.add_subparsers(dest="diagnose_command", required=True, metavar="PART")
+    for command in DIAGNOSTICS:
+        _add(diagnose_sub, command)
     bench = sub.add_parser("bench", help="latency benchmarks (medians; compare ratios measured in one run)")
     bench_sub = bench.add_subparsers(dest="bench_command", required=True, metavar="WHAT")
     for command in BENCHMARKS:
