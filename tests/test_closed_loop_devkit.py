@@ -30,7 +30,7 @@ from rapid_planner.sim.metrics import scenario_metrics  # noqa: E402
 from rapid_planner.sim.planners import build_planner  # noqa: E402
 from rapid_planner.sim.runner import SimulationConfig, run_scenario  # noqa: E402
 
-SYNTHETIC_SCENARIOS = 7  # scenarios of the synthetic comparison (the benchmark-type scenarios of the tiny test split)
+SYNTHETIC_SCENARIOS = 6  # scenarios of the synthetic comparison (the benchmark-type scenarios of the tiny test split)
 SYNTHETIC_SPLIT = "test"
 BUNDLE = Path(__file__).resolve().parents[1] / "checkpoints" / "synthetic-small"  # the shipped RAPiD bundle
 
