@@ -15,6 +15,7 @@ import sys
 from dataclasses import dataclass
 from typing import Callable, List, Optional, Tuple
 
+from rapid_planner.allocator import tune_malloc
 from rapid_planner.cli_options import (
     add_checkpoint_arguments,
     add_config_arguments,
@@ -316,6 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Optional[List[str]] = None) -> int:
     """Console entry point of `rapid`."""
     args = build_parser().parse_args(argv)
+    tune_malloc()
     return int(args.func(args) or 0)
 
 

@@ -83,3 +83,35 @@ def test_bad_row_mode_is_an_error(case, monkeypatch):
     monkeypatch.setattr(encoder_module, "ROW_MODE", "sparse")
     with pytest.raises(ValueError, match="ROW_MODE"):
         model.encode(ref["inputs_normalized"])
+
+
+@pytest.mark.parametrize("mode", ["gather", "dense"])
+def test_cache_blocks_give_the_unblocked_numbers(case, mode, monkeypatch):
+    """Mixer rows run in cache blocks (inference on the CPU) compute what one block of all rows computes (to float32
+    round-off: the matmul kernels may sum in another order for another block shape), for block sizes that split the
+    rows unevenly, and still match the fixture; with autograd all rows form one block."""
+    ref, model = case
+    monkeypatch.setattr(encoder_module, "ROW_MODE", mode)
+    inputs = ref["inputs_normalized"]
+    monkeypatch.setattr(encoder_module, "BLOCK_ROWS", 0)
+    with torch.no_grad():
+        whole = model.encode(inputs)
+    for size in (1, 3, 32):
+        monkeypatch.setattr(encoder_module, "BLOCK_ROWS", size)
+        with torch.no_grad():
+            rows = inputs["lanes"].shape[0] * inputs["lanes"].shape[1]
+            assert encoder_module.block_rows(inputs["lanes"]) == size
+            blocked = model.encode(inputs)
+        for key in KEYS:
+            assert max_abs(blocked[key], whole[key]) <= 5e-6, (size, key)
+            assert max_abs(blocked[key], ref["outputs"][key]) <= TOL, (size, key)
+        assert rows > size or size == 32
+    with torch.enable_grad():
+        assert encoder_module.block_rows(inputs["lanes"]) == 0
+
+
+def test_bad_block_rows_is_an_error(case, monkeypatch):
+    ref, model = case
+    monkeypatch.setattr(encoder_module, "BLOCK_ROWS", -4)
+    with pytest.raises(ValueError, match="BLOCK_ROWS"), torch.no_grad():
+        model.encode(ref["inputs_normalized"])

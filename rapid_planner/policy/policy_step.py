@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from rapid_planner.allocator import tune_malloc
 from rapid_planner.data.scene import Scene
 from rapid_planner.deploy import RAPiDPolicy
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features_batch, to_torch
@@ -138,7 +139,9 @@ class RAPiDStep(PolicyStep):
 # ------------------------------------------------------------------------------------------------ loading
 def load_teacher_step(checkpoint: str, device: Optional[str] = "auto",
                       state_dict_key: str = "ema_state_dict") -> TeacherStep:
-    """The teacher step of a checkpoint, its network loaded once per (checkpoint, key, device) per process."""
+    """The teacher step of a checkpoint, its network loaded once per (checkpoint, key, device) per process (and the
+    process's allocator tuned for planning steps, `allocator.tune_malloc`)."""
+    tune_malloc()
     device = model_cache.resolve_device(device)
     key = ("teacher", model_cache.path_key(checkpoint), state_dict_key, device)
     teacher = model_cache.cached(key, lambda: Teacher.from_checkpoint(checkpoint, device=device,
@@ -152,8 +155,9 @@ def load_rapid_step(teacher: str, student: str, critic: Optional[str] = None, de
 
     The teacher network is the one `load_teacher_step` caches (teacher baseline and RAPiD share it). The deploy
     `seed` is the seed of each scenario's noise stream (the caller's generators), not part of the loaded policy:
-    policies that differ only in it share one cache entry.
+    policies that differ only in it share one cache entry. Tunes the process's allocator (`allocator.tune_malloc`).
     """
+    tune_malloc()
     device = model_cache.resolve_device(device)
     overrides = {k: v for k, v in deploy_overrides.items() if k != "seed"}
     paths = tuple(None if p is None else model_cache.path_key(p) for p in (teacher, student, critic))

@@ -12,6 +12,12 @@ Speed (the numbers are the official model's, same state dict):
   padded slots cost nothing. On CUDA a boolean gather forces a host sync per sub-encoder, so all rows are computed
   densely and padded ones zeroed with `torch.where` (no sync). `ROW_MODE` overrides the choice ("gather" / "dense").
   Static objects and the position embedding are always dense (a few rows of a small MLP / Linear).
+- Cache blocking: without autograd on the CPU, the neighbour / lane mixers run `BLOCK_ROWS` rows (agents / lanes)
+  at a time through the whole mixer stack (`_mix_blocked`). Rows are independent until the mean over tokens, and one
+  block's activations ([tokens, BLOCK_ROWS, channels]) stay in a core's L2 cache, where the whole scene's do not, so
+  the memory-bound ops around the matmuls (bias, GELU, layer norm, residual adds) read from cache. Each row goes
+  through the same operations; only the matmul kernels' summation order may differ with the block shape (float32
+  round-off). With autograd (training) and on CUDA all rows form one block.
 - The last mixer block averages over tokens before its final channel Linear when dropout is inactive
   (`MixerBlock.forward_token_major_mean`). The float32 outputs differ from the official ones by summation order only
   (about 2e-6 on the default fixture; float64 agrees to 1e-10).
@@ -35,6 +41,9 @@ def all_zero(x: torch.Tensor) -> torch.Tensor:
 
 
 ROW_MODE = "auto"  # valid-row handling of the mixer encoders: "auto" (dense on CUDA, gather on CPU), "gather", "dense"
+
+
+BLOCK_ROWS = 32  # rows per cache block of the mixer encoders (CPU, no autograd); 0 = all rows in one block
 
 
 def dense_rows(x: torch.Tensor) -> bool:
@@ -79,6 +88,39 @@ def _mix(rows: torch.Tensor, channel_pre_project: Mlp, token_pre_project: Mlp, b
     return blocks[-1].forward_token_major_mean(h)
 
 
+def block_rows(x: torch.Tensor) -> int:
+    """Rows per cache block for the mixer input x: `BLOCK_ROWS` on the CPU without autograd, else all rows."""
+    if not isinstance(BLOCK_ROWS, int) or BLOCK_ROWS < 0:
+        raise ValueError(f"encoder.BLOCK_ROWS must be an int >= 0, got {BLOCK_ROWS!r}")
+    if x.is_cuda or torch.is_grad_enabled() or BLOCK_ROWS == 0:
+        return 0
+    return BLOCK_ROWS
+
+
+def _mix_blocked(rows: torch.Tensor, token_major, channel_pre_project: Mlp, token_pre_project: Mlp,
+                 blocks: nn.ModuleList) -> torch.Tensor:
+    """`_mix` of `token_major(rows[i:j])` for each cache block of rows [n, ...] -> [n, C] (see `BLOCK_ROWS`).
+
+    `token_major` turns a block of rows [m, T, F] into the mixer input [T, m, F'] (contiguous)."""
+    size = block_rows(rows)
+    n = rows.shape[0]
+    if size == 0 or n <= size:
+        return _mix(token_major(rows), channel_pre_project, token_pre_project, blocks)
+    return torch.cat([_mix(token_major(rows[i:i + size]), channel_pre_project, token_pre_project, blocks)
+                      for i in range(0, n, size)])
+
+
+def _agent_steps(rows: torch.Tensor) -> torch.Tensor:
+    """Neighbour rows [m, T, 11] -> mixer input [T, m, 9]: the 8 state features and a step-valid flag."""
+    x = rows.transpose(0, 1)[..., :8]
+    return torch.cat([x, (x != 0).any(dim=-1, keepdim=True).to(x.dtype)], dim=-1)
+
+
+def _lane_points(rows: torch.Tensor) -> torch.Tensor:
+    """Lane rows [m, V, 12] -> mixer input [V, m, 8]: the point features without the traffic-light one-hot."""
+    return rows.transpose(0, 1)[..., :8].contiguous()
+
+
 class AgentFusionEncoder(nn.Module):
     """Neighbour histories [B, A, T, 11] -> tokens: per-step MLP, across-time MLP, mixer blocks, mean, + type."""
 
@@ -100,9 +142,7 @@ class AgentFusionEncoder(nn.Module):
         index = _valid_index(valid, dense_rows(neighbors))
         rows = _take_rows(neighbors, index)  # [n, T, 11]
         agent_type = rows[:, -1, 8:11]  # one-hot of the current step
-        x = rows.transpose(0, 1)[..., :8]  # [T, n, 8], token-major
-        step_valid = (x != 0).any(dim=-1, keepdim=True).to(x.dtype)
-        h = _mix(torch.cat([x, step_valid], dim=-1), self.channel_pre_project, self.token_pre_project, self.blocks)
+        h = _mix_blocked(rows, _agent_steps, self.channel_pre_project, self.token_pre_project, self.blocks)
         h = self.emb_project(self.norm(h + self.type_emb(agent_type)))
         return _put_rows(h, valid, index), agent_invalid, pos
 
@@ -148,8 +188,7 @@ class LaneFusionEncoder(nn.Module):
         valid = ~lane_invalid
         index = _valid_index(valid, dense_rows(lanes))
         rows = _take_rows(lanes, index)  # [n, V, 12]
-        h = _mix(rows.transpose(0, 1)[..., :8].contiguous(), self.channel_pre_project, self.token_pre_project,
-                 self.blocks)
+        h = _mix_blocked(rows, _lane_points, self.channel_pre_project, self.token_pre_project, self.blocks)
         has = _take_rows(has_speed_limit, index).reshape(-1, 1).bool()
         speed_limit = _take_rows(speed_limit, index).reshape(-1, 1)
         speed = torch.where(has, self.speed_limit_emb(speed_limit), self.unknown_speed_emb.weight)
