@@ -208,7 +208,10 @@ def _bench_latency(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's current setting)")
     p.add_argument("--repeats", type=int, default=20, help="timed repetitions (median reported)")
     p.add_argument("--warmup", type=int, default=3, help="untimed repetitions before timing")
-    add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS, recipe=False)
+    add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS + ("compile_student",), recipe=False)
+    p.add_argument("--official", action=argparse.BooleanOptionalAction, default=True,
+                   help="also time the official DiffusionPlanner planner's step where its code is importable "
+                        "(skipped with the reason otherwise)")
     p.add_argument("--nfe-sweep", type=int, nargs="*", default=None, help="NFE values of the sweep (default: 1 2 4 8)")
     p.add_argument("--k-sweep", type=int, nargs="*", default=None,
                    help="K values of the sweep (default: 1 4 8 16 32 64 128)")

@@ -24,10 +24,16 @@ values are computed once per step from the encoder output and shared by all K ca
 (`ConsistencyStudent.context`), and nothing in the sampling loop reads a value back to the host. The only host syncs
 of a step are the optional input-finiteness check (one, before the encoder) and, when `measure_time`, reading the
 stage timers at the end (CUDA events; CPU perf_counter).
+
+`compile_student`: the student's per-call network f_θ(x, t, s) runs through `torch.compile`, compiled and warmed up
+when the policy is built (one sampling pass on an empty scene at batch 1 and the configured K, so no planning step pays
+for it; another batch size compiles on its first step). Where compilation fails (no C++ compiler, an unsupported
+platform) the policy warns and runs the student eagerly; `student_compiled` says which.
 """
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
@@ -36,6 +42,7 @@ from torch import Tensor
 
 from rapid_planner.diffusion import sample_consistency
 from rapid_planner.diffusion.schedule import VPSchedule
+from rapid_planner.features.diffusion_planner_features import FeatureConfig, empty_features, to_torch
 from rapid_planner.models.critic import critic_state, load_critic
 from rapid_planner.models.student import ConsistencyStudent, StudentContext, load_student
 from rapid_planner.policy.deploy_config import DeployConfig
@@ -142,6 +149,10 @@ class RAPiDPolicy:
         state = teacher.state_normalizer
         self._ego_mean = state.mean[0, 0].to(self.device)
         self._ego_std = state.std[0, 0].to(self.device)
+        self._student_call: Any = self.student  # f_θ(x, t, ctx): the student, or its compiled forward
+        self.student_compiled = False
+        if self.config.compile_student:
+            self._compile_student()
 
     @classmethod
     def from_checkpoints(cls, teacher: Any, student: Any, critic: Any = None,
@@ -152,6 +163,23 @@ class RAPiDPolicy:
         if critic is not None and not isinstance(critic, torch.nn.Module):
             critic = load_critic(critic, device=device)
         return cls(teacher, student, critic, DeployConfig(**deploy_overrides))
+
+    def _compile_student(self) -> None:
+        """Compile the student's forward and warm it up (see `compile_student` in the module docstring)."""
+        compiled = torch.compile(self.student)
+        try:
+            empty = empty_features(FeatureConfig.from_model_config(self.teacher.config))
+            with torch.inference_mode():
+                raw = to_torch({k: v[None] for k, v in empty.items()}, self.device)
+                ctx = self.student.context(self.teacher.encode(self.normalize(raw)))
+                self._student_call = compiled
+                self.sample(ctx, torch.Generator(device="cpu").manual_seed(0))
+            self.student_compiled = True
+        except Exception as e:  # noqa: BLE001 - any compiler failure falls back to the eager student
+            self._student_call = self.student
+            reason = (str(e).strip().splitlines() or [""])[0][:300]
+            warnings.warn(f"RAPiDPolicy: compile_student: torch.compile of the student failed "
+                          f"({type(e).__name__}: {reason}); running the student eagerly", RuntimeWarning, stacklevel=3)
 
     def reset(self, seed: Optional[int] = None) -> None:
         """Re-seed the noise generator (a new episode with the same seed replays the same noise)."""
@@ -185,7 +213,8 @@ class RAPiDPolicy:
         sigma_t = self.schedule.sigma(self.ts[0]).to(dtype)
         noise = lambda x0: cfg.noise_scale * draw.randn(x0.shape, x0.dtype)  # noqa: E731
         skip = self.student.skip_weight if cfg.skip_noise == "cancel" else None
-        return sample_consistency(self.student.denoiser(ctx), sigma_t * z, self.ts, self.schedule,
+        call = self._student_call
+        return sample_consistency(lambda x, t: call(x, t, ctx), sigma_t * z, self.ts, self.schedule,
                                   noise_sampler=noise, clip=cfg.clip, skip=skip)
 
     def select(self, encoded: Mapping[str, Tensor], candidates: Tensor,

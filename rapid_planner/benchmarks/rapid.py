@@ -7,26 +7,40 @@ the encoder's worst case) and end with the ego plan in metres in the ego frame:
   all 1 + predicted_neighbor_num agents) -> ego plan;
 - RAPiD: normalise -> encoder (+ the student's per-scene cross-attention keys / values) -> K candidates, NFE student
   calls on the ego token only -> critic Q̄ of the K candidates, argmax, ego plan (`RAPiDPolicy.plan`, K = 32, NFE = 2).
-Feature building (`Scene` -> raw tensors on the device) is the same code for both; it is timed in the same loop on the
-busy scene of `rapid bench features` (`features` column) and added to the model stages in `step` (the complete step).
+Feature building (`Scene` -> raw tensors on the device) is the same code for every planner; it is timed in the same
+loop on the busy scene of `rapid bench features` (`features` column) and added to the model stages in `step` (the
+complete step).
 
-The teacher and RAPiD steps are interleaved (teacher, RAPiD, teacher, …) so that background load on a shared machine
-hits both alike. Reported: medians (ms) of every stage and of the whole step, the teacher / RAPiD ratio of the whole step and of the
-decoder alone (teacher sampling vs RAPiD sampler), the decoder latency for NFE 1 / 2 / 4 / 8 (K = 32), and a K sweep
-(sampler + critic, NFE = 2). Weights are random unless checkpoints are given (latency does not depend on their values).
+Beside them, where asked and possible:
+- official (`--official`, on by default; skipped with the reason printed where the official DiffusionPlanner code is
+  not importable): the official planner's own per-step path on the same raw features and the teacher's weights
+  (`benchmarks/official.py`: its normaliser, `Diffusion_Planner.forward` with autograd as the planner leaves it, its
+  output handling);
+- RAPiD with the student compiled (`--compile-student`: `DeployConfig.compile_student`, compiled and warmed up before
+  the timed loop; skipped with the warning printed where compilation fails).
+
+The steps are interleaved (teacher, RAPiD, [RAPiD compiled], [official], teacher, …) so that background load on a
+shared machine hits all alike. Reported: medians (ms) of every stage and of the whole step, the ratios of the whole step
+(teacher / RAPiD, official / RAPiD, official / teacher, eager / compiled RAPiD) and of the decoder alone (teacher
+sampling vs RAPiD sampler), the decoder latency for NFE 1 / 2 / 4 / 8 (K = 32), and a K sweep (sampler + critic,
+NFE = 2), plus which allocator the process runs on (tcmalloc or not: `allocator.py`). Weights are random unless
+checkpoints are given (latency does not depend on their values); compare ratios from one run, not absolute times
+across runs on a shared machine.
 """
 from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import time
-from typing import Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence
 
 import torch
 
+from rapid_planner.benchmarks.allocator import allocator_line, tcmalloc_path
 from rapid_planner.benchmarks.features import busy_scene
+from rapid_planner.benchmarks.official import OfficialUnavailable, official_planner, official_step
 from rapid_planner.benchmarks.teacher import synthetic_inputs
+from rapid_planner.benchmarks.timing import device_sync, medians
 from rapid_planner.cli_options import checkpoint_paths, config_from_args, resolve_device
 from rapid_planner.deploy import RAPiDPolicy
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features, to_torch
@@ -40,13 +54,9 @@ NFE_SWEEP = (1, 2, 4, 8)
 K_SWEEP = (1, 4, 8, 16, 32, 64, 128)
 
 
-def _sync(device: torch.device) -> Callable[[], None]:
-    return torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
-
-
 def teacher_step(teacher, raw, noise) -> Dict[str, float]:
     """One teacher planning step (the `Teacher.plan` path) -> ms of normalise / encoder / sampler and the total."""
-    sync = _sync(teacher.device)
+    sync = device_sync(teacher.device)
     with torch.inference_mode():
         sync()
         t0 = time.perf_counter()
@@ -67,7 +77,7 @@ def teacher_step(teacher, raw, noise) -> Dict[str, float]:
 
 def rapid_step(policy, raw) -> Dict[str, float]:
     """One `RAPiDPolicy.plan` step -> its own (CUDA-safe) stage timings plus the wall time around the call."""
-    sync = _sync(policy.device)
+    sync = device_sync(policy.device)
     sync()
     t0 = time.perf_counter()
     out = policy.plan(raw)
@@ -75,13 +85,9 @@ def rapid_step(policy, raw) -> Dict[str, float]:
     return {**out.timings, "wall": (time.perf_counter() - t0) * 1e3}
 
 
-def _medians(rows: List[Dict[str, float]]) -> Dict[str, float]:
-    return {k: statistics.median(r[k] for r in rows) for k in rows[0]}
-
-
 def feature_step(scene, feature_config, device: torch.device) -> float:
     """ms to build the raw features of one `Scene` and move them to the device."""
-    sync = _sync(device)
+    sync = device_sync(device)
     t0 = time.perf_counter()
     raw = build_features(scene, feature_config)
     to_torch({k: v[None] for k, v in raw.items()}, device)
@@ -89,29 +95,27 @@ def feature_step(scene, feature_config, device: torch.device) -> float:
     return (time.perf_counter() - t0) * 1e3
 
 
-def side_by_side(teacher, policy, raw, repeats: int, warmup: int) -> Tuple[Dict[str, float], Dict[str, float]]:
-    """Teacher and RAPiD steps interleaved (teacher, RAPiD, teacher, …) so that background load hits both alike;
-    medians per stage of each, `step` = features + the model stages."""
-    scene, fc = busy_scene(), FeatureConfig.from_model_config(teacher.config)
-    noise = teacher.noise(1).to(teacher.device)
-    t_rows, r_rows = [], []
+def side_by_side(steps: Dict[str, Callable[[], Dict[str, float]]], config, device: torch.device, repeats: int,
+                 warmup: int) -> Dict[str, Dict[str, float]]:
+    """The planners' steps interleaved (one of each in turn) so that background load hits all alike; per planner the
+    medians of every stage, with `features` (building the busy scene's features) and `step` = features + the model
+    stages."""
+    scene, fc = busy_scene(), FeatureConfig.from_model_config(config)
+    rows: Dict[str, List[Dict[str, float]]] = {name: [] for name in steps}
     for i in range(warmup + repeats):
-        tf = feature_step(scene, fc, teacher.device)
-        t = teacher_step(teacher, raw, noise)
-        rf = feature_step(scene, fc, teacher.device)
-        r = rapid_step(policy, raw)
-        t.update(features=tf, step=tf + t["total"])
-        r.update(features=rf, step=rf + r["total"])
-        if i >= warmup:
-            t_rows.append(t)
-            r_rows.append(r)
-    return _medians(t_rows), _medians(r_rows)
+        for name, step in steps.items():
+            features = feature_step(scene, fc, device)
+            row = step()
+            row.update(features=features, step=features + row["total"])
+            if i >= warmup:
+                rows[name].append(row)
+    return {name: medians(r) for name, r in rows.items()}
 
 
 def rapid_stages(policy, raw, repeats: int, warmup: int) -> Dict[str, float]:
     """Median ms of every stage of `RAPiDPolicy.plan` and of the whole step."""
     rows = [rapid_step(policy, raw) for _ in range(warmup + repeats)][warmup:]
-    return _medians(rows)
+    return medians(rows)
 
 
 def build(config_name: str, device: str, teacher_path: Optional[str] = None, student_path: Optional[str] = None,
@@ -131,11 +135,16 @@ def build(config_name: str, device: str, teacher_path: Optional[str] = None, stu
     return teacher, student.to(device).eval(), critic.eval()
 
 
+COLUMNS = {"teacher": "teacher", "rapid": "RAPiD", "rapid_compiled": "RAPiD comp", "official": "official"}
+TABLE_STAGES = ("features", "normalize", "encoder", "sampler", "critic", "output", "total", "step")
+
+
 def run(config_name: str = "default", repeats: int = 20, warmup: int = 3, device: str = "cpu",
         threads: Optional[int] = None, num_candidates: int = DeployConfig.num_candidates,
         nfe: int = DeployConfig.nfe,
         nfe_sweep: Sequence[int] = NFE_SWEEP, k_sweep: Sequence[int] = K_SWEEP,
         teacher_path: Optional[str] = None, student_path: Optional[str] = None, critic_path: Optional[str] = None,
+        official: bool = True, compile_student: bool = False,
         print_fn: Callable[[str], None] = print) -> Dict[str, object]:
     """Run the benchmark; returns every median (ms) and the ratios."""
     previous = torch.get_num_threads()
@@ -150,25 +159,65 @@ def run(config_name: str = "default", repeats: int = 20, warmup: int = 3, device
         print_fn(f"rapid bench latency: config {teacher_path or config_name}, teacher {teacher.model.num_parameters():,} "
                  f"params, student {student.num_parameters():,}, critic {critic.num_parameters():,}; batch 1, {where}; "
                  f"median of {repeats} after {warmup} warm-up; torch {torch.__version__}")
+        print_fn(f"  {allocator_line()}")
+        result: Dict[str, object] = {"device": where, "config": teacher_path or config_name,
+                                     "num_candidates": num_candidates, "nfe": nfe, "tcmalloc": tcmalloc_path()}
 
         def policy(**over):
             return RAPiDPolicy(teacher, student, critic, DeployConfig(**{"num_candidates": num_candidates,
                                                                        "nfe": nfe, **over}))
 
-        t, r = side_by_side(teacher, policy(), raw, repeats, warmup)
-        result: Dict[str, object] = {"device": where, "config": teacher_path or config_name,
-                                     "num_candidates": num_candidates, "nfe": nfe, "teacher": t, "rapid": r,
-                                     "ratio_step": t["step"] / r["step"],
-                                     "ratio_model": t["total"] / r["total"],
-                                     "ratio_decoder": t["sampler"] / r["sampler"]}
-        print_fn(f"  {'stage':<10} {'teacher':>10} {'RAPiD':>10}   (RAPiD: K={num_candidates}, NFE={nfe}, critic)")
-        for stage in ("features", "normalize", "encoder", "sampler", "critic", "total", "step"):
-            tv = f"{t[stage]:10.2f}" if stage in t else f"{'-':>10}"
-            label = {"total": "model", "step": "step"}.get(stage, stage)
-            print_fn(f"  {label:<10} {tv} {r[stage]:10.2f}")
+        noise = teacher.noise(1).to(dev)
+        eager = policy()
+        steps: Dict[str, Callable[[], Dict[str, float]]] = {
+            "teacher": lambda: teacher_step(teacher, raw, noise), "rapid": lambda: rapid_step(eager, raw)}
+        if compile_student:
+            t0 = time.perf_counter()
+            compiled = policy(compile_student=True)
+            if compiled.student_compiled:
+                result["compile_warmup_s"] = time.perf_counter() - t0
+                steps["rapid_compiled"] = lambda: rapid_step(compiled, raw)
+                print_fn(f"  student compiled (torch.compile) and warmed up in {result['compile_warmup_s']:.1f} s, "
+                         f"before the timed loop")
+            else:
+                result["rapid_compiled_skipped"] = "torch.compile of the student failed (see the warning)"
+                print_fn(f"  RAPiD compiled: skipped: {result['rapid_compiled_skipped']}")
+        if official:
+            try:
+                planner = official_planner(teacher)
+                steps["official"] = lambda: official_step(planner, raw)
+                print_fn("  official: Diffusion_Planner of the official code with the teacher's weights, its own "
+                         "normaliser, forward (autograd on, as its planner runs) and output handling; features ours")
+            except OfficialUnavailable as e:
+                result["official_skipped"] = str(e)
+                print_fn(f"  official planner path: skipped: {e}")
+
+        medians_by = side_by_side(steps, teacher.config, dev, repeats, warmup)
+        result.update(medians_by)
+        t, r = medians_by["teacher"], medians_by["rapid"]
+        result.update(ratio_step=t["step"] / r["step"], ratio_model=t["total"] / r["total"],
+                      ratio_decoder=t["sampler"] / r["sampler"])
+        if "official" in medians_by:
+            o = medians_by["official"]
+            result.update(ratio_official_rapid=o["step"] / r["step"], ratio_official_teacher=o["step"] / t["step"])
+        if "rapid_compiled" in medians_by:
+            result["ratio_rapid_compiled"] = r["step"] / medians_by["rapid_compiled"]["step"]
+        names = list(medians_by)
+        print_fn(f"  {'stage':<10} " + " ".join(f"{COLUMNS[n]:>10}" for n in names)
+                 + f"   (RAPiD: K={num_candidates}, NFE={nfe}, critic)")
+        for stage in TABLE_STAGES:
+            if not any(stage in medians_by[n] for n in names):
+                continue
+            cells = [f"{medians_by[n][stage]:10.2f}" if stage in medians_by[n] else f"{'-':>10}" for n in names]
+            print_fn(f"  {({'total': 'model'}).get(stage, stage):<10} " + " ".join(cells))
         print_fn(f"  complete step (features + model): teacher / RAPiD = {result['ratio_step']:.2f}x;  model only "
                  f"{result['ratio_model']:.2f}x;  decoder only (11 joint DiT calls vs {nfe} batched student calls): "
                  f"{result['ratio_decoder']:.2f}x")
+        if "official" in medians_by:
+            print_fn(f"  complete step: official / RAPiD = {result['ratio_official_rapid']:.2f}x;  official / teacher "
+                     f"= {result['ratio_official_teacher']:.2f}x")
+        if "rapid_compiled" in medians_by:
+            print_fn(f"  complete step: RAPiD eager / compiled student = {result['ratio_rapid_compiled']:.2f}x")
 
         sweep_nfe = {}
         for n in nfe_sweep:
@@ -197,7 +246,8 @@ def _main(args: argparse.Namespace) -> int:
                  threads=args.threads, num_candidates=sampler.num_candidates, nfe=sampler.nfe,
                  teacher_path=paths["teacher"], student_path=paths["student"], critic_path=paths["critic"],
                  nfe_sweep=NFE_SWEEP if args.nfe_sweep is None else args.nfe_sweep,
-                 k_sweep=K_SWEEP if args.k_sweep is None else args.k_sweep)
+                 k_sweep=K_SWEEP if args.k_sweep is None else args.k_sweep,
+                 official=args.official, compile_student=sampler.compile_student)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=1)

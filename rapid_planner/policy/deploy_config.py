@@ -43,6 +43,7 @@ class DeployConfig:
     skip_noise: str = "cancel"  # re-noise copied by the student's skip path: "cancel" (ours) or "keep" (Alg. 2); SKIP_NOISE
     check_finite: bool = True  # raise on NaN / inf inputs (one host sync per step, before the encoder)
     measure_time: bool = True  # fill `PlanOutput.timings` (reading the timers syncs once, at the end)
+    compile_student: bool = False  # torch.compile the student's per-call network, warmed up when the policy is built
 
     def __post_init__(self) -> None:
         if self.selection not in SELECTIONS:

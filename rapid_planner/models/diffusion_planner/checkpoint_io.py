@@ -113,6 +113,14 @@ def read_args_json(path: PathLike) -> OfficialArgs:
     return OfficialArgs(config, obs, state, training)
 
 
+def official_args_dict(config: DiffusionPlannerConfig, observation_normalizer: ObservationNormalizer,
+                       state_normalizer: StateNormalizer) -> Dict[str, Any]:
+    """The args.json content of the official layout for a model configuration and its normalisers (the inference
+    keys only; `read_args_json` reads it back)."""
+    return {**config.to_dict(), "state_normalizer": state_normalizer.to_dict(),
+            "observation_normalizer": observation_normalizer.to_dict()}
+
+
 # ---------------------------------------------------------------------------------------------------- model.pth
 def strip_ddp_prefix(state_dict: Mapping[str, Any], source: str = "state dict") -> StateDict:
     """Remove the DDP `module.` prefix; all keys carry it or none does (a mix is an error)."""
