@@ -4,6 +4,10 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip
 TORCH  := torch==2.13.0
+# The benchmarks run on tcmalloc where it is installed (Debian/Ubuntu: apt-get install libgoogle-perftools4); on a CPU
+# it shortens the planning step without changing a number. `make bench TCMALLOC=` runs them on the default malloc.
+TCMALLOC ?= /usr/lib/x86_64-linux-gnu/libtcmalloc.so.4
+PRELOAD  := $(if $(and $(TCMALLOC),$(wildcard $(TCMALLOC))),LD_PRELOAD=$(TCMALLOC))
 
 .PHONY: venv install test test-quick demo bench clean reproduce evaluate evaluate-wide distill-ablations
 
@@ -114,7 +118,7 @@ evaluate: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	$(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoint $(CKPT) --clip 1 \
 	  --label paper-clip-1 --agents log --out $(RESULTS)/sim/rapid-clip1-log
 	mkdir -p $(RESULTS)/bench $(RESULTS)/buffer
-	$(RAPID) bench latency --threads 1 --json $(RESULTS)/bench/latency.json
+	$(PRELOAD) $(RAPID) bench latency --threads 1 --json $(RESULTS)/bench/latency.json
 	if [ -n "$(BUFFER)" ]; then cp $(BUFFER)/summary.json $(BUFFER)/rewards.png $(RESULTS)/buffer/; fi
 	$(RAPID) render-scenes --data-root $(DATA) --maps-root $(DATA)/maps --split test \
 	  --checkpoint $(CKPT) --per-type 1 --iteration 20 --out $(RESULTS)/scenes \
@@ -160,7 +164,8 @@ distill-ablations: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	$(foreach name,$(ABL_NAMES),$(call distill_ablation,$(name)))
 
 bench: $(VENV)/.installed
-	$(VENV)/bin/rapid bench teacher
+	$(PRELOAD) $(VENV)/bin/rapid bench teacher
+	$(PRELOAD) $(VENV)/bin/rapid bench latency --threads 1
 
 clean:
 	rm -rf $(VENV) build *.egg-info
