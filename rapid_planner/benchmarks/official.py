@@ -98,7 +98,7 @@ def official_step(planner: OfficialPlanner, raw: Mapping[str, torch.Tensor]) -> 
     with torch.set_grad_enabled(planner.grad):
         sync()
         t0 = time.perf_counter()
-        inputs = planner.observation_normalizer(dict(raw))
+        inputs = planner.observation_normalizer(raw)  # a copy: the raw features stay as they are
         sync()
         t1 = time.perf_counter()
         _, outputs = planner.model(inputs)
