@@ -32,5 +32,6 @@ def allocator_line(maps: Path = MAPS) -> str:
         return f"allocator: tcmalloc ({path})"
     if not maps.exists():
         return "allocator: unknown (no /proc/self/maps on this platform)"
-    hint = f"LD_PRELOAD={TCMALLOC}" if Path(TCMALLOC).exists() else "apt-get install libgoogle-perftools4, LD_PRELOAD=..."
+    hint = f"LD_PRELOAD={TCMALLOC}" if Path(TCMALLOC).exists() else \
+        f"apt-get install libgoogle-perftools4, then LD_PRELOAD={TCMALLOC}"
     return f"allocator: glibc malloc (tcmalloc not loaded; {hint})"
