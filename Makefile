@@ -5,7 +5,8 @@ PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip
 TORCH  := torch==2.13.0
 # The benchmarks run on tcmalloc where it is installed (Debian/Ubuntu: apt-get install libgoogle-perftools4); on a CPU
-# it shortens the planning step without changing a number. `make bench TCMALLOC=` runs them on the default malloc.
+# like the tuned glibc malloc every `rapid` command sets up (rapid_planner/allocator.py), it keeps freed buffers for
+# the next step. `make bench TCMALLOC=` runs them without it.
 TCMALLOC ?= /usr/lib/x86_64-linux-gnu/libtcmalloc.so.4
 PRELOAD  := $(if $(and $(TCMALLOC),$(wildcard $(TCMALLOC))),LD_PRELOAD=$(TCMALLOC))
 

@@ -21,6 +21,7 @@ import ctypes
 import ctypes.util
 import os
 import sys
+from pathlib import Path
 from typing import Optional
 
 M_TRIM_THRESHOLD = -1  # glibc mallopt parameter numbers (malloc.h)
@@ -29,20 +30,25 @@ MMAP_THRESHOLD_BYTES = 32 * 1024 * 1024  # glibc's largest mmap threshold on 64-
 TRIM_THRESHOLD_BYTES = 1024 * 1024 * 1024  # free heap top kept before trimming it back to the kernel
 PRELOADED = ("tcmalloc", "jemalloc", "mimalloc")  # allocators that replace malloc through LD_PRELOAD
 ENV = "RAPID_MALLOC"  # "tuned" (default) or "system"
+MAPS = Path("/proc/self/maps")  # the libraries mapped into this process (Linux)
+TCMALLOC = "/usr/lib/x86_64-linux-gnu/libtcmalloc.so.4"  # where Debian's libgoogle-perftools4 installs tcmalloc
 
 _status: Optional[str] = None
 
 
-def preloaded_allocator() -> Optional[str]:
-    """The name of a malloc replacement mapped into this process (tcmalloc, jemalloc, mimalloc), else None."""
+def preloaded_allocator(maps: Path = MAPS) -> Optional[str]:
+    """"name (path)" of a malloc replacement mapped into this process (tcmalloc, jemalloc, mimalloc), else None
+    (also where `maps` cannot be read)."""
     try:
-        with open("/proc/self/maps") as f:
-            maps = f.read()
+        text = maps.read_text()
     except OSError:
         return None
-    for name in PRELOADED:
-        if f"lib{name}" in maps:
-            return name
+    for line in text.splitlines():
+        fields = line.split()
+        path = fields[-1] if len(fields) >= 6 else ""
+        for name in PRELOADED:
+            if Path(path).name.startswith(f"lib{name}"):
+                return f"{name} ({path})"
     return None
 
 
@@ -56,7 +62,7 @@ def tune_malloc() -> str:
         raise ValueError(f"{ENV} must be 'tuned' or 'system', got {os.environ[ENV]!r}")
     other = preloaded_allocator()
     if other is not None:
-        _status = f"{other} (preloaded)"
+        _status = f"{other}, preloaded"
     elif choice == "system":
         _status = f"system malloc (defaults kept: {ENV}=system)"
     elif not sys.platform.startswith("linux"):
@@ -83,5 +89,7 @@ def _mallopt_glibc() -> str:
 
 def allocator_status() -> str:
     """What `tune_malloc` did, without doing it ("not tuned" before the first call)."""
-    return _status if _status is not None else (f"{preloaded_allocator()} (preloaded)" if preloaded_allocator()
-                                                else "system malloc (not tuned)")
+    if _status is not None:
+        return _status
+    other = preloaded_allocator()
+    return f"{other}, preloaded" if other else "system malloc (not tuned)"

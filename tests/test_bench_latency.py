@@ -7,7 +7,7 @@ import json
 import pytest
 
 from rapid_planner.benchmarks import official as official_module
-from rapid_planner.benchmarks.allocator import allocator_line, tcmalloc_path
+from rapid_planner.allocator import allocator_status, preloaded_allocator
 from rapid_planner.benchmarks.rapid import _main, run
 from rapid_planner.cli import build_parser
 from rapid_planner.models.diffusion_planner.config import PRESETS
@@ -56,7 +56,7 @@ def test_json_has_the_new_keys(tmp_path, monkeypatch):
     assert args.official is True and not hasattr(args, "compile_student")  # the DeployConfig default: off
     assert _main(args) == 0
     result = json.loads(path.read_text())
-    assert "tcmalloc" in result and result["tcmalloc"] == tcmalloc_path()
+    assert result["allocator"] == allocator_status()
     assert "official_skipped" in result and "rapid_compiled" not in result
     assert {"teacher", "rapid", "ratio_step", "ratio_model", "ratio_decoder"} <= set(result)
     other = build_parser().parse_args(["bench", "latency", "--no-official", "--compile-student"])
@@ -76,17 +76,15 @@ def test_compiled_student_row_or_its_skip():
     assert "official_skipped" not in result and "official" not in result
 
 
-def test_tcmalloc_is_read_from_the_process_maps(tmp_path):
+def test_a_preloaded_allocator_is_read_from_the_process_maps(tmp_path):
     maps = tmp_path / "maps"
     maps.write_text("7f00-7f01 r-xp 00000000 08:01 1 /usr/lib/x86_64-linux-gnu/libc.so.6\n"
                     "7f02-7f03 r-xp 00000000 08:01 2 /usr/lib/x86_64-linux-gnu/libtcmalloc.so.4.5.10\n"
                     "7f04-7f05 rw-p 00000000 00:00 0\n")
-    assert tcmalloc_path(maps) == "/usr/lib/x86_64-linux-gnu/libtcmalloc.so.4.5.10"
-    assert allocator_line(maps).startswith("allocator: tcmalloc (")
+    assert preloaded_allocator(maps) == "tcmalloc (/usr/lib/x86_64-linux-gnu/libtcmalloc.so.4.5.10)"
     maps.write_text("7f00-7f01 r-xp 00000000 08:01 1 /usr/lib/x86_64-linux-gnu/libc.so.6\n")
-    assert tcmalloc_path(maps) is None and allocator_line(maps).startswith("allocator: glibc malloc")
-    assert tcmalloc_path(tmp_path / "absent") is None
-    assert allocator_line(tmp_path / "absent").startswith("allocator: unknown")
+    assert preloaded_allocator(maps) is None
+    assert preloaded_allocator(tmp_path / "absent") is None
 
 
 def test_official_args_dict_reads_back_as_the_same_model_and_normalisers(tmp_path):

@@ -23,7 +23,7 @@ The steps are interleaved (teacher, RAPiD, [RAPiD compiled], [official], teacher
 shared machine hits all alike. Reported: medians (ms) of every stage and of the whole step, the ratios of the whole step
 (teacher / RAPiD, official / RAPiD, official / teacher, eager / compiled RAPiD) and of the decoder alone (teacher
 sampling vs RAPiD sampler), the decoder latency for NFE 1 / 2 / 4 / 8 (K = 32), and a K sweep (sampler + critic,
-NFE = 2), plus which allocator the process runs on (tcmalloc or not: `allocator.py`). Weights are random unless
+NFE = 2), plus which allocator the process runs on (`rapid_planner.allocator`: tuned glibc malloc, or a preloaded tcmalloc). Weights are random unless
 checkpoints are given (latency does not depend on their values); compare ratios from one run, not absolute times
 across runs on a shared machine.
 """
@@ -36,7 +36,7 @@ from typing import Callable, Dict, List, Optional, Sequence
 
 import torch
 
-from rapid_planner.benchmarks.allocator import allocator_line, tcmalloc_path
+from rapid_planner.allocator import tune_malloc
 from rapid_planner.benchmarks.features import busy_scene
 from rapid_planner.benchmarks.official import OfficialUnavailable, official_planner, official_step
 from rapid_planner.benchmarks.teacher import synthetic_inputs
@@ -148,6 +148,7 @@ def run(config_name: str = "default", repeats: int = 20, warmup: int = 3, device
         print_fn: Callable[[str], None] = print) -> Dict[str, object]:
     """Run the benchmark; returns every median (ms) and the ratios."""
     previous = torch.get_num_threads()
+    allocator = tune_malloc()
     if threads:
         torch.set_num_threads(int(threads))
     try:
@@ -159,9 +160,9 @@ def run(config_name: str = "default", repeats: int = 20, warmup: int = 3, device
         print_fn(f"rapid bench latency: config {teacher_path or config_name}, teacher {teacher.model.num_parameters():,} "
                  f"params, student {student.num_parameters():,}, critic {critic.num_parameters():,}; batch 1, {where}; "
                  f"median of {repeats} after {warmup} warm-up; torch {torch.__version__}")
-        print_fn(f"  {allocator_line()}")
+        print_fn(f"  allocator: {allocator}")
         result: Dict[str, object] = {"device": where, "config": teacher_path or config_name,
-                                     "num_candidates": num_candidates, "nfe": nfe, "tcmalloc": tcmalloc_path()}
+                                     "num_candidates": num_candidates, "nfe": nfe, "allocator": allocator}
 
         def policy(**over):
             return RAPiDPolicy(teacher, student, critic, DeployConfig(**{"num_candidates": num_candidates,
