@@ -219,6 +219,17 @@ def _bench_latency(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", default=None, help="also write the numbers to this JSON file")
 
 
+def _bench_precision(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-root", required=True, help=DATA_HELP)
+    p.add_argument("--maps-root", required=True, help=MAPS_HELP)
+    add_checkpoint_arguments(p)
+    add_config_arguments(p, DiagnoseConfig, skip=("num_samples", "temperatures"))
+    add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS, recipe=False)
+    p.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's current setting)")
+    p.add_argument("--json", default=None, help="also write the rows and the summary to this JSON file")
+    add_machine_arguments(p, progress=True)
+
+
 def _bench_simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-root", required=True, help=DATA_HELP)
     p.add_argument("--maps-root", required=True, help=MAPS_HELP)
@@ -270,6 +281,8 @@ BENCHMARKS: List[Command] = [
             "rapid_planner.benchmarks.scorer:run"),
     Command("latency", "latency of a RAPiD planning step per stage, beside the teacher's", _bench_latency,
             "rapid_planner.benchmarks.rapid:_main", aliases=("rapid",)),
+    Command("precision", "bfloat16 autocast vs float32 on a trained RAPiD step: plan change, pick changes, time",
+            _bench_precision, "rapid_planner.benchmarks.precision:_main"),
     Command("simulate", "closed-loop steps/s of the harness (and of the devkit if installed)", _bench_simulate,
             "rapid_planner.benchmarks.simulate:run"),
 ]

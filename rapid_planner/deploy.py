@@ -208,7 +208,7 @@ class RAPiDPolicy:
         cfg = self.config
         draw = BatchNoise(self.generator if generator is None else generator, ctx.batch, self.device)
         shape = (ctx.batch, cfg.candidates, self.student.future_len, 4)
-        dtype = ctx.route_encoding.dtype
+        dtype = torch.promote_types(ctx.route_encoding.dtype, torch.float32)  # noise never drawn in bf16 / fp16
         z = draw.randn(shape, dtype) * cfg.noise_scale
         sigma_t = self.schedule.sigma(self.ts[0]).to(dtype)
         noise = lambda x0: cfg.noise_scale * draw.randn(x0.shape, x0.dtype)  # noqa: E731

@@ -131,3 +131,38 @@ def test_diagnose_student_scores_the_candidate_its_critic_picks(synthetic_tiny, 
     with pytest.raises(SystemExit, match="needs --critic"):
         main(["diagnose", "student", "--teacher", str(bundle / "teacher.pt"), "--student", str(bundle / "student.pt"),
               "--data-root", str(synthetic_tiny), "--maps-root", str(synthetic_tiny / "maps"), "--out", str(out)])
+
+
+def test_spearman_has_the_known_answers():
+    from rapid_planner.benchmarks.precision import spearman
+
+    a = np.array([0.1, 0.5, 0.3, 0.9])
+    assert spearman(a, a * 10 + 1) == pytest.approx(1.0)
+    assert spearman(a, -a) == pytest.approx(-1.0)
+    assert np.isnan(spearman(a, np.ones(4)))
+
+
+def test_bench_precision_compares_the_bf16_step_with_the_fp32_one(synthetic_tiny, bundle, tmp_path):
+    from rapid_planner.cli import main
+
+    path = tmp_path / "precision.json"
+    assert main(["bench", "precision", "--checkpoint", str(bundle), "--data-root", str(synthetic_tiny),
+                 "--maps-root", str(synthetic_tiny / "maps"), "--split", "val", "--per-type", "1",
+                 "--max-scenarios", "2", "--num-candidates", "6", "--json", str(path), "--no-progress",
+                 "--device", "cpu"]) == 0
+    result = json.loads(path.read_text())
+    rows = result["rows"]
+    assert len(rows) == 2 and result["summary"]["pick_changed"]["n"] == 2
+    for r in rows:
+        assert r["encoding_max_abs"] > 0.0  # bf16 arithmetic moves the encoding ...
+        assert 0.0 <= r["plan_change_8s_m"] <= r["plan_change_max_m"] and r["pick_changed"] in (0.0, 1.0)
+        assert -1.0 <= r["q_rank_corr"] <= 1.0 and r["ms_fp32"] > 0.0 and r["ms_bf16"] > 0.0
+
+
+
+def test_spearman_shares_ranks_between_ties():
+    from rapid_planner.benchmarks.precision import spearman
+
+    # ranks [2.5, 0, 2.5, 1] against [3, 0, 2, 1]
+    assert spearman(np.array([0.3, 0.1, 0.3, 0.2]), np.array([4.0, 1.0, 3.0, 2.0])) == pytest.approx(
+        np.corrcoef([2.5, 0, 2.5, 1], [3, 0, 2, 1])[0, 1])
