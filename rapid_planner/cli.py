@@ -224,6 +224,17 @@ def _bench_simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-devkit", action="store_true", help="time the harness only")
 
 
+def _bench_adapter(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-root", required=True, help=DATA_HELP)
+    p.add_argument("--maps-root", default=None, help=MAPS_HELP + " (default: <data-root>/maps)")
+    p.add_argument("--split", default="test", help="split folder (none: data-root holds the .db files)")
+    p.add_argument("--scenarios", type=int, default=3, help="scenarios timed (benchmark types, 15 s apart)")
+    p.add_argument("--steps", type=int, default=100, help="planning steps per scenario")
+    p.add_argument("--warmup", type=int, default=5, help="untimed first steps of each scenario")
+    p.add_argument("--no-official", action="store_true",
+                   help="skip the official DiffusionPlanner feature building even when it is importable")
+
+
 @dataclass(frozen=True)
 class Command:
     """One `rapid` (or `rapid bench`) command: its options, and the function that runs it (imported on use)."""
@@ -268,6 +279,8 @@ BENCHMARKS: List[Command] = [
             "rapid_planner.benchmarks.rapid:_main", aliases=("rapid",)),
     Command("simulate", "closed-loop steps/s of the harness (and of the devkit if installed)", _bench_simulate,
             "rapid_planner.benchmarks.simulate:run"),
+    Command("adapter", "devkit PlannerInput → Scene → features per step, beside the reader path (needs the devkit)",
+            _bench_adapter, "rapid_planner.benchmarks.adapter:run"),
 ]
 
 
