@@ -163,7 +163,8 @@ def report(result: Dict[str, object]) -> str:
     else:
         lines.append(f"official feature building skipped: {result['official_skipped']}")
     first = 1e3 * np.asarray(result["first_step"])
-    lines.append(f"first step of a scenario (map layers, lanes): median {np.median(first):.1f} ms (untimed above)")
+    lines.append(f"first step of each scenario (untimed above): median {np.median(first):.1f} ms, slowest "
+                 f"{np.max(first):.1f} ms (the first on a map reads its layers and converts its lanes)")
     lines.append(f"largest |adapter − reader| feature difference: {result['feature_gap']:.2e}")
     return "\n".join(lines)
 
