@@ -2,7 +2,8 @@
 
 Both wrap the one planning step of `rapid_planner.policy.policy_step` (`compute_planner_trajectory`):
     PlannerInput ─SceneAdapter→ Scene ─PolicyStep.plan→ ego plan [F, 3] (ego frame; F = the model's future_len)
-    ─transform_predictions_to_states(plan, history.ego_states, F·dt, dt)→ InterpolatedTrajectory (now + F poses)
+    ─plan_to_ego_states(plan, history.ego_states, F·dt, dt)→ InterpolatedTrajectory (now + F poses; the devkit's
+    transform_predictions_to_states, vectorised: `nuplan.trajectory`)
 Feature building (adapter + features + host→device copy) and inference (network + device→host copy) are timed per
 step and returned in an `MLPlannerReport` (the devkit stores them in `runner_report.parquet`).
 
@@ -27,13 +28,13 @@ from nuplan.planning.simulation.planner.abstract_planner import (
     PlannerInitialization,
     PlannerInput,
 )
-from nuplan.planning.simulation.planner.ml_planner.transform_utils import transform_predictions_to_states
 from nuplan.planning.simulation.planner.planner_report import MLPlannerReport, PlannerReport
 from nuplan.planning.simulation.trajectory.abstract_trajectory import AbstractTrajectory
 from nuplan.planning.simulation.trajectory.interpolated_trajectory import InterpolatedTrajectory
 
 from rapid_planner.policy.deploy_config import SELECTIONS, DeployConfig
 from rapid_planner.nuplan.scene_adapter import SceneAdapter, SceneAdapterConfig
+from rapid_planner.nuplan.trajectory import plan_to_ego_states
 from rapid_planner.policy import model_cache
 from rapid_planner.policy.bundle import resolve_checkpoints
 from rapid_planner.policy.policy_step import PolicyStep, load_rapid_step, load_teacher_step
@@ -113,8 +114,8 @@ class _LearnedPlanner(AbstractPlanner):
         self._inference_runtimes.append(1e-3 * out.timings["inference_ms"])
         self.last_timings = dict(out.timings)
         future_len = self._step.future_len
-        states = transform_predictions_to_states(out.ego_plans[0], current_input.history.ego_states,
-                                                 future_len * PLAN_DT_S, PLAN_DT_S)
+        states = plan_to_ego_states(out.ego_plans[0], current_input.history.ego_states, future_len * PLAN_DT_S,
+                                    PLAN_DT_S)
         return InterpolatedTrajectory(states)
 
     def generate_planner_report(self, clear_stats: bool = True) -> PlannerReport:
