@@ -10,8 +10,10 @@ import pytest
 from rapid_planner import allocator
 
 # One "step" allocates eight 2 MiB activations, writes them and frees them all, as a planning step does; prints the
-# status and how many MiB the process's resident memory dropped by at the free of a second step (memory handed back
-# to the kernel, which the next step must fault in and zero again).
+# status and, for three steps, how many MiB the process's resident memory dropped by at the free (memory handed back
+# to the kernel, which the next step must fault in and zero again). glibc's defaults mmap the first step's buffers
+# (its first threshold is 128 KiB) and adapt their thresholds to the workload afterwards: the first step always shows
+# the difference.
 PROBE = """
 import os, torch
 from rapid_planner.allocator import tune_malloc
@@ -24,8 +26,7 @@ def step():
     held = resident_mib()
     del xs
     return held - resident_mib()
-step()
-print(status); print(step())
+print(status); print(" ".join(str(step()) for _ in range(3)))
 """
 
 
@@ -34,7 +35,7 @@ def _probe(mode: str):
     env.pop("LD_PRELOAD", None)
     out = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, env=env, check=True)
     status, released = out.stdout.strip().splitlines()[-2:]
-    return status, float(released)
+    return status, [float(v) for v in released.split()]
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc mallopt and /proc are Linux-only")
@@ -43,8 +44,8 @@ def test_tuned_malloc_keeps_freed_buffers_where_the_default_hands_them_back():
     assert status.startswith("glibc malloc tuned"), status
     default_status, default_released = _probe("system")
     assert "defaults kept" in default_status
-    assert default_released > 8.0, default_released  # the defaults hand most of the 16 MiB back at every step
-    assert released < 1.0, released  # tuned: the buffers stay in the heap for the next step
+    assert default_released[0] > 8.0, default_released  # the defaults hand most of the 16 MiB back
+    assert max(released) < 1.0, released  # tuned: the buffers stay in the heap for the next step, every step
 
 
 def test_tune_malloc_is_idempotent_and_reports_what_it_did(monkeypatch):
