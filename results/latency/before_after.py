@@ -1,6 +1,6 @@
 """Interleaved per-step time of main's SceneAdapter (a copy of the file at the base commit) and this branch's.
 
-Usage (devkit venv, repository root): PYTHONPATH=. python results/latency/before_after.py MAIN_ADAPTER.py DATA_ROOT N
+Usage (devkit venv with this package installed, repository root): python results/latency/before_after.py MAIN_ADAPTER.py DATA_ROOT N
 """
 import importlib.util, os, sys, time
 import numpy as np
