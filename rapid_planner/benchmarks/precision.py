@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from pathlib import Path
 from typing import Callable, Dict, List, Sequence
@@ -32,6 +31,7 @@ from rapid_planner.allocator import tune_malloc
 from rapid_planner.cli_options import checkpoint_paths, config_from_args, resolve_device
 from rapid_planner.data.scene import Scene
 from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
+from rapid_planner.diagnostics.sampler_diversity import load_scenes, summarize
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features, to_torch
 from rapid_planner.policy.deploy_config import DeployConfig
 
@@ -82,17 +82,6 @@ def scene_row(policy, raw: Dict[str, torch.Tensor], seed: int, order: int) -> Di
     return row
 
 
-def summarize(rows: Sequence[Dict[str, float]]) -> Dict[str, Dict[str, float]]:
-    """mean, standard error, max and count over scenes of every metric."""
-    out = {}
-    for m in METRICS:
-        v = np.array([r[m] for r in rows if m in r and np.isfinite(r[m])])
-        if len(v):
-            out[m] = {"mean": float(v.mean()), "se": float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else 0.0,
-                      "max": float(v.max()), "n": int(len(v))}
-    return out
-
-
 def run(policy, scenes: Sequence[Scene], seed: int, print_fn: Callable[[str], None] = print,
         progress: bool = True) -> Dict[str, object]:
     """Both precisions on every scene (one warm-up step each first); rows and summary."""
@@ -109,7 +98,7 @@ def run(policy, scenes: Sequence[Scene], seed: int, print_fn: Callable[[str], No
         row = scene_row(policy, raw, seed, n)
         row.update({"scenario_token": scene.scenario_token, "scenario_type": scene.scenario_type})
         rows.append(row)
-    summary = summarize(rows)
+    summary = summarize(rows, METRICS)
     print_fn(f"rapid bench precision: {len(rows)} scenes, K={policy.config.candidates}, NFE={policy.config.nfe}, "
              f"{policy.device}, {torch.get_num_threads()} thread(s)")
     for m in METRICS:
@@ -123,8 +112,6 @@ def run(policy, scenes: Sequence[Scene], seed: int, print_fn: Callable[[str], No
 
 def _main(args: argparse.Namespace) -> int:
     from rapid_planner.deploy import RAPiDPolicy
-    from rapid_planner.diagnostics.sampler_diversity import load_scenes
-
     tune_malloc()
     if args.threads:
         torch.set_num_threads(int(args.threads))

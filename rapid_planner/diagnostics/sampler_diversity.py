@@ -88,14 +88,14 @@ def scene_row(scene: Scene, plans: np.ndarray, chosen: Optional[int] = None) -> 
     return row
 
 
-def summarize(rows: Sequence[Dict[str, float]]) -> Dict[str, Dict[str, float]]:
-    """mean and standard error over scenes of every metric."""
+def summarize(rows: Sequence[Dict[str, float]], metrics: Sequence[str] = METRICS) -> Dict[str, Dict[str, float]]:
+    """mean, standard error, max and count over scenes of every metric (finite values only)."""
     out = {}
-    for m in METRICS:
+    for m in metrics:
         v = np.array([r[m] for r in rows if m in r and np.isfinite(r[m])])
         if len(v):
             out[m] = {"mean": float(v.mean()), "se": float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else 0.0,
-                      "n": int(len(v))}
+                      "max": float(v.max()), "n": int(len(v))}
     return out
 
 
