@@ -109,6 +109,9 @@ def _simulate(p: argparse.ArgumentParser) -> None:
                    help="[s] min time between kept scenarios of one type (e.g. 15: no overlapping scenarios)")
     p.add_argument("--duration", type=float, default=15.0, help="[s] simulated time per scenario (≤ 0: all)")
     p.add_argument("--retry-failed", action="store_true", help="re-run scenarios recorded as failed")
+    p.add_argument("--batch-scenarios", type=int, default=None,
+                   help="scenarios each worker advances in lock step, one batched planner call a step for all of "
+                        "them (default: 8 on the CPU, 64 on CUDA; 1: one scenario at a time)")
     p.add_argument("--label", default=None,
                    help="free-form name of this run (kept in run.json; `rapid report` shows it)")
     p.add_argument("--seed", type=int, default=0, help="noise seed of learned planners (reset for every scenario)")

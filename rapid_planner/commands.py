@@ -167,6 +167,7 @@ def distill(args: argparse.Namespace) -> int:
 
 def simulate(args: argparse.Namespace) -> int:
     """`rapid simulate`: `run.json` records what was simulated, with the checkpoints resolved."""
+    from rapid_planner.sim.lockstep import default_batch_scenarios
     from rapid_planner.sim.runner import SimulationConfig
     from rapid_planner.sim.simulate import DatasetSpec, PlannerSpec, record_run, simulate_scenarios, write_outputs
 
@@ -199,8 +200,13 @@ def simulate(args: argparse.Namespace) -> int:
     if args.label:
         run_info["label"] = args.label
     record_run(out, run_info)
-    factory = PlannerSpec(args.planner, teacher_checkpoint, checkpoints, resolve_device(args.device), options)
-    records = simulate_scenarios(spec, tokens, factory, config, out, args.workers, args.backend, args.retry_failed)
+    device = resolve_device(args.device)
+    factory = PlannerSpec(args.planner, teacher_checkpoint, checkpoints, device, options)
+    batch = args.batch_scenarios if args.batch_scenarios is not None else default_batch_scenarios(device)
+    if batch < 1:
+        raise SystemExit(f"--batch-scenarios must be ≥ 1, got {batch}")
+    records = simulate_scenarios(spec, tokens, factory, config, out, args.workers, args.backend, args.retry_failed,
+                                 batch_scenarios=batch)
     title = f"{args.planner} planner, {'reactive IDM' if args.agents == 'idm' else 'non-reactive log'} agents"
     print(write_outputs(records, out, title))
     return 0

@@ -136,6 +136,9 @@ class _AgentPath:
     progress: np.ndarray  # [P] arc length of each
     heading: np.ndarray  # [P] heading of each, as given (principal or not)
 
+    def __post_init__(self) -> None:
+        self._unwrapped = np.unwrap(self.heading)  # what `state` interpolates (the path does not change)
+
     @staticmethod
     def build(points: np.ndarray, heading: np.ndarray) -> "_AgentPath":
         pts = np.asarray(points, dtype=np.float64)[:, :2]
@@ -162,7 +165,7 @@ class _AgentPath:
         """x, y, heading at progress `s` (clamped): linear in x, y and in the unwrapped heading."""
         s = self.clamp(s)
         return np.array([np.interp(s, self.progress, self.points[:, 0]), np.interp(s, self.progress, self.points[:, 1]),
-                         float(wrap_angle(np.interp(s, self.progress, np.unwrap(self.heading))))])
+                         float(wrap_angle(np.interp(s, self.progress, self._unwrapped)))])
 
     def to_go(self, s: float) -> tuple:
         """(points [Q, 2], headings [Q]) from progress `s` on (devkit `trim_path_up_to_progress`: the state at `s`,

@@ -2,7 +2,7 @@
 `rapid_planner.policy.policy_step` (the devkit planners of `rapid_planner.nuplan.planners` wrap the same step)."""
 from __future__ import annotations
 
-from typing import Callable, Dict, Optional
+from typing import Callable, Dict, Hashable, List, Optional, Sequence
 
 import numpy as np
 import torch
@@ -38,10 +38,41 @@ class LearnedPlanner(Planner):
         self._generator = self._fixed_generator or PolicyStep.generator(self.seed)
 
     def compute_plan(self, scene: Scene) -> np.ndarray:
-        if self.step is None:
-            raise RuntimeError(f"{type(self).__name__}.compute_plan called before initialize")
-        self.last = self.step.plan([scene], [self._generator])
-        return self.last.plans[0]
+        return self.plan_batch([self], [scene])[0]
+
+    def noise_state(self) -> Optional[torch.Tensor]:
+        return None if self._generator is None else self._generator.get_state()
+
+    def set_noise_state(self, state: Optional[torch.Tensor]) -> None:
+        if state is not None and self._generator is not None:
+            self._generator.set_state(state)
+
+    def batch_key(self) -> Optional[Hashable]:
+        """Planners whose steps run the same loaded model (the process-wide model cache) plan together."""
+        return None if self.step is None else ("policy_step", type(self.step), id(self.step.model))
+
+    @classmethod
+    def plan_batch(cls, planners: Sequence["LearnedPlanner"], scenes: Sequence[Scene]) -> List[np.ndarray]:
+        """One batched `PolicyStep.plan` for B scenarios: scene b with planner b's own noise stream, so its plan does
+        not depend on the batch's other scenes (`policy_step`'s noise convention). Each planner keeps its own slice of
+        the output in `last`, with the batch's stage timings divided by B (the amortised cost of one scene)."""
+        if not planners:
+            return []
+        step = planners[0].step
+        if step is None:
+            raise RuntimeError(f"{type(planners[0]).__name__}.compute_plan called before initialize")
+        if any(p.batch_key() != planners[0].batch_key() for p in planners):
+            raise ValueError("plan_batch needs planners that share one policy step (the same batch_key)")
+        out = step.plan(scenes, [p._generator for p in planners])
+        batch = len(planners)
+        timings = {k: v / batch for k, v in out.timings.items()}
+        for b, planner in enumerate(planners):
+            planner.last = StepOutput(
+                plans=out.plans[b:b + 1], ego_plans=out.ego_plans[b:b + 1],
+                candidates=None if out.candidates is None else out.candidates[b:b + 1],
+                scores=None if out.scores is None else out.scores[b:b + 1],
+                index=None if out.index is None else out.index[b:b + 1], timings=dict(timings, batch=float(batch)))
+        return [out.plans[b] for b in range(batch)]
 
     def report(self) -> Dict[str, float]:
         return dict(self.last.timings) if self.last is not None else {}

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
-from typing import Dict, List, Optional
+from typing import Dict, Hashable, List, Optional, Sequence
 
 import numpy as np
 
@@ -66,3 +66,21 @@ class Planner(abc.ABC):
     def report(self) -> Dict[str, float]:
         """Optional timings of the last step (feature_ms, inference_ms, …)."""
         return {}
+
+    def noise_state(self) -> Optional[object]:
+        """A copy of the planner's random state (None: it draws no noise); `set_noise_state` puts it back."""
+        return None
+
+    def set_noise_state(self, state: Optional[object]) -> None:
+        """Restore a state `noise_state` returned."""
+
+    def batch_key(self) -> Optional[Hashable]:
+        """Planners (of different scenarios) with the same non-None key can plan in one `plan_batch` call; None: this
+        planner plans alone (rule-based planners: batching would only add overhead)."""
+        return None
+
+    @classmethod
+    def plan_batch(cls, planners: Sequence["Planner"], scenes: Sequence[Scene]) -> List[np.ndarray]:
+        """The plans of B planners (one per scenario, the same `batch_key`) for their scenes, as `compute_plan`
+        would return them one by one. Learned planners override this with one batched model call."""
+        return [p.compute_plan(s) for p, s in zip(planners, scenes)]

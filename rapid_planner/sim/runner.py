@@ -68,6 +68,7 @@ class ScenarioResult:
     planner_times_s: np.ndarray  # [N-1] wall time of each planner call
     planner_reports: List[Dict[str, float]]  # [N-1] planner.report() after each call
     scenes: Optional[List[Scene]] = None  # every step's Scene when SimulationConfig.keep_scenes
+    stage_times_s: Dict[str, np.ndarray] = field(default_factory=dict)  # [N-1] per stage: scene, tracking, agents
 
     @property
     def num_steps(self) -> int:
@@ -169,68 +170,133 @@ def num_iterations(builder, config: SimulationConfig) -> int:
     return n
 
 
-def run_scenario(dataset, scenario, planner: Planner, config: Optional[SimulationConfig] = None,
-                 on_step: Optional[Callable[[StepRecord], None]] = None) -> ScenarioResult:
-    """Simulate one scenario closed loop with `planner`.
+class ScenarioRollout:
+    """One scenario's closed loop, advanced a step at a time by whoever calls the planner.
 
-    :param dataset: a `NuPlanDataset` (log DBs and maps).
-    :param scenario: a `ScenarioRef` of the dataset, or its token.
-    :param planner: a fresh (or re-initialisable) `Planner`.
-    :param on_step: called after every planning step with a `StepRecord`.
+    `run_scenario` drives one rollout with one planner call a step; `lockstep.run_lockstep` drives B of them
+    together with one batched planner call a step for all B. Both use exactly this state, tracking and agent update,
+    so a scenario's history does not depend on which loop ran it (the planner's plans aside).
+
+        rollout = ScenarioRollout(dataset, scenario, planner, config)
+        while not rollout.done:
+            scene = rollout.scene()
+            rollout.advance(planner.compute_plan(scene), planner_time_s)
+        result = rollout.result()
     """
-    config = config or SimulationConfig()
-    builder = dataset.builder(scenario)
-    n_iter = num_iterations(builder, config)
-    scenes = ClosedLoopSceneBuilder(builder, config.agents)
-    log_scene0 = builder.build(0)
-    state = ego_state_from_scene(log_scene0).numpy()
-    ego_log = builder.db.ego
-    rows = np.asarray(builder.rows[:n_iter], dtype=np.int64)
-    init = PlannerInitialization(route_roadblock_ids=list(builder.route_raw),
-                                 mission_goal=None if builder.goal is None else builder.goal.copy(),
-                                 map_api=builder.map)
-    if planner.requires_scenario:
-        init.scenario_log = ScenarioLog(builder.db.timestamps_us, ego_log.rear_axle, rows)
-    planner.initialize(init)
-    agents = build_agents(config.agents, builder, state, config.idm)
 
-    ego_states: List[np.ndarray] = [state]
-    frames: List[ObjectFrame] = [agents.observation(0)]
-    plans, step_times, planner_times, reports, lights, kept = [], [], [], [], [], []
-    for i in range(n_iter - 1):
+    def __init__(self, dataset, scenario, planner: Planner, config: Optional[SimulationConfig] = None,
+                 on_step: Optional[Callable[[StepRecord], None]] = None) -> None:
+        self.config = config = config or SimulationConfig()
+        self.planner, self.on_step = planner, on_step
+        self.builder = builder = dataset.builder(scenario)
+        self.num_iterations = num_iterations(builder, config)
+        self._scenes = ClosedLoopSceneBuilder(builder, config.agents)
+        self.state = ego_state_from_scene(builder.build(0)).numpy()
+        self._rows = np.asarray(builder.rows[:self.num_iterations], dtype=np.int64)
+        init = PlannerInitialization(route_roadblock_ids=list(builder.route_raw),
+                                     mission_goal=None if builder.goal is None else builder.goal.copy(),
+                                     map_api=builder.map)
+        if planner.requires_scenario:
+            init.scenario_log = ScenarioLog(builder.db.timestamps_us, builder.db.ego.rear_axle, self._rows)
+        planner.initialize(init)
+        self._agents = build_agents(config.agents, builder, self.state, config.idm)
+        self.iteration = 0
+        self._ego_states: List[np.ndarray] = [self.state]
+        self._frames: List[ObjectFrame] = [self._agents.observation(0)]
+        self._plans: List[np.ndarray] = []
+        self._step_times: List[float] = []
+        self._planner_times: List[float] = []
+        self._reports: List[Dict[str, float]] = []
+        self._lights: List[Dict[str, int]] = []
+        self._kept: List[Scene] = []
+        self._stages: Dict[str, List[float]] = {"scene": [], "tracking": [], "agents": []}
+        self._scene: Optional[Scene] = None
+        self._scene_s = 0.0
+
+    @property
+    def done(self) -> bool:
+        """True once the planner has planned iterations 0 … N−2."""
+        return self.iteration >= self.num_iterations - 1
+
+    def scene(self) -> Scene:
+        """The Scene the planner sees at the current iteration."""
+        if self.done:
+            raise RuntimeError(f"scenario {self.builder.scenario.token}: the rollout has ended")
         t0 = time.perf_counter()
-        scene = scenes.scene(i, ego_states, frames)
-        t1 = time.perf_counter()
-        reference = np.asarray(planner.compute_plan(scene), dtype=np.float64)
-        t2 = time.perf_counter()
+        self._scene = self._scenes.scene(self.iteration, self._ego_states, self._frames)
+        self._scene_s = time.perf_counter() - t0
+        return self._scene
+
+    def advance(self, reference: np.ndarray, planner_time_s: float) -> None:
+        """Track the planner's `reference` for one step and advance the agents (the devkit's propagate)."""
+        scene, i, planner = self._scene, self.iteration, self.planner
+        if scene is None:
+            raise RuntimeError("ScenarioRollout.advance called before scene()")
+        t0 = time.perf_counter()
+        reference = np.asarray(reference, dtype=np.float64)
         first = 1 if planner.includes_current_pose else 0  # the plan proper starts at t = dt
         if reference.ndim != 2 or reference.shape[1] != 3 or len(reference) < first + 2 \
                 or not np.isfinite(reference).all():
             raise ValueError(f"planner {planner.name()} returned a plan of shape {reference.shape} (finite: "
                              f"{bool(np.isfinite(reference).all())}) at iteration {i}; expected finite [F, 3]")
         plan = reference[first:]
-        if on_step is not None:
-            on_step(StepRecord(i, scene, plan, state.copy()))
-        if config.keep_scenes:
-            kept.append(scene)
-        new_state = track_trajectories(state, reference[None], config.dt, horizon=1,
+        if self.on_step is not None:
+            self.on_step(StepRecord(i, scene, plan, self.state.copy()))
+        if self.config.keep_scenes:
+            self._kept.append(scene)
+        t1 = time.perf_counter()
+        new_state = track_trajectories(self.state, reference[None], self.config.dt, horizon=1,
                                        includes_current=bool(first))[0, 1].numpy()
-        agents.step(i, state)
-        plans.append(plan)
-        reports.append(planner.report())
-        lights.append({k: int(v) for k, v in scene.traffic_lights.items()})
-        planner_times.append(t2 - t1)
-        step_times.append(time.perf_counter() - t0)
-        if i + 1 < n_iter - 1:
-            state = new_state
-            ego_states.append(state)
-            frames.append(agents.observation(i + 1))
-    return ScenarioResult(
-        scenario_token=builder.scenario.token, scenario_type=builder.scenario.scenario_type,
-        log_name=builder.db.log_name, map_name=builder.db.map_name, planner_name=planner.name(),
-        agents=config.agents, timestamps_us=builder.db.timestamps_us[rows[:-1]].astype(np.int64),
-        ego_states=np.stack(ego_states), observations=frames, expert_rear_axle=ego_log.rear_axle[rows].copy(),
-        plans=np.stack(plans), route_roadblock_ids=list(builder.route_raw),
-        mission_goal=None if builder.goal is None else builder.goal.copy(), traffic_lights=lights,
-        step_times_s=np.array(step_times), planner_times_s=np.array(planner_times), planner_reports=reports,
-        scenes=kept if config.keep_scenes else None)
+        t2 = time.perf_counter()
+        self._agents.step(i, self.state)
+        agents_s = time.perf_counter() - t2
+        self._plans.append(plan)
+        self._reports.append(planner.report())
+        self._lights.append({k: int(v) for k, v in scene.traffic_lights.items()})
+        self._planner_times.append(planner_time_s)
+        self._scene = None
+        if i + 1 < self.num_iterations - 1:
+            self.state = new_state
+            self._ego_states.append(new_state)
+            t3 = time.perf_counter()
+            self._frames.append(self._agents.observation(i + 1))
+            agents_s += time.perf_counter() - t3
+        for stage, seconds in (("scene", self._scene_s), ("tracking", t2 - t1), ("agents", agents_s)):
+            self._stages[stage].append(seconds)
+        self._step_times.append(self._scene_s + planner_time_s + time.perf_counter() - t0)
+        self.iteration += 1
+
+    def result(self) -> ScenarioResult:
+        """The simulated scenario (after the last step)."""
+        if not self.done:
+            raise RuntimeError(f"scenario {self.builder.scenario.token}: result() before the rollout ended "
+                               f"(iteration {self.iteration} of {self.num_iterations - 1})")
+        b, rows = self.builder, self._rows
+        return ScenarioResult(
+            scenario_token=b.scenario.token, scenario_type=b.scenario.scenario_type, log_name=b.db.log_name,
+            map_name=b.db.map_name, planner_name=self.planner.name(), agents=self.config.agents,
+            timestamps_us=b.db.timestamps_us[rows[:-1]].astype(np.int64), ego_states=np.stack(self._ego_states),
+            observations=self._frames, expert_rear_axle=b.db.ego.rear_axle[rows].copy(), plans=np.stack(self._plans),
+            route_roadblock_ids=list(b.route_raw), mission_goal=None if b.goal is None else b.goal.copy(),
+            traffic_lights=self._lights, step_times_s=np.array(self._step_times),
+            planner_times_s=np.array(self._planner_times), planner_reports=self._reports,
+            scenes=self._kept if self.config.keep_scenes else None,
+            stage_times_s={k: np.array(v) for k, v in self._stages.items()})
+
+
+def run_scenario(dataset, scenario, planner: Planner, config: Optional[SimulationConfig] = None,
+                 on_step: Optional[Callable[[StepRecord], None]] = None) -> ScenarioResult:
+    """Simulate one scenario closed loop with `planner` (one planner call a step; `ScenarioRollout`).
+
+    :param dataset: a `NuPlanDataset` (log DBs and maps).
+    :param scenario: a `ScenarioRef` of the dataset, or its token.
+    :param planner: a fresh (or re-initialisable) `Planner`.
+    :param on_step: called after every planning step with a `StepRecord`.
+    """
+    rollout = ScenarioRollout(dataset, scenario, planner, config, on_step)
+    while not rollout.done:
+        scene = rollout.scene()
+        t0 = time.perf_counter()
+        reference = planner.compute_plan(scene)
+        rollout.advance(reference, time.perf_counter() - t0)
+    return rollout.result()

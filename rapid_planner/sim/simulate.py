@@ -33,7 +33,8 @@ from rapid_planner.data.scene_builder import NuPlanDataset
 from rapid_planner.sharded_job import pending, remove_partial_writes, run_shards
 from rapid_planner.sim.metrics import MULTIPLIER_METRICS, WEIGHTED_METRICS, scenario_metrics
 from rapid_planner.sim.planners import build_planner
-from rapid_planner.sim.runner import SimulationConfig, run_scenario
+from rapid_planner.sim.lockstep import run_lockstep
+from rapid_planner.sim.runner import ScenarioResult, SimulationConfig, run_scenario
 
 METRIC_COLUMNS = list(MULTIPLIER_METRICS) + list(WEIGHTED_METRICS) + ["score"]
 SHORT = {"no_ego_at_fault_collisions": "NC", "drivable_area_compliance": "DAC", "ego_is_making_progress": "MP",
@@ -86,34 +87,76 @@ def _dataset(spec: DatasetSpec):
     return _DATASETS[key]
 
 
-def simulate_one(dataset_spec: DatasetSpec, token: str, planner_factory: Callable, config: SimulationConfig,
-                 out_dir: str) -> dict:
-    """Simulate and score one scenario; write and return its record (status 'ok' or 'failed')."""
-    torch.set_num_threads(1)
+def _scenario_record(dataset, token: str, outcome, simulation_s: float) -> dict:
+    """A scenario's record from its `ScenarioResult` (scored with nuPlan's metrics here) or the exception that ended
+    it: status 'ok' with metrics and timings, or 'failed' with the error and its traceback."""
     record: dict = {"token": token}
-    start = time.perf_counter()
     try:
-        dataset = _dataset(dataset_spec)
+        if isinstance(outcome, BaseException):
+            raise outcome
         scenario = dataset.scenario(token)
         record.update(scenario_type=scenario.scenario_type, log_name=scenario.log_name, map_name=scenario.map_name)
-        planner = planner_factory()
-        result = run_scenario(dataset, scenario, planner, config)
-        sim_s = time.perf_counter() - start
-        metrics = scenario_metrics(result, dataset.map(result.map_name))
+        start = time.perf_counter()
+        metrics = scenario_metrics(outcome, dataset.map(outcome.map_name))
         reports: Dict[str, List[float]] = {}
-        for rep in result.planner_reports:
+        for rep in outcome.planner_reports:
             for k, v in rep.items():
                 reports.setdefault(k, []).append(float(v))
-        record.update(status="ok", planner=result.planner_name, agents=result.agents, steps=result.num_steps,
-                      simulation_s=sim_s, metrics_s=time.perf_counter() - start - sim_s,
-                      planner_ms_mean=1e3 * float(np.mean(result.planner_times_s)),
-                      step_ms_mean=1e3 * float(np.mean(result.step_times_s)),
+        record.update(status="ok", planner=outcome.planner_name, agents=outcome.agents, steps=outcome.num_steps,
+                      simulation_s=simulation_s, metrics_s=time.perf_counter() - start,
+                      planner_ms_mean=1e3 * float(np.mean(outcome.planner_times_s)),
+                      step_ms_mean=1e3 * float(np.mean(outcome.step_times_s)),
+                      **{f"{k}_ms_mean": 1e3 * float(np.mean(v)) for k, v in outcome.stage_times_s.items()},
                       **{f"{k}_mean": float(np.mean(v)) for k, v in reports.items()}, **metrics.as_dict())
     except Exception as error:  # one failing scenario is recorded and does not stop the run
-        record.update(status="failed", error=f"{type(error).__name__}: {error}", traceback=traceback.format_exc(),
-                      simulation_s=time.perf_counter() - start)
+        try:
+            scenario = dataset.scenario(token)
+            record.update(scenario_type=scenario.scenario_type, log_name=scenario.log_name,
+                          map_name=scenario.map_name)
+        except Exception:  # the token itself is unknown: the error says so
+            pass
+        record.update(status="failed", error=f"{type(error).__name__}: {error}",
+                      traceback="".join(traceback.format_exception(type(error), error, error.__traceback__)),
+                      simulation_s=simulation_s)
+    return record
+
+
+def simulate_one(dataset_spec: DatasetSpec, token: str, planner_factory: Callable, config: SimulationConfig,
+                 out_dir: str) -> dict:
+    """Simulate and score one scenario (`run_scenario`); write and return its record (status 'ok' or 'failed')."""
+    torch.set_num_threads(1)
+    start, dataset = time.perf_counter(), None
+    try:
+        dataset = _dataset(dataset_spec)
+        outcome = run_scenario(dataset, dataset.scenario(token), planner_factory(), config)
+    except Exception as error:
+        outcome = error
+    record = _scenario_record(dataset, token, outcome, time.perf_counter() - start)
     atomic_write_json(Path(out_dir) / "scenarios" / f"{token}.json", record, default=float)
     return record
+
+
+def simulate_batch(dataset_spec: DatasetSpec, tokens: Sequence[str], planner_factory: Callable,
+                   config: SimulationConfig, out_dir: str, batch_scenarios: int,
+                   on_record: Optional[Callable[[dict], None]] = None) -> List[dict]:
+    """Simulate and score `tokens` in the lock-step batched loop (`lockstep.run_lockstep`, `batch_scenarios` at a
+    time); write each scenario's record as it ends (resumable as `simulate_one`'s) and return them.
+
+    A scenario's `simulation_s` is the sum of its steps' wall times, its planner share being the batched call's time
+    divided by the scenarios in it (so steps per second over records is the loop's throughput)."""
+    torch.set_num_threads(1)
+    dataset = _dataset(dataset_spec)
+    records = []
+    start = time.perf_counter()
+    for token, outcome in run_lockstep(dataset, list(tokens), planner_factory, config, batch_scenarios):
+        seconds = float(np.sum(outcome.step_times_s)) if isinstance(outcome, ScenarioResult) else \
+            time.perf_counter() - start
+        record = _scenario_record(dataset, token, outcome, seconds)
+        atomic_write_json(Path(out_dir) / "scenarios" / f"{token}.json", record, default=float)
+        records.append(record)
+        if on_record is not None:
+            on_record(record)
+    return records
 
 
 def _read_record(path: Path) -> Optional[dict]:
@@ -126,12 +169,14 @@ def _read_record(path: Path) -> Optional[dict]:
 
 def simulate_scenarios(dataset_spec: DatasetSpec, tokens: Sequence[str], planner_factory: Callable,
                        config: SimulationConfig, out_dir, workers: int = 1, backend: str = "processes",
-                       retry_failed: bool = False, progress: bool = True) -> List[dict]:
+                       retry_failed: bool = False, progress: bool = True,
+                       batch_scenarios: int = 1) -> List[dict]:
     """Simulate the scenarios not yet finished in `out_dir` and return the records of all of them.
 
     :param planner_factory: a picklable callable returning a fresh `Planner` (one per scenario).
     :param workers: worker processes (1: in this process).
-    :param backend: "processes" (concurrent.futures) or "ray".
+    :param backend: "processes" (concurrent.futures) or "ray" (one scenario per task).
+    :param batch_scenarios: scenarios advanced in lock step (`simulate_batch`) by each worker; 1: one at a time.
     """
     out = Path(out_dir)
     scenario_dir = out / "scenarios"
@@ -147,7 +192,10 @@ def simulate_scenarios(dataset_spec: DatasetSpec, tokens: Sequence[str], planner
         return True
 
     todo = pending(list(tokens), lambda token: scenario_dir / f"{token}.json", finished)
-    if todo and workers > 1 and backend == "ray":
+    if todo and batch_scenarios > 1 and backend != "ray":
+        records.update((r["token"], r) for r in _simulate_batched(dataset_spec, todo, planner_factory, config, out,
+                                                                  workers, batch_scenarios, len(tokens), progress))
+    elif todo and workers > 1 and backend == "ray":
         records.update((r["token"], r) for r in _simulate_with_ray(dataset_spec, todo, planner_factory, config, out,
                                                                    workers, len(tokens), progress))
     else:
@@ -157,6 +205,25 @@ def simulate_scenarios(dataset_spec: DatasetSpec, tokens: Sequence[str], planner
                              desc="simulate", unit="scenario", total=len(tokens), initial=len(tokens) - len(todo))
         records.update((r["token"], r) for r in results)
     return [records[t] for t in tokens if t in records]
+
+
+def _simulate_batched(dataset_spec: DatasetSpec, todo: Sequence[str], planner_factory: Callable,
+                      config: SimulationConfig, out: Path, workers: int, batch_scenarios: int, total: int,
+                      progress: bool) -> List[dict]:
+    """`simulate_batch` over `todo`: here with a bar per scenario (one worker), or in `workers` processes over
+    shards of a few batches each (the bar then moves per shard)."""
+    if workers <= 1:
+        with tqdm(total=total, initial=total - len(todo), desc="simulate", unit="scenario",
+                  disable=not progress) as bar:
+            return simulate_batch(dataset_spec, todo, planner_factory, config, str(out), batch_scenarios,
+                                  on_record=lambda record: bar.update(1))
+    size = max(batch_scenarios, -(-len(todo) // (4 * workers)))
+    shards = [list(todo[i:i + size]) for i in range(0, len(todo), size)]
+    run = partial(simulate_batch, dataset_spec, planner_factory=planner_factory, config=config, out_dir=str(out),
+                  batch_scenarios=batch_scenarios)
+    results = run_shards(run, shards, workers, start_method=get_start_method(), progress=progress, desc="simulate",
+                         unit="scenario", total=total, initial=total - len(todo), advance=len)
+    return [record for shard in results for record in shard]
 
 
 def _simulate_with_ray(dataset_spec: DatasetSpec, todo: Sequence[str], planner_factory: Callable,

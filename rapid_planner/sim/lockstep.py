@@ -1,0 +1,120 @@
+"""The lock-step batched closed loop: B scenarios advance together, one batched planner call a step for all of them.
+
+    for token, outcome in run_lockstep(dataset, tokens, planner_factory, config, batch_scenarios=8):
+        ...  # outcome: the scenario's `ScenarioResult`, or the exception that ended it
+
+Every scenario is a `runner.ScenarioRollout` with a planner of its own (`planner_factory()`), so its state, tracking,
+agents and metrics are exactly those of `runner.run_scenario`. At each step the loop collects the current Scene of
+every active scenario and hands the scenes of planners that share a `Planner.batch_key` to ONE
+`Planner.plan_batch` call (the learned planners: one `PolicyStep.plan` — encoder batch B, B × K candidates, critic
+B × K); planners without a key (log replay, IDM) plan one by one as in `run_scenario`. A learned planner's noise comes
+from its scenario's own generator, so a scenario's plans do not depend on which scenarios share its batch.
+
+A scenario that ends leaves the batch and the next pending one takes its slot. A scenario whose Scene, plan or update
+raises is reported with its exception and leaves the batch; when a batched call raises, the generators are restored
+and each scenario of the call plans alone, so only the scenario that caused it fails.
+"""
+from __future__ import annotations
+
+import time
+from collections import deque
+from typing import Callable, Dict, Hashable, Iterator, List, Optional, Sequence, Tuple, Union
+
+import torch
+
+from rapid_planner.sim.planner import Planner
+from rapid_planner.sim.runner import ScenarioResult, ScenarioRollout, SimulationConfig
+
+Outcome = Union[ScenarioResult, Exception]
+
+
+def default_batch_scenarios(device: Optional[Union[str, torch.device]] = None) -> int:
+    """Scenarios per lock-step batch when none is given: 8 on the CPU (the encoder's cost per scene is flat in the
+    batch there, the decoder / critic batch and the per-step Python are what gain), 64 on CUDA (fills the GPU)."""
+    kind = torch.device(device).type if device is not None else ("cuda" if torch.cuda.is_available() else "cpu")
+    return 64 if kind == "cuda" else 8
+
+
+def _plan_group(planners: Sequence[Planner], scenes: Sequence) -> List[Tuple[object, float]]:
+    """(plan or exception, planner seconds) per member: one `plan_batch` call; if it raises, each member alone from
+    the same noise state, so that the error lands on the scenario that raised it."""
+    kind = type(planners[0])
+    states = [p.noise_state() for p in planners]
+    start = time.perf_counter()
+    try:
+        plans = kind.plan_batch(planners, scenes)
+        share = (time.perf_counter() - start) / len(planners)
+        return [(plan, share) for plan in plans]
+    except Exception as error:
+        if len(planners) == 1:
+            return [(error, time.perf_counter() - start)]
+    for planner, state in zip(planners, states):
+        planner.set_noise_state(state)
+    out: List[Tuple[object, float]] = []
+    for planner, scene in zip(planners, scenes):
+        start = time.perf_counter()
+        try:
+            out.append((kind.plan_batch([planner], [scene])[0], time.perf_counter() - start))
+        except Exception as error:
+            out.append((error, time.perf_counter() - start))
+    return out
+
+
+def run_lockstep(dataset, scenarios: Sequence, planner_factory: Callable[[], Planner],
+                 config: Optional[SimulationConfig] = None, batch_scenarios: int = 8) -> Iterator[Tuple[str, Outcome]]:
+    """Simulate `scenarios` (tokens or `ScenarioRef`s) closed loop, `batch_scenarios` at a time in lock step; yields
+    (token, ScenarioResult or exception) as each scenario ends, in the order they end.
+
+    :param planner_factory: a fresh `Planner` per scenario (learned planners share their networks through the
+        process-wide model cache, hence one `batch_key`).
+    """
+    if batch_scenarios < 1:
+        raise ValueError(f"batch_scenarios must be ≥ 1, got {batch_scenarios}")
+    config = config or SimulationConfig()
+    queue = deque(scenarios)
+    active: List[Tuple[str, ScenarioRollout]] = []
+
+    def token_of(scenario) -> str:
+        return scenario if isinstance(scenario, str) else scenario.token
+
+    while queue or active:
+        while queue and len(active) < batch_scenarios:
+            scenario = queue.popleft()
+            try:
+                rollout = ScenarioRollout(dataset, scenario, planner_factory(), config)
+            except Exception as error:
+                yield token_of(scenario), error
+                continue
+            if rollout.done:
+                yield token_of(scenario), rollout.result()
+            else:
+                active.append((token_of(scenario), rollout))
+        if not active:
+            continue
+        ended: Dict[int, Outcome] = {}
+        scenes: Dict[int, object] = {}
+        for i, (_, rollout) in enumerate(active):
+            try:
+                scenes[i] = rollout.scene()
+            except Exception as error:
+                ended[i] = error
+        groups: Dict[Hashable, List[int]] = {}
+        for i in scenes:
+            key = active[i][1].planner.batch_key()
+            groups.setdefault(("alone", i) if key is None else key, []).append(i)
+        for members in groups.values():
+            planned = _plan_group([active[i][1].planner for i in members], [scenes[i] for i in members])
+            for i, (plan, seconds) in zip(members, planned):
+                if isinstance(plan, Exception):
+                    ended[i] = plan
+                    continue
+                rollout = active[i][1]
+                try:
+                    rollout.advance(plan, seconds)
+                    if rollout.done:
+                        ended[i] = rollout.result()
+                except Exception as error:
+                    ended[i] = error
+        for i in sorted(ended):
+            yield active[i][0], ended[i]
+        active = [a for i, a in enumerate(active) if i not in ended]
