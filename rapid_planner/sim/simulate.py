@@ -179,12 +179,29 @@ def _simulate_with_ray(dataset_spec: DatasetSpec, todo: Sequence[str], planner_f
     return results
 
 
+FAILED_SCORE = 0.0  # what a failed scenario contributes to every metric mean (nuPlan's aggregator scores it 0)
+
+
+def is_finished(record: dict) -> bool:
+    """Whether a scenario record holds metrics (status 'ok'); any other status is a failure."""
+    return record.get("status") == "ok"
+
+
+def scenario_value(record: dict, column: str) -> float:
+    """A scenario's value of a metric column, `FAILED_SCORE` for a failed scenario: the value every mean over
+    scenarios (this summary, `rapid report`'s tables and paired differences) averages."""
+    return float(record[column]) if is_finished(record) else FAILED_SCORE
+
+
 def summarize(records: Sequence[dict]) -> Dict[str, float]:
-    """Mean metrics over finished scenarios, failures, throughput (scenario-steps per second of simulation)."""
-    ok = [r for r in records if r.get("status") == "ok"]
+    """Mean metrics over all scenarios, a failed one counting as `FAILED_SCORE` (0) in every metric and in CLS;
+    the counts of finished and failed scenarios; throughput (scenario-steps per second of simulation) and planner
+    time over the finished ones."""
+    ok = [r for r in records if is_finished(r)]
     summary: Dict[str, float] = {"scenarios": len(records), "finished": len(ok), "failed": len(records) - len(ok)}
     for column in METRIC_COLUMNS:
-        summary[column] = float(np.mean([r[column] for r in ok])) if ok else float("nan")
+        values = [scenario_value(r, column) for r in records]
+        summary[column] = float(np.mean(values)) if values else float("nan")
     steps = sum(r["steps"] for r in ok)
     sim_s = sum(r["simulation_s"] for r in ok)
     summary["steps_per_s"] = steps / sim_s if sim_s > 0 else float("nan")
@@ -192,8 +209,20 @@ def summarize(records: Sequence[dict]) -> Dict[str, float]:
     return summary
 
 
+def failure_lines(records: Sequence[dict]) -> List[str]:
+    """One markdown list item per failed scenario: token, type (when it was read) and error."""
+    lines = []
+    for r in records:
+        if not is_finished(r):
+            kind = r.get("scenario_type")
+            kind = f" ({kind})" if isinstance(kind, str) and kind else ""
+            lines.append(f"- `{r.get('token', '?')}`{kind}: {r.get('error') or 'no error recorded'}")
+    return lines
+
+
 def write_outputs(records: Sequence[dict], out_dir, title: str = "") -> str:
-    """results.parquet, summary.csv, summary.md; returns the markdown summary."""
+    """results.parquet, summary.csv, summary.md; returns the markdown summary. Every mean counts a failed scenario
+    as 0 (`summarize`); the failures are listed with their errors."""
     import pandas as pd
 
     out = Path(out_dir)
@@ -205,17 +234,20 @@ def write_outputs(records: Sequence[dict], out_dir, title: str = "") -> str:
              "| " + " | ".join(SHORT[c] for c in METRIC_COLUMNS) + " | scenarios | failed | steps/s |",
              "|" + "---|" * (len(METRIC_COLUMNS) + 3),
              "| " + " | ".join(f"{summary[c]:.4f}" for c in METRIC_COLUMNS)
-             + f" | {summary['finished']} | {summary['failed']} | {summary['steps_per_s']:.1f} |"]
-    ok = [r for r in records if r.get("status") == "ok"]
-    types = sorted({r["scenario_type"] for r in ok})
+             + f" | {summary['scenarios']} | {summary['failed']} | {summary['steps_per_s']:.1f} |"]
+    typed = [r for r in records if isinstance(r.get("scenario_type"), str)]
+    types = sorted({r["scenario_type"] for r in typed})
     if len(types) > 1:
-        lines += ["", "| scenario type | n | CLS |", "|---|---|---|"]
+        lines += ["", "| scenario type | n | failed | CLS |", "|---|---|---|---|"]
         for t in types:
-            scores = [r["score"] for r in ok if r["scenario_type"] == t]
-            lines.append(f"| {t} | {len(scores)} | {np.mean(scores):.4f} |")
-    failed = [r for r in records if r.get("status") != "ok"]
+            mine = [r for r in typed if r["scenario_type"] == t]
+            scores = [scenario_value(r, "score") for r in mine]
+            lines.append(f"| {t} | {len(mine)} | {sum(not is_finished(r) for r in mine)} | {np.mean(scores):.4f} |")
+    failed = failure_lines(records)
     if failed:
-        lines += ["", "## Failed scenarios", ""] + [f"- {r['token']}: {r.get('error', '')}" for r in failed]
+        lines += ["", "## Failed scenarios", "",
+                  f"{len(failed)} of {len(records)} scenarios failed; each counts as {FAILED_SCORE:g} in every mean "
+                  "above (CLS included).", ""] + failed
     text = "\n".join(lines) + "\n"
     (out / "summary.md").write_text(text)
     return text
