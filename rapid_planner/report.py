@@ -10,7 +10,10 @@
 - `machine.json` — a free-form description of the machine (shown beside the latencies).
 
 Simulation runs that differ only in `options.seed` form one *run group*: its numbers are the mean ± the sample
-standard deviation (ddof 1) over the seeds of each run's mean over scenarios (`rapid_planner.sim.simulate.summarize`).
+standard deviation (ddof 1) over the seeds of each run's mean over scenarios (`rapid_planner.sim.simulate.summarize`:
+a failed scenario counts 0 in every mean, nuPlan-style; the failures are listed with their errors at the end).
+Every paired comparison (RAPiD − teacher, critic − other selection rules, this − reference) gives the difference, its
+standard error over scenarios and the smallest difference the set resolves (2 SE), worded "not resolved" inside it.
 Runs pair up as non-reactive (agents `log`, NR) and reactive (agents `idm`, R) when everything else in their
 `run.json` is equal. RAPiD runs without `options` (older folders) count as the deployment defaults (K = 32, NFE = 2,
 critic); selection "none" draws one candidate, so its K is 1 whatever was asked.
@@ -34,7 +37,15 @@ import numpy as np
 
 from rapid_planner.atomic_io import atomic_write, atomic_write_text
 from rapid_planner.policy.deploy_config import DeployConfig
-from rapid_planner.sim.simulate import METRIC_COLUMNS, SHORT, summarize
+from rapid_planner.sim.simulate import (
+    FAILED_SCORE,
+    METRIC_COLUMNS,
+    SHORT,
+    failure_lines,
+    is_finished,
+    scenario_value,
+    summarize,
+)
 from rapid_planner.figures import pyplot, save_figure
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -50,6 +61,8 @@ STACKED_STAGES = ("features", "normalize", "encoder", "sampler", "critic")  # th
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 DASH = "–"
 NEGLIGIBLE_CLS = 0.01  # a CLS difference below one point counts as agreement whatever its standard error
+RESOLVING_SE = 2.0  # a paired difference is resolved when its |mean| exceeds this many standard errors
+RESOLUTION_HEADER = ["scenarios", "paired difference ± SE", "resolvable (2 SE)", "verdict"]  # `resolution_cells`
 
 
 class ReportError(RuntimeError):
@@ -86,8 +99,9 @@ class SimRun:
     label: str  # run.json label ("" when none)
     options: Dict[str, Any]  # options without the seed (RAPiD: num_candidates, nfe, selection filled in)
     config_key: str  # canonical JSON of run.json without agents and seed: equal keys differ only in those
-    summary: Dict[str, float]  # `summarize` of its results.parquet rows
-    scores: Dict[str, float] = field(default_factory=dict)  # scenario token → CLS (scenarios that ran, status ok)
+    summary: Dict[str, float]  # `summarize` of its results.parquet rows (a failed scenario counts 0)
+    scores: Dict[str, float] = field(default_factory=dict)  # scenario token → CLS (a failed scenario: 0)
+    failures: List[str] = field(default_factory=list)  # one markdown line per failed scenario (token, type, error)
     match_key: str = ""  # config_key without the checkpoint paths: the same configuration in another results folder
 
 
@@ -140,8 +154,9 @@ def read_sim_run(folder: Path) -> Optional[SimRun]:
                   options=normalised, config_key=json.dumps(key_info, sort_keys=True, default=str),
                   match_key=json.dumps(match_info, sort_keys=True, default=str),
                   summary=summarize(records),
-                  scores={str(r["token"]): float(r["score"]) for r in records
-                          if r.get("status") == "ok" and "token" in r and _is_number(r.get("score"))})
+                  scores={str(r["token"]): scenario_value(r, "score") for r in records
+                          if "token" in r and (not is_finished(r) or _is_number(r.get("score")))},
+                  failures=failure_lines(records))
 
 
 @dataclass
@@ -429,6 +444,8 @@ def section_closed_loop(rep: _Report, configs: Sequence[Config]) -> None:
         rep.add("Closed-loop simulation: not run (no `sim/<name>/results.parquet`).", "")
         return
     rows_by_kind = _main_rows(configs)
+    rep.add("Means over all scenarios of a run; a failed scenario counts as 0 in every column, CLS included "
+            "(nuPlan-style), and the `failed` column counts them (listed at the end).", "")
     header = ["planner"] + [SHORT[c] for c in COLUMNS] + ["scenarios", "failed", "seeds"]
     noisy: List[str] = []
     for agents, tag in AGENTS.items():
@@ -460,8 +477,9 @@ def section_closed_loop(rep: _Report, configs: Sequence[Config]) -> None:
 
 
 def paired_difference(a: RunGroup, b: RunGroup) -> Optional[Dict[str, float]]:
-    """a − b over the scenarios both ran: each scenario's CLS averaged over a group's seeds first. Returns mean,
-    standard error (sample std / sqrt n), n and the counts of scenarios where a is better / worse by > 0.01."""
+    """a − b over the scenarios both ran (a failed one at CLS 0): each scenario's CLS averaged over a group's seeds
+    first. Returns mean, standard error (sample std / sqrt n), n and the counts of scenarios where a is better /
+    worse by > 0.01."""
     def per_scenario(group: RunGroup) -> Dict[str, float]:
         values: Dict[str, List[float]] = {}
         for run in group.runs:
@@ -478,6 +496,24 @@ def paired_difference(a: RunGroup, b: RunGroup) -> Optional[Dict[str, float]]:
             "better": int((d > 0.01).sum()), "worse": int((d < -0.01).sum())}
 
 
+def resolution_verdict(mean: float, se: float, higher: str, lower: str) -> str:
+    """The wording of a paired difference: `higher` / `lower` when |mean| > 2 SE (`RESOLVING_SE`), else "not
+    resolved" (the evaluation set cannot tell the two apart)."""
+    if math.isnan(mean) or math.isnan(se) or abs(mean) <= RESOLVING_SE * se:
+        return "not resolved"
+    return higher if mean > 0 else lower
+
+
+def resolution_cells(paired: Optional[Dict[str, float]], higher: str, lower: str) -> List[str]:
+    """The `RESOLUTION_HEADER` cells of one comparison (`paired_difference`): scenarios, the paired difference ± its
+    standard error over scenarios, the smallest difference the set resolves (2 SE) and `resolution_verdict`."""
+    if paired is None:
+        return [DASH, DASH, DASH, "fewer than 2 common scenarios"]
+    mean, se = paired["mean"], paired["se"]
+    return [str(paired["n"]), f"{mean:+.4f} ± {se:.4f}", f"{RESOLVING_SE * se:.4f}",
+            resolution_verdict(mean, se, higher, lower)]
+
+
 def section_paired(rep: _Report, configs: Sequence[Config]) -> None:
     """RAPiD − teacher per scenario, for every main RAPiD configuration and the teacher of the same label."""
     eval_labels = evaluation_labels(configs)
@@ -492,14 +528,14 @@ def section_paired(rep: _Report, configs: Sequence[Config]) -> None:
             p = paired_difference(rapid.groups[agents], teacher.groups[agents])
             if p is None:
                 continue
-            rows.append([rapid.label or "main", tag, str(p["n"]), f"{p['mean']:+.4f} ± {p['se']:.4f}",
+            rows.append([rapid.label or "main", tag, *resolution_cells(p, "RAPiD better", "RAPiD worse"),
                          f"{p['better']} / {p['worse']} / {p['n'] - p['better'] - p['worse']}"])
     if rows:
         rep.add("### RAPiD − teacher, paired over scenarios", "",
-                "Each scenario's CLS averaged over the seeds, then RAPiD minus teacher; ± is the standard error over "
-                "scenarios (sample std / √n), the scenario noise that seed std does not show.", "",
-                *_table(["evaluation set", "agents", "scenarios", "CLS difference", "RAPiD better / worse / tie"],
-                        rows), "")
+                "Each scenario's CLS averaged over the seeds (a failed scenario counts 0), then RAPiD minus teacher; "
+                "± is the standard error over scenarios (sample std / √n), the scenario noise that seed std does not "
+                f"show. The set resolves differences above {RESOLVING_SE:g} SE; a smaller one is *not resolved*.", "",
+                *_table(["evaluation set", "agents", *RESOLUTION_HEADER, "RAPiD better / worse / tie"], rows), "")
 
 
 def _ablation_table(rep: _Report, title: str, rows: Sequence[Tuple[str, Config]], extra_header: Sequence[str],
@@ -540,6 +576,7 @@ def section_ablations(rep: _Report, configs: Sequence[Config], latency: Optional
     _ablation_table(rep, "Selection rule (K=32, NFE 2)",
                     _named(selection, lambda c: f"{c.selection}" + (" (K=1)" if c.selection == "none" else "")),
                     [], lambda c: [], "no RAPiD runs at K 32 and NFE 2")
+    section_selection_paired(rep, selection)
 
     nfe = sorted((c for c in plain if c.k == 32 and c.selection == "critic"), key=lambda c: c.nfe)
     _ablation_table(rep, "Student calls NFE (K=32, critic)", _named(nfe, lambda c: f"NFE={c.nfe}"),
@@ -554,6 +591,25 @@ def section_ablations(rep: _Report, configs: Sequence[Config], latency: Optional
         if variants else []
     _ablation_table(rep, "Student variants (by run label)", rows, ["K", "NFE", "selection"],
                     lambda c: [str(c.k), str(c.nfe), str(c.selection)], "no labelled RAPiD runs")
+
+
+def section_selection_paired(rep: _Report, selection: Sequence[Config]) -> None:
+    """Critic selection − each other selection rule (random of K, none), paired over scenarios, NR and R."""
+    critics = [c for c in selection if c.selection == "critic"]
+    others = [c for c in selection if c.selection != "critic"]
+    rows = []
+    for (critic_name, critic), (other_name, other) in ((a, b) for a in _named(critics, lambda c: "critic")
+                                                        for b in _named(others, lambda c: str(c.selection))):
+        for agents, tag in AGENTS.items():
+            if agents in critic.groups and agents in other.groups:
+                p = paired_difference(critic.groups[agents], other.groups[agents])
+                rows.append([f"{critic_name} − {other_name}", tag,
+                             *resolution_cells(p, "critic better", "critic worse")])
+    if rows:
+        rep.add("### Selection rule, paired over scenarios", "",
+                "Each scenario's CLS averaged over the seeds (a failed scenario counts 0), then critic minus the other "
+                f"rule; the set resolves differences above {RESOLVING_SE:g} SE.", "",
+                *_table(["comparison", "agents", *RESOLUTION_HEADER], rows), "")
 
 
 def section_submetrics(rep: _Report, configs: Sequence[Config]) -> None:
@@ -677,17 +733,18 @@ def section_reference(rep: _Report, configs: Sequence[Config], latency: Optional
             within += ok
             total += 1
             rows.append([_row_name(config), tag, _cls_cell(theirs), _cls_cell(mine), f"{delta:+.4f}",
-                         DASH if paired is None else f"{paired['mean']:+.4f} ± {se:.4f} (n={paired['n']})",
-                         "yes" if ok else "no"])
+                         *resolution_cells(paired, "higher here", "lower here"), "yes" if ok else "no"])
     if not rows:
         rep.add(f"No configuration of this folder was also run in `{reference}` ({len(ref_runs)} runs there).", "")
         return
     rep.add("The same commands and seeds, other checkpoints. Δ = this − reference of the seed means; the paired "
-            "column is the same difference per scenario (seed means first) with its standard error over scenarios; "
+            "difference is the same per scenario (seed means first, a failed scenario counts 0) with its standard "
+            f"error over scenarios, resolved when above {RESOLVING_SE:g} SE; "
             f"*within noise* when |Δ| ≤ 2 SE or |Δ| < {NEGLIGIBLE_CLS} (one CLS point). Rows with several seeds also "
             "show the seed std of each side.", "",
             "### Closed loop against the reference, configuration by configuration", "",
-            *_table(["planner", "agents", "reference CLS", "this CLS", "Δ", "paired Δ ± SE", "within noise"], rows),
+            *_table(["planner", "agents", "reference CLS", "this CLS", "Δ", *RESOLUTION_HEADER, "within noise"],
+                    rows),
             "", f"{within} of {total} rows within noise.", "")
     lines = []
     ref_latency = reference / "bench" / "latency.json"
@@ -722,6 +779,15 @@ def section_runs(rep: _Report, runs: Sequence[SimRun], notes: Sequence[str]) -> 
                         rows), "")
     if notes:
         rep.add(*[f"- {n}" for n in notes], "")
+    failed = [r for r in runs if r.failures]
+    if failed:
+        rep.add("### Failed scenarios", "",
+                f"Each counts as CLS {FAILED_SCORE:g} (and {FAILED_SCORE:g} in every metric) in every table and paired "
+                "difference above; `rapid simulate --retry-failed` runs them again.", "")
+        for r in failed:
+            rep.add(f"- `{r.name}` ({len(r.failures)} of {int(r.summary['scenarios'])}):",
+                    *[f"  {line}" for line in r.failures])
+        rep.add("")
 
 
 # ------------------------------------------------------------------------------------------------ API / CLI

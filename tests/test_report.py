@@ -20,7 +20,7 @@ from rapid_planner.data.scene import (
     Scene,
     StaticObjects,
 )
-from rapid_planner.report import ReportError, build_report
+from rapid_planner.report import ReportError, build_report, resolution_cells, resolution_verdict
 from rapid_planner.sim.simulate import METRIC_COLUMNS, write_outputs
 from rapid_planner.viz import SceneStyle, plot_scene, save_scene_png
 
@@ -31,10 +31,15 @@ pytestmark = [pytest.mark.filterwarnings("ignore::DeprecationWarning:matplotlib"
 
 
 # ------------------------------------------------------------------------------------------------ fake results
-def make_records(scores: Sequence[float], failed: int = 0, ep: float = 0.9) -> List[dict]:
-    """Scenario records as `simulate_one` writes them: ok rows with the given CLS, then `failed` failures."""
+def make_records(scores: Sequence[Optional[float]], failed: int = 0, ep: float = 0.9) -> List[dict]:
+    """Scenario records as `simulate_one` writes them: ok rows with the given CLS (None: that scenario failed), then
+    `failed` failures."""
     records = []
     for i, score in enumerate(scores):
+        if score is None:
+            records.append({"token": f"t{i}", "scenario_type": "s", "log_name": "l", "map_name": "m",
+                            "status": "failed", "error": "ValueError: no route", "simulation_s": 0.5})
+            continue
         metrics = {c: 1.0 for c in METRIC_COLUMNS}
         metrics.update(score=float(score), ego_progress_along_expert_route=ep)
         records.append({"token": f"t{i}", "scenario_type": "s", "log_name": "l", "map_name": "m", "status": "ok",
@@ -115,10 +120,10 @@ def test_closed_loop_table_means_failures_and_seed_noise(tmp_path):
     nr = table(md, "Non-reactive")
     header = nr["planner"]
     cls, ep = header.index("CLS"), header.index("EP")
-    assert nr["teacher"][cls] == f"{np.mean([0.9, 0.7, 0.8]):.4f}"  # the failed scenario does not count
+    assert nr["teacher"][cls] == f"{np.mean([0.9, 0.7, 0.8, 0.0]):.4f}"  # the failed scenario counts as CLS 0
     assert nr["teacher"][header.index("scenarios")] == "4"
     assert nr["teacher"][header.index("failed")] == "1"
-    assert nr["teacher"][ep] == "0.9000"
+    assert nr["teacher"][ep] == f"{np.mean([0.9, 0.9, 0.9, 0.0]):.4f}"  # and as 0 in every metric
     assert nr["log replay"][cls] == f"{np.mean([0.95, 0.93, 0.97, 0.99]):.4f}"
     assert nr["IDM"][0] == "not run"
 
@@ -135,7 +140,10 @@ def test_closed_loop_table_means_failures_and_seed_noise(tmp_path):
     assert r["RAPiD (K=32, NFE=2, critic)"][0] == "not run"
 
     side = table(md, "side by side")
-    assert side["teacher"] == [f"{np.mean([0.9, 0.7, 0.8]):.4f}", f"{np.mean([0.6, 0.5]):.4f}"]
+    assert side["teacher"] == [f"{np.mean([0.9, 0.7, 0.8, 0.0]):.4f}", f"{np.mean([0.6, 0.5]):.4f}"]
+    failures = md[md.index("### Failed scenarios"):]
+    assert "- `teacher_nr` (1 of 4):" in failures and "  - `f0`: RuntimeError: boom" in failures
+    assert "rapid_nr_s0" not in failures  # runs without failures are not listed
     assert side["RAPiD (K=32, NFE=2, critic)"] == [f"{expected} (n=3)", "not run"]
 
 
@@ -215,10 +223,60 @@ def test_paired_difference_and_evaluation_set_labels(tmp_path):
     paired = table(md, "paired over scenarios")
     # main: per-scenario seed means 0.7, 1, 1, 0 minus 0.5, 1, 0, 0.8 -> +0.2, 0, +1, -0.8
     d = np.array([0.2, 0.0, 1.0, -0.8])
-    assert paired["main"][2] == f"{d.mean():+.4f} ± {d.std(ddof=1) / 2:.4f}"
-    assert paired["main"][3] == "2 / 1 / 1"
+    se = d.std(ddof=1) / 2
+    assert paired["main"][1:] == ["4", f"{d.mean():+.4f} ± {se:.4f}", f"{2 * se:.4f}", "not resolved", "2 / 1 / 1"]
     w = np.array([0.5, 0.0, 0.0, 0.0, -0.5])
-    assert paired["wide"][1:] == ["5", f"{w.mean():+.4f} ± {w.std(ddof=1) / np.sqrt(5):.4f}", "1 / 1 / 3"]
+    sw = w.std(ddof=1) / np.sqrt(5)
+    assert paired["wide"][1:] == ["5", f"{w.mean():+.4f} ± {sw:.4f}", f"{2 * sw:.4f}", "not resolved", "1 / 1 / 3"]
+
+
+def test_resolution_wording():
+    assert resolution_verdict(0.10, 0.02, "RAPiD better", "RAPiD worse") == "RAPiD better"
+    assert resolution_verdict(-0.10, 0.02, "RAPiD better", "RAPiD worse") == "RAPiD worse"
+    assert resolution_verdict(0.03, 0.02, "RAPiD better", "RAPiD worse") == "not resolved"
+    assert resolution_verdict(-0.04, 0.02, "RAPiD better", "RAPiD worse") == "not resolved"  # |mean| = 2 SE
+    assert resolution_verdict(0.0, 0.0, "a", "b") == "not resolved"
+    assert resolution_verdict(float("nan"), 0.1, "a", "b") == "not resolved"
+    assert resolution_cells({"mean": 0.05, "se": 0.01, "n": 400}, "a", "b") == ["400", "+0.0500 ± 0.0100", "0.0200",
+                                                                                   "a"]
+    assert resolution_cells(None, "a", "b")[-1] == "fewer than 2 common scenarios"
+
+
+def test_every_paired_comparison_states_its_resolution(tmp_path):
+    """RAPiD − teacher and critic − random / none on synthetic per-scenario scores: a clear difference is resolved, a
+    small one is "not resolved"; a scenario that failed on one side pairs as CLS 0."""
+    rng = np.random.default_rng(0)
+    base = rng.uniform(0.3, 0.7, size=40)
+    results = tmp_path / "results"
+    write_sim(results, "teacher-log", "teacher", "log", base.tolist(), options={"seed": 0})
+    write_sim(results, "rapid-log", "rapid", "log", (base + 0.2 + rng.normal(0, 0.05, 40)).tolist(),
+              options=rapid_options())
+    write_sim(results, "teacher-idm", "teacher", "idm", base.tolist(), options={"seed": 0})
+    rapid_r = (base + rng.normal(0, 0.2, 40)).tolist()
+    rapid_r[0] = None  # failed: 0 − base[0] in the pairing
+    write_sim(results, "rapid-idm", "rapid", "idm", rapid_r, options=rapid_options())
+    write_sim(results, "random-log", "rapid", "log", (base + 0.2 + rng.normal(0, 0.05, 40) - 0.15).tolist(),
+              options=rapid_options(selection="random"))
+    write_sim(results, "none-log", "rapid", "log", (base + 0.2 + rng.normal(0, 0.2, 40)).tolist(),
+              options=rapid_options(selection="none"))
+    md = build_report(results, tmp_path / "out").read_text()
+
+    paired = table(md, "RAPiD − teacher, paired")
+    assert paired["evaluation set"][:5] == ["agents", "scenarios", "paired difference ± SE", "resolvable (2 SE)",
+                                            "verdict"]
+    rows = {cells[1]: cells[2:] for cells in ([c.strip() for c in line.strip("|").split("|")]
+                                              for line in md.splitlines() if line.startswith("| main |"))}
+    assert rows["NR"][3] == "RAPiD better"
+    mean, se = (float(x) for x in rows["NR"][1].split(" ± "))
+    assert mean > 2 * se and float(rows["NR"][2]) == pytest.approx(2 * se, abs=1e-4)
+    d = np.array([0.0 - base[0]] + [a - b for a, b in zip(rapid_r[1:], base[1:])])
+    assert rows["R"][:2] == ["40", f"{d.mean():+.4f} ± {d.std(ddof=1) / np.sqrt(40):.4f}"]
+    assert rows["R"][3] == "not resolved"
+
+    selection = table(md, "Selection rule, paired")
+    assert selection["critic − random"][4] == "critic better"
+    assert selection["critic − none"][4] == "not resolved"
+    assert float(selection["critic − none"][3]) > abs(float(selection["critic − none"][2].split(" ± ")[0]))
 
 
 def test_missing_parts_say_not_run(tmp_path):
@@ -391,19 +449,21 @@ def test_reference_section_matches_configurations_across_checkpoints(tmp_path):
     assert list(rows)[1:] == ["teacher", "RAPiD (K=32, NFE=2, critic)", "log replay"]
     d = np.array([0.1, 0.0, 0.0, -0.8])
     assert rows["teacher"][3] == f"{d.mean():+.4f}"
-    assert rows["teacher"][4] == f"{d.mean():+.4f} ± {d.std(ddof=1) / 2:.4f} (n=4)"
-    assert rows["teacher"][5] == "yes"  # |−0.175| ≤ 2 × 0.206
-    assert rows["log replay"][3:] == ["+0.0000", "+0.0000 ± 0.0000 (n=3)", "yes"]
+    se = d.std(ddof=1) / 2
+    assert rows["teacher"][4:] == ["4", f"{d.mean():+.4f} ± {se:.4f}", f"{2 * se:.4f}", "not resolved",
+                                   "yes"]  # |−0.175| ≤ 2 × 0.21
+    assert rows["log replay"][3:] == ["+0.0000", "3", "+0.0000 ± 0.0000", "0.0000", "not resolved", "yes"]
     assert "3 of 3 rows within noise." in md
     # a clear difference is not within noise
     write_sim(mine, "idm-log", "idm", "log", [0.0, 0.0, 0.0, 0.1])
     write_sim(ref, "idm-log", "idm", "log", [1.0, 1.0, 1.0, 1.0])
     rows = table(build_report(mine, tmp_path / "out", reference=ref).read_text(), "Closed loop against the reference")
-    assert rows["IDM"][5] == "no"
+    assert rows["IDM"][7:] == ["lower here", "no"]
     # a difference under one CLS point agrees even when its standard error is smaller still
     write_sim(mine, "idm-idm", "idm", "idm", [0.505, 0.505, 0.505, 0.505])
     write_sim(ref, "idm-idm", "idm", "idm", [0.5, 0.5, 0.5, 0.5])
     rows = table(build_report(mine, tmp_path / "out", reference=ref).read_text(), "Closed loop against the reference")
-    assert rows["IDM"][4:] == ["+0.0050 ± 0.0000 (n=4)", "yes"]  # the R row (the NR row's key is overwritten)
+    # the R row (the NR row's key is overwritten): resolved, yet under one point
+    assert rows["IDM"][4:] == ["4", "+0.0050 ± 0.0000", "0.0000", "higher here", "yes"]
     with pytest.raises(ReportError, match="no such reference results folder"):
         build_report(mine, tmp_path / "out", reference=tmp_path / "missing")
