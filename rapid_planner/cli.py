@@ -39,7 +39,8 @@ SAMPLER_FIELDS = ("num_candidates", "nfe")  # the DeployConfig fields of every c
 # ---------------------------------------------------------------------------------------------------- commands
 def _generate_data(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder (gets maps/ and nuplan-v1.1/)")
-    p.add_argument("--size", default="default", choices=["default", "tiny", "large"], help="dataset size preset")
+    p.add_argument("--size", default="default", choices=["default", "tiny", "large", "eval"],
+                   help="dataset size preset (eval: the standard evaluation set's test split, no train / val logs)")
     p.add_argument("--seed", type=int, default=0, help="master seed (same seed, same bytes)")
     p.add_argument("--force", action="store_true", help="replace OUT if it exists")
     add_machine_arguments(p, device=False, workers=True, progress=True)

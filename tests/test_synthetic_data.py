@@ -3,6 +3,7 @@ declares, layout, schema, determinism, a plausible expert in every town, scenari
 writes; devkit loading of every town where nuplan-devkit is installed)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import sqlite3
 from collections import defaultdict
@@ -561,10 +562,51 @@ def test_large_preset_is_ten_times_the_default():
     assert all(1 <= j.egos <= large.egos_per_sim for j in jobs)
 
 
+def test_eval_preset_is_the_default_world_with_only_a_large_test_split():
+    """The standard evaluation set's dataset: the default's towns and traffic, no train / val logs, eight times the
+    default's test logs in full simulations of every seen town, twice its held-out logs."""
+    evalset, default = GenerateConfig.preset("eval", seed=4), GenerateConfig.preset("default", seed=4)
+    assert "eval" in gen.PRESETS
+    same = dataclasses.asdict(evalset)
+    for key in ("train_logs", "val_logs", "test_logs", "heldout_logs"):
+        same.pop(key)
+    assert same == {k: v for k, v in dataclasses.asdict(default).items() if k in same}  # world, traffic, seed
+    assert [evalset.logs(s) for s in ALL_SPLITS] == [0, 0, 8 * default.test_logs, 2 * default.heldout_logs]
+    jobs = gen.plan(evalset)
+    assert {ALL_SPLITS[j.split_idx] for j in jobs} == {"test", HELDOUT_SPLIT}
+    per_town = defaultdict(int)
+    for j in jobs:
+        per_town[(ALL_SPLITS[j.split_idx], list(TOWNS)[j.town_idx])] += j.egos
+    assert per_town == {**{("test", loc): 40 for loc in SEEN_TOWNS}, **{(HELDOUT_SPLIT, loc): 20
+                                                                          for loc in HELD_OUT_TOWNS}}
+    assert all(j.egos == evalset.egos_per_sim for j in jobs)  # full simulations only
+    assert [j.first_log for j in jobs] == np.cumsum([0] + [j.egos for j in jobs])[:-1].tolist()
+
+
+def test_eval_preset_writes_empty_train_and_val_and_the_same_test_logs(tiny, tmp_path):
+    """A tiny version of the eval preset (zero train / val logs) generates; its test logs drive the same worlds as
+    the tiny preset's (same seed, split, town and simulation), only their names and start times differ."""
+    cfg = dataclasses.replace(GenerateConfig.preset("eval", seed=SEED), test_logs=2, heldout_logs=1,
+                              log_duration_s=45.0, egos_per_sim=2, lane_gap_m=110.0)
+    out = tmp_path / "eval"
+    manifest = generate(cfg, out, progress=False)
+    for split in ("train", "val"):
+        assert (out / "nuplan-v1.1" / "splits" / split).is_dir() and not _dbs(out, split)
+        assert manifest["splits"][split]["logs"] == 0 and manifest["splits"][split]["planning_steps_10hz"] == 0
+    assert len(_dbs(out, "test")) == 2 and len(_dbs(out, HELDOUT_SPLIT)) == 1
+    assert manifest["splits"]["test"]["planning_steps_10hz"] > 0
+    for mine, theirs in zip(_dbs(out, "test"), _dbs(tiny, "test")):
+        assert mine.stem != theirs.stem
+        sql = "SELECT x, y, qw, qz FROM ego_pose ORDER BY timestamp"
+        assert _query(mine, sql) == _query(theirs, sql)
+
+
 def test_cli_registers_generate_data(tmp_path, capsys):
     from rapid_planner.cli import build_parser
     args = build_parser().parse_args(["generate-data", "--out", str(tmp_path / "x"), "--size", "tiny", "--seed", "1"])
     assert args.size == "tiny" and args.seed == 1 and not args.force and callable(args.func)
+    for size in gen.PRESETS:  # every preset is a --size choice
+        assert build_parser().parse_args(["generate-data", "--out", str(tmp_path / "x"), "--size", size]).size == size
 
 
 # ---------------------------------------------------------------------------------------------------- the devkit

@@ -48,7 +48,7 @@ from rapid_planner.data.synthetic.traffic import FOLLOW, TownSimulation, Traffic
 SPLITS = ("train", "val", "test")  # logs of the seen towns
 HELDOUT_SPLIT = "test_heldout"  # logs of the held-out town
 ALL_SPLITS = SPLITS + (HELDOUT_SPLIT,)
-PRESETS = ("default", "tiny", "large")
+PRESETS = ("default", "tiny", "large", "eval")
 LOCATION_SHORT = {"sg-one-north": "singapore", "us-ma-boston": "boston", "us-nv-las-vegas-strip": "las_vegas",
                   "us-pa-pittsburgh-hazelwood": "pittsburgh", "xx-synthetic-heldout": "heldout"}
 
@@ -72,8 +72,10 @@ class GenerateConfig:
 
     @staticmethod
     def preset(size: str, seed: int = 0) -> "GenerateConfig":
-        """`default` (what the demo trains and evaluates on), `tiny` (tests: seconds) or `large` (more than ten times
-        the default's train planning steps; generate it with several workers)."""
+        """`default` (what the demo trains and evaluates on), `tiny` (tests: seconds), `large` (more than ten times
+        the default's train planning steps; generate it with several workers) or `eval` (the standard evaluation
+        set: the default's world and seed semantics with no train or val logs, a test split eight times the
+        default's and twice its held-out logs; results/evaluation/standard_set.md says which scenarios)."""
         if size == "default":
             return GenerateConfig(seed=seed)
         if size == "tiny":
@@ -81,6 +83,8 @@ class GenerateConfig:
                                   log_duration_s=45.0, egos_per_sim=2, lane_gap_m=110.0)
         if size == "large":
             return GenerateConfig(seed=seed, train_logs=440, val_logs=60, test_logs=60, heldout_logs=30)
+        if size == "eval":
+            return GenerateConfig(seed=seed, train_logs=0, val_logs=0, test_logs=160, heldout_logs=20)
         raise ValueError(f"unknown dataset size {size!r} (expected one of {', '.join(PRESETS)})")
 
     def logs(self, split: str) -> int:
