@@ -47,6 +47,16 @@ SIM         = $(RAPID) simulate --data-root $(DATA) --maps-root $(DATA)/maps --s
 $(DATA)/synthetic_manifest.json: | $(VENV)/.installed
 	$(RAPID) generate-data --out $(DATA) --size default --workers $(WORKERS)
 
+# The standard evaluation set (results/evaluation/standard_set.md): the test split of the `eval` dataset preset (the
+# default's world, 160 test logs, no train / val), EVAL_TYPES at most STD_PER_TYPE non-overlapping scenarios each
+# (`$(SIM) --per-type $(STD_PER_TYPE)` with DATA=$(EVAL_DATA)); its seed-noise subset takes SUBSET_PER_TYPE per type
+# the same way. `make demo`'s quick set stays DEMO_PER_TYPE per type on DATA.
+EVAL_DATA       ?= data/eval
+STD_PER_TYPE    ?= 70
+SUBSET_PER_TYPE ?= 10
+$(EVAL_DATA)/synthetic_manifest.json: | $(VENV)/.installed
+	$(RAPID) generate-data --out $(EVAL_DATA) --size eval --workers $(WORKERS)
+
 # $(call main_table,CHECKPOINT_FOLDER,RESULTS_FOLDER,PER_TYPE,SEED)
 define main_table
 	for agents in log idm; do \
