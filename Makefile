@@ -52,8 +52,8 @@ $(DATA)/synthetic_manifest.json: | $(VENV)/.installed
 # (`$(SIM) --per-type $(STD_PER_TYPE)` with DATA=$(EVAL_DATA)); its seed-noise subset takes SUBSET_PER_TYPE per type
 # the same way. `make demo`'s quick set stays DEMO_PER_TYPE per type on DATA.
 EVAL_DATA       ?= data/eval
-STD_PER_TYPE    ?= 70
-SUBSET_PER_TYPE ?= 10
+STD_PER_TYPE    ?= 46
+SUBSET_PER_TYPE ?= 9
 $(EVAL_DATA)/synthetic_manifest.json: | $(VENV)/.installed
 	$(RAPID) generate-data --out $(EVAL_DATA) --size eval --workers $(WORKERS)
 

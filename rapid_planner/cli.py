@@ -112,7 +112,8 @@ def _simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--retry-failed", action="store_true", help="re-run scenarios recorded as failed")
     p.add_argument("--batch-scenarios", type=int, default=None,
                    help="scenarios each worker advances in lock step, one batched planner call a step for all of "
-                        "them (default: 8 on the CPU, 64 on CUDA; 1: one scenario at a time)")
+                        "them (default for the learned planners: 8 on the CPU, 64 on CUDA; rule-based ones: 1, one "
+                        "scenario at a time)")
     p.add_argument("--label", default=None,
                    help="free-form name of this run (kept in run.json; `rapid report` shows it)")
     p.add_argument("--seed", type=int, default=0, help="noise seed of learned planners (reset for every scenario)")
@@ -243,6 +244,21 @@ def _bench_simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-devkit", action="store_true", help="time the harness only")
 
 
+def _bench_lockstep(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-root", required=True, help=DATA_HELP)
+    p.add_argument("--maps-root", default=None, help=MAPS_HELP + " (default: <data-root>/maps)")
+    p.add_argument("--split", default="test", help="split folder (none: data-root holds the .db files)")
+    add_checkpoint_arguments(p)
+    p.add_argument("--planners", nargs="+", default=["rapid", "teacher", "idm", "log_replay"],
+                   choices=["log_replay", "idm", "teacher", "rapid"], help="planners timed")
+    p.add_argument("--agents", nargs="+", default=["log"], choices=["log", "idm"], help="agents of the closed loop")
+    p.add_argument("--batches", nargs="+", type=int, default=[1, 8], help="scenarios per lock-step batch")
+    p.add_argument("--scenarios", type=int, default=8, help="scenarios timed (typed, non-overlapping)")
+    p.add_argument("--duration", type=float, default=5.0, help="[s] simulated time per scenario")
+    p.add_argument("--repeats", type=int, default=2, help="alternating rounds (the minimum is kept)")
+    p.add_argument("--json", default=None, help="also write the rows to this JSON file")
+
+
 def _bench_adapter(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-root", required=True, help=DATA_HELP)
     p.add_argument("--maps-root", default=None, help=MAPS_HELP + " (default: <data-root>/maps)")
@@ -298,8 +314,10 @@ BENCHMARKS: List[Command] = [
             "rapid_planner.benchmarks.rapid:_main", aliases=("rapid",)),
     Command("precision", "bfloat16 autocast vs float32 on a trained RAPiD step: plan change, pick changes, time",
             _bench_precision, "rapid_planner.benchmarks.precision:_main"),
-    Command("simulate", "closed-loop steps/s of the harness (and of the devkit if installed)", _bench_simulate,
-            "rapid_planner.benchmarks.simulate:run"),
+    Command("simulate", "closed-loop scenario-steps/s of the lock-step batched loop per batch size, by stage",
+            _bench_lockstep, "rapid_planner.benchmarks.lockstep:run"),
+    Command("devkit-loop", "closed-loop steps/s of the harness beside the devkit's (rule-based planners)",
+            _bench_simulate, "rapid_planner.benchmarks.simulate:run"),
     Command("adapter", "devkit PlannerInput → Scene → features per step, beside the reader path (needs the devkit)",
             _bench_adapter, "rapid_planner.benchmarks.adapter:run"),
 ]

@@ -202,7 +202,9 @@ def simulate(args: argparse.Namespace) -> int:
     record_run(out, run_info)
     device = resolve_device(args.device)
     factory = PlannerSpec(args.planner, teacher_checkpoint, checkpoints, device, options)
-    batch = args.batch_scenarios if args.batch_scenarios is not None else default_batch_scenarios(device)
+    learned = args.planner in ("teacher", "rapid")  # rule-based planners gain nothing from a batch
+    batch = args.batch_scenarios if args.batch_scenarios is not None else (
+        default_batch_scenarios(device) if learned else 1)
     if batch < 1:
         raise SystemExit(f"--batch-scenarios must be ≥ 1, got {batch}")
     records = simulate_scenarios(spec, tokens, factory, config, out, args.workers, args.backend, args.retry_failed,

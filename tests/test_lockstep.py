@@ -162,3 +162,12 @@ def test_default_batch_and_bad_batch():
     assert default_batch_scenarios("cpu") == 8 and default_batch_scenarios("cuda") == 64
     with pytest.raises(ValueError, match="batch_scenarios must be ≥ 1"):
         list(run_lockstep(None, ["x"], lambda: None, SHORT, batch_scenarios=0))
+
+
+def test_bench_simulate_times_every_stage(tiny, tokens):
+    """`rapid bench simulate`'s pass: steps/s and ms per scenario-step of each stage, metrics apart."""
+    from rapid_planner.benchmarks.lockstep import time_batch
+
+    row = time_batch(tiny, tokens[:3], _factory("log_replay", None), SHORT, batch=2)
+    assert row["batch"] == 2 and row["steps"] == 3 * 6 and row["steps_per_s"] > 0
+    assert row["scene"] > 0 and row["tracking"] > 0 and row["metrics"] > 0 and row["network"] == 0.0

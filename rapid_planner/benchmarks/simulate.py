@@ -1,4 +1,4 @@
-"""`rapid bench simulate`: closed-loop throughput (scenario-steps per second) of the harness, beside the devkit's.
+"""`rapid bench devkit-loop`: closed-loop throughput (scenario-steps per second) of the harness, beside the devkit's.
 
 For a few scenarios, the harness runs the log-replay planner with non-reactive (log) and reactive (IDM) agents;
 when `nuplan` imports, the devkit's `Simulation` + `SimulationRunner` (LogFuturePlanner, TracksObservation /

@@ -7,7 +7,8 @@ Every scenario is a `runner.ScenarioRollout` with a planner of its own (`planner
 agents and metrics are exactly those of `runner.run_scenario`. At each step the loop collects the current Scene of
 every active scenario and hands the scenes of planners that share a `Planner.batch_key` to ONE
 `Planner.plan_batch` call (the learned planners: one `PolicyStep.plan` — encoder batch B, B × K candidates, critic
-B × K); planners without a key (log replay, IDM) plan one by one as in `run_scenario`. A learned planner's noise comes
+B × K) and tracks their plans in one batched controller call; planners without a key (log replay, IDM) plan and
+are tracked one by one as in `run_scenario`. A learned planner's noise comes
 from its scenario's own generator, so a scenario's plans do not depend on which scenarios share its batch.
 
 A scenario that ends leaves the batch and the next pending one takes its slot. A scenario whose Scene, plan or update
@@ -20,8 +21,10 @@ import time
 from collections import deque
 from typing import Callable, Dict, Hashable, Iterator, List, Optional, Sequence, Tuple, Union
 
+import numpy as np
 import torch
 
+from rapid_planner.dynamics.tracking import track_trajectories
 from rapid_planner.sim.planner import Planner
 from rapid_planner.sim.runner import ScenarioResult, ScenarioRollout, SimulationConfig
 
@@ -58,6 +61,25 @@ def _plan_group(planners: Sequence[Planner], scenes: Sequence) -> List[Tuple[obj
         except Exception as error:
             out.append((error, time.perf_counter() - start))
     return out
+
+
+def _track_group(rollouts: Sequence[ScenarioRollout], references: Sequence) -> Dict[int, Tuple[object, float]]:
+    """{member: (next ego state, seconds)} of one batched `track_trajectories` call for a planner group's references
+    (the same planner kind: equal lengths and start convention), each member charged an equal share. The batched
+    controller agrees with one call per scenario to float64 rounding; rule-based planners plan alone and are tracked
+    one by one, so their histories stay those of `run_scenario` to the last digit. {} when the call raises (the
+    members then track alone, and the error lands on the scenario that raised it)."""
+    if len(rollouts) < 2 or len({len(r) for r in references}) != 1:
+        return {}
+    first = rollouts[0].plan_starts_at_current_pose
+    start = time.perf_counter()
+    try:
+        states = track_trajectories(np.stack([r.state for r in rollouts]), np.stack(references),
+                                    rollouts[0].config.dt, horizon=1, includes_current=first)[:, 1].numpy()
+    except Exception:
+        return {}
+    share = (time.perf_counter() - start) / len(rollouts)
+    return {n: (states[n], share) for n in range(len(rollouts))}
 
 
 def run_lockstep(dataset, scenarios: Sequence, planner_factory: Callable[[], Planner],
@@ -102,15 +124,22 @@ def run_lockstep(dataset, scenarios: Sequence, planner_factory: Callable[[], Pla
         for i in scenes:
             key = active[i][1].planner.batch_key()
             groups.setdefault(("alone", i) if key is None else key, []).append(i)
-        for members in groups.values():
+        for key, members in groups.items():
             planned = _plan_group([active[i][1].planner for i in members], [scenes[i] for i in members])
+            checked: Dict[int, Tuple[object, float]] = {}
             for i, (plan, seconds) in zip(members, planned):
-                if isinstance(plan, Exception):
-                    ended[i] = plan
-                    continue
+                try:
+                    if isinstance(plan, Exception):
+                        raise plan
+                    checked[i] = (active[i][1].check_plan(plan), seconds)
+                except Exception as error:
+                    ended[i] = error
+            tracked = _track_group([active[i][1] for i in checked], [checked[i][0] for i in checked]) \
+                if key[0] != "alone" else {}
+            for n, i in enumerate(checked):
                 rollout = active[i][1]
                 try:
-                    rollout.advance(plan, seconds)
+                    rollout.advance(checked[i][0], checked[i][1], *tracked.get(n, (None, 0.0)))
                     if rollout.done:
                         ended[i] = rollout.result()
                 except Exception as error:

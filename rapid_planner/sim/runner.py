@@ -227,31 +227,51 @@ class ScenarioRollout:
         self._scene_s = time.perf_counter() - t0
         return self._scene
 
-    def advance(self, reference: np.ndarray, planner_time_s: float) -> None:
-        """Track the planner's `reference` for one step and advance the agents (the devkit's propagate)."""
-        scene, i, planner = self._scene, self.iteration, self.planner
+    @property
+    def plan_starts_at_current_pose(self) -> bool:
+        """Whether the planner's references start at t = 0 (`Planner.includes_current_pose`)."""
+        return bool(self.planner.includes_current_pose)
+
+    def check_plan(self, reference: np.ndarray) -> np.ndarray:
+        """The planner's reference as float64 [F, 3], or a ValueError naming the planner and the iteration."""
+        reference = np.asarray(reference, dtype=np.float64)
+        first = 1 if self.plan_starts_at_current_pose else 0
+        if reference.ndim != 2 or reference.shape[1] != 3 or len(reference) < first + 2 \
+                or not np.isfinite(reference).all():
+            raise ValueError(f"planner {self.planner.name()} returned a plan of shape {reference.shape} (finite: "
+                             f"{bool(np.isfinite(reference).all())}) at iteration {self.iteration}; expected finite "
+                             f"[F, 3]")
+        return reference
+
+    def advance(self, reference: np.ndarray, planner_time_s: float, next_state: Optional[np.ndarray] = None,
+                tracking_s: float = 0.0) -> None:
+        """Track the planner's `reference` for one step and advance the agents (the devkit's propagate).
+
+        :param next_state: the tracked state, when the caller tracked several scenarios' references in one batched
+            `track_trajectories` call (`tracking_s` its share of that call); None: tracked here.
+        """
+        scene, i = self._scene, self.iteration
         if scene is None:
             raise RuntimeError("ScenarioRollout.advance called before scene()")
         t0 = time.perf_counter()
-        reference = np.asarray(reference, dtype=np.float64)
-        first = 1 if planner.includes_current_pose else 0  # the plan proper starts at t = dt
-        if reference.ndim != 2 or reference.shape[1] != 3 or len(reference) < first + 2 \
-                or not np.isfinite(reference).all():
-            raise ValueError(f"planner {planner.name()} returned a plan of shape {reference.shape} (finite: "
-                             f"{bool(np.isfinite(reference).all())}) at iteration {i}; expected finite [F, 3]")
+        reference = self.check_plan(reference)
+        first = 1 if self.plan_starts_at_current_pose else 0  # the plan proper starts at t = dt
         plan = reference[first:]
         if self.on_step is not None:
             self.on_step(StepRecord(i, scene, plan, self.state.copy()))
         if self.config.keep_scenes:
             self._kept.append(scene)
         t1 = time.perf_counter()
-        new_state = track_trajectories(self.state, reference[None], self.config.dt, horizon=1,
-                                       includes_current=bool(first))[0, 1].numpy()
+        if next_state is None:
+            next_state = track_trajectories(self.state, reference[None], self.config.dt, horizon=1,
+                                            includes_current=bool(first))[0, 1].numpy()
+            tracking_s = time.perf_counter() - t1
+        new_state = next_state
         t2 = time.perf_counter()
         self._agents.step(i, self.state)
         agents_s = time.perf_counter() - t2
         self._plans.append(plan)
-        self._reports.append(planner.report())
+        self._reports.append(self.planner.report())
         self._lights.append({k: int(v) for k, v in scene.traffic_lights.items()})
         self._planner_times.append(planner_time_s)
         self._scene = None
@@ -261,9 +281,10 @@ class ScenarioRollout:
             t3 = time.perf_counter()
             self._frames.append(self._agents.observation(i + 1))
             agents_s += time.perf_counter() - t3
-        for stage, seconds in (("scene", self._scene_s), ("tracking", t2 - t1), ("agents", agents_s)):
+        for stage, seconds in (("scene", self._scene_s), ("tracking", tracking_s), ("agents", agents_s)):
             self._stages[stage].append(seconds)
-        self._step_times.append(self._scene_s + planner_time_s + time.perf_counter() - t0)
+        self._step_times.append(self._scene_s + planner_time_s + tracking_s + time.perf_counter() - t0
+                                - (t2 - t1))
         self.iteration += 1
 
     def result(self) -> ScenarioResult:
