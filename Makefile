@@ -10,7 +10,7 @@ TORCH  := torch==2.13.0
 TCMALLOC ?= /usr/lib/x86_64-linux-gnu/libtcmalloc.so.4
 PRELOAD  := $(if $(and $(TCMALLOC),$(wildcard $(TCMALLOC))),LD_PRELOAD=$(TCMALLOC))
 
-.PHONY: venv install test test-quick demo bench clean reproduce evaluate evaluate-wide distill-ablations
+.PHONY: venv install test test-quick demo bench clean reproduce evaluate evaluate-ablations distill-ablations
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -98,22 +98,58 @@ reproduce: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	  --critic $(REPRO)/critic/critic.pt --out $(REPRO)/student --config $(RECIPE)/distill.yaml --seed $(SEED)
 	mkdir -p $(REPRO)/bundle && cp $(REPRO)/teacher/teacher.pt $(REPRO)/student/student.pt \
 	  $(REPRO)/critic/critic.pt $(REPRO)/bundle/
-	$(MAKE) evaluate evaluate-wide distill-ablations CKPT=$(REPRO)/bundle RESULTS=$(REPRO)/results BUFFER=$(REPRO)/buffer \
+	$(MAKE) evaluate evaluate-ablations distill-ablations CKPT=$(REPRO)/bundle RESULTS=$(REPRO)/results BUFFER=$(REPRO)/buffer \
 	  REPRO=$(REPRO) ABL=$(REPRO)/ablations
 	$(RAPID) report --results $(REPRO)/results --out $(REPRO)/report --reference $(SHIPPED) \
 	  --title "make reproduce: RAPiD retrained from scratch, against the shipped results"
 
-# The evaluation behind the report: main table over 3 sampling seeds, the ablations of the paper that need no
-# retraining (best-of-K, selection rule, NFE), latency, the replay-buffer histogram, scenario pictures.
+# `make evaluate`: the main table on the standard evaluation set (STD_PER_TYPE per type of EVAL_DATA's test split, 423
+# scenarios: results/evaluation/standard_set.md) with seed 0 — log replay, IDM, teacher, RAPiD with the critic, with a
+# random pick of its K and with K = 1, NR and R — then teacher and RAPiD over EVAL_SEEDS on the seed-noise subset
+# (SUBSET_PER_TYPE per type, 98 scenarios), the latency benchmark and the report. Every run is resumable (a rerun
+# skips finished scenarios); the learned planners run in the lock-step batched loop (--batch-scenarios, default 8).
 RESULTS    ?= results
 EVAL_SEEDS ?= 0 1 2
 BUFFER     ?=
-evaluate: $(VENV)/.installed $(DATA)/synthetic_manifest.json
-	@for seed in $(EVAL_SEEDS); do $(call main_table,$(CKPT),$(RESULTS),$(EVAL_PER_TYPE),$$seed); done
+STD_SIM     = $(RAPID) simulate --data-root $(EVAL_DATA) --maps-root $(EVAL_DATA)/maps --split test \
+              --workers $(WORKERS) --scenario-types $(EVAL_TYPES) --timestamp-threshold 15
+STD         = $(STD_SIM) --per-type $(STD_PER_TYPE) --label standard
+SUBSET      = $(STD_SIM) --per-type $(SUBSET_PER_TYPE) --label seed-subset
+evaluate: $(VENV)/.installed $(EVAL_DATA)/synthetic_manifest.json
 	@for agents in log idm; do \
-	  for sel in random none; do \
-	    $(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoint $(CKPT) --selection $$sel \
-	      --agents $$agents --out $(RESULTS)/sim/rapid-$$sel-$$agents || exit 1; done; \
+	  $(STD) --planner log_replay --agents $$agents --out $(RESULTS)/sim/std-log_replay-$$agents || exit 1; \
+	  $(STD) --planner idm --agents $$agents --out $(RESULTS)/sim/std-idm-$$agents || exit 1; \
+	  $(STD) --planner teacher --checkpoint $(CKPT) --seed 0 --agents $$agents \
+	    --out $(RESULTS)/sim/std-teacher-$$agents-s0 || exit 1; \
+	  $(STD) --planner rapid --checkpoint $(CKPT) --seed 0 --agents $$agents \
+	    --out $(RESULTS)/sim/std-rapid-$$agents-s0 || exit 1; \
+	  $(STD) --planner rapid --checkpoint $(CKPT) --seed 0 --selection random --agents $$agents \
+	    --out $(RESULTS)/sim/std-rapid-random-$$agents || exit 1; \
+	  $(STD) --planner rapid --checkpoint $(CKPT) --seed 0 --num-candidates 1 --agents $$agents \
+	    --out $(RESULTS)/sim/std-rapid-k1-$$agents || exit 1; \
+	done
+	@for seed in $(EVAL_SEEDS); do for agents in log idm; do \
+	  $(SUBSET) --planner teacher --checkpoint $(CKPT) --seed $$seed --agents $$agents \
+	    --out $(RESULTS)/sim/subset-teacher-$$agents-s$$seed || exit 1; \
+	  $(SUBSET) --planner rapid --checkpoint $(CKPT) --seed $$seed --agents $$agents \
+	    --out $(RESULTS)/sim/subset-rapid-$$agents-s$$seed || exit 1; \
+	done; done
+	mkdir -p $(RESULTS)/bench $(RESULTS)/buffer
+	$(PRELOAD) $(RAPID) bench latency --threads 1 --json $(RESULTS)/bench/latency.json
+	if [ -n "$(BUFFER)" ]; then cp $(BUFFER)/summary.json $(BUFFER)/rewards.png $(RESULTS)/buffer/; fi
+	$(RAPID) render-scenes --data-root $(EVAL_DATA) --maps-root $(EVAL_DATA)/maps --split test \
+	  --checkpoint $(CKPT) --per-type 1 --iteration 20 --out $(RESULTS)/scenes \
+	  --scenario-types following_lane_with_lead stopping_with_lead starting_left_turn changing_lane \
+	  waiting_for_pedestrian_to_cross near_multiple_vehicles
+	$(RAPID) report --results $(RESULTS) --out $(RESULTS) --title "RAPiD on the synthetic nuPlan-format dataset"
+
+# The sampler ablations of the paper that need no retraining (best-of-K, NFE, the paper's sampler details) on the
+# quick set of DATA (EVAL_PER_TYPE per type): small effects are "not resolved" there; run them with
+# `SIM="$(STD_SIM)" EVAL_PER_TYPE=$(STD_PER_TYPE)` for the standard set's resolution.
+evaluate-ablations: $(VENV)/.installed $(DATA)/synthetic_manifest.json
+	@for agents in log idm; do \
+	  $(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoint $(CKPT) --selection none \
+	    --agents $$agents --out $(RESULTS)/sim/rapid-none-$$agents || exit 1; \
 	  $(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoint $(CKPT) --nfe 1 \
 	    --agents $$agents --out $(RESULTS)/sim/rapid-nfe1-$$agents || exit 1; \
 	done
@@ -128,14 +164,6 @@ evaluate: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	    --label paper-sampler-skip-noise-kept --agents $$agents --out $(RESULTS)/sim/rapid-keep-$$agents || exit 1; done
 	$(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoint $(CKPT) --clip 1 \
 	  --label paper-clip-1 --agents log --out $(RESULTS)/sim/rapid-clip1-log
-	mkdir -p $(RESULTS)/bench $(RESULTS)/buffer
-	$(PRELOAD) $(RAPID) bench latency --threads 1 --json $(RESULTS)/bench/latency.json
-	if [ -n "$(BUFFER)" ]; then cp $(BUFFER)/summary.json $(BUFFER)/rewards.png $(RESULTS)/buffer/; fi
-	$(RAPID) render-scenes --data-root $(DATA) --maps-root $(DATA)/maps --split test \
-	  --checkpoint $(CKPT) --per-type 1 --iteration 20 --out $(RESULTS)/scenes \
-	  --scenario-types following_lane_with_lead stopping_with_lead starting_left_turn changing_lane \
-	  waiting_for_pedestrian_to_cross near_multiple_vehicles
-	$(RAPID) report --results $(RESULTS) --out $(RESULTS) --title "RAPiD on the synthetic nuPlan-format dataset"
 
 # Distillation ablations of the paper (grid spacing and size, discrete vs sCM, with and without reward guidance) and
 # of our warm start: each student is distilled with the main recipe at ABL_STEPS steps (shorter than the shipped
@@ -150,17 +178,6 @@ ABL_no-guidance     := --w-q 0
 ABL_no-warm-start   := --init-steps 0
 ABL_scm             := --student scm
 ABL_scm-no-guidance := --student scm --w-q 0
-
-# The main comparison on a wider evaluation set (every non-overlapping scenario up to WIDE_PER_TYPE per type: 70 on the
-# synthetic test split), seed 0: on 30 scenarios the paired scenario-level standard error is too wide (see results/).
-WIDE_PER_TYPE ?= 10
-evaluate-wide: $(VENV)/.installed $(DATA)/synthetic_manifest.json
-	@for agents in log idm; do \
-	  $(SIM) --per-type $(WIDE_PER_TYPE) --planner teacher --checkpoint $(CKPT) --seed 0 --agents $$agents \
-	    --label per-type-$(WIDE_PER_TYPE) --out $(RESULTS)/sim/teacher-wide-$$agents || exit 1; \
-	  $(SIM) --per-type $(WIDE_PER_TYPE) --planner rapid --checkpoint $(CKPT) --seed 0 --agents $$agents \
-	    --label per-type-$(WIDE_PER_TYPE) --out $(RESULTS)/sim/rapid-wide-$$agents || exit 1; \
-	done
 
 # $(call distill_ablation,NAME)
 define distill_ablation

@@ -171,3 +171,16 @@ def test_bench_simulate_times_every_stage(tiny, tokens):
     row = time_batch(tiny, tokens[:3], _factory("log_replay", None), SHORT, batch=2)
     assert row["batch"] == 2 and row["steps"] == 3 * 6 and row["steps_per_s"] > 0
     assert row["scene"] > 0 and row["tracking"] > 0 and row["metrics"] > 0 and row["network"] == 0.0
+
+
+def test_batched_workers_write_every_record(tokens, synthetic_tiny, tmp_path):
+    """`--workers 2 --batch-scenarios 2`: shards of lock-step batches in two processes, the records of batch 1."""
+    spec = DatasetSpec(str(synthetic_tiny), str(synthetic_tiny / "maps"), "test")
+    factory = PlannerSpec("idm")
+    chosen = tokens[:6]
+    one = simulate_scenarios(spec, chosen, factory, SHORT, tmp_path / "one", progress=False)
+    two = simulate_scenarios(spec, chosen, factory, SHORT, tmp_path / "two", workers=2, progress=False,
+                             batch_scenarios=2)
+    assert [r["token"] for r in two] == chosen
+    assert [r["score"] for r in two] == [r["score"] for r in one]
+    assert sorted(p.stem for p in (tmp_path / "two" / "scenarios").glob("*.json")) == sorted(chosen)
