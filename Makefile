@@ -102,6 +102,8 @@ reproduce: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	  REPRO=$(REPRO) ABL=$(REPRO)/ablations
 	$(RAPID) report --results $(REPRO)/results --out $(REPRO)/report --reference $(SHIPPED) \
 	  --title "make reproduce: RAPiD retrained from scratch, against the shipped results"
+	$(RAPID) report --results $(REPRO)/results/standard --out $(REPRO)/report/standard \
+	  --reference $(SHIPPED)/standard --title "make reproduce on the standard set, against the shipped results"
 
 # `make evaluate`: the main table on the standard evaluation set (STD_PER_TYPE per type of EVAL_DATA's test split, 423
 # scenarios: results/evaluation/standard_set.md) with seed 0 — log replay, IDM, teacher, RAPiD with the critic, with a
@@ -109,39 +111,41 @@ reproduce: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 # (SUBSET_PER_TYPE per type, 98 scenarios), the latency benchmark and the report. Every run is resumable (a rerun
 # skips finished scenarios); the learned planners run in the lock-step batched loop (--batch-scenarios, default 8).
 RESULTS    ?= results
+STD_RESULTS ?= $(RESULTS)/standard
 EVAL_SEEDS ?= 0 1 2
 BUFFER     ?=
 STD_SIM     = $(RAPID) simulate --data-root $(EVAL_DATA) --maps-root $(EVAL_DATA)/maps --split test \
               --workers $(WORKERS) --scenario-types $(EVAL_TYPES) --timestamp-threshold 15
-STD         = $(STD_SIM) --per-type $(STD_PER_TYPE) --label standard
+STD         = $(STD_SIM) --per-type $(STD_PER_TYPE)
 SUBSET      = $(STD_SIM) --per-type $(SUBSET_PER_TYPE) --label seed-subset
 evaluate: $(VENV)/.installed $(EVAL_DATA)/synthetic_manifest.json
 	@for agents in log idm; do \
-	  $(STD) --planner log_replay --agents $$agents --out $(RESULTS)/sim/std-log_replay-$$agents || exit 1; \
-	  $(STD) --planner idm --agents $$agents --out $(RESULTS)/sim/std-idm-$$agents || exit 1; \
+	  $(STD) --planner log_replay --agents $$agents --out $(STD_RESULTS)/sim/log_replay-$$agents || exit 1; \
+	  $(STD) --planner idm --agents $$agents --out $(STD_RESULTS)/sim/idm-$$agents || exit 1; \
 	  $(STD) --planner teacher --checkpoint $(CKPT) --seed 0 --agents $$agents \
-	    --out $(RESULTS)/sim/std-teacher-$$agents-s0 || exit 1; \
+	    --out $(STD_RESULTS)/sim/teacher-$$agents-s0 || exit 1; \
 	  $(STD) --planner rapid --checkpoint $(CKPT) --seed 0 --agents $$agents \
-	    --out $(RESULTS)/sim/std-rapid-$$agents-s0 || exit 1; \
+	    --out $(STD_RESULTS)/sim/rapid-$$agents-s0 || exit 1; \
 	  $(STD) --planner rapid --checkpoint $(CKPT) --seed 0 --selection random --agents $$agents \
-	    --out $(RESULTS)/sim/std-rapid-random-$$agents || exit 1; \
+	    --out $(STD_RESULTS)/sim/rapid-random-$$agents || exit 1; \
 	  $(STD) --planner rapid --checkpoint $(CKPT) --seed 0 --num-candidates 1 --agents $$agents \
-	    --out $(RESULTS)/sim/std-rapid-k1-$$agents || exit 1; \
+	    --out $(STD_RESULTS)/sim/rapid-k1-$$agents || exit 1; \
 	done
 	@for seed in $(EVAL_SEEDS); do for agents in log idm; do \
 	  $(SUBSET) --planner teacher --checkpoint $(CKPT) --seed $$seed --agents $$agents \
-	    --out $(RESULTS)/sim/subset-teacher-$$agents-s$$seed || exit 1; \
+	    --out $(STD_RESULTS)/sim/subset-teacher-$$agents-s$$seed || exit 1; \
 	  $(SUBSET) --planner rapid --checkpoint $(CKPT) --seed $$seed --agents $$agents \
-	    --out $(RESULTS)/sim/subset-rapid-$$agents-s$$seed || exit 1; \
+	    --out $(STD_RESULTS)/sim/subset-rapid-$$agents-s$$seed || exit 1; \
 	done; done
-	mkdir -p $(RESULTS)/bench $(RESULTS)/buffer
-	$(PRELOAD) $(RAPID) bench latency --threads 1 --json $(RESULTS)/bench/latency.json
-	if [ -n "$(BUFFER)" ]; then cp $(BUFFER)/summary.json $(BUFFER)/rewards.png $(RESULTS)/buffer/; fi
+	mkdir -p $(STD_RESULTS)/bench $(STD_RESULTS)/buffer
+	$(PRELOAD) $(RAPID) bench latency --threads 1 --json $(STD_RESULTS)/bench/latency.json
+	if [ -n "$(BUFFER)" ]; then cp $(BUFFER)/summary.json $(BUFFER)/rewards.png $(STD_RESULTS)/buffer/; fi
 	$(RAPID) render-scenes --data-root $(EVAL_DATA) --maps-root $(EVAL_DATA)/maps --split test \
-	  --checkpoint $(CKPT) --per-type 1 --iteration 20 --out $(RESULTS)/scenes \
+	  --checkpoint $(CKPT) --per-type 1 --iteration 20 --out $(STD_RESULTS)/scenes \
 	  --scenario-types following_lane_with_lead stopping_with_lead starting_left_turn changing_lane \
 	  waiting_for_pedestrian_to_cross near_multiple_vehicles
-	$(RAPID) report --results $(RESULTS) --out $(RESULTS) --title "RAPiD on the synthetic nuPlan-format dataset"
+	$(RAPID) report --results $(STD_RESULTS) --out $(STD_RESULTS) \
+	  --title "RAPiD on the standard evaluation set of the synthetic nuPlan-format dataset"
 
 # The sampler ablations of the paper that need no retraining (best-of-K, NFE, the paper's sampler details) on the
 # quick set of DATA (EVAL_PER_TYPE per type): small effects are "not resolved" there; run them with
