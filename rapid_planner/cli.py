@@ -153,7 +153,7 @@ def _diagnose_teacher(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-root", required=True, help=DATA_HELP)
     p.add_argument("--maps-root", required=True, help=MAPS_HELP)
     add_checkpoint_arguments(p, roles=("teacher",))
-    add_config_arguments(p, DiagnoseConfig)
+    add_config_arguments(p, DiagnoseConfig, skip=("nfe_sweep", "fit_samples"))
     p.add_argument("--out", required=True, help="output folder (diagnose.md, diagnose.json)")
     add_machine_arguments(p, progress=True)
 
@@ -163,9 +163,11 @@ def _diagnose_student(p: argparse.ArgumentParser) -> None:
     p.add_argument("--maps-root", required=True, help=MAPS_HELP)
     add_checkpoint_arguments(p)
     add_config_arguments(p, DiagnoseConfig, skip=("num_samples", "temperatures"))
-    add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS + ("selection", "noise_scale"),
-                         choices={"selection": SELECTIONS}, recipe=False)
-    p.add_argument("--out", required=True, help="output folder (diagnose.md, diagnose.json)")
+    add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS + ("selection", "noise_scale", "skip_noise"),
+                         choices={"selection": SELECTIONS, "skip_noise": SKIP_NOISE}, recipe=False)
+    p.add_argument("--cache", default=None, help="held-out feature cache (the val cache of `rapid cache-features`): "
+                   "adds the distillation losses beside their noise floors")
+    p.add_argument("--out", required=True, help="output folder (diagnose.md, diagnose.json, loss_floors.json)")
     add_machine_arguments(p, progress=True)
 
 

@@ -95,10 +95,17 @@ def diagnose_teacher(args: argparse.Namespace) -> int:
 
 
 def diagnose_student(args: argparse.Namespace) -> int:
-    """`rapid diagnose student` (checkpoints: --teacher / --student / --critic, else the --checkpoint bundle's)."""
+    """`rapid diagnose student` (checkpoints: --teacher / --student / --critic, else the --checkpoint bundle's): the
+    candidates of RAPiD at every NFE of --nfe-sweep next to the teacher's plans and the expert's, and with --cache the
+    distillation losses beside their noise floors."""
+    import json
+
     from rapid_planner.deploy import RAPiDPolicy
     from rapid_planner.diagnostics import sampler_diversity as sd
+    from rapid_planner.diagnostics import student_fit
     from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
+    from rapid_planner.diffusion.teacher_sampling import NOISE_SCALE
+    from rapid_planner.policy.policy_step import TeacherStep
 
     paths = checkpoint_paths("diagnose student", args.checkpoint, {r: getattr(args, r) for r in
                                                                    ("teacher", "student", "critic")},
@@ -109,16 +116,45 @@ def diagnose_student(args: argparse.Namespace) -> int:
                          "with critic.pt (or pass --selection random)")
     config = config_from_args(DiagnoseConfig, args, "diagnose student", num_samples=sampler.num_candidates,
                               temperatures=[sampler.noise_scale])
-    policy = RAPiDPolicy.from_checkpoints(teacher=paths["teacher"], student=paths["student"], critic=paths["critic"],
-                                          device=resolve_device(args.device), num_candidates=sampler.num_candidates,
-                                          nfe=sampler.nfe, selection=sampler.selection,
-                                          noise_scale=sampler.noise_scale, seed=config.seed, measure_time=False)
+    device = resolve_device(args.device)
+    nfes = sorted(set(int(n) for n in config.nfe_sweep) | {int(sampler.nfe)})
+    policies = {n: RAPiDPolicy.from_checkpoints(teacher=paths["teacher"], student=paths["student"],
+                                                critic=paths["critic"], device=device,
+                                                num_candidates=sampler.num_candidates, nfe=n,
+                                                selection=sampler.selection, noise_scale=sampler.noise_scale,
+                                                skip_noise=sampler.skip_noise, seed=config.seed, measure_time=False)
+                for n in nfes}
+    teacher = policies[nfes[0]].teacher
     scenes = sd.load_scenes(args.data_root, args.maps_root, config)
-    name = f"RAPiD K={sampler.num_candidates} NFE={sampler.nfe} {sampler.selection}"
-    rows = sd.run({name: sd.policy_draw(policy)}, scenes, config.seed, progress=args.progress)
-    sd.write(Path(args.out), config, rows, f"Student diversity: {len(scenes)} scenes of split {config.split}",
-             {**{k: v for k, v in paths.items() if v}, "data_root": str(args.data_root)})
-    print((Path(args.out) / "diagnose.md").read_text())
+    name = lambda n: f"RAPiD K={sampler.num_candidates} NFE={n} {sampler.selection}"  # noqa: E731
+    draws = {"expert": sd.expert_draw(),
+             f"teacher K={sampler.num_candidates} T={NOISE_SCALE:g}": sd.teacher_draw(
+                 TeacherStep(teacher), sampler.num_candidates, NOISE_SCALE)}
+    draws.update({name(n): sd.policy_draw(policies[n]) for n in nfes})
+    reference = {name(n): name(nfes[0]) for n in nfes[1:]}
+    rows = sd.run(draws, scenes, config.seed, progress=args.progress, displacement_reference=reference)
+    out = Path(args.out)
+    title = f"Student: {len(scenes)} scenes of split {config.split}"
+    summaries = sd.write(out, config, rows, title, {**{k: v for k, v in paths.items() if v},
+                                                    "data_root": str(args.data_root)})
+    sections = [f"## {title}", "", "Plans (roughness: mean |second difference| / dt², m/s²; moved: mean distance to "
+                f"the NFE={nfes[0]} plans of the same noise):", "",
+                sd.markdown_table(summaries, title, ("spread_m", "roughness_mps2", "roughness_chosen_mps2", "moved_m",
+                                                     "ade_mean_m", "min_ade_m", "fde_mean_m"), heading=False),
+                "Open-loop PDM score of the candidates (mean, best) and of the picked one, with sub-scores:", "",
+                sd.markdown_table(summaries, title, ("score_mean", "score_best", "score_chosen", "chosen_gain",
+                                                     *(f"{k}_mean" for k in sd.SUB_SCORES)), heading=False),
+                sd.markdown_table(summaries, title, tuple(f"{k}_chosen" for k in sd.SUB_SCORES), heading=False)]
+    if args.cache:
+        from rapid_planner.training.feature_cache import FeatureCache
+
+        fit = student_fit.distillation_fit(teacher, policies[nfes[0]].student, FeatureCache(args.cache),
+                                           num_samples=config.fit_samples, seed=config.seed, progress=args.progress)
+        (out / "loss_floors.json").write_text(json.dumps({"cache": str(args.cache), "fit": fit}, indent=1))
+        sections.append(student_fit.markdown(fit, f"Distillation losses beside their noise floors "
+                                                  f"({fit['cd']['n']} samples of {args.cache})"))
+    (out / "diagnose.md").write_text("\n".join(sections))
+    print((out / "diagnose.md").read_text())
     return 0
 
 

@@ -121,16 +121,59 @@ def test_diagnose_student_scores_the_candidate_its_critic_picks(synthetic_tiny, 
     out = tmp_path / "student"
     assert main(["diagnose", "student", "--checkpoint", str(bundle), "--data-root", str(synthetic_tiny),
                  "--maps-root", str(synthetic_tiny / "maps"), "--split", "val", "--per-type", "1", "--max-scenarios",
-                 "2", "--num-candidates", "6", "--out", str(out), "--no-progress", "--device", "cpu"]) == 0
+                 "2", "--num-candidates", "6", "--nfe-sweep", "1", "2", "--out", str(out), "--no-progress",
+                 "--device", "cpu"]) == 0
     result = json.loads((out / "diagnose.json").read_text())
-    (name, rows), = result["rows"].items()
-    assert name == "RAPiD K=6 NFE=2 critic" and len(rows) == 2
+    assert list(result["rows"]) == ["expert", "teacher K=6 T=0.5", "RAPiD K=6 NFE=1 critic", "RAPiD K=6 NFE=2 critic"]
+    rows = result["rows"]["RAPiD K=6 NFE=2 critic"]
+    assert len(rows) == 2
     for r in rows:
         assert r["score_mean"] <= r["score_best"] and r["score_chosen"] <= r["score_best"] + 1e-12
         assert r["chosen_gain"] == pytest.approx(r["score_chosen"] - r["score_mean"])
+        assert r["moved_m"] > 0.0 and r["roughness_mps2"] > 0.0 and 0.0 <= r["comfort_chosen"] <= 1.0
+    assert all("moved_m" not in r for r in result["rows"]["RAPiD K=6 NFE=1 critic"])
+    expert = result["rows"]["expert"]
+    assert all(r["spread_m"] == 0.0 and r["ade_mean_m"] < 1e-9 for r in expert)
+    assert "roughness_mps2" in (out / "diagnose.md").read_text()
     with pytest.raises(SystemExit, match="needs --critic"):
         main(["diagnose", "student", "--teacher", str(bundle / "teacher.pt"), "--student", str(bundle / "student.pt"),
               "--data-root", str(synthetic_tiny), "--maps-root", str(synthetic_tiny / "maps"), "--out", str(out)])
+
+
+def test_roughness_is_the_acceleration_of_a_plan():
+    t = np.arange(1, 81) * 0.1
+    straight = np.stack([10.0 * t, np.zeros_like(t)], axis=1)
+    assert dv.roughness(straight[None]) == pytest.approx(0.0, abs=1e-9)
+    braking = np.stack([10.0 * t - 0.5 * 2.0 * t ** 2, np.zeros_like(t)], axis=1)  # 2 m/s² from the origin on
+    assert dv.roughness(braking[None]) == pytest.approx(2.0)
+    noisy = straight + np.random.default_rng(0).normal(0.0, 0.05, straight.shape)
+    assert dv.roughness(noisy[None]) > 5.0  # 5 cm of white noise per pose is ~10 m/s² of "acceleration"
+    assert dv.mean_displacement(straight[None], (straight + [0.0, 3.0])[None]) == pytest.approx(3.0)
+
+
+def test_loss_floors_of_the_paper_preconditioning_are_far_above_the_boundary_ones():
+    """`student_fit.distillation_fit`: every term beside its floor; the boundary student's floors are near 0."""
+    import torch
+
+    from rapid_planner.diagnostics.student_fit import distillation_fit
+    from rapid_planner.models.student import ConsistencyStudent
+    from student_helpers import perturbed_teacher, raw_batch
+
+    teacher = perturbed_teacher()
+    batch = raw_batch(12)
+    samples = [{k: v[i] for k, v in batch.items() if isinstance(v, torch.Tensor)} for i in range(12)]
+    fits = {pre: distillation_fit(teacher, ConsistencyStudent.from_teacher(teacher, preconditioning=pre, dropout=0.0),
+                                  samples, num_samples=12, batch_size=4, seed=1)
+            for pre in ("edm", "boundary")}
+    for fit in fits.values():
+        assert set(fit) == {"cd", "anchor", "init"} and all(v["n"] == 12 and v["loss"] >= 0 for v in fit.values())
+    for term in ("cd", "anchor", "init"):
+        assert fits["boundary"][term]["floor"] < 0.2 * fits["edm"][term]["floor"]
+    # at initialisation the boundary student is the teacher's ego denoiser: its warm-start term is far below EDM's
+    assert fits["boundary"]["init"]["loss"] < 0.5 * fits["edm"]["init"]["loss"]
+    again = distillation_fit(teacher, ConsistencyStudent.from_teacher(teacher, dropout=0.0), samples,
+                             num_samples=12, batch_size=4, seed=1)
+    assert again == fits["boundary"]  # seeded
 
 
 def test_spearman_has_the_known_answers():

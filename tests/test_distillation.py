@@ -42,7 +42,9 @@ def one_thread():
 
 def make(kind="discrete", critic=None, **cfg):
     teacher = perturbed_teacher()
-    student = ConsistencyStudent.from_teacher(teacher, kind, dropout=cfg.pop("dropout", 0.0))
+    cfg.setdefault("preconditioning", "boundary")
+    student = ConsistencyStudent.from_teacher(teacher, kind, dropout=cfg.pop("dropout", 0.0),
+                                              preconditioning=cfg["preconditioning"])
     cfg.setdefault("init_steps", 0)  # most tests look at the consistency phase; the warm start has its own
     config = DistillConfig(student=kind, device="cpu", warmup_steps=1, **cfg)
     return Distiller(teacher, student, config, critic)
@@ -180,7 +182,7 @@ def test_warm_start_phase_then_consistency_phase():
 
 
 def test_warm_start_reads_grid_nodes_and_regresses_onto_the_teacher_denoiser():
-    d = make(init_steps=10_000, anchor_t_max=0.05, w_dsm=0.0, lr=1e-3)
+    d = make(init_steps=10_000, anchor_t_max=0.05, w_dsm=0.0, lr=1e-3, preconditioning="edm")
     batch = raw_batch(8)
     inputs, encoded, a0 = d.prepare(batch)
     seen = []
@@ -209,9 +211,33 @@ def test_warm_start_reads_grid_nodes_and_regresses_onto_the_teacher_denoiser():
     start = gap()
     for _ in range(60):
         d.step(batch)
-    # the gap shrinks but does not vanish: the rest is mostly the skip path's copy of the noise at mid noise levels,
-    # which the network (one token per trajectory) cannot cancel (policy.deploy_config.SKIP_NOISE)
     assert gap() < 0.75 * start
+
+
+def test_noise_floors_are_the_copied_noise_and_vanish_with_the_boundary_skip():
+    """floors: d((c(t_online) - c(t_target)) ε, 0), c = c_skip σ̃; the boundary student's are a small fraction of the
+    paper's EDM student's on the same draws, and a student whose network were exact would sit on them."""
+    batch = raw_batch(8)
+    out = {}
+    for pre in ("edm", "boundary"):
+        d = make(preconditioning=pre)
+        inputs, encoded, a0 = d.prepare(batch)
+        ctx = d.student.context(encoded)
+        floors = {}
+        d.loss_cd(ctx, d.target.context(encoded), encoded, inputs, a0, torch.Generator().manual_seed(3), floors)
+        d.loss_anchor(ctx, a0[:, :1], torch.Generator().manual_seed(4), floors)
+        out[pre] = {k: float(v) for k, v in floors.items()}
+        # by hand for the anchor: same draws as loss_anchor
+        g = torch.Generator().manual_seed(4)
+        u = torch.rand(8, generator=g, dtype=torch.float64)
+        t_d = d.config.t_eps + (d.config.anchor_t_max - d.config.t_eps) * u
+        eps = torch.randn(a0[:, :1].shape, generator=g)
+        c = (d.student.coefficients(t_d)[1] * d.schedule.sigma(t_d) / d.schedule.alpha(t_d)).float()
+        expected = d._d(c[:, None, None, None] * eps, torch.zeros_like(eps)).mean()
+        assert abs(out[pre]["anchor"] - float(expected)) < 1e-5 * max(1.0, float(expected))
+    assert out["edm"]["anchor"] > 0.5 and out["edm"]["cd"] > 0.01
+    assert out["boundary"]["anchor"] < 0.2 * out["edm"]["anchor"]
+    assert out["boundary"]["cd"] < 0.2 * out["edm"]["cd"]
 
 
 def test_anchor_samples_only_low_noise_and_regresses_to_data(monkeypatch):

@@ -11,6 +11,7 @@ from rapid_planner.checkpoint import CheckpointError, save_checkpoint
 from rapid_planner.diffusion.schedule import DEFAULT_SCHEDULE
 from rapid_planner.models.student import (
     ConsistencyStudent,
+    boundary_coefficients,
     edm_coefficients,
     load_student,
     save_student,
@@ -56,9 +57,9 @@ def test_edm_coefficients_at_known_sigma():
     torch.testing.assert_close(c_in ** 2 * (s ** 2 + 0.25), torch.ones(2))
 
 
-def test_student_preconditioning_uses_sigma_over_alpha(setup):
+def test_edm_student_preconditioning_uses_sigma_over_alpha(setup):
     teacher, _, _ = setup
-    student = ConsistencyStudent.from_teacher(teacher)
+    student = ConsistencyStudent.from_teacher(teacher, preconditioning="edm")
     t = torch.tensor([0.1, 0.5, 0.98], dtype=torch.float64)
     inv_alpha, c_skip, c_out, c_in = student.coefficients(t)
     sigma_tilde = DEFAULT_SCHEDULE.sigma(t) / DEFAULT_SCHEDULE.alpha(t)
@@ -68,9 +69,17 @@ def test_student_preconditioning_uses_sigma_over_alpha(setup):
     torch.testing.assert_close(c_in, 1 / torch.sqrt(sigma_tilde ** 2 + 0.25))
 
 
-def test_discrete_forward_is_the_formula(setup):
+def test_boundary_coefficients_confine_the_skip_to_the_boundary():
+    s = torch.tensor([0.0, 0.05, 0.5], dtype=torch.float64)
+    c_skip, c_out, c_in = boundary_coefficients(s, 0.05)
+    torch.testing.assert_close(c_skip, torch.tensor([1.0, 0.5, 0.0025 / 0.2525], dtype=torch.float64))
+    torch.testing.assert_close(c_out, 1 - c_skip)
+    torch.testing.assert_close(c_in, 1 / torch.sqrt(1 + s ** 2))  # α_t: F reads x_t = α_t x̃
+
+
+def test_edm_discrete_forward_is_the_formula(setup):
     teacher, _, encoded = setup
-    student = ConsistencyStudent.from_teacher(teacher).eval()
+    student = ConsistencyStudent.from_teacher(teacher, preconditioning="edm").eval()
     ctx = student.context(encoded)
     x = torch.randn(3, 2, 80, 4)
     t = torch.tensor([0.2, 0.6, 0.9])
@@ -80,6 +89,55 @@ def test_discrete_forward_is_the_formula(setup):
         expected = (0.25 / (st ** 2 + 0.25)) * (x / a) + (0.5 * st / (st ** 2 + 0.25).sqrt()) * student.net(
             (x / a) / (st ** 2 + 0.25).sqrt(), t, ctx)
         torch.testing.assert_close(student(x, t, ctx), expected)
+
+
+def test_boundary_discrete_forward_is_the_formula(setup):
+    teacher, _, encoded = setup
+    student = ConsistencyStudent.from_teacher(teacher, skip_sigma=0.05).eval()
+    assert student.preconditioning == "boundary"
+    ctx = student.context(encoded)
+    x = torch.randn(3, 2, 80, 4)
+    t = torch.tensor([0.002, 0.6, 0.9])
+    a, s = DEFAULT_SCHEDULE.alpha(t)[:, None, None, None], DEFAULT_SCHEDULE.sigma(t)[:, None, None, None]
+    c_skip = 0.0025 / ((s / a) ** 2 + 0.0025)
+    with torch.no_grad():
+        expected = c_skip * (x / a) + (1 - c_skip) * student.net(x, t, ctx)
+        torch.testing.assert_close(student(x, t, ctx), expected, atol=1e-6, rtol=1e-5)
+
+
+def test_boundary_student_starts_as_the_teachers_ego_denoiser():
+    """Away from t_ε a teacher-initialised boundary student is the teacher's x0 prediction (every neighbour slot
+    absent, so the teacher's ego output is the ego-only network), and copies almost none of x_t's per-pose noise."""
+    teacher = perturbed_teacher(seed=3)
+    raw = raw_batch(2, seed=3)
+    raw["neighbor_agents_past"][:, : teacher.config.predicted_neighbor_num] = 0.0
+    inputs = teacher.normalize(raw)
+    encoded = teacher.encode(inputs)
+    x = torch.randn(2, teacher.config.num_decoded_agents, 81, 4)
+    x[:, :, 0] = encoded["current_states"]
+    t = torch.tensor([0.5, 0.9])
+    boundary = ConsistencyStudent.from_teacher(teacher).eval()
+    edm = ConsistencyStudent.from_teacher(teacher, preconditioning="edm").eval()
+    with torch.no_grad():
+        ref = teacher.denoise(x, t, encoded, inputs)[:, 0, 1:]
+        out = boundary(x[:, :1, 1:], t, boundary.context(encoded))[:, 0]
+        out_edm = edm(x[:, :1, 1:], t, edm.context(encoded))[:, 0]
+    assert (out - ref).abs().max() < 0.05 * (out_edm - ref).abs().max()
+    low = torch.tensor(0.05)  # σ̃ ≈ 0.22: where the paper's skip still copies most of the noise
+    assert float(boundary.copied_noise(low)) < 0.1 * float(edm.copied_noise(low))
+
+
+def test_legacy_student_checkpoints_load_as_edm(tmp_path, setup):
+    teacher, _, encoded = setup
+    student = ConsistencyStudent.from_teacher(teacher, preconditioning="edm").eval()
+    config = student.config.to_dict()
+    del config["preconditioning"], config["skip_sigma"]  # a checkpoint written before the field existed
+    path = save_checkpoint(tmp_path / "old.pt", {"student": student}, config, None, {}, kind="student")
+    loaded = load_student(path)
+    assert loaded.preconditioning == "edm"
+    x = torch.randn(3, 2, 80, 4)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(x, 0.5, loaded.context(encoded)), student(x, 0.5, student.context(encoded)))
 
 
 def test_ego_only_network_equals_teacher_dit_without_neighbours():

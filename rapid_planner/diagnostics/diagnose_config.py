@@ -16,3 +16,5 @@ class DiagnoseConfig:
     num_samples: int = 32  # K, plans drawn per scene
     temperatures: List[float] = field(default_factory=lambda: [0.5, 1.0])  # teacher noise scales (0.5: official)
     seed: int = 0  # seed of each scene's noise stream
+    nfe_sweep: List[int] = field(default_factory=lambda: [1, 2, 4])  # student: NFEs compared (same noise per scene)
+    fit_samples: int = 256  # student: cache samples of the loss-floor table (with --cache)

@@ -5,6 +5,8 @@ apart, the first at t = dt), as `PolicyStep` returns them; none needs the networ
 
 - `cross_sample_spread`: the RMS distance of the K positions to their mean, averaged over the F poses (metres).
 - `oracle_gain`: best minus mean of the K candidates' scores (the PDM score: what best-of-K can buy at most).
+- `roughness`: mean |second difference| of the positions over dt² (m/s², the ego's start pose included): white
+  noise per pose shows here long before it shows in a position error.
 - manoeuvre labels per plan, and `disagreement`, the fraction of the K(K-1)/2 pairs of plans with different labels:
   `path_labels` (which way: lane, turn, lane change, independent of speed), `stop_labels` (ends the horizon stopped:
   yields or goes), `junction_labels` (enters an intersection it was not in: stops before it or passes).
@@ -28,6 +30,23 @@ def cross_sample_spread(plans: np.ndarray) -> float:
     xy = np.asarray(plans, dtype=np.float64)[..., :2]
     dev = xy - xy.mean(axis=0, keepdims=True)
     return float(np.sqrt((dev ** 2).sum(-1).mean(0)).mean())
+
+
+def roughness(plans: np.ndarray, dt: float = 0.1, start: np.ndarray = None) -> float:
+    """mean_k mean_f ||p_{k,f+1} - 2 p_{k,f} + p_{k,f-1}|| / dt² of positions [K, F, 2+] (m/s²), each plan preceded by
+    `start` (default the ego-frame origin, where every plan starts)."""
+    xy = np.asarray(plans, dtype=np.float64)[..., :2]
+    if xy.ndim == 2:
+        xy = xy[None]
+    origin = np.zeros(2) if start is None else np.asarray(start, dtype=np.float64)[:2]
+    xy = np.concatenate([np.broadcast_to(origin, (xy.shape[0], 1, 2)), xy], axis=1)
+    second = xy[:, 2:] - 2.0 * xy[:, 1:-1] + xy[:, :-2]
+    return float(np.linalg.norm(second, axis=-1).mean() / dt ** 2)
+
+
+def mean_displacement(a: np.ndarray, b: np.ndarray) -> float:
+    """mean_k mean_f ||a_kf - b_kf|| of two plan sets [K, F, 2+] drawn from the same noise (metres)."""
+    return float(np.linalg.norm(np.asarray(a)[..., :2] - np.asarray(b)[..., :2], axis=-1).mean())
 
 
 def oracle_gain(scores: np.ndarray) -> float:

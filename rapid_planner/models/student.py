@@ -1,12 +1,28 @@
 """The consistency student f_θ(a_t, t, s) of RAPiD Stage 3 and its continuous-time (TrigFlow / sCM) sibling.
 
-Discrete student (deployed; supplementary "Student Parameterization (EDM Preconditioning)"): on the teacher's VP
-process write x̃ = x_t / α_t = a0 + σ̃ ε, σ̃ = σ_t / α_t, σ_d = 0.5, and
+Discrete student (deployed). On the teacher's VP process write x̃ = x_t / α_t = a0 + σ̃ ε, σ̃ = σ_t / α_t. Two
+preconditionings (`StudentConfig.preconditioning`):
 
-    c_skip = σ_d² / (σ̃² + σ_d²)          c_out = σ̃ σ_d / sqrt(σ̃² + σ_d²)          c_in = 1 / sqrt(σ̃² + σ_d²)
-    f_θ(x_t, t, s) = c_skip x̃ + c_out F_θ(c_in x̃, t, s)
+- "boundary" (default, ours): the skip is confined to the consistency boundary, as in the original consistency-model
+  parameterisation (Song et al. 2023, Appendix C: c_skip = σ_d² / ((t - ε)² + σ_d²) with σ_d small against the noise
+  range), and F_θ is an x0 predictor that reads x_t exactly as the teacher's DiT does:
 
-At t = 0, σ_0 = 0 exactly, so c_skip = 1, c_out = 0 and f_θ(x, 0) = x exactly (the consistency boundary condition).
+      c_skip = σ_b² / (σ̃² + σ_b²),   c_out = 1 - c_skip,   f_θ(x_t, t, s) = c_skip x̃ + c_out F_θ(x_t, t, s)
+
+  with σ_b = `skip_sigma` a few times σ̃(t_ε). Away from the boundary f_θ ≈ F_θ, so a teacher-initialised student
+  starts as the teacher's denoiser, and the per-pose noise ε that the skip path copies into f_θ (and into every
+  distillation target) is c_skip σ̃ ε, negligible except next to t_ε.
+- "edm" (the paper's; supplementary "Student Parameterization (EDM Preconditioning)", the ablation), σ_d = 0.5:
+
+      c_skip = σ_d² / (σ̃² + σ_d²)          c_out = σ̃ σ_d / sqrt(σ̃² + σ_d²)          c_in = 1 / sqrt(σ̃² + σ_d²)
+      f_θ(x_t, t, s) = c_skip x̃ + c_out F_θ(c_in x̃, t, s)
+
+  Over most of the grid c_skip ≈ 1, so f_θ carries σ̃ ε of per-pose white noise, which F_θ cannot cancel: it reads
+  the whole plan as one token through a bottleneck narrower than the plan, and its cross-attention replaces the
+  hidden state.
+
+Both give c_skip = 1, c_out = 0 at t = 0 (σ_0 = 0 exactly): f_θ(x, 0) = x exactly (the consistency boundary
+condition).
 
 TrigFlow student (`parameterization="scm"`, supplementary "Continuous-Time Student (sCM)"): x_t = cos t · a0 + sin t · z,
 σ_d = 1, f_θ(x_t, t, s) = cos t · x_t - sin t · F_θ(x_t, t, s), again f_θ(x, 0) = x exactly. Both students expose the
@@ -50,6 +66,8 @@ from rapid_planner.models.diffusion_planner.layers import DiTBlock, FinalLayer, 
 
 STUDENT_KIND = "student"
 PARAMETERIZATIONS = ("discrete", "scm")
+PRECONDITIONINGS = ("boundary", "edm")
+LEGACY_PRECONDITIONING = "edm"  # students saved before `preconditioning` existed were all EDM-preconditioned
 EDM_SIGMA_DATA = 0.5  # σ_d of the discrete student (supplementary, EDM preconditioning)
 TRIGFLOW_SIGMA_DATA = 1.0  # σ_d of the TrigFlow student
 
@@ -62,6 +80,14 @@ def edm_coefficients(sigma_tilde: Tensor, sigma_data: float = EDM_SIGMA_DATA) ->
     c_out = sigma_tilde * sigma_data / s2.sqrt()
     c_in = s2.rsqrt()
     return c_skip, c_out, c_in
+
+
+def boundary_coefficients(sigma_tilde: Tensor, skip_sigma: float) -> Tuple[Tensor, Tensor, Tensor]:
+    """(c_skip, c_out, c_in) of the boundary preconditioning: c_skip = σ_b² / (σ̃² + σ_b²), c_out = 1 - c_skip, and
+    c_in = α_t (F_θ reads x_t = α_t x̃, the teacher's input)."""
+    c_skip = skip_sigma ** 2 / (sigma_tilde ** 2 + skip_sigma ** 2)
+    c_in = (1.0 + sigma_tilde ** 2).rsqrt()  # α_t = 1 / sqrt(1 + σ̃²) on the VP process
+    return c_skip, 1.0 - c_skip, c_in
 
 
 def trigflow_time(t_vp: Tensor, schedule: VPSchedule = DEFAULT_SCHEDULE) -> Tensor:
@@ -81,7 +107,9 @@ class StudentConfig:
     """What defines a student network (stored in its checkpoint)."""
 
     model: Dict[str, Any] = field(default_factory=lambda: DiffusionPlannerConfig().to_dict())  # the teacher's config
-    parameterization: str = "discrete"  # "discrete" (EDM on VP, deployed) or "scm" (TrigFlow sibling)
+    parameterization: str = "discrete"  # "discrete" (deployed) or "scm" (TrigFlow sibling)
+    preconditioning: str = "boundary"  # discrete: "boundary" (skip confined to t_ε, ours) or "edm" (the paper's)
+    skip_sigma: float = 0.05  # σ_b of the boundary preconditioning (normalised units; σ̃(t_ε = 1e-3) ≈ 0.01)
     sigma_data: Optional[float] = None  # σ_d; None = 0.5 for "discrete", 1.0 for "scm"
     dropout: Optional[float] = None  # attention dropout in train mode; None = the teacher's decoder_drop_path_rate
     beta_0: float = DEFAULT_SCHEDULE.beta_0  # teacher VP schedule β0
@@ -90,6 +118,10 @@ class StudentConfig:
     def __post_init__(self) -> None:
         if self.parameterization not in PARAMETERIZATIONS:
             raise ValueError(f"parameterization must be one of {PARAMETERIZATIONS}, got {self.parameterization!r}")
+        if self.preconditioning not in PRECONDITIONINGS:
+            raise ValueError(f"preconditioning must be one of {PRECONDITIONINGS}, got {self.preconditioning!r}")
+        if not self.skip_sigma > 0.0:
+            raise ValueError(f"skip_sigma must be positive, got {self.skip_sigma}")
         if isinstance(self.model, DiffusionPlannerConfig):
             self.model = self.model.to_dict()
 
@@ -237,6 +269,8 @@ class ConsistencyStudent(nn.Module):
         self.schedule = config.schedule
         self.sigma_data = config.data_scale
         self.parameterization = config.parameterization
+        self.preconditioning = config.preconditioning
+        self.skip_sigma = float(config.skip_sigma)
         mc = config.model_config
         self.future_len = mc.future_len
         self.net = StudentNet(mc, dropout=config.attention_dropout)
@@ -274,10 +308,24 @@ class ConsistencyStudent(nn.Module):
         return append_dims(c, x.ndim)
 
     def coefficients(self, t: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
-        """(1/α_t, c_skip, c_out, c_in) of the discrete student at VP time t (any shape)."""
+        """(1/α_t, c_skip, c_out, c_in) of the discrete student at VP time t (any shape): f = c_skip x̃ +
+        c_out F(c_in x̃)."""
         alpha, sigma = self.schedule.alpha(t), self.schedule.sigma(t)
-        c_skip, c_out, c_in = edm_coefficients(sigma / alpha, self.sigma_data)
+        if self.preconditioning == "boundary":
+            c_skip, c_out, c_in = boundary_coefficients(sigma / alpha, self.skip_sigma)
+        else:
+            c_skip, c_out, c_in = edm_coefficients(sigma / alpha, self.sigma_data)
         return 1.0 / alpha, c_skip, c_out, c_in
+
+    def copied_noise(self, t: Union[Tensor, float]) -> Tensor:
+        """c_skip(t) σ̃(t): how much of the per-pose noise ε of x_t = α_t a0 + σ_t ε the skip path copies into f_θ
+        (f_θ = c_skip (a0 + σ̃ ε) + c_out F). The sCM student's output cos t x_t carries sin t ε."""
+        t = torch.as_tensor(t)
+        if self.parameterization == "scm":
+            return self.schedule.sigma(t)
+        alpha, sigma = self.schedule.alpha(t), self.schedule.sigma(t)
+        _, c_skip, _, _ = self.coefficients(t)
+        return c_skip * sigma / alpha
 
     def forward(self, x: Tensor, t: Union[Tensor, float], ctx: StudentContext) -> Tensor:
         """f_θ(x_t, t, s) at VP time t: x [B,K,F,4] -> clean trajectories [B,K,F,4]."""
@@ -334,6 +382,8 @@ def save_student(path, student: ConsistencyStudent, metadata: Optional[Mapping[s
 def load_student(path, device: Union[str, torch.device] = "cpu") -> ConsistencyStudent:
     """Read a student checkpoint strictly (wrong kind, keys, shapes or non-finite weights raise `CheckpointError`)."""
     ckpt = load_checkpoint(path, kind=STUDENT_KIND, state_dicts=("student",), what="a consistency student")
+    if "preconditioning" not in ckpt.config:
+        ckpt.config["preconditioning"] = LEGACY_PRECONDITIONING
     config = ckpt.config_as(StudentConfig, str(path), "student")
     try:
         config.model_config

@@ -11,14 +11,20 @@ lines "Stage 3"). Per batch (s, a0), with the grid t_ε = t_0 < … < t_N = T (N
     L     = w_q L_Q + λ L_CD + w_dsm L_DSM
 
 Warm start (ours; `init_steps`, default 500): the consistency-distillation recipe (Song et al. 2023) starts the
-student at the teacher's denoiser, f_θ = D_ψ, which comes for free when both share one parameterisation. Here they do
-not: the teacher is x0-parameterised, the student is c_skip x̃ + c_out F_θ(c_in x̃), so F_θ with the teacher's weights
-is f_θ ≈ c_out D_ψ ≈ ½ D_ψ at high noise. For the first `init_steps` steps the loss is therefore
+student at the teacher's denoiser, f_θ = D_ψ, which comes for free when both share one parameterisation. With the
+boundary preconditioning (`preconditioning="boundary"`, the default: `models.student`) they nearly do: away from t_ε
+f_θ ≈ F_θ, an x0 predictor reading x_t as the teacher does, and the warm start only teaches the ego-only network the
+teacher's joint decode. With the paper's EDM preconditioning they do not: the student is c_skip x̃ + c_out F_θ(c_in x̃),
+so F_θ with the teacher's weights is f_θ ≈ c_out D_ψ ≈ ½ D_ψ at high noise. For the first `init_steps` steps the loss
+is therefore
 
     L_init = d( f_θ(x_n, t_n, s), D_ψ(x_n, t_n, s) ),  n ~ U{1..N},  x_n = α_n a0 + σ_n ε        (+ w_dsm L_DSM)
 
 and the EMA target copies the student (μ = 0), so that L_CD starts from a student that already is the teacher's
 denoiser on the grid (up to the noise its skip path copies, which no training removes: `policy.deploy_config.SKIP_NOISE`).
+
+Noise floors: every logged loss term comes with its floor on the same draws (`<term>_floor`, `Distiller.noise_floor`):
+the loss of a student whose network were exact but blind to the per-pose noise, i.e. the noise the skip paths copy.
 In closed loop its effect on the synthetic splits stays within the scenario noise (see results/), so `init_steps` is
 a choice, not an established gain.
 
@@ -242,9 +248,22 @@ class Distiller:
         cfg = self.config
         return distance(a, b, cfg.distance, cfg.huber_delta, cfg.pseudo_huber_c)
 
+    def noise_floor(self, eps: Tensor, t_online: Tensor, t_target: Optional[Tensor] = None) -> Tensor:
+        """The loss [B] a student reaches whose network term is exact but blind to the per-pose noise ε [B,1,F,4]:
+        only the noise the skip paths copy is left, d((c(t_online) - c(t_target)) ε, 0) with c = c_skip σ̃
+        (`ConsistencyStudent.copied_noise`; c(t_target) = 0 when the target is noise-free, e.g. a0 or D_ψ). For L_CD
+        the target f_θ⁻(x̂_n, t_n) carries c(t_n) ε̂, and ε̂ = ε + α_{n+1}(a0 - â0)/σ_{n+1} has the same per-pose
+        noise ε."""
+        c = self.student.copied_noise(t_online)
+        if t_target is not None:
+            c = c - self.student.copied_noise(t_target)
+        c = c.to(eps.dtype)[:, None, None, None]
+        return self._d(c * eps, torch.zeros_like(eps)).detach()
+
     def loss_cd(self, ctx: StudentContext, ctx_target: StudentContext, encoded, inputs, a0: Tensor,
-                g: torch.Generator) -> Tensor:
-        """L_CD on one adjacent grid pair per sample (teacher DDIM step and EMA target under no grad)."""
+                g: torch.Generator, floors: Optional[Dict[str, Tensor]] = None) -> Tensor:
+        """L_CD on one adjacent grid pair per sample (teacher DDIM step and EMA target under no grad); with `floors`,
+        its noise floor on the same draws goes to floors["cd"]."""
         b = a0.shape[0]
         n = torch.randint(self.config.num_intervals, (b,), generator=g, device=self.device)
         t_next, t_cur = self.grid[n + 1], self.grid[n]  # t_{n+1} > t_n, float64
@@ -257,10 +276,14 @@ class Distiller:
         online = self.student(x_next[:, :1], t_next.to(a0.dtype), ctx)
         w = torch.ones_like(t_cur) if self.config.weighting == "uniform" else \
             (self.schedule.alpha(t_cur) / self.schedule.sigma(t_cur)) ** 2
+        if floors is not None:
+            floors["cd"] = (w.to(a0.dtype) * self.noise_floor(eps[:, :1], t_next, t_cur)).mean()
         return (w.to(a0.dtype) * self._d(online, target)).mean()
 
-    def loss_init(self, ctx: StudentContext, encoded, inputs, a0: Tensor, g: torch.Generator) -> Tensor:
-        """L_init (warm start): f_θ(x_n, t_n) regressed onto the teacher's ego x0 prediction at grid nodes n ≥ 1."""
+    def loss_init(self, ctx: StudentContext, encoded, inputs, a0: Tensor, g: torch.Generator,
+                  floors: Optional[Dict[str, Tensor]] = None) -> Tensor:
+        """L_init (warm start): f_θ(x_n, t_n) regressed onto the teacher's ego x0 prediction at grid nodes n ≥ 1
+        (its noise floor to floors["init"])."""
         b = a0.shape[0]
         n = torch.randint(1, self.config.num_intervals + 1, (b,), generator=g, device=self.device)
         t = self.grid[n]
@@ -268,19 +291,25 @@ class Distiller:
         x = self.schedule.add_noise(a0, eps, t)
         with torch.no_grad():
             target = self.teacher_x0(x, t.to(a0.dtype), encoded, inputs)[:, :1]
+        if floors is not None:
+            floors["init"] = self.noise_floor(eps[:, :1], t).mean()
         return self._d(self.student(x[:, :1], t.to(a0.dtype), ctx), target).mean()
 
     def in_warm_start(self) -> bool:
         return self.config.student == "discrete" and self.step_count < self.config.init_steps
 
-    def loss_anchor(self, ctx: StudentContext, a0_ego: Tensor, g: torch.Generator) -> Tensor:
-        """L_DSM: the student's readout at a low noise level t_d ~ U(t_ε, anchor_t_max) regressed to a0."""
+    def loss_anchor(self, ctx: StudentContext, a0_ego: Tensor, g: torch.Generator,
+                    floors: Optional[Dict[str, Tensor]] = None) -> Tensor:
+        """L_DSM: the student's readout at a low noise level t_d ~ U(t_ε, anchor_t_max) regressed to a0 (its noise
+        floor to floors["anchor"])."""
         cfg = self.config
         b = a0_ego.shape[0]
         u = torch.rand(b, generator=g, device=self.device, dtype=torch.float64)
         t_d = cfg.t_eps + (cfg.anchor_t_max - cfg.t_eps) * u
         eps = torch.randn(a0_ego.shape, generator=g, device=self.device, dtype=a0_ego.dtype)
         x_d = self.schedule.add_noise(a0_ego, eps, t_d)
+        if floors is not None:
+            floors["anchor"] = self.noise_floor(eps, t_d).mean()
         return self._d(self.student(x_d, t_d.to(a0_ego.dtype), ctx), a0_ego).mean()
 
     def one_step_readout(self, ctx: StudentContext, shape: Sequence[int], g: torch.Generator) -> Tensor:
@@ -337,16 +366,19 @@ class Distiller:
         inputs, encoded, a0 = self.prepare(batch)
         ctx = self.student.context(encoded)
         out: Dict[str, Tensor] = {}
+        floors: Dict[str, Tensor] = {}
         if self.in_warm_start():
-            out["init"] = self.loss_init(ctx, encoded, inputs, a0, g)
-            out["anchor"] = self.loss_anchor(ctx, a0[:, :1], g)
+            out["init"] = self.loss_init(ctx, encoded, inputs, a0, g, floors)
+            out["anchor"] = self.loss_anchor(ctx, a0[:, :1], g, floors)
             out["loss"] = out["init"] + cfg.w_dsm * out["anchor"]
+            out.update({f"{k}_floor": v for k, v in floors.items()})
             return out
         if cfg.student == "discrete":
             with torch.no_grad():
                 ctx_target = self.target.context(encoded)
-            out["cd"] = self.loss_cd(ctx, ctx_target, encoded, inputs, a0, g)
-            out["anchor"] = self.loss_anchor(ctx, a0[:, :1], g)
+            out["cd"] = self.loss_cd(ctx, ctx_target, encoded, inputs, a0, g, floors)
+            out["anchor"] = self.loss_anchor(ctx, a0[:, :1], g, floors)
+            out.update({f"{k}_floor": v for k, v in floors.items()})
             total = cfg.w_cd * out["cd"] + cfg.w_dsm * out["anchor"]
         else:
             out["scm"], out["diff"], out["tangent_norm"] = self.loss_scm(ctx, encoded, inputs, a0, g)
@@ -508,7 +540,8 @@ def distill(config: DistillConfig, dataset: Optional[Any] = None, teacher: Optio
         dataset = FeatureCache(cfg.cache)
     if student is None:
         dropout = cfg.dropout if cfg.dropout is not None else (None if cfg.student == "discrete" else 0.0)
-        student = ConsistencyStudent.from_teacher(teacher, cfg.student, dropout=dropout)
+        student = ConsistencyStudent.from_teacher(teacher, cfg.student, dropout=dropout,
+                                                  preconditioning=cfg.preconditioning, skip_sigma=cfg.skip_sigma)
     distiller = Distiller(teacher, student, cfg, critic, dist)
 
     out = Path(cfg.out)

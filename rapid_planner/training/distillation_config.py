@@ -20,7 +20,9 @@ class DistillConfig:
     cache: str = ""  # feature-cache folder (`rapid cache-features`)
     critic: Optional[str] = None  # critic checkpoint (`rapid train-critic`); None = no guidance
     out: str = "runs/distill"  # output folder: last.pt, student.pt, loss_curves.png, history.json
-    student: str = "discrete"  # "discrete" (EDM on VP, deployed) or "scm" (TrigFlow sibling)
+    student: str = "discrete"  # "discrete" (deployed) or "scm" (TrigFlow sibling)
+    preconditioning: str = "boundary"  # discrete student: "boundary" (skip confined to t_ε) or "edm" (the paper's)
+    skip_sigma: float = 0.05  # σ_b of the boundary preconditioning (models.student.boundary_coefficients)
     # --- discrete consistency distillation
     num_intervals: int = 20  # N, grid intervals (N + 1 nodes)
     grid: str = "logSNR"  # grid spacing: "logSNR" (default) or "uniform" (in t; the ablation)
@@ -63,6 +65,10 @@ class DistillConfig:
     def __post_init__(self) -> None:
         if self.student not in ("discrete", "scm"):
             raise ValueError(f"student must be 'discrete' or 'scm', got {self.student!r}")
+        if self.preconditioning not in ("boundary", "edm"):
+            raise ValueError(f"preconditioning must be 'boundary' or 'edm', got {self.preconditioning!r}")
+        if not self.skip_sigma > 0.0:
+            raise ValueError(f"skip_sigma must be positive, got {self.skip_sigma}")
         if self.grid not in ("logSNR", "uniform"):
             raise ValueError(f"grid must be 'logSNR' or 'uniform', got {self.grid!r}")
         if self.distance not in DISTANCES:
