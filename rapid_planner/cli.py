@@ -131,6 +131,13 @@ def _report(p: argparse.ArgumentParser) -> None:
                         "compares every configuration both ran, with its noise")
 
 
+def _compare(p: argparse.ArgumentParser) -> None:
+    p.add_argument("a", help="a `rapid simulate` output folder")
+    p.add_argument("b", help="another one, run on the same scenarios")
+    p.add_argument("--overall", action="store_true", help="only the overall row (no per-type rows)")
+    p.add_argument("--json", default=None, help="also write the numbers to this JSON file")
+
+
 def _render_scenes(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-root", required=True, help=DATA_HELP)
     p.add_argument("--maps-root", required=True, help=MAPS_HELP)
@@ -299,6 +306,8 @@ COMMANDS: List[Command] = [
     Command("distill", "Stage 3: reward-guided consistency distillation of the teacher", _distill,
             "rapid_planner.commands:distill"),
     Command("report", "markdown report + figures from a folder of results", _report, "rapid_planner.report:_cli"),
+    Command("compare", "paired CLS difference of two simulate runs, its standard error and whether it is resolved",
+            _compare, "rapid_planner.report:_compare_cli"),
     Command("render-scenes", "bird's-eye pictures of RAPiD's K candidates (for the report)", _render_scenes,
             "rapid_planner.commands:render_scenes"),
 ]

@@ -825,6 +825,54 @@ def _build(results_dir: PathLike, out_dir: PathLike, title: str,
     return atomic_write_text(out / "report.md", "\n".join(rep.lines).rstrip() + "\n"), rep.written
 
 
+def compare_markdown(a_folder: Path, b_folder: Path, by_type: bool = True) -> Tuple[str, Dict[str, Any]]:
+    """`rapid compare A B`: the paired CLS difference A − B over the scenarios both ran (a failed scenario at 0), its
+    standard error, the smallest difference the set resolves (2 SE) and the verdict, overall and per scenario type.
+    Returns (markdown, the numbers as a dict)."""
+    import pandas as pd
+
+    runs = []
+    for folder in (Path(a_folder), Path(b_folder)):
+        run = read_sim_run(folder)
+        if run is None:
+            raise ReportError(f"{folder}: no results.parquet yet (the run has not finished)")
+        runs.append(run)
+    a, b = runs
+    types: Dict[str, str] = {}
+    for folder in (Path(a_folder), Path(b_folder)):
+        frame = pd.read_parquet(folder / "results.parquet")
+        kinds = frame["scenario_type"] if "scenario_type" in frame.columns else pd.Series([None] * len(frame))
+        types.update({str(t): str(k) for t, k in zip(frame["token"], kinds) if isinstance(k, str)})
+    names = (a.label or a.name, b.label or b.name)
+    higher, lower = f"{names[0]} better", f"{names[1]} better"
+    rows = [("all", paired_difference(RunGroup([a]), RunGroup([b])))]
+    if by_type:
+        for kind in sorted(set(types.values())):
+            keep = lambda r: SimRun(**{**r.__dict__, "scores": {t: v for t, v in r.scores.items()  # noqa: E731
+                                                                  if types.get(t) == kind}})
+            rows.append((kind, paired_difference(RunGroup([keep(a)]), RunGroup([keep(b)]))))
+    lines = [f"CLS {names[0]} − {names[1]} ({a_folder} − {b_folder}), paired over scenarios; failures count 0.", "",
+             "| scenario type | " + " | ".join(RESOLUTION_HEADER) + " | A better / worse (> 0.01) |",
+             "|---|" + "---|" * (len(RESOLUTION_HEADER) + 1)]
+    for kind, paired in rows:
+        extra = f"{paired['better']} / {paired['worse']}" if paired else DASH
+        lines.append(f"| {kind} | " + " | ".join(resolution_cells(paired, higher, lower)) + f" | {extra} |")
+    return "\n".join(lines) + "\n", {"a": str(a_folder), "b": str(b_folder), "rows": dict(rows),
+                                      "cls": {names[0]: a.summary.get("score"), names[1]: b.summary.get("score")}}
+
+
+def _compare_cli(args: argparse.Namespace) -> int:
+    try:
+        text, numbers = compare_markdown(Path(args.a), Path(args.b), by_type=not args.overall)
+    except ReportError as error:
+        raise SystemExit(f"rapid compare: {error}") from error
+    print(text)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(numbers, indent=1))
+    return 0
+
+
 def _cli(args: argparse.Namespace) -> int:
     try:
         path, figures = _build(args.results, args.out, args.title, args.reference)

@@ -467,3 +467,23 @@ def test_reference_section_matches_configurations_across_checkpoints(tmp_path):
     assert rows["IDM"][4:] == ["4", "+0.0050 ± 0.0000", "0.0000", "higher here", "yes"]
     with pytest.raises(ReportError, match="no such reference results folder"):
         build_report(mine, tmp_path / "out", reference=tmp_path / "missing")
+
+
+def test_compare_two_runs_pairs_scenarios_and_counts_failures_as_zero(tmp_path, capsys):
+    from rapid_planner.cli import main
+    from rapid_planner.report import compare_markdown
+
+    a = write_sim(tmp_path / "a", "rapid-new", "rapid", "log", [0.8, 0.9, None, 0.7], options=rapid_options())
+    b = write_sim(tmp_path / "b", "rapid-old", "rapid", "log", [0.6, 0.9, 0.5, 0.7], options=rapid_options())
+    text, numbers = compare_markdown(a, b)
+    overall = numbers["rows"]["all"]
+    d = np.array([0.2, 0.0, -0.5, 0.0])
+    assert overall["n"] == 4 and overall["mean"] == pytest.approx(d.mean())
+    assert overall["se"] == pytest.approx(d.std(ddof=1) / 2.0)
+    assert "| all | 4 |" in text and "not resolved" in text
+    assert set(numbers["rows"]) == {"all", "s"}  # one scenario type in the records
+    assert main(["compare", str(a), str(b), "--json", str(tmp_path / "c.json")]) == 0
+    assert json.loads((tmp_path / "c.json").read_text())["rows"]["all"]["n"] == 4
+    assert "rapid-new − rapid-old" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="no run.json"):
+        main(["compare", str(a), str(tmp_path)])
