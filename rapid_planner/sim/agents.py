@@ -17,6 +17,12 @@ Both produce, per iteration, an `ObjectFrame`: every box the devkit's observatio
 Agents are updated one after another in the devkit's order (the order they were built in): an agent's lead is
 taken from the footprints of the agents before it as they are after their update this step, of the agents after it as
 they were before, exactly as the devkit's occupancy map holds them, so that closed-loop runs of the two agree.
+
+The lead search does not rebuild the devkit's trees for every agent: geometries whose bounding box misses a
+conservative box of the corridor are dropped in numpy, the corridor test and the distances run as vectorised shapely
+calls over the rest, and an agent's projected footprint is built only once some test needs it. Where the nearest is
+not unique (distances within `_TIE_M`) the devkit's two trees are built over every geometry (`_nearest_lead`), so
+ties resolve as the devkit resolves them.
 """
 from __future__ import annotations
 
@@ -41,6 +47,8 @@ VEHICLE, PEDESTRIAN, BICYCLE = 0, 1, 2
 TRAFFIC_CONE, BARRIER, CZONE_SIGN, GENERIC_OBJECT = 3, 4, 5, 6
 VRU_TYPES = (PEDESTRIAN, BICYCLE)
 OBJECT_TYPES = (TRAFFIC_CONE, BARRIER, CZONE_SIGN, GENERIC_OBJECT)
+_TIE_M = 1e-9  # [m] nearest distances closer than this are a tie, resolved by the devkit's trees
+_BOUNDS_MARGIN_M = 1e-6  # [m] slack of the conservative bounding boxes (rounding of buffer / box vertices)
 
 
 @dataclass
@@ -309,16 +317,26 @@ class IDMAgents:
         self.progress, self.velocity = np.array(progress, dtype=np.float64), np.array(velocity, dtype=np.float64)
         self.target_velocity = np.array(v0, dtype=np.float64)
         self.alive = np.ones(len(ids), bool)
+        self._poses, self._pose_valid = np.zeros((len(ids), 3)), np.zeros(len(ids), bool)  # `_pose`'s cache
         # occupancy geometry of each agent: its box snapped onto the baseline until it has moved once, then its
-        # projected footprint
-        self.footprint = np.array(snapped_boxes, dtype=object)
+        # projected footprint; None while a footprint is pending (built from `_footprint_inputs` when first needed)
+        self.footprint = np.empty(len(ids), dtype=object)
+        self.footprint[:] = snapped_boxes
+        self._footprint_inputs: List[Optional[tuple]] = [None] * len(ids)  # (path points, pose) of a pending one
+        # [n, 4] bounding box (xmin, ymin, xmax, ymax) of each footprint: exact when built, conservative when pending
+        self._footprint_bounds = shapely.bounds(self.footprint).reshape(len(ids), 4)
+        self._connector_stop_lines: Dict[str, list] = {}  # connector → its (id, polygon, bounds) stop lines
 
     # -------------------------------------------------------------------------------------- state
     def _bounded(self, i: int) -> float:
         return self.paths[i].clamp(self.progress[i])
 
     def _pose(self, i: int) -> np.ndarray:
-        return self.paths[i].state(self._bounded(i))
+        """Agent i's box-centre pose [3] (kept until its path or progress changes: read it, do not write it)."""
+        if not self._pose_valid[i]:
+            self._poses[i] = self.paths[i].state(self._bounded(i))
+            self._pose_valid[i] = True
+        return self._poses[i]
 
     def observation(self, iteration: int) -> ObjectFrame:
         """Active IDM vehicles, then the open-loop objects of the log at `iteration`."""
@@ -362,27 +380,33 @@ class IDMAgents:
                 self.paths[i] = _AgentPath.build(np.concatenate([points, line[:, :2]]),
                                                  np.concatenate([heading, _polyline_headings(line)]))
                 self.progress[i] = 0.0
+                self._pose_valid[i] = False
 
-    def _stop_lines(self, lights: Dict[str, TrafficLight]) -> Dict[str, object]:
-        """Stop lines ((id, polygon) lists) of the red connectors: those crossing the connector's baseline, else the one
-        nearest to its start (devkit `NuPlanLaneConnector.stop_lines`)."""
-        vm = self.map
+    def _stop_lines(self, lights: Dict[str, TrafficLight]) -> Dict[str, list]:
+        """Stop lines ((id, polygon, bounds) lists) of the red connectors: those crossing the connector's baseline, else
+        the one nearest to its start (devkit `NuPlanLaneConnector.stop_lines`)."""
         out = {}
-        layer = vm.layers[STOP_LINES]
         for connector, status in lights.items():
-            if status != TrafficLight.RED or connector not in vm.connector_entry:
+            if status != TrafficLight.RED or connector not in self.map.connector_entry:
                 continue
-            centerline = vm.lane(connector).centerline
-            baseline = shapely.LineString(centerline)
-            candidates = [(f"stop_line_{sid}", layer.geometries[layer.index[sid]])
-                          for sid in vm.connector_stop_lines(connector) if sid in layer.index]
-            crossing = [c for c in candidates if c[1].intersects(baseline)]
-            if not crossing and candidates:  # none crosses the baseline: the one nearest to its start (as the devkit)
-                start = shapely.Point(float(centerline[0, 0]), float(centerline[0, 1]))
-                crossing = [candidates[int(np.argmin([start.distance(g) for _, g in candidates]))]]
-            if crossing:
-                out[connector] = crossing
+            if connector not in self._connector_stop_lines:
+                self._connector_stop_lines[connector] = self._connector_stop_lines_of(connector)
+            if self._connector_stop_lines[connector]:
+                out[connector] = self._connector_stop_lines[connector]
         return out
+
+    def _connector_stop_lines_of(self, connector: str) -> list:
+        vm = self.map
+        layer = vm.layers[STOP_LINES]
+        centerline = vm.lane(connector).centerline
+        baseline = shapely.LineString(centerline)
+        candidates = [(f"stop_line_{sid}", layer.geometries[layer.index[sid]])
+                      for sid in vm.connector_stop_lines(connector) if sid in layer.index]
+        crossing = [c for c in candidates if c[1].intersects(baseline)]
+        if not crossing and candidates:  # none crosses the baseline: the one nearest to its start (as the devkit)
+            start = shapely.Point(float(centerline[0, 0]), float(centerline[0, 1]))
+            crossing = [candidates[int(np.argmin([start.distance(g) for _, g in candidates]))]]
+        return [(sid, polygon, np.asarray(shapely.bounds(polygon), dtype=np.float64)) for sid, polygon in crossing]
 
     # -------------------------------------------------------------------------------------- propagation
     def step(self, iteration: int, ego_state: np.ndarray) -> None:
@@ -412,28 +436,33 @@ class IDMAgents:
         open_loop = frame.select(np.isin(frame.types, cfg.open_loop_types))
         # The devkit's occupancy map, in its insertion order: the agents (build order), the ego, the open-loop
         # objects; each agent adds the stop lines of the red connectors on its route while it is updated.
-        others = [ego_poly] + list(box_polygons(open_loop.pose, open_loop.size[:, 1], open_loop.size[:, 0]))
+        others = np.empty(1 + len(open_loop), dtype=object)
+        others[:] = [ego_poly] + list(box_polygons(open_loop.pose, open_loop.size[:, 1], open_loop.size[:, 0]))
+        others_bounds = shapely.bounds(others).reshape(len(others), 4)
         other_is_ego = np.zeros(len(others), bool)
         other_is_ego[0] = True
         stop_lines = self._stop_lines(lights)
-        corridors = shapely.buffer(
-            _lines([self.paths[i].to_go(self.progress[i])[0] for i in alive]),
-            self.width[alive] / 2, cap_style="flat")
+        to_go = [self.paths[i].to_go(self.progress[i])[0] for i in alive]
+        lead_search = _LeadSearch(self, alive, others, others_bounds, to_go)
         # target velocity: the speed limit of the route's last segment when it has one
         for i in alive:
             limit = self.map.lane(self.routes[i][-1]).speed_limit_mps
             if limit is not None and limit > 0.0:
                 self.target_velocity[i] = limit
         ego_speed = float(np.hypot(ego_state[S.VELOCITY_X], ego_state[S.VELOCITY_Y]))
+        pose = np.stack([self._pose(i) for i in alive])  # each agent's pose, updated as the agent is
+        # IDM's progress this step is dt·v whatever the lead (`idm_euler_step`), so every agent's box after its
+        # update is known now and built in one call (checked against the update below)
+        progress_next = self.progress[alive] + dt * self.velocity[alive]
+        pose_next = np.stack([self.paths[i].state(s) for i, s in zip(alive, progress_next)])
+        boxes_next = box_polygons(pose_next, self.length[alive], self.width[alive])
         for k, i in enumerate(alive):
-            seen = []  # stop lines of this agent, once each (the devkit keys them by id)
+            seen = {}  # stop lines of this agent, once each (the devkit keys them by id), in route order
             for c in self.routes[i]:
-                for sid, polygon in stop_lines.get(c, []):
-                    if sid not in (x for x, _ in seen):
-                        seen.append((sid, polygon))
-            geoms = list(self.footprint[alive]) + others + [g for _, g in seen]
-            lead = self._nearest_lead(k, geoms, corridors[k])
-            heading = self._pose(i)[2]
+                for sid, polygon, bounds in stop_lines.get(c, []):
+                    seen.setdefault(sid, (polygon, bounds))
+            lead = lead_search.lead(k, list(seen.values()))
+            heading = pose[k, 2]
             if lead is None:  # free road: the end of the path
                 gap, v_lead, l_rear = self.paths[i].length - self.progress[i], 0.0, self.length[i] / 2
             else:
@@ -441,7 +470,7 @@ class IDMAgents:
                 l_rear = 0.0
                 if index < len(alive):  # another agent (already updated this step when it comes earlier)
                     j = alive[index]
-                    v_lead = self.velocity[j] * math.cos(wrap_angle(self._pose(j)[2] - heading))
+                    v_lead = self.velocity[j] * math.cos(wrap_angle(pose[index, 2] - heading))
                 elif index < len(alive) + len(others) and other_is_ego[index - len(alive)]:
                     v_lead = ego_speed * math.cos(wrap_angle(ego_state[S.HEADING] - heading))
                 else:  # open-loop object or stop line
@@ -450,7 +479,14 @@ class IDMAgents:
                                        cfg.min_gap_to_lead_agent, cfg.headway_time, cfg.accel_max, cfg.decel_max)
             self.progress[i] += float(ds)
             self.velocity[i] = float(v_new)
-            self.footprint[i] = self._projected_footprints(np.array([i]))[0]
+            if self.progress[i] == progress_next[k]:
+                self._poses[i], self._pose_valid[i] = pose_next[k], True
+                box = boxes_next[k]
+            else:
+                self._pose_valid[i] = False
+                box = box_polygons(self._pose(i), self.length[i], self.width[i])[0]
+            pose[k] = self._pose(i)
+            self._set_pending_footprint(i, box)
 
     @staticmethod
     def _nearest_lead(k: int, geoms: List, corridor) -> Optional[tuple]:
@@ -466,23 +502,87 @@ class IDMAgents:
         p1, p2 = shapely.ops.nearest_points(geoms[k], geoms[nearest])
         return nearest, float(p1.distance(p2))
 
-    def _projected_footprints(self, agents: np.ndarray) -> np.ndarray:
-        """Box ∪ (path from progress − L/2 to progress + L/2 + v·T, buffered by half the width, flat caps)."""
+    def _set_pending_footprint(self, i: int, box) -> None:
+        """Record agent i's projected footprint at its current state (its box and path piece), to be built when first
+        needed, and a bounding box that contains it: the box's, and the path piece's grown by half the width."""
         headway = self.config.headway_time
-        lines = [self.paths[i].between(self.progress[i] - self.length[i] / 2,
-                                       self.progress[i] + self.length[i] / 2 + self.velocity[i] * headway)
-                 for i in agents]
-        corridor = shapely.buffer(_lines(lines), self.width[agents] / 2, cap_style="flat")
-        poses = np.stack([self._pose(i) for i in agents])
-        boxes = box_polygons(poses, self.length[agents], self.width[agents])
-        return shapely.union(corridor, boxes)
+        line = self.paths[i].between(self.progress[i] - self.length[i] / 2,
+                                     self.progress[i] + self.length[i] / 2 + self.velocity[i] * headway)
+        half_width = self.width[i] / 2
+        box_bounds = shapely.bounds(box)
+        lo = np.minimum(line.min(0) - half_width - _BOUNDS_MARGIN_M, box_bounds[:2])
+        hi = np.maximum(line.max(0) + half_width + _BOUNDS_MARGIN_M, box_bounds[2:])
+        self.footprint[i] = None
+        self._footprint_inputs[i] = (line, box)
+        self._footprint_bounds[i] = np.concatenate([lo, hi])
+
+    def _footprint(self, i: int):
+        """Agent i's occupancy geometry, building a pending projected footprint."""
+        if self.footprint[i] is None:
+            line, box = self._footprint_inputs[i]
+            self.footprint[i] = shapely.union(
+                shapely.buffer(shapely.linestrings(line), self.width[i] / 2, cap_style="flat"), box)
+            self._footprint_inputs[i] = None
+            self._footprint_bounds[i] = shapely.bounds(self.footprint[i])
+        return self.footprint[i]
+
+
+class _LeadSearch:
+    """The lead search of one step (`IDMAgents._nearest_lead`'s answers, without its trees where the nearest is unique).
+
+    Geometry index space as `_nearest_lead`'s `geoms`: the alive agents' footprints, the ego and open-loop boxes, the
+    agent's stop lines.
+    """
+
+    def __init__(self, agents: "IDMAgents", alive: np.ndarray, others: np.ndarray, others_bounds: np.ndarray,
+                 to_go: List[np.ndarray]) -> None:
+        self.agents, self.alive, self.others, self.others_bounds = agents, alive, others, others_bounds
+        # the path to go of each buffered by half its width (flat caps), and their bounding boxes [A, 4]
+        self.corridors = shapely.buffer(_lines(to_go), agents.width[alive] / 2, cap_style="flat")
+        self.corridor_bounds = shapely.bounds(self.corridors).reshape(len(alive), 4)
+
+    def _geometry(self, index: int, stop_lines: list):
+        n_agents, n_others = len(self.alive), len(self.others)
+        if index < n_agents:
+            return self.agents._footprint(self.alive[index])
+        if index < n_agents + n_others:
+            return self.others[index - n_agents]
+        return stop_lines[index - n_agents - n_others][0]
+
+    def lead(self, k: int, stop_lines: list) -> Optional[tuple]:
+        """`IDMAgents._nearest_lead` of the k-th alive agent with `stop_lines` ((polygon, bounds) list) appended."""
+        bounds = [self.agents._footprint_bounds[self.alive], self.others_bounds]
+        if stop_lines:
+            bounds.append(np.stack([b for _, b in stop_lines]))
+        bounds = np.concatenate(bounds)
+        cb = self.corridor_bounds[k]
+        maybe = ((bounds[:, 0] <= cb[2]) & (bounds[:, 2] >= cb[0]) & (bounds[:, 1] <= cb[3])
+                 & (bounds[:, 3] >= cb[1]))
+        maybe[k] = False
+        candidates = np.nonzero(maybe)[0]
+        if len(candidates) == 0:
+            return None
+        corridor = self.corridors[k]
+        geoms = np.empty(len(candidates), dtype=object)
+        geoms[:] = [self._geometry(int(c), stop_lines) for c in candidates]
+        hit = shapely.intersects(geoms, corridor)
+        if not hit.any():
+            return None
+        candidates, geoms = candidates[hit], geoms[hit]
+        own = self.agents._footprint(self.alive[k])
+        distance = shapely.distance(own, geoms)
+        order = np.argsort(distance, kind="stable")
+        if len(order) > 1 and distance[order[1]] - distance[order[0]] <= _TIE_M:  # the devkit's trees break ties
+            every = [self._geometry(g, stop_lines) for g in range(len(bounds))]
+            return IDMAgents._nearest_lead(k, every, corridor)
+        p1, p2 = shapely.ops.nearest_points(own, geoms[order[0]])
+        return int(candidates[order[0]]), float(p1.distance(p2))
 
 
 def _lines(point_lists: List[np.ndarray]) -> np.ndarray:
     """An object array of shapely LineStrings (ragged point lists)."""
-    out = np.empty(len(point_lists), dtype=object)
-    out[:] = [shapely.LineString(p) for p in point_lists]
-    return out
+    counts = [len(p) for p in point_lists]
+    return shapely.linestrings(np.concatenate(point_lists), indices=np.repeat(np.arange(len(counts)), counts))
 
 
 def build_agents(kind: str, builder, initial_ego_state: np.ndarray, idm: Optional[IDMAgentsConfig] = None):
