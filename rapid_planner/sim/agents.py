@@ -26,6 +26,7 @@ ties resolve as the devkit resolves them.
 """
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence
@@ -146,6 +147,9 @@ class _AgentPath:
 
     def __post_init__(self) -> None:
         self._unwrapped = np.unwrap(self.heading)  # what `state` interpolates (the path does not change)
+        # the same as Python lists, for `state`'s scalar interpolation
+        self._table = (self.progress.tolist(), self.points[:, 0].tolist(), self.points[:, 1].tolist(),
+                       self._unwrapped.tolist())
 
     @staticmethod
     def build(points: np.ndarray, heading: np.ndarray) -> "_AgentPath":
@@ -171,31 +175,53 @@ class _AgentPath:
 
     def state(self, s: float) -> np.ndarray:
         """x, y, heading at progress `s` (clamped): linear in x, y and in the unwrapped heading."""
-        s = self.clamp(s)
-        return np.array([np.interp(s, self.progress, self.points[:, 0]), np.interp(s, self.progress, self.points[:, 1]),
-                         float(wrap_angle(np.interp(s, self.progress, self._unwrapped)))])
+        s = float(self.clamp(s))
+        progress, x, y, heading = self._table
+        return np.array([_interp(s, progress, x), _interp(s, progress, y),
+                         float(wrap_angle(np.float64(_interp(s, progress, heading))))])
 
     def to_go(self, s: float) -> tuple:
         """(points [Q, 2], headings [Q]) from progress `s` on (devkit `trim_path_up_to_progress`: the state at `s`,
         then the vertices beyond it; at the path's end its last two vertices)."""
         s = self.clamp(s)
-        beyond = self.progress > s
-        if not beyond.any():
+        beyond = bisect.bisect_right(self._table[0], s)  # the first vertex beyond s
+        if beyond == len(self.progress):
             return self.points[-2:], self.heading[-2:]
         first = self.state(s)
-        return (np.concatenate([first[None, :2], self.points[beyond]]),
-                np.concatenate([[first[2]], self.heading[beyond]]))
+        return (np.concatenate([first[None, :2], self.points[beyond:]]),
+                np.concatenate([[first[2]], self.heading[beyond:]]))
 
     def between(self, start: float, end: float) -> np.ndarray:
         """Points [Q, 2] from progress `start` to `end`, both clamped (devkit `trim_path`)."""
         start, end = self.clamp(start), self.clamp(end)
-        after, before = np.nonzero(self.progress > start)[0], np.nonzero(self.progress < end)[0]
-        if len(after) == 0:
+        after = bisect.bisect_right(self._table[0], start)  # the first vertex beyond start
+        before = bisect.bisect_left(self._table[0], end) - 1  # the last vertex before end
+        if after == len(self.progress):
             return self.points[-2:]
-        if len(before) == 0:
+        if before < 0:
             return self.points[:2]
-        return np.concatenate([self.state(start)[None, :2], self.points[after[0]:before[-1] + 1],
-                               self.state(end)[None, :2]])
+        return np.concatenate([self.state(start)[None, :2], self.points[after:before + 1], self.state(end)[None, :2]])
+
+
+def _interp(x: float, xp: List[float], fp: List[float]) -> float:
+    """`np.interp(x, xp, fp)` at one point, with numpy's arithmetic and its cases, bit for bit (xp increasing, at
+    least two points): fp's ends outside xp, fp[j] at a knot, else slope·(x − xp[j]) + fp[j]."""
+    if x != x:  # NaN
+        return x
+    if x > xp[-1]:
+        return fp[-1]
+    if x < xp[0]:
+        return fp[0]
+    j = bisect.bisect_right(xp, x) - 1
+    if j == len(xp) - 1 or xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    value = slope * (x - xp[j]) + fp[j]
+    if value != value:  # NaN one way: the other way, as numpy
+        value = slope * (x - xp[j + 1]) + fp[j + 1]
+        if value != value and fp[j] == fp[j + 1]:
+            value = fp[j]
+    return value
 
 
 def _curvature_at_start(line: np.ndarray, d: float) -> float:
@@ -456,6 +482,7 @@ class IDMAgents:
         progress_next = self.progress[alive] + dt * self.velocity[alive]
         pose_next = np.stack([self.paths[i].state(s) for i, s in zip(alive, progress_next)])
         boxes_next = box_polygons(pose_next, self.length[alive], self.width[alive])
+        boxes_next_bounds = shapely.bounds(boxes_next).reshape(len(alive), 4)
         for k, i in enumerate(alive):
             seen = {}  # stop lines of this agent, once each (the devkit keys them by id), in route order
             for c in self.routes[i]:
@@ -481,12 +508,13 @@ class IDMAgents:
             self.velocity[i] = float(v_new)
             if self.progress[i] == progress_next[k]:
                 self._poses[i], self._pose_valid[i] = pose_next[k], True
-                box = boxes_next[k]
+                box, box_bounds = boxes_next[k], boxes_next_bounds[k]
             else:
                 self._pose_valid[i] = False
                 box = box_polygons(self._pose(i), self.length[i], self.width[i])[0]
+                box_bounds = shapely.bounds(box)
             pose[k] = self._pose(i)
-            self._set_pending_footprint(i, box)
+            self._set_pending_footprint(i, box, box_bounds)
 
     @staticmethod
     def _nearest_lead(k: int, geoms: List, corridor) -> Optional[tuple]:
@@ -502,24 +530,35 @@ class IDMAgents:
         p1, p2 = shapely.ops.nearest_points(geoms[k], geoms[nearest])
         return nearest, float(p1.distance(p2))
 
-    def _set_pending_footprint(self, i: int, box) -> None:
+    def _set_pending_footprint(self, i: int, box, box_bounds: np.ndarray) -> None:
         """Record agent i's projected footprint at its current state (its box and path piece), to be built when first
-        needed, and a bounding box that contains it: the box's, and the path piece's grown by half the width."""
+        needed, with boxes whose union contains it (`_segment_boxes` of the path piece grown by half the width, and
+        the box's bounds) and their bounding box."""
         headway = self.config.headway_time
         line = self.paths[i].between(self.progress[i] - self.length[i] / 2,
                                      self.progress[i] + self.length[i] / 2 + self.velocity[i] * headway)
         half_width = self.width[i] / 2
-        box_bounds = shapely.bounds(box)
-        lo = np.minimum(line.min(0) - half_width - _BOUNDS_MARGIN_M, box_bounds[:2])
-        hi = np.maximum(line.max(0) + half_width + _BOUNDS_MARGIN_M, box_bounds[2:])
+        pieces = np.concatenate([_segment_boxes(line, half_width + _BOUNDS_MARGIN_M), box_bounds[None]])
         self.footprint[i] = None
-        self._footprint_inputs[i] = (line, box)
-        self._footprint_bounds[i] = np.concatenate([lo, hi])
+        self._footprint_inputs[i] = (line, box, pieces)
+        self._footprint_bounds[i] = np.concatenate([pieces[:, :2].min(0), pieces[:, 2:].max(0)])
+
+    def _build_footprints(self, agents: np.ndarray) -> None:
+        """Build the pending footprints of `agents` in one call."""
+        pending = [i for i in agents if self.footprint[i] is None]
+        if not pending:
+            return
+        lines, boxes, _ = zip(*(self._footprint_inputs[i] for i in pending))
+        self.footprint[pending] = shapely.union(
+            shapely.buffer(_lines(list(lines)), self.width[pending] / 2, cap_style="flat"), _object_arrays(boxes)[0])
+        self._footprint_bounds[pending] = shapely.bounds(self.footprint[pending])
+        for i in pending:
+            self._footprint_inputs[i] = None
 
     def _footprint(self, i: int):
         """Agent i's occupancy geometry, building a pending projected footprint."""
         if self.footprint[i] is None:
-            line, box = self._footprint_inputs[i]
+            line, box, _ = self._footprint_inputs[i]
             self.footprint[i] = shapely.union(
                 shapely.buffer(shapely.linestrings(line), self.width[i] / 2, cap_style="flat"), box)
             self._footprint_inputs[i] = None
@@ -537,9 +576,11 @@ class _LeadSearch:
     def __init__(self, agents: "IDMAgents", alive: np.ndarray, others: np.ndarray, others_bounds: np.ndarray,
                  to_go: List[np.ndarray]) -> None:
         self.agents, self.alive, self.others, self.others_bounds = agents, alive, others, others_bounds
+        agents._build_footprints(alive)  # most of the last step's footprints are needed: build them in one call
         # the path to go of each buffered by half its width (flat caps), and their bounding boxes [A, 4]
         self.corridors = shapely.buffer(_lines(to_go), agents.width[alive] / 2, cap_style="flat")
         self.corridor_bounds = shapely.bounds(self.corridors).reshape(len(alive), 4)
+        self.corridor_pieces = [_segment_boxes(p, w / 2 + _BOUNDS_MARGIN_M) for p, w in zip(to_go, agents.width[alive])]
 
     def _geometry(self, index: int, stop_lines: list):
         n_agents, n_others = len(self.alive), len(self.others)
@@ -562,6 +603,14 @@ class _LeadSearch:
         candidates = np.nonzero(maybe)[0]
         if len(candidates) == 0:
             return None
+        # a pending footprint none of whose pieces meets a piece of the corridor misses it: not built
+        footprint, inputs = self.agents.footprint, self.agents._footprint_inputs
+        clear = [n for n, c in enumerate(candidates) if c < len(self.alive) and footprint[self.alive[c]] is None
+                 and not _boxes_meet(inputs[self.alive[c]][2], self.corridor_pieces[k])]
+        if clear:
+            candidates = np.delete(candidates, clear)
+            if len(candidates) == 0:
+                return None
         corridor = self.corridors[k]
         geoms = np.empty(len(candidates), dtype=object)
         geoms[:] = [self._geometry(int(c), stop_lines) for c in candidates]
@@ -577,6 +626,29 @@ class _LeadSearch:
             return IDMAgents._nearest_lead(k, every, corridor)
         p1, p2 = shapely.ops.nearest_points(own, geoms[order[0]])
         return int(candidates[order[0]]), float(p1.distance(p2))
+
+
+def _segment_boxes(points: np.ndarray, grow: float) -> np.ndarray:
+    """[Q − 1, 4] bounding boxes (xmin, ymin, xmax, ymax) of a polyline's segments grown by `grow`: together they
+    contain every point within `grow` of the polyline (so its buffer by `grow`)."""
+    a, b = points[:-1], points[1:]
+    return np.concatenate([np.minimum(a, b) - grow, np.maximum(a, b) + grow], 1)
+
+
+def _boxes_meet(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether some box of `a` [N, 4] overlaps (or touches) some box of `b` [M, 4]."""
+    return bool(((a[:, None, 0] <= b[None, :, 2]) & (a[:, None, 2] >= b[None, :, 0]) & (a[:, None, 1] <= b[None, :, 3])
+                 & (a[:, None, 3] >= b[None, :, 1])).any())
+
+
+def _object_arrays(*sequences) -> tuple:
+    """Each sequence of shapely geometries as a 1-d object array."""
+    out = []
+    for seq in sequences:
+        arr = np.empty(len(seq), dtype=object)
+        arr[:] = list(seq)
+        out.append(arr)
+    return tuple(out)
 
 
 def _lines(point_lists: List[np.ndarray]) -> np.ndarray:
