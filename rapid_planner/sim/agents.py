@@ -18,11 +18,11 @@ Agents are updated one after another in the devkit's order (the order they were 
 taken from the footprints of the agents before it as they are after their update this step, of the agents after it as
 they were before, exactly as the devkit's occupancy map holds them, so that closed-loop runs of the two agree.
 
-The lead search does not rebuild the devkit's trees for every agent: geometries whose bounding box misses a
-conservative box of the corridor are dropped in numpy, the corridor test and the distances run as vectorised shapely
-calls over the rest, and an agent's projected footprint is built only once some test needs it. Where the nearest is
-not unique (distances within `_TIE_M`) the devkit's two trees are built over every geometry (`_nearest_lead`), so
-ties resolve as the devkit resolves them.
+The lead search (`_LeadSearch`) gives `_nearest_lead`'s answers without its two trees per agent: geometries whose
+boxes miss the boxes of the corridor's pieces are dropped in numpy, the corridor test and the distances run as
+vectorised shapely calls over the rest, and corridors and projected footprints are built only when a test needs them
+(with the same shapely calls, so the same geometry). Where the nearest is not unique (distances within `_TIE_M`) the
+devkit's trees are built over every geometry (`_nearest_lead`), so ties resolve as the devkit resolves them.
 """
 from __future__ import annotations
 
@@ -352,6 +352,7 @@ class IDMAgents:
         # [n, 4] bounding box (xmin, ymin, xmax, ymax) of each footprint: exact when built, conservative when pending
         self._footprint_bounds = shapely.bounds(self.footprint).reshape(len(ids), 4)
         self._connector_stop_lines: Dict[str, list] = {}  # connector → its (id, polygon, bounds) stop lines
+        self._open_loop_frame: tuple = (None, None)  # (log row, its open-loop objects), `_open_loop`'s cache
 
     # -------------------------------------------------------------------------------------- state
     def _bounded(self, i: int) -> float:
@@ -371,8 +372,16 @@ class IDMAgents:
         vel = self.velocity[alive, None] * np.stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])], -1)
         agents = ObjectFrame([self.track_ids[i] for i in alive], self.types[alive], pose,
                              np.stack([self.width[alive], self.length[alive]], -1), vel)
-        frame = log_frame(self.builder, self.builder.rows[iteration])
-        return ObjectFrame.concat([agents, frame.select(np.isin(frame.types, self.config.open_loop_types))])
+        return ObjectFrame.concat([agents, self._open_loop(iteration)])
+
+    def _open_loop(self, iteration: int) -> ObjectFrame:
+        """The open-loop objects of the log at `iteration` (the last iteration's kept: `step` and `observation` of
+        the next iteration both read them)."""
+        row = int(self.builder.rows[iteration])
+        if self._open_loop_frame[0] != row:
+            frame = log_frame(self.builder, row)
+            self._open_loop_frame = (row, frame.select(np.isin(frame.types, self.config.open_loop_types)))
+        return self._open_loop_frame[1]
 
     # -------------------------------------------------------------------------------------- route planning
     def _lights(self, iteration: int) -> Dict[str, TrafficLight]:
@@ -458,8 +467,7 @@ class IDMAgents:
         alive = np.nonzero(self.alive)[0]
         if len(alive) == 0:
             return
-        frame = log_frame(self.builder, self.builder.rows[nxt])
-        open_loop = frame.select(np.isin(frame.types, cfg.open_loop_types))
+        open_loop = self._open_loop(nxt)
         # The devkit's occupancy map, in its insertion order: the agents (build order), the ego, the open-loop
         # objects; each agent adds the stop lines of the red connectors on its route while it is updated.
         others = np.empty(1 + len(open_loop), dtype=object)
@@ -570,17 +578,34 @@ class _LeadSearch:
     """The lead search of one step (`IDMAgents._nearest_lead`'s answers, without its trees where the nearest is unique).
 
     Geometry index space as `_nearest_lead`'s `geoms`: the alive agents' footprints, the ego and open-loop boxes, the
-    agent's stop lines.
+    agent's stop lines. A geometry is tested against an agent's corridor only when its bounding box (a pending
+    footprint: its pieces) meets a piece of the corridor (`_segment_boxes` of the path to go grown by half the width);
+    corridors and footprints are built only for such tests, those that look needed at the step's start in one call.
     """
 
     def __init__(self, agents: "IDMAgents", alive: np.ndarray, others: np.ndarray, others_bounds: np.ndarray,
                  to_go: List[np.ndarray]) -> None:
         self.agents, self.alive, self.others, self.others_bounds = agents, alive, others, others_bounds
-        agents._build_footprints(alive)  # most of the last step's footprints are needed: build them in one call
-        # the path to go of each buffered by half its width (flat caps), and their bounding boxes [A, 4]
-        self.corridors = shapely.buffer(_lines(to_go), agents.width[alive] / 2, cap_style="flat")
-        self.corridor_bounds = shapely.bounds(self.corridors).reshape(len(alive), 4)
+        self.to_go = to_go
         self.corridor_pieces = [_segment_boxes(p, w / 2 + _BOUNDS_MARGIN_M) for p, w in zip(to_go, agents.width[alive])]
+        self.corridor_bounds = np.stack([np.concatenate([p[:, :2].min(0), p[:, 2:].max(0)])
+                                         for p in self.corridor_pieces])  # [A, 4] boxes that contain the corridors
+        # what the step will likely test: geometries whose box meets another agent's corridor box, and those agents
+        meets = _box_overlaps(self.corridor_bounds, np.concatenate([agents._footprint_bounds[alive], others_bounds]))
+        meets[np.arange(len(alive)), np.arange(len(alive))] = False
+        has_candidates = meets.any(1)
+        agents._build_footprints(alive[has_candidates | meets[:, :len(alive)].any(0)])
+        self.corridors = np.empty(len(alive), dtype=object)  # each path to go buffered by half the width, flat caps
+        if has_candidates.any():
+            self.corridors[has_candidates] = shapely.buffer(_lines([p for p, c in zip(to_go, has_candidates) if c]),
+                                                            agents.width[alive[has_candidates]] / 2, cap_style="flat")
+
+    def corridor(self, k: int):
+        """The k-th alive agent's path to go buffered by half its width (flat caps)."""
+        if self.corridors[k] is None:
+            self.corridors[k] = shapely.buffer(shapely.linestrings(self.to_go[k]), self.agents.width[self.alive[k]] / 2,
+                                               cap_style="flat")
+        return self.corridors[k]
 
     def _geometry(self, index: int, stop_lines: list):
         n_agents, n_others = len(self.alive), len(self.others)
@@ -596,22 +621,23 @@ class _LeadSearch:
         if stop_lines:
             bounds.append(np.stack([b for _, b in stop_lines]))
         bounds = np.concatenate(bounds)
-        cb = self.corridor_bounds[k]
-        maybe = ((bounds[:, 0] <= cb[2]) & (bounds[:, 2] >= cb[0]) & (bounds[:, 1] <= cb[3])
-                 & (bounds[:, 3] >= cb[1]))
+        maybe = _box_overlaps(self.corridor_bounds[k][None], bounds)[0]
         maybe[k] = False
         candidates = np.nonzero(maybe)[0]
         if len(candidates) == 0:
             return None
-        # a pending footprint none of whose pieces meets a piece of the corridor misses it: not built
-        footprint, inputs = self.agents.footprint, self.agents._footprint_inputs
-        clear = [n for n, c in enumerate(candidates) if c < len(self.alive) and footprint[self.alive[c]] is None
-                 and not _boxes_meet(inputs[self.alive[c]][2], self.corridor_pieces[k])]
-        if clear:
-            candidates = np.delete(candidates, clear)
-            if len(candidates) == 0:
-                return None
-        corridor = self.corridors[k]
+        # keep what meets a piece of the corridor: a built geometry by its bounding box, a pending footprint by its
+        # pieces (those that miss are not built)
+        n_agents, footprint, inputs = len(self.alive), self.agents.footprint, self.agents._footprint_inputs
+        pieces = self.corridor_pieces[k]
+        keep = _box_overlaps(bounds[candidates], pieces).any(1)
+        for n, c in enumerate(candidates):
+            if keep[n] and c < n_agents and footprint[self.alive[c]] is None:
+                keep[n] = _box_overlaps(inputs[self.alive[c]][2], pieces).any()
+        candidates = candidates[keep]
+        if len(candidates) == 0:
+            return None
+        corridor = self.corridor(k)
         geoms = np.empty(len(candidates), dtype=object)
         geoms[:] = [self._geometry(int(c), stop_lines) for c in candidates]
         hit = shapely.intersects(geoms, corridor)
@@ -635,10 +661,10 @@ def _segment_boxes(points: np.ndarray, grow: float) -> np.ndarray:
     return np.concatenate([np.minimum(a, b) - grow, np.maximum(a, b) + grow], 1)
 
 
-def _boxes_meet(a: np.ndarray, b: np.ndarray) -> bool:
-    """Whether some box of `a` [N, 4] overlaps (or touches) some box of `b` [M, 4]."""
-    return bool(((a[:, None, 0] <= b[None, :, 2]) & (a[:, None, 2] >= b[None, :, 0]) & (a[:, None, 1] <= b[None, :, 3])
-                 & (a[:, None, 3] >= b[None, :, 1])).any())
+def _box_overlaps(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[N, M] bool: box a[n] overlaps (or touches) box b[m]; boxes as (xmin, ymin, xmax, ymax) rows."""
+    return ((a[:, None, 0] <= b[None, :, 2]) & (a[:, None, 2] >= b[None, :, 0]) & (a[:, None, 1] <= b[None, :, 3])
+            & (a[:, None, 3] >= b[None, :, 1]))
 
 
 def _object_arrays(*sequences) -> tuple:
