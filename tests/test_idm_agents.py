@@ -25,6 +25,24 @@ def test_scalar_interpolation_is_numpy_bit_for_bit():
         np.testing.assert_array_equal(got, np.interp(xs, xp, fp))
 
 
+def test_pieces_contain_the_corridors_and_footprints():
+    """The boxes a corridor is prefiltered by contain it, on wiggly paths (GEOS simplifies a buffer's input line
+    before offsetting it)."""
+    rng = np.random.default_rng(5)
+    for _ in range(40):
+        n = int(rng.integers(3, 60))
+        step = rng.uniform(0.2, 2.0)
+        theta = np.cumsum(rng.normal(0.0, 0.4, n))
+        points = np.cumsum(np.stack([np.cos(theta), np.sin(theta)], -1) * step, 0) + rng.normal(0.0, 0.02, (n, 2))
+        half_width = rng.uniform(0.8, 1.2)
+        corridor = shapely.buffer(shapely.linestrings(points), half_width, cap_style="flat")
+        grow = half_width * (1.0 + agents_module._BUFFER_SLACK) + agents_module._BOUNDS_MARGIN_M
+        pieces = agents_module._segment_boxes(points, grow)
+        cover = shapely.union_all(shapely.box(pieces[:, 0], pieces[:, 1], pieces[:, 2], pieces[:, 3]))
+        assert cover.covers(corridor)
+        assert not agents_module._box_overlaps(pieces, np.array([[1e6, 1e6, 1e6 + 1, 1e6 + 1]])).any()
+
+
 def _lane(rng, start, heading, length=60.0, step=1.0, bend=0.0):
     """A lane-like polyline: `length` metres from `start`, turning by `bend` rad per metre."""
     s = np.arange(0.0, length + step, step)

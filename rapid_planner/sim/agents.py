@@ -50,6 +50,9 @@ VRU_TYPES = (PEDESTRIAN, BICYCLE)
 OBJECT_TYPES = (TRAFFIC_CONE, BARRIER, CZONE_SIGN, GENERIC_OBJECT)
 _TIE_M = 1e-9  # [m] nearest distances closer than this are a tie, resolved by the devkit's trees
 _BOUNDS_MARGIN_M = 1e-6  # [m] slack of the conservative bounding boxes (rounding of buffer / box vertices)
+# relative allowance for a buffer's outline beyond the exact offset (GEOS simplifies a buffer's input line by up to
+# 1 % of the distance before offsetting it)
+_BUFFER_SLACK = 0.05
 
 
 @dataclass
@@ -348,7 +351,8 @@ class IDMAgents:
         # projected footprint; None while a footprint is pending (built from `_footprint_inputs` when first needed)
         self.footprint = np.empty(len(ids), dtype=object)
         self.footprint[:] = snapped_boxes
-        self._footprint_inputs: List[Optional[tuple]] = [None] * len(ids)  # (path points, pose) of a pending one
+        # (path points, box, pieces) of a pending footprint (`_set_pending_footprint`)
+        self._footprint_inputs: List[Optional[tuple]] = [None] * len(ids)
         # [n, 4] bounding box (xmin, ymin, xmax, ymax) of each footprint: exact when built, conservative when pending
         self._footprint_bounds = shapely.bounds(self.footprint).reshape(len(ids), 4)
         self._connector_stop_lines: Dict[str, list] = {}  # connector → its (id, polygon, bounds) stop lines
@@ -540,13 +544,13 @@ class IDMAgents:
 
     def _set_pending_footprint(self, i: int, box, box_bounds: np.ndarray) -> None:
         """Record agent i's projected footprint at its current state (its box and path piece), to be built when first
-        needed, with boxes whose union contains it (`_segment_boxes` of the path piece grown by half the width, and
-        the box's bounds) and their bounding box."""
+        needed, with boxes whose union contains it (`_segment_boxes` of the path piece grown by half the width and
+        the buffer's slack, and the box's bounds) and their bounding box."""
         headway = self.config.headway_time
         line = self.paths[i].between(self.progress[i] - self.length[i] / 2,
                                      self.progress[i] + self.length[i] / 2 + self.velocity[i] * headway)
-        half_width = self.width[i] / 2
-        pieces = np.concatenate([_segment_boxes(line, half_width + _BOUNDS_MARGIN_M), box_bounds[None]])
+        grow = self.width[i] / 2 * (1.0 + _BUFFER_SLACK) + _BOUNDS_MARGIN_M
+        pieces = np.concatenate([_segment_boxes(line, grow), box_bounds[None]])
         self.footprint[i] = None
         self._footprint_inputs[i] = (line, box, pieces)
         self._footprint_bounds[i] = np.concatenate([pieces[:, :2].min(0), pieces[:, 2:].max(0)])
@@ -579,15 +583,17 @@ class _LeadSearch:
 
     Geometry index space as `_nearest_lead`'s `geoms`: the alive agents' footprints, the ego and open-loop boxes, the
     agent's stop lines. A geometry is tested against an agent's corridor only when its bounding box (a pending
-    footprint: its pieces) meets a piece of the corridor (`_segment_boxes` of the path to go grown by half the width);
-    corridors and footprints are built only for such tests, those that look needed at the step's start in one call.
+    footprint: its pieces) meets a piece of the corridor (`_segment_boxes` of the path to go grown by half the width
+    and the buffer's slack); corridors and footprints are built only for such tests, those that look needed at the
+    step's start in one call.
     """
 
     def __init__(self, agents: "IDMAgents", alive: np.ndarray, others: np.ndarray, others_bounds: np.ndarray,
                  to_go: List[np.ndarray]) -> None:
         self.agents, self.alive, self.others, self.others_bounds = agents, alive, others, others_bounds
         self.to_go = to_go
-        self.corridor_pieces = [_segment_boxes(p, w / 2 + _BOUNDS_MARGIN_M) for p, w in zip(to_go, agents.width[alive])]
+        self.corridor_pieces = [_segment_boxes(p, w / 2 * (1.0 + _BUFFER_SLACK) + _BOUNDS_MARGIN_M)
+                                for p, w in zip(to_go, agents.width[alive])]
         self.corridor_bounds = np.stack([np.concatenate([p[:, :2].min(0), p[:, 2:].max(0)])
                                          for p in self.corridor_pieces])  # [A, 4] boxes that contain the corridors
         # what the step will likely test: geometries whose box meets another agent's corridor box, and those agents
