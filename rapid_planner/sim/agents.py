@@ -17,9 +17,16 @@ Both produce, per iteration, an `ObjectFrame`: every box the devkit's observatio
 Agents are updated one after another in the devkit's order (the order they were built in): an agent's lead is
 taken from the footprints of the agents before it as they are after their update this step, of the agents after it as
 they were before, exactly as the devkit's occupancy map holds them, so that closed-loop runs of the two agree.
+
+The lead search (`_LeadSearch`) gives `_nearest_lead`'s answers without its two trees per agent: geometries whose
+boxes miss the boxes of the corridor's pieces are dropped in numpy, the corridor test and the distances run as
+vectorised shapely calls over the rest, and corridors and projected footprints are built only when a test needs them
+(with the same shapely calls, so the same geometry). Where the nearest is not unique (distances within `_TIE_M`) the
+devkit's trees are built over every geometry (`_nearest_lead`), so ties resolve as the devkit resolves them.
 """
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence
@@ -41,6 +48,11 @@ VEHICLE, PEDESTRIAN, BICYCLE = 0, 1, 2
 TRAFFIC_CONE, BARRIER, CZONE_SIGN, GENERIC_OBJECT = 3, 4, 5, 6
 VRU_TYPES = (PEDESTRIAN, BICYCLE)
 OBJECT_TYPES = (TRAFFIC_CONE, BARRIER, CZONE_SIGN, GENERIC_OBJECT)
+_TIE_M = 1e-9  # [m] nearest distances closer than this are a tie, resolved by the devkit's trees
+_BOUNDS_MARGIN_M = 1e-6  # [m] slack of the conservative bounding boxes (rounding of buffer / box vertices)
+# relative allowance for a buffer's outline beyond the exact offset (GEOS simplifies a buffer's input line by up to
+# 1 % of the distance before offsetting it)
+_BUFFER_SLACK = 0.05
 
 
 @dataclass
@@ -138,6 +150,9 @@ class _AgentPath:
 
     def __post_init__(self) -> None:
         self._unwrapped = np.unwrap(self.heading)  # what `state` interpolates (the path does not change)
+        # the same as Python lists, for `state`'s scalar interpolation
+        self._table = (self.progress.tolist(), self.points[:, 0].tolist(), self.points[:, 1].tolist(),
+                       self._unwrapped.tolist())
 
     @staticmethod
     def build(points: np.ndarray, heading: np.ndarray) -> "_AgentPath":
@@ -163,31 +178,53 @@ class _AgentPath:
 
     def state(self, s: float) -> np.ndarray:
         """x, y, heading at progress `s` (clamped): linear in x, y and in the unwrapped heading."""
-        s = self.clamp(s)
-        return np.array([np.interp(s, self.progress, self.points[:, 0]), np.interp(s, self.progress, self.points[:, 1]),
-                         float(wrap_angle(np.interp(s, self.progress, self._unwrapped)))])
+        s = float(self.clamp(s))
+        progress, x, y, heading = self._table
+        return np.array([_interp(s, progress, x), _interp(s, progress, y),
+                         float(wrap_angle(np.float64(_interp(s, progress, heading))))])
 
     def to_go(self, s: float) -> tuple:
         """(points [Q, 2], headings [Q]) from progress `s` on (devkit `trim_path_up_to_progress`: the state at `s`,
         then the vertices beyond it; at the path's end its last two vertices)."""
         s = self.clamp(s)
-        beyond = self.progress > s
-        if not beyond.any():
+        beyond = bisect.bisect_right(self._table[0], s)  # the first vertex beyond s
+        if beyond == len(self.progress):
             return self.points[-2:], self.heading[-2:]
         first = self.state(s)
-        return (np.concatenate([first[None, :2], self.points[beyond]]),
-                np.concatenate([[first[2]], self.heading[beyond]]))
+        return (np.concatenate([first[None, :2], self.points[beyond:]]),
+                np.concatenate([[first[2]], self.heading[beyond:]]))
 
     def between(self, start: float, end: float) -> np.ndarray:
         """Points [Q, 2] from progress `start` to `end`, both clamped (devkit `trim_path`)."""
         start, end = self.clamp(start), self.clamp(end)
-        after, before = np.nonzero(self.progress > start)[0], np.nonzero(self.progress < end)[0]
-        if len(after) == 0:
+        after = bisect.bisect_right(self._table[0], start)  # the first vertex beyond start
+        before = bisect.bisect_left(self._table[0], end) - 1  # the last vertex before end
+        if after == len(self.progress):
             return self.points[-2:]
-        if len(before) == 0:
+        if before < 0:
             return self.points[:2]
-        return np.concatenate([self.state(start)[None, :2], self.points[after[0]:before[-1] + 1],
-                               self.state(end)[None, :2]])
+        return np.concatenate([self.state(start)[None, :2], self.points[after:before + 1], self.state(end)[None, :2]])
+
+
+def _interp(x: float, xp: List[float], fp: List[float]) -> float:
+    """`np.interp(x, xp, fp)` at one point, with numpy's arithmetic and its cases, bit for bit (xp increasing, at
+    least two points): fp's ends outside xp, fp[j] at a knot, else slope·(x − xp[j]) + fp[j]."""
+    if x != x:  # NaN
+        return x
+    if x > xp[-1]:
+        return fp[-1]
+    if x < xp[0]:
+        return fp[0]
+    j = bisect.bisect_right(xp, x) - 1
+    if j == len(xp) - 1 or xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    value = slope * (x - xp[j]) + fp[j]
+    if value != value:  # NaN one way: the other way, as numpy
+        value = slope * (x - xp[j + 1]) + fp[j + 1]
+        if value != value and fp[j] == fp[j + 1]:
+            value = fp[j]
+    return value
 
 
 def _curvature_at_start(line: np.ndarray, d: float) -> float:
@@ -309,16 +346,28 @@ class IDMAgents:
         self.progress, self.velocity = np.array(progress, dtype=np.float64), np.array(velocity, dtype=np.float64)
         self.target_velocity = np.array(v0, dtype=np.float64)
         self.alive = np.ones(len(ids), bool)
+        self._poses, self._pose_valid = np.zeros((len(ids), 3)), np.zeros(len(ids), bool)  # `_pose`'s cache
         # occupancy geometry of each agent: its box snapped onto the baseline until it has moved once, then its
-        # projected footprint
-        self.footprint = np.array(snapped_boxes, dtype=object)
+        # projected footprint; None while a footprint is pending (built from `_footprint_inputs` when first needed)
+        self.footprint = np.empty(len(ids), dtype=object)
+        self.footprint[:] = snapped_boxes
+        # (path points, box, pieces) of a pending footprint (`_set_pending_footprint`)
+        self._footprint_inputs: List[Optional[tuple]] = [None] * len(ids)
+        # [n, 4] bounding box (xmin, ymin, xmax, ymax) of each footprint: exact when built, conservative when pending
+        self._footprint_bounds = shapely.bounds(self.footprint).reshape(len(ids), 4)
+        self._connector_stop_lines: Dict[str, list] = {}  # connector → its (id, polygon, bounds) stop lines
+        self._open_loop_frame: tuple = (None, None)  # (log row, its open-loop objects), `_open_loop`'s cache
 
     # -------------------------------------------------------------------------------------- state
     def _bounded(self, i: int) -> float:
         return self.paths[i].clamp(self.progress[i])
 
     def _pose(self, i: int) -> np.ndarray:
-        return self.paths[i].state(self._bounded(i))
+        """Agent i's box-centre pose [3] (kept until its path or progress changes: read it, do not write it)."""
+        if not self._pose_valid[i]:
+            self._poses[i] = self.paths[i].state(self._bounded(i))
+            self._pose_valid[i] = True
+        return self._poses[i]
 
     def observation(self, iteration: int) -> ObjectFrame:
         """Active IDM vehicles, then the open-loop objects of the log at `iteration`."""
@@ -327,8 +376,16 @@ class IDMAgents:
         vel = self.velocity[alive, None] * np.stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])], -1)
         agents = ObjectFrame([self.track_ids[i] for i in alive], self.types[alive], pose,
                              np.stack([self.width[alive], self.length[alive]], -1), vel)
-        frame = log_frame(self.builder, self.builder.rows[iteration])
-        return ObjectFrame.concat([agents, frame.select(np.isin(frame.types, self.config.open_loop_types))])
+        return ObjectFrame.concat([agents, self._open_loop(iteration)])
+
+    def _open_loop(self, iteration: int) -> ObjectFrame:
+        """The open-loop objects of the log at `iteration` (the last iteration's kept: `step` and `observation` of
+        the next iteration both read them)."""
+        row = int(self.builder.rows[iteration])
+        if self._open_loop_frame[0] != row:
+            frame = log_frame(self.builder, row)
+            self._open_loop_frame = (row, frame.select(np.isin(frame.types, self.config.open_loop_types)))
+        return self._open_loop_frame[1]
 
     # -------------------------------------------------------------------------------------- route planning
     def _lights(self, iteration: int) -> Dict[str, TrafficLight]:
@@ -362,27 +419,33 @@ class IDMAgents:
                 self.paths[i] = _AgentPath.build(np.concatenate([points, line[:, :2]]),
                                                  np.concatenate([heading, _polyline_headings(line)]))
                 self.progress[i] = 0.0
+                self._pose_valid[i] = False
 
-    def _stop_lines(self, lights: Dict[str, TrafficLight]) -> Dict[str, object]:
-        """Stop lines ((id, polygon) lists) of the red connectors: those crossing the connector's baseline, else the one
-        nearest to its start (devkit `NuPlanLaneConnector.stop_lines`)."""
-        vm = self.map
+    def _stop_lines(self, lights: Dict[str, TrafficLight]) -> Dict[str, list]:
+        """Stop lines ((id, polygon, bounds) lists) of the red connectors: those crossing the connector's baseline, else
+        the one nearest to its start (devkit `NuPlanLaneConnector.stop_lines`)."""
         out = {}
-        layer = vm.layers[STOP_LINES]
         for connector, status in lights.items():
-            if status != TrafficLight.RED or connector not in vm.connector_entry:
+            if status != TrafficLight.RED or connector not in self.map.connector_entry:
                 continue
-            centerline = vm.lane(connector).centerline
-            baseline = shapely.LineString(centerline)
-            candidates = [(f"stop_line_{sid}", layer.geometries[layer.index[sid]])
-                          for sid in vm.connector_stop_lines(connector) if sid in layer.index]
-            crossing = [c for c in candidates if c[1].intersects(baseline)]
-            if not crossing and candidates:  # none crosses the baseline: the one nearest to its start (as the devkit)
-                start = shapely.Point(float(centerline[0, 0]), float(centerline[0, 1]))
-                crossing = [candidates[int(np.argmin([start.distance(g) for _, g in candidates]))]]
-            if crossing:
-                out[connector] = crossing
+            if connector not in self._connector_stop_lines:
+                self._connector_stop_lines[connector] = self._connector_stop_lines_of(connector)
+            if self._connector_stop_lines[connector]:
+                out[connector] = self._connector_stop_lines[connector]
         return out
+
+    def _connector_stop_lines_of(self, connector: str) -> list:
+        vm = self.map
+        layer = vm.layers[STOP_LINES]
+        centerline = vm.lane(connector).centerline
+        baseline = shapely.LineString(centerline)
+        candidates = [(f"stop_line_{sid}", layer.geometries[layer.index[sid]])
+                      for sid in vm.connector_stop_lines(connector) if sid in layer.index]
+        crossing = [c for c in candidates if c[1].intersects(baseline)]
+        if not crossing and candidates:  # none crosses the baseline: the one nearest to its start (as the devkit)
+            start = shapely.Point(float(centerline[0, 0]), float(centerline[0, 1]))
+            crossing = [candidates[int(np.argmin([start.distance(g) for _, g in candidates]))]]
+        return [(sid, polygon, np.asarray(shapely.bounds(polygon), dtype=np.float64)) for sid, polygon in crossing]
 
     # -------------------------------------------------------------------------------------- propagation
     def step(self, iteration: int, ego_state: np.ndarray) -> None:
@@ -408,32 +471,37 @@ class IDMAgents:
         alive = np.nonzero(self.alive)[0]
         if len(alive) == 0:
             return
-        frame = log_frame(self.builder, self.builder.rows[nxt])
-        open_loop = frame.select(np.isin(frame.types, cfg.open_loop_types))
+        open_loop = self._open_loop(nxt)
         # The devkit's occupancy map, in its insertion order: the agents (build order), the ego, the open-loop
         # objects; each agent adds the stop lines of the red connectors on its route while it is updated.
-        others = [ego_poly] + list(box_polygons(open_loop.pose, open_loop.size[:, 1], open_loop.size[:, 0]))
+        others = np.empty(1 + len(open_loop), dtype=object)
+        others[:] = [ego_poly] + list(box_polygons(open_loop.pose, open_loop.size[:, 1], open_loop.size[:, 0]))
+        others_bounds = shapely.bounds(others).reshape(len(others), 4)
         other_is_ego = np.zeros(len(others), bool)
         other_is_ego[0] = True
         stop_lines = self._stop_lines(lights)
-        corridors = shapely.buffer(
-            _lines([self.paths[i].to_go(self.progress[i])[0] for i in alive]),
-            self.width[alive] / 2, cap_style="flat")
+        to_go = [self.paths[i].to_go(self.progress[i])[0] for i in alive]
+        lead_search = _LeadSearch(self, alive, others, others_bounds, to_go)
         # target velocity: the speed limit of the route's last segment when it has one
         for i in alive:
             limit = self.map.lane(self.routes[i][-1]).speed_limit_mps
             if limit is not None and limit > 0.0:
                 self.target_velocity[i] = limit
         ego_speed = float(np.hypot(ego_state[S.VELOCITY_X], ego_state[S.VELOCITY_Y]))
+        pose = np.stack([self._pose(i) for i in alive])  # each agent's pose, updated as the agent is
+        # IDM's progress this step is dt·v whatever the lead (`idm_euler_step`), so every agent's box after its
+        # update is known now and built in one call (checked against the update below)
+        progress_next = self.progress[alive] + dt * self.velocity[alive]
+        pose_next = np.stack([self.paths[i].state(s) for i, s in zip(alive, progress_next)])
+        boxes_next = box_polygons(pose_next, self.length[alive], self.width[alive])
+        boxes_next_bounds = shapely.bounds(boxes_next).reshape(len(alive), 4)
         for k, i in enumerate(alive):
-            seen = []  # stop lines of this agent, once each (the devkit keys them by id)
+            seen = {}  # stop lines of this agent, once each (the devkit keys them by id), in route order
             for c in self.routes[i]:
-                for sid, polygon in stop_lines.get(c, []):
-                    if sid not in (x for x, _ in seen):
-                        seen.append((sid, polygon))
-            geoms = list(self.footprint[alive]) + others + [g for _, g in seen]
-            lead = self._nearest_lead(k, geoms, corridors[k])
-            heading = self._pose(i)[2]
+                for sid, polygon, bounds in stop_lines.get(c, []):
+                    seen.setdefault(sid, (polygon, bounds))
+            lead = lead_search.lead(k, list(seen.values()))
+            heading = pose[k, 2]
             if lead is None:  # free road: the end of the path
                 gap, v_lead, l_rear = self.paths[i].length - self.progress[i], 0.0, self.length[i] / 2
             else:
@@ -441,7 +509,7 @@ class IDMAgents:
                 l_rear = 0.0
                 if index < len(alive):  # another agent (already updated this step when it comes earlier)
                     j = alive[index]
-                    v_lead = self.velocity[j] * math.cos(wrap_angle(self._pose(j)[2] - heading))
+                    v_lead = self.velocity[j] * math.cos(wrap_angle(pose[index, 2] - heading))
                 elif index < len(alive) + len(others) and other_is_ego[index - len(alive)]:
                     v_lead = ego_speed * math.cos(wrap_angle(ego_state[S.HEADING] - heading))
                 else:  # open-loop object or stop line
@@ -450,7 +518,15 @@ class IDMAgents:
                                        cfg.min_gap_to_lead_agent, cfg.headway_time, cfg.accel_max, cfg.decel_max)
             self.progress[i] += float(ds)
             self.velocity[i] = float(v_new)
-            self.footprint[i] = self._projected_footprints(np.array([i]))[0]
+            if self.progress[i] == progress_next[k]:
+                self._poses[i], self._pose_valid[i] = pose_next[k], True
+                box, box_bounds = boxes_next[k], boxes_next_bounds[k]
+            else:
+                self._pose_valid[i] = False
+                box = box_polygons(self._pose(i), self.length[i], self.width[i])[0]
+                box_bounds = shapely.bounds(box)
+            pose[k] = self._pose(i)
+            self._set_pending_footprint(i, box, box_bounds)
 
     @staticmethod
     def _nearest_lead(k: int, geoms: List, corridor) -> Optional[tuple]:
@@ -466,23 +542,151 @@ class IDMAgents:
         p1, p2 = shapely.ops.nearest_points(geoms[k], geoms[nearest])
         return nearest, float(p1.distance(p2))
 
-    def _projected_footprints(self, agents: np.ndarray) -> np.ndarray:
-        """Box ∪ (path from progress − L/2 to progress + L/2 + v·T, buffered by half the width, flat caps)."""
+    def _set_pending_footprint(self, i: int, box, box_bounds: np.ndarray) -> None:
+        """Record agent i's projected footprint at its current state (its box and path piece), to be built when first
+        needed, with boxes whose union contains it (`_segment_boxes` of the path piece grown by half the width and
+        the buffer's slack, and the box's bounds) and their bounding box."""
         headway = self.config.headway_time
-        lines = [self.paths[i].between(self.progress[i] - self.length[i] / 2,
-                                       self.progress[i] + self.length[i] / 2 + self.velocity[i] * headway)
-                 for i in agents]
-        corridor = shapely.buffer(_lines(lines), self.width[agents] / 2, cap_style="flat")
-        poses = np.stack([self._pose(i) for i in agents])
-        boxes = box_polygons(poses, self.length[agents], self.width[agents])
-        return shapely.union(corridor, boxes)
+        line = self.paths[i].between(self.progress[i] - self.length[i] / 2,
+                                     self.progress[i] + self.length[i] / 2 + self.velocity[i] * headway)
+        grow = self.width[i] / 2 * (1.0 + _BUFFER_SLACK) + _BOUNDS_MARGIN_M
+        pieces = np.concatenate([_segment_boxes(line, grow), box_bounds[None]])
+        self.footprint[i] = None
+        self._footprint_inputs[i] = (line, box, pieces)
+        self._footprint_bounds[i] = np.concatenate([pieces[:, :2].min(0), pieces[:, 2:].max(0)])
+
+    def _build_footprints(self, agents: np.ndarray) -> None:
+        """Build the pending footprints of `agents` in one call."""
+        pending = [i for i in agents if self.footprint[i] is None]
+        if not pending:
+            return
+        lines, boxes, _ = zip(*(self._footprint_inputs[i] for i in pending))
+        self.footprint[pending] = shapely.union(
+            shapely.buffer(_lines(list(lines)), self.width[pending] / 2, cap_style="flat"), _object_arrays(boxes)[0])
+        self._footprint_bounds[pending] = shapely.bounds(self.footprint[pending])
+        for i in pending:
+            self._footprint_inputs[i] = None
+
+    def _footprint(self, i: int):
+        """Agent i's occupancy geometry, building a pending projected footprint."""
+        if self.footprint[i] is None:
+            line, box, _ = self._footprint_inputs[i]
+            self.footprint[i] = shapely.union(
+                shapely.buffer(shapely.linestrings(line), self.width[i] / 2, cap_style="flat"), box)
+            self._footprint_inputs[i] = None
+            self._footprint_bounds[i] = shapely.bounds(self.footprint[i])
+        return self.footprint[i]
+
+
+class _LeadSearch:
+    """The lead search of one step (`IDMAgents._nearest_lead`'s answers, without its trees where the nearest is unique).
+
+    Geometry index space as `_nearest_lead`'s `geoms`: the alive agents' footprints, the ego and open-loop boxes, the
+    agent's stop lines. A geometry is tested against an agent's corridor only when its bounding box (a pending
+    footprint: its pieces) meets a piece of the corridor (`_segment_boxes` of the path to go grown by half the width
+    and the buffer's slack); corridors and footprints are built only for such tests, those that look needed at the
+    step's start in one call.
+    """
+
+    def __init__(self, agents: "IDMAgents", alive: np.ndarray, others: np.ndarray, others_bounds: np.ndarray,
+                 to_go: List[np.ndarray]) -> None:
+        self.agents, self.alive, self.others, self.others_bounds = agents, alive, others, others_bounds
+        self.to_go = to_go
+        self.corridor_pieces = [_segment_boxes(p, w / 2 * (1.0 + _BUFFER_SLACK) + _BOUNDS_MARGIN_M)
+                                for p, w in zip(to_go, agents.width[alive])]
+        self.corridor_bounds = np.stack([np.concatenate([p[:, :2].min(0), p[:, 2:].max(0)])
+                                         for p in self.corridor_pieces])  # [A, 4] boxes that contain the corridors
+        # what the step will likely test: geometries whose box meets another agent's corridor box, and those agents
+        meets = _box_overlaps(self.corridor_bounds, np.concatenate([agents._footprint_bounds[alive], others_bounds]))
+        meets[np.arange(len(alive)), np.arange(len(alive))] = False
+        has_candidates = meets.any(1)
+        agents._build_footprints(alive[has_candidates | meets[:, :len(alive)].any(0)])
+        self.corridors = np.empty(len(alive), dtype=object)  # each path to go buffered by half the width, flat caps
+        if has_candidates.any():
+            self.corridors[has_candidates] = shapely.buffer(_lines([p for p, c in zip(to_go, has_candidates) if c]),
+                                                            agents.width[alive[has_candidates]] / 2, cap_style="flat")
+
+    def corridor(self, k: int):
+        """The k-th alive agent's path to go buffered by half its width (flat caps)."""
+        if self.corridors[k] is None:
+            self.corridors[k] = shapely.buffer(shapely.linestrings(self.to_go[k]), self.agents.width[self.alive[k]] / 2,
+                                               cap_style="flat")
+        return self.corridors[k]
+
+    def _geometry(self, index: int, stop_lines: list):
+        n_agents, n_others = len(self.alive), len(self.others)
+        if index < n_agents:
+            return self.agents._footprint(self.alive[index])
+        if index < n_agents + n_others:
+            return self.others[index - n_agents]
+        return stop_lines[index - n_agents - n_others][0]
+
+    def lead(self, k: int, stop_lines: list) -> Optional[tuple]:
+        """`IDMAgents._nearest_lead` of the k-th alive agent with `stop_lines` ((polygon, bounds) list) appended."""
+        bounds = [self.agents._footprint_bounds[self.alive], self.others_bounds]
+        if stop_lines:
+            bounds.append(np.stack([b for _, b in stop_lines]))
+        bounds = np.concatenate(bounds)
+        maybe = _box_overlaps(self.corridor_bounds[k][None], bounds)[0]
+        maybe[k] = False
+        candidates = np.nonzero(maybe)[0]
+        if len(candidates) == 0:
+            return None
+        # keep what meets a piece of the corridor: a built geometry by its bounding box, a pending footprint by its
+        # pieces (those that miss are not built)
+        n_agents, footprint, inputs = len(self.alive), self.agents.footprint, self.agents._footprint_inputs
+        pieces = self.corridor_pieces[k]
+        keep = _box_overlaps(bounds[candidates], pieces).any(1)
+        for n, c in enumerate(candidates):
+            if keep[n] and c < n_agents and footprint[self.alive[c]] is None:
+                keep[n] = _box_overlaps(inputs[self.alive[c]][2], pieces).any()
+        candidates = candidates[keep]
+        if len(candidates) == 0:
+            return None
+        corridor = self.corridor(k)
+        geoms = np.empty(len(candidates), dtype=object)
+        geoms[:] = [self._geometry(int(c), stop_lines) for c in candidates]
+        hit = shapely.intersects(geoms, corridor)
+        if not hit.any():
+            return None
+        candidates, geoms = candidates[hit], geoms[hit]
+        own = self.agents._footprint(self.alive[k])
+        distance = shapely.distance(own, geoms)
+        order = np.argsort(distance, kind="stable")
+        if len(order) > 1 and distance[order[1]] - distance[order[0]] <= _TIE_M:  # the devkit's trees break ties
+            every = [self._geometry(g, stop_lines) for g in range(len(bounds))]
+            return IDMAgents._nearest_lead(k, every, corridor)
+        p1, p2 = shapely.ops.nearest_points(own, geoms[order[0]])
+        return int(candidates[order[0]]), float(p1.distance(p2))
+
+
+def _segment_boxes(points: np.ndarray, grow: float) -> np.ndarray:
+    """[Q − 1, 4] bounding boxes (xmin, ymin, xmax, ymax) of a polyline's segments grown by `grow`: together they
+    contain every point within `grow` of the polyline (so its buffer by `grow`)."""
+    a, b = points[:-1], points[1:]
+    return np.concatenate([np.minimum(a, b) - grow, np.maximum(a, b) + grow], 1)
+
+
+def _box_overlaps(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[N, M] bool: box a[n] overlaps (or touches) box b[m]; boxes as (xmin, ymin, xmax, ymax) rows."""
+    return ((a[:, None, 0] <= b[None, :, 2]) & (a[:, None, 2] >= b[None, :, 0]) & (a[:, None, 1] <= b[None, :, 3])
+            & (a[:, None, 3] >= b[None, :, 1]))
+
+
+def _object_arrays(*sequences) -> tuple:
+    """Each sequence of shapely geometries as a 1-d object array."""
+    out = []
+    for seq in sequences:
+        arr = np.empty(len(seq), dtype=object)
+        arr[:] = list(seq)
+        out.append(arr)
+    return tuple(out)
 
 
 def _lines(point_lists: List[np.ndarray]) -> np.ndarray:
     """An object array of shapely LineStrings (ragged point lists)."""
-    out = np.empty(len(point_lists), dtype=object)
-    out[:] = [shapely.LineString(p) for p in point_lists]
-    return out
+    counts = [len(p) for p in point_lists]
+    return shapely.linestrings(np.concatenate(point_lists), indices=np.repeat(np.arange(len(counts)), counts))
 
 
 def build_agents(kind: str, builder, initial_ego_state: np.ndarray, idm: Optional[IDMAgentsConfig] = None):
