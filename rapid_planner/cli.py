@@ -24,7 +24,7 @@ from rapid_planner.cli_options import (
 )
 from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
 from rapid_planner.policy.deploy_config import SELECTIONS, SKIP_NOISE, DeployConfig
-from rapid_planner.training.distillation_config import DISTANCES, WEIGHTINGS, DistillConfig
+from rapid_planner.training.distillation_config import DISTANCES, GUIDANCE_READOUTS, WEIGHTINGS, DistillConfig
 from rapid_planner.training.feature_cache_config import CacheConfig
 from rapid_planner.training.iql_config import IQLConfig
 from rapid_planner.training.replay_buffer_config import SOURCES, BufferConfig
@@ -88,7 +88,8 @@ def _train_critic(p: argparse.ArgumentParser) -> None:
 def _distill(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p, DistillConfig, required=("cache",), choices={
         "student": ("discrete", "scm"), "grid": ("logSNR", "uniform"), "distance": DISTANCES,
-        "weighting": WEIGHTINGS})
+        "weighting": WEIGHTINGS, "preconditioning": ("boundary", "edm"), "scm_output": ("x0", "velocity"),
+        "guidance_readout": GUIDANCE_READOUTS})
     add_checkpoint_arguments(p, roles=())
     p.add_argument("--restart", action="store_true", help="ignore an existing last.pt in --out")
     add_machine_arguments(p, progress=True)

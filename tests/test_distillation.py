@@ -8,6 +8,7 @@ import math
 import pytest
 import torch
 
+from rapid_planner.diffusion import eps_from_x0
 from rapid_planner.diffusion.schedule import DEFAULT_SCHEDULE
 from rapid_planner.models.student import ConsistencyStudent, load_student, trigflow_time, vp_time
 from rapid_planner.training.distillation import (
@@ -44,7 +45,8 @@ def make(kind="discrete", critic=None, **cfg):
     teacher = perturbed_teacher()
     cfg.setdefault("preconditioning", "boundary")
     student = ConsistencyStudent.from_teacher(teacher, kind, dropout=cfg.pop("dropout", 0.0),
-                                              preconditioning=cfg["preconditioning"])
+                                              preconditioning=cfg["preconditioning"],
+                                              scm_output=cfg.get("scm_output", "x0"))
     cfg.setdefault("init_steps", 0)  # most tests look at the consistency phase; the warm start has its own
     config = DistillConfig(student=kind, device="cpu", warmup_steps=1, **cfg)
     return Distiller(teacher, student, config, critic)
@@ -292,10 +294,43 @@ def test_guidance_points_up_the_critic_inside_the_clip():
     assert d.q_scale.value is not None and float(d.q_scale.value) > 0
 
 
+def test_two_step_guidance_scores_the_deployed_readout_and_climbs_it():
+    """guidance_readout="two_step": L_Q reads the NFE = 2 sample (readout at T, re-noise at t_1, readout, the skip
+    copy cancelled), computed here by hand on the same draws, and its gradient raises Q̄ of that sample."""
+    w = torch.randn(80, 4, generator=torch.Generator().manual_seed(0))
+    d = make(critic=LinearCritic(w), w_cd=0.0, w_dsm=0.0, w_q=1.0, lr=1e-3, grad_clip=0.0,
+             guidance_readout="two_step")
+    batch = raw_batch(2)
+    inputs, encoded, _ = d.prepare(batch)
+    ctx = d.student.context(encoded)
+    with torch.no_grad():
+        a = d.two_step_readout(ctx, (2, 1, 80, 4), torch.Generator().manual_seed(3))
+        g = torch.Generator().manual_seed(3)
+        z1 = torch.randn(2, 1, 80, 4, generator=g)
+        t = torch.linspace(0.98, 1e-3, 3, dtype=torch.float64)
+        x0 = d.student(S.sigma(t[0]).float() * z1, t[0].float(), ctx)
+        z2 = torch.randn(2, 1, 80, 4, generator=g)
+        x0 = d.student(S.alpha(t[1]).float() * x0 + S.sigma(t[1]).float() * z2, t[1].float(), ctx)
+        x0 = x0 - (d.student.skip_weight(t[1]) * S.sigma(t[1])).float() * z2
+    torch.testing.assert_close(a, x0.clamp(-10.0, 10.0), atol=1e-5, rtol=1e-5)
+
+    def q_of_readout():
+        inputs, encoded, _ = d.prepare(batch)
+        with torch.no_grad():
+            return float((d.two_step_readout(d.student.context(encoded), (2, 1, 80, 4),
+                                              torch.Generator().manual_seed(3)) * w).sum())
+
+    before = q_of_readout()
+    for _ in range(3):
+        d.step(batch)
+    assert q_of_readout() > before
+
+
 # ---------------------------------------------------------------------------------------------- sCM
-def test_scm_tangent_equals_finite_differences():
+@pytest.mark.parametrize("output", ["x0", "velocity"])
+def test_scm_tangent_equals_finite_differences(output):
     teacher = perturbed_teacher(scale=0.2)
-    student = ConsistencyStudent.from_teacher(teacher, "scm", dropout=0.0).double().eval()
+    student = ConsistencyStudent.from_teacher(teacher, "scm", dropout=0.0, scm_output=output).double().eval()
     raw = raw_batch(2)
     encoded = teacher.encode(teacher.normalize(raw))
     encoded = {k: v.double() if v.is_floating_point() else v for k, v in encoded.items()}
@@ -332,6 +367,35 @@ def test_scm_losses_use_the_time_map_and_velocity_anchor():
         expected = (F_ - (c * z - s * a0)[:, :1]).square().flatten(1).sum(1).mean()
     torch.testing.assert_close(l_diff.detach(), expected, atol=1e-4, rtol=1e-4)
     assert torch.allclose(S.alpha(vp_time(t)), torch.cos(t))
+
+
+def test_scm_tangent_warmup_starts_at_the_teachers_velocity():
+    """r = 0 (first step of the warm-up): g = cos² t (v_t - σ_d F_θ⁻), the pull toward the teacher's velocity v_t
+    (checked by hand on the same draws); r rises linearly to 1 and then g = cos t df_θ/dt."""
+    d = make("scm", scm_warmup_steps=10)
+    assert d.tangent_warmup() == 0.0
+    inputs, encoded, a0 = d.prepare(raw_batch(3))
+    ctx = d.student.context(encoded)
+    _, _, g0 = d.loss_scm(ctx, encoded, inputs, a0, torch.Generator().manual_seed(1))
+    g = torch.Generator().manual_seed(1)
+    lo, hi = trigflow_time(torch.tensor([1e-3, 0.98], dtype=torch.float64))
+    t = torch.atan(torch.exp(-1.0 + 1.4 * torch.randn(3, generator=g, dtype=torch.float64))).clamp(lo, hi)
+    z = torch.randn(a0.shape, generator=g)
+    c, s_ = torch.cos(t).float()[:, None, None, None], torch.sin(t).float()[:, None, None, None]
+    x_t = c * a0 + s_ * z
+    with torch.no_grad():
+        tau = vp_time(t)
+        x0_hat = d.teacher_x0(x_t, tau.float(), encoded, inputs)
+        v_t = (c * eps_from_x0(x_t, x0_hat, tau, S) - s_ * x0_hat)[:, :1]
+        F_ = d.student.trigflow_velocity(x_t[:, :1], t.float(), ctx)
+        expected = (c * c * (v_t - F_)).flatten(1).norm(dim=1).mean()
+    torch.testing.assert_close(g0, expected, atol=1e-4, rtol=1e-3)
+    d.step_count = 5
+    assert d.tangent_warmup() == 0.5
+    d.step_count = 10
+    assert d.tangent_warmup() == 1.0
+    _, _, g1 = d.loss_scm(ctx, encoded, inputs, a0, torch.Generator().manual_seed(1))
+    assert abs(float(g1) - float(g0)) > 1e-3  # the full tangent is another vector
 
 
 @pytest.mark.parametrize("kind", ["discrete", "scm"])

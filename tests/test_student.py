@@ -184,7 +184,7 @@ def test_scm_teacher_time_map():
 
 def test_scm_forward_is_trigflow(setup):
     teacher, _, encoded = setup
-    student = ConsistencyStudent.from_teacher(teacher, "scm").eval()
+    student = ConsistencyStudent.from_teacher(teacher, "scm", scm_output="velocity").eval()
     ctx = student.context(encoded)
     x = torch.randn(3, 2, 80, 4)
     t_vp = torch.tensor([0.2, 0.5, 0.9])
@@ -193,6 +193,70 @@ def test_scm_forward_is_trigflow(setup):
         F_ = student.net(x, vp_time(t), ctx)
         expected = torch.cos(t)[:, None, None, None] * x - torch.sin(t)[:, None, None, None] * F_
         torch.testing.assert_close(student(x, t_vp, ctx), expected, atol=1e-5, rtol=1e-5)
+
+
+def test_scm_x0_student_is_the_discrete_one_in_trigflow_time(setup):
+    """scm_output="x0": f_θ(x_t, t) is the boundary x0 predictor at VP time φ(t), its velocity is the implied one,
+    and f = cos t x - sin t F holds (the TrigFlow form)."""
+    teacher, _, encoded = setup
+    scm = ConsistencyStudent.from_teacher(teacher, "scm").eval()
+    discrete = ConsistencyStudent.from_teacher(teacher).eval()
+    assert scm.scm_output == "x0" and not scm.outputs_velocity
+    x = torch.randn(3, 2, 80, 4)
+    t_vp = torch.tensor([0.05, 0.5, 0.9])
+    t = trigflow_time(t_vp)
+    c, s_ = torch.cos(t)[:, None, None, None], torch.sin(t)[:, None, None, None]
+    with torch.no_grad():
+        ctx = scm.context(encoded)
+        f = scm.trigflow(x, t, ctx)
+        torch.testing.assert_close(f, discrete(x, t_vp, discrete.context(encoded)), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(scm(x, t_vp, ctx), f, atol=1e-5, rtol=1e-5)
+        F_ = scm.trigflow_velocity(x, t, ctx)
+        torch.testing.assert_close(c * x - s_ * F_, f, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(scm.copied_noise(t_vp), discrete.copied_noise(t_vp))
+    with pytest.raises(ValueError, match="sigma_data"):
+        ConsistencyStudent.from_teacher(teacher, "scm", sigma_data=0.5)
+
+
+def test_scm_x0_student_starts_at_the_teacher_velocity_student_does_not():
+    """The teacher-initialised x0 sCM student's implied velocity is the teacher's PF-ODE velocity
+    (cos t x_t - â0) / sin t; the paper's velocity output reads the teacher's x0 as a velocity and points backwards."""
+    teacher = perturbed_teacher(seed=3)
+    raw = raw_batch(2, seed=3)
+    raw["neighbor_agents_past"][:, : teacher.config.predicted_neighbor_num] = 0.0
+    inputs = teacher.normalize(raw)
+    encoded = teacher.encode(inputs)
+    a0 = torch.randn(2, teacher.config.num_decoded_agents, 80, 4) * 0.5
+    a0[..., 0] += 1.0  # plans that move forward
+    z = torch.randn_like(a0)
+    t = torch.tensor([0.6, 1.0], dtype=torch.float64)
+    tau = vp_time(t).float()
+    c, s_ = torch.cos(t).float()[:, None, None, None], torch.sin(t).float()[:, None, None, None]
+    x_t = c * a0 + s_ * z
+    x = torch.cat([encoded["current_states"][:, :, None], x_t], 2)
+    x0_student = ConsistencyStudent.from_teacher(teacher, "scm").eval()
+    velocity_student = ConsistencyStudent.from_teacher(teacher, "scm", scm_output="velocity").eval()
+    with torch.no_grad():
+        x0_hat = teacher.denoise(x, tau, encoded, inputs)[:, :1, 1:]
+        v_teacher = (c * x_t[:, :1] - x0_hat) / s_
+        v_x0 = x0_student.trigflow_velocity(x_t[:, :1], t.float(), x0_student.context(encoded))
+        v_vel = velocity_student.trigflow_velocity(x_t[:, :1], t.float(), velocity_student.context(encoded))
+    err_x0 = float((v_x0 - v_teacher).abs().max())
+    err_vel = float((v_vel - v_teacher).abs().max())
+    assert err_x0 < 0.05 * err_vel, (err_x0, err_vel)
+
+
+def test_legacy_scm_checkpoints_load_with_velocity_output(tmp_path, setup):
+    teacher, _, encoded = setup
+    student = ConsistencyStudent.from_teacher(teacher, "scm", scm_output="velocity").eval()
+    config = student.config.to_dict()
+    del config["scm_output"]
+    path = save_checkpoint(tmp_path / "old.pt", {"student": student}, config, None, {}, kind="student")
+    loaded = load_student(path)
+    assert loaded.outputs_velocity
+    x = torch.randn(3, 2, 80, 4)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(x, 0.5, loaded.context(encoded)), student(x, 0.5, student.context(encoded)))
 
 
 def test_student_checkpoint_round_trip(setup, tmp_path):

@@ -25,9 +25,23 @@ Both give c_skip = 1, c_out = 0 at t = 0 (σ_0 = 0 exactly): f_θ(x, 0) = x exac
 condition).
 
 TrigFlow student (`parameterization="scm"`, supplementary "Continuous-Time Student (sCM)"): x_t = cos t · a0 + sin t · z,
-σ_d = 1, f_θ(x_t, t, s) = cos t · x_t - sin t · F_θ(x_t, t, s), again f_θ(x, 0) = x exactly. Both students expose the
-same VP-time call `student(x, t_vp, context)` (a VP sample at τ is the TrigFlow sample at t = arctan(σ_τ / α_τ)), so the
-deployment sampler and the distillation code treat them alike; `trigflow(x, t, context)` is the sCM-native call.
+σ_d = 1, f_θ(x_t, t, s) = cos t · x_t - sin t · F_θ(x_t, t, s), again f_θ(x, 0) = x exactly. Two outputs
+(`StudentConfig.scm_output`):
+
+- "x0" (default, ours): F_θ is the velocity implied by a preconditioned x0 predictor D_θ,
+
+      F_θ(x_t, t) = (cos t · x_t - D_θ(x_t, t)) / (σ_d sin t),   so   f_θ(x_t, t) = D_θ(x_t, t),
+
+  with D_θ the discrete student's c_skip x̃ + c_out N_θ(c_in x̃, φ(t)) at x̃ = x_t / cos t, σ̃ = tan t and the VP time
+  φ(t) (α_φ(t) = cos t). The TrigFlow sample at t is the VP sample at φ(t) (σ_d = 1), so this student is the discrete
+  one read in TrigFlow time, starts as the teacher's denoiser (its implied velocity is the teacher's: the velocity
+  of the PF-ODE, cos t ε̂ - sin t â0 = (cos t x_t - â0) / sin t), and only the objective differs.
+- "velocity" (the paper's; students saved before `scm_output` existed): F_θ = N_θ(x_t / σ_d, φ(t)) is the velocity
+  itself. A teacher-initialised N_θ predicts x0, not a velocity, so at initialisation f_θ points backwards.
+
+Both students expose the same VP-time call `student(x, t_vp, context)` (a VP sample at τ is the TrigFlow sample at
+t = arctan(σ_τ / α_τ)), so the deployment sampler and the distillation code treat them alike; `trigflow(x, t,
+context)` is the sCM-native call and `trigflow_velocity` its F_θ.
 
 F_θ is the teacher's DiT decoder, initialised from the teacher's weights (`ConsistencyStudent.from_teacher`), with
 three choices of ours, all for deployment speed:
@@ -67,7 +81,9 @@ from rapid_planner.models.diffusion_planner.layers import DiTBlock, FinalLayer, 
 STUDENT_KIND = "student"
 PARAMETERIZATIONS = ("discrete", "scm")
 PRECONDITIONINGS = ("boundary", "edm")
+SCM_OUTPUTS = ("x0", "velocity")
 LEGACY_PRECONDITIONING = "edm"  # students saved before `preconditioning` existed were all EDM-preconditioned
+LEGACY_SCM_OUTPUT = "velocity"  # sCM students saved before `scm_output` existed output the velocity
 EDM_SIGMA_DATA = 0.5  # σ_d of the discrete student (supplementary, EDM preconditioning)
 TRIGFLOW_SIGMA_DATA = 1.0  # σ_d of the TrigFlow student
 
@@ -108,8 +124,9 @@ class StudentConfig:
 
     model: Dict[str, Any] = field(default_factory=lambda: DiffusionPlannerConfig().to_dict())  # the teacher's config
     parameterization: str = "discrete"  # "discrete" (deployed) or "scm" (TrigFlow sibling)
-    preconditioning: str = "boundary"  # discrete: "boundary" (skip confined to t_ε, ours) or "edm" (the paper's)
+    preconditioning: str = "boundary"  # x0 predictors: "boundary" (skip confined to t_ε, ours) or "edm" (the paper's)
     skip_sigma: float = 0.05  # σ_b of the boundary preconditioning (normalised units; σ̃(t_ε = 1e-3) ≈ 0.01)
+    scm_output: str = "x0"  # sCM: "x0" (velocity implied by a preconditioned x0 predictor, ours) or "velocity"
     sigma_data: Optional[float] = None  # σ_d; None = 0.5 for "discrete", 1.0 for "scm"
     dropout: Optional[float] = None  # attention dropout in train mode; None = the teacher's decoder_drop_path_rate
     beta_0: float = DEFAULT_SCHEDULE.beta_0  # teacher VP schedule β0
@@ -122,6 +139,12 @@ class StudentConfig:
             raise ValueError(f"preconditioning must be one of {PRECONDITIONINGS}, got {self.preconditioning!r}")
         if not self.skip_sigma > 0.0:
             raise ValueError(f"skip_sigma must be positive, got {self.skip_sigma}")
+        if self.scm_output not in SCM_OUTPUTS:
+            raise ValueError(f"scm_output must be one of {SCM_OUTPUTS}, got {self.scm_output!r}")
+        if (self.parameterization == "scm" and self.scm_output == "x0" and self.sigma_data is not None
+                and self.sigma_data != TRIGFLOW_SIGMA_DATA):
+            raise ValueError("the sCM student with scm_output='x0' reads TrigFlow samples as VP samples, which needs "
+                             f"sigma_data = {TRIGFLOW_SIGMA_DATA}, got {self.sigma_data}")
         if isinstance(self.model, DiffusionPlannerConfig):
             self.model = self.model.to_dict()
 
@@ -271,6 +294,7 @@ class ConsistencyStudent(nn.Module):
         self.parameterization = config.parameterization
         self.preconditioning = config.preconditioning
         self.skip_sigma = float(config.skip_sigma)
+        self.scm_output = config.scm_output
         mc = config.model_config
         self.future_len = mc.future_len
         self.net = StudentNet(mc, dropout=config.attention_dropout)
@@ -307,55 +331,74 @@ class ConsistencyStudent(nn.Module):
             return c[:, None, None, None]
         return append_dims(c, x.ndim)
 
+    @property
+    def outputs_velocity(self) -> bool:
+        """True for the sCM student whose network output is the TrigFlow velocity ("velocity"); every other
+        student is a preconditioned x0 predictor D_θ (discrete, and sCM with scm_output="x0")."""
+        return self.parameterization == "scm" and self.scm_output == "velocity"
+
+    def preconditioning_coefficients(self, sigma_tilde: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        """(c_skip, c_out, c_in) of D_θ = c_skip x̃ + c_out N_θ(c_in x̃) at the VE-equivalent noise level σ̃."""
+        if self.preconditioning == "boundary":
+            return boundary_coefficients(sigma_tilde, self.skip_sigma)
+        return edm_coefficients(sigma_tilde, self.sigma_data)
+
     def coefficients(self, t: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
-        """(1/α_t, c_skip, c_out, c_in) of the discrete student at VP time t (any shape): f = c_skip x̃ +
+        """(1/α_t, c_skip, c_out, c_in) of the x0-predicting student at VP time t (any shape): f = c_skip x̃ +
         c_out F(c_in x̃)."""
         alpha, sigma = self.schedule.alpha(t), self.schedule.sigma(t)
-        if self.preconditioning == "boundary":
-            c_skip, c_out, c_in = boundary_coefficients(sigma / alpha, self.skip_sigma)
-        else:
-            c_skip, c_out, c_in = edm_coefficients(sigma / alpha, self.sigma_data)
-        return 1.0 / alpha, c_skip, c_out, c_in
+        return (1.0 / alpha,) + tuple(self.preconditioning_coefficients(sigma / alpha))
 
     def copied_noise(self, t: Union[Tensor, float]) -> Tensor:
         """c_skip(t) σ̃(t): how much of the per-pose noise ε of x_t = α_t a0 + σ_t ε the skip path copies into f_θ
-        (f_θ = c_skip (a0 + σ̃ ε) + c_out F). The sCM student's output cos t x_t carries sin t ε."""
+        (f_θ = c_skip (a0 + σ̃ ε) + c_out F). The velocity sCM student's output cos t x_t carries sin t ε."""
         t = torch.as_tensor(t)
-        if self.parameterization == "scm":
+        if self.outputs_velocity:
             return self.schedule.sigma(t)
         alpha, sigma = self.schedule.alpha(t), self.schedule.sigma(t)
         _, c_skip, _, _ = self.coefficients(t)
         return c_skip * sigma / alpha
 
+    def _x0(self, x_tilde: Tensor, sigma_tilde: Tensor, t_net: Tensor, ctx: StudentContext) -> Tensor:
+        """D_θ = c_skip x̃ + c_out N_θ(c_in x̃, t_net) (coefficients broadcast against x̃ [B,K,F,4])."""
+        c_skip, c_out, c_in = (self._bcast(c, x_tilde) for c in self.preconditioning_coefficients(sigma_tilde))
+        return c_skip * x_tilde + c_out * self.net(c_in * x_tilde, t_net, ctx)
+
     def forward(self, x: Tensor, t: Union[Tensor, float], ctx: StudentContext) -> Tensor:
         """f_θ(x_t, t, s) at VP time t: x [B,K,F,4] -> clean trajectories [B,K,F,4]."""
         t = self._times(t, x)
-        if self.parameterization == "scm":
+        if self.outputs_velocity:
             return self.trigflow(x, trigflow_time(t, self.schedule), ctx)
-        inv_alpha, c_skip, c_out, c_in = (self._bcast(c, x) for c in self.coefficients(t))
-        x_tilde = x * inv_alpha
-        return c_skip * x_tilde + c_out * self.net(c_in * x_tilde, t, ctx)
+        alpha, sigma = self.schedule.alpha(t), self.schedule.sigma(t)
+        return self._x0(x / self._bcast(alpha, x), sigma / alpha, t, ctx)
 
     def skip_weight(self, t: Union[Tensor, float]) -> Tensor:
         """s(t), the weight of the VP sample x_t in f_θ(x_t, t) = s(t) x_t + (network term): c_skip / α_t
-        (discrete) or cos t = α_t (sCM, TrigFlow t of VP time t)."""
+        (x0 predictors) or cos t = α_t (the velocity sCM student, TrigFlow t of VP time t)."""
         t = torch.as_tensor(t)
-        if self.parameterization == "scm":
+        if self.outputs_velocity:
             return self.schedule.alpha(t)
         inv_alpha, c_skip, _, _ = self.coefficients(t)
         return c_skip * inv_alpha
 
     def trigflow_velocity(self, x: Tensor, t_trig: Union[Tensor, float], ctx: StudentContext) -> Tensor:
-        """F_θ(x_t / σ_d, t) of the TrigFlow student; the network reads the VP time φ(t) (what the teacher-initialised
-        time embedding knows; α_φ(t) = cos t)."""
+        """F_θ of the TrigFlow student at TrigFlow time t. "velocity": N_θ(x_t / σ_d, φ(t)) (the network reads the VP
+        time φ(t), what the teacher-initialised time embedding knows; α_φ(t) = cos t). "x0": the velocity implied by
+        D_θ, (cos t x_t - D_θ(x_t, t)) / (σ_d sin t)."""
         t_trig = self._times(t_trig, x)
-        return self.net(x / self.sigma_data, vp_time(t_trig, self.schedule), ctx)
+        if self.outputs_velocity:
+            return self.net(x / self.sigma_data, vp_time(t_trig, self.schedule), ctx)
+        c, s = self._bcast(torch.cos(t_trig), x), self._bcast(torch.sin(t_trig), x)
+        return (c * x - self.trigflow(x, t_trig, ctx)) / (self.sigma_data * s)
 
     def trigflow(self, x: Tensor, t_trig: Union[Tensor, float], ctx: StudentContext) -> Tensor:
-        """f_θ(x_t, t, s) = cos t · x_t - σ_d sin t · F_θ(x_t / σ_d, t, s) at TrigFlow time t (sCM)."""
+        """f_θ(x_t, t, s) at TrigFlow time t (sCM): cos t · x_t - σ_d sin t · F_θ(x_t / σ_d, t, s) ("velocity"), or
+        D_θ(x_t / cos t, σ̃ = tan t, φ(t)) ("x0"; the same function written without the division by sin t)."""
         t_trig = self._times(t_trig, x)
-        c, s = self._bcast(torch.cos(t_trig), x), self._bcast(torch.sin(t_trig), x)
-        return c * x - self.sigma_data * s * self.trigflow_velocity(x, t_trig, ctx)
+        if self.outputs_velocity:
+            c, s = self._bcast(torch.cos(t_trig), x), self._bcast(torch.sin(t_trig), x)
+            return c * x - self.sigma_data * s * self.trigflow_velocity(x, t_trig, ctx)
+        return self._x0(x / self._bcast(torch.cos(t_trig), x), torch.tan(t_trig), vp_time(t_trig, self.schedule), ctx)
 
     def denoiser(self, ctx: StudentContext):
         """`denoiser(x, t) -> f_θ(x, t)` for `rapid_planner.diffusion.sample_consistency` (x [B,K,F,4], t [B])."""
@@ -384,6 +427,8 @@ def load_student(path, device: Union[str, torch.device] = "cpu") -> ConsistencyS
     ckpt = load_checkpoint(path, kind=STUDENT_KIND, state_dicts=("student",), what="a consistency student")
     if "preconditioning" not in ckpt.config:
         ckpt.config["preconditioning"] = LEGACY_PRECONDITIONING
+    if "scm_output" not in ckpt.config:
+        ckpt.config["scm_output"] = LEGACY_SCM_OUTPUT
     config = ckpt.config_as(StudentConfig, str(path), "student")
     try:
         config.model_config

@@ -8,6 +8,8 @@ lines "Stage 3"). Per batch (s, a0), with the grid t_ε = t_0 < … < t_N = T (N
     L_CD  = w(t_n) d( f_θ(x_{n+1}, t_{n+1}, s), sg f_θ⁻(x̂_n, t_n, s) )       θ⁻: EMA target (μ = 0.999), eval mode
     L_DSM = d( f_θ(α_d a0 + σ_d ε_d, t_d, s), a0 ),  t_d ~ U(t_ε, t_max_anchor)                   low-noise anchor
     L_Q   = -E[ Q̄(s, clip(f_θ(σ_T z, T, s), ±1)) / mean|Q| ]                         critic guidance, running mean|Q|
+            (`guidance_readout="two_step"`: Q̄ of the deployed 2-step readout instead, re-noise at t_1 and read out
+             again, skip copy cancelled; the gradient flows through both student calls)
     L     = w_q L_Q + λ L_CD + w_dsm L_DSM
 
 Warm start (ours; `init_steps`, default 500): the consistency-distillation recipe (Song et al. 2023) starts the
@@ -38,8 +40,15 @@ Continuous-time sibling (`student="scm"`, supplementary "Continuous-Time Student
     log tan t ~ N(P_mean, P_std),  x_t = cos t a0 + sin t z,  teacher at VP τ = φ(t) (α_τ = cos t):
     v_t = (ε̂ - sin t x_t)/cos t  (= cos t ε̂ - sin t â0, the form computed: it does not divide by cos t)
     df_θ/dt = JVP of f_θ along (x_t, t) with tangent (v_t, 1)   (torch.func.jvp, no grad: θ⁻ = sg θ, no EMA)
-    g = cos t df_θ/dt,  L_sCM = || F_θ - sg[F_θ + g/(||g|| + c)] ||²,  L_diff = || F_θ - (cos t z - sin t a0) ||²
+    g = cos² t (v_t - σ_d F_θ⁻) - r cos t sin t (x_t + σ_d dF_θ⁻/dt)
+      = cos t [(1 - r) cos t (v_t - σ_d F_θ⁻) + r df_θ/dt]              (f = cos t x_t - σ_d sin t F: the form computed)
+    L_sCM = || F_θ - sg[F_θ + g/(||g|| + c)] ||²,  L_diff = || F_θ - (cos t z - sin t a0) ||²
     L = w_q L_Q + w_cons L_sCM + w_diff L_diff
+
+r is the sCM recipe's tangent warm-up (Lu & Song 2024): it rises linearly from 0 to 1 over `scm_warmup_steps`; at
+r = 0 the target pulls F_θ toward the teacher's velocity v_t (f_θ toward the teacher's â0). F_θ is the student's
+`trigflow_velocity`: with `scm_output="x0"` (default) the velocity implied by its preconditioned x0 predictor, so the
+teacher-initialised student starts at the teacher (`models.student`).
 
 Data: every sample of a `FeatureCache` (or any map-style dataset of the same dicts) holds the raw features and the
 future targets (the cache's "future" [P, F, 4]: ego + neighbour slots, ego frame; `future_targets` documents the
@@ -60,7 +69,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from rapid_planner.checkpoint import load_state_dict_strict
-from rapid_planner.diffusion import ddim_step, eps_from_x0, time_grid
+from rapid_planner.diffusion import ddim_step, eps_from_x0, sample_consistency, time_grid
 from rapid_planner.diffusion.schedule import VPSchedule
 from rapid_planner.features.diffusion_planner_features import FEATURE_KEYS
 from rapid_planner.figures import pyplot, save_figure
@@ -321,11 +330,25 @@ class Distiller:
         c = float(self.config.readout_clip)
         return self.student(x, t_max.to(z.dtype), ctx).clamp(-c, c)
 
+    def two_step_readout(self, ctx: StudentContext, shape: Sequence[int], g: torch.Generator) -> Tensor:
+        """The deployed NFE = 2 sample (`diffusion.sample_consistency` on linspace(T, t_floor, 3), the skip copy of the
+        re-noise cancelled as `DeployConfig.skip_noise="cancel"`), clipped like `one_step_readout`, differentiable
+        through both student calls."""
+        cfg = self.config
+        z = torch.randn(tuple(shape), generator=g, device=self.device)
+        ts = torch.linspace(cfg.t_max, cfg.guidance_t_floor, 3, dtype=torch.float64, device=self.device)
+        x = self.schedule.sigma(ts[0]).to(z.dtype) * z
+        return sample_consistency(self.student.denoiser(ctx), x, ts, self.schedule, generator=g,
+                                  skip=self.student.skip_weight, clip=float(cfg.readout_clip))
+
     def loss_q(self, ctx: StudentContext, encoded: Mapping[str, Tensor], shape: Sequence[int],
                g: torch.Generator) -> Tuple[Tensor, Tensor]:
-        """(L_Q, mean Q̄): -Q̄(s, a_gen) / running mean |Q̄| on the one-step readout."""
-
-        a_gen = self.one_step_readout(ctx, shape, g)
+        """(L_Q, mean Q̄): -Q̄(s, a_gen) / running mean |Q̄| on the one-step readout (or the two-step one,
+        `guidance_readout`)."""
+        if self.config.guidance_readout == "two_step":
+            a_gen = self.two_step_readout(ctx, shape, g)
+        else:
+            a_gen = self.one_step_readout(ctx, shape, g)
         with torch.no_grad():
             s = critic_state(encoded)
         q = self.critic.q(s, a_gen)
@@ -333,6 +356,11 @@ class Distiller:
         return -(q / (scale + 1e-8)).mean(), q.detach().mean()
 
     # -------------------------------------------------------------- sCM losses
+    def tangent_warmup(self) -> float:
+        """r ∈ [0, 1] of the sCM tangent warm-up at the current step (1 when `scm_warmup_steps` = 0)."""
+        n = self.config.scm_warmup_steps
+        return 1.0 if n <= 0 else min(1.0, self.step_count / n)
+
     def loss_scm(self, ctx: StudentContext, encoded, inputs, a0: Tensor, g: torch.Generator
                  ) -> Tuple[Tensor, Tensor, Tensor]:
         """(L_sCM, L_diff, mean ||g||) of the TrigFlow student."""
@@ -349,8 +377,13 @@ class Distiller:
             v_t = (cos * eps_hat - sin * x0_hat)[:, :1]
             ctx_sg = StudentContext(ctx.route_encoding.detach(), ctx.ego_current.detach(),
                                     [k.detach() for k in ctx.keys], [v.detach() for v in ctx.values])
-            _, df_dt = scm_tangent(self.student, x_t[:, :1], t.to(a0.dtype), v_t, ctx_sg)
-            grad = cos * df_dt
+            f_sg, df_dt = scm_tangent(self.student, x_t[:, :1], t.to(a0.dtype), v_t, ctx_sg)
+            r = self.tangent_warmup()
+            if r < 1.0:  # σ_d F_θ⁻ = (cos t x_t - f_θ⁻) / sin t
+                sigma_F = (cos * x_t[:, :1] - f_sg) / sin
+                grad = cos * ((1.0 - r) * cos * (v_t - sigma_F) + r * df_dt)
+            else:
+                grad = cos * df_dt
             g_norm = grad.flatten(1).norm(dim=1)
         F_pred = self.student.trigflow_velocity(x_t[:, :1], t.to(a0.dtype), ctx)
         target = (F_pred + grad / (g_norm[:, None, None, None] + cfg.scm_tangent_c)).detach()
@@ -382,6 +415,7 @@ class Distiller:
             total = cfg.w_cd * out["cd"] + cfg.w_dsm * out["anchor"]
         else:
             out["scm"], out["diff"], out["tangent_norm"] = self.loss_scm(ctx, encoded, inputs, a0, g)
+            out["tangent_r"] = torch.tensor(self.tangent_warmup())
             total = cfg.w_cons * out["scm"] + cfg.w_diff * out["diff"]
         if self.critic is not None and cfg.w_q != 0.0:
             out["q_loss"], out["q_mean"] = self.loss_q(ctx, encoded, a0[:, :1].shape, g)
@@ -541,7 +575,8 @@ def distill(config: DistillConfig, dataset: Optional[Any] = None, teacher: Optio
     if student is None:
         dropout = cfg.dropout if cfg.dropout is not None else (None if cfg.student == "discrete" else 0.0)
         student = ConsistencyStudent.from_teacher(teacher, cfg.student, dropout=dropout,
-                                                  preconditioning=cfg.preconditioning, skip_sigma=cfg.skip_sigma)
+                                                  preconditioning=cfg.preconditioning, skip_sigma=cfg.skip_sigma,
+                                                  scm_output=cfg.scm_output)
     distiller = Distiller(teacher, student, cfg, critic, dist)
 
     out = Path(cfg.out)

@@ -9,6 +9,7 @@ from rapid_planner.policy.deploy_config import ACTION_CLIP
 
 DISTANCES = ("huber", "squared", "pseudo_huber")
 WEIGHTINGS = ("uniform", "snr")
+GUIDANCE_READOUTS = ("one_step", "two_step")
 
 
 @dataclass
@@ -41,10 +42,14 @@ class DistillConfig:
     w_q: float = 0.05  # w_q (β), weight of the normalised critic term (small: distillation dominates)
     readout_clip: float = ACTION_CLIP  # the guided readout is clip(f, ±readout_clip): the paper's ±1 cuts plans at x = 30 m
     q_scale_momentum: float = 0.99  # momentum of the running mean |Q| (initialised with the first batch)
+    guidance_readout: str = "one_step"  # what L_Q scores: "one_step" f(σ_T z, T) (the paper's) or "two_step" (deployed)
+    guidance_t_floor: float = 1e-3  # "two_step": the deployed grid linspace(T, t_floor, 3) (DeployConfig.t_floor)
     # --- sCM
     scm_p_mean: float = -1.0  # P_mean of log tan t
     scm_p_std: float = 1.4  # P_std of log tan t
     scm_tangent_c: float = 0.1  # c of the tangent normalisation g / (||g|| + c)
+    scm_output: str = "x0"  # sCM F_θ: "x0" (velocity implied by the preconditioned x0 predictor) or "velocity"
+    scm_warmup_steps: int = 1000  # tangent warm-up: r of the tangent's second term rises 0 → 1 over these steps
     w_cons: float = 1.0  # weight of L_sCM
     w_diff: float = 1.0  # weight of the velocity anchor L_diff
     # --- optimisation
@@ -69,6 +74,12 @@ class DistillConfig:
             raise ValueError(f"preconditioning must be 'boundary' or 'edm', got {self.preconditioning!r}")
         if not self.skip_sigma > 0.0:
             raise ValueError(f"skip_sigma must be positive, got {self.skip_sigma}")
+        if self.scm_output not in ("x0", "velocity"):
+            raise ValueError(f"scm_output must be 'x0' or 'velocity', got {self.scm_output!r}")
+        if self.scm_warmup_steps < 0:
+            raise ValueError(f"scm_warmup_steps must be >= 0, got {self.scm_warmup_steps}")
+        if self.guidance_readout not in GUIDANCE_READOUTS:
+            raise ValueError(f"guidance_readout must be one of {GUIDANCE_READOUTS}, got {self.guidance_readout!r}")
         if self.grid not in ("logSNR", "uniform"):
             raise ValueError(f"grid must be 'logSNR' or 'uniform', got {self.grid!r}")
         if self.distance not in DISTANCES:
