@@ -502,6 +502,9 @@ def test_distill_writes_files_and_resumes_exactly(tmp_path):
     history = json.loads((tmp_path / "a" / "history.json").read_text())
     assert history == json.loads((tmp_path / "b" / "history.json").read_text())  # the same curve
     assert history["steps"] == [2, 4] and set(history) >= {"init", "cd", "q_loss"}
+    # every column is aligned with the steps: steps 1-2 are all warm start (no consistency term), 3-4 are logged at 4
+    assert history["init"][0] is not None and history["init"][1] is not None
+    assert history["cd"][0] is None and history["cd"][1] is not None
     for name in ("last.pt", "loss_curves.png", "history.json", "student.pt"):
         assert (tmp_path / "a" / name).exists(), name
     s1, s2 = load_student(straight), load_student(resumed)

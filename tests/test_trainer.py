@@ -99,9 +99,11 @@ def test_changed_fields_name_every_difference_outside_the_resumable_ones():
     assert changed_fields(old, old) == []
 
 
-def test_columns_keep_the_first_appearance_order():
+def test_columns_keep_the_first_appearance_order_and_the_steps():
     points = [{"step": 1, "init": 1.0, "loss": 2.0}, {"step": 2, "cd": 3.0, "loss": 4.0}]
-    assert columns(points) == {"init": [1.0], "loss": [2.0, 4.0], "cd": [3.0]}
+    out = columns(points)
+    assert list(out) == ["init", "loss", "cd"]
+    assert out == {"init": [1.0, None], "loss": [2.0, 4.0], "cd": [None, 3.0]}  # aligned with the points
 
 
 # ---------------------------------------------------------------------------------------------------- the loop

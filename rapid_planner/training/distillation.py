@@ -490,13 +490,13 @@ def collate(samples: Sequence[Mapping[str, Any]]) -> Dict[str, Tensor]:
 
 def plot_history(history: Mapping[str, Sequence[float]], steps: Sequence[int], path: Path) -> Path:
     """Loss curves (one panel per logged series, log-scale where positive) as a PNG."""
-    names = [k for k in history if history[k]]
+    names = [k for k in history if any(v is not None for v in history[k])]
     cols = min(3, max(len(names), 1))
     rows = max(1, math.ceil(len(names) / cols))
     fig, axes = pyplot().subplots(rows, cols, figsize=(4.5 * cols, 3.2 * rows), squeeze=False)
     for ax, name in zip(axes.flat, names):
-        values = history[name]
-        ax.plot(steps[: len(values)], values, lw=1)
+        xs, values = zip(*[(x, v) for x, v in zip(steps, history[name]) if v is not None])
+        ax.plot(xs, values, lw=1)
         if all(v > 0 for v in values):
             ax.set_yscale("log")
         ax.set_title(name)
@@ -593,6 +593,7 @@ def distill(config: DistillConfig, dataset: Optional[Any] = None, teacher: Optio
     teacher_info = {"teacher": str(cfg.teacher or getattr(teacher, "source", "") or ""),
                     "teacher_config": teacher.config.to_dict()}
     metadata = {**teacher_info, "critic": cfg.critic, "steps": distiller.step_count, "distill_config": cfg.to_dict(),
-                "final_losses": {k: v[-1] for k, v in history.items() if v}}
+                "final_losses": {k: next(x for x in reversed(v) if x is not None) for k, v in history.items()
+                                 if any(x is not None for x in v)}}
     normalizers = (teacher.observation_normalizer, teacher.state_normalizer)
     return save_student(out / "student.pt", distiller.student, metadata, normalizers)

@@ -49,7 +49,7 @@ class DistillConfig:
     scm_p_std: float = 1.4  # P_std of log tan t
     scm_tangent_c: float = 0.1  # c of the tangent normalisation g / (||g|| + c)
     scm_output: str = "x0"  # sCM F_θ: "x0" (velocity implied by the preconditioned x0 predictor) or "velocity"
-    scm_warmup_steps: int = 1000  # tangent warm-up: r of the tangent's second term rises 0 → 1 over these steps
+    scm_warmup_steps: int = 500  # tangent warm-up: r of the tangent's second term rises 0 → 1 over these steps
     w_cons: float = 1.0  # weight of L_sCM
     w_diff: float = 1.0  # weight of the velocity anchor L_diff
     # --- optimisation

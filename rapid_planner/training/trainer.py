@@ -230,13 +230,12 @@ def _mean(values: Sequence[Any]) -> float:
 
 
 def columns(points: Sequence[Mapping[str, Any]], skip: Sequence[str] = ("step",)) -> Dict[str, List[Any]]:
-    """Loss-curve points as one list per field (fields in order of first appearance)."""
-    out: Dict[str, List[Any]] = {}
+    """Loss-curve points as one list per field (fields in order of first appearance), each as long as `points` and
+    aligned with it: None where a point lacks the field (e.g. the warm-start terms after the warm start)."""
+    names: Dict[str, None] = {}
     for p in points:
-        for k, v in p.items():
-            if k not in skip:
-                out.setdefault(k, []).append(v)
-    return out
+        names.update((k, None) for k in p if k not in skip)
+    return {k: [p.get(k) for p in points] for k in names}
 
 
 # ---------------------------------------------------------------------------------------------------- the loop
