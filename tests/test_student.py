@@ -214,6 +214,9 @@ def test_scm_x0_student_is_the_discrete_one_in_trigflow_time(setup):
         F_ = scm.trigflow_velocity(x, t, ctx)
         torch.testing.assert_close(c * x - s_ * F_, f, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(scm.copied_noise(t_vp), discrete.copied_noise(t_vp))
+    # the paper's velocity output copies cos t · sin t ε: f = cos t x_t - sin t F, x_t = cos t a0 + sin t ε
+    velocity = ConsistencyStudent.from_teacher(teacher, "scm", scm_output="velocity")
+    torch.testing.assert_close(velocity.copied_noise(t_vp), torch.cos(t) * torch.sin(t))
     with pytest.raises(ValueError, match="sigma_data"):
         ConsistencyStudent.from_teacher(teacher, "scm", sigma_data=0.5)
 

@@ -351,10 +351,10 @@ class ConsistencyStudent(nn.Module):
 
     def copied_noise(self, t: Union[Tensor, float]) -> Tensor:
         """c_skip(t) σ̃(t): how much of the per-pose noise ε of x_t = α_t a0 + σ_t ε the skip path copies into f_θ
-        (f_θ = c_skip (a0 + σ̃ ε) + c_out F). The velocity sCM student's output cos t x_t carries sin t ε."""
+        (f_θ = c_skip (a0 + σ̃ ε) + c_out F). The velocity sCM student's output cos t x_t carries cos t sin t ε."""
         t = torch.as_tensor(t)
         if self.outputs_velocity:
-            return self.schedule.sigma(t)
+            return self.schedule.alpha(t) * self.schedule.sigma(t)
         alpha, sigma = self.schedule.alpha(t), self.schedule.sigma(t)
         _, c_skip, _, _ = self.coefficients(t)
         return c_skip * sigma / alpha
