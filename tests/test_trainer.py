@@ -121,6 +121,17 @@ def test_the_curve_averages_the_steps_between_points(tmp_path):
     assert torch.load(tmp_path / "last.pt", weights_only=True)["trainer"]["step"] == 5
 
 
+def test_without_a_progress_bar_a_status_line_reports_where_the_run_stands(tmp_path, capsys):
+    trainer = toy_trainer(tmp_path, steps=6, heartbeat_s=0.0)
+    assert trainer.run()
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("toy: step")]
+    assert [ln.split()[2].rstrip(",") for ln in lines] == ["2/6", "4/6", "6/6"]
+    assert "steps/s" in lines[1] and "loss=" in lines[1]
+    quiet = toy_trainer(tmp_path / "quiet", steps=6, heartbeat_s=3600.0)
+    assert quiet.run()
+    assert len([ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("toy: step")]) == 1
+
+
 def test_resume_mid_run_continues_the_curve_and_the_weights_exactly(tmp_path):
     straight = toy_trainer(tmp_path / "a", steps=7, log_every=3, save_every=0)
     straight.run()

@@ -239,6 +239,9 @@ def columns(points: Sequence[Mapping[str, Any]], skip: Sequence[str] = ("step",)
 
 
 # ---------------------------------------------------------------------------------------------------- the loop
+HEARTBEAT_S = 60.0  # seconds between the status lines of a run without a progress bar
+
+
 class Trainer:
     """Runs a `Stage` for `total_steps` global steps with the loss curve, snapshots, resume and progress."""
 
@@ -246,7 +249,8 @@ class Trainer:
                  resumable: Iterable[str] = (), snapshot_file: str = "last.pt", history_file: Optional[str] = None,
                  log_every: int = 10, save_every: int = 0, max_steps: int = 0, max_minutes: float = 0.0,
                  progress: bool = True, device: Union[str, torch.device] = "cpu",
-                 dist: Optional[Distributed] = None, restart_hint: str = "start over"):
+                 dist: Optional[Distributed] = None, restart_hint: str = "start over",
+                 heartbeat_s: float = HEARTBEAT_S):
         self.stage = stage
         self.out_dir = Path(out_dir)
         self.total_steps = int(total_steps)
@@ -260,6 +264,8 @@ class Trainer:
         self.device = torch.device(device)
         self.dist = dist or Distributed()
         self.restart_hint = restart_hint
+        self.heartbeat_s = float(heartbeat_s)  # without a progress bar: a plain status line at most this often
+        self._last_beat, self._beat_step = 0.0, 0
         self.step = 0  # global optimiser steps done
         self.points: List[Dict[str, Any]] = []  # the loss curve
         self.pending: Dict[str, List[Any]] = {}  # losses of the steps since the last point
@@ -328,6 +334,23 @@ class Trainer:
         self.pending = {}
         if self.bar is not None:
             self.bar.set_postfix(self.stage.postfix(means))
+        self._heartbeat(means)
+
+    def _heartbeat(self, means: Mapping[str, float]) -> None:
+        """With the progress bar off (`--no-progress`, background jobs), one line every `heartbeat_s` seconds:
+        step, total, rate and the logged losses, so a log file shows where a long run stands."""
+        if self.progress or not self.dist.main:
+            return
+        now = time.perf_counter()
+        if self._last_beat and now - self._last_beat < self.heartbeat_s:
+            return
+        rate = ""
+        if self._last_beat and self.run_steps:
+            rate = f", {(self.step - self._beat_step) / (now - self._last_beat):.3g} steps/s"
+        fields = " ".join(f"{k}={v}" for k, v in self.stage.postfix(means).items())
+        print(f"{self.stage.label or self.stage.name}: step {self.step}/{self.total_steps}{rate} {fields}".rstrip(),
+              flush=True)
+        self._last_beat, self._beat_step = now, self.step
 
     def _stop_on_sigterm(self):
         """On SIGTERM (a session or job scheduler ending the process) finish the step in hand, write the snapshot
