@@ -176,6 +176,29 @@ def test_loss_floors_of_the_paper_preconditioning_are_far_above_the_boundary_one
     assert again == fits["boundary"]  # seeded
 
 
+def test_scm_loss_floors_show_the_velocity_output_cannot_fit_its_anchor():
+    """The sCM student's fit adds L_diff beside its floor: the paper's velocity output must reproduce cos t · z per
+    pose (floor ||cos t z||²), the x0 output only the boundary skip's copy (a floor near 0)."""
+    import torch
+
+    from rapid_planner.diagnostics.student_fit import distillation_fit
+    from rapid_planner.models.student import ConsistencyStudent
+    from student_helpers import perturbed_teacher, raw_batch
+
+    teacher = perturbed_teacher()
+    batch = raw_batch(8)
+    samples = [{k: v[i] for k, v in batch.items() if isinstance(v, torch.Tensor)} for i in range(8)]
+    fits = {out: distillation_fit(teacher, ConsistencyStudent.from_teacher(teacher, "scm", scm_output=out),
+                                  samples, num_samples=8, batch_size=4, seed=1)
+            for out in ("x0", "velocity")}
+    for fit in fits.values():
+        assert set(fit) == {"cd", "anchor", "init", "diff"}
+    velocity, x0 = fits["velocity"]["diff"], fits["x0"]["diff"]
+    assert velocity["floor"] > 10.0  # 320 dims of cos² t z²: tens to hundreds per sample
+    assert velocity["loss"] > 0.5 * velocity["floor"]  # the blind velocity network sits near its floor
+    assert x0["floor"] < 0.05 * x0["loss"]  # the x0 output's anchor ||f - a0||² holds almost no noise to fit
+
+
 def test_spearman_has_the_known_answers():
     from rapid_planner.benchmarks.precision import spearman
 

@@ -348,8 +348,9 @@ def test_scm_tangent_equals_finite_differences(output):
     torch.testing.assert_close(tangent, fd, atol=2e-4 * float(fd.abs().max()), rtol=1e-3)
 
 
-def test_scm_losses_use_the_time_map_and_velocity_anchor():
-    d = make("scm")
+@pytest.mark.parametrize("output", ["x0", "velocity"])
+def test_scm_losses_use_the_time_map_and_velocity_anchor(output):
+    d = make("scm", scm_output=output)
     inputs, encoded, a0 = d.prepare(raw_batch(3))
     ctx = d.student.context(encoded)
     l_scm, l_diff, g_norm = d.loss_scm(ctx, encoded, inputs, a0, torch.Generator().manual_seed(1))
@@ -364,8 +365,15 @@ def test_scm_losses_use_the_time_map_and_velocity_anchor():
     c, s = torch.cos(t).float()[:, None, None, None], torch.sin(t).float()[:, None, None, None]
     with torch.no_grad():
         F_ = d.student.trigflow_velocity((c * a0 + s * z)[:, :1], t.float(), ctx)
-        expected = (F_ - (c * z - s * a0)[:, :1]).square().flatten(1).sum(1).mean()
+        per_sample = (F_ - (c * z - s * a0)[:, :1]).square().flatten(1).sum(1)
+        w = torch.ones(3) if output == "velocity" else torch.sin(t).float() ** 2  # x0: measured on f = D_θ
+        expected = (w * per_sample).mean()
     torch.testing.assert_close(l_diff.detach(), expected, atol=1e-4, rtol=1e-4)
+    if output == "x0":  # (σ_d sin t)² ||F - v||² = ||f - a0||²
+        with torch.no_grad():
+            f = d.student.trigflow((c * a0 + s * z)[:, :1], t.float(), ctx)
+        torch.testing.assert_close(l_diff.detach(), (f - a0[:, :1]).square().flatten(1).sum(1).mean(),
+                                   atol=1e-3, rtol=1e-3)
     assert torch.allclose(S.alpha(vp_time(t)), torch.cos(t))
 
 

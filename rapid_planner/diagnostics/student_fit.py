@@ -11,7 +11,9 @@ The floor is the loss of a student whose network term were exact but blind to th
 what is left is the noise the skip paths copy, d((c(t_online) - c(t_target)) ε, 0) with c = c_skip σ̃. A loss at its
 floor means the network learned nothing a noise-blind one could not; a loss well below it, that the network does
 cancel per-pose noise; a floor near 0 (the boundary preconditioning) means the targets hold no noise to fit. The
-ratio loss / floor is reported with both.
+ratio loss / floor is reported with both. The sCM student (TrigFlow) adds its velocity anchor L_diff beside its
+floor (`Distiller.loss_scm`): the paper's velocity output must reproduce cos t · z pose by pose, the x0 output only
+the boundary skip's copy.
 """
 from __future__ import annotations
 
@@ -36,15 +38,15 @@ def distillation_fit(teacher: Any, student: Any, cache: Any, config: Optional[Di
     any map-style dataset of feature dicts with "future")."""
     from tqdm import tqdm
 
-    cfg = replace(config or DistillConfig(), student=student.parameterization, init_steps=0, device="cpu")
-    if student.parameterization != "discrete":
-        raise ValueError("distillation_fit: the loss floors are defined for the discrete student")
+    cfg = replace(config or DistillConfig(), student=student.parameterization, init_steps=0, device="cpu",
+                  scm_output=student.scm_output)
+    terms = TERMS + (("diff",) if student.parameterization == "scm" else ())
     distiller = Distiller(teacher, student, cfg)
     distiller.target = student  # θ⁻ = θ
     student.eval()
     n = min(int(num_samples), len(cache))
     batches = list(StepBatches(len(cache), batch_size, seed, 0, math.ceil(n / batch_size)))
-    values: Dict[str, List[float]] = {f"{t}{s}": [] for t in TERMS for s in ("", "_floor")}
+    values: Dict[str, List[float]] = {f"{t}{s}": [] for t in terms for s in ("", "_floor")}
     weights: List[int] = []
     keys = tuple(k for k in FEATURE_KEYS + ("future",) if k in cache[0])
     with torch.no_grad():
@@ -57,13 +59,15 @@ def distillation_fit(teacher: Any, student: Any, cache: Any, config: Optional[Di
             losses = {"cd": distiller.loss_cd(ctx, ctx, encoded, inputs, a0, g, floors),
                       "anchor": distiller.loss_anchor(ctx, a0[:, :1], g, floors),
                       "init": distiller.loss_init(ctx, encoded, inputs, a0, g, floors)}
-            for term in TERMS:
+            if "diff" in terms:
+                losses["diff"] = distiller.loss_scm(ctx, encoded, inputs, a0, g, floors)[1]
+            for term in terms:
                 values[term].append(float(losses[term]))
                 values[f"{term}_floor"].append(float(floors[term]))
             weights.append(len(indices))
     w = np.asarray(weights, dtype=np.float64)
     out: Dict[str, Dict[str, float]] = {}
-    for term in TERMS:
+    for term in terms:
         loss, floor = np.asarray(values[term]), np.asarray(values[f"{term}_floor"])
         out[term] = {"loss": _mean(loss, w), "floor": _mean(floor, w), "loss_se": _se(loss, w),
                      "floor_se": _se(floor, w), "n": int(w.sum())}
@@ -92,7 +96,8 @@ def markdown(fit: Dict[str, Dict[str, float]], title: str = "Distillation losses
     lines = [f"## {title}", "",
              "The floor is what a network blind to per-pose noise reaches (`rapid_planner/diagnostics/student_fit.py`).",
              "", "| term | samples | loss | noise floor | loss / floor |", "|---|---|---|---|---|"]
-    names = {"cd": "L_CD (consistency)", "anchor": "L_DSM (data anchor)", "init": "L_init (teacher denoiser)"}
+    names = {"cd": "L_CD (consistency)", "anchor": "L_DSM (data anchor)", "init": "L_init (teacher denoiser)",
+             "diff": "L_diff (sCM velocity anchor)"}
     for term, v in fit.items():
         ratio = f"{v['ratio']:.3f}" if math.isfinite(v["ratio"]) else "—"
         lines.append(f"| {names.get(term, term)} | {v['n']} | {v['loss']:.4f} ± {v['loss_se']:.4f} | "

@@ -44,6 +44,7 @@ Continuous-time sibling (`student="scm"`, supplementary "Continuous-Time Student
       = cos t [(1 - r) cos t (v_t - σ_d F_θ⁻) + r df_θ/dt]              (f = cos t x_t - σ_d sin t F: the form computed)
     L_sCM = || F_θ - sg[F_θ + g/(||g|| + c)] ||²,  L_diff = || F_θ - (cos t z - sin t a0) ||²
     L = w_q L_Q + w_cons L_sCM + w_diff L_diff
+    (x0 output: both terms × (σ_d sin t)², i.e. on f_θ: L_diff = || f_θ - a0 ||², same minimiser per t)
 
 r is the sCM recipe's tangent warm-up (Lu & Song 2024): it rises linearly from 0 to 1 over `scm_warmup_steps`; at
 r = 0 the target pulls F_θ toward the teacher's velocity v_t (f_θ toward the teacher's â0). F_θ is the student's
@@ -361,9 +362,11 @@ class Distiller:
         n = self.config.scm_warmup_steps
         return 1.0 if n <= 0 else min(1.0, self.step_count / n)
 
-    def loss_scm(self, ctx: StudentContext, encoded, inputs, a0: Tensor, g: torch.Generator
-                 ) -> Tuple[Tensor, Tensor, Tensor]:
-        """(L_sCM, L_diff, mean ||g||) of the TrigFlow student."""
+    def loss_scm(self, ctx: StudentContext, encoded, inputs, a0: Tensor, g: torch.Generator,
+                 floors: Optional[Dict[str, Tensor]] = None) -> Tuple[Tensor, Tensor, Tensor]:
+        """(L_sCM, L_diff, mean ||g||) of the TrigFlow student. With `floors`, the noise floor of L_diff on the same
+        draws goes to floors["diff"]: F_θ - v = (a0 - f_θ) / (σ_d sin t) = -c ε / sin t for a noise-blind network,
+        c = `copied_noise` (cos t sin t for the velocity output, whose floor is ||cos t z||²; c_skip tan t for x0)."""
         cfg = self.config
         b = a0.shape[0]
         t = sample_scm_times(b, cfg.scm_p_mean, cfg.scm_p_std, *self.scm_bounds, g, self.device, torch.float64)
@@ -387,9 +390,17 @@ class Distiller:
             g_norm = grad.flatten(1).norm(dim=1)
         F_pred = self.student.trigflow_velocity(x_t[:, :1], t.to(a0.dtype), ctx)
         target = (F_pred + grad / (g_norm[:, None, None, None] + cfg.scm_tangent_c)).detach()
-        l_scm = (F_pred - target).square().flatten(1).sum(1).mean()
         v_true = (cos * z - sin * a0)[:, :1]
-        l_diff = (F_pred - v_true).square().flatten(1).sum(1).mean()
+        # per-sample weight: 1 in F-space (the paper's, velocity output); (σ_d sin t)² for the x0 output, i.e. both
+        # terms measured on f_θ = cos t x_t - σ_d sin t F_θ (F_θ - v = (a0 - f_θ) / (σ_d sin t) would weigh the
+        # x0 predictor's error by 1 / sin² t, without bound as t → 0)
+        w = torch.ones_like(t) if self.student.outputs_velocity else (self.student.sigma_data * torch.sin(t)) ** 2
+        w = w.to(a0.dtype)
+        l_scm = (w * (F_pred - target).square().flatten(1).sum(1)).mean()
+        l_diff = (w * (F_pred - v_true).square().flatten(1).sum(1)).mean()
+        if floors is not None:
+            c = (self.student.copied_noise(tau) / torch.sin(t)).to(a0.dtype)[:, None, None, None]
+            floors["diff"] = (w * (c * z[:, :1]).square().flatten(1).sum(1)).mean().detach()
         return l_scm, l_diff, g_norm.mean()
 
     # -------------------------------------------------------------- one step
