@@ -28,9 +28,11 @@ def test_compiled_student_plans_what_the_eager_student_plans(parts):
     raw = raw_batch(1)
     for _ in range(2):  # the policy's generator advances alike in both
         a, b = eager.plan(raw), compiled.plan(raw)
-        assert (a.ego_plan - b.ego_plan).abs().max().item() <= 1e-5  # metres / radians
+        # float32 rounding of fused kernels: plans of ~20 m (x = 10 + 20 a) carry ~1e-6 relative error per op, and
+        # the boundary student passes the network's output through at c_out ≈ 1 (EDM halved it), so 5e-5 m
+        assert (a.ego_plan - b.ego_plan).abs().max().item() <= 5e-5  # metres / radians
         assert torch.equal(a.index, b.index)
-        torch.testing.assert_close(a.candidates, b.candidates, rtol=0, atol=1e-5)
+        torch.testing.assert_close(a.candidates, b.candidates, rtol=0, atol=5e-5)
 
 
 def test_failed_compilation_warns_and_runs_the_student_eagerly(parts, monkeypatch):
