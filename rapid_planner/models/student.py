@@ -369,8 +369,8 @@ class ConsistencyStudent(nn.Module):
         t = self._times(t, x)
         if self.outputs_velocity:
             return self.trigflow(x, trigflow_time(t, self.schedule), ctx)
-        inv_alpha, sigma_tilde = 1.0 / self.schedule.alpha(t), self.schedule.sigma(t) / self.schedule.alpha(t)
-        return self._x0(x * self._bcast(inv_alpha, x), sigma_tilde, t, ctx)
+        alpha = self.schedule.alpha(t)
+        return self._x0(x * self._bcast(1.0 / alpha, x), self.schedule.sigma(t) / alpha, t, ctx)
 
     def skip_weight(self, t: Union[Tensor, float]) -> Tensor:
         """s(t), the weight of the VP sample x_t in f_θ(x_t, t) = s(t) x_t + (network term): c_skip / α_t
