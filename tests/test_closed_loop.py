@@ -359,6 +359,15 @@ def test_simulate_is_resumable_and_records_failures(dataset, tagged, tmp_path):
     frame = pd.read_parquet(tmp_path / "results.parquet")
     assert len(frame) == 2 and set(frame["status"]) == {"ok", "failed"}
     assert summarize(again)["failed"] == 1
+    # a folder that kept only results.parquet (committed without scenarios/) resumes from its rows: nothing reruns
+    import shutil
+
+    shutil.rmtree(tmp_path / "scenarios")
+    restored = simulate_scenarios(spec, tokens, ExplodingFactory(), config, tmp_path, workers=1, progress=False)
+    assert [r["status"] for r in restored] == ["ok", "failed"]
+    assert restored[0]["score"] == again[0]["score"] and restored[0]["steps"] == 20
+    assert "planner exploded" in restored[1]["error"]
+    assert summarize(restored) == summarize(again)
     retried = simulate_scenarios(spec, tokens, PlannerSpec("log_replay"), config, tmp_path, workers=1,
                                  retry_failed=True, progress=False)
     assert [r["status"] for r in retried] == ["ok", "ok"]

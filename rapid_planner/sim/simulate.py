@@ -7,6 +7,7 @@ Output folder:
 - `run.json` — what was simulated (planner, agents, duration); a rerun with other settings into it is refused;
 - `scenarios/<token>.json` — one file per finished scenario (metrics, timings) or failed one (error, traceback),
   written atomically: a rerun skips every scenario that has one (resumable; `--retry-failed` re-runs failures);
+  a folder that kept only its `results.parquet` (as a committed results folder does) resumes from its rows;
 - `results.parquet` — one row per scenario; `summary.md` / `summary.csv` — mean metrics, CLS, failures, throughput.
 
 Scenarios run in parallel worker processes (`--backend ray` uses ray when installed); a failing scenario is
@@ -182,6 +183,7 @@ def simulate_scenarios(dataset_spec: DatasetSpec, tokens: Sequence[str], planner
     scenario_dir = out / "scenarios"
     scenario_dir.mkdir(parents=True, exist_ok=True)
     remove_partial_writes(scenario_dir)
+    restore_records(out, tokens)
     records: Dict[str, dict] = {}
 
     def finished(path: Path) -> bool:
@@ -205,6 +207,35 @@ def simulate_scenarios(dataset_spec: DatasetSpec, tokens: Sequence[str], planner
                              desc="simulate", unit="scenario", total=len(tokens), initial=len(tokens) - len(todo))
         records.update((r["token"], r) for r in results)
     return [records[t] for t in tokens if t in records]
+
+
+def restore_records(out: Path, tokens: Sequence[str]) -> int:
+    """Write `scenarios/<token>.json` back from `results.parquet` for every requested scenario that has a row there
+    but no record file (a results folder committed or copied without its `scenarios/`), so a rerun skips them
+    instead of simulating them again; returns how many were restored. A row's missing values (a failed scenario's
+    metrics) are left out of its record, as `_scenario_record` leaves them out."""
+    table = Path(out) / "results.parquet"
+    if not table.exists():
+        return 0
+    import pandas as pd
+
+    try:
+        frame = pd.read_parquet(table)
+    except Exception as error:
+        raise SystemExit(f"{table}: unreadable ({type(error).__name__}: {error}); move it away to simulate again")
+    if "token" not in frame.columns:
+        raise SystemExit(f"{table}: no token column (not a `rapid simulate` results table)")
+    wanted, restored = set(tokens), 0
+    for row in frame.to_dict("records"):
+        token = str(row["token"])
+        path = Path(out) / "scenarios" / f"{token}.json"
+        if token not in wanted or path.exists():
+            continue
+        record = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in row.items()
+                  if not (v is None or (isinstance(v, float) and np.isnan(v)))}
+        atomic_write_json(path, record, default=float)
+        restored += 1
+    return restored
 
 
 def _simulate_batched(dataset_spec: DatasetSpec, todo: Sequence[str], planner_factory: Callable,
