@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -520,3 +521,22 @@ def test_distill_writes_files_and_resumes_exactly(tmp_path):
     for (k, p1), p2 in zip(s1.state_dict().items(), s2.state_dict().values()):
         torch.testing.assert_close(p1, p2, msg=k)
     assert not all(torch.equal(p, q) for p, q in zip(s1.parameters(), ConsistencyStudent.from_teacher(teacher).parameters()))
+
+
+@pytest.mark.parametrize("kind", ["discrete", "scm"])
+def test_distill_with_the_spline_head_trains_and_ships_a_spline_student(tmp_path, kind):
+    teacher = perturbed_teacher()
+    data = [{k: v[0] for k, v in sparse_raw_batch(1, seed=i).items()} for i in range(4)]
+    w = torch.randn(80, 4, generator=torch.Generator().manual_seed(0))
+    cfg = DistillConfig(out=str(tmp_path), steps=3, batch_size=2, log_every=1, save_every=3, device="cpu",
+                        progress=False, warmup_steps=1, teacher="tiny-teacher", init_steps=1, student=kind,
+                        output_basis=12, scm_warmup_steps=1)
+    student = load_student(distill(cfg, dataset=data, teacher=teacher, critic=LinearCritic(w)))
+    assert student.config.output_basis == 12
+    history = json.loads((tmp_path / "history.json").read_text())
+    assert all(np.isfinite(v) for v in history["loss"] if v is not None)
+    ctx = student.context(teacher.encode(teacher.normalize(sparse_raw_batch(2, seed=9))))
+    x = torch.randn(2, 3, 80, 4)
+    with torch.no_grad():
+        term = student(x, 0.7, ctx) - student.skip_weight(torch.tensor(0.7)) * x
+    torch.testing.assert_close(student.smooth(term), term, atol=1e-5, rtol=1e-4)

@@ -281,3 +281,50 @@ def test_context_requires_teacher_encoder_outputs(setup):
     student = ConsistencyStudent.from_teacher(teacher)
     with pytest.raises(KeyError, match="route_encoding"):
         student.context({"encoding": encoded["encoding"], "current_states": encoded["current_states"]})
+
+
+# ---------------------------------------------------------------------------------------------- the spline head
+@pytest.mark.parametrize("kind", ["discrete", "scm"])
+def test_spline_head_outputs_lie_in_the_spline_span_and_keep_the_boundary(setup, kind):
+    """With output_basis = M the network term of f_θ is a cubic spline with M control points; the skip term is not
+    projected, so f_θ(x, 0) = x still holds exactly."""
+    from rapid_planner.geometry.spline_basis import spline_projection
+
+    teacher, _, encoded = setup
+    student = ConsistencyStudent.from_teacher(teacher, kind, output_basis=12).eval()
+    ctx = student.context(encoded)
+    x = torch.randn(3, 4, 80, 4)
+    P = torch.from_numpy(spline_projection(80, 12)).float()
+    t = torch.tensor([0.3, 0.6, 0.9])
+    with torch.no_grad():
+        assert torch.equal(student(x, 0.0, ctx), x)
+        skip = student.skip_weight(t)[:, None, None, None] * x
+        network_term = student(x, t, ctx) - skip
+        free = ConsistencyStudent.from_teacher(teacher, kind).eval()
+        unprojected = free(x, t, free.context(encoded)) - free.skip_weight(t)[:, None, None, None] * x
+    torch.testing.assert_close(torch.matmul(P, network_term), network_term, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(network_term, torch.matmul(P, unprojected), atol=1e-5, rtol=1e-4)
+    assert (unprojected - torch.matmul(P, unprojected)).abs().max() > 1e-3  # the projection did something
+
+
+def test_spline_head_round_trips_and_legacy_students_decode_every_pose(tmp_path, setup):
+    teacher, _, encoded = setup
+    student = ConsistencyStudent.from_teacher(teacher, output_basis=16).eval()
+    path = save_student(tmp_path / "s.pt", student)
+    loaded = load_student(path)
+    assert loaded.config.output_basis == 16 and loaded.output_projection.shape == (80, 80)
+    x = torch.randn(3, 2, 80, 4)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(x, 0.5, loaded.context(encoded)), student(x, 0.5, student.context(encoded)))
+    config = student.config.to_dict()
+    del config["output_basis"]  # a checkpoint written before the field existed
+    old = load_student(save_checkpoint(tmp_path / "old.pt", {"student": student}, config, None, {}, kind="student"))
+    assert old.config.output_basis == 0 and old.output_projection.numel() == 0
+
+
+def test_spline_head_configuration_is_checked(setup):
+    teacher, _, _ = setup
+    with pytest.raises(ValueError, match="velocity sCM student"):
+        ConsistencyStudent.from_teacher(teacher, "scm", scm_output="velocity", output_basis=16)
+    with pytest.raises(ValueError, match="output_basis must be"):
+        ConsistencyStudent.from_teacher(teacher, output_basis=2)

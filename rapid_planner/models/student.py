@@ -39,6 +39,12 @@ TrigFlow student (`parameterization="scm"`, supplementary "Continuous-Time Stude
 - "velocity" (the paper's; students saved before `scm_output` existed): F_θ = N_θ(x_t / σ_d, φ(t)) is the velocity
   itself. A teacher-initialised N_θ predicts x0, not a velocity, so at initialisation f_θ points backwards.
 
+Spline head (`StudentConfig.output_basis` = M > 0, x0 predictors only): the network's plan is projected on M clamped
+cubic B-splines over the horizon, D_θ = c_skip x̃ + c_out P N_θ(c_in x̃), P = B B⁺ (`geometry.spline_basis`). Expert
+futures lie in that span to millimetres, pose-to-pose jitter does not, so N_θ cannot return the per-pose noise it
+reads in x_t, nor follow a jagged guidance gradient pose by pose (Pᵀ = P filters it). The skip term is left as is, so
+the boundary condition holds exactly; P is a fixed buffer, not a weight, and M = 0 (the default) leaves N_θ free.
+
 Both students expose the same VP-time call `student(x, t_vp, context)` (a VP sample at τ is the TrigFlow sample at
 t = arctan(σ_τ / α_τ)), so the deployment sampler and the distillation code treat them alike; `trigflow(x, t,
 context)` is the sCM-native call and `trigflow_velocity` its F_θ.
@@ -73,6 +79,7 @@ from torch import Tensor
 from rapid_planner.checkpoint import (CheckpointError, config_from_dict, load_checkpoint, load_state_dict_strict,
                                       save_checkpoint)
 from rapid_planner.diffusion.schedule import DEFAULT_SCHEDULE, VPSchedule, append_dims
+from rapid_planner.geometry.spline_basis import spline_projection
 from rapid_planner.models.diffusion_planner.config import (DIT_PREPROJ_HIDDEN, MLP_RATIO, STATE_DIM,
                                                            DiffusionPlannerConfig)
 from rapid_planner.models.diffusion_planner.decoder import TimestepEmbedder
@@ -84,6 +91,7 @@ PRECONDITIONINGS = ("boundary", "edm")
 SCM_OUTPUTS = ("x0", "velocity")
 LEGACY_PRECONDITIONING = "edm"  # students saved before `preconditioning` existed were all EDM-preconditioned
 LEGACY_SCM_OUTPUT = "velocity"  # sCM students saved before `scm_output` existed output the velocity
+LEGACY_OUTPUT_BASIS = 0  # students saved before `output_basis` existed decode every pose freely
 EDM_SIGMA_DATA = 0.5  # σ_d of the discrete student (supplementary, EDM preconditioning)
 TRIGFLOW_SIGMA_DATA = 1.0  # σ_d of the TrigFlow student
 
@@ -127,6 +135,7 @@ class StudentConfig:
     preconditioning: str = "boundary"  # x0 predictors: "boundary" (skip confined to t_ε, ours) or "edm" (the paper's)
     skip_sigma: float = 0.05  # σ_b of the boundary preconditioning (normalised units; σ̃(t_ε = 1e-3) ≈ 0.01)
     scm_output: str = "x0"  # sCM: "x0" (velocity implied by a preconditioned x0 predictor, ours) or "velocity"
+    output_basis: int = 0  # x0 predictors: N_θ's plan projected on this many cubic B-splines (0: every pose free)
     sigma_data: Optional[float] = None  # σ_d; None = 0.5 for "discrete", 1.0 for "scm"
     dropout: Optional[float] = None  # attention dropout in train mode; None = the teacher's decoder_drop_path_rate
     beta_0: float = DEFAULT_SCHEDULE.beta_0  # teacher VP schedule β0
@@ -147,6 +156,13 @@ class StudentConfig:
                              f"sigma_data = {TRIGFLOW_SIGMA_DATA}, got {self.sigma_data}")
         if isinstance(self.model, DiffusionPlannerConfig):
             self.model = self.model.to_dict()
+        if self.output_basis:
+            if self.parameterization == "scm" and self.scm_output == "velocity":
+                raise ValueError("output_basis smooths an x0 prediction; the velocity sCM student has none")
+            future_len = self.model_config.future_len
+            if not 4 <= self.output_basis <= future_len:
+                raise ValueError(f"output_basis must be 0 or 4..{future_len} (cubic B-splines over the "
+                                 f"{future_len} poses), got {self.output_basis}")
 
     @property
     def model_config(self) -> DiffusionPlannerConfig:
@@ -298,6 +314,9 @@ class ConsistencyStudent(nn.Module):
         mc = config.model_config
         self.future_len = mc.future_len
         self.net = StudentNet(mc, dropout=config.attention_dropout)
+        projection = (torch.from_numpy(spline_projection(mc.future_len, config.output_basis)).float()
+                      if config.output_basis else torch.zeros(0))
+        self.register_buffer("output_projection", projection, persistent=False)  # [F, F], or empty: poses free
 
     @classmethod
     def from_teacher(cls, teacher: Any, parameterization: str = "discrete", **overrides: Any) -> "ConsistencyStudent":
@@ -359,10 +378,18 @@ class ConsistencyStudent(nn.Module):
         _, c_skip, _, _ = self.coefficients(t)
         return c_skip * sigma / alpha
 
+    def smooth(self, plans: Tensor) -> Tensor:
+        """P · plans along the pose axis of [..., F, 4] (`geometry.spline_basis.spline_projection`, `output_basis`
+        cubic B-splines), or the plans unchanged when every pose is free (output_basis = 0)."""
+        if not self.output_projection.numel():
+            return plans
+        return torch.matmul(self.output_projection.to(plans.dtype), plans)
+
     def _x0(self, x_tilde: Tensor, sigma_tilde: Tensor, t_net: Tensor, ctx: StudentContext) -> Tensor:
-        """D_θ = c_skip x̃ + c_out N_θ(c_in x̃, t_net) (coefficients broadcast against x̃ [B,K,F,4])."""
+        """D_θ = c_skip x̃ + c_out P N_θ(c_in x̃, t_net) (coefficients broadcast against x̃ [B,K,F,4]; P = `smooth`,
+        the identity unless `output_basis` is set). The skip term stays unprojected: f_θ(x, t_ε) = x."""
         c_skip, c_out, c_in = (self._bcast(c, x_tilde) for c in self.preconditioning_coefficients(sigma_tilde))
-        return c_skip * x_tilde + c_out * self.net(c_in * x_tilde, t_net, ctx)
+        return c_skip * x_tilde + c_out * self.smooth(self.net(c_in * x_tilde, t_net, ctx))
 
     def forward(self, x: Tensor, t: Union[Tensor, float], ctx: StudentContext) -> Tensor:
         """f_θ(x_t, t, s) at VP time t: x [B,K,F,4] -> clean trajectories [B,K,F,4]."""
@@ -429,6 +456,8 @@ def load_student(path, device: Union[str, torch.device] = "cpu") -> ConsistencyS
         ckpt.config["preconditioning"] = LEGACY_PRECONDITIONING
     if "scm_output" not in ckpt.config:
         ckpt.config["scm_output"] = LEGACY_SCM_OUTPUT
+    if "output_basis" not in ckpt.config:
+        ckpt.config["output_basis"] = LEGACY_OUTPUT_BASIS
     config = ckpt.config_as(StudentConfig, str(path), "student")
     try:
         config.model_config
