@@ -540,3 +540,12 @@ def test_distill_with_the_spline_head_trains_and_ships_a_spline_student(tmp_path
     with torch.no_grad():
         term = student(x, 0.7, ctx) - student.skip_weight(torch.tensor(0.7)) * x
     torch.testing.assert_close(student.smooth(term), term, atol=1e-5, rtol=1e-4)
+
+
+def test_the_spline_head_is_the_default_of_every_x0_student():
+    assert DistillConfig().student_output_basis == 16
+    assert DistillConfig(student="scm").student_output_basis == 16
+    assert DistillConfig(student="scm", scm_output="velocity").student_output_basis == 0  # no x0 to smooth
+    assert DistillConfig(output_basis=0).student_output_basis == 0  # the paper's free poses, as a switch
+    with pytest.raises(ValueError, match="output_basis"):
+        DistillConfig(output_basis=-1)

@@ -587,7 +587,7 @@ def distill(config: DistillConfig, dataset: Optional[Any] = None, teacher: Optio
         dropout = cfg.dropout if cfg.dropout is not None else (None if cfg.student == "discrete" else 0.0)
         student = ConsistencyStudent.from_teacher(teacher, cfg.student, dropout=dropout,
                                                   preconditioning=cfg.preconditioning, skip_sigma=cfg.skip_sigma,
-                                                  scm_output=cfg.scm_output, output_basis=cfg.output_basis)
+                                                  scm_output=cfg.scm_output, output_basis=cfg.student_output_basis)
     distiller = Distiller(teacher, student, cfg, critic, dist)
 
     out = Path(cfg.out)

@@ -12,6 +12,9 @@ WEIGHTINGS = ("uniform", "snr")
 GUIDANCE_READOUTS = ("one_step", "two_step")
 
 
+DEFAULT_OUTPUT_BASIS = 16  # spline control points of the student's plan (results/student/README.md: the spline head)
+
+
 @dataclass
 class DistillConfig:
     """Stage 3 settings (defaults: the paper's where it states them, ours otherwise)."""
@@ -24,7 +27,7 @@ class DistillConfig:
     student: str = "discrete"  # "discrete" (deployed) or "scm" (TrigFlow sibling)
     preconditioning: str = "boundary"  # discrete student: "boundary" (skip confined to t_ε) or "edm" (the paper's)
     skip_sigma: float = 0.05  # σ_b of the boundary preconditioning (models.student.boundary_coefficients)
-    output_basis: int = 0  # x0 students: N_θ's plan projected on this many cubic B-splines (0: poses free)
+    output_basis: Optional[int] = None  # N_θ's plan on this many cubic B-splines; 0: poses free; None: 16 (x0), 0 (velocity)
     # --- discrete consistency distillation
     num_intervals: int = 20  # N, grid intervals (N + 1 nodes)
     grid: str = "logSNR"  # grid spacing: "logSNR" (default) or "uniform" (in t; the ablation)
@@ -77,6 +80,8 @@ class DistillConfig:
             raise ValueError(f"skip_sigma must be positive, got {self.skip_sigma}")
         if self.scm_output not in ("x0", "velocity"):
             raise ValueError(f"scm_output must be 'x0' or 'velocity', got {self.scm_output!r}")
+        if self.output_basis is not None and self.output_basis < 0:
+            raise ValueError(f"output_basis must be >= 0 (0: every pose free), got {self.output_basis}")
         if self.scm_warmup_steps < 0:
             raise ValueError(f"scm_warmup_steps must be >= 0, got {self.scm_warmup_steps}")
         if self.guidance_readout not in GUIDANCE_READOUTS:
@@ -93,6 +98,14 @@ class DistillConfig:
         if self.num_intervals < 1 or not (0.0 <= self.ema_decay < 1.0):
             raise ValueError(f"need num_intervals >= 1 and 0 <= ema_decay < 1, got {self.num_intervals}, "
                              f"{self.ema_decay}")
+
+    @property
+    def student_output_basis(self) -> int:
+        """The student's `output_basis`: as given, else `DEFAULT_OUTPUT_BASIS` for x0 students and 0 for the velocity
+        sCM student (which has no x0 prediction to smooth)."""
+        if self.output_basis is not None:
+            return int(self.output_basis)
+        return 0 if (self.student == "scm" and self.scm_output == "velocity") else DEFAULT_OUTPUT_BASIS
 
     def to_dict(self) -> Dict[str, Any]:
         return dataclasses.asdict(self)
