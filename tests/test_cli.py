@@ -105,7 +105,8 @@ def test_recipe_value_of_the_wrong_type_is_an_error(tmp_path):
         config_from_args(TeacherTrainConfig, args, "train-teacher")
 
 
-# The Makefile's stage settings before they became recipes: the recipes must give exactly these runs.
+# The Makefile's stage settings before they became recipes (and the sCM student, shipped since): the recipes must
+# give exactly these runs.
 OLD_FLAGS = {  # recipe: (config, the command without stage settings, the old Makefile settings)
     "cache.yaml": (CacheConfig, ["cache-features", "--data-root", "d", "--maps-root", "m", "--out", "o"],
                    ["--model-config", "small"]),
@@ -117,8 +118,8 @@ OLD_FLAGS = {  # recipe: (config, the command without stage settings, the old Ma
                     ["--split", "train", "--max-scenarios", "64", "--step-stride", "5", "--sim-agents", "log"]),
     "critic.yaml": (IQLConfig, ["train-critic", "--buffer", "b", "--out", "o"], ["--steps", "4000",
                                                                                 "--hidden-dim", "128"]),
-    "distill.yaml": (DistillConfig, ["distill", "--teacher", "t", "--cache", "c"], ["--steps", "3000",
-                                                                                   "--batch-size", "32"]),
+    "distill.yaml": (DistillConfig, ["distill", "--teacher", "t", "--cache", "c"],
+                     ["--student", "scm", "--steps", "3000", "--batch-size", "32"]),
 }
 
 

@@ -27,7 +27,7 @@ class DistillConfig:
     student: str = "discrete"  # "discrete" (deployed) or "scm" (TrigFlow sibling)
     preconditioning: str = "boundary"  # discrete student: "boundary" (skip confined to t_ε) or "edm" (the paper's)
     skip_sigma: float = 0.05  # σ_b of the boundary preconditioning (models.student.boundary_coefficients)
-    output_basis: Optional[int] = None  # N_θ's plan on this many cubic B-splines; 0: poses free; None: 16 (x0), 0 (velocity)
+    output_basis: Optional[int] = None  # spline control points of the plan; 0: poses free; None: 16 (0 if velocity)
     # --- discrete consistency distillation
     num_intervals: int = 20  # N, grid intervals (N + 1 nodes)
     grid: str = "logSNR"  # grid spacing: "logSNR" (default) or "uniform" (in t; the ablation)
