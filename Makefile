@@ -169,19 +169,22 @@ evaluate-ablations: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	$(SIM) --per-type $(EVAL_PER_TYPE) --planner rapid --checkpoint $(CKPT) --clip 1 \
 	  --label paper-clip-1 --agents log --out $(RESULTS)/sim/rapid-clip1-log
 
-# Distillation ablations of the paper (grid spacing and size, discrete vs sCM, with and without reward guidance) and
-# of our warm start: each student is distilled with the main recipe at ABL_STEPS steps (shorter than the shipped
-# student's, CPU time), next to the main recipe at the same length, and run closed loop NR with its label.
+# Distillation ablations of the paper (discrete vs sCM, the discrete grid's spacing and size, with and without reward
+# guidance) and of ours (the spline head, the warm start): each student is distilled with the main recipe (the
+# shipped sCM student) changed as below, at ABL_STEPS steps (ABL_STEPS=3000 is the shipped length), and run closed
+# loop NR with its label.
 ABL        ?= runs/ablations
 ABL_STEPS  ?= 1000
-ABL_NAMES  ?= main grid-uniform logsnr-n80 no-guidance no-warm-start scm scm-no-guidance
-ABL_main            :=
-ABL_grid-uniform    := --grid uniform
-ABL_logsnr-n80      := --num-intervals 80
-ABL_no-guidance     := --w-q 0
-ABL_no-warm-start   := --init-steps 0
-ABL_scm             := --student scm
-ABL_scm-no-guidance := --student scm --w-q 0
+ABL_NAMES  ?= main no-guidance free-poses discrete discrete-grid-uniform discrete-logsnr-n80 discrete-no-guidance \
+              discrete-no-warm-start
+ABL_main                   :=
+ABL_no-guidance            := --w-q 0
+ABL_free-poses             := --output-basis 0
+ABL_discrete               := --student discrete
+ABL_discrete-grid-uniform  := --student discrete --grid uniform
+ABL_discrete-logsnr-n80    := --student discrete --num-intervals 80
+ABL_discrete-no-guidance   := --student discrete --w-q 0
+ABL_discrete-no-warm-start := --student discrete --init-steps 0
 
 # $(call distill_ablation,NAME)
 define distill_ablation
