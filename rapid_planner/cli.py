@@ -179,6 +179,17 @@ def _diagnose_student(p: argparse.ArgumentParser) -> None:
     add_machine_arguments(p, progress=True)
 
 
+def _diagnose_critic(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-root", required=True, help=DATA_HELP)
+    p.add_argument("--maps-root", required=True, help=MAPS_HELP)
+    add_checkpoint_arguments(p)
+    add_config_arguments(p, DiagnoseConfig, skip=("num_samples", "temperatures", "nfe_sweep", "fit_samples"))
+    add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS + ("noise_scale", "skip_noise"),
+                         choices={"skip_noise": SKIP_NOISE}, recipe=False)
+    p.add_argument("--out", required=True, help="output folder (diagnose.md, diagnose.json)")
+    add_machine_arguments(p, progress=True)
+
+
 # ---------------------------------------------------------------------------------------------------- benchmarks
 def _bench_features(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeats", type=int, default=200, help="timed runs")
@@ -340,6 +351,9 @@ DIAGNOSTICS: List[Command] = [
             _diagnose_teacher, "rapid_planner.commands:diagnose_teacher"),
     Command("student", "the same for RAPiD's K candidates, and what its selection rule picks of them",
             _diagnose_student, "rapid_planner.commands:diagnose_student"),
+    Command("critic", "does the critic rank the candidates it chooses between: within-state Spearman(Q, PDM), "
+            "top-1 regret, share of the oracle-over-random gap", _diagnose_critic,
+            "rapid_planner.commands:diagnose_critic"),
 ]
 
 

@@ -158,6 +158,31 @@ def diagnose_student(args: argparse.Namespace) -> int:
     return 0
 
 
+def diagnose_critic(args: argparse.Namespace) -> int:
+    """`rapid diagnose critic`: the critic's within-state ranking of the deployed candidates and of a set with real
+    spread, against the modified PDM scorer (`diagnostics.critic_ranking`)."""
+    from rapid_planner.deploy import RAPiDPolicy
+    from rapid_planner.diagnostics import critic_ranking
+    from rapid_planner.diagnostics import sampler_diversity as sd
+    from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
+
+    paths = checkpoint_paths("diagnose critic", args.checkpoint, {r: getattr(args, r) for r in
+                                                                  ("teacher", "student", "critic")},
+                             ("teacher", "student", "critic"), must_exist=True)
+    sampler = config_from_args(DeployConfig, args, "diagnose critic")
+    config = config_from_args(DiagnoseConfig, args, "diagnose critic", num_samples=sampler.num_candidates)
+    policy = RAPiDPolicy.from_checkpoints(teacher=paths["teacher"], student=paths["student"], critic=paths["critic"],
+                                          device=resolve_device(args.device), num_candidates=sampler.num_candidates,
+                                          nfe=sampler.nfe, selection="critic", noise_scale=sampler.noise_scale,
+                                          skip_noise=sampler.skip_noise, seed=config.seed, measure_time=False)
+    scenes = sd.load_scenes(args.data_root, args.maps_root, config)
+    out = Path(args.out)
+    critic_ranking.run(policy, scenes, config, out, {**{k: v for k, v in paths.items() if v},
+                                                     "data_root": str(args.data_root)}, progress=args.progress)
+    print((out / "diagnose.md").read_text())
+    return 0
+
+
 def build_buffer(args: argparse.Namespace) -> int:
     """`rapid build-buffer` (the teacher: --teacher, else the --checkpoint bundle's)."""
     from rapid_planner.training.replay_buffer import build_buffer as build

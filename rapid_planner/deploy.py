@@ -18,8 +18,10 @@ One planning step (Alg. 2; method.md "Deployment"):
     a* = argmax_k Q̄(s, a_k)                               selection "critic" (argmax and gather on the device)
 
 Selections: "critic" (the deployed rule), "random" (a uniformly random candidate: the ablation that separates sampling
-K from ranking them; the critic is not evaluated) and "none" (a single candidate, K = 1, as the paper's "single"
-column; `num_candidates` is ignored). Speed: the student decodes only the ego trajectory, its cross-attention keys and
+K from ranking them; the critic is not evaluated), "pdm" (the candidate the modified PDM scorer ranks first, PDM-Closed
+style: the upper bound of any learned ranking; it needs the scene, so the policy returns the K candidates with index 0
+and `policy_step.RAPiDStep` picks) and "none" (a single candidate, K = 1, as the paper's "single" column;
+`num_candidates` is ignored). Speed: the student decodes only the ego trajectory, its cross-attention keys and
 values are computed once per step from the encoder output and shared by all K candidates and all NFE calls
 (`ConsistencyStudent.context`), and nothing in the sampling loop reads a value back to the host. The only host syncs
 of a step are the optional input-finiteness check (one, before the encoder) and, when `measure_time`, reading the

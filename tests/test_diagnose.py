@@ -232,3 +232,48 @@ def test_spearman_shares_ranks_between_ties():
     # ranks [2.5, 0, 2.5, 1] against [3, 0, 2, 1]
     assert spearman(np.array([0.3, 0.1, 0.3, 0.2]), np.array([4.0, 1.0, 3.0, 2.0])) == pytest.approx(
         np.corrcoef([2.5, 0, 2.5, 1], [3, 0, 2, 1])[0, 1])
+
+
+class _PrefersShortPlans(__import__("torch").nn.Module):
+    """A stand-in critic: Q̄ = −(normalised x of the plan's last pose): the shorter the plan, the better."""
+
+    def q(self, s, a):
+        return -a[..., -1, 0]
+
+
+def test_diagnose_critic_ranks_by_the_critics_values(synthetic_tiny, bundle, tmp_path, capsys):
+    """The critic's pick, its regret and the per-source ranks follow the critic's own values; the identities of the
+    table hold (gap = regret + gain); the full set holds the expert's and the teacher's perturbations."""
+    import torch
+
+    from rapid_planner.cli import main
+    from rapid_planner.deploy import RAPiDPolicy
+    from rapid_planner.diagnostics import critic_ranking, sampler_diversity
+    from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
+    from rapid_planner.scoring.pdm_selection import pdm_scores
+
+    out = tmp_path / "critic"
+    argv = ["diagnose", "critic", "--checkpoint", str(bundle), "--data-root", str(synthetic_tiny), "--maps-root",
+            str(synthetic_tiny / "maps"), "--split", "val", "--per-type", "1", "--max-scenarios", "2",
+            "--num-candidates", "6", "--out", str(out), "--no-progress", "--device", "cpu"]
+    assert main(argv) == 0
+    result = json.loads((out / "diagnose.json").read_text())
+    assert result["summary"]["scenes"] == 2 and "| all | 2 |" in capsys.readouterr().out
+    for r in result["rows"]:
+        assert r["regret"] >= 0.0 and r["gap"] == pytest.approx(r["regret"] + r["gain"])
+        assert set(r["by_source"]) == set(critic_ranking.SOURCES)
+
+    config = DiagnoseConfig(split="val", per_type=1, max_scenarios=2)
+    scenes = sampler_diversity.load_scenes(str(synthetic_tiny), str(synthetic_tiny / "maps"), config)
+    policy = RAPiDPolicy.from_checkpoints(bundle / "teacher.pt", bundle / "student.pt", _PrefersShortPlans(),
+                                          num_candidates=6, measure_time=False)
+    row = critic_ranking.scene_rows(policy, scenes[0], torch.Generator().manual_seed(0))
+    out = policy.plan(critic_ranking.to_torch({k: v[None] for k, v in critic_ranking.build_features(
+        scenes[0], critic_ranking.FeatureConfig.from_model_config(policy.teacher.config)).items()}),
+        generator=torch.Generator().manual_seed(0))
+    ego = policy.to_ego_plan(out.candidates[0]).double().numpy()
+    pdm = pdm_scores(scenes[0], ego)
+    shortest = int(np.argmin(ego[:, -1, 0]))
+    assert row["pdm_picked"] == pytest.approx(pdm[shortest]) and row["pdm_best"] == pytest.approx(pdm.max())
+    ranks = row["by_source"]
+    assert ranks["expert stop"]["q_rank"] < ranks["expert speed×1.2"]["q_rank"]

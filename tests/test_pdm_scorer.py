@@ -170,6 +170,18 @@ def test_progress_is_normalised_over_candidates():
     assert float(r.progress[2]) < float(r.progress[1])
 
 
+def test_progress_against_a_reference_scores_each_candidate_as_in_a_pair():
+    """progress_reference=r: every candidate's score equals its score in the pair (candidate, r)."""
+    scene = road_scene(8.0)
+    fast, mid, slow = const(8.0), straight(np.maximum(8.0 - 1.0 * T, 4.0)), straight(np.maximum(8.0 - 4.0 * T, 0.0))
+    together = score(scene, torch.as_tensor(np.stack([fast, mid, slow])), ScorerConfig(), progress_reference=1)
+    for i, cand in enumerate((fast, mid, slow)):
+        pair = run(scene, cand, mid)
+        assert float(together.total[i]) == pytest.approx(float(pair.total[0]), abs=1e-12)
+    assert float(together.progress[0]) == 1.0 and float(together.progress[1]) == 1.0  # faster than r: capped at 1
+    assert float(together.progress[2]) < 1.0
+
+
 def test_red_light_on_the_route_blocks():
     go = const(10.0)
     stop = straight(np.maximum(10.0 - 4.0 * T, 0.0))  # stops after 12.5 m, front bumper ≈ 16.5 m

@@ -149,3 +149,35 @@ def test_teacher_planner_continues_a_given_stream(teacher, scenes):
     shared.initialize(None)  # continues its stream: another plan
     np.testing.assert_array_equal(seeded.compute_plan(scenes[0]), first)
     assert np.abs(shared.compute_plan(scenes[0]) - first).max() > 1e-6
+
+
+def test_pdm_selection_picks_the_best_scored_candidate(bundle, scenes, fresh_cache):
+    """selection "pdm": the same K candidates as every selection, the driven one the scorer ranks first on its scene,
+    its scores and time in the output; without a scene selector the step refuses to build."""
+    from rapid_planner.scoring.pdm_selection import pdm_scores, pdm_selector
+
+    step = _rapid(bundle, selection="pdm", scene_selector=pdm_selector())
+    gens = lambda: [PolicyStep.generator(s) for s in (3, 4)]  # noqa: E731
+    out = step.plan(scenes[:2], gens())
+    random = _rapid(bundle, selection="random").plan(scenes[:2], gens())
+    torch.testing.assert_close(out.candidates, random.candidates)  # selection does not change the draw
+    ego = step.model.to_ego_plan(out.candidates).double().numpy()
+    for b, scene in enumerate(scenes[:2]):
+        s = pdm_scores(scene, ego[b])
+        np.testing.assert_allclose(out.scores[b].numpy(), s)
+        assert int(out.index[b]) == int(np.argmax(s))
+        np.testing.assert_array_equal(out.ego_plans[b], ego[b, int(out.index[b])])
+        np.testing.assert_allclose(out.plans[b], ego_to_global(ego[b, int(out.index[b])], scene.ego.current))
+    assert out.timings["pdm_ms"] > 0 and out.timings["inference_ms"] >= out.timings["pdm_ms"]
+    with pytest.raises(ValueError, match="scene_selector"):
+        _rapid(bundle, selection="pdm")
+
+
+def test_harness_rapid_planner_with_pdm_selection(dataset, bundle, fresh_cache):
+    """The harness planner wires the scene selector itself: no critic needed, the scorer's pick is driven."""
+    tagged = [s for s in dataset.scenarios if s.scenario_type != "unknown"]
+    planner = RAPiDPlanner(teacher=str(bundle / "teacher.pt"), student=str(bundle / "student.pt"), critic=None,
+                           device="cpu", seed=1, num_candidates=8, selection="pdm")
+    result = run_scenario(dataset, tagged[0], planner, SimulationConfig(duration_s=0.3))
+    assert np.isfinite(result.plans).all() and all("pdm_ms" in r for r in result.planner_reports)
+    assert int(planner.last.index[0]) == int(planner.last.scores[0].argmax())

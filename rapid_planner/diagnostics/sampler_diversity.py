@@ -40,7 +40,9 @@ from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
 from rapid_planner.diffusion.teacher_sampling import NOISE_SCALE
 from rapid_planner.geometry.frames import ego_to_global, global_to_ego
 from rapid_planner.policy.policy_step import TeacherStep
+from rapid_planner.policy.deploy_config import SCENE_SELECTIONS
 from rapid_planner.scoring.pdm_scorer import score
+from rapid_planner.scoring.pdm_selection import scene_selector_for
 
 # draw(scene, generator) -> (ego-frame plans [K, F, 3] of the one scene, the index a selection rule picks or None)
 Draw = Callable[[Scene, torch.Generator], Tuple[np.ndarray, Optional[int]]]
@@ -73,7 +75,7 @@ def expert_draw() -> Draw:
 
 def policy_draw(policy: Any) -> Draw:
     """The K candidates of a `RAPiDPolicy` step (student samples, one batched pass) and the one its selection
-    rule picks (the critic's argmax, a random one, or the single candidate)."""
+    rule picks (the critic's argmax, a random one, the PDM scorer's best, or the single candidate)."""
     from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features, to_torch
 
     cfg = FeatureConfig.from_model_config(policy.teacher.config)
@@ -82,6 +84,8 @@ def policy_draw(policy: Any) -> Draw:
         raw = build_features(scene, cfg)
         out = policy.plan(to_torch({k: v[None] for k, v in raw.items()}, policy.device), generator=generator)
         plans = policy.to_ego_plan(out.candidates[0]).detach().to("cpu", torch.float64).numpy()
+        if policy.config.selection in SCENE_SELECTIONS:  # "pdm": ranked on the scene, as `RAPiDStep` does
+            return plans, int(scene_selector_for(policy.config.selection)([scene], plans[None])[0][0])
         return plans, int(out.index[0])
     return draw
 

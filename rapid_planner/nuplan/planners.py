@@ -38,6 +38,7 @@ from rapid_planner.nuplan.trajectory import plan_to_ego_states
 from rapid_planner.policy import model_cache
 from rapid_planner.policy.bundle import resolve_checkpoints
 from rapid_planner.policy.policy_step import PolicyStep, load_rapid_step, load_teacher_step
+from rapid_planner.scoring.pdm_selection import scene_selector_for
 from rapid_planner.timing import PLAN_DT_S
 
 
@@ -171,7 +172,8 @@ class RAPiDPlanner(_LearnedPlanner):
         bundle`); each explicit path above takes precedence over the bundle's file of that role.
     :param num_candidates: K, candidates per step.
     :param nfe: student network calls per candidate (1 or 2).
-    :param selection: "critic" (argmax Q), "random", or "none" (the first candidate).
+    :param selection: "critic" (argmax Q), "random", "pdm" (argmax of the modified PDM score, scored on the scene at
+        run time: `rapid_planner.scoring.pdm_selection`), or "none" (the first candidate).
     :param device: torch device; "auto" = cuda when available.
     :param num_threads: torch CPU threads (None: torch's default).
     :param deploy_overrides: further `rapid_planner.deploy.DeployConfig` fields (e.g. clip, skip_noise).
@@ -200,4 +202,5 @@ class RAPiDPlanner(_LearnedPlanner):
 
     def _load_step(self) -> PolicyStep:
         return load_rapid_step(self._teacher_checkpoint, self._student_checkpoint, self._critic_checkpoint,
-                               model_cache.resolve_device(self._device_request), **self._deploy)
+                               model_cache.resolve_device(self._device_request),
+                               scene_selector=scene_selector_for(self._deploy["selection"]), **self._deploy)

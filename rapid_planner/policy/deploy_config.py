@@ -11,7 +11,9 @@ if TYPE_CHECKING:
     import torch
     from torch import Tensor
 
-SELECTIONS = ("critic", "random", "none")
+SELECTIONS = ("critic", "random", "pdm", "none")
+# selections the policy cannot make on features alone: the caller that holds the scenes picks (`policy_step.RAPiDStep`)
+SCENE_SELECTIONS = ("pdm",)
 
 
 # The paper clips actions to ±1 in the normalised space. With DiffusionPlanner's state normaliser (x = 10 + 20 a) that
@@ -34,7 +36,7 @@ class DeployConfig:
 
     num_candidates: int = 32  # K, candidates drawn per planning step (ignored by selection "none": K = 1)
     nfe: int = 2  # student calls per candidate: readout at T, then NFE - 1 re-noise + readout steps
-    selection: str = "critic"  # "critic" (argmax Q̄), "random" (uniform pick), "none" (single candidate)
+    selection: str = "critic"  # "critic" (argmax Q̄), "random" (uniform pick), "pdm" (argmax modified PDM score), "none" (K = 1)
     clip: float = ACTION_CLIP  # final readout clamped to [-clip, clip] (normalised action space; see ACTION_CLIP)
     seed: int = 0  # seed of the policy's noise generator (same seed and inputs -> same plan)
     t_max: float = 0.98  # T, the time of the first readout (the student's maximum time)

@@ -22,7 +22,7 @@ from __future__ import annotations
 import abc
 import time
 from dataclasses import dataclass, field
-from typing import Any, Dict, Optional, Sequence
+from typing import Any, Callable, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -34,6 +34,7 @@ from rapid_planner.deploy import RAPiDPolicy
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features_batch, to_torch
 from rapid_planner.geometry.frames import ego_to_global
 from rapid_planner.policy import model_cache
+from rapid_planner.policy.deploy_config import SCENE_SELECTIONS
 from rapid_planner.teacher import Teacher
 
 Generators = Optional[Sequence[Optional[torch.Generator]]]
@@ -46,7 +47,7 @@ class StepOutput:
     plans: np.ndarray  # [B, F, 3] float64 rear-axle x, y, heading in the GLOBAL frame at t = dt … F·dt
     ego_plans: np.ndarray  # [B, F, 3] float64 the same plans in each scene's ego frame
     candidates: Optional[Tensor] = None  # [B, K, F, 4] RAPiD's candidates (normalised action space), else None
-    scores: Optional[Tensor] = None  # [B, K] the critic's Q̄ of every candidate (selection "critic"), else None
+    scores: Optional[Tensor] = None  # [B, K] the critic's Q̄ (selection "critic") or PDM score ("pdm") per candidate, else None
     index: Optional[Tensor] = None  # [B] the chosen candidate (RAPiD), else None
     timings: Dict[str, float] = field(default_factory=dict)  # ms: feature_ms, inference_ms, and the model's stages
 
@@ -121,13 +122,43 @@ class TeacherStep(PolicyStep):
         return StepOutput(plans=np.empty(0), ego_plans=_to_numpy(plan))
 
 
+# scene_selector(scenes, ego-frame candidates [B, K, F, 3] float64) -> (index [B] int, scores [B, K]): a selection
+# that needs the scenes (selection "pdm": `scoring.pdm_selection.pdm_selector`)
+SceneSelector = Callable[[Sequence[Scene], np.ndarray], Tuple[np.ndarray, np.ndarray]]
+
+
 class RAPiDStep(PolicyStep):
-    """RAPiD (paper Alg. 2, `deploy.RAPiDPolicy`): encode once, K student candidates in one batch, critic argmax."""
+    """RAPiD (paper Alg. 2, `deploy.RAPiDPolicy`): encode once, K student candidates in one batch, critic argmax.
+
+    With a `scene_selector` (selection "pdm") the K candidates are re-ranked on the scenes after the policy's pass:
+    `index`, `scores`, `plans` and `ego_plans` are the selector's, its time is `pdm_ms` in the timings and is part of
+    `inference_ms`."""
 
     name = "rapid"
 
-    def __init__(self, policy: RAPiDPolicy) -> None:
+    def __init__(self, policy: RAPiDPolicy, scene_selector: Optional[SceneSelector] = None) -> None:
         super().__init__(policy, policy.teacher)
+        if policy.config.selection in SCENE_SELECTIONS and scene_selector is None:
+            raise ValueError(f"selection {policy.config.selection!r} ranks the candidates on the scenes: pass "
+                             f"scene_selector= (scoring.pdm_selection.pdm_selector(); the harness and devkit "
+                             f"planners do)")
+        self.scene_selector = scene_selector
+
+    def plan(self, scenes: Sequence[Scene], generators: Generators = None) -> StepOutput:
+        out = super().plan(scenes, generators)
+        if self.scene_selector is None:
+            return out
+        t0 = time.perf_counter()
+        ego = _to_numpy(self.model.to_ego_plan(out.candidates))  # [B, K, F, 3]
+        index, scores = self.scene_selector(scenes, ego)
+        rows = np.arange(len(scenes))
+        out.ego_plans = ego[rows, index]
+        out.plans = np.stack([ego_to_global(p, s.ego.current) for p, s in zip(out.ego_plans, scenes)])
+        out.index = torch.as_tensor(index)
+        out.scores = torch.as_tensor(scores)
+        ms = 1e3 * (time.perf_counter() - t0)
+        out.timings.update(pdm_ms=ms, inference_ms=out.timings.get("inference_ms", 0.0) + ms)
+        return out
 
     def infer(self, raw: Dict[str, Tensor], generators: Generators) -> StepOutput:
         out = self.model.plan(raw, generator=generators)
@@ -150,12 +181,13 @@ def load_teacher_step(checkpoint: str, device: Optional[str] = "auto",
 
 
 def load_rapid_step(teacher: str, student: str, critic: Optional[str] = None, device: Optional[str] = "auto",
-                    **deploy_overrides: Any) -> RAPiDStep:
+                    scene_selector: Optional[SceneSelector] = None, **deploy_overrides: Any) -> RAPiDStep:
     """The RAPiD step of three checkpoints and `DeployConfig` overrides, its networks loaded once per process.
 
     The teacher network is the one `load_teacher_step` caches (teacher baseline and RAPiD share it). The deploy
     `seed` is the seed of each scenario's noise stream (the caller's generators), not part of the loaded policy:
     policies that differ only in it share one cache entry. Tunes the process's allocator (`allocator.tune_malloc`).
+    `scene_selector`: the scene-level pick of selection "pdm" (see `RAPiDStep`).
     """
     tune_malloc()
     device = model_cache.resolve_device(device)
@@ -165,4 +197,4 @@ def load_rapid_step(teacher: str, student: str, critic: Optional[str] = None, de
     policy = model_cache.cached(key, lambda: RAPiDPolicy.from_checkpoints(
         teacher=load_teacher_step(teacher, device).teacher, student=student, critic=critic, device=device,
         **overrides))
-    return RAPiDStep(policy)
+    return RAPiDStep(policy, scene_selector)

@@ -76,12 +76,15 @@ def simulate_candidates(scene: Scene, candidates: torch.Tensor, config: ScorerCo
 
 def score(scene: Scene, candidates, config: Optional[ScorerConfig] = None,
           observation: Optional[Observation] = None, ego_state: Optional[torch.Tensor] = None,
-          vehicle: VehicleParameters = VehicleParameters()) -> ScoreResult:
+          vehicle: VehicleParameters = VehicleParameters(), progress_reference: Optional[int] = None) -> ScoreResult:
     """Score K candidates of `scene`.
 
     :param candidates: [K, H, 3] ego rear-axle poses (x, y, heading; global frame; 0.1 s apart, the first at 0.1 s),
         H ≥ horizon_steps; or already-simulated states [K, T, 11] (`EgoStateIndex` layout, index 0 = now).
     :param observation: a prebuilt `build_observation(scene, config)` (reuse it when scoring a scene repeatedly).
+    :param progress_reference: None: progress is normalised over all K (PDM's rule); an index r: each candidate's
+        progress is normalised against itself and candidate r alone (max(own, r's) weighted progress), so every
+        candidate scores as if it were scored in a pair with r (the replay buffer's progress reference).
     """
     config = config or ScorerConfig()
     cand = torch.as_tensor(candidates)
@@ -92,12 +95,13 @@ def score(scene: Scene, candidates, config: Optional[ScorerConfig] = None,
     else:
         states = simulate_candidates(scene, cand, config, ego_state)
     obs = observation if observation is not None else build_observation(scene, config, states.device, vehicle)
-    return score_states(states, obs, config, vehicle)
+    return score_states(states, obs, config, vehicle, progress_reference)
 
 
 def score_states(states: torch.Tensor, obs: Observation, config: ScorerConfig,
-                 vehicle: VehicleParameters = VehicleParameters()) -> ScoreResult:
-    """Score simulated states [K, T, 11] against a prebuilt observation."""
+                 vehicle: VehicleParameters = VehicleParameters(),
+                 progress_reference: Optional[int] = None) -> ScoreResult:
+    """Score simulated states [K, T, 11] against a prebuilt observation (`progress_reference`: see `score`)."""
     dev = obs.device
     states = states.to(dev, torch.float64)
     k_num, t_num = states.shape[:2]
@@ -233,11 +237,12 @@ def score_states(states: torch.Tensor, obs: Observation, config: ScorerConfig,
     # --- aggregate ------------------------------------------------------------------------------------------------
     multiplicative = no_collision * drivable_area * driving_direction * speed_limit * centerline
     weighted_progress = progress_raw * multiplicative
-    best = weighted_progress.max()
-    if best > config.progress_distance_threshold:
-        progress = weighted_progress / best
+    if progress_reference is None:
+        best = weighted_progress.max().expand(k_num)
     else:
-        progress = (multiplicative != 0).to(torch.float64)
+        best = torch.maximum(weighted_progress, weighted_progress[int(progress_reference)])
+    progress = torch.where(best > config.progress_distance_threshold, weighted_progress / best.clamp(min=1e-12),
+                           (multiplicative != 0).to(torch.float64))
     weights = torch.tensor([config.weight_progress, config.weight_ttc, config.weight_comfort,
                             config.weight_lane_following, config.weight_proximity], dtype=torch.float64, device=dev)
     terms = torch.stack([progress, ttc, comfort, lane_following, proximity], -1)

@@ -9,6 +9,7 @@ import torch
 
 from rapid_planner.data.scene import Scene
 from rapid_planner.policy.policy_step import PolicyStep, StepOutput, TeacherStep, load_rapid_step, load_teacher_step
+from rapid_planner.scoring.pdm_selection import scene_selector_for
 from rapid_planner.sim.planner import Planner, PlannerInitialization
 from rapid_planner.teacher import Teacher
 
@@ -103,7 +104,8 @@ class TeacherPlanner(LearnedPlanner):
 class RAPiDPlanner(LearnedPlanner):
     """RAPiD (`policy_step.RAPiDStep`): K student candidates in one batched pass, the critic picks one.
 
-    :param teacher, student, critic: checkpoint paths (the critic may be None with selection "random" / "none").
+    :param teacher, student, critic: checkpoint paths (the critic may be None with selection "random" / "pdm" /
+        "none"; "pdm" ranks the candidates on the scene, `scoring.pdm_selection`).
     :param device: torch device (None: cuda when available).
     :param seed: seed of each scenario's noise stream (`DeployConfig.seed`).
     :param deploy_overrides: further `DeployConfig` fields (num_candidates, nfe, selection, clip, ...).
@@ -111,7 +113,9 @@ class RAPiDPlanner(LearnedPlanner):
 
     def __init__(self, teacher: str, student: str, critic: Optional[str] = None, device: Optional[str] = None,
                  seed: int = 0, **deploy_overrides) -> None:
-        super().__init__(lambda: load_rapid_step(teacher, student, critic, device, **deploy_overrides), seed)
+        selector = scene_selector_for(deploy_overrides.get("selection", "critic"))
+        super().__init__(lambda: load_rapid_step(teacher, student, critic, device, scene_selector=selector,
+                                                 **deploy_overrides), seed)
 
     def name(self) -> str:
         return "rapid"

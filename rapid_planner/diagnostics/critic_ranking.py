@@ -1,0 +1,173 @@
+"""`rapid diagnose critic`: does the critic rank the candidates it has to choose between (issue 18)?
+
+    rapid diagnose critic --checkpoint checkpoints/synthetic-small --data-root D --maps-root D/maps --split val \
+        --per-type 4 --out results/critic/diagnose
+
+On each held-out scene two candidate sets are scored by the modified PDM scorer (`pdm_scorer.score`, the replay
+buffer's reward; each set scored together, so progress is normalised over that set) and by the critic's Q̄:
+- deployed: the K candidates of the deployed policy (student, NFE, noise as deployed; what the critic picks from);
+- full: the deployed K, the expert's 8 s future, one teacher plan and the structured perturbations of the expert's
+  and of the teacher's plan (`geometry.plan_perturbations`): a set with real spread in PDM score.
+
+Per scene and set: within-state Spearman(Q̄, PDM) (undefined where either is constant), the PDM spread (std) it is
+computed over. On the deployed set also: the top-1 regret (best candidate's PDM − the critic-picked one's), the
+oracle-over-random gap (best − mean PDM; a random pick scores the mean in expectation) and the critic's gain (picked
+− mean). Summaries, per scenario type and over all scenes: the median Spearman over the scenes whose set has real
+spread (PDM std ≥ `SPREAD_MIN`), the mean regret, and the share of the oracle-over-random gap the critic closes
+(Σ gain / Σ gap over scenes). Per candidate source of the full set (student, expert, teacher, each perturbation):
+its mean PDM and its mean Q̄ rank within the scene (1 = the critic's favourite), which shows what the critic prefers
+where the scorer disagrees.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Sequence
+
+import numpy as np
+import torch
+
+from rapid_planner.data.scene import Scene
+from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
+from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features, to_torch
+from rapid_planner.geometry.frames import global_to_ego
+from rapid_planner.geometry.plan_perturbations import PERTURBATIONS, structured_perturbations
+from rapid_planner.models.critic import critic_state
+from rapid_planner.scoring.pdm_selection import pdm_scores
+from rapid_planner.training.iql import spearman
+from rapid_planner.training.replay_buffer import normalize_plan
+
+SPREAD_MIN = 0.02  # PDM std of a candidate set below which its ranking is not counted (nothing to rank)
+SOURCES = ("student", "expert", "teacher", *(f"expert {p}" for p in PERTURBATIONS),
+           *(f"teacher {p}" for p in PERTURBATIONS))
+
+
+def _ranks_desc(x: np.ndarray) -> np.ndarray:
+    """1 = the largest value."""
+    order = np.argsort(-x, kind="stable")
+    ranks = np.empty(len(x))
+    ranks[order] = np.arange(1, len(x) + 1)
+    return ranks
+
+
+def scene_rows(policy: Any, scene: Scene, generator: torch.Generator) -> Dict[str, Any]:
+    """The critic's and the scorer's view of one scene's candidate sets (see the module docstring)."""
+    teacher, critic = policy.teacher, policy.critic
+    raw = to_torch({k: v[None] for k, v in build_features(scene, FeatureConfig.from_model_config(teacher.config)).items()},
+                   policy.device)
+    with torch.inference_mode():
+        out = policy.plan(raw, generator=generator)
+        deployed = policy.to_ego_plan(out.candidates[0]).to("cpu", torch.float64).numpy()  # [K, F, 3]
+        teacher_plan = teacher.plan(raw, noise=teacher.noise(1, generator)).to("cpu", torch.float64).numpy()[0]  # T = 0.5
+    if scene.ego_future is None:
+        raise ValueError(f"scene {scene.token!r} has no expert future")
+    expert = global_to_ego(scene.ego_future.rear_axle[:deployed.shape[1]], scene.ego.current)
+    pert_expert, _ = structured_perturbations(expert)
+    pert_teacher, _ = structured_perturbations(teacher_plan)
+    full = np.concatenate([deployed, expert[None], teacher_plan[None], pert_expert, pert_teacher])
+    sources = ["student"] * len(deployed) + ["expert", "teacher"] + [f"expert {p}" for p in PERTURBATIONS] + [
+        f"teacher {p}" for p in PERTURBATIONS]
+    actions = torch.from_numpy(normalize_plan(full, teacher.state_normalizer)).to(policy.device)
+    with torch.inference_mode():
+        encoded = teacher.encode(policy.normalize(raw))
+        q = critic.q(critic_state(encoded), actions[None])[0].to("cpu", torch.float64).numpy()
+    k = len(deployed)
+    pdm_dep = pdm_scores(scene, deployed)
+    pdm_full = pdm_scores(scene, full)
+    q_dep = q[:k]
+    pick = int(np.argmax(q_dep))
+    row: Dict[str, Any] = {
+        "scenario_token": scene.scenario_token, "scenario_type": scene.scenario_type, "map_name": scene.map_name,
+        "spearman_deployed": spearman(torch.from_numpy(q_dep), torch.from_numpy(pdm_dep)),
+        "spearman_full": spearman(torch.from_numpy(q), torch.from_numpy(pdm_full)),
+        "pdm_std_deployed": float(pdm_dep.std()), "pdm_std_full": float(pdm_full.std()),
+        "q_std_deployed": float(q_dep.std()), "q_std_full": float(q.std()),
+        "pdm_best": float(pdm_dep.max()), "pdm_mean": float(pdm_dep.mean()), "pdm_picked": float(pdm_dep[pick]),
+        "regret": float(pdm_dep.max() - pdm_dep[pick]), "gap": float(pdm_dep.max() - pdm_dep.mean()),
+        "gain": float(pdm_dep[pick] - pdm_dep.mean()),
+    }
+    ranks = _ranks_desc(q)
+    row["by_source"] = {s: {"pdm": float(np.mean([p for p, t in zip(pdm_full, sources) if t == s])),
+                            "q_rank": float(np.mean([r for r, t in zip(ranks, sources) if t == s]))}
+                        for s in dict.fromkeys(sources)}
+    return row
+
+
+def summarize(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
+    """The summary of a group of scene rows (see the module docstring)."""
+    def median_spearman(key: str, spread: str) -> Dict[str, Any]:
+        v = [r[key] for r in rows if r[spread] >= SPREAD_MIN and np.isfinite(r[key])]
+        return {"median": float(np.median(v)) if v else float("nan"), "scenes": len(v),
+                "pdm_std": float(np.mean([r[spread] for r in rows])) if rows else float("nan")}
+
+    gap = sum(r["gap"] for r in rows)
+    regret = np.array([r["regret"] for r in rows])
+    return {"scenes": len(rows), "spearman_full": median_spearman("spearman_full", "pdm_std_full"),
+            "spearman_deployed": median_spearman("spearman_deployed", "pdm_std_deployed"),
+            "regret": {"mean": float(regret.mean()) if len(regret) else float("nan"),
+                       "se": float(regret.std(ddof=1) / math.sqrt(len(regret))) if len(regret) > 1 else 0.0},
+            "gap_mean": gap / max(len(rows), 1), "gain_mean": sum(r["gain"] for r in rows) / max(len(rows), 1),
+            "gap_closed": sum(r["gain"] for r in rows) / gap if gap > 0 else float("nan"),
+            "q_std_deployed": float(np.mean([r["q_std_deployed"] for r in rows])) if rows else float("nan")}
+
+
+def by_source(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Dict[str, float]]:
+    """Mean PDM and mean Q̄ rank of each candidate source over the scenes."""
+    out = {}
+    for s in SOURCES:
+        v = [r["by_source"][s] for r in rows if s in r["by_source"]]
+        if v:
+            out[s] = {"pdm": float(np.mean([x["pdm"] for x in v])), "q_rank": float(np.mean([x["q_rank"] for x in v]))}
+    return out
+
+
+def markdown(summary: Mapping[str, Any], per_type: Mapping[str, Mapping[str, Any]],
+             sources: Mapping[str, Mapping[str, float]], title: str, full_size: int) -> str:
+    def line(name: str, s: Mapping[str, Any]) -> str:
+        f, d = s["spearman_full"], s["spearman_deployed"]
+        return (f"| {name} | {s['scenes']} | {f['median']:.3f} ({f['scenes']}; {f['pdm_std']:.3f}) | "
+                f"{d['median']:.3f} ({d['scenes']}; {d['pdm_std']:.3f}) | {s['regret']['mean']:.3f} ± "
+                f"{s['regret']['se']:.3f} | {s['gap_mean']:.3f} | {s['gap_closed']:.2f} | {s['q_std_deployed']:.4f} |")
+
+    lines = [f"## {title}", "",
+             f"Spearman: median within-state Spearman(Q̄, PDM) over the scenes whose set has PDM std ≥ {SPREAD_MIN} "
+             f"(in brackets: those scenes; the mean PDM std of the set). Full set: the deployed candidates plus "
+             f"the expert, a teacher plan and their structured perturbations ({full_size} plans). Regret: best − "
+             f"picked PDM among the deployed; gap: best − mean; closed: Σ(picked − mean) / Σ gap.", "",
+             "| scenes | n | Spearman, full set | Spearman, deployed | top-1 regret | oracle − random | gap closed "
+             "| Q̄ std (deployed) |", "|---|---|---|---|---|---|---|---|", line("all", summary)]
+    lines += [line(t, s) for t, s in sorted(per_type.items())]
+    lines += ["", "Per candidate source of the full set: mean PDM and mean rank by Q̄ within the scene (1 = the "
+              "critic's favourite):", "", "| source | PDM | Q̄ rank |", "|---|---|---|"]
+    lines += [f"| {s} | {v['pdm']:.3f} | {v['q_rank']:.1f} |" for s, v in sources.items()]
+    return "\n".join(lines) + "\n"
+
+
+def run(policy: Any, scenes: Sequence[Scene], config: DiagnoseConfig, out: Path, source: Mapping[str, str],
+        progress: bool = True) -> Dict[str, Any]:
+    """Diagnose every scene, write out/diagnose.json and out/diagnose.md; returns the overall summary."""
+    from tqdm import tqdm
+
+    if policy.critic is None:
+        raise ValueError("rapid diagnose critic: the policy has no critic")
+    rows: List[Dict[str, Any]] = []
+    for scene in tqdm(scenes, desc="diagnose critic", unit="scene", disable=not progress):
+        rows.append(scene_rows(policy, scene, torch.Generator().manual_seed(config.seed)))
+    summary = summarize(rows)
+    types = sorted({r["scenario_type"] for r in rows})
+    per_type = {t: summarize([r for r in rows if r["scenario_type"] == t]) for t in types}
+    sources = by_source(rows)
+    out.mkdir(parents=True, exist_ok=True)
+    full_size = policy.config.candidates + 2 + 2 * len(PERTURBATIONS)
+    title = (f"Critic ranking: {len(rows)} scenes of split {config.split}, K = {policy.config.candidates}, "
+             f"NFE = {policy.config.nfe}")
+    (out / "diagnose.json").write_text(json.dumps({"config": asdict(config), "source": dict(source),
+                                                   "summary": summary, "per_type": per_type, "by_source": sources,
+                                                   "rows": rows}, indent=1))
+    (out / "diagnose.md").write_text(markdown(summary, per_type, sources, title, full_size))
+    return summary
+
+
+__all__ = ["run", "scene_rows", "summarize", "by_source", "SPREAD_MIN", "SOURCES"]
