@@ -76,7 +76,9 @@ demo: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 
 # ---------------------------------------------------------------------------------------------------------------
 # `make reproduce`: every stage from scratch with the recorded settings (one recipe file per stage under $(RECIPE),
-# passed with --config; a flag after it overrides one setting) and seeds, then the evaluation and the report.
+# passed with --config; a flag after it overrides one setting) and seeds, then the evaluation and the report. The
+# critic is trained twice: on a buffer without student candidates (it guides the distillation), then, once the
+# student exists, on a buffer that holds its candidates too (the deployed critic; issue 18).
 # The shipped $(CKPT) and results/ were made by these commands (SEED=0); the report's section 7 sets the retrained
 # numbers against $(SHIPPED), configuration by configuration.
 REPRO      ?= runs/reproduce
@@ -92,10 +94,14 @@ reproduce: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	$(RAPID) train-teacher --cache $(REPRO)/cache/train --val-cache $(REPRO)/cache/val --out $(REPRO)/teacher \
 	  --config $(RECIPE)/teacher.yaml
 	$(RAPID) build-buffer --data-root $(DATA) --maps-root $(DATA)/maps --config $(RECIPE)/buffer.yaml --seed $(SEED) \
-	  --workers $(WORKERS) --teacher $(REPRO)/teacher/teacher.pt --out $(REPRO)/buffer
-	$(RAPID) train-critic --buffer $(REPRO)/buffer --out $(REPRO)/critic --config $(RECIPE)/critic.yaml --seed $(SEED)
+	  --workers $(WORKERS) --teacher $(REPRO)/teacher/teacher.pt --student-samples 0 --out $(REPRO)/buffer0
+	$(RAPID) train-critic --buffer $(REPRO)/buffer0 --out $(REPRO)/critic0 --config $(RECIPE)/critic.yaml --seed $(SEED)
 	$(RAPID) distill --teacher $(REPRO)/teacher/teacher.pt --cache $(REPRO)/cache/train \
-	  --critic $(REPRO)/critic/critic.pt --out $(REPRO)/student --config $(RECIPE)/distill.yaml --seed $(SEED)
+	  --critic $(REPRO)/critic0/critic.pt --out $(REPRO)/student --config $(RECIPE)/distill.yaml --seed $(SEED)
+	$(RAPID) build-buffer --data-root $(DATA) --maps-root $(DATA)/maps --config $(RECIPE)/buffer.yaml --seed $(SEED) \
+	  --workers $(WORKERS) --teacher $(REPRO)/teacher/teacher.pt --student $(REPRO)/student/student.pt \
+	  --out $(REPRO)/buffer
+	$(RAPID) train-critic --buffer $(REPRO)/buffer --out $(REPRO)/critic --config $(RECIPE)/critic.yaml --seed $(SEED)
 	mkdir -p $(REPRO)/bundle && cp $(REPRO)/teacher/teacher.pt $(REPRO)/student/student.pt \
 	  $(REPRO)/critic/critic.pt $(REPRO)/bundle/
 	$(MAKE) evaluate evaluate-ablations distill-ablations CKPT=$(REPRO)/bundle RESULTS=$(REPRO)/results BUFFER=$(REPRO)/buffer \

@@ -188,12 +188,13 @@ def build_buffer(args: argparse.Namespace) -> int:
     from rapid_planner.training.replay_buffer import build_buffer as build
 
     given = config_values(BufferConfig, args)
-    teacher = checkpoint_paths("build-buffer", args.checkpoint, {"teacher": given.get("teacher")}, ("teacher",))
-    config = config_from_args(BufferConfig, args, "build-buffer", teacher=teacher["teacher"], workers=args.workers,
-                              device=resolve_device(args.device))
+    roles = ("teacher", "student") if given.get("student_samples") else ("teacher",)
+    paths = checkpoint_paths("build-buffer", args.checkpoint, {r: given.get(r) for r in roles}, roles)
+    config = config_from_args(BufferConfig, args, "build-buffer", workers=args.workers,
+                              device=resolve_device(args.device), **{r: paths[r] for r in roles})
     summary = build(config, progress=args.progress)
     print(json.dumps({k: summary[k] for k in ("transitions", "scenarios", "bytes_per_transition",
-                                              "transitions_per_s")}, indent=1))
+                                              "transitions_per_s", "alternatives_per_state")}, indent=1))
     for name, s in summary["per_source"].items():
         print(f"{name}: {s['count']} transitions, reward mean {s['reward_mean']:.4f}, min {s['reward_min']:.4f}")
     print(f"wrote {Path(config.out) / 'rewards.png'}")

@@ -114,8 +114,9 @@ OLD_FLAGS = {  # recipe: (config, the command without stage settings, the old Ma
                      ["--model", "small", "--epochs", "6", "--batch-size", "32", "--ema-warmup",
                       "--val-every-steps", "500", "--seed", "3407"]),
     "buffer.yaml": (BufferConfig, ["build-buffer", "--data-root", "d", "--maps-root", "m", "--teacher", "t",
-                                   "--out", "o"],
-                    ["--split", "train", "--max-scenarios", "64", "--step-stride", "5", "--sim-agents", "log"]),
+                                   "--student", "s", "--out", "o"],
+                    ["--split", "train", "--max-scenarios", "64", "--step-stride", "5", "--sim-agents", "log",
+                     "--teacher-samples", "8", "--student-samples", "16", "--perturbations"]),
     "critic.yaml": (IQLConfig, ["train-critic", "--buffer", "b", "--out", "o"], ["--steps", "4000",
                                                                                 "--hidden-dim", "128"]),
     "distill.yaml": (DistillConfig, ["distill", "--teacher", "t", "--cache", "c"],
@@ -130,8 +131,8 @@ def test_recipes_give_the_runs_of_the_old_flags(name):
     with_flags = config_from_args(cls, parser.parse_args(base + old), base[0])
     with_recipe = config_from_args(cls, parser.parse_args(base + ["--config", str(RECIPES / name)]), base[0])
     assert with_recipe == with_flags != cls(**{f.name: getattr(with_flags, f.name) for f in dataclasses.fields(cls)
-                                               if f.name in ("data_root", "maps_root", "teacher", "out", "cache",
-                                                             "buffer")})
+                                               if f.name in ("data_root", "maps_root", "teacher", "student", "out",
+                                                             "cache", "buffer")})
     assert set(yaml.safe_load((RECIPES / name).read_text())) <= {f.name for f in dataclasses.fields(cls)}
 
 

@@ -103,7 +103,8 @@ def test_iql_ranks_actions_of_a_contextual_bandit():
     j = torch.randint(4, (n,), generator=g)
     r = torch.where(s[:, 0] > 0, j / 3, 1 - j / 3)
     data = {"state": s, "action": A[j], "reward": r, "next_state": s, "done": torch.ones(n, dtype=torch.bool)}
-    learner = ImplicitQLearning(tiny_critic(4), IQLConfig(lr=1e-3, polyak=0.05, gamma=0.9))
+    learner = ImplicitQLearning(tiny_critic(4), IQLConfig(lr=1e-3, polyak=0.05, gamma=0.9,
+                                                              bootstrap_time_limits=False))
     fit(learner, data, steps=400, batch=128)
     critic = learner.frozen_critic()
     s_test = torch.randn(256, 4, generator=g)
@@ -127,12 +128,38 @@ def test_iql_value_converges_to_the_expectile_on_a_chain():
     data = {"state": eye[k], "action": A[a], "reward": a.float(), "next_state": eye[torch.clamp(k + 1, max=n - 1)],
             "done": k == n - 1}
     learner = ImplicitQLearning(tiny_critic(n, seed=1), IQLConfig(lr=2e-3, polyak=0.05, gamma=gamma,
-                                                                  expectile=tau))
+                                                                  expectile=tau, bootstrap_time_limits=False))
     fit(learner, data, steps=1200, batch=64)
     v = learner.frozen_critic().v(eye)
     expected = torch.tensor([tau * (1 - gamma ** (n - i)) / (1 - gamma) for i in range(n)])
     torch.testing.assert_close(v, expected, atol=0.08, rtol=0.0)
     assert v[-1].item() > 0.6  # the expectile, not the mean (0.5) over the two actions
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("weight", [1.0, 0.0])
+def test_alternatives_teach_q_to_rank_actions_the_behaviour_never_took(weight):
+    """Every state executes action 0 (one behaviour action, as the paper's buffer); its alternatives 1..3 are scored:
+    r(s, a_j) = j/3 when s₀ > 0, else 1 − j/3. Only with the alternatives' TD loss can Q rank the actions of a state;
+    time limits bootstrap (done = 1 rows are not terminal), which the ranking does not depend on."""
+    g = torch.Generator().manual_seed(0)
+    A = templates(4)
+    n = 2048
+    s = torch.randn(n, 4, generator=g)
+    r_all = torch.where(s[:, :1] > 0, torch.arange(4) / 3, 1 - torch.arange(4) / 3)  # [n, 4]
+    data = {"state": s, "action": A[0].expand(n, 5, 4), "reward": r_all[:, 0], "next_state": s,
+            "done": torch.ones(n, dtype=torch.bool), "alt_action": A[1:].expand(n, 3, 5, 4),
+            "alt_reward": r_all[:, 1:]}
+    learner = ImplicitQLearning(tiny_critic(4), IQLConfig(lr=1e-3, polyak=0.05, gamma=0.5, alternatives_weight=weight))
+    fit(learner, data, steps=400, batch=128)
+    critic = learner.frozen_critic()
+    s_test = torch.randn(256, 4, generator=g)
+    q = critic.q(s_test, A.expand(256, 4, 5, 4))
+    hit = (q.argmax(1) == torch.where(s_test[:, 0] > 0, 3, 0)).float().mean()
+    if weight:
+        assert hit >= 0.95
+    else:
+        assert hit < 0.8  # one action per state: Q of the others is whatever the network extrapolates
 
 
 # ---------------------------------------------------------------------------------------------------- end to end

@@ -528,6 +528,47 @@ def test_harness_and_devkit_planners_give_the_same_plan(roots, small_teacher, ra
     assert np.abs(ours - theirs).max() < 1e-3  # the two scenes agree to 1e-6 (test_scene_adapter_parity)
 
 
+@needs_devkit
+@pytest.mark.nuplan
+def test_devkit_rapid_planner_with_pdm_selection_needs_no_critic(roots, rapid_checkpoints):
+    """planner.rapid.selection=pdm: no critic, the scorer ranks the K candidates on the devkit's scene, the same
+    pick and plan as the harness planner on the reader's scene."""
+    from nuplan.planning.simulation.callback.multi_callback import MultiCallback
+    from nuplan.planning.simulation.controller.perfect_tracking import PerfectTrackingController
+    from nuplan.planning.simulation.observation.tracks_observation import TracksObservation
+    from nuplan.planning.simulation.simulation import Simulation
+    from nuplan.planning.simulation.simulation_setup import SimulationSetup
+    from nuplan.planning.simulation.simulation_time_controller.step_simulation_time_controller import (
+        StepSimulationTimeController,
+    )
+
+    from rapid_planner.data.scene_builder import NuPlanDataset
+    from rapid_planner.nuplan import planners as devkit_planners
+    from rapid_planner.policy import model_cache
+    from rapid_planner.sim import learned_planner as harness_planners
+
+    data, maps = roots
+    (scenario,) = _devkit_scenarios(data, maps, SCENARIO_TOKENS[:1])
+    teacher, student, _ = (str(p) for p in rapid_checkpoints)
+    model_cache.clear()
+    devkit = devkit_planners.RAPiDPlanner(teacher, student, None, num_candidates=8, device="cpu", seed=3,
+                                          selection="pdm")
+    setup = SimulationSetup(StepSimulationTimeController(scenario), TracksObservation(scenario),
+                            PerfectTrackingController(scenario), scenario)
+    simulation = Simulation(setup, MultiCallback([]), simulation_history_buffer_duration=2.0)
+    devkit.initialize(simulation.initialize())
+    states = devkit.compute_trajectory(simulation.get_planner_input()).get_sampled_trajectory()[1:]
+    theirs = np.array([[s.rear_axle.x, s.rear_axle.y, s.rear_axle.heading] for s in states])
+    assert devkit._step.model.critic is None and "pdm_ms" in devkit.last_timings
+    harness = harness_planners.RAPiDPlanner(teacher, student, None, device="cpu", seed=3, num_candidates=8,
+                                            selection="pdm")
+    harness.initialize(None)
+    ours = harness.compute_plan(NuPlanDataset(data, maps, "mini").builder(scenario.token, (0,)).build(0))
+    assert np.abs(ours - theirs).max() < 1e-3
+    assert int(harness.last.index[0]) == int(harness.last.scores[0].argmax())
+    model_cache.clear()
+
+
 @pytest.fixture(scope="module")
 def synthetic_tokens(synthetic_tiny):
     """Scenarios of the tiny synthetic test split that `scenario_filter=synthetic_test` selects (types, 15 s apart)."""

@@ -235,3 +235,41 @@ def test_two_workers_and_the_cli_give_the_same_log_buffer(tmp_path, teacher_path
     assert len(a) > 0 and set(a.source.tolist()) == {0}
     for key in ("reward", "action", "state", "next_state", "done", "iteration"):
         assert torch.equal(getattr(a, key), getattr(b, key)), key
+
+
+def test_many_actions_per_state_are_scored_against_the_same_reference(tmp_path, teacher_path):
+    """teacher_samples + student candidates + perturbations: A alternatives per state, each reward the score the
+    action gets in a pair with the expert's plan (as the executed action's), the executed row unchanged."""
+    from rapid_planner.models.student import ConsistencyStudent, save_student
+    from rapid_planner.scoring.pdm_scorer import score
+    from rapid_planner.teacher import Teacher
+    from rapid_planner.training.replay_buffer import ALT_KINDS, _ShardBuilder
+
+    student = tmp_path / "student.pt"
+    torch.manual_seed(0)
+    save_student(student, ConsistencyStudent.from_teacher(Teacher.from_checkpoint(teacher_path)))
+    cfg = config(tmp_path / "multi", teacher_path, max_scenarios=1, teacher_samples=2, student=str(student),
+                 student_samples=3, perturbations=True)
+    summary = build_buffer(cfg, progress=False)
+    buf = load_buffer(cfg.out)
+    a = 2 + 3 + 9
+    assert summary["alternatives_per_state"] == a and buf.alt_action.shape == (len(buf), a, 80, 4)
+    kinds = [ALT_KINDS[i] for i in buf.alt_kind[0].tolist()]
+    assert kinds[:5] == ["teacher", "teacher", "student", "student", "student"] and kinds[5] == "lateral-1.5"
+    assert float(torch.cat([buf.reward[:, None], buf.alt_reward], 1).std(1).mean()) > 0.0  # real spread
+    # one log state: every alternative's reward is its score in the pair (action, expert), the expert's is its own
+    builder = _ShardBuilder(cfg)
+    row = int(torch.nonzero(buf.source == 0).flatten()[0])
+    scene = builder.dataset.build_scene(buf.scenario_tokens[0], int(buf.iteration[row]))
+    expert = scene.ego_future.rear_axle[:80]
+    origin = scene.ego.rear_axle[-1]
+    mean = builder.teacher.state_normalizer.mean[0, 0].double().numpy()
+    std = builder.teacher.state_normalizer.std[0, 0].double().numpy()
+    for j in (0, 2, 5, 12):
+        xycs = buf.alt_action[row, j].double().numpy() * std + mean
+        ego = np.concatenate([xycs[:, :2], np.arctan2(xycs[:, 3], xycs[:, 2])[:, None]], -1)
+        glob = ego_to_global(ego, origin, wrap_angle_atan2)
+        pair = score(scene, torch.as_tensor(np.stack([glob, expert])))
+        assert buf.alt_reward[row, j].item() == pytest.approx(float(pair.total[0]), abs=2e-3)  # float16 actions
+    assert buf.reward[row].item() == pytest.approx(float(score(scene, torch.as_tensor(expert[None])).total[0]),
+                                                   abs=1e-6)

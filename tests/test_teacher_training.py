@@ -225,6 +225,20 @@ def test_resume_is_bit_identical_and_the_teacher_loads_strictly(cache_dir, tmp_p
     assert plan.shape == (1, TINY.future_len, 3) and torch.isfinite(plan).all()
 
 
+def test_schedule_steps_end_the_run_and_its_schedule_inside_an_epoch(cache_dir, tmp_path):
+    """schedule_steps shorter than an epoch: the run stops there, finished, the cosine LR at 0 on its last step,
+    and the last step is validated."""
+    n = len(FeatureCache(cache_dir))
+    batch = max(1, n // 8)  # eight steps per epoch
+    result = train_teacher(_config(epochs=1, batch_size=batch, schedule_steps=5, warmup_epochs=0.0,
+                                   val_every_steps=0), cache_dir, tmp_path, val_cache_dir=cache_dir, progress=False)
+    assert result.finished and result.global_step == 5
+    lrs = [p["lr"] for p in result.history["steps"]]
+    assert lrs[-1] == pytest.approx(0.0, abs=1e-12) and lrs[0] > 0.0
+    assert [e["step"] for e in result.history["evals"]] == [5] and result.history["epochs"] == []
+    assert load_checkpoint(tmp_path / "teacher.pt").metadata["finished"]
+
+
 def test_resume_with_another_configuration_is_refused(cache_dir, tmp_path):
     train_teacher(_config(epochs=1, max_steps=1, val_samples=0), cache_dir, tmp_path, progress=False)
     with pytest.raises(RuntimeError, match="learning_rate"):

@@ -23,6 +23,10 @@ displacement and its change, from the ego's normalised current pose `action_orig
 that speed, acceleration and comfort need not be discovered from raw positions. These are parameter-free input
 features; everything learnt is in `Critic`.
 
+With `standardize_actions` (what `rapid train-critic` sets since issue 18) the action features are standardised per
+feature with statistics of the buffer's actions, alternatives included, so the student candidates the critic ranks
+at deployment lie inside the range it was trained on.
+
 Networks (CORL-style `TwinQ` / `ValueFunction`): s is standardised per feature with statistics of the training
 buffer (stored in the critic); each Q head embeds the state (Linear -> LayerNorm -> SiLU) and the action features
 (Linear -> LayerNorm -> SiLU) separately, so that for K candidates of one scene the
@@ -151,6 +155,7 @@ class CriticConfig:
     num_layers: int = 2  # hidden layers of the Q head after the state / action embeddings, and of V
     layer_norm: bool = True  # LayerNorm after every hidden linear layer (keeps out-of-data inputs bounded)
     dropout: float = 0.0  # dropout in the hidden layers (train mode only)
+    standardize_actions: bool = False  # standardise the action features with statistics of the training actions
 
     def __post_init__(self) -> None:
         if self.state_dim <= 0 or self.hidden_dim <= 0 or self.num_layers < 1:
@@ -235,6 +240,10 @@ class Critic(nn.Module):
         # per-feature standardisation of s, fitted on the training buffer (`set_state_statistics`), saved with it
         self.register_buffer("state_mean", torch.zeros(config.state_dim))
         self.register_buffer("state_std", torch.ones(config.state_dim))
+        if config.standardize_actions:  # per-feature standardisation of the action features (`set_action_statistics`)
+            width = config.future_len * config.action_dim * 3
+            self.register_buffer("action_feature_mean", torch.zeros(width))
+            self.register_buffer("action_feature_std", torch.ones(width))
 
     @torch.no_grad()
     def set_state_statistics(self, states: Tensor) -> None:
@@ -243,6 +252,18 @@ class Critic(nn.Module):
         mean, std = x.mean(0), x.std(0, unbiased=False)
         self.state_mean.copy_(mean)
         self.state_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+
+    @torch.no_grad()
+    def set_action_statistics(self, actions: Tensor) -> None:
+        """Fit the standardisation of the action features on actions [N, 80, 4] (the distribution the critic will
+        be queried on: executed actions and the alternatives, deployed candidates among them)."""
+        if not self.config.standardize_actions:
+            raise ValueError("critic: set_action_statistics needs CriticConfig.standardize_actions=True")
+        c = self.config
+        f = action_features(actions.float(), self.action_origin, c.velocity_scale, c.accel_scale)
+        mean, std = f.mean(0), f.std(0, unbiased=False)
+        self.action_feature_mean.copy_(mean)
+        self.action_feature_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
 
     def normalize_state(self, s: Tensor) -> Tensor:
         """(s − mean) / std, what every network of the critic reads."""
@@ -264,7 +285,10 @@ class Critic(nn.Module):
     def features(self, a: Tensor) -> Tensor:
         """The parameter-free action features the Q heads read (see `action_features`)."""
         c = self.config
-        return action_features(a, self.action_origin, c.velocity_scale, c.accel_scale)
+        f = action_features(a, self.action_origin, c.velocity_scale, c.accel_scale)
+        if c.standardize_actions:
+            f = (f - self.action_feature_mean.to(f.dtype)) / self.action_feature_std.to(f.dtype)
+        return f
 
     def q_both(self, s: Tensor, a: Tensor) -> Tuple[Tensor, Tensor]:
         """(Q1, Q2), each [*S, *K]; the action features are computed once."""

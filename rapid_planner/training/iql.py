@@ -18,6 +18,13 @@ action changes s' only through the 0.1 s it is executed. With γ = 0.99 the acti
 of ~10 steps = 1 s) keeps r at ~10 % of Q while the value still sees where the executed step leads. We default to
 0.9; `--gamma 0.99` is the offline-RL reference and `--gamma 0` a pure reward regressor (a contextual bandit).
 
+Many actions per state (a buffer with alternatives, `BufferConfig.teacher_samples` etc.; issue 18). Every alternative
+a_j of a state is regressed too, towards y_j = r_j + γ V(s') with the executed action's s' (0.1 s later the 8 s plans
+of one state have barely begun to differ), weighted by `alternatives_weight` and averaged over the A alternatives;
+V stays the expectile of Q over the executed (behaviour) actions, as in IQL. Time limits: no scenario ends in a
+terminal state (a collision does not stop a nuPlan simulation), so with `bootstrap_time_limits` the last step of a
+rollout bootstraps V(s') (s' = s stored there) instead of ending the return.
+
 Batches are drawn with replacement, 50/50 from the two sources when the buffer has both (`balance_sources`), from
 the training scenarios; whole scenarios (`held_out_fraction`) are held out to measure the ranking quality:
 Spearman's ρ between Q̄(s, a) and r on held-out transitions. The loop, snapshots, resume and data parallelism are
@@ -119,13 +126,24 @@ class ImplicitQLearning:
         return adv.detach()
 
     def _update_q(self, s: Tensor, a: Tensor, r: Tensor, s_next: Tensor, done: Tensor,
-                  log: Dict[str, float]) -> None:
-        """TD regression of both heads towards y = r + γ (1 − done) V(s') (L_Q); s, s' standardised."""
+                  log: Dict[str, float], alt_a: Optional[Tensor] = None, alt_r: Optional[Tensor] = None) -> None:
+        """TD regression of both heads towards y = r + γ (1 − done) V(s') (L_Q); s, s' standardised. With
+        alternatives (alt_a [B, A, 80, 4], alt_r [B, A]) their TD loss, towards r_j + γ (1 − done) V(s'), is added."""
+        c = self.config
+        if c.bootstrap_time_limits:
+            done = torch.zeros_like(done)
         with torch.no_grad():
-            y = td_target(r * self.config.reward_scale, self.critic.value(s_next), done, self.config.gamma)
+            next_v = self.critic.value(s_next)
+            y = td_target(r * c.reward_scale, next_v, done, c.gamma)
         f = self.critic.features(a)
         q1, q2 = self.critic.q_nets[0](s, f), self.critic.q_nets[1](s, f)
         q_loss = td_loss(q1, q2, y)
+        if alt_a is not None and alt_a.shape[1] and c.alternatives_weight > 0:
+            y_alt = td_target(alt_r * c.reward_scale, next_v[:, None], done[:, None], c.gamma)
+            fa = self.critic.features(alt_a)
+            alt_loss = td_loss(self.critic.q_nets[0](s, fa), self.critic.q_nets[1](s, fa), y_alt)
+            log["q_alt_loss"] = float(alt_loss.detach())
+            q_loss = q_loss + c.alternatives_weight * alt_loss
         self.q_optimizer.zero_grad(set_to_none=True)
         q_loss.backward()
         self._reduce_and_clip(self.critic.q_nets.parameters())
@@ -144,7 +162,9 @@ class ImplicitQLearning:
         s, s_next = self.critic.normalize_state(batch["state"]), self.critic.normalize_state(batch["next_state"])
         a = batch["action"].to(s.dtype)
         self._update_v(s, a, log)
-        self._update_q(s, a, batch["reward"].to(s.dtype), s_next, batch["done"], log)
+        alt_a = batch["alt_action"].to(s.dtype) if "alt_action" in batch else None
+        alt_r = batch["alt_reward"].to(s.dtype) if "alt_reward" in batch else None
+        self._update_q(s, a, batch["reward"].to(s.dtype), s_next, batch["done"], log, alt_a, alt_r)
         self._update_target()
         self.step += 1
         return log
@@ -177,6 +197,8 @@ class BatchSampler:
         self.device = torch.device(device)
         self.data = {"state": buffer.state, "next_state": buffer.next_state, "action": buffer.action,
                      "reward": buffer.reward, "done": buffer.done}
+        if buffer.alt_reward.shape[1]:
+            self.data.update(alt_action=buffer.alt_action, alt_reward=buffer.alt_reward)
         self.data = {k: v.to(self.device) for k, v in self.data.items()}
         self.generator = generator
         groups = [torch.nonzero(buffer.source == i).flatten() for i in range(len(SOURCES))]
@@ -192,8 +214,9 @@ class BatchSampler:
             idx = dist.share(idx)
         idx = idx.to(self.device)
         out = {k: v[idx] for k, v in self.data.items()}
-        for k in ("state", "next_state", "action", "reward"):
-            out[k] = out[k].float()
+        for k in ("state", "next_state", "action", "reward", "alt_action", "alt_reward"):
+            if k in out:
+                out[k] = out[k].float()
         return out
 
 
@@ -213,7 +236,29 @@ def evaluate(critic: Critic, buffer: ReplayBuffer, device: Union[str, torch.devi
         m = buffer.source == i
         if int(m.sum()) > 1:
             out[f"spearman_q_r_{name}"] = spearman(q[m], buffer.reward[m])
+    if buffer.alt_reward.shape[1]:
+        out.update(within_state_ranking(critic, buffer, device, chunk=max(1, chunk // 32)))
     return out
+
+
+@torch.no_grad()
+def within_state_ranking(critic: Critic, buffer: ReplayBuffer, device: Union[str, torch.device],
+                         chunk: int = 128, spread_min: float = 0.02) -> Dict[str, float]:
+    """Per state, Spearman(Q̄, r) over its executed action and its alternatives: the median over the states whose
+    rewards spread (std ≥ `spread_min`), and the mean reward regret of the critic's argmax over that set."""
+    rho, regret = [], []
+    for i in range(0, len(buffer), chunk):
+        s = buffer.state[i:i + chunk].to(device).float()
+        a = torch.cat([buffer.action[i:i + chunk, None], buffer.alt_action[i:i + chunk]], 1).to(device).float()
+        r = torch.cat([buffer.reward[i:i + chunk, None], buffer.alt_reward[i:i + chunk]], 1)
+        q = critic.q(s, a).cpu()
+        for qi, ri in zip(q, r):
+            regret.append(float(ri.max() - ri[int(qi.argmax())]))
+            if float(ri.std(unbiased=False)) >= spread_min:
+                rho.append(spearman(qi, ri))
+    rho_ok = [x for x in rho if np.isfinite(x)]
+    return {"within_state_spearman_median": float(np.median(rho_ok)) if rho_ok else float("nan"),
+            "within_state_states": len(rho_ok), "within_state_regret": float(np.mean(regret)) if regret else float("nan")}
 
 
 # ---------------------------------------------------------------------------------------------------- training
@@ -226,6 +271,7 @@ def critic_config_for(buffer: ReplayBuffer, config: IQLConfig) -> CriticConfig:
                                    num_layers=config.num_layers, dropout=config.dropout) if hidden else \
         CriticConfig(state_dim=int(buffer.state.shape[1]), hidden_dim=config.hidden_dim,
                      num_layers=config.num_layers, dropout=config.dropout)
+    cfg.standardize_actions = bool(config.standardize_actions)
     if cfg.state_dim != buffer.state.shape[1]:
         raise ReplayBufferError(f"{config.buffer}: states have width {buffer.state.shape[1]}, the teacher's encoder "
                                 f"(D={hidden}) gives {cfg.state_dim}")
@@ -236,7 +282,7 @@ class CriticStage(Stage):
     """IQL as a `trainer.Stage`: batches from the sampler, held-out evaluations every `eval_every` steps."""
 
     name = "train-critic"
-    HISTORY_KEYS = ("v_loss", "q_loss", "q_mean", "v_mean")
+    HISTORY_KEYS = ("v_loss", "q_loss", "q_mean", "v_mean")  # (+ "q_alt_loss" with alternatives)
 
     def __init__(self, learner: ImplicitQLearning, sampler: BatchSampler, held_buf: ReplayBuffer, config: IQLConfig,
                  dist: Distributed):
@@ -296,6 +342,9 @@ def train_critic(config: IQLConfig, progress: bool = True, buffer: Optional[Repl
     torch.manual_seed(config.seed)
     critic = Critic(critic_config_for(buffer, config))
     critic.set_state_statistics(train_buf.state[::max(1, len(train_buf) // 50_000)])
+    if critic.config.standardize_actions:
+        every = torch.cat([train_buf.action, train_buf.alt_action.flatten(0, 1).float()])
+        critic.set_action_statistics(every[::max(1, len(every) // 50_000)])
     critic = critic.to(device)
     learner = ImplicitQLearning(critic, config, dist)
     sampler = BatchSampler(train_buf, device, config.balance_sources, torch.Generator().manual_seed(config.seed))
@@ -357,6 +406,9 @@ def plot_losses(history: Mapping[str, List[float]], evals: List[Mapping[str, flo
             if any(key in e for e in evals):
                 axes[2].plot([e["step"] for e in evals], [e.get(key, float("nan")) for e in evals], ".--",
                              label=name)
+        if any("within_state_spearman_median" in e for e in evals):
+            axes[2].plot([e["step"] for e in evals], [e.get("within_state_spearman_median", float("nan"))
+                                                      for e in evals], "s-", label="within-state median")
         axes[2].legend()
     axes[2].set_xlabel("step")
     axes[2].set_title("ranking quality")

@@ -26,6 +26,9 @@ class IQLConfig:
     reward_scale: float = 1.0  # r is multiplied by this before the TD target
     grad_clip: Optional[float] = None  # max global grad norm per optimiser (None = no clipping)
     balance_sources: bool = True  # draw each batch 50/50 from log and teacher transitions
+    alternatives_weight: float = 1.0  # weight of the TD loss of each state's alternative actions (0: executed only)
+    bootstrap_time_limits: bool = True  # a rollout's last step is a time limit: its target bootstraps V(s), no terminal
+    standardize_actions: bool = True  # standardise the critic's action features on the buffer's actions
     held_out_fraction: float = 0.1  # scenarios held out for the ranking metric (0 = none)
     hidden_dim: int = 256  # critic width
     num_layers: int = 2  # critic depth (see CriticConfig)

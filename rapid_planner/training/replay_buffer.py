@@ -23,6 +23,16 @@ Our choices where the paper is silent:
 - The action is stored in the teacher's normalised ego-frame space the critic reads ([80, 4]: x, y, cos, sin after
   the state normaliser's ego slot) and in metres / radians in the ego frame ([80, 3]) for inspection.
 
+Many actions per state (issue 18; `teacher_samples`, `student` + `student_samples`, `perturbations`). The paper's
+buffer shows every state with one action, so nothing forces Q to depend on the action. With these options every kept
+state also stores A alternative actions — M further teacher samples, the K candidates of one deployed student pass and
+the structured perturbations of the executed action (`geometry.plan_perturbations`: lateral offsets, speed scalings, a
+stop, a late brake) — scored in one call with the executed action against the same progress reference
+(`pdm_scorer.score(progress_reference=...)`: each scores as in a pair with the expert's plan). The rollout still
+executes the one action (log or teacher), so the states stay on the distribution the paper samples. The alternatives
+have no next state of their own: the critic's TD target for them uses the executed action's s', 0.1 s later, when the
+8 s plans of one state have barely begun to differ (`training.iql`).
+
 On disk (`OUT/`): `buffer.json` (config, teacher, shard -> scenarios plan), `shards/shard_XXXXX.pt` (one group of
 scenarios, both sources, written atomically; `torch.load(weights_only=True)`), `summary.json` (counts, reward
 statistics, build rate, bytes per transition) and `rewards.png` (reward histogram per source). Re-running with the
@@ -50,7 +60,8 @@ from rapid_planner.figures import pyplot, save_figure
 from rapid_planner.data.scene_builder import NuPlanDataset, SceneBuilderConfig
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features_batch, to_torch
 from rapid_planner.geometry.angles import wrap_angle_atan2
-from rapid_planner.geometry.frames import global_to_ego
+from rapid_planner.geometry.frames import ego_to_global, global_to_ego
+from rapid_planner.geometry.plan_perturbations import structured_perturbations
 from rapid_planner.models.critic import critic_state, critic_state_dim
 from rapid_planner.models.diffusion_planner.config import PRESETS
 from rapid_planner.scoring.config import ScorerConfig, pdm_closed
@@ -60,15 +71,16 @@ from rapid_planner.sim.learned_planner import TeacherPlanner
 from rapid_planner.sim.runner import SimulationConfig, run_scenario
 from rapid_planner.teacher import Teacher
 from rapid_planner.timing import PLAN_DT_S
-from rapid_planner.training.replay_buffer_config import SOURCES, BufferConfig
+from rapid_planner.training.replay_buffer_config import ALT_KINDS, SOURCES, BufferConfig
 
 SHARD_FORMAT = "rapid-replay-shard"
 BUFFER_FORMAT = "rapid-replay-buffer"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the alternative actions (alt_*); version-1 shards read as having none
 SUBSCORES = ("multiplicative", "no_collision", "drivable_area", "driving_direction", "speed_limit", "centerline",
              "progress", "progress_raw", "ttc", "comfort", "lane_following", "proximity")
 _TENSOR_KEYS = ("state", "next_state", "action", "action_m", "reward", "subscores", "done", "source", "scenario",
                 "iteration")
+_ALT_KEYS = ("alt_action", "alt_reward", "alt_kind")  # [N, A, 80, 4] float16, [N, A] float32, [N, A] int8
 
 
 class ReplayBufferError(RuntimeError):
@@ -108,6 +120,13 @@ class _ShardBuilder:
         self.feature_config = FeatureConfig.from_model_config(self.teacher.config)
         self.scorer_config = pdm_closed() if config.scorer == "pdm_closed" else ScorerConfig()
         self.state_dtype = getattr(torch, config.state_dtype)
+        self.student = None  # the deployed student's sampler, for the student alternatives
+        if config.student_samples:
+            from rapid_planner.deploy import RAPiDPolicy
+
+            self.student = RAPiDPolicy.from_checkpoints(teacher=self.teacher, student=config.student,
+                                                        device=config.device, num_candidates=config.student_samples,
+                                                        selection="random", measure_time=False)
 
     # ---------------------------------------------------------------- pieces
     @torch.no_grad()
@@ -127,18 +146,60 @@ class _ShardBuilder:
         With a `reference` plan [80, 3] both are scored as one candidate set (progress normalised over the two) and
         the plan's row is returned.
         """
-        plans = plan_global[None] if reference is None else np.stack([plan_global, reference])
-        result = score(scene, torch.as_tensor(plans, dtype=torch.float64), self.scorer_config)
-        return float(result.total[0]), [float(getattr(result, k)[0]) for k in SUBSCORES]
+        totals, subs = self.rewards(scene, plan_global[None], reference)
+        return float(totals[0]), subs[0].tolist()
+
+    def rewards(self, scene, plans_global: np.ndarray, reference: Optional[np.ndarray] = None
+                ) -> Tuple[np.ndarray, np.ndarray]:
+        """`reward` of n plans [n, 80, 3] at once -> totals [n], sub-scores [n, len(SUBSCORES)].
+
+        With a `reference`, one scorer call: each plan scores as in the pair (plan, reference); without one each plan
+        is scored alone."""
+        if reference is None:
+            parts = [self.rewards_together(scene, p[None]) for p in plans_global]
+            return np.concatenate([t for t, _ in parts]), np.concatenate([u for _, u in parts])
+        stacked = np.concatenate([plans_global, reference[None]])
+        totals, subs = self.rewards_together(scene, stacked, progress_reference=len(plans_global))
+        return totals[:-1], subs[:-1]
+
+    def rewards_together(self, scene, plans_global: np.ndarray, progress_reference: Optional[int] = None
+                         ) -> Tuple[np.ndarray, np.ndarray]:
+        result = score(scene, torch.as_tensor(plans_global, dtype=torch.float64), self.scorer_config,
+                       progress_reference=progress_reference)
+        subs = np.stack([getattr(result, k).detach().to("cpu", torch.float64).numpy() for k in SUBSCORES], -1)
+        return result.total.detach().to("cpu", torch.float64).numpy(), subs
+
+    @torch.no_grad()
+    def alternatives(self, scene, plan_ego: np.ndarray, generator: torch.Generator) -> np.ndarray:
+        """The A alternative actions of one state, ego frame [A, 80, 3] (`BufferConfig.alternative_kinds` order)."""
+        c = self.config
+        out: List[np.ndarray] = []
+        if c.teacher_samples or c.student_samples:
+            raw = to_torch(build_features_batch([scene], self.feature_config), self.teacher.device)
+        if c.teacher_samples:
+            m = c.teacher_samples
+            batch = {k: v.expand(m, *v.shape[1:]).contiguous() for k, v in raw.items()}
+            plans = self.teacher.plan(batch, noise=self.teacher.noise(m, generator))
+            out.append(plans.detach().to("cpu", torch.float64).numpy())
+        if c.student_samples:
+            cand = self.student.plan(raw, generator=generator).candidates[0]
+            out.append(self.student.to_ego_plan(cand).detach().to("cpu", torch.float64).numpy())
+        if c.perturbations:
+            out.append(structured_perturbations(plan_ego)[0])
+        if not out:
+            return np.zeros((0, self.future_len, 3))
+        return np.concatenate(out)[:, :self.future_len]
 
     def _transitions(self, scenes: Sequence, plans_global: Sequence[Optional[np.ndarray]], steps: Sequence[int],
                      states: Tensor, source: int, scenario: int,
-                     references: Optional[Mapping[int, Optional[np.ndarray]]] = None) -> Dict[str, list]:
+                     references: Optional[Mapping[int, Optional[np.ndarray]]] = None,
+                     generator: Optional[torch.Generator] = None) -> Dict[str, list]:
         """Transitions at `steps` of one trajectory of scenes (s' = the next scene; done at the last one).
 
         `references` maps a scene's iteration to the expert plan its progress is normalised against (see module doc).
         """
-        rows: Dict[str, list] = {k: [] for k in _TENSOR_KEYS}
+        rows: Dict[str, list] = {k: [] for k in (*_TENSOR_KEYS, *_ALT_KEYS)}
+        kinds = torch.tensor([ALT_KINDS.index(k) for k in self.config.alternative_kinds()], dtype=torch.int8)
         n = len(scenes)
         for k in steps:
             scene = scenes[k]
@@ -146,7 +207,13 @@ class _ShardBuilder:
             plan = plans_global[k]
             plan_ego = global_to_ego(plan, origin, wrap_angle_atan2)
             ref = None if references is None else references.get(int(scene.iteration))
-            r, subs = self.reward(scene, plan, ref)
+            alt_ego = self.alternatives(scene, plan_ego, generator)
+            alt_global = ego_to_global(alt_ego, origin, wrap_angle_atan2)
+            totals, subscores = self.rewards(scene, np.concatenate([plan[None], alt_global]), ref)
+            r, subs = float(totals[0]), subscores[0].tolist()
+            rows["alt_action"].append(torch.from_numpy(normalize_plan(alt_ego, self.teacher.state_normalizer)))
+            rows["alt_reward"].append(torch.from_numpy(totals[1:].astype(np.float32)))
+            rows["alt_kind"].append(kinds)
             last = k + 1 >= n
             rows["state"].append(states[k])
             rows["next_state"].append(states[k] if last else states[k + 1])
@@ -213,11 +280,13 @@ class _ShardBuilder:
                 enc = self.encode_states([scenes[k] for k in need])
                 states = torch.zeros(len(scenes), enc.shape[1])
                 states[need] = enc
-                refs = None  # the expert's own plan is its reference: only the teacher's are scored against it
-                if name != "log" and log_run is not None and c.progress_reference == "log":
+                refs = None  # progress against the expert's plan of that iteration (a log action: its own)
+                if log_run is not None and c.progress_reference == "log":
                     refs = {int(sc.iteration): p for sc, p in zip(log_run[0], log_run[1])}
-                parts.append(self._transitions(scenes, plans, steps, states, SOURCES.index(name), j, refs))
-        shard = _stack_rows(parts, self.state_dtype, self.teacher.config.hidden_dim, self.future_len)
+                parts.append(self._transitions(scenes, plans, steps, states, SOURCES.index(name), j, refs,
+                                               generator))
+        shard = _stack_rows(parts, self.state_dtype, self.teacher.config.hidden_dim, self.future_len,
+                            c.alternatives)
         shard.update({"format": SHARD_FORMAT, "format_version": FORMAT_VERSION, "shard": index,
                       "scenario_tokens": list(scenario_tokens)})
         check_shard(shard, str(path))
@@ -227,9 +296,9 @@ class _ShardBuilder:
 
 
 def _stack_rows(parts: List[Dict[str, list]], state_dtype: torch.dtype, hidden_dim: int,
-                future_len: int) -> Dict[str, Any]:
+                future_len: int, alternatives: int = 0) -> Dict[str, Any]:
     ds = critic_state_dim(hidden_dim)
-    rows: Dict[str, list] = {k: sum((p[k] for p in parts), []) for k in _TENSOR_KEYS}
+    rows: Dict[str, list] = {k: sum((p[k] for p in parts), []) for k in (*_TENSOR_KEYS, *_ALT_KEYS)}
     n = len(rows["reward"])
 
     def stack(key, empty_shape, dtype):
@@ -246,7 +315,20 @@ def _stack_rows(parts: List[Dict[str, list]], state_dtype: torch.dtype, hidden_d
         "source": torch.tensor(rows["source"], dtype=torch.int8),
         "scenario": torch.tensor(rows["scenario"], dtype=torch.int32),
         "iteration": torch.tensor(rows["iteration"], dtype=torch.int32),
+        "alt_action": stack("alt_action", (alternatives, future_len, 4), torch.float16),
+        "alt_reward": stack("alt_reward", (alternatives,), torch.float32),
+        "alt_kind": stack("alt_kind", (alternatives,), torch.int8),
     }
+
+
+def with_alternatives(shard: Dict[str, Any], future_len: int = 80) -> Dict[str, Any]:
+    """A version-1 shard (one action per state) given empty alternatives (A = 0), in place."""
+    n = shard["reward"].shape[0]
+    if "alt_action" not in shard:
+        future_len = int(shard["action"].shape[1]) if shard["action"].ndim == 3 else future_len
+        shard.update(alt_action=torch.zeros(n, 0, future_len, 4, dtype=torch.float16),
+                     alt_reward=torch.zeros(n, 0), alt_kind=torch.zeros(n, 0, dtype=torch.int8))
+    return shard
 
 
 def check_shard(shard: Mapping[str, Any], source: str) -> None:
@@ -258,7 +340,12 @@ def check_shard(shard: Mapping[str, Any], source: str) -> None:
     bad_len = [k for k in _TENSOR_KEYS if not isinstance(shard[k], Tensor) or shard[k].shape[0] != n]
     if bad_len:
         raise ReplayBufferError(f"{source}: replay shard entries {bad_len} are not tensors of length {n}")
-    for key in ("reward", "state", "next_state", "action", "subscores"):
+    with_alternatives(shard)  # type: ignore[arg-type]
+    bad_alt = [k for k in _ALT_KEYS if not isinstance(shard[k], Tensor) or shard[k].shape[0] != n
+               or shard[k].shape[1] != shard["alt_reward"].shape[1]]
+    if bad_alt:
+        raise ReplayBufferError(f"{source}: replay shard entries {bad_alt} are not [{n}, A, ...] tensors of one A")
+    for key in ("reward", "state", "next_state", "action", "subscores", "alt_action", "alt_reward"):
         x = shard[key]
         finite = torch.isfinite(x.float()).reshape(n, -1).all(-1) if n else torch.ones(0, dtype=torch.bool)
         if not bool(finite.all()):
@@ -354,6 +441,9 @@ class ReplayBuffer:
     scenario: Tensor  # [N] int64 global scenario index (into `scenario_tokens`)
     iteration: Tensor  # [N] int32 simulation iteration of s
     subscores: Tensor  # [N, len(SUBSCORES)]
+    alt_action: Tensor  # [N, A, 80, 4] float16 the alternative actions of each state (A = 0: the paper's buffer)
+    alt_reward: Tensor  # [N, A] their modified PDM scores (same progress reference as `reward`)
+    alt_kind: Tensor  # [N, A] int8 index into ALT_KINDS
     scenario_tokens: List[str] = field(default_factory=list)  # token per global scenario index
     manifest: Dict[str, Any] = field(default_factory=dict)  # buffer.json
 
@@ -412,12 +502,16 @@ def load_buffer(folder: Union[str, Path]) -> ReplayBuffer:
         parts.append(shard)
     if not parts:
         raise ReplayBufferError(f"{folder}: the buffer has no shards")
-    cat = {k: torch.cat([p[k] for p in parts]) for k in _TENSOR_KEYS if k != "action_m"}
+    widths = sorted({int(p["alt_reward"].shape[1]) for p in parts})
+    if len(widths) > 1:
+        raise ReplayBufferError(f"{folder}: shards hold different numbers of alternative actions {widths}")
+    cat = {k: torch.cat([p[k] for p in parts]) for k in (*_TENSOR_KEYS, *_ALT_KEYS) if k != "action_m"}
     if cat["reward"].numel() == 0:
         raise ReplayBufferError(f"{folder}: the buffer holds no transitions")
     return ReplayBuffer(state=cat["state"], next_state=cat["next_state"], action=cat["action"], reward=cat["reward"],
                         done=cat["done"], source=cat["source"], scenario=cat["scenario"],
-                        iteration=cat["iteration"], subscores=cat["subscores"], scenario_tokens=tokens,
+                        iteration=cat["iteration"], subscores=cat["subscores"], alt_action=cat["alt_action"],
+                        alt_reward=cat["alt_reward"], alt_kind=cat["alt_kind"], scenario_tokens=tokens,
                         manifest=manifest)
 
 
@@ -435,7 +529,17 @@ def summarize_buffer(folder: Union[str, Path], built_now: int = 0, seconds: floa
                                 "reward_median": float(r.median()), "fraction_zero": float((r == 0).float().mean()),
                                 "subscore_means": {k: float(buf.subscores[buf.source == i, j].mean())
                                                    for j, k in enumerate(SUBSCORES)}}
+    alternatives = {}
+    for i, kind in enumerate(ALT_KINDS):
+        r = buf.alt_reward[buf.alt_kind == i]
+        if len(r):
+            alternatives[kind] = {"count": len(r), "reward_mean": float(r.mean()), "reward_min": float(r.min()),
+                                  "fraction_zero": float((r == 0).float().mean())}
+    if buf.alt_reward.shape[1]:
+        every = torch.cat([buf.reward[:, None], buf.alt_reward], 1)
+        alternatives["within_state_reward_std"] = float(every.std(1).mean())
     summary = {"transitions": len(buf), "scenarios": len(buf.scenario_tokens), "per_source": per_source,
+               "alternatives_per_state": int(buf.alt_reward.shape[1]), "alternatives": alternatives,
                "bytes_per_transition": total_bytes / max(len(buf), 1), "state_dim": int(buf.state.shape[1]),
                "state_dtype": str(buf.state.dtype).replace("torch.", ""), "built_now": built_now,
                "seconds": seconds, "transitions_per_s": built_now / seconds if seconds > 0 and built_now else None}

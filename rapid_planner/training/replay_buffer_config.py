@@ -5,7 +5,10 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, Tuple
 
+from rapid_planner.geometry.plan_perturbations import PERTURBATIONS
+
 SOURCES = ("log", "teacher")  # source ids are the positions in this tuple
+ALT_KINDS = ("teacher", "student", *PERTURBATIONS)  # kinds of alternative actions; ids are the positions
 
 
 @dataclass
@@ -32,6 +35,10 @@ class BufferConfig:
     sim_duration_s: Optional[float] = None  # teacher rollout length (None = the simulation's default)
     scorer: str = "diffusion_es"  # reward: "diffusion_es" (the paper's modified PDM) or "pdm_closed"
     progress_reference: str = "log"  # progress normalised against the expert's plan ("log") or not at all ("none")
+    teacher_samples: int = 0  # extra teacher plans per kept state, scored but not executed (0: the paper's one action)
+    student: Optional[str] = None  # student checkpoint whose candidates join each kept state's action set
+    student_samples: int = 0  # student candidates per kept state (K of one deployed pass; needs `student`)
+    perturbations: bool = False  # the structured perturbations of the executed action join the set
 
     def __post_init__(self) -> None:
         self.sources = tuple(self.sources)
@@ -44,8 +51,22 @@ class BufferConfig:
             raise ValueError(f"state_dtype must be 'float16' or 'float32', got {self.state_dtype!r}")
         if self.progress_reference not in ("log", "none"):
             raise ValueError(f"progress_reference must be 'log' or 'none', got {self.progress_reference!r}")
+        if self.teacher_samples < 0 or self.student_samples < 0:
+            raise ValueError("teacher_samples and student_samples must be >= 0")
+        if self.student_samples and not self.student:
+            raise ValueError("student_samples needs a student checkpoint (student=...)")
         if self.scorer not in ("diffusion_es", "pdm_closed"):
             raise ValueError(f"scorer must be 'diffusion_es' or 'pdm_closed', got {self.scorer!r}")
+
+    @property
+    def alternatives(self) -> int:
+        """A, the actions scored beside the executed one at every kept state."""
+        return self.teacher_samples + self.student_samples + (len(PERTURBATIONS) if self.perturbations else 0)
+
+    def alternative_kinds(self) -> List[str]:
+        """The kind of each of the A alternatives, in their order in a shard."""
+        return (["teacher"] * self.teacher_samples + ["student"] * self.student_samples
+                + (list(PERTURBATIONS) if self.perturbations else []))
 
     def identity(self) -> Dict[str, Any]:
         """The fields that decide the buffer's content (resuming requires them to be equal)."""

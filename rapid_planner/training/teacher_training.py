@@ -234,7 +234,7 @@ class TeacherStage(Stage):
         self.n = len(cache)
         self.batch_size = min(config.batch_size, self.n)
         self.steps_per_epoch = self.n // self.batch_size
-        self.total_steps = config.epochs * self.steps_per_epoch
+        self.total_steps = config.schedule_steps or config.epochs * self.steps_per_epoch
         warmup_steps = int(round(config.warmup_epochs * self.steps_per_epoch))
         self.optimizer = torch.optim.AdamW(model.parameters(), lr=config.learning_rate,
                                            weight_decay=config.weight_decay)
@@ -311,6 +311,9 @@ class TeacherStage(Stage):
         k = self._step_in_epoch(step)
         if validating and config.val_every_steps and step % config.val_every_steps == 0 and k < self.steps_per_epoch:
             self.validate(step, trainer)
+        if validating and step == self.total_steps and k < self.steps_per_epoch and (
+                not self.evals or self.evals[-1]["step"] != step):  # a schedule that ends inside an epoch
+            self.validate(step, trainer)
         if k < self.steps_per_epoch:
             return
         record: Dict[str, Any] = {"epoch": self.epoch + 1, "step": step,
@@ -363,7 +366,7 @@ class TeacherStage(Stage):
         manifest = cache.manifest
         return {
             "stage": "teacher", "command": command or "", "seed": config.seed,
-            "finished": self.epoch >= config.epochs, "train_config": dataclasses.asdict(config),
+            "finished": trainer.step >= self.total_steps, "train_config": dataclasses.asdict(config),
             "weights": config.export, "epochs_done": self.epoch, "global_step": trainer.step,
             "steps_per_epoch": self.steps_per_epoch,
             "data": {"cache": str(cache.path), "split": manifest["plan"].get("split"), "steps": self.n,

@@ -11,6 +11,8 @@ class TeacherTrainConfig:
     model: str = "small"  # model size: preset default | medium | small | tiny, or an official args.json / checkpoint folder
     init_checkpoint: str = ""  # start from these teacher weights (official folder or ours; sets size + normalisers)
     epochs: int = 20  # passes over the cache (official: 500 over ~1M samples)
+    schedule_steps: int = 0  # optimiser steps of the run and of its LR schedule, instead of epochs (0: epochs); fewer
+    # than one epoch's steps see a seeded random part of the cache (a run sized to a time budget)
     batch_size: int = 64  # samples per optimiser step (official: 2048 on 8 GPUs)
     learning_rate: float = 5e-4  # AdamW peak learning rate
     weight_decay: float = 0.01  # AdamW weight decay (the torch default the official script uses)
@@ -41,5 +43,5 @@ class TeacherTrainConfig:
             raise ValueError(f"lr_schedule must be 'cosine' or 'constant', got {self.lr_schedule!r}")
         if self.export not in ("ema", "model"):
             raise ValueError(f"export must be 'ema' or 'model', got {self.export!r}")
-        if self.epochs < 1 or self.batch_size < 1 or not 0.0 <= self.ema_decay <= 1.0:
+        if self.epochs < 1 or self.batch_size < 1 or self.schedule_steps < 0 or not 0.0 <= self.ema_decay <= 1.0:
             raise ValueError(f"invalid TeacherTrainConfig: {self}")
