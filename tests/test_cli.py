@@ -118,7 +118,7 @@ OLD_FLAGS = {  # recipe: (config, the command without stage settings, the old Ma
                     ["--split", "train", "--max-scenarios", "64", "--step-stride", "5", "--sim-agents", "log",
                      "--teacher-samples", "8", "--student-samples", "16", "--perturbations"]),
     "critic.yaml": (IQLConfig, ["train-critic", "--buffer", "b", "--out", "o"], ["--steps", "4000",
-                                                                                "--hidden-dim", "128"]),
+                                                                                "--hidden-dim", "128", "--gamma", "0"]),
     "distill.yaml": (DistillConfig, ["distill", "--teacher", "t", "--cache", "c"],
                      ["--student", "scm", "--steps", "3000", "--batch-size", "32"]),
 }

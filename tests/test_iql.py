@@ -216,3 +216,25 @@ def test_train_critic_writes_a_loadable_critic_and_resumes_exactly(tmp_path):
     with pytest.raises(RuntimeError, match=r"another configuration \(batch_size, gamma differ\)"):
         train_critic(IQLConfig(out=str(tmp_path / "b"), steps=80, gamma=0.5, **{**common, "batch_size": 32}),
                      progress=False)
+
+
+def test_batch_sampler_draws_alternatives_with_their_rewards():
+    """alternatives_per_step m < A: each state's batch row holds m of its own alternatives, each with its reward."""
+    from rapid_planner.training.iql import BatchSampler
+    from rapid_planner.training.replay_buffer import ReplayBuffer
+
+    n, a = 6, 5
+    alt_r = torch.arange(n * a, dtype=torch.float32).reshape(n, a)
+    alt_action = alt_r[:, :, None, None].expand(n, a, 3, 4).to(torch.float16)  # action j of state i holds its reward
+    buf = ReplayBuffer(state=torch.randn(n, 2), next_state=torch.randn(n, 2), action=torch.zeros(n, 3, 4),
+                       reward=torch.zeros(n), done=torch.zeros(n, dtype=torch.bool),
+                       source=torch.zeros(n, dtype=torch.int8), scenario=torch.zeros(n, dtype=torch.long),
+                       iteration=torch.arange(n, dtype=torch.int32), subscores=torch.zeros(n, 1),
+                       alt_action=alt_action, alt_reward=alt_r, alt_kind=torch.zeros(n, a, dtype=torch.int8))
+    batch = BatchSampler(buf, "cpu", False, torch.Generator().manual_seed(0), alternatives_per_step=2).sample(64)
+    assert batch["alt_action"].shape == (64, 2, 3, 4) and batch["alt_reward"].shape == (64, 2)
+    torch.testing.assert_close(batch["alt_action"][:, :, 0, 0], batch["alt_reward"])
+    state_of = (batch["alt_reward"] // a).long()  # every drawn alternative belongs to the batch row's own state
+    assert bool((state_of[:, 0] == state_of[:, 1]).all())
+    full = BatchSampler(buf, "cpu", False, torch.Generator().manual_seed(0), alternatives_per_step=0).sample(8)
+    assert full["alt_reward"].shape == (8, a)

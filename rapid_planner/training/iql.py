@@ -193,8 +193,9 @@ class BatchSampler:
     """Batches with replacement from a buffer on a device, optionally 50/50 over sources; seeded."""
 
     def __init__(self, buffer: ReplayBuffer, device: Union[str, torch.device], balance_sources: bool,
-                 generator: torch.Generator):
+                 generator: torch.Generator, alternatives_per_step: int = 0):
         self.device = torch.device(device)
+        self.alternatives_per_step = int(alternatives_per_step)
         self.data = {"state": buffer.state, "next_state": buffer.next_state, "action": buffer.action,
                      "reward": buffer.reward, "done": buffer.done}
         if buffer.alt_reward.shape[1]:
@@ -214,6 +215,12 @@ class BatchSampler:
             idx = dist.share(idx)
         idx = idx.to(self.device)
         out = {k: v[idx] for k, v in self.data.items()}
+        a = out["alt_reward"].shape[1] if "alt_reward" in out else 0
+        if a and 0 < self.alternatives_per_step < a:  # an unbiased draw of the mean alternative loss
+            pick = torch.randint(a, (len(idx), self.alternatives_per_step), generator=self.generator).to(self.device)
+            out["alt_action"] = out["alt_action"].gather(
+                1, pick[:, :, None, None].expand(-1, -1, *out["alt_action"].shape[2:]))
+            out["alt_reward"] = out["alt_reward"].gather(1, pick)
         for k in ("state", "next_state", "action", "reward", "alt_action", "alt_reward"):
             if k in out:
                 out[k] = out[k].float()
@@ -347,7 +354,8 @@ def train_critic(config: IQLConfig, progress: bool = True, buffer: Optional[Repl
         critic.set_action_statistics(every[::max(1, len(every) // 50_000)])
     critic = critic.to(device)
     learner = ImplicitQLearning(critic, config, dist)
-    sampler = BatchSampler(train_buf, device, config.balance_sources, torch.Generator().manual_seed(config.seed))
+    sampler = BatchSampler(train_buf, device, config.balance_sources, torch.Generator().manual_seed(config.seed),
+                           config.alternatives_per_step)
     stage = CriticStage(learner, sampler, held_buf, config, dist)
     trainer = Trainer(stage, out, total_steps=config.steps, config=dataclasses.asdict(config),
                       resumable=RESUMABLE_FIELDS, snapshot_file=TRAIN_STATE_FILE, log_every=config.log_every,
