@@ -10,7 +10,8 @@ TORCH  := torch==2.13.0
 TCMALLOC ?= /usr/lib/x86_64-linux-gnu/libtcmalloc.so.4
 PRELOAD  := $(if $(and $(TCMALLOC),$(wildcard $(TCMALLOC))),LD_PRELOAD=$(TCMALLOC))
 
-.PHONY: venv install test test-quick demo bench clean reproduce evaluate evaluate-ablations distill-ablations
+.PHONY: venv install test test-quick demo bench clean reproduce evaluate evaluate-ablations distill-ablations \
+        teacher-large
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -110,6 +111,22 @@ reproduce: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	  --title "make reproduce: RAPiD retrained from scratch, against the shipped results"
 	$(RAPID) report --results $(REPRO)/results/standard --out $(REPRO)/report/standard \
 	  --reference $(SHIPPED)/standard --title "make reproduce on the standard set, against the shipped results"
+
+# `make teacher-large`: the teacher of the five-town world (issue 14) from the seed on this CPU: the large preset, its
+# feature caches and `recipes/synthetic-large/teacher.yaml` (1,200 steps); every line resumes. On a GPU machine
+# `bash recipes/synthetic-large/gpu.sh OUT` trains the official size instead. The result is what
+# checkpoints/synthetic-large/teacher.pt ships.
+LARGE_DATA ?= data/large
+LARGE      ?= runs/teacher-large
+teacher-large: $(VENV)/.installed
+	test -f $(LARGE_DATA)/synthetic_manifest.json || \
+	  $(RAPID) generate-data --out $(LARGE_DATA) --size large --workers $(WORKERS) --no-progress
+	$(RAPID) cache-features --data-root $(LARGE_DATA) --maps-root $(LARGE_DATA)/maps --split val \
+	  --config recipes/synthetic-large/cache.yaml --stride 10 --workers $(WORKERS) --out $(LARGE)/cache/val
+	$(RAPID) cache-features --data-root $(LARGE_DATA) --maps-root $(LARGE_DATA)/maps --split train \
+	  --config recipes/synthetic-large/cache.yaml --workers $(WORKERS) --out $(LARGE)/cache/train
+	$(RAPID) train-teacher --cache $(LARGE)/cache/train --val-cache $(LARGE)/cache/val --out $(LARGE)/teacher \
+	  --config recipes/synthetic-large/teacher.yaml
 
 # `make evaluate`: the main table on the standard evaluation set (STD_PER_TYPE per type of EVAL_DATA's test split, 423
 # scenarios: results/evaluation/standard_set.md) with seed 0 — log replay, IDM, teacher, RAPiD with the critic, with a

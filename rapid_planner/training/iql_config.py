@@ -28,7 +28,7 @@ class IQLConfig:
     balance_sources: bool = True  # draw each batch 50/50 from log and teacher transitions
     alternatives_weight: float = 1.0  # weight of the TD loss of each state's alternative actions (0: executed only)
     alternatives_per_step: int = 8  # alternatives drawn (uniformly, with replacement) per state and step (0: all)
-    bootstrap_time_limits: bool = True  # a rollout's last step is a time limit: its target bootstraps V(s), no terminal
+    bootstrap_time_limits: bool = True  # a rollout's last step is a time limit whose target bootstraps V(s) (not terminal)
     standardize_actions: bool = True  # standardise the critic's action features on the buffer's actions
     held_out_fraction: float = 0.1  # scenarios held out for the ranking metric (0 = none)
     hidden_dim: int = 256  # critic width

@@ -11,8 +11,7 @@ class TeacherTrainConfig:
     model: str = "small"  # model size: preset default | medium | small | tiny, or an official args.json / checkpoint folder
     init_checkpoint: str = ""  # start from these teacher weights (official folder or ours; sets size + normalisers)
     epochs: int = 20  # passes over the cache (official: 500 over ~1M samples)
-    schedule_steps: int = 0  # optimiser steps of the run and of its LR schedule, instead of epochs (0: epochs); fewer
-    # than one epoch's steps see a seeded random part of the cache (a run sized to a time budget)
+    schedule_steps: int = 0  # optimiser steps of the run and its LR schedule instead of epochs (0 = epochs); below an epoch a seeded random part of the cache
     batch_size: int = 64  # samples per optimiser step (official: 2048 on 8 GPUs)
     learning_rate: float = 5e-4  # AdamW peak learning rate
     weight_decay: float = 0.01  # AdamW weight decay (the torch default the official script uses)
