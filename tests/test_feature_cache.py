@@ -65,12 +65,28 @@ def test_manifest_counts_and_shards(cache_dir):
     assert manifest["complete"]
     assert counts["scenarios"] == 2
     assert counts["steps"] == len(cache) == sum(s["steps"] for s in manifest["plan"]["shards"])
-    assert counts["candidate_steps"] == counts["steps"] + counts["skipped_no_future"] + counts["skipped_duplicate"]
+    assert counts["candidate_steps"] == (counts["steps"] + counts["skipped_no_future"] + counts["skipped_duplicate"]
+                                         + counts["skipped_stride"])
     assert len(manifest["plan"]["shards"]) > 1 and all(s["steps"] <= 8 for s in manifest["plan"]["shards"])
     assert cache.model_config == MODEL
     # no step twice
     keys = [(cache.strings(i)["log_name"], cache.strings(i)["token"]) for i in range(len(cache))]
     assert len(set(keys)) == len(keys)
+
+
+def test_the_stride_thins_log_time_whatever_the_scenarios_overlap(tmp_path):
+    """stride n keeps every n-th 0.1 s bin of each log: overlapping scenarios cannot fill the skipped bins."""
+    data, maps = _data()
+    scenarios = NuPlanDataset(data, maps, split=SPLIT).scenarios
+    log = scenarios[0].log_path
+    same_log = [s.token for s in scenarios if s.log_path == log][:6]
+    assert len(same_log) >= 2  # several scenarios of one log, overlapping in time
+    _build(tmp_path / "one", same_log, stride=1)
+    _build(tmp_path / "three", same_log, stride=3)
+    every, third = FeatureCache(tmp_path / "one"), FeatureCache(tmp_path / "three")
+    assert len(every) >= 9 and abs(len(third) - len(every) / 3) <= 2 + 0.05 * len(every)
+    tokens_every = {every.strings(i)["token"] for i in range(len(every))}
+    assert {third.strings(i)["token"] for i in range(len(third))} <= tokens_every  # a subset of the same steps
 
 
 def test_cache_equals_build_features(cache_dir, dataset):

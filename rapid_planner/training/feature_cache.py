@@ -22,9 +22,11 @@ of training (`calculate_additional_ego_states`: yaw rate from the last two poses
 0 below 0.2 m/s) is kept apart in `ego_dynamics`, so that the nine inputs stay exactly what the planner sees at
 inference (where `ego_current_state` is the constant [0, 0, 1, 0, …]); the model reads only its first four entries.
 
-Which steps: every `stride`-th 10 Hz iteration of every listed scenario whose full ego future lies inside the log.
-Scenarios overlap (the devkit lists one per tagged frame), so steps of one log that fall into the same
-`dedupe_interval_s` time bin are one step (the first scenario in token order keeps it); 0 keeps every repeat.
+Which steps: the 10 Hz iterations of every listed scenario whose full ego future lies inside the log. Scenarios
+overlap (the devkit lists one per tagged frame), so steps of one log that fall into the same `dedupe_interval_s`
+time bin are one step (the first scenario in token order keeps it), and `stride` keeps every stride-th time bin of
+the log (bin index divisible by it): a stride over log time, which overlapping scenarios cannot undo. With
+`dedupe_interval_s = 0` (every repeat kept) the stride runs over each scenario's own iterations.
 
 On disk: `DIR/manifest.json` (config, plan, counts) and shards `DIR/shards/<log>.<k>.pt` of at most `shard_steps`
 steps of one log, each a `torch.save` dict of stacked tensors and string lists (loadable with `weights_only=True`),
@@ -243,7 +245,8 @@ def plan_shards(dataset: Any, config: CacheConfig, model_config: DiffusionPlanne
     last_offset = max(sample_indices_with_time_horizon(model_config.future_len, horizon, DATABASE_ROW_INTERVAL_S))
     bin_us = config.dedupe_interval_s * 1e6
     counts = {"scenarios": len(dataset.scenarios), "candidate_steps": 0, "skipped_no_future": 0,
-              "skipped_duplicate": 0, "steps": 0}
+              "skipped_duplicate": 0, "skipped_stride": 0, "steps": 0}
+    step = 1 if bin_us > 0 else config.stride  # with time bins the stride runs over the log's bins (module doc)
     per_log: Dict[str, List[Tuple[Any, List[int]]]] = {}
     seen: Dict[str, set] = {}
     for ref in dataset.scenarios:
@@ -251,7 +254,7 @@ def plan_shards(dataset: Any, config: CacheConfig, model_config: DiffusionPlanne
         rows, _ = scenario_rows(db, ref)
         keep: List[int] = []
         bins = seen.setdefault(ref.log_path, set())
-        for i in range(0, len(rows), config.stride):
+        for i in range(0, len(rows), step):
             counts["candidate_steps"] += 1
             if rows[i] + last_offset >= db.num_frames:
                 counts["skipped_no_future"] += 1
@@ -259,6 +262,9 @@ def plan_shards(dataset: Any, config: CacheConfig, model_config: DiffusionPlanne
             if bin_us > 0:
                 # a quarter bin of slack keeps 20 Hz frames with timestamp jitter in their 10 Hz bin
                 key = int((int(db.timestamps_us[rows[i]]) + 0.25 * bin_us) // bin_us)
+                if key % config.stride:
+                    counts["skipped_stride"] += 1
+                    continue
                 if key in bins:
                     counts["skipped_duplicate"] += 1
                     continue

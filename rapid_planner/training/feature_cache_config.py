@@ -9,7 +9,7 @@ class CacheConfig:
     """What `rapid cache-features` builds."""
 
     model_config: str = "default"  # model preset (default | medium | small | tiny) or an args.json / checkpoint folder
-    stride: int = 1  # take every stride-th 10 Hz iteration of each scenario
+    stride: int = 1  # keep every stride-th 0.1 s time bin of each log (with dedupe_interval_s 0 every stride-th iteration of each scenario)
     dedupe_interval_s: float = 0.1  # [s] steps of one log in the same time bin are one step (0: keep repeats)
     shard_steps: int = 500  # at most this many steps per shard file
     workers: int = 2  # parallel processes building shards (0 or 1: in this process)
