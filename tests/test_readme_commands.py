@@ -61,6 +61,9 @@ def classify(command: str) -> Tuple[str, Optional[str]]:
         if "data/world-large" in command or "runs/large-cache" in command:
             return "rapid", ("long: the large world (generation ~30 min, caching ~45 min, training hours); the same "
                              "commands run small in test_synthetic_data / test_teacher_training / test_diagnose")
+        if "runs/critic" in command:
+            return "rapid", ("long: the many-actions buffer (30 min) and its critic (10 min); the same commands run "
+                             "small in test_replay_buffer / test_iql / test_diagnose")
         if words[1:3] == ["train-critic", "--buffer"] or words[1] == "distill":
             return "rapid", NEEDS_DATASET + " (its replay buffer / feature cache) and a GPU"
     if words[:2] == ["nuplan", "run_simulation"] or (words[0] == "python" and words[1].endswith("run_simulation.py")):
