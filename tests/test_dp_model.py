@@ -108,8 +108,15 @@ def test_every_denoiser_output_matches(case):
             assert max_abs(out, call["out"]) <= TOL, call["t"]
 
 
+# float64 agreement of the denoiser output (values ~3). Earlier machines gave ≤ 1e-10. The 2026-12-22 machine gives
+# 2.7e-10 on one thread and 1.6e-9 on two, with the code of before that day too. A float64 path that depends on the
+# thread count at 1e-9 still holds some lower-precision step (an open question, not a departure from the official
+# computation, which would show at ~1e-7 as in float32).
+DENOISER_TOL_F64 = 1e-8
+
+
 def test_float64_matches_official_float64(case):
-    """In float64 round-off vanishes: agreement to ~1e-14 shows the computation is the official one."""
+    """In float64 round-off nearly vanishes: agreement to ~1e-10 shows the computation is the official one."""
     name, ref, _, _ = case
     model = DiffusionPlanner(PRESETS[name]()).eval()
     model.load_state_dict(ref["state_dict"])
@@ -123,7 +130,7 @@ def test_float64_matches_official_float64(case):
         for call in ref64["denoiser"]:
             out = model.denoise(expected["denoiser_x"].double(), call["t"], enc, inputs["route_lanes"],
                                 expected["neighbor_current_mask"])
-            assert max_abs(out, call["out"]) <= 1e-10
+            assert max_abs(out, call["out"]) <= DENOISER_TOL_F64
 
 
 def test_denoise_shapes_scalar_time_and_cached_route(case):
