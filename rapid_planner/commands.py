@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import time
 from pathlib import Path
 from typing import Any, Dict, Optional
 
@@ -231,7 +233,8 @@ def simulate(args: argparse.Namespace) -> int:
     """`rapid simulate`: `run.json` records what was simulated, with the checkpoints resolved."""
     from rapid_planner.sim.lockstep import default_batch_scenarios
     from rapid_planner.sim.runner import SimulationConfig
-    from rapid_planner.sim.simulate import DatasetSpec, PlannerSpec, record_run, simulate_scenarios, write_outputs
+    from rapid_planner.sim.simulate import (DatasetSpec, PlannerSpec, record_run, record_timing, simulate_scenarios,
+                                            write_outputs)
 
     deploy = config_from_args(DeployConfig, args, "simulate")
     roles = {"teacher": ("teacher",), "rapid": ("teacher", "student", "critic")}.get(args.planner, ())
@@ -269,8 +272,13 @@ def simulate(args: argparse.Namespace) -> int:
         default_batch_scenarios(device) if learned else 1)
     if batch < 1:
         raise SystemExit(f"--batch-scenarios must be ≥ 1, got {batch}")
+    already = sum((out / "scenarios" / f"{t}.json").exists() for t in tokens) if not args.retry_failed else None
+    started, t0 = time.strftime("%Y-%m-%dT%H:%M:%S"), time.perf_counter()
     records = simulate_scenarios(spec, tokens, factory, config, out, args.workers, args.backend, args.retry_failed,
                                  batch_scenarios=batch)
+    record_timing(out, {"started": started, "wall_s": time.perf_counter() - t0, "scenarios": len(tokens),
+                        "already_done": already, "workers": args.workers, "batch_scenarios": batch,
+                        "device": str(device), "cpus": os.cpu_count()})
     title = f"{args.planner} planner, {'reactive IDM' if args.agents == 'idm' else 'non-reactive log'} agents"
     print(write_outputs(records, out, title))
     return 0

@@ -41,8 +41,10 @@ from rapid_planner.sim.simulate import (
     FAILED_SCORE,
     METRIC_COLUMNS,
     SHORT,
+    TIMING_FILE,
     failure_lines,
     is_finished,
+    read_timing,
     scenario_value,
     summarize,
 )
@@ -103,6 +105,7 @@ class SimRun:
     scores: Dict[str, float] = field(default_factory=dict)  # scenario token → CLS (a failed scenario: 0)
     failures: List[str] = field(default_factory=list)  # one markdown line per failed scenario (token, type, error)
     match_key: str = ""  # config_key without the checkpoint paths: the same configuration in another results folder
+    wall_s: Optional[float] = None  # summed wall time of its `rapid simulate` invocations (timing.json; None: unrecorded)
 
 
 def _normalised_options(planner: str, options: Dict[str, Any]) -> Dict[str, Any]:
@@ -156,7 +159,16 @@ def read_sim_run(folder: Path) -> Optional[SimRun]:
                   summary=summarize(records),
                   scores={str(r["token"]): scenario_value(r, "score") for r in records
                           if "token" in r and (not is_finished(r) or _is_number(r.get("score")))},
-                  failures=failure_lines(records))
+                  failures=failure_lines(records), wall_s=_wall_s(folder / TIMING_FILE))
+
+
+def _wall_s(path: Path) -> Optional[float]:
+    """The summed wall time of a run folder's timing.json, None without one."""
+    try:
+        entries = read_timing(path)
+    except SystemExit as error:
+        raise ReportError(str(error)) from None
+    return sum(float(e["wall_s"]) for e in entries) if entries else None
 
 
 @dataclass
@@ -772,11 +784,15 @@ def section_runs(rep: _Report, runs: Sequence[SimRun], notes: Sequence[str]) -> 
         return
     rows = [[f"`{r.name}`", r.planner, AGENTS[r.agents], DASH if r.seed is None else str(r.seed),
              ", ".join(f"{k}={v}" for k, v in sorted(r.options.items())) or DASH, r.label or DASH,
-             str(int(r.summary["scenarios"])), str(int(r.summary["failed"])), _num(r.summary["score"])]
-            for r in runs]
+             str(int(r.summary["scenarios"])), str(int(r.summary["failed"])), _num(r.summary["score"]),
+             DASH if r.wall_s is None else f"{r.wall_s / 60:.1f}"] for r in runs]
     if rows:
-        rep.add(*_table(["folder", "planner", "agents", "seed", "options", "label", "scenarios", "failed", "CLS"],
-                        rows), "")
+        rep.add(*_table(["folder", "planner", "agents", "seed", "options", "label", "scenarios", "failed", "CLS",
+                         "wall (min)"], rows), "")
+        timed = [r.wall_s for r in runs if r.wall_s is not None]
+        if timed:
+            rep.add(f"Wall time of the {len(timed)} of {len(runs)} runs that recorded it (`timing.json`, summed over "
+                    f"each folder's invocations): {sum(timed) / 3600:.2f} h.", "")
     if notes:
         rep.add(*[f"- {n}" for n in notes], "")
     failed = [r for r in runs if r.failures]

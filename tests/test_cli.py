@@ -223,8 +223,13 @@ def test_simulate_takes_a_bundle_folder(synthetic_tiny, tmp_path):
     assert run["options"]["num_candidates"] == 2 and run["options"]["nfe"] == DeployConfig().nfe
     records = [json.loads(p.read_text()) for p in (out / "scenarios").glob("*.json")]
     assert len(records) == 1 and records[0]["status"] == "ok", records
+    timing = json.loads((out / "timing.json").read_text())
+    assert len(timing) == 1 and timing[0]["wall_s"] > 0 and timing[0]["already_done"] == 0
+    assert timing[0]["scenarios"] == 1 and timing[0]["workers"] == 1
     # the three files named one by one are the same run (the folder is accepted, nothing re-simulated)
     assert main(common + [f"--{role}={path}" for role, path in paths.items()]) == 0
+    timing = json.loads((out / "timing.json").read_text())
+    assert len(timing) == 2 and timing[1]["already_done"] == 1  # the resume is appended, not overwritten
 
 
 def test_latency_sweep_help_names_the_benchmark_defaults(capsys):

@@ -313,6 +313,24 @@ def test_corrupt_files_are_errors_naming_them(tmp_path):
         main(["report", "--results", str(results), "--out", str(tmp_path / "out")])
 
 
+def test_runs_table_sums_each_folders_wall_time(tmp_path):
+    from rapid_planner.sim.simulate import record_timing
+
+    results = tmp_path / "results"
+    timed = write_sim(results, "teacher_nr", "teacher", "log", [0.8, 0.6])
+    write_sim(results, "idm_nr", "idm", "log", [0.9, 0.7])
+    record_timing(timed, {"wall_s": 600.0})
+    record_timing(timed, {"wall_s": 300.0})  # a resumed run: the folder's time is the sum
+    md = build_report(results, tmp_path / "out").read_text()
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.strip("|").split("|")]
+            for line in md.splitlines() if line.startswith("| `")}
+    assert rows["`teacher_nr`"][-1] == "15.0" and rows["`idm_nr`"][-1] == "–"
+    assert "Wall time of the 1 of 2 runs that recorded it" in md and ": 0.25 h." in md
+    (timed / "timing.json").write_text("[{\"no_wall\": 1}]")
+    with pytest.raises(ReportError, match=re.escape(str(timed / "timing.json"))):
+        build_report(results, tmp_path / "out")
+
+
 def test_figures_are_pngs_and_linked(tmp_path, capsys):
     from rapid_planner.cli import main
 

@@ -351,6 +351,33 @@ def write_outputs(records: Sequence[dict], out_dir, title: str = "") -> str:
     return text
 
 
+TIMING_FILE = "timing.json"
+
+
+def record_timing(out: Path, entry: dict) -> List[dict]:
+    """Append one invocation's wall time to `timing.json` (a list, one entry per run or resume of the folder, so a
+    resumed evaluation's total is the sum); returns the list. Kept out of `run.json`, which identifies the run."""
+    path = Path(out) / TIMING_FILE
+    entries = read_timing(path)
+    entries.append(entry)
+    atomic_write_json(path, entries, default=float)
+    return entries
+
+
+def read_timing(path: Path) -> List[dict]:
+    """The entries of a `timing.json` ([] when it does not exist); a damaged one is an error naming the file."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    try:
+        entries = json.loads(path.read_text())
+    except ValueError as error:
+        raise SystemExit(f"{path}: not valid JSON ({error}); move it away to record timings again")
+    if not isinstance(entries, list) or not all(isinstance(e, dict) and "wall_s" in e for e in entries):
+        raise SystemExit(f"{path}: expected a list of objects with wall_s")
+    return entries
+
+
 def record_run(out: Path, run_info: dict) -> None:
     """Write `run.json`, or refuse a folder that holds a run with other settings (the same settings resume)."""
     info_path = Path(out) / "run.json"
