@@ -45,7 +45,7 @@ from torch import Tensor
 from rapid_planner.diffusion import sample_consistency
 from rapid_planner.diffusion.schedule import VPSchedule
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, empty_features, to_torch
-from rapid_planner.models.critic import critic_state, load_critic
+from rapid_planner.models.critic import load_critic
 from rapid_planner.models.student import ConsistencyStudent, StudentContext, load_student
 from rapid_planner.policy.deploy_config import DeployConfig
 from rapid_planner.teacher import Teacher
@@ -219,13 +219,20 @@ class RAPiDPolicy:
         return sample_consistency(lambda x, t: call(x, t, ctx), sigma_t * z, self.ts, self.schedule,
                                   noise_sampler=noise, clip=cfg.clip, skip=skip)
 
-    def select(self, encoded: Mapping[str, Tensor], candidates: Tensor,
-               generator: GeneratorArg = None) -> Tuple[Tensor, Optional[Tensor]]:
-        """(index [B], q [B, K] or None) by the configured rule; everything stays on the device."""
+    @property
+    def needs_ego_dynamics(self) -> bool:
+        """Whether `plan` needs the scenes' ego dynamics (a critic that reads them, selection "critic")."""
+        return self.config.selection == "critic" and bool(getattr(getattr(self.critic, "config", None), "ego_dynamics", False))
+
+    def select(self, encoded: Mapping[str, Tensor], candidates: Tensor, generator: GeneratorArg = None,
+               ego_dynamics: Optional[Tensor] = None) -> Tuple[Tensor, Optional[Tensor]]:
+        """(index [B], q [B, K] or None) by the configured rule; everything stays on the device. `ego_dynamics`
+        [B, 6]: the scenes' `features.ego_dynamics`, for a critic that reads them."""
         b, k = candidates.shape[:2]
         sel = self.config.selection
         if sel == "critic":
-            q = self.critic.q(critic_state(encoded), candidates)
+            ego = None if ego_dynamics is None else ego_dynamics.to(self.device)
+            q = self.critic.q(self.critic.state_input(encoded, ego), candidates)
             return q.argmax(dim=-1), q
         if sel == "random":
             return BatchNoise(self.generator if generator is None else generator, b, self.device).randint(k), None
@@ -237,11 +244,14 @@ class RAPiDPolicy:
         return torch.cat([a[..., :2], torch.atan2(a[..., 3], a[..., 2]).unsqueeze(-1)], dim=-1)
 
     @torch.inference_mode()
-    def plan(self, raw_features: Mapping[str, Tensor], generator: GeneratorArg = None) -> PlanOutput:
+    def plan(self, raw_features: Mapping[str, Tensor], generator: GeneratorArg = None,
+             ego_dynamics: Optional[Tensor] = None) -> PlanOutput:
         """One planning step for B scenes: encode once, K candidates in one batch per NFE step, select, de-normalise.
 
         `generator`: one generator for the whole batch, a sequence of one per scene (scene b's noise then comes from
-        generator b alone, whatever else is in the batch), or None (the policy's own, seeded by `reset`)."""
+        generator b alone, whatever else is in the batch), or None (the policy's own, seeded by `reset`).
+        `ego_dynamics` [B, 6]: the scenes' ego dynamics (`features.ego_dynamics`), needed when
+        `needs_ego_dynamics`."""
         timer = StageTimer(self.device, self.config.measure_time)
         timer.mark("start")
         normalized = self.normalize(raw_features)
@@ -251,7 +261,7 @@ class RAPiDPolicy:
         timer.mark("encoder")
         candidates = self.sample(ctx, generator)
         timer.mark("sampler")
-        index, q = self.select(encoded, candidates, generator)
+        index, q = self.select(encoded, candidates, generator, ego_dynamics)
         best = candidates.gather(1, index.view(-1, 1, 1, 1).expand(-1, 1, *candidates.shape[2:])).squeeze(1)
         ego_plan = self.to_ego_plan(best)
         timer.mark("critic")

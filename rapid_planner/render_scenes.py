@@ -25,6 +25,7 @@ import torch
 from torch import Tensor
 
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features, to_torch
+from rapid_planner.features.ego_dynamics import ego_dynamics
 from rapid_planner.viz import save_scene_png
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -57,7 +58,8 @@ def plan_candidates(policy: Any, scene: Any, seed: int = 0, feature_config: Any 
     raw = build_features(scene, cfg)
     inputs = to_torch({k: v[None] for k, v in raw.items()}, policy.device)
     generator = torch.Generator(device="cpu").manual_seed(int(seed))  # CPU noise: the policy_step convention
-    out = policy.plan(inputs, generator=generator)
+    ego = torch.from_numpy(ego_dynamics(scene)[None]).to(policy.device)
+    out = policy.plan(inputs, generator=generator, ego_dynamics=ego)
     candidates = out.candidates[0]
     candidates_m = policy.to_ego_plan(candidates)
     return SceneCandidates(candidates=candidates.detach().cpu().clone(),

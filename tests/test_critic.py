@@ -168,6 +168,29 @@ def test_q_broadcasts_over_candidates_and_averages_the_twins():
         critic.q(s[:, 1:], a)
 
 
+def test_state_input_appends_the_ego_dynamics_the_critic_reads():
+    torch.manual_seed(0)
+    encoded = fake_encoded(batch=2)
+    plain = Critic(small_config()).eval()
+    torch.testing.assert_close(plain.state_input(encoded), critic_state(encoded), rtol=0, atol=0)
+    config = CriticConfig.for_teacher(D, hidden_dim=32, ego_dynamics=True)
+    assert config.state_dim == critic_state_dim(D) + 6
+    critic = Critic(config).eval()
+    ego = torch.tensor([[10.0, 0, 0.5, 0, 0, 0], [0.0, 0, -2.0, 0, 0, 0.1]])
+    s = critic.state_input(encoded, ego)
+    torch.testing.assert_close(s, torch.cat([critic_state(encoded), ego], -1), rtol=0, atol=0)
+    a = torch.randn(2, 3, 80, 4)
+    moving = critic.q(s, a)
+    standing = critic.q(critic.state_input(encoded, torch.zeros(2, 6)), a)
+    assert not torch.allclose(moving, standing)  # Q reads them
+    with pytest.raises(ValueError, match="reads the ego's dynamics"):
+        critic.state_input(encoded)
+    with pytest.raises(ValueError, match=r"ego_dynamics must be \[2, 6\]"):
+        critic.state_input(encoded, torch.zeros(2, 5))
+    with pytest.raises(ValueError, match="state has width .* the ego dynamics"):
+        critic.q(critic_state(encoded), a)
+
+
 def test_save_load_round_trip_is_exact_and_strict(tmp_path):
     torch.manual_seed(1)
     critic = Critic(small_config()).eval()

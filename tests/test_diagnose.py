@@ -240,6 +240,11 @@ class _PrefersShortPlans(__import__("torch").nn.Module):
     def q(self, s, a):
         return -a[..., -1, 0]
 
+    def state_input(self, encoded, ego_dynamics=None):
+        from rapid_planner.models.critic import critic_state
+
+        return critic_state(encoded)
+
 
 def test_diagnose_critic_ranks_by_the_critics_values(synthetic_tiny, bundle, tmp_path, capsys):
     """The critic's pick, its regret and the per-source ranks follow the critic's own values; the identities of the

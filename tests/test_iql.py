@@ -3,6 +3,7 @@ chain MDP, and `train_critic` end to end (resume gives the same critic as an uni
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 import torch
@@ -166,8 +167,11 @@ def test_alternatives_teach_q_to_rank_actions_the_behaviour_never_took(weight):
 HIDDEN = 8
 
 
-def write_synthetic_buffer(folder, scenarios: int = 6, per_scenario: int = 40, seed: int = 0) -> None:
-    """A buffer folder in the on-disk format with a reward that depends on the action (its mean forward offset)."""
+def write_synthetic_buffer(folder, scenarios: int = 6, per_scenario: int = 40, seed: int = 0,
+                           ego_sign: bool = False) -> None:
+    """A buffer folder in the on-disk format with a reward that depends on the action (its mean forward offset);
+    with `ego_sign` the sign of that dependence is the sign of the stored ego dynamics' first value (vx), which the
+    encoder summary does not carry."""
     g = torch.Generator().manual_seed(seed)
     ds = critic_state_dim(HIDDEN)
     shards = []
@@ -175,13 +179,20 @@ def write_synthetic_buffer(folder, scenarios: int = 6, per_scenario: int = 40, s
         n = per_scenario
         state = torch.randn(n, ds, generator=g)
         action = 0.3 * torch.randn(n, 80, 4, generator=g)
-        reward = torch.sigmoid(4 * action[:, :, 0].mean(1) + 0.5 * state[:, 0])
+        ego = torch.randn(n, 6, generator=g)
+        if ego_sign:  # plans offset as a whole; the summary is uninformative (constant), the action's effect is all
+            state = torch.zeros_like(state)
+            action = 0.3 * torch.randn(n, 1, 1, generator=g) + 0.02 * action
+            reward = torch.sigmoid(5 * torch.sign(ego[:, 0]) * action[:, :, 0].mean(1))
+        else:
+            reward = torch.sigmoid(4 * action[:, :, 0].mean(1) + 0.5 * state[:, 0])
         shard = {"format": SHARD_FORMAT, "format_version": FORMAT_VERSION, "shard": i,
                  "scenario_tokens": [f"tok{i}"], "state": state.half(), "next_state": torch.roll(state, -1, 0).half(),
                  "action": action, "action_m": torch.zeros(n, 80, 3), "reward": reward,
                  "subscores": torch.zeros(n, len(SUBSCORES)), "done": torch.arange(n) == n - 1,
                  "source": (torch.arange(n) % len(SOURCES)).to(torch.int8), "scenario": torch.zeros(n, dtype=torch.int32),
-                 "iteration": torch.arange(n, dtype=torch.int32)}
+                 "iteration": torch.arange(n, dtype=torch.int32), "ego_dynamics": ego,
+                 "next_ego_dynamics": torch.roll(ego, -1, 0)}
         atomic_torch_save(shard, folder / "shards" / f"shard_{i:05d}.pt")
         shards.append([f"tok{i}"])
     manifest = {"format": "rapid-replay-buffer", "format_version": 1, "config": {}, "shards": shards,
@@ -215,6 +226,39 @@ def test_train_critic_writes_a_loadable_critic_and_resumes_exactly(tmp_path):
     assert metrics["evals"] == json.loads((tmp_path / "b" / "metrics.json").read_text())["evals"]
     with pytest.raises(RuntimeError, match=r"another configuration \(batch_size, gamma differ\)"):
         train_critic(IQLConfig(out=str(tmp_path / "b"), steps=80, gamma=0.5, **{**common, "batch_size": 32}),
+                     progress=False)
+
+
+@pytest.mark.slow
+def test_a_critic_with_ego_dynamics_ranks_what_depends_on_them(tmp_path):
+    """The reward's dependence on the action flips with the ego's vx, which only the stored ego dynamics carry: the
+    critic that reads them ranks held-out actions, the one that does not cannot."""
+    buf = tmp_path / "buffer"
+    write_synthetic_buffer(buf, scenarios=8, per_scenario=200, ego_sign=True)
+    common = dict(buffer=str(buf), batch_size=128, hidden_dim=64, steps=600, eval_every=600, save_every=600,
+                  held_out_fraction=0.25, gamma=0.0, lr=1e-3)
+    with_ego = train_critic(IQLConfig(out=str(tmp_path / "ego"), ego_dynamics=True, **common), progress=False)
+    without = train_critic(IQLConfig(out=str(tmp_path / "plain"), **common), progress=False)
+    critic = load_critic(tmp_path / "ego" / "critic.pt")
+    assert critic.config.ego_dynamics and critic.config.state_dim == critic_state_dim(HIDDEN) + 6
+    assert load_critic(tmp_path / "plain" / "critic.pt").config.state_dim == critic_state_dim(HIDDEN)
+    assert with_ego["held_out"]["spearman_q_r"] > 0.5
+    assert with_ego["held_out"]["spearman_q_r"] > without["held_out"]["spearman_q_r"] + 0.3
+
+
+def test_a_buffer_without_ego_dynamics_is_refused_for_a_critic_that_reads_them(tmp_path):
+    buf = tmp_path / "buffer"
+    write_synthetic_buffer(buf, scenarios=2, per_scenario=10)
+    for path in (buf / "shards").glob("*.pt"):  # a shard of format 2: no ego dynamics
+        shard = torch.load(path, weights_only=True)
+        shard = {k: v for k, v in shard.items() if k not in ("ego_dynamics", "next_ego_dynamics")}
+        shard["format_version"] = 2
+        atomic_torch_save(shard, path)
+    from rapid_planner.training.replay_buffer import load_buffer
+
+    assert load_buffer(buf).ego_dynamics is None
+    with pytest.raises(RuntimeError, match=f"{re.escape(str(buf))}: the buffer stores no ego dynamics"):
+        train_critic(IQLConfig(buffer=str(buf), out=str(tmp_path / "c"), steps=2, hidden_dim=16, ego_dynamics=True),
                      progress=False)
 
 

@@ -86,6 +86,34 @@ def test_rapid_step_equals_the_policy(bundle, scenes, fresh_cache):
     assert {"feature_ms", "inference_ms", "normalize", "encoder", "sampler", "critic", "total"} <= set(out.timings)
 
 
+def test_a_critic_that_reads_the_ego_dynamics_gets_each_scenes_own(bundle, teacher, scenes, fresh_cache, tmp_path):
+    from rapid_planner.features.ego_dynamics import ego_dynamics_batch
+
+    ego = teacher.state_normalizer
+    config = CriticConfig.for_teacher(teacher.config.hidden_dim, state_mean=ego.mean[0, 0].tolist(),
+                                      state_std=ego.std[0, 0].tolist(), ego_dynamics=True)
+    torch.manual_seed(1)
+    critic = Critic(config)
+    with torch.no_grad():  # make Q depend visibly on the ego dynamics (an untrained head barely does)
+        critic.state_std[-6:] = 0.01
+    path = save_critic(tmp_path / "critic.pt", critic)
+    step = load_rapid_step(str(bundle / "teacher.pt"), str(bundle / "student.pt"), str(path), device="cpu",
+                           num_candidates=8)
+    out = step.plan(scenes, [PolicyStep.generator(3) for _ in scenes])
+    dynamics = torch.from_numpy(ego_dynamics_batch(scenes))
+    assert len({tuple(d.tolist()) for d in dynamics}) == len(scenes)  # the scenes' egos move differently
+    raw = to_torch(build_features_batch(scenes, step.feature_config))
+    policy = step.model
+    with torch.inference_mode():
+        encoded = policy.teacher.encode(policy.normalize(raw))
+        expected = policy.critic.q(policy.critic.state_input(encoded, dynamics), out.candidates)
+        still = policy.critic.q(policy.critic.state_input(encoded, torch.zeros_like(dynamics)), out.candidates)
+    torch.testing.assert_close(out.scores, expected, rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(out.scores, still, rtol=1e-3, atol=1e-3)
+    with pytest.raises(ValueError, match="reads the ego's dynamics"):
+        policy.plan(raw)
+
+
 @pytest.mark.parametrize("kind", ["teacher", "rapid", "rapid-random"])
 def test_a_scenes_plan_does_not_depend_on_its_batch(kind, teacher, bundle, scenes, fresh_cache):
     """Each scene draws its noise from its own generator: alone or batched with others, the same plan."""

@@ -80,6 +80,7 @@ def test_shapes_balance_and_outputs(built):
 def test_log_rewards_equal_the_scorer_and_are_high(built, teacher_path):
     from rapid_planner.data.scene_builder import NuPlanDataset, SceneBuilderConfig
     from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features_batch, to_torch
+    from rapid_planner.features.ego_dynamics import ego_dynamics
     from rapid_planner.models.critic import critic_state
     from rapid_planner.scoring.pdm_scorer import score
     from rapid_planner.teacher import Teacher
@@ -110,6 +111,10 @@ def test_log_rewards_equal_the_scorer_and_are_high(built, teacher_path):
         fc = FeatureConfig.from_model_config(teacher.config)
         s = critic_state(teacher.encode(teacher.normalize(to_torch(build_features_batch([scene], fc)))))[0]
         torch.testing.assert_close(buf.state[row].float(), s, atol=2e-2, rtol=2e-3)
+        # the ego's dynamics of s and of s' (the log's next scene) are stored beside the summary
+        np.testing.assert_array_equal(buf.ego_dynamics[row].numpy(), ego_dynamics(scene))
+        following = scene if bool(buf.done[row]) else ds.build_scene(token, int(buf.iteration[row]) + 1)
+        np.testing.assert_array_equal(buf.next_ego_dynamics[row].numpy(), ego_dynamics(following))
     log_r = buf.reward[buf.source == 0]
     assert log_r.median() > 0.9  # the log is an expert
     assert log_r.mean() > 0.8
@@ -140,6 +145,9 @@ def test_teacher_rewards_equal_the_scorer_on_the_simulated_scene(built):
     assert shard["reward"][m[1]].item() == pytest.approx(float(r.total[0]), abs=1e-6)
     assert shard["subscores"][m[1], SUBSCORES.index("progress")].item() == pytest.approx(float(r.progress[0]),
                                                                                          abs=1e-6)
+    from rapid_planner.features.ego_dynamics import ego_dynamics
+
+    np.testing.assert_array_equal(shard["ego_dynamics"][m[1]].numpy(), ego_dynamics(scenes[step]))  # simulated ego
     origin = scenes[step].ego.rear_axle[-1]
     np.testing.assert_allclose(ego_to_global(shard["action_m"][m[1]].double().numpy(), origin, wrap_angle_atan2),
                                plans[step], atol=1e-3)

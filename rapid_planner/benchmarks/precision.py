@@ -21,7 +21,7 @@ import argparse
 import json
 import time
 from pathlib import Path
-from typing import Callable, Dict, List, Sequence
+from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 import scipy.stats
@@ -33,6 +33,7 @@ from rapid_planner.data.scene import Scene
 from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
 from rapid_planner.diagnostics.sampler_diversity import load_scenes, summarize
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features, to_torch
+from rapid_planner.features.ego_dynamics import ego_dynamics
 from rapid_planner.policy.deploy_config import DeployConfig
 
 METRICS = ("plan_change_max_m", "plan_change_8s_m", "same_candidate_max_m", "pick_changed", "q_rank_corr",
@@ -53,7 +54,8 @@ def _xy_change(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
     return torch.linalg.norm(a[..., :2].double() - b[..., :2].double(), dim=-1).cpu().numpy()
 
 
-def scene_row(policy, raw: Dict[str, torch.Tensor], seed: int, order: int) -> Dict[str, float]:
+def scene_row(policy, raw: Dict[str, torch.Tensor], seed: int, order: int,
+              ego: Optional[torch.Tensor] = None) -> Dict[str, float]:
     """Every metric of one scene: the step in float32 and in bfloat16 (in the order given by `order`'s parity)."""
     device = policy.device
     out, ms = {}, {}
@@ -62,7 +64,7 @@ def scene_row(policy, raw: Dict[str, torch.Tensor], seed: int, order: int) -> Di
         cast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=name == "bf16")
         t0 = time.thread_time()
         with cast:
-            out[name] = policy.plan(raw, generator=generator)
+            out[name] = policy.plan(raw, generator=generator, ego_dynamics=ego)
         ms[name] = (time.thread_time() - t0) * 1e3
     a, b = out["fp32"], out["bf16"]
     i = int(a.index[0])
@@ -89,13 +91,14 @@ def run(policy, scenes: Sequence[Scene], seed: int, print_fn: Callable[[str], No
 
     cfg = FeatureConfig.from_model_config(policy.teacher.config)
     raws = [to_torch({k: v[None] for k, v in build_features(s, cfg).items()}, policy.device) for s in scenes]
+    egos = [torch.from_numpy(ego_dynamics(s)[None]).to(policy.device) for s in scenes]
     for cast in (False, True):
         with torch.autocast(policy.device.type, dtype=torch.bfloat16, enabled=cast):
-            policy.plan(raws[0], generator=torch.Generator().manual_seed(seed))
+            policy.plan(raws[0], generator=torch.Generator().manual_seed(seed), ego_dynamics=egos[0])
     rows: List[Dict[str, float]] = []
     for n, (scene, raw) in enumerate(tqdm(list(zip(scenes, raws)), desc="precision", unit="scene",
                                           disable=not progress)):
-        row = scene_row(policy, raw, seed, n)
+        row = scene_row(policy, raw, seed, n, egos[n])
         row.update({"scenario_token": scene.scenario_token, "scenario_type": scene.scenario_type})
         rows.append(row)
     summary = summarize(rows, METRICS)

@@ -44,6 +44,7 @@ from rapid_planner.benchmarks.timing import device_sync, medians
 from rapid_planner.cli_options import checkpoint_paths, config_from_args, resolve_device
 from rapid_planner.deploy import RAPiDPolicy
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features, to_torch
+from rapid_planner.features.ego_dynamics import EGO_DYNAMICS_DIM
 from rapid_planner.models.critic import Critic, CriticConfig, load_critic
 from rapid_planner.models.diffusion_planner.config import PRESETS
 from rapid_planner.models.student import ConsistencyStudent, load_student
@@ -75,12 +76,20 @@ def teacher_step(teacher, raw, noise) -> Dict[str, float]:
             "total": (t3 - t0) * 1e3}
 
 
+def still_ego(policy, raw) -> Optional[torch.Tensor]:
+    """Ego dynamics [B, 6] of a standing ego for a critic that reads them (the values do not change the work), else
+    None."""
+    if not policy.needs_ego_dynamics:
+        return None
+    return torch.zeros(next(iter(raw.values())).shape[0], EGO_DYNAMICS_DIM, device=policy.device)
+
+
 def rapid_step(policy, raw) -> Dict[str, float]:
     """One `RAPiDPolicy.plan` step -> its own (CUDA-safe) stage timings plus the wall time around the call."""
     sync = device_sync(policy.device)
     sync()
     t0 = time.perf_counter()
-    out = policy.plan(raw)
+    out = policy.plan(raw, ego_dynamics=still_ego(policy, raw))
     sync()
     return {**out.timings, "wall": (time.perf_counter() - t0) * 1e3}
 

@@ -32,9 +32,9 @@ import torch
 from rapid_planner.data.scene import Scene
 from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features, to_torch
+from rapid_planner.features.ego_dynamics import ego_dynamics
 from rapid_planner.geometry.frames import global_to_ego
 from rapid_planner.geometry.plan_perturbations import PERTURBATIONS, structured_perturbations
-from rapid_planner.models.critic import critic_state
 from rapid_planner.scoring.pdm_selection import pdm_scores
 from rapid_planner.training.iql import spearman
 from rapid_planner.training.replay_buffer import normalize_plan
@@ -57,8 +57,9 @@ def scene_rows(policy: Any, scene: Scene, generator: torch.Generator) -> Dict[st
     teacher, critic = policy.teacher, policy.critic
     raw = to_torch({k: v[None] for k, v in build_features(scene, FeatureConfig.from_model_config(teacher.config)).items()},
                    policy.device)
+    ego = torch.from_numpy(ego_dynamics(scene)[None]).to(policy.device)
     with torch.inference_mode():
-        out = policy.plan(raw, generator=generator)
+        out = policy.plan(raw, generator=generator, ego_dynamics=ego)
         deployed = policy.to_ego_plan(out.candidates[0]).to("cpu", torch.float64).numpy()  # [K, F, 3]
         teacher_plan = teacher.plan(raw, noise=teacher.noise(1, generator)).to("cpu", torch.float64).numpy()[0]  # T = 0.5
     if scene.ego_future is None:
@@ -72,7 +73,7 @@ def scene_rows(policy: Any, scene: Scene, generator: torch.Generator) -> Dict[st
     actions = torch.from_numpy(normalize_plan(full, teacher.state_normalizer)).to(policy.device)
     with torch.inference_mode():
         encoded = teacher.encode(policy.normalize(raw))
-        q = critic.q(critic_state(encoded), actions[None])[0].to("cpu", torch.float64).numpy()
+        q = critic.q(critic.state_input(encoded, ego), actions[None])[0].to("cpu", torch.float64).numpy()
     k = len(deployed)
     pdm_dep = pdm_scores(scene, deployed)
     pdm_full = pdm_scores(scene, full)

@@ -77,12 +77,15 @@ def policy_draw(policy: Any) -> Draw:
     """The K candidates of a `RAPiDPolicy` step (student samples, one batched pass) and the one its selection
     rule picks (the critic's argmax, a random one, the PDM scorer's best, or the single candidate)."""
     from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features, to_torch
+    from rapid_planner.features.ego_dynamics import ego_dynamics
 
     cfg = FeatureConfig.from_model_config(policy.teacher.config)
 
     def draw(scene: Scene, generator: torch.Generator) -> Tuple[np.ndarray, Optional[int]]:
         raw = build_features(scene, cfg)
-        out = policy.plan(to_torch({k: v[None] for k, v in raw.items()}, policy.device), generator=generator)
+        ego = torch.from_numpy(ego_dynamics(scene)[None]).to(policy.device)
+        out = policy.plan(to_torch({k: v[None] for k, v in raw.items()}, policy.device), generator=generator,
+                          ego_dynamics=ego)
         plans = policy.to_ego_plan(out.candidates[0]).detach().to("cpu", torch.float64).numpy()
         if policy.config.selection in SCENE_SELECTIONS:  # "pdm": ranked on the scene, as `RAPiDStep` does
             return plans, int(scene_selector_for(policy.config.selection)([scene], plans[None])[0][0])

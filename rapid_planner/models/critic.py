@@ -15,7 +15,12 @@ conditions on; the fraction of occupied slots per type and a validity flag per n
 (2,505 floats for D = 192: 5 KB per state in float16). Padded tokens are ignored (the fused encoder still writes
 values there) and the summary is invariant to the order of the slots (up to exact distance ties). An empty type gives
 zeros. The summary reads only the encoder output, as in the paper; note that the teacher's encoder does not see the
-ego's own speed (DiffusionPlanner zeroes that input), so neither does the critic, except through the action.
+ego's own speed (DiffusionPlanner zeroes that input), so that summary has none.
+
+Ego dynamics (ours, issue 18; `CriticConfig.ego_dynamics`). The critic may also read the ego's own dynamics
+(`features.ego_dynamics`: vx, vy, ax, ay, steering, yaw rate from the Scene), appended to the summary:
+`critic.state_input(encoded, ego_dynamics)` builds whichever state the critic reads, so that every caller (selection,
+guidance, diagnostics, the replay buffer) passes the same thing. They are standardised with the summary.
 
 Action. The critic reads an ego plan in the teacher's normalised state space, [..., 80, 4] (x, y, cos ψ, sin ψ after
 `StateNormalizer`, slot 0). Besides the poses it sees their first and second differences (the plan's per-step
@@ -47,6 +52,7 @@ from torch import Tensor
 
 from rapid_planner.checkpoint import (CheckpointError, config_from_dict, load_checkpoint, load_state_dict_strict,
                                       save_checkpoint)
+from rapid_planner.features.ego_dynamics import EGO_DYNAMICS_DIM
 
 NEAREST_AGENTS = 4  # fused tokens of the agents nearest to the ego kept verbatim in the state summary
 NEAREST_LANES = 2  # fused tokens of the lanes nearest to the ego kept verbatim in the state summary
@@ -143,7 +149,7 @@ def action_features(a: Tensor, origin: Tensor, velocity_scale: float, accel_scal
 class CriticConfig:
     """Sizes of the critic networks and of their inputs."""
 
-    state_dim: int  # Ds, the width of `critic_state` (`critic_state_dim(teacher hidden_dim)`)
+    state_dim: int  # width of the state input: `critic_state_dim(teacher hidden_dim)`, + 6 with ego_dynamics
     encoder_hidden_dim: int = 192  # D of the teacher encoder the state summary was taken from
     state_layout_version: int = STATE_LAYOUT_VERSION  # version of the `critic_state` layout the critic reads
     future_len: int = 80  # poses per plan (8 s at 10 Hz)
@@ -156,10 +162,14 @@ class CriticConfig:
     layer_norm: bool = True  # LayerNorm after every hidden linear layer (keeps out-of-data inputs bounded)
     dropout: float = 0.0  # dropout in the hidden layers (train mode only)
     standardize_actions: bool = False  # standardise the action features with statistics of the training actions
+    ego_dynamics: bool = False  # the state input ends with the ego's 6 dynamics values (`features.ego_dynamics`)
 
     def __post_init__(self) -> None:
         if self.state_dim <= 0 or self.hidden_dim <= 0 or self.num_layers < 1:
             raise ValueError(f"CriticConfig: state_dim, hidden_dim must be > 0 and num_layers >= 1 ({self})")
+        if self.ego_dynamics and self.state_dim <= EGO_DYNAMICS_DIM:
+            raise ValueError(f"CriticConfig: with ego_dynamics the state input ({self.state_dim}) must be wider than "
+                             f"the {EGO_DYNAMICS_DIM} dynamics values")
         if len(self.action_origin) != self.action_dim:
             raise ValueError(f"CriticConfig: action_origin has {len(self.action_origin)} values, action_dim is "
                              f"{self.action_dim}")
@@ -169,8 +179,8 @@ class CriticConfig:
                     state_std: Sequence[float] = (20.0, 20.0, 1.0, 1.0), **overrides: Any) -> "CriticConfig":
         """The config matching a teacher: its encoder width and its ego state normaliser (slot-0 mean / std)."""
         origin = [(v - m) / s for v, m, s in zip((0.0, 0.0, 1.0, 0.0), state_mean, state_std)]
-        return cls(state_dim=critic_state_dim(encoder_hidden_dim), encoder_hidden_dim=encoder_hidden_dim,
-                   action_origin=origin, **overrides)
+        width = critic_state_dim(encoder_hidden_dim) + (EGO_DYNAMICS_DIM if overrides.get("ego_dynamics") else 0)
+        return cls(state_dim=width, encoder_hidden_dim=encoder_hidden_dim, action_origin=origin, **overrides)
 
     def to_dict(self) -> Dict[str, Any]:
         return dataclasses.asdict(self)
@@ -265,6 +275,20 @@ class Critic(nn.Module):
         self.action_feature_mean.copy_(mean)
         self.action_feature_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
 
+    def state_input(self, encoded: Mapping[str, Tensor], ego_dynamics: Optional[Tensor] = None) -> Tensor:
+        """The state this critic reads [B, state_dim]: `critic_state(encoded)`, followed by the ego's dynamics
+        [B, 6] when the critic was trained with them (`CriticConfig.ego_dynamics`; then they are required)."""
+        s = critic_state(encoded)
+        if not self.config.ego_dynamics:
+            return s
+        if ego_dynamics is None:
+            raise ValueError("critic: this critic reads the ego's dynamics (CriticConfig.ego_dynamics): pass "
+                             "ego_dynamics [B, 6] (features.ego_dynamics of each scene)")
+        if tuple(ego_dynamics.shape) != (s.shape[0], EGO_DYNAMICS_DIM):
+            raise ValueError(f"critic: ego_dynamics must be [{s.shape[0]}, {EGO_DYNAMICS_DIM}], got "
+                             f"{tuple(ego_dynamics.shape)}")
+        return torch.cat([s, ego_dynamics.to(s)], dim=-1)
+
     def normalize_state(self, s: Tensor) -> Tensor:
         """(s − mean) / std, what every network of the critic reads."""
         return (s.to(self.state_mean.dtype) - self.state_mean) / self.state_std
@@ -273,7 +297,8 @@ class Critic(nn.Module):
         c = self.config
         if s.shape[-1] != c.state_dim:
             raise ValueError(f"critic: state has width {s.shape[-1]}, the critic reads {c.state_dim} "
-                             f"(critic_state of a D={c.encoder_hidden_dim} encoder)")
+                             f"(critic_state of a D={c.encoder_hidden_dim} encoder"
+                             f"{', + the ego dynamics' if c.ego_dynamics else ''}; build it with state_input)")
         if a is not None:
             if tuple(a.shape[-2:]) != (c.future_len, c.action_dim):
                 raise ValueError(f"critic: actions must be [..., {c.future_len}, {c.action_dim}] normalised plans, "

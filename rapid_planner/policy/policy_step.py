@@ -32,12 +32,14 @@ from rapid_planner.allocator import tune_malloc
 from rapid_planner.data.scene import Scene
 from rapid_planner.deploy import RAPiDPolicy
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features_batch, to_torch
+from rapid_planner.features.ego_dynamics import ego_dynamics_batch
 from rapid_planner.geometry.frames import ego_to_global
 from rapid_planner.policy import model_cache
 from rapid_planner.policy.deploy_config import SCENE_SELECTIONS
 from rapid_planner.teacher import Teacher
 
 Generators = Optional[Sequence[Optional[torch.Generator]]]
+EGO_DYNAMICS_KEY = "ego_dynamics"  # RAPiD's raw inputs carry the scenes' ego dynamics under it for a critic that reads them
 
 
 @dataclass
@@ -144,6 +146,13 @@ class RAPiDStep(PolicyStep):
                              f"planners do)")
         self.scene_selector = scene_selector
 
+    def features(self, scenes: Sequence[Scene]) -> Dict[str, Tensor]:
+        """The raw features, plus "ego_dynamics" [B, 6] when the critic reads them (`RAPiDPolicy.needs_ego_dynamics`)."""
+        raw = super().features(scenes)
+        if self.model.needs_ego_dynamics:
+            raw[EGO_DYNAMICS_KEY] = torch.from_numpy(ego_dynamics_batch(scenes)).to(self.device)
+        return raw
+
     def plan(self, scenes: Sequence[Scene], generators: Generators = None) -> StepOutput:
         out = super().plan(scenes, generators)
         if self.scene_selector is None:
@@ -161,7 +170,9 @@ class RAPiDStep(PolicyStep):
         return out
 
     def infer(self, raw: Dict[str, Tensor], generators: Generators) -> StepOutput:
-        out = self.model.plan(raw, generator=generators)
+        ego = raw.get(EGO_DYNAMICS_KEY)
+        features = {k: v for k, v in raw.items() if k != EGO_DYNAMICS_KEY}
+        out = self.model.plan(features, generator=generators, ego_dynamics=ego)
         stages = {k: float(v) for k, v in (out.timings or {}).items()}
         return StepOutput(plans=np.empty(0), ego_plans=_to_numpy(out.ego_plan), candidates=out.candidates,
                           scores=out.q, index=out.index, timings=stages)

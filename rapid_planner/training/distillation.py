@@ -74,7 +74,7 @@ from rapid_planner.diffusion import ddim_step, eps_from_x0, sample_consistency, 
 from rapid_planner.diffusion.schedule import VPSchedule
 from rapid_planner.features.diffusion_planner_features import FEATURE_KEYS
 from rapid_planner.figures import pyplot, save_figure
-from rapid_planner.models.critic import critic_state, load_critic
+from rapid_planner.models.critic import load_critic
 from rapid_planner.models.student import (
     ConsistencyStudent,
     StudentContext,
@@ -343,15 +343,15 @@ class Distiller:
                                   skip=self.student.skip_weight, clip=float(cfg.readout_clip))
 
     def loss_q(self, ctx: StudentContext, encoded: Mapping[str, Tensor], shape: Sequence[int],
-               g: torch.Generator) -> Tuple[Tensor, Tensor]:
+               g: torch.Generator, ego_dynamics: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
         """(L_Q, mean Q̄): -Q̄(s, a_gen) / running mean |Q̄| on the one-step readout (or the two-step one,
-        `guidance_readout`)."""
+        `guidance_readout`). `ego_dynamics` [B, 6]: the batch's, for a critic that reads them."""
         if self.config.guidance_readout == "two_step":
             a_gen = self.two_step_readout(ctx, shape, g)
         else:
             a_gen = self.one_step_readout(ctx, shape, g)
         with torch.no_grad():
-            s = critic_state(encoded)
+            s = self.critic.state_input(encoded, None if ego_dynamics is None else ego_dynamics.to(self.device))
         q = self.critic.q(s, a_gen)
         scale = self.q_scale.update(q)
         return -(q / (scale + 1e-8)).mean(), q.detach().mean()
@@ -429,7 +429,7 @@ class Distiller:
             out["tangent_r"] = torch.tensor(self.tangent_warmup())
             total = cfg.w_cons * out["scm"] + cfg.w_diff * out["diff"]
         if self.critic is not None and cfg.w_q != 0.0:
-            out["q_loss"], out["q_mean"] = self.loss_q(ctx, encoded, a0[:, :1].shape, g)
+            out["q_loss"], out["q_mean"] = self.loss_q(ctx, encoded, a0[:, :1].shape, g, batch.get("ego_dynamics"))
             total = total + cfg.w_q * out["q_loss"]
         out["loss"] = total
         return out

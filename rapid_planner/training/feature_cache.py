@@ -64,7 +64,7 @@ from rapid_planner.features.diffusion_planner_features import (
     read_model_config_file,
     select_agents,
 )
-from rapid_planner.dynamics.vehicle import pacifica
+from rapid_planner.features.ego_dynamics import EGO_DYNAMICS_DIM, ego_dynamics
 from rapid_planner.geometry.frames import global_to_ego_cos_sin, points_to_ego_frame
 from rapid_planner.models.diffusion_planner.checkpoint_io import config_from_args
 from rapid_planner.models.diffusion_planner.config import PRESETS, STATE_DIM, DiffusionPlannerConfig
@@ -79,14 +79,8 @@ SHARD_FORMAT = "rapid-feature-shard"
 CACHE_VERSION = 1
 MANIFEST_FILE = "manifest.json"
 SHARD_DIR = "shards"
-EGO_DYNAMICS_DIM = 6  # vx, vy, ax, ay, steering angle, yaw rate
 TENSOR_KEYS = FEATURE_KEYS + ("ego_dynamics", "future", "future_valid", "ego_pose", "iteration", "timestamp_us")
 STRING_KEYS = ("scenario_token", "token", "log_name", "scenario_type")
-
-# The official `calculate_additional_ego_states` thresholds.
-_STOPPED_SPEED = 0.2  # [m/s] below this, steering and yaw rate are 0
-_MAX_STEERING = 2.0 / 3.0 * np.pi  # [rad]
-_MAX_YAW_RATE = 0.95  # [rad/s]
 
 
 class CacheError(RuntimeError):
@@ -123,24 +117,6 @@ def feature_config_of(model_config: DiffusionPlannerConfig) -> FeatureConfig:
 
 
 # ---------------------------------------------------------------------------------------------------- one sample
-def ego_dynamics(scene: Scene) -> np.ndarray:
-    """[6] float32: vx, vy, ax, ay, steering, yaw rate at the current frame, as the official training data computes
-    them (yaw rate from the last two poses, steering = atan(yaw rate * wheel base / |v|), both 0 when |vx| < 0.2)."""
-    ego = scene.ego
-    vx, vy = (float(v) for v in ego.velocity[-1])
-    ax, ay = (float(a) for a in ego.acceleration[-1])
-    steering = yaw_rate = 0.0
-    if len(ego.timestamps_us) >= 2 and abs(vx) >= _STOPPED_SPEED:
-        dt = (int(ego.timestamps_us[-1]) - int(ego.timestamps_us[-2])) * 1e-6
-        dh = float(ego.rear_axle[-1, 2] - ego.rear_axle[-2, 2])
-        dh = (dh + np.pi) % (2.0 * np.pi) - np.pi
-        yaw_rate = dh / dt if dt > 0 else 0.0
-        steering = float(np.clip(np.arctan(yaw_rate * pacifica().wheel_base / abs(vx)), -_MAX_STEERING,
-                                 _MAX_STEERING))
-        yaw_rate = float(np.clip(yaw_rate, -_MAX_YAW_RATE, _MAX_YAW_RATE))
-    return np.array([vx, vy, ax, ay, steering, yaw_rate], dtype=np.float32)
-
-
 def neighbor_slot_agents(scene: Scene, cfg: FeatureConfig) -> np.ndarray:
     """Rows of `scene.agents` in the neighbour slots of `build_features`, nearest first (same selection rule)."""
     agents = scene.agents

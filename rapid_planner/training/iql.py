@@ -25,6 +25,10 @@ V stays the expectile of Q over the executed (behaviour) actions, as in IQL. Tim
 terminal state (a collision does not stop a nuPlan simulation), so with `bootstrap_time_limits` the last step of a
 rollout bootstraps V(s') (s' = s stored there) instead of ending the return.
 
+Ego dynamics (`ego_dynamics`; issue 18). The encoder summary carries no ego speed (see `models.critic`); with this
+option s and s' are the summary followed by the ego's dynamics the buffer stores (`ReplayBuffer.with_ego_dynamics`),
+the state `Critic.state_input` builds at run time.
+
 Batches are drawn with replacement, 50/50 from the two sources when the buffer has both (`balance_sources`), from
 the training scenarios; whole scenarios (`held_out_fraction`) are held out to measure the ranking quality:
 Spearman's ρ between Q̄(s, a) and r on held-out transitions. The loop, snapshots, resume and data parallelism are
@@ -274,10 +278,10 @@ def critic_config_for(buffer: ReplayBuffer, config: IQLConfig) -> CriticConfig:
     m = buffer.manifest
     norm = m.get("state_normalizer_ego") or {"mean": [10.0, 0.0, 0.0, 0.0], "std": [20.0, 20.0, 1.0, 1.0]}
     hidden = int(m.get("encoder_hidden_dim", 0))
-    cfg = CriticConfig.for_teacher(hidden, norm["mean"], norm["std"], hidden_dim=config.hidden_dim,
-                                   num_layers=config.num_layers, dropout=config.dropout) if hidden else \
-        CriticConfig(state_dim=int(buffer.state.shape[1]), hidden_dim=config.hidden_dim,
-                     num_layers=config.num_layers, dropout=config.dropout)
+    sizes = dict(hidden_dim=config.hidden_dim, num_layers=config.num_layers, dropout=config.dropout,
+                 ego_dynamics=bool(config.ego_dynamics))
+    cfg = CriticConfig.for_teacher(hidden, norm["mean"], norm["std"], **sizes) if hidden else \
+        CriticConfig(state_dim=int(buffer.state.shape[1]), **sizes)
     cfg.standardize_actions = bool(config.standardize_actions)
     if cfg.state_dim != buffer.state.shape[1]:
         raise ReplayBufferError(f"{config.buffer}: states have width {buffer.state.shape[1]}, the teacher's encoder "
@@ -345,6 +349,8 @@ def train_critic(config: IQLConfig, progress: bool = True, buffer: Optional[Repl
     dist = Distributed.from_env(config.device)
     device = dist.device(config.device)
     buffer = buffer if buffer is not None else load_buffer(config.buffer)
+    if config.ego_dynamics:  # s = critic_state ‖ ego dynamics, as `Critic.state_input` builds it at run time
+        buffer = buffer.with_ego_dynamics(config.buffer)
     train_buf, held_buf = buffer.split_by_scenario(config.held_out_fraction, config.seed)
     torch.manual_seed(config.seed)
     critic = Critic(critic_config_for(buffer, config))

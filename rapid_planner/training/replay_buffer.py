@@ -33,6 +33,9 @@ executes the one action (log or teacher), so the states stay on the distribution
 have no next state of their own: the critic's TD target for them uses the executed action's s', 0.1 s later, when the
 8 s plans of one state have barely begun to differ (`training.iql`).
 
+Every transition also stores the ego's dynamics at s and s' (`features.ego_dynamics`: vx, vy, ax, ay, steering, yaw
+rate; shard format 3), which the encoder summary lacks; a critic trained with `ego_dynamics` reads them.
+
 On disk (`OUT/`): `buffer.json` (config, teacher, shard -> scenarios plan), `shards/shard_XXXXX.pt` (one group of
 scenarios, both sources, written atomically; `torch.load(weights_only=True)`), `summary.json` (counts, reward
 statistics, build rate, bytes per transition) and `rewards.png` (reward histogram per source). Re-running with the
@@ -59,6 +62,7 @@ from rapid_planner.checkpoint import CheckpointError, safe_torch_load
 from rapid_planner.figures import pyplot, save_figure
 from rapid_planner.data.scene_builder import NuPlanDataset, SceneBuilderConfig
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features_batch, to_torch
+from rapid_planner.features.ego_dynamics import EGO_DYNAMICS_DIM, ego_dynamics
 from rapid_planner.geometry.angles import wrap_angle_atan2
 from rapid_planner.geometry.frames import ego_to_global, global_to_ego
 from rapid_planner.geometry.plan_perturbations import structured_perturbations
@@ -75,12 +79,13 @@ from rapid_planner.training.replay_buffer_config import ALT_KINDS, SOURCES, Buff
 
 SHARD_FORMAT = "rapid-replay-shard"
 BUFFER_FORMAT = "rapid-replay-buffer"
-FORMAT_VERSION = 2  # 2: the alternative actions (alt_*); version-1 shards read as having none
+FORMAT_VERSION = 3  # 2: the alternative actions (alt_*), version-1 shards read as having none; 3: the ego dynamics
 SUBSCORES = ("multiplicative", "no_collision", "drivable_area", "driving_direction", "speed_limit", "centerline",
              "progress", "progress_raw", "ttc", "comfort", "lane_following", "proximity")
 _TENSOR_KEYS = ("state", "next_state", "action", "action_m", "reward", "subscores", "done", "source", "scenario",
                 "iteration")
 _ALT_KEYS = ("alt_action", "alt_reward", "alt_kind")  # [N, A, 80, 4] float16, [N, A] float32, [N, A] int8
+_EGO_KEYS = ("ego_dynamics", "next_ego_dynamics")  # [N, 6] float32 of s and s' (version 3; older shards lack them)
 
 
 class ReplayBufferError(RuntimeError):
@@ -198,7 +203,7 @@ class _ShardBuilder:
 
         `references` maps a scene's iteration to the expert plan its progress is normalised against (see module doc).
         """
-        rows: Dict[str, list] = {k: [] for k in (*_TENSOR_KEYS, *_ALT_KEYS)}
+        rows: Dict[str, list] = {k: [] for k in (*_TENSOR_KEYS, *_ALT_KEYS, *_EGO_KEYS)}
         kinds = torch.tensor([ALT_KINDS.index(k) for k in self.config.alternative_kinds()], dtype=torch.int8)
         n = len(scenes)
         for k in steps:
@@ -217,6 +222,8 @@ class _ShardBuilder:
             last = k + 1 >= n
             rows["state"].append(states[k])
             rows["next_state"].append(states[k] if last else states[k + 1])
+            rows["ego_dynamics"].append(torch.from_numpy(ego_dynamics(scene)))
+            rows["next_ego_dynamics"].append(torch.from_numpy(ego_dynamics(scene if last else scenes[k + 1])))
             rows["action"].append(torch.from_numpy(normalize_plan(plan_ego, self.teacher.state_normalizer)))
             rows["action_m"].append(torch.from_numpy(plan_ego.astype(np.float32)))
             rows["reward"].append(r)
@@ -298,7 +305,7 @@ class _ShardBuilder:
 def _stack_rows(parts: List[Dict[str, list]], state_dtype: torch.dtype, hidden_dim: int,
                 future_len: int, alternatives: int = 0) -> Dict[str, Any]:
     ds = critic_state_dim(hidden_dim)
-    rows: Dict[str, list] = {k: sum((p[k] for p in parts), []) for k in (*_TENSOR_KEYS, *_ALT_KEYS)}
+    rows: Dict[str, list] = {k: sum((p[k] for p in parts), []) for k in (*_TENSOR_KEYS, *_ALT_KEYS, *_EGO_KEYS)}
     n = len(rows["reward"])
 
     def stack(key, empty_shape, dtype):
@@ -318,6 +325,8 @@ def _stack_rows(parts: List[Dict[str, list]], state_dtype: torch.dtype, hidden_d
         "alt_action": stack("alt_action", (alternatives, future_len, 4), torch.float16),
         "alt_reward": stack("alt_reward", (alternatives,), torch.float32),
         "alt_kind": stack("alt_kind", (alternatives,), torch.int8),
+        "ego_dynamics": stack("ego_dynamics", (EGO_DYNAMICS_DIM,), torch.float32),
+        "next_ego_dynamics": stack("next_ego_dynamics", (EGO_DYNAMICS_DIM,), torch.float32),
     }
 
 
@@ -345,7 +354,14 @@ def check_shard(shard: Mapping[str, Any], source: str) -> None:
                or shard[k].shape[1] != shard["alt_reward"].shape[1]]
     if bad_alt:
         raise ReplayBufferError(f"{source}: replay shard entries {bad_alt} are not [{n}, A, ...] tensors of one A")
-    for key in ("reward", "state", "next_state", "action", "subscores", "alt_action", "alt_reward"):
+    if int(shard.get("format_version", FORMAT_VERSION)) >= 3 or any(k in shard for k in _EGO_KEYS):
+        bad_ego = [k for k in _EGO_KEYS if not isinstance(shard.get(k), Tensor)
+                   or tuple(shard[k].shape) != (n, EGO_DYNAMICS_DIM)]
+        if bad_ego:
+            raise ReplayBufferError(f"{source}: replay shard entries {bad_ego} are missing or not [{n}, "
+                                    f"{EGO_DYNAMICS_DIM}] tensors")
+    for key in ("reward", "state", "next_state", "action", "subscores", "alt_action", "alt_reward",
+                *(k for k in _EGO_KEYS if k in shard)):
         x = shard[key]
         finite = torch.isfinite(x.float()).reshape(n, -1).all(-1) if n else torch.ones(0, dtype=torch.bool)
         if not bool(finite.all()):
@@ -444,6 +460,8 @@ class ReplayBuffer:
     alt_action: Tensor  # [N, A, 80, 4] float16 the alternative actions of each state (A = 0: the paper's buffer)
     alt_reward: Tensor  # [N, A] their modified PDM scores (same progress reference as `reward`)
     alt_kind: Tensor  # [N, A] int8 index into ALT_KINDS
+    ego_dynamics: Optional[Tensor] = None  # [N, 6] the ego's dynamics at s (`features.ego_dynamics`); None: a v1/v2 buffer
+    next_ego_dynamics: Optional[Tensor] = None  # [N, 6] the same at s'
     scenario_tokens: List[str] = field(default_factory=list)  # token per global scenario index
     manifest: Dict[str, Any] = field(default_factory=dict)  # buffer.json
 
@@ -454,6 +472,18 @@ class ReplayBuffer:
         names = [f.name for f in dataclasses.fields(self) if isinstance(getattr(self, f.name), Tensor)]
         return ReplayBuffer(**{n: getattr(self, n)[mask] for n in names}, scenario_tokens=self.scenario_tokens,
                             manifest=self.manifest)
+
+    def with_ego_dynamics(self, source: str = "buffer") -> "ReplayBuffer":
+        """The same transitions with the ego's dynamics appended to s and s' (the state a critic with
+        `CriticConfig.ego_dynamics` reads, `Critic.state_input`); a buffer built before they were stored is refused."""
+        if self.ego_dynamics is None or self.next_ego_dynamics is None:
+            raise ReplayBufferError(f"{source}: the buffer stores no ego dynamics (shard format < 3); rebuild it with "
+                                    f"`rapid build-buffer` to train a critic that reads them")
+        names = [f.name for f in dataclasses.fields(self) if isinstance(getattr(self, f.name), Tensor)]
+        fields = {n: getattr(self, n) for n in names}
+        fields["state"] = torch.cat([self.state, self.ego_dynamics.to(self.state.dtype)], dim=-1)
+        fields["next_state"] = torch.cat([self.next_state, self.next_ego_dynamics.to(self.state.dtype)], dim=-1)
+        return ReplayBuffer(**fields, scenario_tokens=self.scenario_tokens, manifest=self.manifest)
 
     def split_by_scenario(self, held_out_fraction: float, seed: int = 0) -> Tuple["ReplayBuffer", "ReplayBuffer"]:
         """(train, held-out): whole scenarios are held out (a seeded choice), so held-out states are unseen."""
@@ -506,12 +536,20 @@ def load_buffer(folder: Union[str, Path]) -> ReplayBuffer:
     if len(widths) > 1:
         raise ReplayBufferError(f"{folder}: shards hold different numbers of alternative actions {widths}")
     cat = {k: torch.cat([p[k] for p in parts]) for k in (*_TENSOR_KEYS, *_ALT_KEYS) if k != "action_m"}
+    with_ego = [all(k in p for k in _EGO_KEYS) for p in parts]
+    if all(with_ego):
+        cat.update({k: torch.cat([p[k] for p in parts]) for k in _EGO_KEYS})
+    elif any(with_ego):
+        raise ReplayBufferError(f"{folder}: some shards store the ego dynamics and some do not (built by different "
+                                f"versions); rebuild the buffer in a new folder")
     if cat["reward"].numel() == 0:
         raise ReplayBufferError(f"{folder}: the buffer holds no transitions")
     return ReplayBuffer(state=cat["state"], next_state=cat["next_state"], action=cat["action"], reward=cat["reward"],
                         done=cat["done"], source=cat["source"], scenario=cat["scenario"],
                         iteration=cat["iteration"], subscores=cat["subscores"], alt_action=cat["alt_action"],
-                        alt_reward=cat["alt_reward"], alt_kind=cat["alt_kind"], scenario_tokens=tokens,
+                        alt_reward=cat["alt_reward"], alt_kind=cat["alt_kind"],
+                        ego_dynamics=cat.get("ego_dynamics"), next_ego_dynamics=cat.get("next_ego_dynamics"),
+                        scenario_tokens=tokens,
                         manifest=manifest)
 
 
