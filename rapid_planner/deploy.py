@@ -62,6 +62,7 @@ class PlanOutput:
     q: Optional[Tensor]  # [B, K] Q̄ of every candidate (selection "critic"), else None
     index: Tensor  # [B] the chosen candidate
     timings: Dict[str, float]  # milliseconds per stage (empty when measure_time is off)
+    encoded: Mapping[str, Tensor]  # the teacher encoder's outputs for the B scenes (reused by diagnostics)
 
 
 class StageTimer:
@@ -265,7 +266,8 @@ class RAPiDPolicy:
         best = candidates.gather(1, index.view(-1, 1, 1, 1).expand(-1, 1, *candidates.shape[2:])).squeeze(1)
         ego_plan = self.to_ego_plan(best)
         timer.mark("critic")
-        return PlanOutput(ego_plan=ego_plan, candidates=candidates, q=q, index=index, timings=timer.result())
+        return PlanOutput(ego_plan=ego_plan, candidates=candidates, q=q, index=index, timings=timer.result(),
+                          encoded=encoded)
 
     def __repr__(self) -> str:
         c = self.config

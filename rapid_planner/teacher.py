@@ -142,9 +142,12 @@ class Teacher:
 
     @torch.no_grad()
     def plan(self, raw_inputs: Features, noise: Optional[Tensor] = None,
-             generator: Optional[torch.Generator] = None) -> Tensor:
-        """Raw features -> ego plan [B,F,3]: x, y (m, ego frame) and heading atan2(sin, cos) (rad)."""
-        ego = self.sample(self.normalize(raw_inputs), noise=noise, generator=generator)["prediction"][:, 0]
+             generator: Optional[torch.Generator] = None,
+             encoded: Optional[Mapping[str, Tensor]] = None) -> Tensor:
+        """Raw features -> ego plan [B,F,3]: x, y (m, ego frame) and heading atan2(sin, cos) (rad). `encoded`: these
+        scenes' encoder outputs when the caller has them already (see `sample`)."""
+        ego = self.sample(self.normalize(raw_inputs), noise=noise, generator=generator,
+                          encoded=encoded)["prediction"][:, 0]
         return torch.cat([ego[..., :2], torch.atan2(ego[..., 3], ego[..., 2]).unsqueeze(-1)], dim=-1)
 
     def __repr__(self) -> str:

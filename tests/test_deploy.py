@@ -69,6 +69,20 @@ def test_one_encoder_call_and_one_batched_student_call_per_step(parts, monkeypat
         assert float(out.candidates.abs().max()) <= pol.config.clip
 
 
+def test_the_plan_output_carries_the_encoding_the_teacher_can_plan_from(parts, monkeypatch):
+    teacher, _, _ = parts
+    raw = raw_batch(2)
+    out = policy(parts, num_candidates=4).plan(raw)
+    noise = teacher.noise(2, torch.Generator().manual_seed(3))
+    own = teacher.plan(raw, noise=noise)  # encodes for itself
+    calls = Counter()
+    enc_forward = type(teacher.model.scene_encoder).forward
+    monkeypatch.setattr(type(teacher.model.scene_encoder), "forward",
+                        lambda self, *a, **k: calls.calls.append(1) or enc_forward(self, *a, **k))
+    reused = teacher.plan(raw, noise=noise, encoded=out.encoded)
+    assert calls.calls == [] and torch.equal(reused, own)
+
+
 def test_critic_selection_picks_the_argmax(parts):
     out = policy(parts, num_candidates=8).plan(raw_batch(2))
     _, _, critic = parts

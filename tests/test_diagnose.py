@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from rapid_planner.diagnostics import diversity as dv
 
@@ -200,12 +201,15 @@ def test_scm_loss_floors_show_the_velocity_output_cannot_fit_its_anchor():
 
 
 def test_spearman_has_the_known_answers():
-    from rapid_planner.benchmarks.precision import spearman
+    from rapid_planner.rank_correlation import spearman
 
     a = np.array([0.1, 0.5, 0.3, 0.9])
     assert spearman(a, a * 10 + 1) == pytest.approx(1.0)
     assert spearman(a, -a) == pytest.approx(-1.0)
     assert np.isnan(spearman(a, np.ones(4)))
+    assert spearman(torch.tensor(a), torch.tensor(a ** 3)) == pytest.approx(1.0)  # tensors rank the same
+    with pytest.raises(ValueError, match="differ in length"):
+        spearman(a, a[:3])
 
 
 def test_bench_precision_compares_the_bf16_step_with_the_fp32_one(synthetic_tiny, bundle, tmp_path):
@@ -227,7 +231,7 @@ def test_bench_precision_compares_the_bf16_step_with_the_fp32_one(synthetic_tiny
 
 
 def test_spearman_shares_ranks_between_ties():
-    from rapid_planner.benchmarks.precision import spearman
+    from rapid_planner.rank_correlation import spearman
 
     # ranks [2.5, 0, 2.5, 1] against [3, 0, 2, 1]
     assert spearman(np.array([0.3, 0.1, 0.3, 0.2]), np.array([4.0, 1.0, 3.0, 2.0])) == pytest.approx(

@@ -10,7 +10,8 @@ import torch
 import torch.nn as nn
 
 from rapid_planner.models.critic import Critic, CriticConfig, critic_state_dim, load_critic
-from rapid_planner.training.iql import (IQLConfig, ImplicitQLearning, asymmetric_l2_loss, spearman, td_loss,
+from rapid_planner.rank_correlation import spearman
+from rapid_planner.training.iql import (IQLConfig, ImplicitQLearning, asymmetric_l2_loss, td_loss,
                                         td_target, train_critic)
 from rapid_planner.training.trainer import ema_update
 from rapid_planner.training.replay_buffer import FORMAT_VERSION, SHARD_FORMAT, SOURCES, SUBSCORES

@@ -24,7 +24,6 @@ from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
-import scipy.stats
 import torch
 
 from rapid_planner.allocator import tune_malloc
@@ -35,18 +34,10 @@ from rapid_planner.diagnostics.sampler_diversity import load_scenes, summarize
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features, to_torch
 from rapid_planner.features.ego_dynamics import ego_dynamics
 from rapid_planner.policy.deploy_config import DeployConfig
+from rapid_planner.rank_correlation import spearman
 
 METRICS = ("plan_change_max_m", "plan_change_8s_m", "same_candidate_max_m", "pick_changed", "q_rank_corr",
            "encoding_max_abs", "ms_fp32", "ms_bf16")
-
-
-def spearman(a: np.ndarray, b: np.ndarray) -> float:
-    """Spearman rank correlation of two score vectors, ties sharing their average rank (bfloat16 critic values tie
-    often); nan where one is constant."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    if np.ptp(a) == 0 or np.ptp(b) == 0:
-        return float("nan")
-    return float(scipy.stats.spearmanr(a, b).statistic)
 
 
 def _xy_change(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:

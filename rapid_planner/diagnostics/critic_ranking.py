@@ -35,8 +35,8 @@ from rapid_planner.features.diffusion_planner_features import FeatureConfig, bui
 from rapid_planner.features.ego_dynamics import ego_dynamics
 from rapid_planner.geometry.frames import global_to_ego
 from rapid_planner.geometry.plan_perturbations import PERTURBATIONS, structured_perturbations
+from rapid_planner.rank_correlation import spearman
 from rapid_planner.scoring.pdm_selection import pdm_scores
-from rapid_planner.training.iql import spearman
 from rapid_planner.training.replay_buffer import normalize_plan
 
 SPREAD_MIN = 0.02  # PDM std of a candidate set below which its ranking is not counted (nothing to rank)
@@ -61,7 +61,8 @@ def scene_rows(policy: Any, scene: Scene, generator: torch.Generator) -> Dict[st
     with torch.inference_mode():
         out = policy.plan(raw, generator=generator, ego_dynamics=ego)
         deployed = policy.to_ego_plan(out.candidates[0]).to("cpu", torch.float64).numpy()  # [K, F, 3]
-        teacher_plan = teacher.plan(raw, noise=teacher.noise(1, generator)).to("cpu", torch.float64).numpy()[0]  # T = 0.5
+        teacher_plan = teacher.plan(raw, noise=teacher.noise(1, generator), encoded=out.encoded)  # T = 0.5
+        teacher_plan = teacher_plan.to("cpu", torch.float64).numpy()[0]
     if scene.ego_future is None:
         raise ValueError(f"scene {scene.token!r} has no expert future")
     expert = global_to_ego(scene.ego_future.rear_axle[:deployed.shape[1]], scene.ego.current)
@@ -72,8 +73,7 @@ def scene_rows(policy: Any, scene: Scene, generator: torch.Generator) -> Dict[st
         f"teacher {p}" for p in PERTURBATIONS]
     actions = torch.from_numpy(normalize_plan(full, teacher.state_normalizer)).to(policy.device)
     with torch.inference_mode():
-        encoded = teacher.encode(policy.normalize(raw))
-        q = critic.q(critic.state_input(encoded, ego), actions[None])[0].to("cpu", torch.float64).numpy()
+        q = critic.q(critic.state_input(out.encoded, ego), actions[None])[0].to("cpu", torch.float64).numpy()
     k = len(deployed)
     pdm_dep = pdm_scores(scene, deployed)
     pdm_full = pdm_scores(scene, full)
@@ -81,8 +81,8 @@ def scene_rows(policy: Any, scene: Scene, generator: torch.Generator) -> Dict[st
     pick = int(np.argmax(q_dep))
     row: Dict[str, Any] = {
         "scenario_token": scene.scenario_token, "scenario_type": scene.scenario_type, "map_name": scene.map_name,
-        "spearman_deployed": spearman(torch.from_numpy(q_dep), torch.from_numpy(pdm_dep)),
-        "spearman_full": spearman(torch.from_numpy(q), torch.from_numpy(pdm_full)),
+        "spearman_deployed": spearman(q_dep, pdm_dep),
+        "spearman_full": spearman(q, pdm_full),
         "pdm_std_deployed": float(pdm_dep.std()), "pdm_std_full": float(pdm_full.std()),
         "q_std_deployed": float(q_dep.std()), "q_std_full": float(q.std()),
         "pdm_best": float(pdm_dep.max()), "pdm_mean": float(pdm_dep.mean()), "pdm_picked": float(pdm_dep[pick]),

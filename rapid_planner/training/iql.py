@@ -53,6 +53,7 @@ from rapid_planner.atomic_io import atomic_write_json
 from rapid_planner.checkpoint import load_state_dict_strict
 from rapid_planner.figures import pyplot, save_figure
 from rapid_planner.models.critic import Critic, CriticConfig, save_critic
+from rapid_planner.rank_correlation import spearman
 from rapid_planner.training.replay_buffer import SOURCES, ReplayBuffer, ReplayBufferError, load_buffer
 from rapid_planner.training.iql_config import RESUMABLE_FIELDS, IQLConfig
 from rapid_planner.training.trainer import Distributed, Stage, Trainer, ema_update
@@ -75,17 +76,6 @@ def td_target(reward: Tensor, next_v: Tensor, done: Tensor, gamma: float) -> Ten
 def td_loss(q1: Tensor, q2: Tensor, y: Tensor) -> Tensor:
     """L_Q = E[ Σ_i (y − Q_i)² ] (Alg. 1: the sum over the twin heads, the mean over the batch)."""
     return torch.mean((y - q1).square() + (y - q2).square())
-
-
-def spearman(x: Tensor, y: Tensor) -> float:
-    """Spearman's rank correlation (average ranks for ties); nan when either side is constant."""
-    from scipy.stats import spearmanr
-
-    x = x.detach().double().cpu().numpy()
-    y = y.detach().double().cpu().numpy()
-    if len(x) < 2 or np.all(x == x[0]) or np.all(y == y[0]):
-        return float("nan")
-    return float(spearmanr(x, y).statistic)
 
 
 # ---------------------------------------------------------------------------------------------------- the learner
