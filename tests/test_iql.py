@@ -12,7 +12,7 @@ import torch.nn as nn
 from rapid_planner.models.critic import Critic, CriticConfig, critic_state_dim, load_critic
 from rapid_planner.rank_correlation import spearman
 from rapid_planner.training.iql import (IQLConfig, ImplicitQLearning, asymmetric_l2_loss, td_loss,
-                                        td_target, train_critic)
+                                        td_target, train_critic, within_state_loss)
 from rapid_planner.training.trainer import ema_update
 from rapid_planner.training.replay_buffer import FORMAT_VERSION, SHARD_FORMAT, SOURCES, SUBSCORES
 from rapid_planner.atomic_io import atomic_torch_save
@@ -55,6 +55,16 @@ def test_td_target_and_loss_match_hand_computation():
     q2 = torch.tensor([3.0, 4.1, -1.0])
     expected = ((0.8 ** 2 + 0.2 ** 2) + (0.1 ** 2 + 0.0) + (1.0 + 1.0)) / 3
     assert td_loss(q1, q2, y).item() == pytest.approx(expected, rel=1e-5)
+
+
+def test_within_state_loss_ignores_each_states_level():
+    y = torch.tensor([[1.0, 2.0, 4.0], [0.0, 0.5, 0.1]])
+    level = torch.tensor([[10.0], [-3.0]])  # a per-state offset costs nothing
+    assert float(within_state_loss(y + level, y - level, y)) == pytest.approx(0.0, abs=1e-6)
+    q = torch.tensor([[4.0, 2.0, 1.0], [0.0, 0.5, 0.1]])  # state 0 ranked backwards
+    dq, dy = q[0] - q[0].mean(), y[0] - y[0].mean()
+    expected = 2 * float(((dq - dy) ** 2).sum()) / 6  # both heads, mean over the 2 x 3 values
+    assert float(within_state_loss(q, q, y)) == pytest.approx(expected)
 
 
 def test_polyak_update_formula():
@@ -162,6 +172,38 @@ def test_alternatives_teach_q_to_rank_actions_the_behaviour_never_took(weight):
         assert hit >= 0.95
     else:
         assert hit < 0.8  # one action per state: Q of the others is whatever the network extrapolates
+
+
+@pytest.mark.slow
+def test_the_within_state_loss_ranks_small_action_effects_under_a_large_state_level():
+    """r = 4 sin(3 s₁) (a level the network must spend its fit on) + 0.5 × (j/3 when s₀ > 0, else 1 − j/3): every
+    state scores all four actions (the executed one and three alternatives). The within-state loss fits the action
+    effect that the plain regression leaves in its residual (measured: 0.78 vs 0.56 of states ranked right)."""
+    g = torch.Generator().manual_seed(0)
+    A = templates(4)
+    n = 2048
+    s = torch.randn(n, 4, generator=g)
+    r_all = 4 * torch.sin(3 * s[:, 1:2]) + 0.5 * torch.where(s[:, :1] > 0, torch.arange(4) / 3, 1 - torch.arange(4) / 3)
+    data = {"state": s, "action": A[0].expand(n, 5, 4), "reward": r_all[:, 0], "next_state": s,
+            "done": torch.ones(n, dtype=torch.bool), "alt_action": A[1:].expand(n, 3, 5, 4),
+            "alt_reward": r_all[:, 1:]}
+    s_test = torch.randn(512, 4, generator=g)
+    hits = {}
+    for weight in (0.0, 4.0):
+        learner = ImplicitQLearning(tiny_critic(4), IQLConfig(lr=1e-3, polyak=0.05, gamma=0.0,
+                                                              within_state_weight=weight))
+        fit(learner, data, steps=1000, batch=128)
+        q = learner.frozen_critic().q(s_test, A.expand(512, 4, 5, 4))
+        hits[weight] = float((q.argmax(1) == torch.where(s_test[:, 0] > 0, 3, 0)).float().mean())
+    assert hits[4.0] >= 0.7 and hits[4.0] >= hits[0.0] + 0.15, hits
+
+
+def test_the_within_state_loss_needs_a_buffer_with_alternatives(tmp_path):
+    buf = tmp_path / "buffer"
+    write_synthetic_buffer(buf, scenarios=2, per_scenario=10)  # one action per state
+    with pytest.raises(RuntimeError, match="needs a buffer with scored alternatives"):
+        train_critic(IQLConfig(buffer=str(buf), out=str(tmp_path / "c"), steps=2, hidden_dim=16,
+                               within_state_weight=1.0), progress=False)
 
 
 # ---------------------------------------------------------------------------------------------------- end to end

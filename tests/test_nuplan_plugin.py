@@ -386,11 +386,15 @@ def rapid_checkpoints(small_teacher):
     config = CriticConfig.for_teacher(teacher.config.hidden_dim, state_mean=ego.mean[0, 0].tolist(),
                                       state_std=ego.std[0, 0].tolist(), hidden_dim=64)
     save_critic(folder / "critic.pt", Critic(config))
+    # A critic that also reads the ego's speed, acceleration and yaw rate (issue 18): the adapter must pass them.
+    ego_config = CriticConfig.for_teacher(teacher.config.hidden_dim, state_mean=ego.mean[0, 0].tolist(),
+                                          state_std=ego.std[0, 0].tolist(), hidden_dim=64, ego_dynamics=True)
+    save_critic(folder / "critic_ego.pt", Critic(ego_config))
     return folder / "teacher.pt", folder / "student.pt", folder / "critic.pt"
 
 
-def _simulate(planner, scenario, steps):
-    """`steps` closed-loop steps of a devkit Simulation (perfect tracking); checks every returned trajectory."""
+def _devkit_simulation(scenario):
+    """A devkit Simulation of `scenario`: log observations, perfect tracking, no callbacks, 2 s of history."""
     from nuplan.planning.simulation.callback.multi_callback import MultiCallback
     from nuplan.planning.simulation.controller.perfect_tracking import PerfectTrackingController
     from nuplan.planning.simulation.observation.tracks_observation import TracksObservation
@@ -403,6 +407,28 @@ def _simulate(planner, scenario, steps):
     setup = SimulationSetup(StepSimulationTimeController(scenario), TracksObservation(scenario),
                             PerfectTrackingController(scenario), scenario)
     simulation = Simulation(setup, MultiCallback([]), simulation_history_buffer_duration=2.0)
+    return simulation
+
+
+def _first_devkit_plan(planner, scenario) -> np.ndarray:
+    """The planner's first plan under the devkit: [80, 3] rear-axle x, y, heading after the current state."""
+    simulation = _devkit_simulation(scenario)
+    planner.initialize(simulation.initialize())
+    states = planner.compute_trajectory(simulation.get_planner_input()).get_sampled_trajectory()[1:]
+    return np.array([[s.rear_axle.x, s.rear_axle.y, s.rear_axle.heading] for s in states])
+
+
+def _first_harness_plan(planner, data, maps, scenario) -> np.ndarray:
+    """The harness planner's first plan of the same scenario, on the reader's scene."""
+    from rapid_planner.data.scene_builder import NuPlanDataset
+
+    planner.initialize(None)
+    return planner.compute_plan(NuPlanDataset(data, maps, "mini").builder(scenario.token, (0,)).build(0))
+
+
+def _simulate(planner, scenario, steps):
+    """`steps` closed-loop steps of a devkit Simulation (perfect tracking); checks every returned trajectory."""
+    simulation = _devkit_simulation(scenario)
     initialization = simulation.initialize()
     planner.initialize(initialization)
     for _ in range(steps):
@@ -488,20 +514,10 @@ def test_rapid_planner_drives_a_devkit_simulation(roots, rapid_checkpoints):
 
 @needs_devkit
 @pytest.mark.nuplan
-@pytest.mark.parametrize("kind", ["teacher", "rapid"])
+@pytest.mark.parametrize("kind", ["teacher", "rapid", "rapid-ego-critic"])
 def test_harness_and_devkit_planners_give_the_same_plan(roots, small_teacher, rapid_checkpoints, kind):
     """The same scene and seed plan the same in the harness (`sim.planner`) and under the devkit (`nuplan.planners`):
     both wrap one `PolicyStep` and draw each scenario's noise from a CPU generator seeded at `initialize`."""
-    from nuplan.planning.simulation.callback.multi_callback import MultiCallback
-    from nuplan.planning.simulation.controller.perfect_tracking import PerfectTrackingController
-    from nuplan.planning.simulation.observation.tracks_observation import TracksObservation
-    from nuplan.planning.simulation.simulation import Simulation
-    from nuplan.planning.simulation.simulation_setup import SimulationSetup
-    from nuplan.planning.simulation.simulation_time_controller.step_simulation_time_controller import (
-        StepSimulationTimeController,
-    )
-
-    from rapid_planner.data.scene_builder import NuPlanDataset
     from rapid_planner.nuplan import planners as devkit_planners
     from rapid_planner.sim import learned_planner as harness_planners
 
@@ -512,20 +528,16 @@ def test_harness_and_devkit_planners_give_the_same_plan(roots, small_teacher, ra
         devkit = devkit_planners.DiffusionPlannerPlanner(checkpoint_path=teacher, device="cpu", seed=3)
         harness = harness_planners.TeacherPlanner(checkpoint=teacher, device="cpu", seed=3)
     else:
+        if kind == "rapid-ego-critic":
+            critic = str(Path(critic).with_name("critic_ego.pt"))
         devkit = devkit_planners.RAPiDPlanner(teacher, student, critic, num_candidates=8, device="cpu", seed=3)
         harness = harness_planners.RAPiDPlanner(teacher, student, critic, device="cpu", seed=3, num_candidates=8)
-    setup = SimulationSetup(StepSimulationTimeController(scenario), TracksObservation(scenario),
-                            PerfectTrackingController(scenario), scenario)
-    simulation = Simulation(setup, MultiCallback([]), simulation_history_buffer_duration=2.0)
-    devkit.initialize(simulation.initialize())
-    states = devkit.compute_trajectory(simulation.get_planner_input()).get_sampled_trajectory()[1:]
-    theirs = np.array([[s.rear_axle.x, s.rear_axle.y, s.rear_axle.heading] for s in states])
-
-    builder = NuPlanDataset(data, maps, "mini").builder(scenario.token, (0,))
-    harness.initialize(None)
-    ours = harness.compute_plan(builder.build(0))
+    theirs = _first_devkit_plan(devkit, scenario)
+    ours = _first_harness_plan(harness, data, maps, scenario)
     assert ours.shape == theirs.shape == (80, 3)
     assert np.abs(ours - theirs).max() < 1e-3  # the two scenes agree to 1e-6 (test_scene_adapter_parity)
+    if kind != "teacher":
+        assert devkit._step.model.critic.config.ego_dynamics == (kind == "rapid-ego-critic")
 
 
 @needs_devkit
@@ -533,16 +545,6 @@ def test_harness_and_devkit_planners_give_the_same_plan(roots, small_teacher, ra
 def test_devkit_rapid_planner_with_pdm_selection_needs_no_critic(roots, rapid_checkpoints):
     """planner.rapid.selection=pdm: no critic, the scorer ranks the K candidates on the devkit's scene, the same
     pick and plan as the harness planner on the reader's scene."""
-    from nuplan.planning.simulation.callback.multi_callback import MultiCallback
-    from nuplan.planning.simulation.controller.perfect_tracking import PerfectTrackingController
-    from nuplan.planning.simulation.observation.tracks_observation import TracksObservation
-    from nuplan.planning.simulation.simulation import Simulation
-    from nuplan.planning.simulation.simulation_setup import SimulationSetup
-    from nuplan.planning.simulation.simulation_time_controller.step_simulation_time_controller import (
-        StepSimulationTimeController,
-    )
-
-    from rapid_planner.data.scene_builder import NuPlanDataset
     from rapid_planner.nuplan import planners as devkit_planners
     from rapid_planner.policy import model_cache
     from rapid_planner.sim import learned_planner as harness_planners
@@ -553,17 +555,11 @@ def test_devkit_rapid_planner_with_pdm_selection_needs_no_critic(roots, rapid_ch
     model_cache.clear()
     devkit = devkit_planners.RAPiDPlanner(teacher, student, None, num_candidates=8, device="cpu", seed=3,
                                           selection="pdm")
-    setup = SimulationSetup(StepSimulationTimeController(scenario), TracksObservation(scenario),
-                            PerfectTrackingController(scenario), scenario)
-    simulation = Simulation(setup, MultiCallback([]), simulation_history_buffer_duration=2.0)
-    devkit.initialize(simulation.initialize())
-    states = devkit.compute_trajectory(simulation.get_planner_input()).get_sampled_trajectory()[1:]
-    theirs = np.array([[s.rear_axle.x, s.rear_axle.y, s.rear_axle.heading] for s in states])
+    theirs = _first_devkit_plan(devkit, scenario)
     assert devkit._step.model.critic is None and "pdm_ms" in devkit.last_timings
     harness = harness_planners.RAPiDPlanner(teacher, student, None, device="cpu", seed=3, num_candidates=8,
                                             selection="pdm")
-    harness.initialize(None)
-    ours = harness.compute_plan(NuPlanDataset(data, maps, "mini").builder(scenario.token, (0,)).build(0))
+    ours = _first_harness_plan(harness, data, maps, scenario)
     assert np.abs(ours - theirs).max() < 1e-3
     assert int(harness.last.index[0]) == int(harness.last.scores[0].argmax())
     model_cache.clear()

@@ -25,6 +25,15 @@ V stays the expectile of Q over the executed (behaviour) actions, as in IQL. Tim
 terminal state (a collision does not stop a nuPlan simulation), so with `bootstrap_time_limits` the last step of a
 rollout bootstraps V(s') (s' = s stored there) instead of ending the return.
 
+Within-state loss (`within_state_weight`; ours, issue 18). Deployment only compares the K candidates of one state,
+but L_Q spends most of its fit on what differs between states (the level of r). Over the executed action and the
+alternatives drawn for a state (a_0 … a_A, targets y_j) the within-state loss regresses the centred values,
+
+    L_W(φ) = E_s[ Σ_{i=1,2} mean_j ( (Q_φ,i(s, a_j) − mean_k Q_φ,i(s, a_k)) − (y_j − mean_k y_k) )² ],
+
+which is zero for any Q that ranks and spaces the actions of each state as y does, whatever its level; it is added
+to L_Q with this weight (0: the paper's loss only).
+
 Ego dynamics (`ego_dynamics`; issue 18). The encoder summary carries no ego speed (see `models.critic`); with this
 option s and s' are the summary followed by the ego's dynamics the buffer stores (`ReplayBuffer.with_ego_dynamics`),
 the state `Critic.state_input` builds at run time.
@@ -76,6 +85,13 @@ def td_target(reward: Tensor, next_v: Tensor, done: Tensor, gamma: float) -> Ten
 def td_loss(q1: Tensor, q2: Tensor, y: Tensor) -> Tensor:
     """L_Q = E[ Σ_i (y − Q_i)² ] (Alg. 1: the sum over the twin heads, the mean over the batch)."""
     return torch.mean((y - q1).square() + (y - q2).square())
+
+
+def within_state_loss(q1: Tensor, q2: Tensor, y: Tensor) -> Tensor:
+    """L_W over [B, J] values of J actions per state (the module docstring): Σ_i mean_{s,j} of the squared error of
+    the state-centred values."""
+    dy = y - y.mean(-1, keepdim=True)
+    return sum(torch.mean(((q - q.mean(-1, keepdim=True)) - dy).square()) for q in (q1, q2))
 
 
 # ---------------------------------------------------------------------------------------------------- the learner
@@ -132,12 +148,18 @@ class ImplicitQLearning:
         f = self.critic.features(a)
         q1, q2 = self.critic.q_nets[0](s, f), self.critic.q_nets[1](s, f)
         q_loss = td_loss(q1, q2, y)
-        if alt_a is not None and alt_a.shape[1] and c.alternatives_weight > 0:
+        if alt_a is not None and alt_a.shape[1] and (c.alternatives_weight > 0 or c.within_state_weight > 0):
             y_alt = td_target(alt_r * c.reward_scale, next_v[:, None], done[:, None], c.gamma)
             fa = self.critic.features(alt_a)
-            alt_loss = td_loss(self.critic.q_nets[0](s, fa), self.critic.q_nets[1](s, fa), y_alt)
+            qa1, qa2 = self.critic.q_nets[0](s, fa), self.critic.q_nets[1](s, fa)
+            alt_loss = td_loss(qa1, qa2, y_alt)
             log["q_alt_loss"] = float(alt_loss.detach())
             q_loss = q_loss + c.alternatives_weight * alt_loss
+            if c.within_state_weight > 0:
+                w_loss = within_state_loss(torch.cat([q1[:, None], qa1], 1), torch.cat([q2[:, None], qa2], 1),
+                                           torch.cat([y[:, None], y_alt], 1))
+                log["q_within_loss"] = float(w_loss.detach())
+                q_loss = q_loss + c.within_state_weight * w_loss
         self.q_optimizer.zero_grad(set_to_none=True)
         q_loss.backward()
         self._reduce_and_clip(self.critic.q_nets.parameters())
@@ -341,6 +363,10 @@ def train_critic(config: IQLConfig, progress: bool = True, buffer: Optional[Repl
     buffer = buffer if buffer is not None else load_buffer(config.buffer)
     if config.ego_dynamics:  # s = critic_state ‖ ego dynamics, as `Critic.state_input` builds it at run time
         buffer = buffer.with_ego_dynamics(config.buffer)
+    if config.within_state_weight > 0 and not buffer.alt_reward.shape[1]:
+        raise ReplayBufferError(f"{config.buffer}: within_state_weight {config.within_state_weight} needs a buffer "
+                                f"with scored alternatives per state; this one stores one action per state "
+                                f"(build it with teacher_samples / perturbations)")
     train_buf, held_buf = buffer.split_by_scenario(config.held_out_fraction, config.seed)
     torch.manual_seed(config.seed)
     critic = Critic(critic_config_for(buffer, config))

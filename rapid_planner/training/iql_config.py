@@ -30,6 +30,7 @@ class IQLConfig:
     alternatives_per_step: int = 8  # alternatives drawn (uniformly, with replacement) per state and step (0: all)
     bootstrap_time_limits: bool = True  # a rollout's last step is a time limit whose target bootstraps V(s) (not terminal)
     standardize_actions: bool = True  # standardise the critic's action features on the buffer's actions
+    within_state_weight: float = 0.0  # weight of the within-state loss (Q − mean Q vs y − mean y over a state's actions)
     ego_dynamics: bool = False  # the critic reads the ego's speed, acceleration and yaw rate too (a buffer of format 3)
     held_out_fraction: float = 0.1  # scenarios held out for the ranking metric (0 = none)
     hidden_dim: int = 256  # critic width
