@@ -42,6 +42,8 @@ def _generate_data(p: argparse.ArgumentParser) -> None:
     p.add_argument("--size", default="default", choices=["default", "tiny", "large", "eval"],
                    help="dataset size preset (eval: the standard evaluation set's test split, no train / val logs)")
     p.add_argument("--seed", type=int, default=0, help="master seed (same seed, same bytes)")
+    p.add_argument("--splits", nargs="+", default=None, choices=["train", "val", "test", "test_heldout"],
+                   help="write only these splits, each log as the whole preset writes it (default: all)")
     p.add_argument("--force", action="store_true", help="replace OUT if it exists")
     add_machine_arguments(p, device=False, workers=True, progress=True)
 

@@ -544,6 +544,16 @@ def test_interrupted_generation_resumes_to_the_same_bytes(tiny, tmp_path, monkey
     _assert_same_files(tiny, other)
 
 
+def test_one_split_alone_is_written_as_the_whole_dataset_writes_it(tiny, tmp_path):
+    out = tmp_path / "val-only"
+    manifest = generate(GenerateConfig.preset("tiny", seed=SEED), out, progress=False, splits=["val"])
+    assert set(manifest["splits"]) == {"val"} and _dbs(out, "val") and not _dbs(out, "train")
+    whole = {p.name: p.read_bytes() for p in _dbs(tiny, "val")}
+    assert {p.name: p.read_bytes() for p in _dbs(out, "val")} == whole
+    with pytest.raises(ValueError, match="unknown split"):
+        generate(GenerateConfig.preset("tiny", seed=SEED), tmp_path / "bad", progress=False, splits=["mini"])
+
+
 @pytest.mark.slow
 def test_two_workers_write_the_same_bytes(tiny, tmp_path):
     out = tmp_path / "two"

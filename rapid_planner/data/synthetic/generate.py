@@ -32,7 +32,7 @@ import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -148,9 +148,14 @@ def plan(cfg: GenerateConfig) -> List[SimJob]:
 
 
 def generate(cfg: GenerateConfig, out: Path, force: bool = False, progress: bool = True,
-             workers: int = 1) -> Dict[str, object]:
-    """Write the dataset to `out` (see the module docstring) with `workers` processes. Returns the manifest."""
+             workers: int = 1, splits: Optional[Sequence[str]] = None) -> Dict[str, object]:
+    """Write the dataset to `out` (see the module docstring) with `workers` processes. Returns the manifest.
+
+    `splits`: write only these splits (default: all). Every log keeps the name, seed and bytes it has in the whole
+    dataset (the plan is always the whole config's), so e.g. the val split of `large` can be made without its train
+    logs; the manifest lists the splits written."""
     out = Path(out)
+    splits = _check_splits(splits)
     if out.exists() and not force:
         raise FileExistsError(f"{out} exists; pass --force to replace it")
     if cfg.log_duration_s < 45.0:
@@ -162,7 +167,7 @@ def generate(cfg: GenerateConfig, out: Path, force: bool = False, progress: bool
         shutil.rmtree(work)  # another config (or an unreadable stamp): start afresh
     work.mkdir(exist_ok=True)
     atomic_write_json(work / _STAMP, stamp)
-    manifest = _generate_into(cfg, work, progress, workers)
+    manifest = _generate_into(cfg, work, progress, workers, splits)
     shutil.rmtree(work / _DONE)
     (work / _STAMP).unlink()
     if out.exists():
@@ -174,6 +179,15 @@ def generate(cfg: GenerateConfig, out: Path, force: bool = False, progress: bool
     else:
         work.rename(out)
     return manifest
+
+
+def _check_splits(splits: Optional[Sequence[str]]) -> Tuple[str, ...]:
+    if splits is None:
+        return ALL_SPLITS
+    unknown = [x for x in splits if x not in ALL_SPLITS]
+    if unknown or not splits:
+        raise ValueError(f"unknown split(s) {unknown} (expected some of {', '.join(ALL_SPLITS)})")
+    return tuple(x for x in ALL_SPLITS if x in splits)
 
 
 _STAMP = "generate_stamp.json"  # in the work folder: the config hash it is being built for
@@ -252,23 +266,24 @@ def _run_sim(cfg: GenerateConfig, root: Path, job: SimJob) -> Dict[str, object]:
     return done
 
 
-def _generate_into(cfg: GenerateConfig, root: Path, progress: bool, workers: int) -> Dict[str, object]:
+def _generate_into(cfg: GenerateConfig, root: Path, progress: bool, workers: int,
+                   splits: Sequence[str] = ALL_SPLITS) -> Dict[str, object]:
     _init_worker(cfg.town)
     write_maps_root(dict(_TOWNS), root / "maps")
-    for split in ALL_SPLITS:
+    for split in splits:
         folder = root / "nuplan-v1.1" / "splits" / split
         folder.mkdir(parents=True, exist_ok=True)
         remove_partial_writes(folder)
     (root / _DONE).mkdir(exist_ok=True)
     remove_partial_writes(root / _DONE)
-    jobs = plan(cfg)
+    jobs = [j for j in plan(cfg) if ALL_SPLITS[j.split_idx] in splits]
     records = {}
     for job in jobs:
         record = read_manifest(_done_path(root, job), error=lambda m: None)
         if record is not None:
             records[(job.split_idx, job.town_idx, job.sim_idx)] = record
     todo = [j for j in jobs if (j.split_idx, j.town_idx, j.sim_idx) not in records]
-    total_logs = sum(cfg.logs(s) for s in ALL_SPLITS)
+    total_logs = sum(cfg.logs(s) for s in splits)
     results = run_shards(_SimTask(cfg, root), todo, workers=workers, initializer=_init_worker,
                          initargs=(cfg.town,), progress=progress, desc="synthetic logs", unit="log",
                          total=total_logs, initial=total_logs - sum(j.egos for j in todo),
@@ -277,6 +292,8 @@ def _generate_into(cfg: GenerateConfig, root: Path, progress: bool, workers: int
         records[(ALL_SPLITS.index(r["split"]), r["town"], r["sim"])] = r
     counts: Dict[str, Dict[str, object]] = {}
     for split_idx, split in enumerate(ALL_SPLITS):
+        if split not in splits:
+            continue
         mine = [records[(j.split_idx, j.town_idx, j.sim_idx)] for j in jobs if j.split_idx == split_idx]
         per_town = sum((Counter({r["location"]: r["logs"]}) for r in mine), Counter())
         per_type = sum((Counter(r["per_type"]) for r in mine), Counter())
@@ -323,7 +340,8 @@ def _cli(args: argparse.Namespace) -> int:
     cfg = GenerateConfig.preset(args.size, seed=args.seed)
     t0 = time.perf_counter()
     try:
-        manifest = generate(cfg, Path(args.out), force=args.force, progress=args.progress, workers=args.workers)
+        manifest = generate(cfg, Path(args.out), force=args.force, progress=args.progress, workers=args.workers,
+                            splits=args.splits)
     except FileExistsError as exc:
         print(f"rapid generate-data: {exc}")
         return 2
