@@ -58,6 +58,12 @@ SUBSET_PER_TYPE ?= 9
 $(EVAL_DATA)/synthetic_manifest.json: | $(VENV)/.installed
 	$(RAPID) generate-data --out $(EVAL_DATA) --size eval --workers $(WORKERS)
 
+# Held-out val states for `rapid diagnose`: the 60 val logs of the large preset (five towns, never trained on),
+# written alone (`--splits val`: each log as the whole preset writes it; ~6 min of one core).
+DIAG_DATA ?= data/large-val
+$(DIAG_DATA)/synthetic_manifest.json: | $(VENV)/.installed
+	$(RAPID) generate-data --out $(DIAG_DATA) --size large --splits val --workers $(WORKERS)
+
 # $(call main_table,CHECKPOINT_FOLDER,RESULTS_FOLDER,PER_TYPE,SEED)
 define main_table
 	for agents in log idm; do \
@@ -141,7 +147,7 @@ STD_SIM     = $(RAPID) simulate --data-root $(EVAL_DATA) --maps-root $(EVAL_DATA
               --workers $(WORKERS) --scenario-types $(EVAL_TYPES) --timestamp-threshold 15
 STD         = $(STD_SIM) --per-type $(STD_PER_TYPE)
 SUBSET      = $(STD_SIM) --per-type $(SUBSET_PER_TYPE) --label seed-subset
-evaluate: $(VENV)/.installed $(EVAL_DATA)/synthetic_manifest.json
+evaluate: $(VENV)/.installed $(EVAL_DATA)/synthetic_manifest.json $(DIAG_DATA)/synthetic_manifest.json
 	@for agents in log idm; do \
 	  $(STD) --planner log_replay --agents $$agents --out $(STD_RESULTS)/sim/log_replay-$$agents || exit 1; \
 	  $(STD) --planner idm --agents $$agents --out $(STD_RESULTS)/sim/idm-$$agents || exit 1; \
@@ -160,6 +166,8 @@ evaluate: $(VENV)/.installed $(EVAL_DATA)/synthetic_manifest.json
 	  $(SUBSET) --planner rapid --checkpoint $(CKPT) --seed $$seed --agents $$agents \
 	    --out $(STD_RESULTS)/sim/subset-rapid-$$agents-s$$seed || exit 1; \
 	done; done
+	$(RAPID) diagnose critic --checkpoint $(CKPT) --data-root $(DIAG_DATA) --maps-root $(DIAG_DATA)/maps --split val \
+	  --per-type 4 --max-scenarios 48 --out $(STD_RESULTS)/diagnose/critic/bundle --no-progress
 	mkdir -p $(STD_RESULTS)/bench $(STD_RESULTS)/buffer
 	$(PRELOAD) $(RAPID) bench latency --threads 1 --json $(STD_RESULTS)/bench/latency.json
 	if [ -n "$(BUFFER)" ]; then cp $(BUFFER)/summary.json $(BUFFER)/rewards.png $(STD_RESULTS)/buffer/; fi

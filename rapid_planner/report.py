@@ -7,6 +7,8 @@
 - `bench/latency.json` — `rapid bench latency --json`;
 - `buffer/summary.json` (+ `buffer/rewards.png`) — `rapid build-buffer`;
 - `scenes/*.png` — rendered scenario pictures (`rapid_planner.viz.save_scene_png`);
+- `diagnose/critic/<name>/diagnose.json` — `rapid diagnose critic` runs, one row each (section 8);
+- `diagnose/student/<name>/diagnose.json` (+ `loss_floors.json`) — `rapid diagnose student` runs (section 8);
 - `machine.json` — a free-form description of the machine (shown beside the latencies).
 
 Simulation runs that differ only in `options.seed` form one *run group*: its numbers are the mean ± the sample
@@ -35,6 +37,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
+from rapid_planner import markdown
 from rapid_planner.atomic_io import atomic_write, atomic_write_text
 from rapid_planner.policy.deploy_config import DeployConfig
 from rapid_planner.sim.simulate import (
@@ -315,9 +318,7 @@ def _cls_cell(group: Optional[RunGroup]) -> str:
     return cell + (f" (n={group.n})" if group is not None and group.n > 1 else "")
 
 
-def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> List[str]:
-    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + \
-        ["| " + " | ".join(row) + " |" for row in rows]
+_table = markdown.table
 
 
 def _rapid_name(config: Config) -> str:
@@ -712,6 +713,56 @@ def section_scenes(rep: _Report) -> None:
         rep.figure(_copy_png(png, rep.figures / "scenes" / png.name), png.stem)
 
 
+def _diagnosis(path: Path, keys: Sequence[str]) -> Dict[str, Any]:
+    d = _read_json(path)
+    missing = [k for k in keys if not isinstance(d, dict) or k not in d]
+    if missing:
+        raise ReportError(f"{path}: not a `rapid diagnose` output (missing {', '.join(missing)})")
+    return d
+
+
+def section_diagnostics(rep: _Report) -> None:
+    """Section 8: every `rapid diagnose critic` and `rapid diagnose student` run under `diagnose/`, side by side."""
+    from rapid_planner.diagnostics import critic_ranking, student_comparison
+    from rapid_planner.geometry.plan_perturbations import PERTURBATIONS
+
+    rep.add("## 8. The learned parts, diagnosed (`rapid diagnose`)", "")
+    root = rep.results / "diagnose"
+    critics = sorted((root / "critic").glob("*/diagnose.json")) if (root / "critic").is_dir() else []
+    students = sorted((root / "student").glob("*/diagnose.json")) if (root / "student").is_dir() else []
+    if not critics:
+        rep.add("Critic ranking: not run (no `diagnose/critic/*/diagnose.json`).", "")
+    else:
+        runs = [(p.parent.name, _diagnosis(p, ("config", "summary"))) for p in critics]
+        try:
+            rows = [critic_ranking.summary_row(f"`{name}`", d["summary"]) for name, d in runs]
+        except (KeyError, TypeError) as exc:
+            raise ReportError(f"{root / 'critic'}: a diagnose.json lacks the summary field {exc}") from exc
+        first = runs[0][1]
+        full = first.get("full_size", int(first["config"].get("num_samples", 32)) + 2 + 2 * len(PERTURBATIONS))
+        sources = {name: d.get("source", {}) for name, d in runs}
+        rep.add("### The critic's within-state ranking", "", critic_ranking.explanation(full), "",
+                *critic_ranking.summary_header("critic"), *rows, "")
+        rep.add(*[f"- `{name}`: critic `{src.get('critic', DASH)}`, student `{src.get('student', DASH)}`, "
+                  f"{d['summary'].get('scenes', DASH)} scenes of `{src.get('data_root', DASH)}` split "
+                  f"{d['config'].get('split', DASH)}" for (name, d), src in zip(runs, sources.values())], "")
+    if not students:
+        rep.add("Student: not run (no `diagnose/student/*/diagnose.json`).", "")
+        return
+    runs = [(p.parent.name, _diagnosis(p, ("rows",))) for p in students]
+    try:
+        rows = student_comparison.sampler_rows(runs)
+    except (KeyError, TypeError, ZeroDivisionError) as exc:
+        raise ReportError(f"{root / 'student'}: a diagnose.json lacks the per-scene field {exc}") from exc
+    rep.add("### The student's plans (open loop, the same scenes in every run)", "",
+            *_table(student_comparison.SAMPLER_HEADER, rows), "")
+    floors = [(p.parent.name, _diagnosis(p.parent / "loss_floors.json", ("fit",))) for p in students
+              if (p.parent / "loss_floors.json").exists()]
+    if floors:
+        rep.add("### Distillation losses beside their noise floors", "",
+                *_table(student_comparison.FLOOR_HEADER, student_comparison.floor_rows(floors)), "")
+
+
 def _reference_order(c: Config, eval_labels: set) -> Tuple[float, str, int, int, str]:
     """Main-table rows first (teacher, RAPiD at deployment, log replay, IDM; labelled evaluation sets after each),
     then the other RAPiD configurations by label, K, NFE and selection."""
@@ -837,6 +888,7 @@ def _build(results_dir: PathLike, out_dir: PathLike, title: str,
     section_scenes(rep)
     if reference is not None:
         section_reference(rep, configs, latency, Path(reference))
+    section_diagnostics(rep)
     section_runs(rep, runs, notes)
     return atomic_write_text(out / "report.md", "\n".join(rep.lines).rstrip() + "\n"), rep.written
 

@@ -285,7 +285,8 @@ def test_missing_parts_say_not_run(tmp_path):
     out = tmp_path / "out"
     md = build_report(results, out).read_text()
     for line in ("Closed-loop simulation: not run", "RAPiD ablations: not run", "Sub-metric comparison: not run",
-                 "Replay buffer: not run", "Latency benchmark: not run", "Scenario pictures: not run"):
+                 "Replay buffer: not run", "Latency benchmark: not run", "Scenario pictures: not run",
+                 "Critic ranking: not run", "Student: not run"):
         assert line in md
     assert not (out / "figures").exists()
 
@@ -311,6 +312,49 @@ def test_corrupt_files_are_errors_naming_them(tmp_path):
     (folder / "run.json").write_text(json.dumps({"planner": "magic", "agents": "log"}))
     with pytest.raises(SystemExit, match=re.escape(str(folder / "run.json"))):
         main(["report", "--results", str(results), "--out", str(tmp_path / "out")])
+
+
+def _critic_diagnosis(regrets: Sequence[float]) -> dict:
+    from rapid_planner.diagnostics.critic_ranking import summarize
+
+    rows = [{"scenario_type": "t", "spearman_full": 0.5, "spearman_deployed": -0.1, "pdm_std_full": 0.3,
+             "pdm_std_deployed": 0.1, "q_std_deployed": 0.04, "regret": r, "gap": 0.2, "gain": 0.2 - r}
+            for r in regrets]
+    return {"config": {"split": "val", "num_samples": 32}, "source": {"critic": "c.pt", "data_root": "d"},
+            "summary": summarize(rows), "rows": rows}
+
+
+def _student_diagnosis(offset: float) -> dict:
+    def rows(score):
+        return [{"scenario_token": f"s{i}", "score_mean": score + 0.1 * i, "score_chosen": score + 0.1 * i + 0.05,
+                 "roughness_mps2": 2.0, "roughness_chosen_mps2": 2.5, "comfort_mean": 0.9, "moved_m": None}
+                for i in range(3)]
+    return {"config": {}, "rows": {"expert": rows(0.9), "teacher K=32 T=0.5": rows(0.5),
+                                   "RAPiD K=32 NFE=2 critic": rows(0.5 + offset)}}
+
+
+def test_diagnostics_section_sets_critic_and_student_runs_side_by_side(tmp_path):
+    results = tmp_path / "results"
+    for name, regrets in (("shipped", [0.1, 0.3]), ("ego", [0.0, 0.1])):
+        folder = results / "diagnose" / "critic" / name
+        folder.mkdir(parents=True)
+        (folder / "diagnose.json").write_text(json.dumps(_critic_diagnosis(regrets)))
+    student = results / "diagnose" / "student" / "spline"
+    student.mkdir(parents=True)
+    (student / "diagnose.json").write_text(json.dumps(_student_diagnosis(0.02)))
+    (student / "loss_floors.json").write_text(json.dumps({"fit": {"cd": {"loss": 0.5, "loss_se": 0.01,
+                                                                          "floor": 1.0, "floor_se": 0.02,
+                                                                          "ratio": 0.5}}}))
+    md = build_report(results, tmp_path / "out").read_text()
+    section = md[md.index("## 8."):md.index("## Simulation runs read")]
+    assert "| `ego` | 2 | 0.500 (2; 0.300) | -0.100 (2; 0.100) | 0.050 ± 0.050 |" in section
+    assert "| `shipped` | 2 |" in section and "0.200 ± 0.100" in section
+    # the student's candidates against the teacher's on the same scenes: +0.02 on each, so SE 0
+    assert "| spline | RAPiD K=32 NFE=2 critic | 3 | 2.00 ± 0.00 | 2.50 ± 0.00 | 0.620 ± 0.058 | 0.020 ± 0.000 |" in section
+    assert "| spline | cd | 0.5000 ± 0.0100 | 1.0000 ± 0.0200 | 0.500 |" in section
+    (student / "diagnose.json").write_text(json.dumps({"config": {}}))
+    with pytest.raises(ReportError, match=re.escape(str(student / "diagnose.json"))):
+        build_report(results, tmp_path / "out")
 
 
 def test_runs_table_sums_each_folders_wall_time(tmp_path):

@@ -34,6 +34,7 @@ from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features, to_torch
 from rapid_planner.features.ego_dynamics import ego_dynamics
 from rapid_planner.geometry.frames import global_to_ego
+from rapid_planner.markdown import table
 from rapid_planner.geometry.plan_perturbations import PERTURBATIONS, structured_perturbations
 from rapid_planner.rank_correlation import spearman
 from rapid_planner.scoring.pdm_selection import pdm_scores
@@ -124,22 +125,35 @@ def by_source(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Dict[str, float]]:
     return out
 
 
+SUMMARY_COLUMNS = ("n", "Spearman, full set", "Spearman, deployed", "top-1 regret", "oracle − random", "gap closed",
+                   "Q̄ std (deployed)")  # the columns of `summary_row` after the name
+
+
+def explanation(full_size: int) -> str:
+    """What the columns of `summary_row` mean."""
+    return (f"Spearman: median within-state Spearman(Q̄, PDM) over the scenes whose set has PDM std ≥ {SPREAD_MIN} "
+            f"(in brackets: those scenes; the mean PDM std of the set). Full set: the deployed candidates plus "
+            f"the expert, a teacher plan and their structured perturbations ({full_size} plans). Regret: best − "
+            f"picked PDM among the deployed; gap: best − mean; closed: Σ(picked − mean) / Σ gap.")
+
+
+def summary_row(name: str, s: Mapping[str, Any]) -> str:
+    """One markdown table row of a `summarize` result: the name, then `SUMMARY_COLUMNS`."""
+    f, d = s["spearman_full"], s["spearman_deployed"]
+    return (f"| {name} | {s['scenes']} | {f['median']:.3f} ({f['scenes']}; {f['pdm_std']:.3f}) | "
+            f"{d['median']:.3f} ({d['scenes']}; {d['pdm_std']:.3f}) | {s['regret']['mean']:.3f} ± "
+            f"{s['regret']['se']:.3f} | {s['gap_mean']:.3f} | {s['gap_closed']:.2f} | {s['q_std_deployed']:.4f} |")
+
+
+def summary_header(first: str) -> List[str]:
+    """The header lines of a table of `summary_row`s whose first column is `first`."""
+    return table((first,) + SUMMARY_COLUMNS, [])
+
+
 def markdown(summary: Mapping[str, Any], per_type: Mapping[str, Mapping[str, Any]],
              sources: Mapping[str, Mapping[str, float]], title: str, full_size: int) -> str:
-    def line(name: str, s: Mapping[str, Any]) -> str:
-        f, d = s["spearman_full"], s["spearman_deployed"]
-        return (f"| {name} | {s['scenes']} | {f['median']:.3f} ({f['scenes']}; {f['pdm_std']:.3f}) | "
-                f"{d['median']:.3f} ({d['scenes']}; {d['pdm_std']:.3f}) | {s['regret']['mean']:.3f} ± "
-                f"{s['regret']['se']:.3f} | {s['gap_mean']:.3f} | {s['gap_closed']:.2f} | {s['q_std_deployed']:.4f} |")
-
-    lines = [f"## {title}", "",
-             f"Spearman: median within-state Spearman(Q̄, PDM) over the scenes whose set has PDM std ≥ {SPREAD_MIN} "
-             f"(in brackets: those scenes; the mean PDM std of the set). Full set: the deployed candidates plus "
-             f"the expert, a teacher plan and their structured perturbations ({full_size} plans). Regret: best − "
-             f"picked PDM among the deployed; gap: best − mean; closed: Σ(picked − mean) / Σ gap.", "",
-             "| scenes | n | Spearman, full set | Spearman, deployed | top-1 regret | oracle − random | gap closed "
-             "| Q̄ std (deployed) |", "|---|---|---|---|---|---|---|---|", line("all", summary)]
-    lines += [line(t, s) for t, s in sorted(per_type.items())]
+    lines = [f"## {title}", "", explanation(full_size), "", *summary_header("scenes"), summary_row("all", summary)]
+    lines += [summary_row(t, s) for t, s in sorted(per_type.items())]
     lines += ["", "Per candidate source of the full set: mean PDM and mean rank by Q̄ within the scene (1 = the "
               "critic's favourite):", "", "| source | PDM | Q̄ rank |", "|---|---|---|"]
     lines += [f"| {s} | {v['pdm']:.3f} | {v['q_rank']:.1f} |" for s, v in sources.items()]
@@ -165,10 +179,12 @@ def run(policy: Any, scenes: Sequence[Scene], config: DiagnoseConfig, out: Path,
     title = (f"Critic ranking: {len(rows)} scenes of split {config.split}, K = {policy.config.candidates}, "
              f"NFE = {policy.config.nfe}")
     (out / "diagnose.json").write_text(json.dumps({"config": asdict(config), "source": dict(source),
+                                                   "full_size": full_size,
                                                    "summary": summary, "per_type": per_type, "by_source": sources,
                                                    "rows": rows}, indent=1))
     (out / "diagnose.md").write_text(markdown(summary, per_type, sources, title, full_size))
     return summary
 
 
-__all__ = ["run", "scene_rows", "summarize", "by_source", "SPREAD_MIN", "SOURCES"]
+__all__ = ["run", "scene_rows", "summarize", "by_source", "markdown", "summary_row", "summary_header", "explanation",
+           "SPREAD_MIN", "SOURCES", "SUMMARY_COLUMNS"]
