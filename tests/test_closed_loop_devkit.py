@@ -86,6 +86,11 @@ CASES = [("log_replay", "log"), ("idm", "log"), ("idm", "idm")]  # (planner, age
 LEARNED_CASES = [("teacher", "idm"), ("rapid", "idm")]  # learned planners with reactive agents (synthetic only)
 # [m] largest ego position gap over a scenario where the multipliers agree.
 EGO_GAP_M = {"log": 0.2, "idm": 0.2}
+# RAPiD picks the argmax of Q̄ over 32 candidates: where two are within float noise of each other a 1e-6 difference
+# of the two scenes can pick the other one, and with reactive agents the gap then grows. Measured with the bundle's
+# many-actions critic: 0.216 m on one of the six scenarios (its ego drives against the lane direction there), every
+# metric of every scenario identical to 3 decimals.
+RAPID_EGO_GAP_M = 0.3
 
 
 @pytest.mark.slow
@@ -105,7 +110,7 @@ def test_harness_agrees_with_the_devkit(request, source, planner, agents):
         cls_gaps.append(abs(ours["score"] - theirs["score"]))
         report.append((token, round(ours["score"], 3), round(theirs["score"], 3), round(gap, 3), differ))
         if not differ:  # same multipliers: the ego drove the same way, so the weighted metrics are close too
-            assert gap < EGO_GAP_M[agents], (token, gap)
+            assert gap < (RAPID_EGO_GAP_M if planner == "rapid" else EGO_GAP_M[agents]), (token, gap)
             for name in METRIC_NAMES[4:]:
                 assert ours[name] == pytest.approx(theirs[name], abs=0.02), (token, name, ours[name], theirs[name])
     print(f"{source} {planner}/{agents}: identical multipliers on {np.mean(same_multipliers):.0%} of {len(tokens)}, "

@@ -207,6 +207,12 @@ def test_search_path_and_env_defaults():
     assert SEARCH_PATH[0] == "pkg://rapid_planner.config" and "pkg://nuplan.planning.script.experiments" in SEARCH_PATH
     mine = ["hydra.searchpath=[file:///x]"]
     assert hydra_overrides(mine) == mine
+    # before hydra's own flags, whose parser takes no override after them
+    assert hydra_overrides(["planner=rapid", "--cfg", "job"])[1].startswith("hydra.searchpath=")
+    from rapid_planner.nuplan.run_simulation import INTERPLAN_SEARCH_PATH
+
+    assert INTERPLAN_SEARCH_PATH[0] == SEARCH_PATH[0] and INTERPLAN_SEARCH_PATH[-1] == SEARCH_PATH[-1]
+    assert hydra_overrides(["a=b"], INTERPLAN_SEARCH_PATH)[1] == f"hydra.searchpath=[{','.join(INTERPLAN_SEARCH_PATH)}]"
     env = {"NUPLAN_DATA_ROOT": "/data"}
     set_env_defaults(env)
     assert env == {"NUPLAN_DATA_ROOT": "/data", "NUPLAN_MAPS_ROOT": os.path.join("/data", "maps"),

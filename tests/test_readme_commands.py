@@ -66,6 +66,8 @@ def classify(command: str) -> Tuple[str, Optional[str]]:
                              "small in test_replay_buffer / test_iql / test_diagnose")
         if words[1:3] == ["train-critic", "--buffer"] or words[1] == "distill":
             return "rapid", NEEDS_DATASET + " (its replay buffer / feature cache) and a GPU"
+    if words[:2] == ["nuplan", "interplan_simulation"] or (words[0] == "python" and "interplan" in words[1]):
+        return "interplan", NEEDS_DATASET + " (interPlan's tokens); tests/test_interplan.py runs it on synthetic data"
     if words[:2] == ["nuplan", "run_simulation"] or (words[0] == "python" and words[1].endswith("run_simulation.py")):
         if "synthetic_closed_loop" in command:
             return "nuplan-synthetic", "long: the closed loop itself runs in tests/test_nuplan_plugin.py"
@@ -131,11 +133,12 @@ def _compose(words: List[str]):
     from hydra import compose, initialize_config_module
     from hydra.core.global_hydra import GlobalHydra
 
-    from rapid_planner.nuplan.run_simulation import hydra_overrides
+    from rapid_planner.nuplan.run_simulation import INTERPLAN_SEARCH_PATH, SEARCH_PATH, hydra_overrides
 
     overrides = words[2:]
     if words[0] == "nuplan":
-        overrides = hydra_overrides(overrides)
+        overrides = hydra_overrides(overrides, INTERPLAN_SEARCH_PATH if words[1] == "interplan_simulation"
+                                    else SEARCH_PATH)
     else:
         assert any(o.startswith("hydra.searchpath=") for o in overrides), "the devkit script needs the search path"
     GlobalHydra.instance().clear()
@@ -167,6 +170,20 @@ def test_nuplan_commands_compose(command, nuplan_env):
     if "number_of_gpus_allocated_per_simulation=0.25" in command:
         assert cfg.number_of_gpus_allocated_per_simulation == 0.25
         assert "no CUDA device is visible" in composed_gpu_refusal(cfg, cuda_available=False)
+
+
+HAS_INTERPLAN = HAS_DEVKIT and importlib.util.find_spec("interplan") is not None
+
+
+@pytest.mark.nuplan
+@pytest.mark.skipif(not HAS_INTERPLAN, reason="needs nuplan-devkit and interPlan")
+@pytest.mark.parametrize("command", [c for c in COMMANDS if classify(c)[0] == "interplan"])
+def test_interplan_commands_compose(command, nuplan_env):
+    cfg = _compose(shlex.split(command))
+    choices = cfg.hydra.runtime.choices
+    assert choices["scenario_filter"] == "interplan10" and len(cfg.scenario_filter.scenario_tokens) == 80
+    assert cfg.scenario_builder._target_.endswith("NuPlanModifiedScenarioBuilder")
+    assert cfg.planner[choices["planner"]]._target_.startswith("rapid_planner.nuplan.planners.")
 
 
 @pytest.mark.nuplan

@@ -1,4 +1,7 @@
 """`nuplan run_simulation <hydra overrides>`: the devkit's own `run_simulation` with this project's configs.
+`nuplan interplan_simulation <hydra overrides>`: the same for interPlan's runner (`interplan/planning/script/
+run_simulation.py`, the interPlan plugin of the devkit, installed by hand like the devkit), with interPlan's configs
+on the search path between ours and the devkit's (`+simulation=default_interplan_benchmark planner=rapid …`).
 
 It runs nuplan-devkit's `nuplan/planning/script/run_simulation.py:main` unchanged; the only additions are
 - the full replacement hydra search path (the project's configs first, then the devkit's own two entries), so that
@@ -34,6 +37,21 @@ SEARCH_PATH = (
     "pkg://nuplan.planning.script.config.common",
     "pkg://nuplan.planning.script.experiments",
 )
+# interPlan's runner: its configs between ours and the devkit's (its own scripts list the devkit's simulation group too)
+INTERPLAN_SEARCH_PATH = (
+    "pkg://rapid_planner.config",
+    "pkg://interplan.planning.script.config.common",
+    "pkg://interplan.planning.script.config.simulation",
+    "pkg://interplan.planning.script.experiments",
+    "pkg://nuplan.planning.script.config.common",
+    "pkg://nuplan.planning.script.config.simulation",
+    "pkg://nuplan.planning.script.experiments",
+)
+INTERPLAN_HINT = """\
+interPlan is not installed in this Python environment ({detail}).
+`nuplan interplan_simulation` runs interPlan's runner; install it beside the devkit (it is not on PyPI):
+    git clone https://github.com/mh0797/interPlan.git
+    pip install --no-deps -e ./interPlan"""
 DEFAULT_DATA_ROOT = "~/nuplan/dataset"  # the devkit's own default of NUPLAN_DATA_ROOT
 MAP_VERSION = "nuplan-maps-v1.0"
 
@@ -48,6 +66,7 @@ The devkit-free harness needs none of this: see `rapid --help`."""
 USAGE = f"""\
 usage: {PROG} run_simulation [HYDRA_OVERRIDE ...]
        {PROG} run_simulation --help                  (hydra's help: config groups and defaults)
+       {PROG} interplan_simulation [HYDRA_OVERRIDE ...]   (interPlan's runner, interPlan's configs on the path too)
 
 Runs nuplan-devkit's run_simulation with rapid-planner's configs on the hydra search path.
 
@@ -97,11 +116,13 @@ def set_env_defaults(environ: Optional[dict] = None) -> None:
     env.setdefault("NUPLAN_MAP_VERSION", MAP_VERSION)
 
 
-def hydra_overrides(overrides: Sequence[str]) -> List[str]:
-    """The user's overrides plus the search path (unless the user gave `hydra.searchpath` themselves)."""
+def hydra_overrides(overrides: Sequence[str], search_path: Sequence[str] = SEARCH_PATH) -> List[str]:
+    """The user's overrides plus the search path (unless the user gave `hydra.searchpath` themselves), placed before
+    hydra's own flags (`--cfg job`, `--info`: hydra's argument parser takes no override after them)."""
     overrides = list(overrides)
     if not any(o.lstrip("+~").startswith("hydra.searchpath=") for o in overrides):
-        overrides.append(f"hydra.searchpath=[{','.join(SEARCH_PATH)}]")
+        at = next((i for i, o in enumerate(overrides) if o.startswith("-")), len(overrides))
+        overrides.insert(at, f"hydra.searchpath=[{','.join(search_path)}]")
     return overrides
 
 
@@ -201,6 +222,18 @@ def checked_devkit_run(devkit_module: Any) -> Iterator[None]:
         devkit_module.run_simulation = original
 
 
+def interplan_compat() -> None:
+    """interPlan (its last release, 2024) imports `collections.Generator`, an alias Python 3.10 removed (it lives in
+    `collections.abc`); restore the alias in this process before interPlan loads. Ray workers are other processes:
+    under `worker=ray_distributed` make the same one-word change in your interPlan checkout
+    (`from collections.abc import Generator` in `modified_nuplan_scenario.py`)."""
+    import collections
+    import collections.abc
+
+    if not hasattr(collections, "Generator"):
+        collections.Generator = collections.abc.Generator  # type: ignore[attr-defined]
+
+
 def _devkit_missing(err: ImportError) -> int:
     name = getattr(err, "name", None) or str(err)
     detail = "no module 'nuplan'" if name.split(".")[0] == "nuplan" else f"importing it failed: {err}"
@@ -208,8 +241,9 @@ def _devkit_missing(err: ImportError) -> int:
     return 2
 
 
-def run_simulation(overrides: Sequence[str]) -> int:
-    """Run the devkit's simulation entry point with `overrides`; returns the exit code."""
+def run_simulation(overrides: Sequence[str], interplan: bool = False) -> int:
+    """Run the devkit's simulation entry point (interPlan's with `interplan`) with `overrides`; returns the exit
+    code."""
     set_env_defaults()
     refusal = unavailable_gpu_request(overrides)
     if refusal is not None:
@@ -220,8 +254,18 @@ def run_simulation(overrides: Sequence[str]) -> int:
         from nuplan.planning.script import run_simulation as devkit_run_simulation
     except ImportError as err:
         return _devkit_missing(err)
+    command, search_path = "run_simulation", SEARCH_PATH
+    if interplan:
+        command, search_path = "interplan_simulation", INTERPLAN_SEARCH_PATH
+        interplan_compat()
+        try:
+            import interplan as _interplan  # noqa: F401
+        except ImportError as err:
+            print(INTERPLAN_HINT.format(detail=f"importing it failed: {err}"), file=sys.stderr)
+            return 2
+        from interplan.planning.script import run_simulation as devkit_run_simulation  # its module, same shape
     saved = sys.argv
-    sys.argv = [f"{PROG} run_simulation", *hydra_overrides(overrides)]
+    sys.argv = [f"{PROG} {command}", *hydra_overrides(overrides, search_path)]
     try:
         with checked_devkit_run(devkit_run_simulation):
             devkit_run_simulation.main()  # hydra parses sys.argv; on error it prints and raises SystemExit(1)
@@ -240,11 +284,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(USAGE.format(groups=project_config_groups()))
         return 0
     command, rest = args[0], args[1:]
-    if command != "run_simulation":
-        print(f"{PROG}: unknown command {command!r} (expected run_simulation)\n\n"
+    if command not in ("run_simulation", "interplan_simulation"):
+        print(f"{PROG}: unknown command {command!r} (expected run_simulation or interplan_simulation)\n\n"
               + USAGE.format(groups=project_config_groups()), file=sys.stderr)
         return 2
-    return run_simulation(rest)
+    return run_simulation(rest, interplan=command == "interplan_simulation")
 
 
 if __name__ == "__main__":
