@@ -48,6 +48,20 @@ def _generate_data(p: argparse.ArgumentParser) -> None:
     add_machine_arguments(p, device=False, workers=True, progress=True)
 
 
+def _interplan_suite(p: argparse.ArgumentParser) -> None:
+    from rapid_planner.data.interplan_suite import CATEGORIES, DENSITIES
+
+    p.add_argument("--data-root", required=True, help=DATA_HELP)
+    p.add_argument("--maps-root", required=True, help="NUPLAN_MAPS_ROOT: maps folder with nuplan-maps-v1.0.json")
+    p.add_argument("--split", default="test", help="split folder (default: test)")
+    p.add_argument("--out", required=True, help="config folder: gets scenario_filter/NAME.yaml (pass it to "
+                                                "`nuplan interplan_simulation --config-dir OUT scenario_filter=NAME`)")
+    p.add_argument("--name", default="synthetic_interplan", help="filter name (default: synthetic_interplan)")
+    p.add_argument("--categories", nargs="+", default=list(DENSITIES), choices=list(CATEGORIES),
+                   help="interPlan categories (default: the three lane-change densities)")
+    p.add_argument("--per-category", type=int, default=10, help="scenarios per category (default: 10)")
+
+
 def _scenario_filters(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario-types", nargs="*", default=None, help="only these scenario types")
 
@@ -322,6 +336,8 @@ COMMANDS: List[Command] = [
     Command("report", "markdown report + figures from a folder of results", _report, "rapid_planner.report:_cli"),
     Command("compare", "paired CLS difference of two simulate runs, its standard error and whether it is resolved",
             _compare, "rapid_planner.report:_compare_cli"),
+    Command("interplan-suite", "an interPlan scenario filter (tokens, modifications, goals) from a dataset's "
+            "scenarios", _interplan_suite, "rapid_planner.data.interplan_suite:_cli"),
     Command("render-scenes", "bird's-eye pictures of RAPiD's K candidates (for the report)", _render_scenes,
             "rapid_planner.commands:render_scenes"),
 ]

@@ -1,0 +1,243 @@
+"""`rapid interplan-suite`: an interPlan scenario filter for a generated (or any nuPlan-format) dataset.
+
+interPlan (`mh0797/interPlan`) modifies nuPlan scenarios named by tokens with a modification string: `<token>-dXgYoZ`
+for its lane-change scenarios, where X is the traffic density it spawns (l / m / h: agents every 100 / 50 / 33 m),
+Y the navigation goal (l / r / s: left, right, straight) and Z the behaviour of the spawned agents (c / a / m:
+conservative, assertive, mixed). The goal's location comes from the filter's `modification_details_dictionary`
+(`goal: {left: "x, y", ...}`); the scenario then lasts 30 s and is scored by interPlan's aggregator, whose
+`lane_changes_to_goal` metric asks the ego to end in the goal's lane.
+
+This module writes such a filter, in interPlan's own format, from the scenarios of one split:
+
+- **Lane changes** (`low_traffic_density`, `medium_traffic_density`, `high_traffic_density`): a scenario qualifies
+  when its log continues ≥ 30 s after the token and the ego's current lane has a neighbour in the same direction
+  (left or right) that leads on (straightest branch) into a lane of another roadblock which the ego's own lane does
+  not lead to. The goal lies `GOAL_AHEAD_M` into that lane (at most half its length), so that interPlan's route spans
+  two roadblocks or more (its IDM+MOBIL reference needs two) and reaching the goal takes a lane change. The scenarios of a category are spread over the logs (one per log first) and the agents'
+  behaviour cycles conservative → assertive → mixed, as interPlan's own filter mixes them.
+- The special scenarios (construction zones, accident sites, jaywalkers, parked vehicles to nudge around or to
+  overtake) are not written yet: asking for one is an error that says so.
+
+`write_filter` returns what it wrote and why candidates were skipped; the yaml goes to
+`OUT/scenario_filter/NAME.yaml`, which `nuplan interplan_simulation --config-dir OUT scenario_filter=NAME` reads.
+"""
+from __future__ import annotations
+
+import sqlite3
+from collections import Counter, defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import shapely
+import yaml
+
+from rapid_planner.data.scene import MapLane, Scene
+from rapid_planner.data.scenarios import ScenarioFilter, ScenarioRef
+from rapid_planner.data.scene_builder import NuPlanDataset
+from rapid_planner.geometry.path import Path as LanePath
+
+SCENARIO_S = 30.0  # interPlan simulates every modified scenario for 30 s
+GOAL_AHEAD_M = 60.0  # [m] the goal's distance ahead of the ego along the neighbour lane
+GOAL_MIN_AHEAD_M = 20.0  # [m] a neighbour lane that ends sooner gives no goal
+DENSITIES = {"low_traffic_density": "l", "medium_traffic_density": "m", "high_traffic_density": "h"}
+BEHAVIOURS = ("c", "a", "m")  # conservative, assertive, mixed
+SPECIAL = ("approaching_construction_zone", "avoid_crashed_cars", "jaywalking_pedestrian",
+           "nudge_around_parked_vehicle", "overtake_parked_vehicle")  # interPlan's special scenario types
+CATEGORIES = tuple(DENSITIES) + SPECIAL
+FILTER_TARGET = "interplan.planning.scenario_builder.benchmark_scenario_filter.BenchmarkScenarioFilter"
+
+
+@dataclass(frozen=True)
+class LaneChangeGoal:
+    """One scenario that can be asked for a lane change: the side and the goal point (global, m)."""
+
+    ref: ScenarioRef  # the scenario (its token is interPlan's base token)
+    side: str  # "left" or "right": the neighbour lane the goal lies on
+    goal_xy: Tuple[float, float]  # goal location on the neighbour lane
+
+
+def _ego_lane(scene: Scene) -> Optional[MapLane]:
+    """The lane (not connector) whose polygon holds the ego's rear axle, else None."""
+    point = shapely.Point(*scene.ego.current[:2])
+    for lane in scene.map.lanes:
+        if not lane.is_connector and lane.polygon is not None and len(lane.polygon) >= 3 and \
+                shapely.Polygon(lane.polygon).contains(point):
+            return lane
+    return None
+
+
+def _reachable(lanes: Dict[str, MapLane], start: str, depth: int) -> set:
+    """Lane ids reachable from `start` by following successors (no lane change) within `depth` hops."""
+    seen, frontier = {start}, [start]
+    for _ in range(depth):
+        frontier = [n for f in frontier for n in (lanes[f].successors if f in lanes else []) if n not in seen]
+        seen.update(frontier)
+    return seen
+
+
+def _next_roadblock_lane(lanes: Dict[str, MapLane], start: MapLane) -> Optional[MapLane]:
+    """The first lane (not connector) after `start` along successors in another roadblock (straightest branch:
+    the successor whose start continues `start`'s end heading best), or None when the map context ends first."""
+    current = start
+    for _ in range(4):
+        nexts = [lanes[n] for n in current.successors if n in lanes and len(lanes[n].centerline) >= 2]
+        if not nexts:
+            return None
+        end = current.centerline[-1] - current.centerline[-2]
+        heading = np.arctan2(end[1], end[0])
+
+        def turn(lane: MapLane) -> float:
+            d = lane.centerline[min(len(lane.centerline) - 1, 3)] - lane.centerline[0]
+            return abs(np.angle(np.exp(1j * (np.arctan2(d[1], d[0]) - heading))))
+
+        current = min(nexts, key=turn)
+        if not current.is_connector and current.roadblock_id != start.roadblock_id:
+            return current
+    return None
+
+
+def lane_change_goal(scene: Scene, ref: ScenarioRef) -> Tuple[Optional[LaneChangeGoal], str]:
+    """(goal, "") for a scenario whose ego lane has a same-direction neighbour leading on into another roadblock
+    that the ego's own lane does not lead to, else (None, why). The goal lies `GOAL_AHEAD_M` (at most half the lane)
+    into that next lane, so that interPlan's route has two roadblocks or more and reaching the goal needs the lane
+    change."""
+    lane = _ego_lane(scene)
+    if lane is None:
+        return None, "ego not on a lane"
+    lanes = {l.id: l for l in scene.map.lanes}
+    own = _reachable(lanes, lane.id, depth=4)
+    why = "no neighbour lane"
+    for side, neighbour_id in (("left", lane.left_neighbor), ("right", lane.right_neighbor)):
+        neighbour = lanes.get(neighbour_id) if neighbour_id else None
+        if neighbour is None:
+            continue
+        target = _next_roadblock_lane(lanes, neighbour)
+        if target is None:
+            why = "the neighbour lane leads out of the map context"
+            continue
+        if target.id in own:
+            why = "the ego's own lane leads to the goal lane"
+            continue
+        path = LanePath(target.centerline)
+        if path.length < GOAL_MIN_AHEAD_M:
+            why = "the goal lane is too short"
+            continue
+        x, y = path.state_at(min(GOAL_AHEAD_M, 0.5 * path.length))[:2]
+        return LaneChangeGoal(ref, side, (round(float(x), 2), round(float(y), 2))), ""
+    return None, why
+
+
+def _log_end_us(path: str) -> int:
+    with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as con:
+        return int(con.execute("SELECT max(timestamp) FROM lidar_pc").fetchone()[0])
+
+
+def lane_change_candidates(dataset: NuPlanDataset) -> Tuple[List[LaneChangeGoal], Counter]:
+    """Every scenario of `dataset` that qualifies for a lane change (module docstring), and why the others did not."""
+    ends: Dict[str, int] = {}
+    out, skipped = [], Counter()
+    for ref in dataset.scenarios:
+        if ref.log_path not in ends:
+            ends[ref.log_path] = _log_end_us(ref.log_path)
+        if ends[ref.log_path] - ref.timestamp_us < SCENARIO_S * 1e6:
+            skipped["log ends within 30 s"] += 1
+            continue
+        goal, why = lane_change_goal(dataset.builder(ref, (0,)).build(0), ref)
+        if goal is None:
+            skipped[why] += 1
+        else:
+            out.append(goal)
+    return out, skipped
+
+
+def spread_over_logs(candidates: Sequence[LaneChangeGoal], n: int) -> List[LaneChangeGoal]:
+    """`n` candidates taking one per log in turn (logs in name order, each log's scenarios in time order)."""
+    by_log: Dict[str, List[LaneChangeGoal]] = defaultdict(list)
+    for c in sorted(candidates, key=lambda c: (c.ref.log_name, c.ref.timestamp_us)):
+        by_log[c.ref.log_name].append(c)
+    queues, picked = [list(v) for _, v in sorted(by_log.items())], []
+    while len(picked) < n and any(queues):
+        for q in queues:
+            if q and len(picked) < n:
+                picked.append(q.pop(0))
+    return picked
+
+
+def suite(candidates: Sequence[LaneChangeGoal], categories: Sequence[str], per_category: int) -> Dict[str, List[str]]:
+    """{category: interPlan tokens}: distinct scenarios per category where there are enough, each with its
+    modification string (density, the goal's side, a behaviour cycling c / a / m)."""
+    unknown = [c for c in categories if c not in CATEGORIES]
+    if unknown:
+        raise ValueError(f"unknown interPlan categories {unknown} (expected some of {', '.join(CATEGORIES)})")
+    special = [c for c in categories if c in SPECIAL]
+    if special:
+        raise NotImplementedError(f"interPlan special scenarios are not written yet: {', '.join(special)} (only the "
+                                  f"lane-change categories {', '.join(DENSITIES)} are)")
+    ordered = spread_over_logs(candidates, len(candidates))
+    out = {}
+    for i, category in enumerate(categories):
+        mine = ordered[i * per_category:(i + 1) * per_category] if len(ordered) >= per_category * len(categories) \
+            else ordered[:per_category]  # too few scenarios for distinct sets: the categories share them
+        out[category] = [f"{c.ref.token}-d{DENSITIES[category]}g{c.side[0]}o{BEHAVIOURS[j % len(BEHAVIOURS)]}"
+                         for j, c in enumerate(mine)]
+    return out
+
+
+def filter_content(tokens: Dict[str, List[str]], candidates: Sequence[LaneChangeGoal],
+                   log_names: bool = True) -> Dict[str, object]:
+    """The scenario filter in interPlan's format (its `interplan10.yaml` fields) for `tokens`."""
+    every = [t for ts in tokens.values() for t in ts]
+    bases = {t.split("-")[0] for t in every}
+    details = {}
+    for c in candidates:
+        if c.ref.token in bases and c.ref.token not in details:
+            goal = {"left": None, "right": None, "straight": None}
+            goal[c.side] = f"{c.goal_xy[0]}, {c.goal_xy[1]}"
+            details[c.ref.token] = {"extra_agents_to_spawn": [], "roadblock_locations_to_spawn_agents": [],
+                                    "goal": goal}
+    logs = sorted({c.ref.log_name for c in candidates if c.ref.token in bases})
+    return {
+        "_target_": FILTER_TARGET, "_convert_": "all", "scenario_types": None, "scenario_tokens": every,
+        "log_names": logs if log_names else None, "map_names": None, "num_scenarios_per_type": None,
+        "limit_total_scenarios": None, "timestamp_threshold_s": None, "ego_displacement_minimum_m": None,
+        "ego_start_speed_threshold": None, "ego_stop_speed_threshold": None, "speed_noise_tolerance": None,
+        "expand_scenarios": False, "remove_invalid_goals": False, "shuffle": False,
+        "modifications": {"accel_max": 1, "decel_max": 2, "scenario_specifics": None,
+                          "modification_details_dictionary": details},
+    }
+
+
+def write_filter(data_root: Path, maps_root: Path, split: Optional[str], out: Path, name: str = "synthetic_interplan",
+                 categories: Sequence[str] = tuple(DENSITIES), per_category: int = 10) -> Dict[str, object]:
+    """Write `out/scenario_filter/<name>.yaml`; returns {"path", "tokens" per category, "candidates", "skipped"}."""
+    suite(  # refuse unknown or unwritten categories before reading any log
+        [], categories, per_category)
+    dataset = NuPlanDataset(data_root, maps_root, split, ScenarioFilter(timestamp_threshold_s=15.0))
+    candidates, skipped = lane_change_candidates(dataset)
+    tokens = suite(candidates, categories, per_category)
+    path = Path(out) / "scenario_filter" / f"{name}.yaml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(f"# interPlan scenario filter written by `rapid interplan-suite` from {data_root} "
+                    f"(split {split}): {', '.join(f'{k} {len(v)}' for k, v in tokens.items())}\n"
+                    + yaml.safe_dump(filter_content(tokens, candidates), sort_keys=False))
+    return {"path": str(path), "tokens": tokens, "candidates": len(candidates), "skipped": dict(skipped)}
+
+
+def _cli(args) -> int:
+    try:
+        result = write_filter(Path(args.data_root), Path(args.maps_root), args.split, Path(args.out), args.name,
+                              args.categories, args.per_category)
+    except NotImplementedError as exc:
+        print(f"rapid interplan-suite: {exc}")
+        return 2
+    print(f"wrote {result['path']}: {result['candidates']} scenarios qualify for a lane change "
+          f"(skipped: {', '.join(f'{k} {v}' for k, v in result['skipped'].items()) or 'none'})")
+    for category, tokens in result["tokens"].items():
+        print(f"  {category}: {len(tokens)} scenarios")
+    return 0
+
+
+__all__ = ["write_filter", "lane_change_candidates", "lane_change_goal", "suite", "filter_content", "CATEGORIES",
+           "DENSITIES", "SPECIAL", "LaneChangeGoal"]
