@@ -27,16 +27,15 @@ import sqlite3
 from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import TYPE_CHECKING, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
-import shapely
-import yaml
 
-from rapid_planner.data.scene import MapLane, Scene
 from rapid_planner.data.scenarios import ScenarioFilter, ScenarioRef
-from rapid_planner.data.scene_builder import NuPlanDataset
-from rapid_planner.geometry.path import Path as LanePath
+
+if TYPE_CHECKING:  # the map types and the reader load shapely; `rapid --help` reads CATEGORIES without them
+    from rapid_planner.data.scene import MapLane, Scene
+    from rapid_planner.data.scene_builder import NuPlanDataset
 
 SCENARIO_S = 30.0  # interPlan simulates every modified scenario for 30 s
 GOAL_AHEAD_M = 60.0  # [m] the goal's distance ahead of the ego along the neighbour lane
@@ -58,8 +57,10 @@ class LaneChangeGoal:
     goal_xy: Tuple[float, float]  # goal location on the neighbour lane
 
 
-def _ego_lane(scene: Scene) -> Optional[MapLane]:
+def _ego_lane(scene: "Scene") -> Optional["MapLane"]:
     """The lane (not connector) whose polygon holds the ego's rear axle, else None."""
+    import shapely
+
     point = shapely.Point(*scene.ego.current[:2])
     for lane in scene.map.lanes:
         if not lane.is_connector and lane.polygon is not None and len(lane.polygon) >= 3 and \
@@ -68,7 +69,7 @@ def _ego_lane(scene: Scene) -> Optional[MapLane]:
     return None
 
 
-def _reachable(lanes: Dict[str, MapLane], start: str, depth: int) -> set:
+def _reachable(lanes: Dict[str, "MapLane"], start: str, depth: int) -> set:
     """Lane ids reachable from `start` by following successors (no lane change) within `depth` hops."""
     seen, frontier = {start}, [start]
     for _ in range(depth):
@@ -77,7 +78,7 @@ def _reachable(lanes: Dict[str, MapLane], start: str, depth: int) -> set:
     return seen
 
 
-def _next_roadblock_lane(lanes: Dict[str, MapLane], start: MapLane) -> Optional[MapLane]:
+def _next_roadblock_lane(lanes: Dict[str, "MapLane"], start: "MapLane") -> Optional["MapLane"]:
     """The first lane (not connector) after `start` along successors in another roadblock (straightest branch:
     the successor whose start continues `start`'s end heading best), or None when the map context ends first."""
     current = start
@@ -88,7 +89,7 @@ def _next_roadblock_lane(lanes: Dict[str, MapLane], start: MapLane) -> Optional[
         end = current.centerline[-1] - current.centerline[-2]
         heading = np.arctan2(end[1], end[0])
 
-        def turn(lane: MapLane) -> float:
+        def turn(lane: "MapLane") -> float:
             d = lane.centerline[min(len(lane.centerline) - 1, 3)] - lane.centerline[0]
             return abs(np.angle(np.exp(1j * (np.arctan2(d[1], d[0]) - heading))))
 
@@ -98,11 +99,13 @@ def _next_roadblock_lane(lanes: Dict[str, MapLane], start: MapLane) -> Optional[
     return None
 
 
-def lane_change_goal(scene: Scene, ref: ScenarioRef) -> Tuple[Optional[LaneChangeGoal], str]:
+def lane_change_goal(scene: "Scene", ref: ScenarioRef) -> Tuple[Optional[LaneChangeGoal], str]:
     """(goal, "") for a scenario whose ego lane has a same-direction neighbour leading on into another roadblock
     that the ego's own lane does not lead to, else (None, why). The goal lies `GOAL_AHEAD_M` (at most half the lane)
     into that next lane, so that interPlan's route has two roadblocks or more and reaching the goal needs the lane
     change."""
+    from rapid_planner.geometry.path import Path as LanePath
+
     lane = _ego_lane(scene)
     if lane is None:
         return None, "ego not on a lane"
@@ -134,7 +137,7 @@ def _log_end_us(path: str) -> int:
         return int(con.execute("SELECT max(timestamp) FROM lidar_pc").fetchone()[0])
 
 
-def lane_change_candidates(dataset: NuPlanDataset) -> Tuple[List[LaneChangeGoal], Counter]:
+def lane_change_candidates(dataset: "NuPlanDataset") -> Tuple[List[LaneChangeGoal], Counter]:
     """Every scenario of `dataset` that qualifies for a lane change (module docstring), and why the others did not."""
     ends: Dict[str, int] = {}
     out, skipped = [], Counter()
@@ -212,8 +215,11 @@ def filter_content(tokens: Dict[str, List[str]], candidates: Sequence[LaneChange
 def write_filter(data_root: Path, maps_root: Path, split: Optional[str], out: Path, name: str = "synthetic_interplan",
                  categories: Sequence[str] = tuple(DENSITIES), per_category: int = 10) -> Dict[str, object]:
     """Write `out/scenario_filter/<name>.yaml`; returns {"path", "tokens" per category, "candidates", "skipped"}."""
-    suite(  # refuse unknown or unwritten categories before reading any log
-        [], categories, per_category)
+    import yaml
+
+    from rapid_planner.data.scene_builder import NuPlanDataset
+
+    suite([], categories, per_category)  # refuse unknown or unwritten categories before reading any log
     dataset = NuPlanDataset(data_root, maps_root, split, ScenarioFilter(timestamp_threshold_s=15.0))
     candidates, skipped = lane_change_candidates(dataset)
     tokens = suite(candidates, categories, per_category)
