@@ -33,7 +33,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -500,11 +500,16 @@ def paired_difference(a: RunGroup, b: RunGroup) -> Optional[Dict[str, float]]:
                 values.setdefault(token, []).append(score)
         return {t: float(np.mean(v)) for t, v in values.items()}
 
-    sa, sb = per_scenario(a), per_scenario(b)
-    common = sorted(set(sa) & set(sb))
+    return paired_values(per_scenario(a), per_scenario(b))
+
+
+def paired_values(a: Mapping[str, float], b: Mapping[str, float]) -> Optional[Dict[str, float]]:
+    """a − b over the keys (scenarios) both have: mean, standard error (sample std / sqrt n), n and the counts of
+    keys where a is better / worse by > 0.01; None with fewer than 2 common keys."""
+    common = sorted(set(a) & set(b))
     if len(common) < 2:
         return None
-    d = np.array([sa[t] - sb[t] for t in common])
+    d = np.array([a[t] - b[t] for t in common])
     return {"mean": float(d.mean()), "se": float(d.std(ddof=1) / math.sqrt(len(d))), "n": len(d),
             "better": int((d > 0.01).sum()), "worse": int((d < -0.01).sum())}
 
@@ -746,6 +751,15 @@ def section_diagnostics(rep: _Report) -> None:
         rep.add(*[f"- `{name}`: critic `{src.get('critic', DASH)}`, student `{src.get('student', DASH)}`, "
                   f"{d['summary'].get('scenes', DASH)} scenes of `{src.get('data_root', DASH)}` split "
                   f"{d['config'].get('split', DASH)}" for (name, d), src in zip(runs, sources.values())], "")
+        reference = next((r for r in runs if r[0] == "bundle"), runs[0])
+        picked = {name: {r["scenario_token"]: float(r["pdm_picked"]) for r in d.get("rows", [])
+                         if "scenario_token" in r and "pdm_picked" in r} for name, d in runs}
+        rows = [[f"`{name}` − `{reference[0]}`", *resolution_cells(paired_values(picked[name], picked[reference[0]]),
+                                                                   f"`{name}` picks better", f"`{name}` picks worse")]
+                for name, _ in runs if name != reference[0]]
+        if rows:
+            rep.add("PDM score of the critic's pick among the deployed candidates, paired over the scenes both "
+                    "diagnosed:", "", *_table(["critics"] + RESOLUTION_HEADER, rows), "")
     if not students:
         rep.add("Student: not run (no `diagnose/student/*/diagnose.json`).", "")
         return

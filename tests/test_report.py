@@ -317,9 +317,9 @@ def test_corrupt_files_are_errors_naming_them(tmp_path):
 def _critic_diagnosis(regrets: Sequence[float]) -> dict:
     from rapid_planner.diagnostics.critic_ranking import summarize
 
-    rows = [{"scenario_type": "t", "spearman_full": 0.5, "spearman_deployed": -0.1, "pdm_std_full": 0.3,
-             "pdm_std_deployed": 0.1, "q_std_deployed": 0.04, "regret": r, "gap": 0.2, "gain": 0.2 - r}
-            for r in regrets]
+    rows = [{"scenario_token": f"s{i}", "scenario_type": "t", "spearman_full": 0.5, "spearman_deployed": -0.1,
+             "pdm_std_full": 0.3, "pdm_std_deployed": 0.1, "q_std_deployed": 0.04, "regret": r, "gap": 0.2,
+             "gain": 0.2 - r, "pdm_picked": 0.9 - r} for i, r in enumerate(regrets)]
     return {"config": {"split": "val", "num_samples": 32}, "source": {"critic": "c.pt", "data_root": "d"},
             "summary": summarize(rows), "rows": rows}
 
@@ -349,6 +349,8 @@ def test_diagnostics_section_sets_critic_and_student_runs_side_by_side(tmp_path)
     section = md[md.index("## 8."):md.index("## Simulation runs read")]
     assert "| `ego` | 2 | 0.500 (2; 0.300) | -0.100 (2; 0.100) | 0.050 ± 0.050 |" in section
     assert "| `shipped` | 2 |" in section and "0.200 ± 0.100" in section
+    # the picks paired scene by scene against the first run (no `bundle` here): ego picks +0.1 and +0.2 better
+    assert "| `shipped` − `ego` | 2 | -0.1500 ± 0.0500 | 0.1000 | `shipped` picks worse |" in section
     # the student's candidates against the teacher's on the same scenes: +0.02 on each, so SE 0
     assert "| spline | RAPiD K=32 NFE=2 critic | 3 | 2.00 ± 0.00 | 2.50 ± 0.00 | 0.620 ± 0.058 | 0.020 ± 0.000 |" in section
     assert "| spline | cd | 0.5000 ± 0.0100 | 1.0000 ± 0.0200 | 0.500 |" in section
