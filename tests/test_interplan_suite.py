@@ -57,6 +57,7 @@ def test_every_goal_is_a_lane_change_into_a_later_roadblock(written):
         neighbour = ego_lane.left_neighbor if side == "left" else ego_lane.right_neighbor
         assert neighbour is not None, base
         lanes = {l.id: l for l in scene.map.lanes}
+        assert lanes[neighbour].predecessors, base
         own = suite._reachable(lanes, ego_lane.id, depth=4)
         assert not any(l.id in own for l in holding), base  # the ego's own lane does not lead there
 

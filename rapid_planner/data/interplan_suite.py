@@ -12,7 +12,8 @@ This module writes such a filter, in interPlan's own format, from the scenarios 
 - **Lane changes** (`low_traffic_density`, `medium_traffic_density`, `high_traffic_density`): a scenario qualifies
   when its log continues ≥ 30 s after the token and the ego's current lane has a neighbour in the same direction
   (left or right) that leads on (straightest branch) into a lane of another roadblock which the ego's own lane does
-  not lead to. The goal lies `GOAL_AHEAD_M` into that lane (at most half its length), so that interPlan's route spans
+  not lead to, and that has a predecessor (interPlan's IDM+MOBIL searches the adjacent lane's path from its first
+  incoming lane and fails on a lane without one). The goal lies `GOAL_AHEAD_M` into that lane (at most half its length), so that interPlan's route spans
   two roadblocks or more (its IDM+MOBIL reference needs two) and reaching the goal takes a lane change. The scenarios of a category are spread over the logs (one per log first) and the agents'
   behaviour cycles conservative → assertive → mixed, as interPlan's own filter mixes them.
 - The special scenarios (construction zones, accident sites, jaywalkers, parked vehicles to nudge around or to
@@ -115,6 +116,9 @@ def lane_change_goal(scene: "Scene", ref: ScenarioRef) -> Tuple[Optional[LaneCha
     for side, neighbour_id in (("left", lane.left_neighbor), ("right", lane.right_neighbor)):
         neighbour = lanes.get(neighbour_id) if neighbour_id else None
         if neighbour is None:
+            continue
+        if not neighbour.predecessors:  # interPlan's IDM+MOBIL searches the neighbour's path from its predecessor
+            why = "the neighbour lane has no predecessor"
             continue
         target = _next_roadblock_lane(lanes, neighbour)
         if target is None:
