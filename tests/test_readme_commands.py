@@ -61,6 +61,9 @@ def classify(command: str) -> Tuple[str, Optional[str]]:
         if "data/world-large" in command or "runs/large-cache" in command:
             return "rapid", ("long: the large world (generation ~30 min, caching ~45 min, training hours); the same "
                              "commands run small in test_synthetic_data / test_teacher_training / test_diagnose")
+        if "--splits" in command:
+            return "rapid", ("writes the 60 val logs of the large preset (~2 min); test_synthetic_data writes one split "
+                             "of the tiny preset the same way")
         if "runs/critic" in command:
             return "rapid", ("long: the many-actions buffer (30 min) and its critic (10 min); the same commands run "
                              "small in test_replay_buffer / test_iql / test_diagnose")
