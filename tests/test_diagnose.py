@@ -286,3 +286,6 @@ def test_diagnose_critic_ranks_by_the_critics_values(synthetic_tiny, bundle, tmp
     assert row["pdm_picked"] == pytest.approx(pdm[shortest]) and row["pdm_best"] == pytest.approx(pdm.max())
     ranks = row["by_source"]
     assert ranks["expert stop"]["q_rank"] < ranks["expert speed×1.2"]["q_rank"]
+    assert row["spearman_q_reach_deployed"] == pytest.approx(-1.0)  # this critic ranks by reach, backwards
+    assert -1.0 <= row["spearman_pdm_reach_deployed"] <= 1.0 or np.isnan(row["spearman_pdm_reach_deployed"])
+    assert set(critic_ranking.REACH_KEYS) <= set(result["summary"])

@@ -84,6 +84,9 @@ def scene_rows(policy: Any, scene: Scene, generator: torch.Generator) -> Dict[st
         "scenario_token": scene.scenario_token, "scenario_type": scene.scenario_type, "map_name": scene.map_name,
         "spearman_deployed": spearman(q_dep, pdm_dep),
         "spearman_full": spearman(q, pdm_full),
+        # what each ranking rewards among the deployed: the plan's reach (ego-frame x at the horizon)
+        "spearman_q_reach_deployed": spearman(q_dep, deployed[:, -1, 0]),
+        "spearman_pdm_reach_deployed": spearman(pdm_dep, deployed[:, -1, 0]),
         "pdm_std_deployed": float(pdm_dep.std()), "pdm_std_full": float(pdm_full.std()),
         "q_std_deployed": float(q_dep.std()), "q_std_full": float(q.std()),
         "pdm_best": float(pdm_dep.max()), "pdm_mean": float(pdm_dep.mean()), "pdm_picked": float(pdm_dep[pick]),
@@ -112,7 +115,11 @@ def summarize(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
                        "se": float(regret.std(ddof=1) / math.sqrt(len(regret))) if len(regret) > 1 else 0.0},
             "gap_mean": gap / max(len(rows), 1), "gain_mean": sum(r["gain"] for r in rows) / max(len(rows), 1),
             "gap_closed": sum(r["gain"] for r in rows) / gap if gap > 0 else float("nan"),
-            "q_std_deployed": float(np.mean([r["q_std_deployed"] for r in rows])) if rows else float("nan")}
+            "q_std_deployed": float(np.mean([r["q_std_deployed"] for r in rows])) if rows else float("nan"),
+            **{key: median_spearman(key, "pdm_std_deployed") for key in REACH_KEYS if all(key in r for r in rows)}}
+
+
+REACH_KEYS = ("spearman_q_reach_deployed", "spearman_pdm_reach_deployed")  # (absent from older diagnose.json files)
 
 
 def by_source(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Dict[str, float]]:
@@ -154,6 +161,11 @@ def markdown(summary: Mapping[str, Any], per_type: Mapping[str, Mapping[str, Any
              sources: Mapping[str, Mapping[str, float]], title: str, full_size: int) -> str:
     lines = [f"## {title}", "", explanation(full_size), "", *summary_header("scenes"), summary_row("all", summary)]
     lines += [summary_row(t, s) for t, s in sorted(per_type.items())]
+    if all(k in summary for k in REACH_KEYS):
+        q, p = (summary[k] for k in REACH_KEYS)
+        lines += ["", f"What each ranks by among the deployed (median within-scene Spearman with the plan's reach, "
+                      f"its ego-frame x at the horizon, same {q['scenes']} scenes): Q̄ {q['median']:+.3f}, PDM "
+                      f"{p['median']:+.3f}."]
     lines += ["", "Per candidate source of the full set: mean PDM and mean rank by Q̄ within the scene (1 = the "
               "critic's favourite):", "", "| source | PDM | Q̄ rank |", "|---|---|---|"]
     lines += [f"| {s} | {v['pdm']:.3f} | {v['q_rank']:.1f} |" for s, v in sources.items()]
