@@ -207,8 +207,11 @@ def test_search_path_and_env_defaults():
     assert SEARCH_PATH[0] == "pkg://rapid_planner.config" and "pkg://nuplan.planning.script.experiments" in SEARCH_PATH
     mine = ["hydra.searchpath=[file:///x]"]
     assert hydra_overrides(mine) == mine
-    # before hydra's own flags, whose parser takes no override after them
+    # overrides before hydra's own flags (its parser takes no override after them), flags keep their values
     assert hydra_overrides(["planner=rapid", "--cfg", "job"])[1].startswith("hydra.searchpath=")
+    moved = hydra_overrides(["--config-dir", "/c", "planner=rapid", "--cfg", "job", "seed=1"])
+    assert moved[0] == "planner=rapid" and moved[1] == "seed=1" and moved[2].startswith("hydra.searchpath=")
+    assert moved[3:] == ["--config-dir", "/c", "--cfg", "job"]
     from rapid_planner.nuplan.run_simulation import INTERPLAN_SEARCH_PATH
 
     assert INTERPLAN_SEARCH_PATH[0] == SEARCH_PATH[0] and INTERPLAN_SEARCH_PATH[-1] == SEARCH_PATH[-1]

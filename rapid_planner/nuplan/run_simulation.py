@@ -116,14 +116,27 @@ def set_env_defaults(environ: Optional[dict] = None) -> None:
     env.setdefault("NUPLAN_MAP_VERSION", MAP_VERSION)
 
 
+HYDRA_VALUE_FLAGS = {"--config-dir", "-cd", "--config-path", "-cp", "--config-name", "-cn", "--cfg", "-c",
+                     "--package", "-p", "--experimental-rerun"}  # hydra's flags that take the next word as value
+
+
 def hydra_overrides(overrides: Sequence[str], search_path: Sequence[str] = SEARCH_PATH) -> List[str]:
-    """The user's overrides plus the search path (unless the user gave `hydra.searchpath` themselves), placed before
-    hydra's own flags (`--cfg job`, `--info`: hydra's argument parser takes no override after them)."""
-    overrides = list(overrides)
-    if not any(o.lstrip("+~").startswith("hydra.searchpath=") for o in overrides):
-        at = next((i for i, o in enumerate(overrides) if o.startswith("-")), len(overrides))
-        overrides.insert(at, f"hydra.searchpath=[{','.join(search_path)}]")
-    return overrides
+    """The user's overrides plus the search path (unless the user gave `hydra.searchpath` themselves), then hydra's
+    own flags with their values (`--cfg job`, `--config-dir DIR`, …) in the order given: hydra's argument parser
+    takes no override after a flag, so `--config-dir DIR planner=rapid` works as well as the other order."""
+    words, plain, flags, i = list(overrides), [], [], 0
+    while i < len(words):
+        word = words[i]
+        if word.startswith("-"):
+            takes_value = word in HYDRA_VALUE_FLAGS and i + 1 < len(words)
+            flags += words[i:i + 2] if takes_value else [word]
+            i += 2 if takes_value else 1
+        else:
+            plain.append(word)
+            i += 1
+    if not any(o.lstrip("+~").startswith("hydra.searchpath=") for o in plain):
+        plain.append(f"hydra.searchpath=[{','.join(search_path)}]")
+    return plain + flags
 
 
 GPU_OVERRIDE = "number_of_gpus_allocated_per_simulation"
