@@ -6,11 +6,11 @@ wall time a closing note measured when the run was made (one worker each, anothe
 import json, os
 sim = "results/standard/sim"
 # runs of `make evaluate` without timing.json: their wall times as measured when they ran (one worker each, another
-# job on the other core), from the closing notes of stops 25 and 27
+# job on the other core), from earlier closing notes
 noted = {"log_replay-log": 9 * 60, "idm-log": 30 * 60, "teacher-log-s0": 35 * 60, "rapid-log-s0": 28 * 60,
          "rapid-random-log": 1282, "rapid-k1-log": 1056, "log_replay-idm": 776, "idm-idm": 2018,
          "teacher-idm-s0": 1805}
-TEACHER_SUBSET = (326 + 461) / 2  # the six teacher subset runs took 326-461 s each (stop 27); their mean is used
+TEACHER_SUBSET = (326 + 461) / 2  # the six teacher subset runs took 326-461 s each (an earlier closing note); their mean is used
 runs = ["log_replay-log", "idm-log", "teacher-log-s0", "rapid-log-s0", "rapid-random-log", "rapid-k1-log",
         "log_replay-idm", "idm-idm", "teacher-idm-s0", "rapid-idm-s0", "rapid-random-idm", "rapid-k1-idm"]
 runs += [f"subset-{p}-{a}-s{s}" for s in (0, 1, 2) for a in ("log", "idm") for p in ("teacher", "rapid")]
