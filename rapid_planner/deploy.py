@@ -223,7 +223,8 @@ class RAPiDPolicy:
     @property
     def needs_ego_dynamics(self) -> bool:
         """Whether `plan` needs the scenes' ego dynamics (a critic that reads them, selection "critic")."""
-        return self.config.selection == "critic" and bool(getattr(getattr(self.critic, "config", None), "ego_dynamics", False))
+        config = getattr(self.critic, "config", None)
+        return self.config.selection == "critic" and bool(getattr(config, "ego_dynamics", False))
 
     def select(self, encoded: Mapping[str, Tensor], candidates: Tensor, generator: GeneratorArg = None,
                ego_dynamics: Optional[Tensor] = None) -> Tuple[Tensor, Optional[Tensor]]:

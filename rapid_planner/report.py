@@ -745,12 +745,12 @@ def section_diagnostics(rep: _Report) -> None:
             raise ReportError(f"{root / 'critic'}: a diagnose.json lacks the summary field {exc}") from exc
         first = runs[0][1]
         full = first.get("full_size", int(first["config"].get("num_samples", 32)) + 2 + 2 * len(PERTURBATIONS))
-        sources = {name: d.get("source", {}) for name, d in runs}
         rep.add("### The critic's within-state ranking", "", critic_ranking.explanation(full), "",
                 *critic_ranking.summary_header("critic"), *rows, "")
-        rep.add(*[f"- `{name}`: critic `{src.get('critic', DASH)}`, student `{src.get('student', DASH)}`, "
-                  f"{d['summary'].get('scenes', DASH)} scenes of `{src.get('data_root', DASH)}` split "
-                  f"{d['config'].get('split', DASH)}" for (name, d), src in zip(runs, sources.values())], "")
+        rep.add(*[f"- `{name}`: critic `{d.get('source', {}).get('critic', DASH)}`, student "
+                  f"`{d.get('source', {}).get('student', DASH)}`, {d['summary'].get('scenes', DASH)} scenes of "
+                  f"`{d.get('source', {}).get('data_root', DASH)}` split {d['config'].get('split', DASH)}"
+                  for name, d in runs], "")
         reference = next((r for r in runs if r[0] == "bundle"), runs[0])
         picked = {name: {r["scenario_token"]: float(r["pdm_picked"]) for r in d.get("rows", [])
                          if "scenario_token" in r and "pdm_picked" in r} for name, d in runs}

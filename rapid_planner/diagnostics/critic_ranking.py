@@ -100,6 +100,9 @@ def scene_rows(policy: Any, scene: Scene, generator: torch.Generator) -> Dict[st
     return row
 
 
+REACH_KEYS = ("spearman_q_reach_deployed", "spearman_pdm_reach_deployed")  # (absent from older diagnose.json files)
+
+
 def summarize(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
     """The summary of a group of scene rows (see the module docstring)."""
     def median_spearman(key: str, spread: str) -> Dict[str, Any]:
@@ -118,8 +121,6 @@ def summarize(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
             "q_std_deployed": float(np.mean([r["q_std_deployed"] for r in rows])) if rows else float("nan"),
             **{key: median_spearman(key, "pdm_std_deployed") for key in REACH_KEYS if all(key in r for r in rows)}}
 
-
-REACH_KEYS = ("spearman_q_reach_deployed", "spearman_pdm_reach_deployed")  # (absent from older diagnose.json files)
 
 
 def by_source(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Dict[str, float]]:

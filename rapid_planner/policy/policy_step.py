@@ -171,8 +171,9 @@ class RAPiDStep(PolicyStep):
 
     def infer(self, raw: Dict[str, Tensor], generators: Generators) -> StepOutput:
         ego = raw.get(EGO_DYNAMICS_KEY)
-        features = {k: v for k, v in raw.items() if k != EGO_DYNAMICS_KEY}
-        out = self.model.plan(features, generator=generators, ego_dynamics=ego)
+        if ego is not None:  # not a model input: passed on its own
+            raw = {k: v for k, v in raw.items() if k != EGO_DYNAMICS_KEY}
+        out = self.model.plan(raw, generator=generators, ego_dynamics=ego)
         stages = {k: float(v) for k, v in (out.timings or {}).items()}
         return StepOutput(plans=np.empty(0), ego_plans=_to_numpy(out.ego_plan), candidates=out.candidates,
                           scores=out.q, index=out.index, timings=stages)
