@@ -59,7 +59,7 @@ $(EVAL_DATA)/synthetic_manifest.json: | $(VENV)/.installed
 	$(RAPID) generate-data --out $(EVAL_DATA) --size eval --workers $(WORKERS)
 
 # Held-out val states for `rapid diagnose`: the 60 val logs of the large preset (five towns, never trained on),
-# written alone (`--splits val`: each log as the whole preset writes it; ~6 min of one core).
+# written alone (`--splits val`: each log as the whole preset writes it; 97 s of one core here).
 DIAG_DATA ?= data/large-val
 $(DIAG_DATA)/synthetic_manifest.json: | $(VENV)/.installed
 	$(RAPID) generate-data --out $(DIAG_DATA) --size large --splits val --workers $(WORKERS)
