@@ -49,7 +49,7 @@ def _generate_data(p: argparse.ArgumentParser) -> None:
 
 
 def _interplan_suite(p: argparse.ArgumentParser) -> None:
-    from rapid_planner.data.interplan_suite import CATEGORIES, DENSITIES
+    from rapid_planner.data.interplan_suite import CATEGORIES
 
     p.add_argument("--data-root", required=True, help=DATA_HELP)
     p.add_argument("--maps-root", required=True, help="NUPLAN_MAPS_ROOT: maps folder with nuplan-maps-v1.0.json")
@@ -57,8 +57,8 @@ def _interplan_suite(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="config folder: gets scenario_filter/NAME.yaml (pass it to "
                                                 "`nuplan interplan_simulation --config-dir OUT scenario_filter=NAME`)")
     p.add_argument("--name", default="synthetic_interplan", help="filter name (default: synthetic_interplan)")
-    p.add_argument("--categories", nargs="+", default=list(DENSITIES), choices=list(CATEGORIES),
-                   help="interPlan categories (default: the three lane-change densities)")
+    p.add_argument("--categories", nargs="+", default=list(CATEGORIES), choices=list(CATEGORIES),
+                   help="interPlan categories (default: all eight: three lane-change densities, five special)")
     p.add_argument("--per-category", type=int, default=10, help="scenarios per category (default: 10)")
 
 

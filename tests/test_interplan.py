@@ -130,3 +130,38 @@ def test_rapid_runs_a_modified_synthetic_scenario_in_interplans_runner(synthetic
     assert row.scenario_type.tolist() == ["low_traffic_density"]  # the modification decides the type
     final = aggregate[aggregate.scenario == "final_score"]
     assert len(final) == 1 and 0.0 <= final.score.iloc[0] <= 1.0
+
+
+@needs_interplan
+@pytest.mark.nuplan
+@pytest.mark.slow
+def test_interplan_spawns_our_special_scenarios_and_scores_them_by_their_type(synthetic_tiny, tmp_path):
+    """One scenario of each special type, written by `rapid interplan-suite`, run with the devkit's IDM in interPlan's
+    runner: interPlan reads each entry (its `ego_sorts_*` metric fails on a scenario without its obstacle)."""
+    import pandas as pd
+
+    from rapid_planner.data import interplan_suite as suite
+
+    written = suite.write_filter(synthetic_tiny, synthetic_tiny / "maps", "train", tmp_path / "config",
+                                 name="special_one", categories=list(suite.SPECIAL), per_category=1)
+    expected = {t: category for category, ts in written["tokens"].items() for t in ts}
+    assert len(expected) == len(suite.SPECIAL)
+    out = _run(tmp_path, synthetic_tiny, [
+        "planner=idm_planner", "scenario_filter=special_one",
+        f"scenario_builder.data_root={synthetic_tiny / 'nuplan-v1.1' / 'splits' / 'train'}", "worker=sequential",
+        "main_callback=[time_callback,metric_file_callback,metric_aggregator_callback]", "experiment_name=special",
+        "--config-dir", str(tmp_path / "config")], timeout=1800)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    (report_file,) = (tmp_path / "exp").rglob("runner_report.parquet")
+    report = pd.read_parquet(report_file)
+    assert sorted(report.scenario_name) == sorted(expected)
+    assert report.succeeded.all(), report.error_message.tolist()
+    (aggregate_file,) = (report_file.parent / "aggregator_metric").glob("*.parquet")
+    aggregate = pd.read_parquet(aggregate_file).set_index("scenario")
+    for token, category in expected.items():
+        assert aggregate.loc[token, "scenario_type"] == category
+    sorts = {"approaching_construction_zone": "ego_sorts_construction_zone",
+             "jaywalking_pedestrian": "ego_sorts_jaywalking_pedestrian"}
+    for token, category in expected.items():
+        metric = sorts.get(category, "ego_sorts_stopped_vehicle")
+        assert aggregate.loc[token, metric] in (0.0, 1.0), (token, metric)  # computed: its obstacle exists

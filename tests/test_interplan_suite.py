@@ -1,5 +1,5 @@
-"""`rapid interplan-suite`: interPlan's scenario filter format written from the tiny synthetic dataset (lane-change
-categories), with goals on a neighbour lane of a later roadblock; special categories refused with the reason."""
+"""`rapid interplan-suite`: interPlan's scenario filter format written from the tiny synthetic dataset, lane-change
+categories (goals on a neighbour lane of a later roadblock); the special categories are `test_interplan_special.py`."""
 from __future__ import annotations
 
 import re
@@ -19,7 +19,8 @@ TOKEN = re.compile(r"^[0-9a-f]{16}-d[lmh]g[lr]o[cam]$")
 @pytest.fixture(scope="module")
 def written(synthetic_tiny, tmp_path_factory):
     out = tmp_path_factory.mktemp("interplan")
-    result = suite.write_filter(synthetic_tiny, synthetic_tiny / "maps", "test", out, per_category=3)
+    result = suite.write_filter(synthetic_tiny, synthetic_tiny / "maps", "test", out, per_category=3,
+                                categories=list(suite.DENSITIES))
     return synthetic_tiny, result, yaml.safe_load(open(result["path"]))
 
 
@@ -62,13 +63,12 @@ def test_every_goal_is_a_lane_change_into_a_later_roadblock(written):
         assert not any(l.id in own for l in holding), base  # the ego's own lane does not lead there
 
 
-def test_special_categories_are_refused_with_the_reason(synthetic_tiny, tmp_path):
-    with pytest.raises(NotImplementedError, match="jaywalking_pedestrian"):
-        suite.write_filter(synthetic_tiny, synthetic_tiny / "maps", "test", tmp_path,
-                           categories=["jaywalking_pedestrian"])
+def test_unknown_categories_are_refused_before_anything_is_written(synthetic_tiny, tmp_path):
+    with pytest.raises(ValueError, match="unknown interPlan categories"):
+        suite.write_filter(synthetic_tiny, synthetic_tiny / "maps", "test", tmp_path, categories=["fast_lane"])
     with pytest.raises(ValueError, match="unknown interPlan categories"):
         suite.suite([], ["fast_lane"], 10)
-    assert not (tmp_path / "scenario_filter").exists()  # refused before anything is written
+    assert not (tmp_path / "scenario_filter").exists()
 
 
 def test_scenarios_spread_over_logs_before_a_log_gives_a_second(written):

@@ -16,8 +16,11 @@ This module writes such a filter, in interPlan's own format, from the scenarios 
   incoming lane and fails on a lane without one). The goal lies `GOAL_AHEAD_M` into that lane (at most half its length), so that interPlan's route spans
   two roadblocks or more (its IDM+MOBIL reference needs two) and reaching the goal takes a lane change. The scenarios of a category are spread over the logs (one per log first) and the agents'
   behaviour cycles conservative → assertive → mixed, as interPlan's own filter mixes them.
-- The special scenarios (construction zones, accident sites, jaywalkers, parked vehicles to nudge around or to
-  overtake) are not written yet: asking for one is an error that says so.
+- **Special scenarios** (`approaching_construction_zone`, `avoid_crashed_cars`, `jaywalking_pedestrian`,
+  `nudge_around_parked_vehicle`, `overtake_parked_vehicle`): a scenario qualifies where `interplan_special.place`
+  puts the type's obstacle on the lane the expert drives ~35 m ahead (a jaywalker ~60 m) and the expert's log drives
+  on past it; its token is `<token>-s<N>`, N naming the entry of the token's `special_scenario` details. Each
+  category takes scenarios no earlier category took where there are enough, spread over the logs.
 
 `write_filter` returns what it wrote and why candidates were skipped; the yaml goes to
 `OUT/scenario_filter/NAME.yaml`, which `nuplan interplan_simulation --config-dir OUT scenario_filter=NAME` reads.
@@ -32,6 +35,7 @@ from typing import TYPE_CHECKING, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from rapid_planner.data.interplan_special import SPECIAL_TYPES, SpecialScenario, special_candidates
 from rapid_planner.data.scenarios import ScenarioFilter, ScenarioRef
 
 if TYPE_CHECKING:  # the map types and the reader load shapely; `rapid --help` reads CATEGORIES without them
@@ -43,8 +47,7 @@ GOAL_AHEAD_M = 60.0  # [m] the goal's distance ahead of the ego along the neighb
 GOAL_MIN_AHEAD_M = 20.0  # [m] a neighbour lane that ends sooner gives no goal
 DENSITIES = {"low_traffic_density": "l", "medium_traffic_density": "m", "high_traffic_density": "h"}
 BEHAVIOURS = ("c", "a", "m")  # conservative, assertive, mixed
-SPECIAL = ("approaching_construction_zone", "avoid_crashed_cars", "jaywalking_pedestrian",
-           "nudge_around_parked_vehicle", "overtake_parked_vehicle")  # interPlan's special scenario types
+SPECIAL = SPECIAL_TYPES  # interPlan's special scenario types
 CATEGORIES = tuple(DENSITIES) + SPECIAL
 FILTER_TARGET = "interplan.planning.scenario_builder.benchmark_scenario_filter.BenchmarkScenarioFilter"
 
@@ -159,9 +162,10 @@ def lane_change_candidates(dataset: "NuPlanDataset") -> Tuple[List[LaneChangeGoa
     return out, skipped
 
 
-def spread_over_logs(candidates: Sequence[LaneChangeGoal], n: int) -> List[LaneChangeGoal]:
-    """`n` candidates taking one per log in turn (logs in name order, each log's scenarios in time order)."""
-    by_log: Dict[str, List[LaneChangeGoal]] = defaultdict(list)
+def spread_over_logs(candidates: Sequence, n: int) -> List:
+    """`n` candidates (anything with a `.ref`) taking one per log in turn (logs in name order, each log's scenarios
+    in time order)."""
+    by_log: Dict[str, List] = defaultdict(list)
     for c in sorted(candidates, key=lambda c: (c.ref.log_name, c.ref.timestamp_us)):
         by_log[c.ref.log_name].append(c)
     queues, picked = [list(v) for _, v in sorted(by_log.items())], []
@@ -172,42 +176,69 @@ def spread_over_logs(candidates: Sequence[LaneChangeGoal], n: int) -> List[LaneC
     return picked
 
 
-def suite(candidates: Sequence[LaneChangeGoal], categories: Sequence[str], per_category: int) -> Dict[str, List[str]]:
-    """{category: interPlan tokens}: distinct scenarios per category where there are enough, each with its
-    modification string (density, the goal's side, a behaviour cycling c / a / m)."""
+def _pick(ordered: Sequence, n: int, used: set) -> List:
+    """The first `n` of `ordered` whose base scenario is not in `used`, topped up with used ones if too few."""
+    fresh = [c for c in ordered if c.ref.token not in used]
+    return (fresh + [c for c in ordered if c.ref.token in used])[:n]
+
+
+def suite(candidates: Sequence[LaneChangeGoal], categories: Sequence[str], per_category: int,
+          special: Optional[Dict[str, List[SpecialScenario]]] = None) -> Dict[str, List[object]]:
+    """{category: its scenarios}: `LaneChangeGoal`s for the densities, `SpecialScenario`s for the special types;
+    distinct base scenarios across categories where there are enough."""
     unknown = [c for c in categories if c not in CATEGORIES]
     if unknown:
         raise ValueError(f"unknown interPlan categories {unknown} (expected some of {', '.join(CATEGORIES)})")
-    special = [c for c in categories if c in SPECIAL]
-    if special:
-        raise NotImplementedError(f"interPlan special scenarios are not written yet: {', '.join(special)} (only the "
-                                  f"lane-change categories {', '.join(DENSITIES)} are)")
     ordered = spread_over_logs(candidates, len(candidates))
-    out = {}
-    for i, category in enumerate(categories):
-        mine = ordered[i * per_category:(i + 1) * per_category] if len(ordered) >= per_category * len(categories) \
-            else ordered[:per_category]  # too few scenarios for distinct sets: the categories share them
-        out[category] = [f"{c.ref.token}-d{DENSITIES[category]}g{c.side[0]}o{BEHAVIOURS[j % len(BEHAVIOURS)]}"
-                         for j, c in enumerate(mine)]
+    out: Dict[str, List[object]] = {}
+    used: set = set()
+    for category in categories:
+        if category in DENSITIES:
+            mine = _pick(ordered, per_category, used)
+        else:
+            pool = (special or {}).get(category, [])
+            mine = _pick(spread_over_logs(pool, len(pool)), per_category, used)
+        used.update(c.ref.token for c in mine)
+        out[category] = list(mine)
     return out
 
 
-def filter_content(tokens: Dict[str, List[str]], candidates: Sequence[LaneChangeGoal],
-                   log_names: bool = True) -> Dict[str, object]:
-    """The scenario filter in interPlan's format (its `interplan10.yaml` fields) for `tokens`."""
-    every = [t for ts in tokens.values() for t in ts]
-    bases = {t.split("-")[0] for t in every}
-    details = {}
-    for c in candidates:
-        if c.ref.token in bases and c.ref.token not in details:
-            goal = {"left": None, "right": None, "straight": None}
-            goal[c.side] = f"{c.goal_xy[0]}, {c.goal_xy[1]}"
-            details[c.ref.token] = {"extra_agents_to_spawn": [], "roadblock_locations_to_spawn_agents": [],
-                                    "goal": goal}
-    logs = sorted({c.ref.log_name for c in candidates if c.ref.token in bases})
+def tokens_of(picked: Dict[str, List[object]]) -> Tuple[Dict[str, List[str]], Dict[str, Dict[str, dict]]]:
+    """({category: interPlan tokens}, {base token: {N: special entry}}): a lane change's token carries its density,
+    goal side and a behaviour cycling c / a / m; a special scenario's `-s<N>` numbers the entries of its base token."""
+    tokens: Dict[str, List[str]] = {}
+    entries: Dict[str, Dict[str, dict]] = defaultdict(dict)
+    for category, items in picked.items():
+        tokens[category] = []
+        for j, c in enumerate(items):
+            if category in DENSITIES:
+                tokens[category].append(f"{c.ref.token}-d{DENSITIES[category]}g{c.side[0]}"
+                                        f"o{BEHAVIOURS[j % len(BEHAVIOURS)]}")
+            else:
+                n = str(len(entries[c.ref.token]))
+                entries[c.ref.token][n] = c.entry()
+                tokens[category].append(f"{c.ref.token}-s{n}")
+    return tokens, dict(entries)
+
+
+def filter_content(picked: Dict[str, List[object]], log_names: bool = True) -> Dict[str, object]:
+    """The scenario filter in interPlan's format (its `interplan10.yaml` fields) for the picked scenarios."""
+    tokens, entries = tokens_of(picked)
+    details: Dict[str, dict] = {}
+    logs = set()
+    for category, items in picked.items():
+        for c in items:
+            logs.add(c.ref.log_name)
+            d = details.setdefault(c.ref.token, {"extra_agents_to_spawn": [], "roadblock_locations_to_spawn_agents": [],
+                                                 "goal": {"left": None, "right": None, "straight": None}})
+            if category in DENSITIES:
+                d["goal"][c.side] = f"{c.goal_xy[0]}, {c.goal_xy[1]}"
+    for base, mine in entries.items():
+        details[base]["special_scenario"] = mine
     return {
-        "_target_": FILTER_TARGET, "_convert_": "all", "scenario_types": None, "scenario_tokens": every,
-        "log_names": logs if log_names else None, "map_names": None, "num_scenarios_per_type": None,
+        "_target_": FILTER_TARGET, "_convert_": "all", "scenario_types": None,
+        "scenario_tokens": [t for ts in tokens.values() for t in ts],
+        "log_names": sorted(logs) if log_names else None, "map_names": None, "num_scenarios_per_type": None,
         "limit_total_scenarios": None, "timestamp_threshold_s": None, "ego_displacement_minimum_m": None,
         "ego_start_speed_threshold": None, "ego_stop_speed_threshold": None, "speed_noise_tolerance": None,
         "expand_scenarios": False, "remove_invalid_goals": False, "shuffle": False,
@@ -217,37 +248,54 @@ def filter_content(tokens: Dict[str, List[str]], candidates: Sequence[LaneChange
 
 
 def write_filter(data_root: Path, maps_root: Path, split: Optional[str], out: Path, name: str = "synthetic_interplan",
-                 categories: Sequence[str] = tuple(DENSITIES), per_category: int = 10) -> Dict[str, object]:
-    """Write `out/scenario_filter/<name>.yaml`; returns {"path", "tokens" per category, "candidates", "skipped"}."""
+                 categories: Sequence[str] = CATEGORIES, per_category: int = 10) -> Dict[str, object]:
+    """Write `out/scenario_filter/<name>.yaml`; returns {"path", "tokens" per category, "candidates" and "skipped"
+    per kind of candidate ("lane_change" or a special type)}."""
     import yaml
 
     from rapid_planner.data.scene_builder import NuPlanDataset
 
-    suite([], categories, per_category)  # refuse unknown or unwritten categories before reading any log
+    suite([], categories, per_category)  # refuse unknown categories before reading any log
     dataset = NuPlanDataset(data_root, maps_root, split, ScenarioFilter(timestamp_threshold_s=15.0))
-    candidates, skipped = lane_change_candidates(dataset)
-    tokens = suite(candidates, categories, per_category)
+    lane_changes: List[LaneChangeGoal] = []
+    counts: Dict[str, int] = {}
+    skipped: Dict[str, Dict[str, int]] = {}
+    if any(c in DENSITIES for c in categories):
+        lane_changes, why = lane_change_candidates(dataset)
+        counts["lane_change"], skipped["lane_change"] = len(lane_changes), dict(why)
+    kinds = [c for c in categories if c in SPECIAL]
+    special: Dict[str, List[SpecialScenario]] = {}
+    if kinds:
+        ends: Dict[str, int] = {}
+        for ref in dataset.scenarios:
+            if ref.log_path not in ends:
+                ends[ref.log_path] = _log_end_us(ref.log_path)
+        long_enough = [r for r in dataset.scenarios if ends[r.log_path] - r.timestamp_us >= SCENARIO_S * 1e6]
+        special, why_not = special_candidates(dataset, long_enough, kinds)
+        for k in kinds:
+            counts[k], skipped[k] = len(special[k]), dict(why_not[k])
+            skipped[k]["log ends within 30 s"] = len(dataset.scenarios) - len(long_enough)
+    picked = suite(lane_changes, categories, per_category, special)
+    tokens, _ = tokens_of(picked)
     path = Path(out) / "scenario_filter" / f"{name}.yaml"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(f"# interPlan scenario filter written by `rapid interplan-suite` from {data_root} "
                     f"(split {split}): {', '.join(f'{k} {len(v)}' for k, v in tokens.items())}\n"
-                    + yaml.safe_dump(filter_content(tokens, candidates), sort_keys=False))
-    return {"path": str(path), "tokens": tokens, "candidates": len(candidates), "skipped": dict(skipped)}
+                    + yaml.safe_dump(filter_content(picked), sort_keys=False))
+    return {"path": str(path), "tokens": tokens, "candidates": counts, "skipped": skipped}
 
 
 def _cli(args) -> int:
-    try:
-        result = write_filter(Path(args.data_root), Path(args.maps_root), args.split, Path(args.out), args.name,
-                              args.categories, args.per_category)
-    except NotImplementedError as exc:
-        print(f"rapid interplan-suite: {exc}")
-        return 2
-    print(f"wrote {result['path']}: {result['candidates']} scenarios qualify for a lane change "
-          f"(skipped: {', '.join(f'{k} {v}' for k, v in result['skipped'].items()) or 'none'})")
+    result = write_filter(Path(args.data_root), Path(args.maps_root), args.split, Path(args.out), args.name,
+                          args.categories, args.per_category)
+    print(f"wrote {result['path']}")
+    for kind, n in result["candidates"].items():
+        why = ", ".join(f"{k} {v}" for k, v in result["skipped"][kind].items() if v) or "none"
+        print(f"  {n} scenarios qualify for {kind} (skipped: {why})")
     for category, tokens in result["tokens"].items():
         print(f"  {category}: {len(tokens)} scenarios")
     return 0
 
 
-__all__ = ["write_filter", "lane_change_candidates", "lane_change_goal", "suite", "filter_content", "CATEGORIES",
-           "DENSITIES", "SPECIAL", "LaneChangeGoal"]
+__all__ = ["write_filter", "lane_change_candidates", "lane_change_goal", "suite", "tokens_of", "filter_content",
+           "CATEGORIES", "DENSITIES", "SPECIAL", "LaneChangeGoal", "SpecialScenario"]
