@@ -60,6 +60,8 @@ def _interplan_suite(p: argparse.ArgumentParser) -> None:
     p.add_argument("--categories", nargs="+", default=list(CATEGORIES), choices=list(CATEGORIES),
                    help="interPlan categories (default: all eight: three lane-change densities, five special)")
     p.add_argument("--per-category", type=int, default=10, help="scenarios per category (default: 10)")
+    p.add_argument("--figure", default=None, help="also draw the first scenario of each special category as "
+                                                  "interPlan starts it into this PNG")
 
 
 def _scenario_filters(p: argparse.ArgumentParser) -> None:

@@ -220,3 +220,25 @@ def save_scene_png(path: PathLike, scene: Scene, candidates_m=None, selected: Op
         plt.close(fig)
         raise
     return save_figure(fig, path, dpi=dpi)
+
+
+def save_scene_grid_png(path: PathLike, scenes: Sequence[Scene], titles: Sequence[str], radius: float = 60.0,
+                        columns: int = 3, dpi: int = 90) -> Path:
+    """`plot_scene` of several scenes side by side (no candidates), written to `path` as a PNG atomically."""
+    if len(scenes) != len(titles) or not scenes:
+        raise ValueError(f"save_scene_grid_png: {len(scenes)} scenes and {len(titles)} titles (need as many, >= 1)")
+    plt = pyplot()
+    cols = min(columns, len(scenes))
+    rows = -(-len(scenes) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(6.0 * cols, 6.0 * rows), squeeze=False)
+    try:
+        for ax, scene, title in zip(axes.flat, scenes, titles):
+            plot_scene(scene, ax=ax, radius=radius, title=title)
+        for ax in list(axes.flat)[len(scenes):]:
+            ax.axis("off")
+        fig.tight_layout()
+    except BaseException:
+        plt.close(fig)
+        raise
+    return save_figure(fig, path, dpi=dpi)
+

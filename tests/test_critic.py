@@ -191,6 +191,24 @@ def test_state_input_appends_the_ego_dynamics_the_critic_reads():
         critic.q(critic_state(encoded), a)
 
 
+def test_state_bottleneck_and_state_dropout_limit_what_q_reads_of_the_state(tmp_path):
+    torch.manual_seed(0)
+    s = critic_state(fake_encoded(batch=2))
+    a = torch.randn(2, 3, 80, 4)
+    narrow = Critic(small_config(state_embed_dim=4))
+    assert all(q.state_embed[0].out_features == 4 and q.head[0].in_features == 4 + 32 for q in narrow.q_nets)
+    dropped = Critic(small_config(state_dropout=0.5))
+    dropped.train()
+    assert not torch.allclose(dropped.q(s, a), dropped.q(s, a))  # the state features are dropped in training
+    dropped.eval()
+    torch.testing.assert_close(dropped.q(s, a), dropped.q(s, a), rtol=0, atol=0)  # and kept at selection time
+    loaded = load_critic(save_critic(tmp_path / "narrow.pt", narrow.eval()))
+    assert loaded.config.state_embed_dim == 4
+    torch.testing.assert_close(loaded.q(s, a), narrow.q(s, a), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="state_dropout"):
+        small_config(state_dropout=1.0)
+
+
 def test_save_load_round_trip_is_exact_and_strict(tmp_path):
     torch.manual_seed(1)
     critic = Critic(small_config()).eval()

@@ -141,3 +141,30 @@ def test_categories_take_fresh_base_scenarios_while_there_are_enough():
 def test_an_unknown_type_is_refused():
     with pytest.raises(ValueError, match="unknown interPlan special scenario type"):
         special.place("flying_car", None, None, None)
+
+
+def test_the_modified_scene_holds_just_the_obstacles(placed, tmp_path):
+    from rapid_planner.data.scene import AgentType, StaticObjectType
+    from rapid_planner.viz import save_scene_grid_png
+
+    dataset, found, _ = placed
+    scenes = []
+    for kind in special.SPECIAL_TYPES:
+        item = found[kind][0]
+        scene = dataset.builder(item.ref, (0,)).build(0)
+        mod = special.modified_scene(scene, item)
+        vehicles = [i for i, t in enumerate(mod.agents.types) if t == AgentType.VEHICLE]
+        assert len(vehicles) == len(item.stopped_vehicles)
+        assert [t for t in mod.agents.types if t == AgentType.PEDESTRIAN] == [AgentType.PEDESTRIAN] * len(item.pedestrians)
+        assert mod.agents.valid.all() and not mod.agents.velocity.any()  # standing over the whole history
+        assert mod.agents.valid.shape[1] == len(scene.ego.timestamps_us)
+        for i, (x, y, h) in zip(vehicles, item.stopped_vehicles):
+            np.testing.assert_allclose(mod.agents.pose[i, -1], (x, y, h))
+        assert len(mod.static_objects) == len(item.cones)
+        assert set(mod.static_objects.types.tolist()) <= {int(StaticObjectType.TRAFFIC_CONE)}
+        assert mod.ego is scene.ego and mod.map is scene.map  # the rest of the frame is the log's
+        scenes.append(mod)
+    path = save_scene_grid_png(tmp_path / "special.png", scenes, list(special.SPECIAL_TYPES), radius=75.0)
+    assert path.stat().st_size > 10_000
+    with pytest.raises(ValueError, match="as many"):
+        save_scene_grid_png(tmp_path / "bad.png", scenes, ["one"])

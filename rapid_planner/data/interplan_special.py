@@ -24,7 +24,8 @@ on past it. What each type asks of the lane (right-hand traffic, so the kerb is 
 | `jaywalking_pedestrian` | no crosswalk within `CROSSWALK_CLEAR_M` | a pedestrian crossing from the right kerb to beyond the lane's left edge |
 
 `special_candidates` returns, per type, every scenario of a dataset where the type fits and the entry that places it;
-`interplan_suite` writes them into the filter.
+`interplan_suite` writes them into the filter. `modified_scene` is the first frame as interPlan makes it: the log's
+vehicles, pedestrians and static objects gone, the obstacles in (what the suite's pictures draw).
 """
 from __future__ import annotations
 
@@ -231,6 +232,38 @@ def _objects(kind: str, scene: "Scene", spot: LaneSpot) -> Tuple[Optional[Dict[s
     raise AssertionError(kind)
 
 
+def modified_scene(scene: "Scene", item: SpecialScenario, vehicle_size: Optional[Tuple[float, float]] = None,
+                   pedestrian_size: Tuple[float, float] = (0.79, 0.90), cone_size: float = 0.5) -> "Scene":
+    """The scenario's first frame as interPlan starts it (its `AgentsModifier` at iteration 0): every log vehicle,
+    pedestrian and static object removed; the stopped vehicles (the ego's footprint, interPlan's blueprint: width,
+    length), the cones and each pedestrian at the start of its walk added, standing, over the whole history."""
+    import dataclasses
+
+    from rapid_planner.data.scene import Agents, AgentType, StaticObjects, StaticObjectType
+    from rapid_planner.dynamics.vehicle import VehicleParameters
+
+    if vehicle_size is None:
+        ego = VehicleParameters()
+        vehicle_size = (ego.width, ego.length)
+    frames = scene.agents.valid.shape[1] if len(scene.agents) else len(scene.ego.timestamps_us)
+    poses = [(*p, AgentType.VEHICLE, vehicle_size) for p in item.stopped_vehicles]
+    for x0, y0, x1, y1 in item.pedestrians:
+        poses.append((x0, y0, float(np.arctan2(y1 - y0, x1 - x0)), AgentType.PEDESTRIAN, pedestrian_size))
+    n = len(poses)
+    agents = Agents(
+        track_ids=[f"interplan-{i}" for i in range(n)],
+        types=np.array([int(p[3]) for p in poses], np.int64),
+        pose=np.repeat(np.array([p[:3] for p in poses], np.float64).reshape(n, 1, 3), frames, axis=1),
+        velocity=np.zeros((n, frames, 2)),
+        size=np.repeat(np.array([p[4] for p in poses], np.float64).reshape(n, 1, 2), frames, axis=1),
+        valid=np.ones((n, frames), bool)) if n else Agents.empty(frames)
+    cones = np.array([(x, y, 0.0) for x, y in item.cones], np.float64).reshape(-1, 3)
+    static = StaticObjects([f"interplan-cone-{i}" for i in range(len(cones))],
+                           np.full(len(cones), int(StaticObjectType.TRAFFIC_CONE), np.int64), cones,
+                           np.full((len(cones), 2), cone_size)) if len(cones) else StaticObjects.empty()
+    return dataclasses.replace(scene, agents=agents, static_objects=static)
+
+
 def special_candidates(dataset: "NuPlanDataset", refs: Sequence[ScenarioRef],
                        kinds: Sequence[str] = SPECIAL_TYPES) -> Tuple[Dict[str, List[SpecialScenario]],
                                                                        Dict[str, Dict[str, int]]]:
@@ -255,5 +288,5 @@ def special_candidates(dataset: "NuPlanDataset", refs: Sequence[ScenarioRef],
     return found, {k: dict(v) for k, v in skipped.items()}
 
 
-__all__ = ["SpecialScenario", "LaneSpot", "SPECIAL_TYPES", "expert_path", "lane_spot", "place",
+__all__ = ["SpecialScenario", "LaneSpot", "SPECIAL_TYPES", "expert_path", "lane_spot", "place", "modified_scene",
            "special_candidates", "OBSTACLE_STATIONS_M", "JAYWALKER_STATIONS_M"]

@@ -250,7 +250,7 @@ def filter_content(picked: Dict[str, List[object]], log_names: bool = True) -> D
 def write_filter(data_root: Path, maps_root: Path, split: Optional[str], out: Path, name: str = "synthetic_interplan",
                  categories: Sequence[str] = CATEGORIES, per_category: int = 10) -> Dict[str, object]:
     """Write `out/scenario_filter/<name>.yaml`; returns {"path", "tokens" per category, "candidates" and "skipped"
-    per kind of candidate ("lane_change" or a special type)}."""
+    per kind of candidate ("lane_change" or a special type), "picked": the scenarios behind the tokens}."""
     import yaml
 
     from rapid_planner.data.scene_builder import NuPlanDataset
@@ -282,13 +282,33 @@ def write_filter(data_root: Path, maps_root: Path, split: Optional[str], out: Pa
     path.write_text(f"# interPlan scenario filter written by `rapid interplan-suite` from {data_root} "
                     f"(split {split}): {', '.join(f'{k} {len(v)}' for k, v in tokens.items())}\n"
                     + yaml.safe_dump(filter_content(picked), sort_keys=False))
-    return {"path": str(path), "tokens": tokens, "candidates": counts, "skipped": skipped}
+    return {"path": str(path), "tokens": tokens, "candidates": counts, "skipped": skipped, "picked": picked}
+
+
+def special_figure(data_root: Path, maps_root: Path, split: Optional[str], picked: Dict[str, List[object]],
+                   path: Path, radius: float = 75.0) -> Optional[Path]:
+    """A picture of the first scenario of each special category as interPlan starts it (`modified_scene`)."""
+    from rapid_planner.data.interplan_special import modified_scene
+    from rapid_planner.data.scene_builder import NuPlanDataset
+    from rapid_planner.viz import save_scene_grid_png
+
+    firsts = [(k, v[0]) for k, v in picked.items() if k in SPECIAL and v]
+    if not firsts:
+        return None
+    dataset = NuPlanDataset(data_root, maps_root, split, ScenarioFilter(timestamp_threshold_s=15.0))
+    scenes = [modified_scene(dataset.builder(item.ref, (0,)).build(0), item) for _, item in firsts]
+    titles = [f"{kind}\n{item.ref.token}, obstacle {item.station_m:.0f} m ahead" for kind, item in firsts]
+    return save_scene_grid_png(path, scenes, titles, radius=radius)
 
 
 def _cli(args) -> int:
     result = write_filter(Path(args.data_root), Path(args.maps_root), args.split, Path(args.out), args.name,
                           args.categories, args.per_category)
     print(f"wrote {result['path']}")
+    if args.figure:
+        made = special_figure(Path(args.data_root), Path(args.maps_root), args.split, result["picked"],
+                              Path(args.figure))
+        print(f"wrote {made}" if made else "no special category: no figure")
     for kind, n in result["candidates"].items():
         why = ", ".join(f"{k} {v}" for k, v in result["skipped"][kind].items() if v) or "none"
         print(f"  {n} scenarios qualify for {kind} (skipped: {why})")

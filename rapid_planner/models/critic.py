@@ -163,10 +163,14 @@ class CriticConfig:
     dropout: float = 0.0  # dropout in the hidden layers (train mode only)
     standardize_actions: bool = False  # standardise the action features with statistics of the training actions
     ego_dynamics: bool = False  # the state input ends with the ego's 6 dynamics values (`features.ego_dynamics`)
+    state_embed_dim: int = 0  # width of each Q head's state embedding (0: hidden_dim); small = a bottleneck
+    state_dropout: float = 0.0  # dropout on the standardised state features a Q head reads (train mode only)
 
     def __post_init__(self) -> None:
         if self.state_dim <= 0 or self.hidden_dim <= 0 or self.num_layers < 1:
             raise ValueError(f"CriticConfig: state_dim, hidden_dim must be > 0 and num_layers >= 1 ({self})")
+        if self.state_embed_dim < 0 or not 0.0 <= self.state_dropout < 1.0:
+            raise ValueError(f"CriticConfig: state_embed_dim must be >= 0 and state_dropout in [0, 1) ({self})")
         if self.ego_dynamics and self.state_dim <= EGO_DYNAMICS_DIM:
             raise ValueError(f"CriticConfig: with ego_dynamics the state input ({self.state_dim}) must be wider than "
                              f"the {EGO_DYNAMICS_DIM} dynamics values")
@@ -207,18 +211,24 @@ def _mlp(in_dim: int, hidden: int, layers: int, out_dim: Optional[int], layer_no
 
 
 class QNetwork(nn.Module):
-    """One Q head: state and action embedded separately (the state once per scene), then an MLP -> scalar."""
+    """One Q head: state and action embedded separately (the state once per scene), then an MLP -> scalar.
+
+    `state_embed_dim` and `state_dropout` (ours, issue 18) limit what the head can memorise of a state: with few
+    states a wide state embedding learns each training state's rewards by heart and ranks held-out states' actions
+    poorly; a narrow, dropped-out one leaves the ranking to rules of the action that hold across states."""
 
     def __init__(self, config: CriticConfig):
         super().__init__()
         c = config
-        self.state_embed = _mlp(c.state_dim, c.hidden_dim, 1, None, c.layer_norm, c.dropout)
+        width = c.state_embed_dim or c.hidden_dim
+        self.state_dropout = nn.Dropout(c.state_dropout) if c.state_dropout > 0 else nn.Identity()
+        self.state_embed = _mlp(c.state_dim, width, 1, None, c.layer_norm, c.dropout)
         self.action_embed = _mlp(c.future_len * c.action_dim * 3, c.hidden_dim, 1, None, c.layer_norm, c.dropout)
-        self.head = _mlp(2 * c.hidden_dim, c.hidden_dim, c.num_layers, 1, c.layer_norm, c.dropout)
+        self.head = _mlp(width + c.hidden_dim, c.hidden_dim, c.num_layers, 1, c.layer_norm, c.dropout)
 
     def forward(self, s: Tensor, a_features: Tensor) -> Tensor:
         """Standardised s [*S, Ds], action features [*S, *K, F] -> [*S, *K]."""
-        hs = self.state_embed(s)
+        hs = self.state_embed(self.state_dropout(s))
         ha = self.action_embed(a_features)
         extra = ha.dim() - hs.dim()
         hs = hs.reshape(*hs.shape[:-1], *([1] * extra), hs.shape[-1]).expand(*ha.shape[:-1], hs.shape[-1])

@@ -291,7 +291,8 @@ def critic_config_for(buffer: ReplayBuffer, config: IQLConfig) -> CriticConfig:
     norm = m.get("state_normalizer_ego") or {"mean": [10.0, 0.0, 0.0, 0.0], "std": [20.0, 20.0, 1.0, 1.0]}
     hidden = int(m.get("encoder_hidden_dim", 0))
     sizes = dict(hidden_dim=config.hidden_dim, num_layers=config.num_layers, dropout=config.dropout,
-                 ego_dynamics=bool(config.ego_dynamics))
+                 ego_dynamics=bool(config.ego_dynamics), state_embed_dim=int(config.state_embed_dim),
+                 state_dropout=float(config.state_dropout))
     cfg = CriticConfig.for_teacher(hidden, norm["mean"], norm["std"], **sizes) if hidden else \
         CriticConfig(state_dim=int(buffer.state.shape[1]), **sizes)
     cfg.standardize_actions = bool(config.standardize_actions)

@@ -36,6 +36,8 @@ class IQLConfig:
     hidden_dim: int = 256  # critic width
     num_layers: int = 2  # critic depth (see CriticConfig)
     dropout: float = 0.0  # critic dropout
+    state_embed_dim: int = 0  # width of the Q heads' state embedding (0: hidden_dim; small: a bottleneck)
+    state_dropout: float = 0.0  # dropout on the state features the Q heads read
     eval_every: int = 1000  # steps between held-out evaluations
     save_every: int = 1000  # steps between training-state snapshots
     log_every: int = 50  # steps between loss-curve points
