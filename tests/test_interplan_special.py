@@ -30,9 +30,7 @@ def _scene_and_expert(dataset, item):
 
 
 def _lane_at(scene, xy):
-    point = shapely.Point(*xy)
-    return [l for l in scene.map.lanes if not l.is_connector and l.polygon is not None
-            and shapely.Polygon(l.polygon).contains(point)]
+    return scene.map.lanes_at(*xy)
 
 
 def _lateral(lane, xy) -> float:

@@ -137,19 +137,18 @@ def lane_spot(scene: "Scene", expert: "Path", station: float, length_after: floa
     if expert.length < station + PASS_MARGIN_M:
         return None, "the expert does not drive past the obstacle within 30 s"
     x, y, h = expert.state_at(station)
-    point = shapely.Point(x, y)
-    holding = [l for l in scene.map.lanes if not l.is_connector and l.polygon is not None and len(l.polygon) >= 3
-               and len(l.centerline) >= 2 and shapely.Polygon(l.polygon).contains(point)]
+    holding = scene.map.lanes_at(x, y)
     if not holding:
         return None, "the expert is in a junction (or off the lanes) at the obstacle"
     lane = holding[0]
     path = Path(lane.centerline)
-    u = float(path.line.project(point))
-    if abs(float(wrap_angle(path.state_at(u)[2] - h))) > HEADING_TOLERANCE:
+    u = float(path.line.project(shapely.Point(x, y)))
+    at = path.state_at(u)
+    if abs(float(wrap_angle(at[2] - h))) > HEADING_TOLERANCE:
         return None, "the expert crosses the lane at the obstacle"
     if u < LANE_BEFORE_M or path.length - u < length_after:
         return None, "the lane is too short around the obstacle"
-    left, right = _half_widths(lane, path.state_at(u)[:2])
+    left, right = _half_widths(lane, at[:2])
     return LaneSpot(lane, path, u, left, right), ""
 
 
@@ -161,14 +160,10 @@ def _oncoming_lane(scene: "Scene", spot: LaneSpot) -> Optional["MapLane"]:
     from rapid_planner.geometry.path import Path
 
     x, y, h = spot.pose(0.0, spot.left_m + ONCOMING_SEARCH_M)
-    point = shapely.Point(x, y)
-    for lane in scene.map.lanes:
-        if lane.is_connector or lane.polygon is None or len(lane.polygon) < 3 or len(lane.centerline) < 2:
-            continue
-        if shapely.Polygon(lane.polygon).buffer(0.5).contains(point):
-            other = Path(lane.centerline)
-            if np.cos(float(wrap_angle(other.state_at(other.line.project(point))[2] - h))) < -0.8:
-                return lane
+    for lane in scene.map.lanes_at(x, y, margin=0.5):
+        other = Path(lane.centerline)
+        if np.cos(float(wrap_angle(other.state_at(other.line.project(shapely.Point(x, y)))[2] - h))) < -0.8:
+            return lane
     return None
 
 
@@ -222,9 +217,8 @@ def _objects(kind: str, scene: "Scene", spot: LaneSpot) -> Tuple[Optional[Dict[s
         import shapely
 
         x, y, _ = spot.pose(0.0, 0.0)
-        near = [c for c in scene.map.crosswalks if len(c) >= 3
-                and shapely.Polygon(c).distance(shapely.Point(x, y)) < CROSSWALK_CLEAR_M]
-        if near:
+        if any(len(c) >= 3 and shapely.Polygon(c).distance(shapely.Point(x, y)) < CROSSWALK_CLEAR_M
+               for c in scene.map.crosswalks):
             return None, "a crosswalk nearby (that is not jaywalking)"
         start = spot.pose(0.0, -(spot.right_m + KERB_M))
         end = spot.pose(0.0, spot.left_m + CROSS_BEYOND_M)

@@ -63,14 +63,8 @@ class LaneChangeGoal:
 
 def _ego_lane(scene: "Scene") -> Optional["MapLane"]:
     """The lane (not connector) whose polygon holds the ego's rear axle, else None."""
-    import shapely
-
-    point = shapely.Point(*scene.ego.current[:2])
-    for lane in scene.map.lanes:
-        if not lane.is_connector and lane.polygon is not None and len(lane.polygon) >= 3 and \
-                shapely.Polygon(lane.polygon).contains(point):
-            return lane
-    return None
+    holding = scene.map.lanes_at(*scene.ego.current[:2])
+    return holding[0] if holding else None
 
 
 def _reachable(lanes: Dict[str, "MapLane"], start: str, depth: int) -> set:
@@ -144,16 +138,21 @@ def _log_end_us(path: str) -> int:
         return int(con.execute("SELECT max(timestamp) FROM lidar_pc").fetchone()[0])
 
 
-def lane_change_candidates(dataset: "NuPlanDataset") -> Tuple[List[LaneChangeGoal], Counter]:
-    """Every scenario of `dataset` that qualifies for a lane change (module docstring), and why the others did not."""
+def long_enough(dataset: "NuPlanDataset") -> Tuple[List[ScenarioRef], int]:
+    """(the scenarios whose log runs on ≥ 30 s after them, how many others): interPlan simulates each for 30 s."""
     ends: Dict[str, int] = {}
-    out, skipped = [], Counter()
     for ref in dataset.scenarios:
         if ref.log_path not in ends:
             ends[ref.log_path] = _log_end_us(ref.log_path)
-        if ends[ref.log_path] - ref.timestamp_us < SCENARIO_S * 1e6:
-            skipped["log ends within 30 s"] += 1
-            continue
+    refs = [r for r in dataset.scenarios if ends[r.log_path] - r.timestamp_us >= SCENARIO_S * 1e6]
+    return refs, len(dataset.scenarios) - len(refs)
+
+
+def lane_change_candidates(dataset: "NuPlanDataset") -> Tuple[List[LaneChangeGoal], Counter]:
+    """Every scenario of `dataset` that qualifies for a lane change (module docstring), and why the others did not."""
+    refs, short = long_enough(dataset)
+    out, skipped = [], Counter({"log ends within 30 s": short} if short else {})
+    for ref in refs:
         goal, why = lane_change_goal(dataset.builder(ref, (0,)).build(0), ref)
         if goal is None:
             skipped[why] += 1
@@ -266,15 +265,11 @@ def write_filter(data_root: Path, maps_root: Path, split: Optional[str], out: Pa
     kinds = [c for c in categories if c in SPECIAL]
     special: Dict[str, List[SpecialScenario]] = {}
     if kinds:
-        ends: Dict[str, int] = {}
-        for ref in dataset.scenarios:
-            if ref.log_path not in ends:
-                ends[ref.log_path] = _log_end_us(ref.log_path)
-        long_enough = [r for r in dataset.scenarios if ends[r.log_path] - r.timestamp_us >= SCENARIO_S * 1e6]
-        special, why_not = special_candidates(dataset, long_enough, kinds)
+        refs, short = long_enough(dataset)
+        special, why_not = special_candidates(dataset, refs, kinds)
         for k in kinds:
             counts[k], skipped[k] = len(special[k]), dict(why_not[k])
-            skipped[k]["log ends within 30 s"] = len(dataset.scenarios) - len(long_enough)
+            skipped[k]["log ends within 30 s"] = short
     picked = suite(lane_changes, categories, per_category, special)
     tokens, _ = tokens_of(picked)
     path = Path(out) / "scenario_filter" / f"{name}.yaml"

@@ -136,6 +136,19 @@ class MapContext:
         """Lookup table id → lane."""
         return {lane.id: lane for lane in self.lanes}
 
+    def lanes_at(self, x: float, y: float, margin: float = 0.0) -> List[MapLane]:
+        """The lanes (not connectors) whose polygon, grown by `margin` (m), holds the point, in map order."""
+        import shapely
+
+        point = shapely.Point(x, y)
+
+        def holds(polygon: np.ndarray) -> bool:
+            shape = shapely.Polygon(polygon)
+            return (shape.buffer(margin) if margin else shape).contains(point)
+
+        return [lane for lane in self.lanes if not lane.is_connector and lane.polygon is not None
+                and len(lane.polygon) >= 3 and len(lane.centerline) >= 2 and holds(lane.polygon)]
+
 
 @dataclass
 class Scene:

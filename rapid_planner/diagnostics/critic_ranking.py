@@ -122,7 +122,6 @@ def summarize(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
             **{key: median_spearman(key, "pdm_std_deployed") for key in REACH_KEYS if all(key in r for r in rows)}}
 
 
-
 def by_source(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Dict[str, float]]:
     """Mean PDM and mean Q̄ rank of each candidate source over the scenes."""
     out = {}
