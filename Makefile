@@ -11,7 +11,7 @@ TCMALLOC ?= /usr/lib/x86_64-linux-gnu/libtcmalloc.so.4
 PRELOAD  := $(if $(and $(TCMALLOC),$(wildcard $(TCMALLOC))),LD_PRELOAD=$(TCMALLOC))
 
 .PHONY: venv install test test-quick demo bench clean reproduce evaluate evaluate-ablations distill-ablations \
-        teacher-large
+        large-caches teacher-large bundle-large
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -124,15 +124,37 @@ reproduce: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 # checkpoints/synthetic-large/teacher.pt ships.
 LARGE_DATA ?= data/large
 LARGE      ?= runs/teacher-large
-teacher-large: $(VENV)/.installed
+large-caches: $(VENV)/.installed
 	test -f $(LARGE_DATA)/synthetic_manifest.json || \
 	  $(RAPID) generate-data --out $(LARGE_DATA) --size large --workers $(WORKERS) --no-progress
 	$(RAPID) cache-features --data-root $(LARGE_DATA) --maps-root $(LARGE_DATA)/maps --split val \
 	  --config recipes/synthetic-large/cache.yaml --stride 10 --workers $(WORKERS) --out $(LARGE)/cache/val
 	$(RAPID) cache-features --data-root $(LARGE_DATA) --maps-root $(LARGE_DATA)/maps --split train \
 	  --config recipes/synthetic-large/cache.yaml --workers $(WORKERS) --out $(LARGE)/cache/train
+
+teacher-large: large-caches
 	$(RAPID) train-teacher --cache $(LARGE)/cache/train --val-cache $(LARGE)/cache/val --out $(LARGE)/teacher \
 	  --config recipes/synthetic-large/teacher.yaml
+
+# `make bundle-large`: the RAPiD bundle of the five-town teacher (checkpoints/synthetic-large), in make reproduce's
+# order: a buffer of teacher actions only, its critic, the distillation guided by it (on the teacher's own train
+# cache), a buffer that adds the student's candidates, the deployed critic. LARGE_TEACHER defaults to the shipped
+# teacher; `make teacher-large` and its continuation (checkpoints/synthetic-large/README.md) make it.
+LARGE_TEACHER ?= checkpoints/synthetic-large/teacher.pt
+LARGE_BUNDLE  ?= runs/bundle-large
+LARGE_BUFFER   = $(RAPID) build-buffer --data-root $(LARGE_DATA) --maps-root $(LARGE_DATA)/maps \
+                 --config $(RECIPE)/buffer.yaml --seed $(SEED) --workers $(WORKERS) --teacher $(LARGE_TEACHER) --no-progress
+bundle-large: large-caches
+	$(LARGE_BUFFER) --student-samples 0 --out $(LARGE_BUNDLE)/buffer0
+	$(RAPID) train-critic --buffer $(LARGE_BUNDLE)/buffer0 --out $(LARGE_BUNDLE)/critic0 \
+	  --config $(RECIPE)/critic.yaml --seed $(SEED) --no-progress
+	$(RAPID) distill --teacher $(LARGE_TEACHER) --cache $(LARGE)/cache/train --critic $(LARGE_BUNDLE)/critic0/critic.pt \
+	  --out $(LARGE_BUNDLE)/student --config $(RECIPE)/distill.yaml --seed $(SEED) --no-progress
+	$(LARGE_BUFFER) --student $(LARGE_BUNDLE)/student/student.pt --out $(LARGE_BUNDLE)/buffer
+	$(RAPID) train-critic --buffer $(LARGE_BUNDLE)/buffer --out $(LARGE_BUNDLE)/critic \
+	  --config $(RECIPE)/critic.yaml --seed $(SEED) --no-progress
+	mkdir -p $(LARGE_BUNDLE)/bundle && cp $(LARGE_TEACHER) $(LARGE_BUNDLE)/student/student.pt \
+	  $(LARGE_BUNDLE)/critic/critic.pt $(LARGE_BUNDLE)/bundle/
 
 # `make evaluate`: the main table on the standard evaluation set (STD_PER_TYPE per type of EVAL_DATA's test split, 423
 # scenarios: results/evaluation/standard_set.md) with seed 0 — log replay, IDM, teacher, RAPiD with the critic, with a

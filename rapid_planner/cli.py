@@ -64,6 +64,22 @@ def _interplan_suite(p: argparse.ArgumentParser) -> None:
                                                   "interPlan starts it into this PNG")
 
 
+def _interplan_native(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--filter", required=True, help="interPlan scenario filter yaml (`rapid interplan-suite` writes one)")
+    p.add_argument("--data-root", required=True, help=DATA_HELP)
+    p.add_argument("--maps-root", required=True, help=MAPS_HELP)
+    p.add_argument("--split", default="test", help="split folder of the filter's base scenarios (default: test)")
+    p.add_argument("--planner", required=True, choices=["log_replay", "idm", "teacher", "rapid"])
+    add_checkpoint_arguments(p)
+    p.add_argument("--seed", type=int, default=0, help="noise seed of learned planners (reset for every scenario)")
+    add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS + ("selection",), choices={"selection": SELECTIONS})
+    p.add_argument("--out", required=True, help="output folder (scenarios/, aggregator.parquet, summary.md; resumable)")
+    p.add_argument("--compare", default=None, metavar="PARQUET",
+                   help="interPlan's aggregator parquet of the same planner on the same filter: writes agreement.json")
+    p.add_argument("--max-scenarios", type=int, default=None, help="only the first N special scenarios")
+    add_machine_arguments(p, progress=True)
+
+
 def _scenario_filters(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario-types", nargs="*", default=None, help="only these scenario types")
 
@@ -340,6 +356,8 @@ COMMANDS: List[Command] = [
             _compare, "rapid_planner.report:_compare_cli"),
     Command("interplan-suite", "an interPlan scenario filter (tokens, modifications, goals) from a dataset's "
             "scenarios", _interplan_suite, "rapid_planner.data.interplan_suite:_cli"),
+    Command("interplan-native", "an interPlan filter's special scenarios in our harness, with interPlan's metrics and "
+            "score (no interPlan or devkit needed)", _interplan_native, "rapid_planner.commands:interplan_native"),
     Command("render-scenes", "bird's-eye pictures of RAPiD's K candidates (for the report)", _render_scenes,
             "rapid_planner.commands:render_scenes"),
 ]

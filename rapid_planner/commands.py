@@ -284,6 +284,53 @@ def simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def interplan_native(args: argparse.Namespace) -> int:
+    """`rapid interplan-native`: the special scenarios of an interPlan filter in our harness (`sim/interplan_native`)."""
+    import pandas as pd
+    import torch
+
+    from rapid_planner.atomic_io import atomic_write_json
+    from rapid_planner.data.scene_builder import NuPlanDataset
+    from rapid_planner.sim.interplan_native import agreement, read_filter, run_suite, special_scenarios, write_outputs
+    from rapid_planner.sim.simulate import PlannerSpec
+
+    deploy = config_from_args(DeployConfig, args, "interplan-native")
+    roles = {"teacher": ("teacher",), "rapid": ("teacher", "student", "critic")}.get(args.planner, ())
+    required = roles if args.planner != "rapid" or deploy.selection == "critic" else roles[:2]
+    paths = checkpoint_paths("interplan-native", args.checkpoint, {r: getattr(args, r) for r in roles}, required)
+    options: Dict[str, object] = {"seed": args.seed} if args.planner in ("teacher", "rapid") else {}
+    if args.planner == "rapid":
+        options.update({name: getattr(deploy, name) for name in DEPLOY_OPTIONS})
+    factory = PlannerSpec(args.planner, paths["teacher"] if args.planner == "teacher" else None,
+                          {r: p for r, p in paths.items() if p is not None} if args.planner == "rapid" else {},
+                          resolve_device(args.device), options)
+    dataset = NuPlanDataset(str(args.data_root), str(args.maps_root), args.split)
+    try:
+        scenarios, skipped = special_scenarios(dataset, read_filter(Path(args.filter)), source=str(args.filter))
+    except ValueError as error:
+        raise SystemExit(f"rapid interplan-native: {error}") from None
+    if args.max_scenarios is not None:
+        scenarios = scenarios[:args.max_scenarios]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "run.json", {"filter": str(args.filter), "planner": args.planner,
+                                         "checkpoints": paths, "options": options, "special_scenarios": len(scenarios),
+                                         "skipped_lane_change": len(skipped)})
+    if skipped:
+        print(f"{len(skipped)} lane-change scenarios of the filter are not run natively (special scenarios only)")
+    torch.set_num_threads(1)
+    rows = run_suite(dataset, scenarios, factory, out, progress=args.progress)
+    print(write_outputs(rows, out, f"{args.planner} on {len(scenarios)} interPlan special scenarios, our harness"))
+    if args.compare:
+        found = agreement(pd.read_parquet(out / "aggregator.parquet"), pd.read_parquet(args.compare))
+        atomic_write_json(out / "agreement.json", found, default=float)
+        print(f"against {args.compare}: multipliers agree on {found['multipliers_agree']} / {found['scenarios']} "
+              f"scenarios; score {found['score_native']:.1f} here, {found['score_interplan']:.1f} in interPlan "
+              f"(Δ {found['score_delta']:+.1f}); per scenario |Δ| mean {found['scenario_delta_abs_mean']:.1f}, "
+              f"max {found['scenario_delta_abs_max']:.1f}")
+    return 0
+
+
 def render_scenes(args: argparse.Namespace) -> int:
     """`rapid render-scenes` (checkpoints: --teacher / --student / --critic, else the --checkpoint bundle's)."""
     from rapid_planner.data.scenarios import ScenarioFilter

@@ -165,3 +165,18 @@ def test_interplan_spawns_our_special_scenarios_and_scores_them_by_their_type(sy
     for token, category in expected.items():
         metric = sorts.get(category, "ego_sorts_stopped_vehicle")
         assert aggregate.loc[token, metric] in (0.0, 1.0), (token, metric)  # computed: its obstacle exists
+
+    # the same five scenarios in our harness without interPlan (`rapid interplan-native`, our IDM port): the same
+    # multiplier metrics on every scenario, and the suite score within 3 points (issue 19's agreement bar)
+    from rapid_planner.data.scene_builder import NuPlanDataset
+    from rapid_planner.sim.interplan_native import agreement, read_filter, run_suite, special_scenarios
+    from rapid_planner.sim.planners import build_planner
+
+    dataset = NuPlanDataset(synthetic_tiny, synthetic_tiny / "maps", "train")
+    scenarios, _ = special_scenarios(dataset, read_filter(tmp_path / "config" / "scenario_filter" / "special_one.yaml"))
+    rows = run_suite(dataset, scenarios, lambda: build_planner("idm"), tmp_path / "native", progress=False)
+    assert all(r["status"] == "ok" for r in rows), rows
+    found = agreement(pd.DataFrame(rows), pd.read_parquet(aggregate_file))
+    assert found["scenarios"] == len(expected)
+    assert found["multipliers_agree"] == len(expected), [p for p in found["per_scenario"] if not p["multipliers_agree"]]
+    assert abs(found["score_delta"]) <= 3.0, found

@@ -244,7 +244,7 @@ def _curvature_at_start(line: np.ndarray, d: float) -> float:
     return float(side * curvature)
 
 
-def _nearest_pose_on(line: np.ndarray, point: np.ndarray, heading_delta: float = 0.5):
+def nearest_pose_on(line: np.ndarray, point: np.ndarray, heading_delta: float = 0.5):
     """(pose on the polyline nearest to the point, its arc length) (devkit `get_nearest_pose_from_position`)."""
     ls = shapely.LineString(line)
     s = float(ls.project(shapely.Point(float(point[0]), float(point[1]))))
@@ -256,6 +256,40 @@ def _nearest_pose_on(line: np.ndarray, point: np.ndarray, heading_delta: float =
     else:
         heading = math.atan2(p2.y - p1.y, p2.x - p1.x)
     return np.array([p1.x, p1.y, heading]), s
+
+
+def starting_segment(vector_map, center: np.ndarray, corners: Optional[np.ndarray] = None):
+    """(lane or connector id the pose lies on, arc length along its baseline), or (None, None) (devkit
+    `idm_agents_builder.get_starting_segment`): the lanes containing the point, or inside an intersection the lane
+    connectors containing it; the one whose baseline heading at the nearest point is closest to the pose's (plain
+    difference, not wrapped, as the devkit's). interPlan's copy also tries the box `corners` [4, 2] when the centre lies
+    in no segment of the layer."""
+    vm = vector_map
+    x, y = float(center[0]), float(center[1])
+
+    def segments_at(px: float, py: float, layer: str) -> List[str]:
+        if layer == LANES:
+            return vm.contains(LANES, px, py)
+        point = shapely.Point(px, py)
+        return [c for c in vm.radius_query(LANE_CONNECTORS, px, py, 50.0)
+                if shapely.Polygon(vm.lane(c).polygon).contains(point)]
+
+    if vm.contains(LANES, x, y):
+        layer = LANES
+    elif vm.contains(INTERSECTIONS, x, y):
+        layer = LANE_CONNECTORS
+    else:
+        return None, None
+    segments = segments_at(x, y, layer)
+    for corner in (() if segments or corners is None else corners):
+        segments = segments_at(float(corner[0]), float(corner[1]), layer)
+        if segments:
+            break
+    if not segments:
+        return None, None
+    diffs = [abs(nearest_pose_on(vm.lane(seg).centerline, center)[0][2] - center[2]) for seg in segments]
+    best = segments[int(np.argmin(diffs))]
+    return best, nearest_pose_on(vm.lane(best).centerline, center)[1]
 
 
 class IDMAgents:
@@ -282,27 +316,6 @@ class IDMAgents:
         center = np.array([[x + r * math.cos(h), y + r * math.sin(h), h]])
         return center[0], box_polygons(center, self.vehicle.length, self.vehicle.width)[0]
 
-    def _starting_segment(self, center: np.ndarray):
-        vm = self.map
-        x, y = float(center[0]), float(center[1])
-        if vm.contains(LANES, x, y):
-            segments = vm.contains(LANES, x, y)
-        elif vm.contains(INTERSECTIONS, x, y):
-            point = shapely.Point(x, y)
-            segments = [c for c in vm.radius_query(LANE_CONNECTORS, x, y, 50.0)
-                        if shapely.Polygon(vm.lane(c).polygon).contains(point)]
-        else:
-            return None, None
-        if not segments:
-            return None, None
-        diffs = []
-        for seg in segments:
-            pose, _ = _nearest_pose_on(vm.lane(seg).centerline, center)
-            diffs.append(abs(pose[2] - center[2]))
-        best = segments[int(np.argmin(diffs))]
-        _, progress = _nearest_pose_on(vm.lane(best).centerline, center)
-        return best, progress
-
     def _build(self, ego_state: np.ndarray) -> None:
         cfg, vm, builder = self.config, self.map, self.builder
         frame0 = log_frame(builder, builder.rows[0])
@@ -316,11 +329,11 @@ class IDMAgents:
             token = frame0.track_ids[k]
             if token in ids:
                 continue
-            segment, s0 = self._starting_segment(frame0.pose[k])
+            segment, s0 = starting_segment(vm, frame0.pose[k])
             if segment is None:
                 continue
             lane = vm.lane(segment)
-            snapped, _ = _nearest_pose_on(lane.centerline, frame0.pose[k])
+            snapped, _ = nearest_pose_on(lane.centerline, frame0.pose[k])
             width, length = frame0.size[k]
             box = box_polygons(snapped[None], length, width)[0]
             if len(occupied) and shapely.intersects(box, np.array(occupied, dtype=object)).any():

@@ -107,16 +107,20 @@ def _agents_from_frames(frames: List[ObjectFrame]) -> Agents:
 class ClosedLoopSceneBuilder:
     """Scenes of a simulated state, from a `ScenarioSceneBuilder`'s tables (log part) and the simulated frames."""
 
-    def __init__(self, builder, agents_kind: str) -> None:
+    def __init__(self, builder, agents_kind: str, world=None) -> None:
+        """:param world: a modified world (`interplan_objects.SpecialObjects`): its frames replace the log's before
+            iteration 0 too, and its `static_objects()` the log's static objects."""
         self.builder = builder
         self.agents_kind = agents_kind
+        self.world = world
         b = builder
         past = b.timeline[:b.num_past]
         ego = b.db.ego
         self.past_ego = dict(rear_axle=list(ego.rear_axle[past]), velocity=list(ego.velocity[past]),
                              acceleration=list(ego.acceleration[past]), angular=[0.0] * len(past),
                              steering=[0.0] * len(past), timestamps=list(b.db.timestamps_us[past]))
-        self.past_frames: List[ObjectFrame] = [log_frame(b, f) for f in past]
+        self.past_frames: List[ObjectFrame] = [log_frame(b, f) for f in past] if world is None else \
+            world.past_frames(len(past))
 
     def scene(self, iteration: int, ego_states: List[np.ndarray], frames: List[ObjectFrame]) -> Scene:
         """Scene at `iteration` given the simulated ego states / object frames of iterations 0 … iteration."""
@@ -138,7 +142,7 @@ class ClosedLoopSceneBuilder:
             steering_angle=np.array(p["steering"][sl] + [float(r["steering"]) for r in rows]))
         hi = b.num_past + iteration + 1
         log_frames = b.timeline[max(0, hi - size):hi]
-        if self.agents_kind == "log":
+        if self.agents_kind == "log" and self.world is None:
             agents = b._agents(log_frames)
         else:
             sim_frames = frames[max(0, len(frames) - size):]
@@ -150,7 +154,8 @@ class ClosedLoopSceneBuilder:
                               b.config.route_search_depth_forward)
         map_context = b.map.map_context(float(pose[0]), float(pose[1]), b.config.map_half_size_m, lights,
                                         extra_roadblock_ids=route)
-        return Scene(ego=ego, agents=agents, static_objects=b._static_objects(current), map=map_context,
+        static = b._static_objects(current) if self.world is None else self.world.static_objects()
+        return Scene(ego=ego, agents=agents, static_objects=static, map=map_context,
                      route_roadblock_ids=route, mission_goal=None if b.goal is None else b.goal.copy(),
                      map_name=b.db.map_name, log_name=b.db.log_name, token=b.db.frame_tokens[current],
                      iteration=iteration, scenario_token=b.scenario.token, scenario_type=b.scenario.scenario_type,
@@ -185,13 +190,18 @@ class ScenarioRollout:
     """
 
     def __init__(self, dataset, scenario, planner: Planner, config: Optional[SimulationConfig] = None,
-                 on_step: Optional[Callable[[StepRecord], None]] = None) -> None:
+                 on_step: Optional[Callable[[StepRecord], None]] = None,
+                 world: Optional[Callable[[object, np.ndarray], object]] = None) -> None:
+        """:param world: None (the log's objects, `config.agents` moves them), or `world(builder, initial_state)`
+            making the objects of a modified scenario (`interplan_objects.SpecialObjects`)."""
         self.config = config = config or SimulationConfig()
         self.planner, self.on_step = planner, on_step
         self.builder = builder = dataset.builder(scenario)
         self.num_iterations = num_iterations(builder, config)
-        self._scenes = ClosedLoopSceneBuilder(builder, config.agents)
         self.state = ego_state_from_scene(builder.build(0)).numpy()
+        self._agents = build_agents(config.agents, builder, self.state, config.idm) if world is None else \
+            world(builder, self.state)
+        self._scenes = ClosedLoopSceneBuilder(builder, config.agents, self._agents if world is not None else None)
         self._rows = np.asarray(builder.rows[:self.num_iterations], dtype=np.int64)
         init = PlannerInitialization(route_roadblock_ids=list(builder.route_raw),
                                      mission_goal=None if builder.goal is None else builder.goal.copy(),
@@ -199,7 +209,6 @@ class ScenarioRollout:
         if planner.requires_scenario:
             init.scenario_log = ScenarioLog(builder.db.timestamps_us, builder.db.ego.rear_axle, self._rows)
         planner.initialize(init)
-        self._agents = build_agents(config.agents, builder, self.state, config.idm)
         self.iteration = 0
         self._ego_states: List[np.ndarray] = [self.state]
         self._frames: List[ObjectFrame] = [self._agents.observation(0)]
@@ -306,15 +315,16 @@ class ScenarioRollout:
 
 
 def run_scenario(dataset, scenario, planner: Planner, config: Optional[SimulationConfig] = None,
-                 on_step: Optional[Callable[[StepRecord], None]] = None) -> ScenarioResult:
+                 on_step: Optional[Callable[[StepRecord], None]] = None, world=None) -> ScenarioResult:
     """Simulate one scenario closed loop with `planner` (one planner call a step; `ScenarioRollout`).
 
     :param dataset: a `NuPlanDataset` (log DBs and maps).
     :param scenario: a `ScenarioRef` of the dataset, or its token.
     :param planner: a fresh (or re-initialisable) `Planner`.
     :param on_step: called after every planning step with a `StepRecord`.
+    :param world: a modified scenario's objects (`ScenarioRollout`).
     """
-    rollout = ScenarioRollout(dataset, scenario, planner, config, on_step)
+    rollout = ScenarioRollout(dataset, scenario, planner, config, on_step, world)
     while not rollout.done:
         scene = rollout.scene()
         t0 = time.perf_counter()
