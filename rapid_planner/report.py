@@ -760,6 +760,7 @@ def section_diagnostics(rep: _Report) -> None:
         if rows:
             rep.add("PDM score of the critic's pick among the deployed candidates, paired over the scenes both "
                     "diagnosed:", "", *_table(["critics"] + RESOLUTION_HEADER, rows), "")
+    section_teacher_diversity(rep, root / "teacher")
     if not students:
         rep.add("Student: not run (no `diagnose/student/*/diagnose.json`).", "")
         return
@@ -775,6 +776,45 @@ def section_diagnostics(rep: _Report) -> None:
     if floors:
         rep.add("### Distillation losses beside their noise floors", "",
                 *_table(student_comparison.FLOOR_HEADER, student_comparison.floor_rows(floors)), "")
+
+
+TEACHER_DIVERSITY_HEADER = ["run", "scenes of", "sampler", "scenes", "spread (m)", "oracle gain (PDM)",
+                            "mean / best PDM", "path / stop / junction disagreement", "ADE / minADE (m)"]
+
+
+def section_teacher_diversity(rep: _Report, root: Path) -> None:
+    """Every `rapid diagnose teacher` run under `diagnose/teacher/`: spread, oracle gain and manoeuvre disagreement
+    of K samples per scene, per noise scale (issue 14's diversity table)."""
+    runs = sorted(root.glob("*/diagnose.json")) if root.is_dir() else []
+    if not runs:
+        rep.add("Teacher diversity: not run (no `diagnose/teacher/*/diagnose.json`).", "")
+        return
+
+    def cell(summary: Mapping[str, Any], key: str, se: bool = True) -> str:
+        v = summary.get(key)
+        if not isinstance(v, dict) or "mean" not in v:
+            return DASH
+        return f"{v['mean']:.3f} ± {v.get('se', 0.0):.3f}" if se else f"{v['mean']:.3f}"
+
+    rows = []
+    for path in runs:
+        d = _diagnosis(path, ("config", "summary"))
+        where = f"`{Path(str(d.get('source', {}).get('data_root', DASH))).name}` {d['config'].get('split', DASH)}"
+        for sampler, summary in d["summary"].items():
+            if not isinstance(summary, dict):
+                continue
+            scenes = summary.get("spread_m", {}).get("n", DASH) if isinstance(summary.get("spread_m"), dict) else DASH
+            rows.append([f"`{path.parent.name}`", where, sampler, str(scenes), cell(summary, "spread_m"),
+                         cell(summary, "oracle_gain"),
+                         f"{cell(summary, 'score_mean', False)} / {cell(summary, 'score_best', False)}",
+                         " / ".join(cell(summary, f"disagree_{k}", False) for k in ("path", "stop", "junction")),
+                         f"{cell(summary, 'ade_mean_m', False)} / {cell(summary, 'min_ade_m', False)}"])
+    rep.add("### The teacher's diversity (`rapid diagnose teacher`, K samples per scene)", "",
+            "Spread: mean distance of the samples of one scene from their mean plan. Oracle gain: PDM of the best "
+            "of K minus the mean sample (what best-of-K could win; issue 14's target is ≥ 0.10 at the deployed "
+            "noise T = 0.5). Disagreement: the fraction of sample pairs of one scene that choose another path, "
+            "stop where the other goes, or another junction exit. Mean ± SE over scenes.", "",
+            *_table(TEACHER_DIVERSITY_HEADER, rows), "")
 
 
 def _reference_order(c: Config, eval_labels: set) -> Tuple[float, str, int, int, str]:

@@ -359,6 +359,30 @@ def test_diagnostics_section_sets_critic_and_student_runs_side_by_side(tmp_path)
         build_report(results, tmp_path / "out")
 
 
+def test_teacher_diversity_runs_are_tabled_per_noise_scale(tmp_path):
+    results = tmp_path / "results"
+    folder = results / "diagnose" / "teacher" / "five-town"
+    folder.mkdir(parents=True)
+
+    def stat(mean, se=0.01, n=4):
+        return {"mean": mean, "se": se, "max": mean, "n": n}
+
+    summary = {f"teacher T={t}": {"spread_m": stat(0.5 * t), "oracle_gain": stat(0.04 * t), "score_mean": stat(0.78),
+                                  "score_best": stat(0.8), "disagree_path": stat(0.03), "disagree_stop": stat(0.0),
+                                  "disagree_junction": stat(0.01), "ade_mean_m": stat(5.0), "min_ade_m": stat(4.0)}
+               for t in (0.5, 1)}
+    (folder / "diagnose.json").write_text(json.dumps({"config": {"split": "test"}, "source": {"data_root": "data/large"},
+                                                      "summary": summary, "rows": []}))
+    md = build_report(results, tmp_path / "out").read_text()
+    section = md[md.index("### The teacher's diversity"):md.index("## Simulation runs read")]
+    assert ("| `five-town` | `large` test | teacher T=0.5 | 4 | 0.250 ± 0.010 | 0.020 ± 0.010 | 0.780 / 0.800 | "
+            "0.030 / 0.000 / 0.010 | 5.000 / 4.000 |") in section
+    assert "| `five-town` | `large` test | teacher T=1 | 4 | 0.500 ± 0.010 | 0.040 ± 0.010 |" in section
+    (folder / "diagnose.json").write_text(json.dumps({"rows": []}))
+    with pytest.raises(ReportError, match=re.escape(str(folder / "diagnose.json"))):
+        build_report(results, tmp_path / "out")
+
+
 def test_runs_table_sums_each_folders_wall_time(tmp_path):
     from rapid_planner.sim.simulate import record_timing
 
