@@ -11,7 +11,7 @@ TCMALLOC ?= /usr/lib/x86_64-linux-gnu/libtcmalloc.so.4
 PRELOAD  := $(if $(and $(TCMALLOC),$(wildcard $(TCMALLOC))),LD_PRELOAD=$(TCMALLOC))
 
 .PHONY: venv install test test-quick demo bench clean reproduce evaluate evaluate-ablations distill-ablations \
-        large-caches teacher-large bundle-large
+        large-caches teacher-large bundle-large interplan-native
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -199,6 +199,20 @@ evaluate: $(VENV)/.installed $(EVAL_DATA)/synthetic_manifest.json $(DIAG_DATA)/s
 	  waiting_for_pedestrian_to_cross near_multiple_vehicles
 	$(RAPID) report --results $(STD_RESULTS) --out $(STD_RESULTS) \
 	  --title "RAPiD on the standard evaluation set of the synthetic nuPlan-format dataset"
+
+# `make interplan-native`: interPlan's 50 special scenarios of the synthetic suite in our harness (issue 19; no
+# devkit or interPlan needed): IDM, the teacher, RAPiD with the critic, a random pick, K = 1 and PDM selection, each
+# into $(IP_NATIVE)/<name>/ (summary.md, aggregator.parquet in interPlan's columns); every run resumes.
+IP_FILTER  ?= results/interplan/config/scenario_filter/synthetic_interplan.yaml
+IP_NATIVE  ?= runs/interplan-native
+IP_RUN      = $(RAPID) interplan-native --filter $(IP_FILTER) --data-root $(DATA) --maps-root $(DATA)/maps --no-progress
+interplan-native: $(VENV)/.installed $(DATA)/synthetic_manifest.json
+	$(IP_RUN) --planner idm --out $(IP_NATIVE)/idm
+	$(IP_RUN) --planner teacher --checkpoint $(CKPT) --out $(IP_NATIVE)/teacher
+	$(IP_RUN) --planner rapid --checkpoint $(CKPT) --out $(IP_NATIVE)/rapid
+	$(IP_RUN) --planner rapid --checkpoint $(CKPT) --selection random --out $(IP_NATIVE)/rapid_random
+	$(IP_RUN) --planner rapid --checkpoint $(CKPT) --num-candidates 1 --out $(IP_NATIVE)/rapid_k1
+	$(IP_RUN) --planner rapid --checkpoint $(CKPT) --selection pdm --out $(IP_NATIVE)/rapid_pdm
 
 # The sampler ablations of the paper that need no retraining (best-of-K, NFE, the paper's sampler details) on the
 # quick set of DATA (EVAL_PER_TYPE per type): small effects are "not resolved" there; run them with
