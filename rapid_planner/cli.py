@@ -154,7 +154,7 @@ def _simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="noise seed of learned planners (reset for every scenario)")
     add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS + ("selection", "clip", "noise_scale", "skip_noise"),
                          choices={"selection": SELECTIONS, "skip_noise": SKIP_NOISE})
-    add_machine_arguments(p, workers=True)
+    add_machine_arguments(p, workers=True, progress=True)
 
 
 def _report(p: argparse.ArgumentParser) -> None:

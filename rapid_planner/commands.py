@@ -275,7 +275,7 @@ def simulate(args: argparse.Namespace) -> int:
     already = sum((out / "scenarios" / f"{t}.json").exists() for t in tokens) if not args.retry_failed else None
     started, t0 = time.strftime("%Y-%m-%dT%H:%M:%S"), time.perf_counter()
     records = simulate_scenarios(spec, tokens, factory, config, out, args.workers, args.backend, args.retry_failed,
-                                 batch_scenarios=batch)
+                                 progress=args.progress, batch_scenarios=batch)
     record_timing(out, {"started": started, "wall_s": time.perf_counter() - t0, "scenarios": len(tokens),
                         "already_done": already, "workers": args.workers, "batch_scenarios": batch,
                         "device": str(device), "cpus": os.cpu_count()})
