@@ -67,6 +67,9 @@ def classify(command: str) -> Tuple[str, Optional[str]]:
         if "runs/critic" in command:
             return "rapid", ("long: the many-actions buffer (30 min) and its critic (10 min); the same commands run "
                              "small in test_replay_buffer / test_iql / test_diagnose")
+        if words[1] == "interplan-native":
+            return "rapid", ("needs data/synthetic (the default preset, ~3 min) and runs 50 scenarios of 30 s; "
+                             "test_interplan_native runs the same on the tiny preset")
         if words[1:3] == ["train-critic", "--buffer"] or words[1] == "distill":
             return "rapid", NEEDS_DATASET + " (its replay buffer / feature cache) and a GPU"
     if words[:2] == ["nuplan", "interplan_simulation"] or (words[0] == "python" and "interplan" in words[1]):
