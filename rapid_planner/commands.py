@@ -229,6 +229,20 @@ def distill(args: argparse.Namespace) -> int:
     return 0
 
 
+def _planner_checkpoints(command: str, args: argparse.Namespace, deploy: DeployConfig):
+    """(the teacher checkpoint of `--planner teacher`, RAPiD's {role: path}, the planner options) of a command that
+    builds one planner per scenario (`rapid simulate`, `rapid interplan-native`); paths resolved from the bundle."""
+    roles = {"teacher": ("teacher",), "rapid": ("teacher", "student", "critic")}.get(args.planner, ())
+    required = roles if args.planner != "rapid" or deploy.selection == "critic" else roles[:2]
+    paths = checkpoint_paths(command, args.checkpoint, {r: getattr(args, r) for r in roles}, required)
+    teacher_checkpoint = paths["teacher"] if args.planner == "teacher" else None
+    checkpoints = {r: p for r, p in paths.items() if p is not None} if args.planner == "rapid" else {}
+    options: Dict[str, object] = {"seed": args.seed} if args.planner in ("teacher", "rapid") else {}
+    if args.planner == "rapid":  # recorded resolved, so that a changed default cannot pass for an old run
+        options.update({name: getattr(deploy, name) for name in DEPLOY_OPTIONS})
+    return teacher_checkpoint, checkpoints, options
+
+
 def simulate(args: argparse.Namespace) -> int:
     """`rapid simulate`: `run.json` records what was simulated, with the checkpoints resolved."""
     from rapid_planner.sim.lockstep import default_batch_scenarios
@@ -237,11 +251,7 @@ def simulate(args: argparse.Namespace) -> int:
                                             write_outputs)
 
     deploy = config_from_args(DeployConfig, args, "simulate")
-    roles = {"teacher": ("teacher",), "rapid": ("teacher", "student", "critic")}.get(args.planner, ())
-    required = roles if args.planner != "rapid" or deploy.selection == "critic" else roles[:2]
-    paths = checkpoint_paths("simulate", args.checkpoint, {r: getattr(args, r) for r in roles}, required)
-    teacher_checkpoint = paths["teacher"] if args.planner == "teacher" else None
-    checkpoints = {r: p for r, p in paths.items() if p is not None} if args.planner == "rapid" else {}
+    teacher_checkpoint, checkpoints, options = _planner_checkpoints("simulate", args, deploy)
     spec = DatasetSpec(str(args.data_root), str(args.maps_root), args.split, args.scenario_types, args.per_type,
                        args.timestamp_threshold)
     tokens = [s.token for s in spec.open().scenarios]
@@ -250,11 +260,6 @@ def simulate(args: argparse.Namespace) -> int:
     config = SimulationConfig(agents=args.agents, duration_s=None if args.duration <= 0 else args.duration)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    options: Dict[str, object] = {}
-    if args.planner in ("teacher", "rapid"):
-        options["seed"] = args.seed
-    if args.planner == "rapid":  # recorded resolved, so that a changed default cannot pass for an old run
-        options.update({name: getattr(deploy, name) for name in DEPLOY_OPTIONS})
     run_info: Dict[str, Any] = {
         "planner": args.planner, "checkpoint": teacher_checkpoint, "checkpoints": checkpoints,
         "agents": args.agents, "duration_s": config.duration_s, "split": args.split,
@@ -295,15 +300,8 @@ def interplan_native(args: argparse.Namespace) -> int:
     from rapid_planner.sim.simulate import PlannerSpec
 
     deploy = config_from_args(DeployConfig, args, "interplan-native")
-    roles = {"teacher": ("teacher",), "rapid": ("teacher", "student", "critic")}.get(args.planner, ())
-    required = roles if args.planner != "rapid" or deploy.selection == "critic" else roles[:2]
-    paths = checkpoint_paths("interplan-native", args.checkpoint, {r: getattr(args, r) for r in roles}, required)
-    options: Dict[str, object] = {"seed": args.seed} if args.planner in ("teacher", "rapid") else {}
-    if args.planner == "rapid":
-        options.update({name: getattr(deploy, name) for name in DEPLOY_OPTIONS})
-    factory = PlannerSpec(args.planner, paths["teacher"] if args.planner == "teacher" else None,
-                          {r: p for r, p in paths.items() if p is not None} if args.planner == "rapid" else {},
-                          resolve_device(args.device), options)
+    teacher_checkpoint, checkpoints, options = _planner_checkpoints("interplan-native", args, deploy)
+    factory = PlannerSpec(args.planner, teacher_checkpoint, checkpoints, resolve_device(args.device), options)
     dataset = NuPlanDataset(str(args.data_root), str(args.maps_root), args.split)
     try:
         scenarios, skipped = special_scenarios(dataset, read_filter(Path(args.filter)), source=str(args.filter))
@@ -314,7 +312,8 @@ def interplan_native(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "run.json", {"filter": str(args.filter), "planner": args.planner,
-                                         "checkpoints": paths, "options": options, "special_scenarios": len(scenarios),
+                                         "checkpoint": teacher_checkpoint, "checkpoints": checkpoints,
+                                         "options": options, "special_scenarios": len(scenarios),
                                          "skipped_lane_change": len(skipped)})
     if skipped:
         print(f"{len(skipped)} lane-change scenarios of the filter are not run natively (special scenarios only)")

@@ -29,7 +29,7 @@ import numpy as np
 from rapid_planner.atomic_io import atomic_write_json
 from rapid_planner.data.interplan_special import SCENARIO_S, SpecialScenario
 from rapid_planner.data.scenarios import ExtractionInfo
-from rapid_planner.sim.interplan_metrics import interplan_columns, multiplier_metrics, suite_score
+from rapid_planner.sim.interplan_metrics import SORTS_METRIC, interplan_columns, multiplier_metrics, suite_score
 from rapid_planner.sim.interplan_objects import SpecialObjects, pedestrian_activations, special_from_entry
 from rapid_planner.sim.metrics import MapQueries, scenario_metrics
 from rapid_planner.sim.runner import SimulationConfig, run_scenario
@@ -129,8 +129,7 @@ def summary(rows: Sequence[Dict[str, object]], title: str) -> str:
     lines = [f"# {title}", "", "| scenario type | scenarios | interPlan score | passes the obstacle |", "|---|---|---|---|"]
     for kind in sorted({str(r["scenario_type"]) for r in ok}):
         these = [r for r in ok if r["scenario_type"] == kind]
-        sorts = [k for k in multiplier_metrics(kind) if k.startswith("ego_sorts_")]
-        passes = sum(int(r.get(sorts[0]) == 1.0) for r in these) if sorts else 0
+        passes = sum(int(r.get(SORTS_METRIC[kind]) == 1.0) for r in these) if kind in SORTS_METRIC else 0
         lines.append(f"| {kind} | {len(these)} | {100 * scores[kind]:.1f} | {passes} / {len(these)} |")
     lines.append(f"| all | {len(ok)} | {100 * scores['final_score']:.1f} | |")
     failed = [r for r in rows if r.get("status") == "failed"]
