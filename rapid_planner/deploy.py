@@ -227,14 +227,16 @@ class RAPiDPolicy:
         return self.config.selection == "critic" and bool(getattr(config, "ego_dynamics", False))
 
     def select(self, encoded: Mapping[str, Tensor], candidates: Tensor, generator: GeneratorArg = None,
-               ego_dynamics: Optional[Tensor] = None) -> Tuple[Tensor, Optional[Tensor]]:
+               ego_dynamics: Optional[Tensor] = None, raw: Optional[Mapping[str, Tensor]] = None
+               ) -> Tuple[Tensor, Optional[Tensor]]:
         """(index [B], q [B, K] or None) by the configured rule; everything stays on the device. `ego_dynamics`
-        [B, 6]: the scenes' `features.ego_dynamics`, for a critic that reads them."""
+        [B, 6]: the scenes' `features.ego_dynamics`, for a critic that reads them; `raw`: the raw inputs, for a
+        critic that reads plan interactions (`CriticConfig.interactions`)."""
         b, k = candidates.shape[:2]
         sel = self.config.selection
         if sel == "critic":
             ego = None if ego_dynamics is None else ego_dynamics.to(self.device)
-            q = self.critic.q(self.critic.state_input(encoded, ego), candidates)
+            q = self.critic.q(self.critic.state_input(encoded, ego, raw), candidates)
             return q.argmax(dim=-1), q
         if sel == "random":
             return BatchNoise(self.generator if generator is None else generator, b, self.device).randint(k), None
@@ -263,7 +265,8 @@ class RAPiDPolicy:
         timer.mark("encoder")
         candidates = self.sample(ctx, generator)
         timer.mark("sampler")
-        index, q = self.select(encoded, candidates, generator, ego_dynamics)
+        raw = {k: v.to(self.device) for k, v in raw_features.items() if isinstance(v, Tensor)}
+        index, q = self.select(encoded, candidates, generator, ego_dynamics, raw)
         best = candidates.gather(1, index.view(-1, 1, 1, 1).expand(-1, 1, *candidates.shape[2:])).squeeze(1)
         ego_plan = self.to_ego_plan(best)
         timer.mark("critic")

@@ -52,7 +52,7 @@ class LinearCritic(nn.Module):
     def q(self, s: Tensor, a: Tensor) -> Tensor:
         return (a * self.w).flatten(-2).sum(-1) + 0.0 * s.sum(-1, keepdim=True)
 
-    def state_input(self, encoded, ego_dynamics=None) -> Tensor:
+    def state_input(self, encoded, ego_dynamics=None, raw=None) -> Tensor:
         from rapid_planner.models.critic import critic_state
 
         return critic_state(encoded)

@@ -228,3 +228,36 @@ def test_save_load_round_trip_is_exact_and_strict(tmp_path):
     save_checkpoint(tmp_path / "bad.pt", {"critic": bigger}, critic.config, kind="critic")
     with pytest.raises(CheckpointError, match="mis-shaped"):
         load_critic(tmp_path / "bad.pt")
+
+
+def test_a_critic_with_plan_interactions_reads_the_scene_context(tmp_path):
+    from tests.test_plan_interactions import AGENTS, LANES, POINTS, STATICS, raw_scene, straight_plan
+    from rapid_planner.features.plan_interactions import context_dim, plan_context
+
+    torch.manual_seed(0)
+    config = CriticConfig.for_teacher(D, hidden_dim=32, interactions=True,
+                                      context_slots=[AGENTS, STATICS, LANES, POINTS])
+    assert config.context_dim == context_dim(AGENTS, STATICS, LANES, POINTS) and config.interaction_dim == 96
+    critic = Critic(config).eval()
+    encoded = fake_encoded(batch=1)
+    clear = raw_scene(lanes=[((-10.0, 0.0), (90.0, 0.0), 2.0)], route=[0])
+    blocked = raw_scene(agents=[(12.0, 0.0, 0.0, 0.0, 0.0, 4.0, 2.0)], lanes=[((-10.0, 0.0), (90.0, 0.0), 2.0)],
+                        route=[0])
+    s_clear, s_blocked = critic.state_input(encoded, raw=clear), critic.state_input(encoded, raw=blocked)
+    torch.testing.assert_close(s_clear, torch.cat([critic_state(encoded), plan_context(clear)], -1), rtol=0, atol=0)
+    metres = torch.stack([straight_plan(5.0), straight_plan(0.5)])  # [2, 80, 3]
+    xycs = torch.cat([metres[..., :2], torch.cos(metres[..., 2:]), torch.sin(metres[..., 2:])], -1)
+    a = ((xycs - torch.tensor(config.action_mean)) / torch.tensor(config.action_std))[None]  # [1, 2, 80, 4]
+    torch.testing.assert_close(critic.plans_in_metres(a)[0], metres, atol=1e-5, rtol=0)
+    f = critic.interactions_of(s_blocked, a)
+    assert f.shape == (1, 2, 96)
+    assert float(f[0, 0].reshape(16, 6)[:, 0].min()) < 0 < float(f[0, 1].reshape(16, 6)[:, 0].min())
+    # the same plans and encoder state, another scene: Q differs only through the context
+    assert not torch.allclose(critic.q(s_clear, a), critic.q(s_blocked, a))
+    torch.testing.assert_close(critic.v(s_clear), critic.v(s_blocked), rtol=0, atol=0)  # V never reads it
+    with pytest.raises(ValueError, match="reads plan interactions"):
+        critic.state_input(encoded)
+    with pytest.raises(ValueError, match="scene context"):
+        critic.q(critic_state(encoded), a)
+    loaded = load_critic(save_critic(tmp_path / "inter.pt", critic))
+    torch.testing.assert_close(loaded.q(s_blocked, a), critic.q(s_blocked, a), rtol=0, atol=0)

@@ -222,3 +222,29 @@ def test_skip_noise_option_reaches_the_sampler(parts):
     one = policy(parts, nfe=1, seed=0).plan(raw).candidates
     assert (keep - cancel).abs().max() > 1e-4  # the interior readout changed ...
     torch.testing.assert_close(policy(parts, nfe=1, seed=0, skip_noise="cancel").plan(raw).candidates, one)  # NFE 1 not
+
+
+def test_a_critic_with_plan_interactions_selects_from_the_raw_scene(parts, tmp_path):
+    """The deployed step hands the critic the raw inputs: Q of the K candidates is the critic's on the state with
+    the scene context of those inputs appended (moving an agent changes that context)."""
+    from rapid_planner.features.diffusion_planner_features import FeatureConfig
+
+    teacher, student, _ = parts
+    fc = FeatureConfig.from_model_config(teacher.config)
+    torch.manual_seed(0)
+    critic = Critic(CriticConfig.for_teacher(teacher.config.hidden_dim, hidden_dim=16, interactions=True,
+                                             context_slots=[fc.agent_num, fc.static_objects_num, fc.lane_num,
+                                                            fc.lane_len])).eval()
+    p = RAPiDPolicy.from_checkpoints(teacher=teacher.save(tmp_path / "teacher.pt"),
+                                     student=save_student(tmp_path / "student.pt", student),
+                                     critic=save_critic(tmp_path / "critic.pt", critic), num_candidates=4, seed=1)
+    raw = raw_batch(2)
+    out = p.plan(raw, generator=torch.Generator().manual_seed(3))
+    s = p.critic.state_input(out.encoded, raw=raw)
+    torch.testing.assert_close(out.q, p.critic.q(s, out.candidates))
+    moved = {k: v.clone() for k, v in raw.items()}
+    moved["neighbor_agents_past"][:, 0, -1, :2] += 3.0
+    again = p.plan(moved, generator=torch.Generator().manual_seed(3))
+    s_moved = p.critic.state_input(again.encoded, raw=moved)
+    assert not torch.equal(s_moved[:, critic.config.state_dim:], s[:, critic.config.state_dim:])
+    torch.testing.assert_close(again.q, p.critic.q(s_moved, again.candidates))

@@ -244,7 +244,7 @@ class _PrefersShortPlans(__import__("torch").nn.Module):
     def q(self, s, a):
         return -a[..., -1, 0]
 
-    def state_input(self, encoded, ego_dynamics=None):
+    def state_input(self, encoded, ego_dynamics=None, raw=None):
         from rapid_planner.models.critic import critic_state
 
         return critic_state(encoded)

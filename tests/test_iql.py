@@ -229,7 +229,7 @@ def write_synthetic_buffer(folder, scenarios: int = 6, per_scenario: int = 40, s
             reward = torch.sigmoid(5 * torch.sign(ego[:, 0]) * action[:, :, 0].mean(1))
         else:
             reward = torch.sigmoid(4 * action[:, :, 0].mean(1) + 0.5 * state[:, 0])
-        shard = {"format": SHARD_FORMAT, "format_version": FORMAT_VERSION, "shard": i,
+        shard = {"format": SHARD_FORMAT, "format_version": 3, "shard": i,
                  "scenario_tokens": [f"tok{i}"], "state": state.half(), "next_state": torch.roll(state, -1, 0).half(),
                  "action": action, "action_m": torch.zeros(n, 80, 3), "reward": reward,
                  "subscores": torch.zeros(n, len(SUBSCORES)), "done": torch.arange(n) == n - 1,
@@ -325,3 +325,73 @@ def test_batch_sampler_draws_alternatives_with_their_rewards():
     assert bool((state_of[:, 0] == state_of[:, 1]).all())
     full = BatchSampler(buf, "cpu", False, torch.Generator().manual_seed(0), alternatives_per_step=0).sample(8)
     assert full["alt_reward"].shape == (8, a)
+
+
+def write_blocked_lane_buffer(folder, scenarios: int = 10, per_scenario: int = 40, seed: int = 0) -> None:
+    """A format-4 buffer whose reward needs the scene: per state a stopped car stands at a random distance ahead on
+    the ego's lane (in the stored scene context only; the encoder summary is noise), and 9 straight plans of
+    random speeds are scored 0 when they reach the car within 8 s and by their speed (progress) otherwise."""
+    from tests.test_plan_interactions import AGENTS, LANES, POINTS, STATICS, raw_scene, straight_plan
+    from rapid_planner.features.plan_interactions import plan_context
+
+    g = torch.Generator().manual_seed(seed)
+    ds = critic_state_dim(HIDDEN)
+    mean, std = torch.tensor([10.0, 0.0, 0.0, 0.0]), torch.tensor([20.0, 20.0, 1.0, 1.0])
+    shards = []
+    for i in range(scenarios):
+        n, j = per_scenario, 9
+        gap = 10.0 + 50.0 * torch.rand(n, generator=g)  # car centre, m ahead of the rear axle
+        speed = 10.0 * torch.rand(n, j, generator=g)
+        contexts, actions = [], []
+        for row in range(n):
+            raw = raw_scene(agents=[(float(gap[row]), 0.0, 0.0, 0.0, 0.0, 4.0, 2.0)],
+                            lanes=[((-10.0, 0.0), (90.0, 0.0), 2.0)], route=[0])
+            contexts.append(plan_context(raw)[0])
+            m = torch.stack([straight_plan(float(v)) for v in speed[row]])
+            xycs = torch.cat([m[..., :2], torch.cos(m[..., 2:]), torch.sin(m[..., 2:])], -1)
+            actions.append((xycs - mean) / std)
+        actions = torch.stack(actions)  # [n, 9, 80, 4]
+        front = 8.0 * speed + 4.05  # front bumper after 8 s
+        reward = torch.where(front >= gap[:, None] - 2.0, torch.zeros_like(speed), speed / 10.0)
+        state = torch.randn(n, ds, generator=g)
+        ego = torch.zeros(n, 6)
+        shard = {"format": SHARD_FORMAT, "format_version": FORMAT_VERSION, "shard": i,
+                 "scenario_tokens": [f"tok{i}"], "state": state.half(), "next_state": state.half(),
+                 "action": actions[:, 0], "action_m": torch.zeros(n, 80, 3), "reward": reward[:, 0],
+                 "subscores": torch.zeros(n, len(SUBSCORES)), "done": torch.ones(n, dtype=torch.bool),
+                 "source": (torch.arange(n) % len(SOURCES)).to(torch.int8), "scenario": torch.zeros(n, dtype=torch.int32),
+                 "iteration": torch.arange(n, dtype=torch.int32), "ego_dynamics": ego, "next_ego_dynamics": ego,
+                 "alt_action": actions[:, 1:].half(), "alt_reward": reward[:, 1:],
+                 "alt_kind": torch.zeros(n, j - 1, dtype=torch.int8), "context": torch.stack(contexts).half()}
+        atomic_torch_save(shard, folder / "shards" / f"shard_{i:05d}.pt")
+        shards.append([f"tok{i}"])
+    teacher = {"config": {"agent_num": AGENTS, "static_objects_num": STATICS, "lane_num": LANES, "lane_len": POINTS}}
+    manifest = {"format": "rapid-replay-buffer", "format_version": FORMAT_VERSION, "config": {}, "shards": shards,
+                "state_dim": ds, "encoder_hidden_dim": HIDDEN, "teacher": teacher,
+                "state_normalizer_ego": {"mean": mean.tolist(), "std": std.tolist()}}
+    (folder / "buffer.json").write_text(json.dumps(manifest))
+
+
+def test_plan_interactions_let_the_critic_rank_the_actions_of_unseen_states(tmp_path):
+    """Which plan is best depends on where the car ahead stands, which only the scene context says: the critic
+    that reads plan interactions ranks the actions of held-out states; the one that does not cannot."""
+    buf = tmp_path / "buffer"
+    write_blocked_lane_buffer(buf)
+    common = dict(buffer=str(buf), batch_size=64, hidden_dim=64, steps=1000, eval_every=1000, save_every=1000,
+                  held_out_fraction=0.3, gamma=0.0, lr=1e-3, within_state_weight=1.0)
+    with_inter = train_critic(IQLConfig(out=str(tmp_path / "inter"), interactions=True, **common), progress=False)
+    without = train_critic(IQLConfig(out=str(tmp_path / "plain"), **common), progress=False)
+    critic = load_critic(tmp_path / "inter" / "critic.pt")
+    assert critic.config.interactions and critic.config.context_slots == [4, 2, 3, 20]
+    rho_with = with_inter["held_out"]["within_state_spearman_median"]
+    rho_without = without["held_out"]["within_state_spearman_median"]
+    assert rho_with > 0.7, (rho_with, rho_without)
+    assert rho_with > rho_without + 0.2, (rho_with, rho_without)
+    # a buffer without the scene context is refused with the reason
+    for path in (buf / "shards").glob("*.pt"):
+        shard = torch.load(path, weights_only=True)
+        shard.pop("context")
+        shard["format_version"] = 3
+        atomic_torch_save(shard, path)
+    with pytest.raises(RuntimeError, match="stores no scene context|does not store"):
+        train_critic(IQLConfig(out=str(tmp_path / "c"), interactions=True, **{**common, "steps": 2}), progress=False)

@@ -49,7 +49,12 @@ def config(out, teacher, **kw) -> BufferConfig:
 def built(tmp_path_factory, teacher_path):
     """A two-scenario buffer with both sources."""
     cfg = config(tmp_path_factory.mktemp("buffer") / "buf", teacher_path)
-    summary = build_buffer(cfg, progress=False)
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)  # as every test runs (module fixtures are set up before `one_thread`): a rebuild in a
+    try:  # test must reproduce these float16 states bit for bit, and other thread counts round differently
+        summary = build_buffer(cfg, progress=False)
+    finally:
+        torch.set_num_threads(n)
     return cfg, summary, load_buffer(cfg.out)
 
 
@@ -111,6 +116,11 @@ def test_log_rewards_equal_the_scorer_and_are_high(built, teacher_path):
         fc = FeatureConfig.from_model_config(teacher.config)
         s = critic_state(teacher.encode(teacher.normalize(to_torch(build_features_batch([scene], fc)))))[0]
         torch.testing.assert_close(buf.state[row].float(), s, atol=2e-2, rtol=2e-3)
+        # and the scene context of s (format 4), from which a critic computes the plan interactions
+        from rapid_planner.features.plan_interactions import plan_context
+
+        ctx = plan_context(to_torch(build_features_batch([scene], fc)))[0]
+        torch.testing.assert_close(buf.context[row].float(), ctx, atol=5e-2, rtol=1e-3)
         # the ego's dynamics of s and of s' (the log's next scene) are stored beside the summary
         np.testing.assert_array_equal(buf.ego_dynamics[row].numpy(), ego_dynamics(scene))
         following = scene if bool(buf.done[row]) else ds.build_scene(token, int(buf.iteration[row]) + 1)

@@ -74,7 +74,7 @@ def scene_rows(policy: Any, scene: Scene, generator: torch.Generator) -> Dict[st
         f"teacher {p}" for p in PERTURBATIONS]
     actions = torch.from_numpy(normalize_plan(full, teacher.state_normalizer)).to(policy.device)
     with torch.inference_mode():
-        q = critic.q(critic.state_input(out.encoded, ego), actions[None])[0].to("cpu", torch.float64).numpy()
+        q = critic.q(critic.state_input(out.encoded, ego, raw), actions[None])[0].to("cpu", torch.float64).numpy()
     k = len(deployed)
     pdm_dep = pdm_scores(scene, deployed)
     pdm_full = pdm_scores(scene, full)

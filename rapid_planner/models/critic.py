@@ -32,6 +32,13 @@ With `standardize_actions` (what `rapid train-critic` sets since issue 18) the a
 feature with statistics of the buffer's actions, alternatives included, so the student candidates the critic ranks
 at deployment lie inside the range it was trained on.
 
+Plan interactions (ours, issue 18; `CriticConfig.interactions`). The Q heads may also read how each plan meets its
+scene (`features.plan_interactions`: clearances to the agents forecast at constant velocity and to the static
+objects, lane, route and red-light margins, every 0.5 s), standardised on the buffer's actions and appended to the
+action features. They need the scene's raw inputs: `state_input(encoded, ego_dynamics, raw)` then appends the scene
+context (`plan_context(raw)`, `context_dim` wide) to the state, and only the state part before it is standardised
+and embedded; V never reads it. A buffer of format 4 stores that context for every state.
+
 Networks (CORL-style `TwinQ` / `ValueFunction`): s is standardised per feature with statistics of the training
 buffer (stored in the critic); each Q head embeds the state (Linear -> LayerNorm -> SiLU) and the action features
 (Linear -> LayerNorm -> SiLU) separately, so that for K candidates of one scene the
@@ -53,6 +60,7 @@ from torch import Tensor
 from rapid_planner.checkpoint import (CheckpointError, config_from_dict, load_checkpoint, load_state_dict_strict,
                                       save_checkpoint)
 from rapid_planner.features.ego_dynamics import EGO_DYNAMICS_DIM
+from rapid_planner.features.plan_interactions import context_dim, num_features, plan_context, plan_interactions
 
 NEAREST_AGENTS = 4  # fused tokens of the agents nearest to the ego kept verbatim in the state summary
 NEAREST_LANES = 2  # fused tokens of the lanes nearest to the ego kept verbatim in the state summary
@@ -165,6 +173,25 @@ class CriticConfig:
     ego_dynamics: bool = False  # the state input ends with the ego's 6 dynamics values (`features.ego_dynamics`)
     state_embed_dim: int = 0  # width of each Q head's state embedding (0: hidden_dim); small = a bottleneck
     state_dropout: float = 0.0  # dropout on the standardised state features a Q head reads (train mode only)
+    interactions: bool = False  # the Q heads also read `features.plan_interactions` of each plan with its scene
+    context_slots: List[int] = field(default_factory=lambda: [32, 5, 70, 20])  # agents, statics, lanes, lane points
+    action_mean: List[float] = field(default_factory=lambda: [10.0, 0.0, 0.0, 0.0])  # ego normaliser mean (metres back)
+    action_std: List[float] = field(default_factory=lambda: [20.0, 20.0, 1.0, 1.0])  # ego normaliser std
+
+    @property
+    def context_dim(self) -> int:
+        """Width of the scene context after the state (0 without interactions)."""
+        return context_dim(*self.context_slots) if self.interactions else 0
+
+    @property
+    def interaction_dim(self) -> int:
+        """Width of the plan-interaction features (0 without interactions)."""
+        return num_features(self.future_len) if self.interactions else 0
+
+    @property
+    def action_feature_dim(self) -> int:
+        """Width of what a Q head's action embedding reads."""
+        return self.future_len * self.action_dim * 3 + self.interaction_dim
 
     def __post_init__(self) -> None:
         if self.state_dim <= 0 or self.hidden_dim <= 0 or self.num_layers < 1:
@@ -184,7 +211,8 @@ class CriticConfig:
         """The config matching a teacher: its encoder width and its ego state normaliser (slot-0 mean / std)."""
         origin = [(v - m) / s for v, m, s in zip((0.0, 0.0, 1.0, 0.0), state_mean, state_std)]
         width = critic_state_dim(encoder_hidden_dim) + (EGO_DYNAMICS_DIM if overrides.get("ego_dynamics") else 0)
-        return cls(state_dim=width, encoder_hidden_dim=encoder_hidden_dim, action_origin=origin, **overrides)
+        return cls(state_dim=width, encoder_hidden_dim=encoder_hidden_dim, action_origin=origin,
+                   action_mean=[float(v) for v in state_mean], action_std=[float(v) for v in state_std], **overrides)
 
     def to_dict(self) -> Dict[str, Any]:
         return dataclasses.asdict(self)
@@ -223,7 +251,7 @@ class QNetwork(nn.Module):
         width = c.state_embed_dim or c.hidden_dim
         self.state_dropout = nn.Dropout(c.state_dropout) if c.state_dropout > 0 else nn.Identity()
         self.state_embed = _mlp(c.state_dim, width, 1, None, c.layer_norm, c.dropout)
-        self.action_embed = _mlp(c.future_len * c.action_dim * 3, c.hidden_dim, 1, None, c.layer_norm, c.dropout)
+        self.action_embed = _mlp(c.action_feature_dim, c.hidden_dim, 1, None, c.layer_norm, c.dropout)
         self.head = _mlp(width + c.hidden_dim, c.hidden_dim, c.num_layers, 1, c.layer_norm, c.dropout)
 
     def forward(self, s: Tensor, a_features: Tensor) -> Tensor:
@@ -264,6 +292,11 @@ class Critic(nn.Module):
             width = config.future_len * config.action_dim * 3
             self.register_buffer("action_feature_mean", torch.zeros(width))
             self.register_buffer("action_feature_std", torch.ones(width))
+        if config.interactions:  # standardisation of the plan-interaction features (`set_action_statistics`)
+            self.register_buffer("interaction_mean", torch.zeros(config.interaction_dim))
+            self.register_buffer("interaction_std", torch.ones(config.interaction_dim))
+        self.register_buffer("action_mean", torch.tensor(config.action_mean, dtype=torch.float32), persistent=False)
+        self.register_buffer("action_std", torch.tensor(config.action_std, dtype=torch.float32), persistent=False)
 
     @torch.no_grad()
     def set_state_statistics(self, states: Tensor) -> None:
@@ -274,21 +307,41 @@ class Critic(nn.Module):
         self.state_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
 
     @torch.no_grad()
-    def set_action_statistics(self, actions: Tensor) -> None:
+    def set_action_statistics(self, actions: Tensor, interactions: Optional[Tensor] = None) -> None:
         """Fit the standardisation of the action features on actions [N, 80, 4] (the distribution the critic will
-        be queried on: executed actions and the alternatives, deployed candidates among them)."""
-        if not self.config.standardize_actions:
-            raise ValueError("critic: set_action_statistics needs CriticConfig.standardize_actions=True")
+        be queried on: executed actions and the alternatives, deployed candidates among them) and, with
+        `CriticConfig.interactions`, of their plan-interaction features [N, F] (`interactions_of`)."""
         c = self.config
-        f = action_features(actions.float(), self.action_origin, c.velocity_scale, c.accel_scale)
-        mean, std = f.mean(0), f.std(0, unbiased=False)
-        self.action_feature_mean.copy_(mean)
-        self.action_feature_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+        if c.standardize_actions:
+            f = action_features(actions.float(), self.action_origin, c.velocity_scale, c.accel_scale)
+            mean, std = f.mean(0), f.std(0, unbiased=False)
+            self.action_feature_mean.copy_(mean)
+            self.action_feature_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+        if c.interactions:
+            if interactions is None:
+                raise ValueError("critic: this critic reads plan interactions; pass their features to fit them")
+            x = interactions.float()
+            mean, std = x.mean(0), x.std(0, unbiased=False)
+            self.interaction_mean.copy_(mean)
+            self.interaction_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+        if not (c.standardize_actions or c.interactions):
+            raise ValueError("critic: set_action_statistics needs standardize_actions or interactions")
 
-    def state_input(self, encoded: Mapping[str, Tensor], ego_dynamics: Optional[Tensor] = None) -> Tensor:
-        """The state this critic reads [B, state_dim]: `critic_state(encoded)`, followed by the ego's dynamics
-        [B, 6] when the critic was trained with them (`CriticConfig.ego_dynamics`; then they are required)."""
-        s = critic_state(encoded)
+    def state_input(self, encoded: Mapping[str, Tensor], ego_dynamics: Optional[Tensor] = None,
+                    raw: Optional[Mapping[str, Tensor]] = None) -> Tensor:
+        """The state this critic reads [B, state_dim + context_dim]: `critic_state(encoded)`, followed by the ego's
+        dynamics [B, 6] when the critic was trained with them (`CriticConfig.ego_dynamics`) and by the scene context
+        of the raw (unnormalised) inputs when it reads plan interactions (`CriticConfig.interactions`); whichever it
+        reads is required."""
+        s = self._with_ego(critic_state(encoded), ego_dynamics)
+        if not self.config.interactions:
+            return s
+        if raw is None:
+            raise ValueError("critic: this critic reads plan interactions (CriticConfig.interactions): pass the raw "
+                             "DiffusionPlanner inputs (raw=...) of the scenes")
+        return torch.cat([s, plan_context(raw).to(s)], dim=-1)
+
+    def _with_ego(self, s: Tensor, ego_dynamics: Optional[Tensor]) -> Tensor:
         if not self.config.ego_dynamics:
             return s
         if ego_dynamics is None:
@@ -300,15 +353,18 @@ class Critic(nn.Module):
         return torch.cat([s, ego_dynamics.to(s)], dim=-1)
 
     def normalize_state(self, s: Tensor) -> Tensor:
-        """(s − mean) / std, what every network of the critic reads."""
+        """(s − mean) / std of the state part (without the scene context), what every network of the critic reads."""
+        s = s[..., :self.config.state_dim]
         return (s.to(self.state_mean.dtype) - self.state_mean) / self.state_std
 
     def _check(self, s: Tensor, a: Optional[Tensor] = None) -> None:
         c = self.config
-        if s.shape[-1] != c.state_dim:
-            raise ValueError(f"critic: state has width {s.shape[-1]}, the critic reads {c.state_dim} "
+        width = c.state_dim + (c.context_dim if a is not None else 0)
+        if s.shape[-1] != width and not (a is None and s.shape[-1] == c.state_dim + c.context_dim):
+            raise ValueError(f"critic: state has width {s.shape[-1]}, the critic reads {width} "
                              f"(critic_state of a D={c.encoder_hidden_dim} encoder"
-                             f"{', + the ego dynamics' if c.ego_dynamics else ''}; build it with state_input)")
+                             f"{', + the ego dynamics' if c.ego_dynamics else ''}"
+                             f"{', + the scene context' if c.interactions else ''}; build it with state_input)")
         if a is not None:
             if tuple(a.shape[-2:]) != (c.future_len, c.action_dim):
                 raise ValueError(f"critic: actions must be [..., {c.future_len}, {c.action_dim}] normalised plans, "
@@ -317,28 +373,51 @@ class Critic(nn.Module):
                 raise ValueError(f"critic: action leading dims {tuple(a.shape[:-2])} do not start with the state's "
                                  f"{tuple(s.shape[:-1])}")
 
-    def features(self, a: Tensor) -> Tensor:
-        """The parameter-free action features the Q heads read (see `action_features`)."""
+    def plans_in_metres(self, a: Tensor) -> Tensor:
+        """Normalised plans [..., T, 4] -> ego-frame [..., T, 3] (x, y in m, heading atan2(sin, cos))."""
+        m = a * self.action_std.to(a.dtype) + self.action_mean.to(a.dtype)
+        return torch.cat([m[..., :2], torch.atan2(m[..., 3], m[..., 2]).unsqueeze(-1)], dim=-1)
+
+    def interactions_of(self, s: Tensor, a: Tensor) -> Tensor:
+        """Raw plan-interaction features [*S, *K, F] of plans a [*S, *K, T, 4] in the scenes of s [*S, Ds + Dc]
+        (their context part); S is one batch dim."""
+        c = self.config
+        context = s[..., c.state_dim:]
+        k_dims = a.shape[s.dim() - 1:-2]
+        plans = self.plans_in_metres(a.to(self.action_mean.dtype)).reshape(s.shape[0], -1, *a.shape[-2:-1], 3)
+        f = plan_interactions(context.to(plans.dtype), plans, *c.context_slots[:2], c.context_slots[3])
+        return f.reshape(*s.shape[:-1], *k_dims, f.shape[-1])
+
+    def features(self, a: Tensor, interactions: Optional[Tensor] = None) -> Tensor:
+        """The action features the Q heads read: `action_features` (standardised with `standardize_actions`),
+        followed by the standardised plan-interaction features [..., F] when the critic reads them."""
         c = self.config
         f = action_features(a, self.action_origin, c.velocity_scale, c.accel_scale)
         if c.standardize_actions:
             f = (f - self.action_feature_mean.to(f.dtype)) / self.action_feature_std.to(f.dtype)
+        if c.interactions:
+            if interactions is None:
+                raise ValueError("critic: this critic reads plan interactions: pass their features")
+            x = (interactions.to(f.dtype) - self.interaction_mean.to(f.dtype)) / self.interaction_std.to(f.dtype)
+            f = torch.cat([f, x], dim=-1)
         return f
+
+    def _features_of(self, s: Tensor, a: Tensor) -> Tensor:
+        a = a.to(self.action_origin.dtype)
+        return self.features(a, self.interactions_of(s, a) if self.config.interactions else None)
 
     def q_both(self, s: Tensor, a: Tensor) -> Tuple[Tensor, Tensor]:
         """(Q1, Q2), each [*S, *K]; the action features are computed once."""
         self._check(s, a)
+        f = self._features_of(s, a)
         s = self.normalize_state(s)
-        f = self.features(a.to(self.action_origin.dtype))
         return self.q_nets[0](s, f), self.q_nets[1](s, f)
 
     def q1(self, s: Tensor, a: Tensor) -> Tensor:
-        self._check(s, a)
-        return self.q_nets[0](self.normalize_state(s), self.features(a.to(self.action_origin.dtype)))
+        return self.q_both(s, a)[0]
 
     def q2(self, s: Tensor, a: Tensor) -> Tensor:
-        self._check(s, a)
-        return self.q_nets[1](self.normalize_state(s), self.features(a.to(self.action_origin.dtype)))
+        return self.q_both(s, a)[1]
 
     def q(self, s: Tensor, a: Tensor) -> Tensor:
         """Q̄ = ½(Q1 + Q2) (what selection and guidance use)."""

@@ -343,15 +343,18 @@ class Distiller:
                                   skip=self.student.skip_weight, clip=float(cfg.readout_clip))
 
     def loss_q(self, ctx: StudentContext, encoded: Mapping[str, Tensor], shape: Sequence[int],
-               g: torch.Generator, ego_dynamics: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+               g: torch.Generator, ego_dynamics: Optional[Tensor] = None,
+               raw: Optional[Mapping[str, Tensor]] = None) -> Tuple[Tensor, Tensor]:
         """(L_Q, mean Q̄): -Q̄(s, a_gen) / running mean |Q̄| on the one-step readout (or the two-step one,
-        `guidance_readout`). `ego_dynamics` [B, 6]: the batch's, for a critic that reads them."""
+        `guidance_readout`). `ego_dynamics` [B, 6]: the batch's, for a critic that reads them; `raw`: the batch's raw
+        inputs, for a critic that reads plan interactions."""
         if self.config.guidance_readout == "two_step":
             a_gen = self.two_step_readout(ctx, shape, g)
         else:
             a_gen = self.one_step_readout(ctx, shape, g)
         with torch.no_grad():
-            s = self.critic.state_input(encoded, None if ego_dynamics is None else ego_dynamics.to(self.device))
+            s = self.critic.state_input(encoded, None if ego_dynamics is None else ego_dynamics.to(self.device),
+                                        None if raw is None else {k: v.to(self.device) for k, v in raw.items()})
         q = self.critic.q(s, a_gen)
         scale = self.q_scale.update(q)
         return -(q / (scale + 1e-8)).mean(), q.detach().mean()
@@ -429,7 +432,9 @@ class Distiller:
             out["tangent_r"] = torch.tensor(self.tangent_warmup())
             total = cfg.w_cons * out["scm"] + cfg.w_diff * out["diff"]
         if self.critic is not None and cfg.w_q != 0.0:
-            out["q_loss"], out["q_mean"] = self.loss_q(ctx, encoded, a0[:, :1].shape, g, batch.get("ego_dynamics"))
+            raw = {k: batch[k] for k in FEATURE_KEYS if k in batch}
+            out["q_loss"], out["q_mean"] = self.loss_q(ctx, encoded, a0[:, :1].shape, g, batch.get("ego_dynamics"),
+                                                       raw)
             total = total + cfg.w_q * out["q_loss"]
         out["loss"] = total
         return out

@@ -38,6 +38,10 @@ Ego dynamics (`ego_dynamics`; issue 18). The encoder summary carries no ego spee
 option s and s' are the summary followed by the ego's dynamics the buffer stores (`ReplayBuffer.with_ego_dynamics`),
 the state `Critic.state_input` builds at run time.
 
+Plan interactions (`interactions`; issue 18). The Q heads also read `features.plan_interactions` of each action with
+its state's scene (the buffer's format-4 context). They are computed once for every stored action before training
+(`buffer_interactions`), so a step costs what it did without them.
+
 Batches are drawn with replacement, 50/50 from the two sources when the buffer has both (`balance_sources`), from
 the training scenarios; whole scenarios (`held_out_fraction`) are held out to measure the ranking quality:
 Spearman's ρ between Q̄(s, a) and r on held-out transitions. The loop, snapshots, resume and data parallelism are
@@ -60,6 +64,7 @@ from torch import Tensor
 
 from rapid_planner.atomic_io import atomic_write_json
 from rapid_planner.checkpoint import load_state_dict_strict
+from rapid_planner.features.diffusion_planner_features import FeatureConfig
 from rapid_planner.figures import pyplot, save_figure
 from rapid_planner.models.critic import Critic, CriticConfig, save_critic
 from rapid_planner.rank_correlation import spearman
@@ -108,9 +113,8 @@ class ImplicitQLearning:
         self.v_optimizer = torch.optim.Adam(critic.value.parameters(), lr=config.lr)
         self.step = 0
 
-    def target_q_value(self, s: Tensor, a: Tensor) -> Tensor:
-        """Q_φ⁻(s, a): mean (or min) of the target heads."""
-        f = self.critic.features(a)
+    def target_q_value(self, s: Tensor, f: Tensor) -> Tensor:
+        """Q_φ⁻(s, a): mean (or min) of the target heads, on the action features f of a."""
         q1, q2 = self.target_q[0](s, f), self.target_q[1](s, f)
         return 0.5 * (q1 + q2) if self.config.v_target == "mean" else torch.minimum(q1, q2)
 
@@ -120,10 +124,10 @@ class ImplicitQLearning:
         if self.config.grad_clip is not None:
             nn.utils.clip_grad_norm_(params, self.config.grad_clip)
 
-    def _update_v(self, s: Tensor, a: Tensor, log: Dict[str, float]) -> Tensor:
-        """Expectile regression of V(s) towards the target Q (L_V); s standardised."""
+    def _update_v(self, s: Tensor, f: Tensor, log: Dict[str, float]) -> Tensor:
+        """Expectile regression of V(s) towards the target Q (L_V); s standardised, f the action features."""
         with torch.no_grad():
-            target = self.target_q_value(s, a)
+            target = self.target_q_value(s, f)
         v = self.critic.value(s)
         adv = target - v
         v_loss = asymmetric_l2_loss(adv, self.config.expectile)
@@ -135,22 +139,21 @@ class ImplicitQLearning:
         log["v_mean"] = float(v.detach().mean())
         return adv.detach()
 
-    def _update_q(self, s: Tensor, a: Tensor, r: Tensor, s_next: Tensor, done: Tensor,
-                  log: Dict[str, float], alt_a: Optional[Tensor] = None, alt_r: Optional[Tensor] = None) -> None:
-        """TD regression of both heads towards y = r + γ (1 − done) V(s') (L_Q); s, s' standardised. With
-        alternatives (alt_a [B, A, 80, 4], alt_r [B, A]) their TD loss, towards r_j + γ (1 − done) V(s'), is added."""
+    def _update_q(self, s: Tensor, f: Tensor, r: Tensor, s_next: Tensor, done: Tensor,
+                  log: Dict[str, float], fa: Optional[Tensor] = None, alt_r: Optional[Tensor] = None) -> None:
+        """TD regression of both heads towards y = r + γ (1 − done) V(s') (L_Q); s, s' standardised, f the action
+        features. With alternatives (their features fa [B, A, F], alt_r [B, A]) their TD loss, towards
+        r_j + γ (1 − done) V(s'), is added."""
         c = self.config
         if c.bootstrap_time_limits:
             done = torch.zeros_like(done)
         with torch.no_grad():
             next_v = self.critic.value(s_next)
             y = td_target(r * c.reward_scale, next_v, done, c.gamma)
-        f = self.critic.features(a)
         q1, q2 = self.critic.q_nets[0](s, f), self.critic.q_nets[1](s, f)
         q_loss = td_loss(q1, q2, y)
-        if alt_a is not None and alt_a.shape[1] and (c.alternatives_weight > 0 or c.within_state_weight > 0):
+        if fa is not None and fa.shape[1] and (c.alternatives_weight > 0 or c.within_state_weight > 0):
             y_alt = td_target(alt_r * c.reward_scale, next_v[:, None], done[:, None], c.gamma)
-            fa = self.critic.features(alt_a)
             qa1, qa2 = self.critic.q_nets[0](s, fa), self.critic.q_nets[1](s, fa)
             alt_loss = td_loss(qa1, qa2, y_alt)
             log["q_alt_loss"] = float(alt_loss.detach())
@@ -176,11 +179,12 @@ class ImplicitQLearning:
         self.critic.train()
         log: Dict[str, float] = {}
         s, s_next = self.critic.normalize_state(batch["state"]), self.critic.normalize_state(batch["next_state"])
-        a = batch["action"].to(s.dtype)
-        self._update_v(s, a, log)
-        alt_a = batch["alt_action"].to(s.dtype) if "alt_action" in batch else None
+        f = self.critic.features(batch["action"].to(s.dtype), batch.get("interaction"))
+        self._update_v(s, f, log)
+        fa = (self.critic.features(batch["alt_action"].to(s.dtype), batch.get("alt_interaction"))
+              if "alt_action" in batch else None)
         alt_r = batch["alt_reward"].to(s.dtype) if "alt_reward" in batch else None
-        self._update_q(s, a, batch["reward"].to(s.dtype), s_next, batch["done"], log, alt_a, alt_r)
+        self._update_q(s, f, batch["reward"].to(s.dtype), s_next, batch["done"], log, fa, alt_r)
         self._update_target()
         self.step += 1
         return log
@@ -209,13 +213,20 @@ class BatchSampler:
     """Batches with replacement from a buffer on a device, optionally 50/50 over sources; seeded."""
 
     def __init__(self, buffer: ReplayBuffer, device: Union[str, torch.device], balance_sources: bool,
-                 generator: torch.Generator, alternatives_per_step: int = 0):
+                 generator: torch.Generator, alternatives_per_step: int = 0,
+                 interactions: Optional[Mapping[str, Tensor]] = None):
+        """`interactions`: the plan-interaction features of the buffer's actions ({"interaction": [N, F],
+        "alt_interaction": [N, A, F]}, `buffer_interactions`), drawn with their actions."""
         self.device = torch.device(device)
         self.alternatives_per_step = int(alternatives_per_step)
         self.data = {"state": buffer.state, "next_state": buffer.next_state, "action": buffer.action,
                      "reward": buffer.reward, "done": buffer.done}
         if buffer.alt_reward.shape[1]:
             self.data.update(alt_action=buffer.alt_action, alt_reward=buffer.alt_reward)
+        if interactions is not None:
+            self.data["interaction"] = interactions["interaction"]
+            if "alt_action" in self.data:
+                self.data["alt_interaction"] = interactions["alt_interaction"]
         self.data = {k: v.to(self.device) for k, v in self.data.items()}
         self.generator = generator
         groups = [torch.nonzero(buffer.source == i).flatten() for i in range(len(SOURCES))]
@@ -237,10 +248,43 @@ class BatchSampler:
             out["alt_action"] = out["alt_action"].gather(
                 1, pick[:, :, None, None].expand(-1, -1, *out["alt_action"].shape[2:]))
             out["alt_reward"] = out["alt_reward"].gather(1, pick)
-        for k in ("state", "next_state", "action", "reward", "alt_action", "alt_reward"):
+            if "alt_interaction" in out:
+                out["alt_interaction"] = out["alt_interaction"].gather(
+                    1, pick[:, :, None].expand(-1, -1, out["alt_interaction"].shape[-1]))
+        for k in ("state", "next_state", "action", "reward", "alt_action", "alt_reward", "interaction",
+                  "alt_interaction"):
             if k in out:
                 out[k] = out[k].float()
         return out
+
+
+def buffer_states(critic: Critic, buffer: ReplayBuffer, rows: Union[slice, Tensor]) -> Tensor:
+    """The states of `rows` as the critic's q reads them: s, followed by the scene context when it reads plan
+    interactions (a buffer without one is refused)."""
+    s = buffer.state[rows]
+    if not critic.config.interactions:
+        return s
+    if buffer.context is None:
+        raise ReplayBufferError("the critic reads plan interactions, but the buffer stores no scene context (shard "
+                                "format < 4); rebuild it with `rapid build-buffer`")
+    return torch.cat([s.float(), buffer.context[rows].float()], dim=-1)
+
+
+@torch.no_grad()
+def buffer_interactions(critic: Critic, buffer: ReplayBuffer, chunk: int = 16, progress: bool = False
+                        ) -> Dict[str, Tensor]:
+    """The raw plan-interaction features of every stored action, {"interaction": [N, F], "alt_interaction":
+    [N, A, F]} (float16), in chunks of states."""
+    from tqdm import tqdm
+
+    inter, alt = [], []
+    for i in tqdm(range(0, len(buffer), chunk), disable=not progress, desc="plan interactions", unit="chunk"):
+        s = buffer_states(critic, buffer, slice(i, i + chunk)).float()
+        a = torch.cat([buffer.action[i:i + chunk, None].float(), buffer.alt_action[i:i + chunk].float()], 1)
+        f = critic.interactions_of(s, a).to(torch.float16)
+        inter.append(f[:, 0])
+        alt.append(f[:, 1:])
+    return {"interaction": torch.cat(inter), "alt_interaction": torch.cat(alt)}
 
 
 @torch.no_grad()
@@ -249,7 +293,7 @@ def evaluate(critic: Critic, buffer: ReplayBuffer, device: Union[str, torch.devi
     critic.eval()
     qs = []
     for i in range(0, len(buffer), chunk):
-        s = buffer.state[i:i + chunk].to(device).float()
+        s = buffer_states(critic, buffer, slice(i, i + chunk)).to(device).float()
         a = buffer.action[i:i + chunk].to(device).float()
         qs.append(critic.q(s, a).cpu())
     q = torch.cat(qs) if qs else torch.zeros(0)
@@ -271,7 +315,7 @@ def within_state_ranking(critic: Critic, buffer: ReplayBuffer, device: Union[str
     rewards spread (std ≥ `spread_min`), and the mean reward regret of the critic's argmax over that set."""
     rho, regret = [], []
     for i in range(0, len(buffer), chunk):
-        s = buffer.state[i:i + chunk].to(device).float()
+        s = buffer_states(critic, buffer, slice(i, i + chunk)).to(device).float()
         a = torch.cat([buffer.action[i:i + chunk, None], buffer.alt_action[i:i + chunk]], 1).to(device).float()
         r = torch.cat([buffer.reward[i:i + chunk, None], buffer.alt_reward[i:i + chunk]], 1)
         q = critic.q(s, a).cpu()
@@ -292,10 +336,20 @@ def critic_config_for(buffer: ReplayBuffer, config: IQLConfig) -> CriticConfig:
     hidden = int(m.get("encoder_hidden_dim", 0))
     sizes = dict(hidden_dim=config.hidden_dim, num_layers=config.num_layers, dropout=config.dropout,
                  ego_dynamics=bool(config.ego_dynamics), state_embed_dim=int(config.state_embed_dim),
-                 state_dropout=float(config.state_dropout))
+                 state_dropout=float(config.state_dropout), interactions=bool(config.interactions))
+    if config.interactions:
+        if buffer.context is None:
+            raise ReplayBufferError(f"{config.buffer}: --interactions needs the scene context of every state, which "
+                                    f"this buffer does not store (shard format < 4); rebuild it with "
+                                    f"`rapid build-buffer`")
+        fc = FeatureConfig.from_model_config((m.get("teacher") or {}).get("config") or {})
+        sizes["context_slots"] = [fc.agent_num, fc.static_objects_num, fc.lane_num, fc.lane_len]
     cfg = CriticConfig.for_teacher(hidden, norm["mean"], norm["std"], **sizes) if hidden else \
         CriticConfig(state_dim=int(buffer.state.shape[1]), **sizes)
     cfg.standardize_actions = bool(config.standardize_actions)
+    if cfg.interactions and cfg.context_dim != buffer.context.shape[1]:
+        raise ReplayBufferError(f"{config.buffer}: the scene context has width {buffer.context.shape[1]}, the "
+                                f"teacher's feature sizes {cfg.context_slots} give {cfg.context_dim}")
     if cfg.state_dim != buffer.state.shape[1]:
         raise ReplayBufferError(f"{config.buffer}: states have width {buffer.state.shape[1]}, the teacher's encoder "
                                 f"(D={hidden}) gives {cfg.state_dim}")
@@ -372,13 +426,17 @@ def train_critic(config: IQLConfig, progress: bool = True, buffer: Optional[Repl
     torch.manual_seed(config.seed)
     critic = Critic(critic_config_for(buffer, config))
     critic.set_state_statistics(train_buf.state[::max(1, len(train_buf) // 50_000)])
-    if critic.config.standardize_actions:
+    interactions = buffer_interactions(critic, train_buf, progress=progress) if critic.config.interactions else None
+    if critic.config.standardize_actions or interactions is not None:
         every = torch.cat([train_buf.action, train_buf.alt_action.flatten(0, 1).float()])
-        critic.set_action_statistics(every[::max(1, len(every) // 50_000)])
+        stride = max(1, len(every) // 50_000)
+        inter = None if interactions is None else torch.cat(
+            [interactions["interaction"], interactions["alt_interaction"].flatten(0, 1)])[::stride].float()
+        critic.set_action_statistics(every[::stride], inter)
     critic = critic.to(device)
     learner = ImplicitQLearning(critic, config, dist)
     sampler = BatchSampler(train_buf, device, config.balance_sources, torch.Generator().manual_seed(config.seed),
-                           config.alternatives_per_step)
+                           config.alternatives_per_step, interactions)
     stage = CriticStage(learner, sampler, held_buf, config, dist)
     trainer = Trainer(stage, out, total_steps=config.steps, config=dataclasses.asdict(config),
                       resumable=RESUMABLE_FIELDS, snapshot_file=TRAIN_STATE_FILE, log_every=config.log_every,

@@ -32,6 +32,7 @@ class IQLConfig:
     standardize_actions: bool = True  # standardise the critic's action features on the buffer's actions
     within_state_weight: float = 0.0  # weight of the within-state loss (Q − mean Q vs y − mean y over a state's actions)
     ego_dynamics: bool = False  # the critic reads the ego's speed, acceleration and yaw rate too (a buffer of format 3)
+    interactions: bool = False  # the Q heads read each plan's clearances and lane margins too (a buffer of format 4)
     held_out_fraction: float = 0.1  # scenarios held out for the ranking metric (0 = none)
     hidden_dim: int = 256  # critic width
     num_layers: int = 2  # critic depth (see CriticConfig)

@@ -34,7 +34,9 @@ have no next state of their own: the critic's TD target for them uses the execut
 8 s plans of one state have barely begun to differ (`training.iql`).
 
 Every transition also stores the ego's dynamics at s and s' (`features.ego_dynamics`: vx, vy, ax, ay, steering, yaw
-rate; shard format 3), which the encoder summary lacks; a critic trained with `ego_dynamics` reads them.
+rate; shard format 3), which the encoder summary lacks; a critic trained with `ego_dynamics` reads them. Format 4 adds
+the scene context of s (`features.plan_interactions.plan_context` of the raw inputs, in the state dtype), from which a
+critic with `interactions` computes how each stored action meets the scene.
 
 On disk (`OUT/`): `buffer.json` (config, teacher, shard -> scenarios plan), `shards/shard_XXXXX.pt` (one group of
 scenarios, both sources, written atomically; `torch.load(weights_only=True)`), `summary.json` (counts, reward
@@ -63,6 +65,7 @@ from rapid_planner.figures import pyplot, save_figure
 from rapid_planner.data.scene_builder import NuPlanDataset, SceneBuilderConfig
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features_batch, to_torch
 from rapid_planner.features.ego_dynamics import EGO_DYNAMICS_DIM, ego_dynamics
+from rapid_planner.features.plan_interactions import context_dim, plan_context
 from rapid_planner.geometry.angles import wrap_angle_atan2
 from rapid_planner.geometry.frames import ego_to_global, global_to_ego
 from rapid_planner.geometry.plan_perturbations import structured_perturbations
@@ -79,13 +82,15 @@ from rapid_planner.training.replay_buffer_config import ALT_KINDS, SOURCES, Buff
 
 SHARD_FORMAT = "rapid-replay-shard"
 BUFFER_FORMAT = "rapid-replay-buffer"
-FORMAT_VERSION = 3  # 2: the alternative actions (alt_*), version-1 shards read as having none; 3: the ego dynamics
+FORMAT_VERSION = 4  # 2: the alternative actions (alt_*), version-1 shards read as having none; 3: the ego dynamics;
+#                     4: the scene context of s
 SUBSCORES = ("multiplicative", "no_collision", "drivable_area", "driving_direction", "speed_limit", "centerline",
              "progress", "progress_raw", "ttc", "comfort", "lane_following", "proximity")
 _TENSOR_KEYS = ("state", "next_state", "action", "action_m", "reward", "subscores", "done", "source", "scenario",
                 "iteration")
 _ALT_KEYS = ("alt_action", "alt_reward", "alt_kind")  # [N, A, 80, 4] float16, [N, A] float32, [N, A] int8
 _EGO_KEYS = ("ego_dynamics", "next_ego_dynamics")  # [N, 6] float32 of s and s' (version 3; older shards lack them)
+_CONTEXT_KEY = "context"  # [N, Dc] the scene context of s (version 4; older shards lack it)
 
 
 class ReplayBufferError(RuntimeError):
@@ -135,14 +140,15 @@ class _ShardBuilder:
 
     # ---------------------------------------------------------------- pieces
     @torch.no_grad()
-    def encode_states(self, scenes: Sequence) -> Tensor:
-        """critic_state of each scene [n, Ds] (float32, CPU), in batches."""
-        out = []
+    def encode_states(self, scenes: Sequence) -> Tuple[Tensor, Tensor]:
+        """critic_state [n, Ds] and scene context [n, Dc] of each scene (float32, CPU), in batches."""
+        out, contexts = [], []
         for i in range(0, len(scenes), self.config.encode_batch):
             raw = to_torch(build_features_batch(scenes[i:i + self.config.encode_batch], self.feature_config),
                            self.teacher.device)
             out.append(critic_state(self.teacher.encode(self.teacher.normalize(raw))).float().cpu())
-        return torch.cat(out) if out else torch.zeros(0)
+            contexts.append(plan_context(raw).float().cpu())
+        return (torch.cat(out), torch.cat(contexts)) if out else (torch.zeros(0), torch.zeros(0))
 
     def reward(self, scene, plan_global: np.ndarray, reference: Optional[np.ndarray] = None
                ) -> Tuple[float, List[float]]:
@@ -196,14 +202,14 @@ class _ShardBuilder:
         return np.concatenate(out)[:, :self.future_len]
 
     def _transitions(self, scenes: Sequence, plans_global: Sequence[Optional[np.ndarray]], steps: Sequence[int],
-                     states: Tensor, source: int, scenario: int,
+                     states: Tensor, contexts: Tensor, source: int, scenario: int,
                      references: Optional[Mapping[int, Optional[np.ndarray]]] = None,
                      generator: Optional[torch.Generator] = None) -> Dict[str, list]:
         """Transitions at `steps` of one trajectory of scenes (s' = the next scene; done at the last one).
 
         `references` maps a scene's iteration to the expert plan its progress is normalised against (see module doc).
         """
-        rows: Dict[str, list] = {k: [] for k in (*_TENSOR_KEYS, *_ALT_KEYS, *_EGO_KEYS)}
+        rows: Dict[str, list] = {k: [] for k in (*_TENSOR_KEYS, *_ALT_KEYS, *_EGO_KEYS, _CONTEXT_KEY)}
         kinds = torch.tensor([ALT_KINDS.index(k) for k in self.config.alternative_kinds()], dtype=torch.int8)
         n = len(scenes)
         for k in steps:
@@ -221,6 +227,7 @@ class _ShardBuilder:
             rows["alt_kind"].append(kinds)
             last = k + 1 >= n
             rows["state"].append(states[k])
+            rows[_CONTEXT_KEY].append(contexts[k])
             rows["next_state"].append(states[k] if last else states[k + 1])
             rows["ego_dynamics"].append(torch.from_numpy(ego_dynamics(scene)))
             rows["next_ego_dynamics"].append(torch.from_numpy(ego_dynamics(scene if last else scenes[k + 1])))
@@ -284,16 +291,19 @@ class _ShardBuilder:
                 if not steps:
                     continue
                 need = sorted(set(steps) | {k + 1 for k in steps if k + 1 < len(scenes)})
-                enc = self.encode_states([scenes[k] for k in need])
+                enc, ctx = self.encode_states([scenes[k] for k in need])
                 states = torch.zeros(len(scenes), enc.shape[1])
                 states[need] = enc
+                contexts = torch.zeros(len(scenes), ctx.shape[1])
+                contexts[need] = ctx
                 refs = None  # progress against the expert's plan of that iteration (a log action: its own)
                 if log_run is not None and c.progress_reference == "log":
                     refs = {int(sc.iteration): p for sc, p in zip(log_run[0], log_run[1])}
-                parts.append(self._transitions(scenes, plans, steps, states, SOURCES.index(name), j, refs,
-                                               generator))
+                parts.append(self._transitions(scenes, plans, steps, states, contexts, SOURCES.index(name), j,
+                                               refs, generator))
+        fc = self.feature_config
         shard = _stack_rows(parts, self.state_dtype, self.teacher.config.hidden_dim, self.future_len,
-                            c.alternatives)
+                            c.alternatives, context_dim(fc.agent_num, fc.static_objects_num, fc.lane_num, fc.lane_len))
         shard.update({"format": SHARD_FORMAT, "format_version": FORMAT_VERSION, "shard": index,
                       "scenario_tokens": list(scenario_tokens)})
         check_shard(shard, str(path))
@@ -303,9 +313,10 @@ class _ShardBuilder:
 
 
 def _stack_rows(parts: List[Dict[str, list]], state_dtype: torch.dtype, hidden_dim: int,
-                future_len: int, alternatives: int = 0) -> Dict[str, Any]:
+                future_len: int, alternatives: int = 0, context_width: int = 0) -> Dict[str, Any]:
     ds = critic_state_dim(hidden_dim)
-    rows: Dict[str, list] = {k: sum((p[k] for p in parts), []) for k in (*_TENSOR_KEYS, *_ALT_KEYS, *_EGO_KEYS)}
+    rows: Dict[str, list] = {k: sum((p[k] for p in parts), [])
+                             for k in (*_TENSOR_KEYS, *_ALT_KEYS, *_EGO_KEYS, _CONTEXT_KEY)}
     n = len(rows["reward"])
 
     def stack(key, empty_shape, dtype):
@@ -327,6 +338,7 @@ def _stack_rows(parts: List[Dict[str, list]], state_dtype: torch.dtype, hidden_d
         "alt_kind": stack("alt_kind", (alternatives,), torch.int8),
         "ego_dynamics": stack("ego_dynamics", (EGO_DYNAMICS_DIM,), torch.float32),
         "next_ego_dynamics": stack("next_ego_dynamics", (EGO_DYNAMICS_DIM,), torch.float32),
+        _CONTEXT_KEY: stack(_CONTEXT_KEY, (context_width,), state_dtype),
     }
 
 
@@ -360,8 +372,13 @@ def check_shard(shard: Mapping[str, Any], source: str) -> None:
         if bad_ego:
             raise ReplayBufferError(f"{source}: replay shard entries {bad_ego} are missing or not [{n}, "
                                     f"{EGO_DYNAMICS_DIM}] tensors")
+    if int(shard.get("format_version", FORMAT_VERSION)) >= 4 or _CONTEXT_KEY in shard:
+        ctx = shard.get(_CONTEXT_KEY)
+        if not isinstance(ctx, Tensor) or ctx.dim() != 2 or ctx.shape[0] != n:
+            raise ReplayBufferError(f"{source}: replay shard entry '{_CONTEXT_KEY}' is missing or not an [{n}, Dc] "
+                                    f"tensor")
     for key in ("reward", "state", "next_state", "action", "subscores", "alt_action", "alt_reward",
-                *(k for k in _EGO_KEYS if k in shard)):
+                *(k for k in (*_EGO_KEYS, _CONTEXT_KEY) if k in shard)):
         x = shard[key]
         finite = torch.isfinite(x.float()).reshape(n, -1).all(-1) if n else torch.ones(0, dtype=torch.bool)
         if not bool(finite.all()):
@@ -462,6 +479,7 @@ class ReplayBuffer:
     alt_kind: Tensor  # [N, A] int8 index into ALT_KINDS
     ego_dynamics: Optional[Tensor] = None  # [N, 6] the ego's dynamics at s (`features.ego_dynamics`); None: a v1/v2 buffer
     next_ego_dynamics: Optional[Tensor] = None  # [N, 6] the same at s'
+    context: Optional[Tensor] = None  # [N, Dc] the scene context of s (`plan_context`); None: a buffer before v4
     scenario_tokens: List[str] = field(default_factory=list)  # token per global scenario index
     manifest: Dict[str, Any] = field(default_factory=dict)  # buffer.json
 
@@ -542,6 +560,12 @@ def load_buffer(folder: Union[str, Path]) -> ReplayBuffer:
     elif any(with_ego):
         raise ReplayBufferError(f"{folder}: some shards store the ego dynamics and some do not (built by different "
                                 f"versions); rebuild the buffer in a new folder")
+    with_context = [_CONTEXT_KEY in p for p in parts]
+    if all(with_context):
+        cat[_CONTEXT_KEY] = torch.cat([p[_CONTEXT_KEY] for p in parts])
+    elif any(with_context):
+        raise ReplayBufferError(f"{folder}: some shards store the scene context and some do not (built by different "
+                                f"versions); rebuild the buffer in a new folder")
     if cat["reward"].numel() == 0:
         raise ReplayBufferError(f"{folder}: the buffer holds no transitions")
     return ReplayBuffer(state=cat["state"], next_state=cat["next_state"], action=cat["action"], reward=cat["reward"],
@@ -549,7 +573,7 @@ def load_buffer(folder: Union[str, Path]) -> ReplayBuffer:
                         iteration=cat["iteration"], subscores=cat["subscores"], alt_action=cat["alt_action"],
                         alt_reward=cat["alt_reward"], alt_kind=cat["alt_kind"],
                         ego_dynamics=cat.get("ego_dynamics"), next_ego_dynamics=cat.get("next_ego_dynamics"),
-                        scenario_tokens=tokens,
+                        context=cat.get(_CONTEXT_KEY), scenario_tokens=tokens,
                         manifest=manifest)
 
 

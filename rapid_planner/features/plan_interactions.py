@@ -1,0 +1,177 @@
+"""How an ego plan meets its scene: clearances to agents and objects, lane margins, per sampled time (issue 18).
+
+The critic's state summary is pooled encoder tokens, and its action features describe the plan alone, so "does this
+plan hit the car ahead" must be learnt as an interaction between two embeddings, separately for every state. With a
+few thousand states it is not (held-out within-state Spearman 0.2). These parameter-free features state the
+interaction directly, from the same raw DiffusionPlanner inputs the teacher reads (ego frame, metres), so a rule such
+as "negative clearance scores 0" holds across states and can be learnt from every state at once.
+
+    context = plan_context(raw)                      # [B, CONTEXT_DIM]: what the features need of the scene
+    f = plan_interactions(context, plans)            # plans [B, K, T, 3] (x, y, ψ; rear axle) -> [B, K, F]
+
+Context (`plan_context`), per scene: the current state of each neighbour slot (x, y, heading, vx, vy, length, width),
+of each static-object slot (x, y, heading, length, width), and per lane point (x, y, half width, valid, red, on route).
+The route flag marks the lanes that `route_lanes` repeats (they are the on-route lanes among `lanes`, in its order).
+
+Features, at S = T / `SAMPLE_STRIDE` sampled times t of the plan (every 0.5 s of an 8 s plan), each [B, K, S]:
+1. agent clearance: the ego footprint (three discs along its box, nuPlan's Pacifica) against the neighbours' boxes
+   forecast at constant velocity to t (as the PDM scorer's observation forecasts them); metres, ≤ 0 in contact;
+2. static clearance: the same against the static objects (at rest);
+3. drivable margin: distance of the ego box centre to the centerline at the nearest lane point, minus the half lane
+   width there; ≤ 0 inside that lane;
+4. heading error: 1 − cos(ψ − lane heading) at the nearest lane point (0 without lanes);
+5. route margin: feature 3 over on-route lanes only;
+6. red-light margin: feature 3 over lanes with a red light (positive when the ego box centre is outside all of them).
+Every value is clamped to [−`MARGIN_CLAMP`, `MARGIN_CLAMP`] m (an empty scene gives the clamp). The features are
+differentiable almost everywhere in the plan (min and clamp pass subgradients), so guidance may read them.
+"""
+from __future__ import annotations
+
+from typing import Mapping, Tuple
+
+import torch
+from torch import Tensor
+
+from rapid_planner.dynamics.vehicle import pacifica
+from rapid_planner.geometry.boxes import point_box_distance
+
+AGENT_FIELDS = 7  # x, y, heading, vx, vy, length, width of a neighbour's current state
+STATIC_FIELDS = 5  # x, y, heading, length, width of a static object
+LANE_POINT_FIELDS = 6  # x, y, half width, valid, red, on route of a lane point
+FEATURES_PER_TIME = 6  # agent / static clearance, drivable margin, heading error, route margin, red-light margin
+SAMPLE_STRIDE = 5  # plan poses between sampled times (0.5 s at 10 Hz)
+LANE_TIME_STRIDE = 2  # the lane features are measured at every 2nd sampled time (1 s) and held for the next
+MARGIN_CLAMP = 10.0  # [m] every feature is clamped to ± this
+DISCS = 3  # discs covering the ego box
+RED_INDEX = 10  # lane feature column of the red one-hot (green, yellow, red, unknown from column 8)
+
+
+def context_dim(agents: int, statics: int, lanes: int, lane_len: int) -> int:
+    """Width of `plan_context` for these slot counts."""
+    return agents * AGENT_FIELDS + statics * STATIC_FIELDS + lanes * lane_len * LANE_POINT_FIELDS
+
+
+def num_features(future_len: int) -> int:
+    """F of `plan_interactions` for plans of `future_len` poses."""
+    return FEATURES_PER_TIME * (future_len // SAMPLE_STRIDE)
+
+
+def _heading(cos: Tensor, sin: Tensor) -> Tensor:
+    return torch.atan2(sin, cos)
+
+
+def plan_context(raw: Mapping[str, Tensor]) -> Tensor:
+    """The scene context [B, context_dim] of raw (unnormalised) DiffusionPlanner inputs (module docstring)."""
+    agents = raw["neighbor_agents_past"][:, :, -1]  # [B, N, 11] current frame
+    a = torch.stack([agents[..., 0], agents[..., 1], _heading(agents[..., 2], agents[..., 3]), agents[..., 4],
+                     agents[..., 5], agents[..., 7], agents[..., 6]], -1)
+    st = raw["static_objects"]  # [B, S, 10]
+    s = torch.stack([st[..., 0], st[..., 1], _heading(st[..., 2], st[..., 3]), st[..., 5], st[..., 4]], -1)
+    lanes = raw["lanes"]  # [B, L, P, 12]
+    route = raw["route_lanes"]  # [B, R, P, 12]
+    valid = lanes.abs().amax(-1).amax(-1) > 0  # [B, L] a padded slot is all zeros
+    route_valid = route.abs().amax(-1).amax(-1) > 0
+    same = ((route[:, :, None, 0, :2] == lanes[:, None, :, 0, :2]).all(-1)
+            & (route[:, :, None, -1, :2] == lanes[:, None, :, -1, :2]).all(-1) & route_valid[:, :, None])
+    on_route = same.any(1) & valid  # [B, L]
+    half_width = 0.5 * (lanes[..., 4:6].norm(dim=-1) + lanes[..., 6:8].norm(dim=-1))
+    points = lanes.shape[2]
+    flag = lambda m: m[:, :, None].to(lanes.dtype).expand(-1, -1, points)  # noqa: E731
+    lp = torch.stack([lanes[..., 0], lanes[..., 1], half_width, flag(valid), lanes[..., RED_INDEX] * flag(valid),
+                      flag(on_route)], -1)
+    return torch.cat([a.flatten(1), s.flatten(1), lp.flatten(1)], -1)
+
+
+def split_context(context: Tensor, agents: int, statics: int, lane_len: int):
+    """(agents [B, N, 7], statics [B, S, 5], lane points [B, L, P, 6]) of a context [B, context_dim]."""
+    na, ns = agents * AGENT_FIELDS, statics * STATIC_FIELDS
+    b = context.shape[0]
+    lanes = context[:, na + ns:]
+    return (context[:, :na].reshape(b, agents, AGENT_FIELDS), context[:, na:na + ns].reshape(b, statics, STATIC_FIELDS),
+            lanes.reshape(b, -1, lane_len, LANE_POINT_FIELDS))
+
+
+def _clearance(centres: Tensor, boxes: Tensor, radius: float) -> Tensor:
+    """min over boxes and discs of (disc centre to box distance − radius): centres [B, K, S, D, 2], boxes [B, 1|S, N,
+    5] (x, y, heading, length, width; length 0 = empty) -> [B, K, S]."""
+    if boxes.shape[-2] == 0:
+        return centres.new_full(centres.shape[:3], MARGIN_CLAMP)
+    bx = boxes[:, None, :, :, None, :]  # [B, 1, S|1, N, 1, 5]
+    d = point_box_distance(centres[:, :, :, None], bx[..., :2], bx[..., 2], bx[..., 3], bx[..., 4]) - radius
+    d = torch.where(bx[..., 3] > 0, d, torch.full_like(d, MARGIN_CLAMP))
+    return d.amin(-1).amin(-1)
+
+
+def plan_interactions(context: Tensor, plans: Tensor, agents: int = 32, statics: int = 5, lane_len: int = 20
+                      ) -> Tensor:
+    """Features [B, K, F] of plans [B, K, T, 3] (ego frame, rear axle, m / rad) in their scenes' contexts [B, Dc]."""
+    b, k, t = plans.shape[:3]
+    idx = torch.arange(SAMPLE_STRIDE - 1, t, SAMPLE_STRIDE, device=plans.device)
+    times = (idx.to(plans.dtype) + 1.0) * 0.1  # [S] seconds after now
+    p = plans[:, :, idx]  # [B, K, S, 3]
+    cos, sin = torch.cos(p[..., 2]), torch.sin(p[..., 2])
+    heading_vec = torch.stack([cos, sin], -1)  # [B, K, S, 2]
+    ego = pacifica()
+    offsets = torch.linspace(-ego.length / 3.0, ego.length / 3.0, DISCS, dtype=plans.dtype, device=plans.device)
+    radius = float((torch.tensor(ego.length / (2.0 * DISCS)) ** 2 + ego.half_width ** 2).sqrt())
+    centre = p[..., :2] + ego.rear_axle_to_center * heading_vec  # [B, K, S, 2] box centre
+    discs = centre[..., None, :] + offsets[:, None] * heading_vec[..., None, :]  # [B, K, S, D, 2]
+    ag, st, lanes = split_context(context.to(plans.dtype), agents, statics, lane_len)
+    moved = ag[:, None, :, :2] + times[None, :, None, None] * ag[:, None, :, 3:5]  # [B, S, N, 2]
+    agent_boxes = torch.cat([moved, ag[:, None, :, 2:3].expand(-1, len(idx), -1, -1),
+                             ag[:, None, :, 5:7].expand(-1, len(idx), -1, -1)], -1)
+    agent_clear = _clearance(discs, agent_boxes, radius)
+    static_clear = _clearance(discs, st[:, None], radius)
+    lane_t = slice(LANE_TIME_STRIDE - 1, None, LANE_TIME_STRIDE)  # the lane features at every LANE_TIME_STRIDE-th time
+    lane = _lane_features(centre[:, :, lane_t], heading_vec[:, :, lane_t], lanes)
+    lane_margin, heading_err, route_margin, red_margin = (x.repeat_interleave(LANE_TIME_STRIDE, 2)[:, :, :len(idx)]
+                                                          for x in lane)
+    out = torch.stack([agent_clear, static_clear, lane_margin, heading_err, route_margin, red_margin], -1)
+    return out.clamp(-MARGIN_CLAMP, MARGIN_CLAMP).flatten(2)  # [B, K, S·6] time-major
+
+
+def _lane_features(centre: Tensor, heading_vec: Tensor, lanes: Tensor):
+    """(drivable margin, heading error, route margin, red-light margin), each [B, K, S], of box centres [B, K, S, 2]
+    with headings [B, K, S, 2] against lane points [B, L, P, 6].
+
+    The nearest lane point is found with one batched matrix product per scene (|q|² − 2 q·p + |p|², plus a penalty
+    that excludes the points outside each subset); its distance to the centerline is then measured along the
+    point's tangent: sqrt(lateral² + max(|longitudinal| − half the point spacing, 0)²), the distance to the piece of
+    centerline the point stands for."""
+    b, k, s = centre.shape[:3]
+    pts = lanes[..., :2]
+    nxt = torch.cat([pts[:, :, 1:] - pts[:, :, :-1], pts[:, :, -1:] - pts[:, :, -2:-1]], 2)  # forward differences
+    spacing = nxt.norm(dim=-1).clamp_min(1e-6)
+    tangent = (nxt / spacing[..., None]).flatten(1, 2)  # [B, M, 2]
+    half = torch.cat([spacing[:, :, :1], 0.5 * (spacing[:, :, 1:] + spacing[:, :, :-1])], 2).flatten(1) * 0.5
+    p = pts.flatten(1, 2)  # [B, M, 2]
+    hw, ok = lanes[..., 2].flatten(1), lanes[..., 3].flatten(1) > 0
+    red, route = (lanes[..., 4].flatten(1) > 0.5) & ok, (lanes[..., 5].flatten(1) > 0.5) & ok
+    q = centre.reshape(b, k * s, 2)
+    d2 = (q[:, :, None, 0] - p[:, None, :, 0]).square_() + (q[:, :, None, 1] - p[:, None, :, 1]).square_()
+
+    def nearest(mask: Tensor) -> Tensor:  # index [B, KS] of the nearest point of the subset
+        pen = torch.where(mask, torch.zeros_like(hw), torch.full_like(hw, 1e9))
+        return (d2 + pen[:, None]).argmin(-1)
+
+    def margin(index: Tensor, mask: Tensor) -> Tuple[Tensor, Tensor]:
+        g = lambda x: x.gather(1, index if x.dim() == 2 else index[..., None].expand(-1, -1, x.shape[-1]))  # noqa: E731
+        rel = q - g(p)
+        t = g(tangent)
+        lon = (rel * t).sum(-1)
+        lat = rel[..., 0] * t[..., 1] - rel[..., 1] * t[..., 0]
+        d = torch.sqrt(lat * lat + (lon.abs() - g(half)).clamp_min(0.0) ** 2 + 1e-12) - g(hw)
+        any_ = mask.any(-1, keepdim=True)
+        return torch.where(any_, d, torch.full_like(d, MARGIN_CLAMP)).reshape(b, k, s), t
+
+    i_ok = nearest(ok)
+    lane_margin, t_ok = margin(i_ok, ok)
+    cos_err = (heading_vec * t_ok.reshape(b, k, s, 2)).sum(-1)
+    heading_err = torch.where(ok.any(-1)[:, None, None], 1.0 - cos_err, torch.zeros_like(cos_err))
+    route_margin, _ = margin(nearest(route), route)
+    red_margin, _ = margin(nearest(red), red)
+    return lane_margin, heading_err, route_margin, red_margin
+
+
+__all__ = ["plan_context", "plan_interactions", "split_context", "context_dim", "num_features", "SAMPLE_STRIDE",
+           "FEATURES_PER_TIME"]
