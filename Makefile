@@ -138,8 +138,9 @@ teacher-large: large-caches
 
 # `make bundle-large`: the RAPiD bundle of the five-town teacher (checkpoints/synthetic-large), in make reproduce's
 # order: a buffer of teacher actions only, its critic, the distillation guided by it (on the teacher's own train
-# cache), a buffer that adds the student's candidates, the deployed critic. LARGE_TEACHER defaults to the shipped
-# teacher; `make teacher-large` and its continuation (checkpoints/synthetic-large/README.md) make it.
+# cache), a buffer that adds the student's candidates, the deployed critic (recipes/synthetic-large/critic.yaml: with
+# the plan-interaction features, issue 18). LARGE_TEACHER defaults to the shipped teacher; `make teacher-large` and
+# its continuation (checkpoints/synthetic-large/README.md) make it.
 LARGE_TEACHER ?= checkpoints/synthetic-large/teacher.pt
 LARGE_BUNDLE  ?= runs/bundle-large
 LARGE_BUFFER   = $(RAPID) build-buffer --data-root $(LARGE_DATA) --maps-root $(LARGE_DATA)/maps \
@@ -152,7 +153,7 @@ bundle-large: large-caches
 	  --out $(LARGE_BUNDLE)/student --config $(RECIPE)/distill.yaml --seed $(SEED) --no-progress
 	$(LARGE_BUFFER) --student $(LARGE_BUNDLE)/student/student.pt --out $(LARGE_BUNDLE)/buffer
 	$(RAPID) train-critic --buffer $(LARGE_BUNDLE)/buffer --out $(LARGE_BUNDLE)/critic \
-	  --config $(RECIPE)/critic.yaml --seed $(SEED) --no-progress
+	  --config recipes/synthetic-large/critic.yaml --seed $(SEED) --no-progress
 	mkdir -p $(LARGE_BUNDLE)/bundle && cp $(LARGE_TEACHER) $(LARGE_BUNDLE)/student/student.pt \
 	  $(LARGE_BUNDLE)/critic/critic.pt $(LARGE_BUNDLE)/bundle/
 

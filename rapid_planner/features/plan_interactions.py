@@ -91,15 +91,15 @@ def split_context(context: Tensor, agents: int, statics: int, lane_len: int):
             lanes.reshape(b, -1, lane_len, LANE_POINT_FIELDS))
 
 
-def _clearance(centres: Tensor, boxes: Tensor, radius: float) -> Tensor:
-    """min over boxes and discs of (disc centre to box distance − radius): centres [B, K, S, D, 2], boxes [B, 1|S, N,
-    5] (x, y, heading, length, width; length 0 = empty) -> [B, K, S]."""
-    if boxes.shape[-2] == 0:
-        return centres.new_full(centres.shape[:3], MARGIN_CLAMP)
-    bx = boxes[:, None, :, :, None, :]  # [B, 1, S|1, N, 1, 5]
-    d = point_box_distance(centres[:, :, :, None], bx[..., :2], bx[..., 2], bx[..., 3], bx[..., 4]) - radius
-    d = torch.where(bx[..., 3] > 0, d, torch.full_like(d, MARGIN_CLAMP))
-    return d.amin(-1).amin(-1)
+def _clearances(centres: Tensor, boxes: Tensor, radius: float, groups: Tuple[int, ...]) -> Tensor:
+    """min over the boxes of each group and over the discs of (disc centre to box distance − radius): centres
+    [B, K, S, D, 2], boxes [B, S, N, 5] (x, y, heading, length, width; length 0 = empty), N = sum(groups) ->
+    [B, K, S, len(groups)] (`MARGIN_CLAMP` for a group without boxes)."""
+    bx = boxes[:, None, :, :, None, :]  # [B, 1, S, N, 1, 5]
+    d = point_box_distance(centres[:, :, :, None], bx[..., :2], bx[..., 2], bx[..., 3], bx[..., 4]).amin(-1) - radius
+    d = torch.where(boxes[:, None, ..., 3] > 0, d, torch.full_like(d, MARGIN_CLAMP))  # [B, K, S, N]
+    return torch.stack([x.amin(-1) if x.shape[-1] else d.new_full(d.shape[:3], MARGIN_CLAMP)
+                        for x in torch.split(d, list(groups), dim=-1)], -1)
 
 
 def plan_interactions(context: Tensor, plans: Tensor, agents: int = 32, statics: int = 5, lane_len: int = 20
@@ -117,11 +117,13 @@ def plan_interactions(context: Tensor, plans: Tensor, agents: int = 32, statics:
     centre = p[..., :2] + ego.rear_axle_to_center * heading_vec  # [B, K, S, 2] box centre
     discs = centre[..., None, :] + offsets[:, None] * heading_vec[..., None, :]  # [B, K, S, D, 2]
     ag, st, lanes = split_context(context.to(plans.dtype), agents, statics, lane_len)
+    n_t = len(idx)
     moved = ag[:, None, :, :2] + times[None, :, None, None] * ag[:, None, :, 3:5]  # [B, S, N, 2]
-    agent_boxes = torch.cat([moved, ag[:, None, :, 2:3].expand(-1, len(idx), -1, -1),
-                             ag[:, None, :, 5:7].expand(-1, len(idx), -1, -1)], -1)
-    agent_clear = _clearance(discs, agent_boxes, radius)
-    static_clear = _clearance(discs, st[:, None], radius)
+    agent_boxes = torch.cat([moved, ag[:, None, :, 2:3].expand(-1, n_t, -1, -1),
+                             ag[:, None, :, 5:7].expand(-1, n_t, -1, -1)], -1)
+    boxes = torch.cat([agent_boxes, st[:, None].expand(-1, n_t, -1, -1)], 2)  # agents forecast, objects at rest
+    clear = _clearances(discs, boxes, radius, (ag.shape[1], st.shape[1]))
+    agent_clear, static_clear = clear[..., 0], clear[..., 1]
     lane_t = slice(LANE_TIME_STRIDE - 1, None, LANE_TIME_STRIDE)  # the lane features at every LANE_TIME_STRIDE-th time
     lane = _lane_features(centre[:, :, lane_t], heading_vec[:, :, lane_t], lanes)
     lane_margin, heading_err, route_margin, red_margin = (x.repeat_interleave(LANE_TIME_STRIDE, 2)[:, :, :len(idx)]
@@ -134,42 +136,45 @@ def _lane_features(centre: Tensor, heading_vec: Tensor, lanes: Tensor):
     """(drivable margin, heading error, route margin, red-light margin), each [B, K, S], of box centres [B, K, S, 2]
     with headings [B, K, S, 2] against lane points [B, L, P, 6].
 
-    The nearest lane point is found with one batched matrix product per scene (|q|² − 2 q·p + |p|², plus a penalty
-    that excludes the points outside each subset); its distance to the centerline is then measured along the
-    point's tangent: sqrt(lateral² + max(|longitudinal| − half the point spacing, 0)²), the distance to the piece of
-    centerline the point stands for."""
+    The nearest lane point of each subset (every lane, on-route, red light: searched as one batch) is found with one
+    batched matrix product (|q|² − 2 q·p + |p|², with a penalty on |p|² that excludes the points outside the subset);
+    its distance to the centerline is then measured along the point's tangent: sqrt(lateral² + max(|longitudinal| −
+    half the point spacing, 0)²), the distance to the piece of centerline the point stands for."""
     b, k, s = centre.shape[:3]
+    n_lanes, n_points = lanes.shape[1], lanes.shape[2]
     pts = lanes[..., :2]
     nxt = torch.cat([pts[:, :, 1:] - pts[:, :, :-1], pts[:, :, -1:] - pts[:, :, -2:-1]], 2)  # forward differences
     spacing = nxt.norm(dim=-1).clamp_min(1e-6)
-    tangent = (nxt / spacing[..., None]).flatten(1, 2)  # [B, M, 2]
-    half = torch.cat([spacing[:, :, :1], 0.5 * (spacing[:, :, 1:] + spacing[:, :, :-1])], 2).flatten(1) * 0.5
-    p = pts.flatten(1, 2)  # [B, M, 2]
-    hw, ok = lanes[..., 2].flatten(1), lanes[..., 3].flatten(1) > 0
-    red, route = (lanes[..., 4].flatten(1) > 0.5) & ok, (lanes[..., 5].flatten(1) > 0.5) & ok
-    q = centre.reshape(b, k * s, 2)
-    d2 = (q[:, :, None, 0] - p[:, None, :, 0]).square_() + (q[:, :, None, 1] - p[:, None, :, 1]).square_()
-
-    def nearest(mask: Tensor) -> Tensor:  # index [B, KS] of the nearest point of the subset
-        pen = torch.where(mask, torch.zeros_like(hw), torch.full_like(hw, 1e9))
-        return (d2 + pen[:, None]).argmin(-1)
-
-    def margin(index: Tensor, mask: Tensor) -> Tuple[Tensor, Tensor]:
-        g = lambda x: x.gather(1, index if x.dim() == 2 else index[..., None].expand(-1, -1, x.shape[-1]))  # noqa: E731
-        rel = q - g(p)
-        t = g(tangent)
-        lon = (rel * t).sum(-1)
-        lat = rel[..., 0] * t[..., 1] - rel[..., 1] * t[..., 0]
-        d = torch.sqrt(lat * lat + (lon.abs() - g(half)).clamp_min(0.0) ** 2 + 1e-12) - g(hw)
-        any_ = mask.any(-1, keepdim=True)
-        return torch.where(any_, d, torch.full_like(d, MARGIN_CLAMP)).reshape(b, k, s), t
-
-    i_ok = nearest(ok)
-    lane_margin, t_ok = margin(i_ok, ok)
-    cos_err = (heading_vec * t_ok.reshape(b, k, s, 2)).sum(-1)
-    heading_err = torch.where(ok.any(-1)[:, None, None], 1.0 - cos_err, torch.zeros_like(cos_err))
-    route_margin, _ = margin(nearest(route), route)
-    red_margin, _ = margin(nearest(red), red)
+    half = 0.5 * torch.cat([spacing[:, :, :1], 0.5 * (spacing[:, :, 1:] + spacing[:, :, :-1])], 2)
+    valid = lanes[..., 3] > 0
+    # per point, point-major (index = point · L + lane, so that the search over a lane's points reduces a
+    # non-innermost axis): x, y, tangent x, y, half spacing, half width; the subsets every lane, on-route, red light
+    per_point = torch.cat([pts, nxt / spacing[..., None], half[..., None], lanes[..., 2:3]], -1)
+    per_point = per_point.transpose(1, 2).reshape(b, n_points * n_lanes, 6)
+    subsets = torch.stack([valid, (lanes[..., 5] > 0.5) & valid, (lanes[..., 4] > 0.5) & valid], 1)  # [B, 3, L, P]
+    subsets = subsets.transpose(2, 3).reshape(b * 3, n_points * n_lanes)
+    q = centre.reshape(b, 1, k * s, 2).expand(-1, 3, -1, -1).reshape(b * 3, k * s, 2)  # the scenes, once per subset
+    p = per_point[:, None, :, :2].expand(-1, 3, -1, -1).reshape(b * 3, -1, 2)
+    # the nearest point of each subset: argmin |q − p|² = argmin |p|² − 2 q·p (|q|² is the same for every point), one
+    # batched product, the points outside the subset pushed away through |p|²; the lane holding the nearest point
+    # first, then the point within it
+    pp = (p * p).sum(-1)
+    far = torch.where(subsets, pp, pp + 1e9)
+    d2 = torch.baddbmm(far[:, None], q, p.transpose(1, 2), alpha=-2.0).view(b * 3, k * s, n_points, n_lanes)
+    lane = d2.amin(2).argmin(-1)  # [3B, KS]
+    point = d2.gather(3, lane[:, :, None, None].expand(-1, -1, n_points, 1))[..., 0].argmin(-1)
+    index = point * n_lanes + lane
+    near = per_point[:, None].expand(-1, 3, -1, -1).reshape(b * 3, -1, 6).gather(
+        1, index[..., None].expand(-1, -1, 6))  # [3B, KS, 6]
+    rel = q - near[..., :2]
+    t = near[..., 2:4]
+    lon = (rel * t).sum(-1)
+    lat = rel[..., 0] * t[..., 1] - rel[..., 1] * t[..., 0]
+    d = torch.sqrt(lat * lat + (lon.abs() - near[..., 4]).clamp_min(0.0) ** 2 + 1e-12) - near[..., 5]
+    d = torch.where(subsets.any(-1, keepdim=True), d, torch.full_like(d, MARGIN_CLAMP)).view(b, 3, k, s)
+    lane_margin, route_margin, red_margin = d[:, 0], d[:, 1], d[:, 2]
+    cos_err = (heading_vec * t.view(b, 3, k, s, 2)[:, 0]).sum(-1)
+    heading_err = torch.where(valid.flatten(1).any(-1)[:, None, None], 1.0 - cos_err, torch.zeros_like(cos_err))
     return lane_margin, heading_err, route_margin, red_margin
 
 

@@ -86,10 +86,11 @@ def box_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def point_box_distance(points: torch.Tensor, center: torch.Tensor, heading: torch.Tensor, length, width):
     """Distance from points [..., 2] to oriented boxes (broadcast), 0 inside."""
-    rel = points - center
+    dx = points[..., 0] - center[..., 0]  # per coordinate: no broadcast [..., 2] intermediate
+    dy = points[..., 1] - center[..., 1]
     cos, sin = torch.cos(heading), torch.sin(heading)
-    u = (rel[..., 0] * cos + rel[..., 1] * sin).abs() - torch.as_tensor(length) / 2
-    v = (-rel[..., 0] * sin + rel[..., 1] * cos).abs() - torch.as_tensor(width) / 2
+    u = (dx * cos + dy * sin).abs() - torch.as_tensor(length) / 2
+    v = (-dx * sin + dy * cos).abs() - torch.as_tensor(width) / 2
     return torch.hypot(u.clamp_min(0), v.clamp_min(0))
 
 
