@@ -33,6 +33,8 @@ from rapid_planner.sim.runner import SimulationConfig, run_scenario  # noqa: E40
 SYNTHETIC_SCENARIOS = 6  # scenarios of the synthetic comparison (the benchmark-type scenarios of the tiny test split)
 SYNTHETIC_SPLIT = "test"
 BUNDLE = Path(__file__).resolve().parents[1] / "checkpoints" / "synthetic-small"  # the shipped RAPiD bundle
+# the five-town bundle: its critic reads plan interactions, i.e. the raw inputs of the step (issue 18)
+LARGE_BUNDLE = Path(__file__).resolve().parents[1] / "checkpoints" / "synthetic-large"
 
 
 @pytest.fixture(scope="module")
@@ -64,8 +66,9 @@ def _planners(name):
     if name == "teacher":
         return (DiffusionPlannerPlanner(checkpoint_path=teacher, device="cpu", seed=0),
                 build_planner("teacher", checkpoint=teacher, device="cpu", options={"seed": 0}))
-    files = {role: str(BUNDLE / f"{role}.pt") for role in ("teacher", "student", "critic")}
-    return (RAPiDPlanner(checkpoint=str(BUNDLE), device="cpu", seed=0),
+    bundle = LARGE_BUNDLE if name == "rapid_large" else BUNDLE
+    files = {role: str(bundle / f"{role}.pt") for role in ("teacher", "student", "critic")}
+    return (RAPiDPlanner(checkpoint=str(bundle), device="cpu", seed=0),
             build_planner("rapid", checkpoints=files, device="cpu", options={"seed": 0}))
 
 
@@ -83,7 +86,8 @@ def _compare(dataset, scenario, token, planner, agents):
 
 
 CASES = [("log_replay", "log"), ("idm", "log"), ("idm", "idm")]  # (planner, agents)
-LEARNED_CASES = [("teacher", "idm"), ("rapid", "idm")]  # learned planners with reactive agents (synthetic only)
+LEARNED_CASES = [("teacher", "idm"), ("rapid", "idm"), ("rapid_large", "idm")]  # learned planners, reactive agents
+#                                                                                 (synthetic only)
 # [m] largest ego position gap over a scenario where the multipliers agree.
 EGO_GAP_M = {"log": 0.2, "idm": 0.2}
 # RAPiD picks the argmax of Q̄ over 32 candidates: where two are within float noise of each other a 1e-6 difference
@@ -98,8 +102,9 @@ RAPID_EGO_GAP_M = 0.3
                          [(src, p, a) for src in ("official", "synthetic") for p, a in CASES]
                          + [("synthetic", p, a) for p, a in LEARNED_CASES])
 def test_harness_agrees_with_the_devkit(request, source, planner, agents):
-    if planner in ("teacher", "rapid") and not (BUNDLE / "student.pt").exists():
-        pytest.skip(f"the shipped bundle {BUNDLE} is missing")
+    bundle = LARGE_BUNDLE if planner == "rapid_large" else BUNDLE
+    if planner in ("teacher", "rapid", "rapid_large") and not (bundle / "student.pt").exists():
+        pytest.skip(f"the shipped bundle {bundle} is missing")
     dataset, devkit, tokens = request.getfixturevalue(source)
     same_multipliers, cls_gaps, report = [], [], []
     for token in tokens:
@@ -110,7 +115,7 @@ def test_harness_agrees_with_the_devkit(request, source, planner, agents):
         cls_gaps.append(abs(ours["score"] - theirs["score"]))
         report.append((token, round(ours["score"], 3), round(theirs["score"], 3), round(gap, 3), differ))
         if not differ:  # same multipliers: the ego drove the same way, so the weighted metrics are close too
-            assert gap < (RAPID_EGO_GAP_M if planner == "rapid" else EGO_GAP_M[agents]), (token, gap)
+            assert gap < (RAPID_EGO_GAP_M if planner.startswith("rapid") else EGO_GAP_M[agents]), (token, gap)
             for name in METRIC_NAMES[4:]:
                 assert ours[name] == pytest.approx(theirs[name], abs=0.02), (token, name, ours[name], theirs[name])
     print(f"{source} {planner}/{agents}: identical multipliers on {np.mean(same_multipliers):.0%} of {len(tokens)}, "
