@@ -138,8 +138,8 @@ teacher-large: large-caches
 
 # `make bundle-large`: the RAPiD bundle of the five-town teacher (checkpoints/synthetic-large), in make reproduce's
 # order: a buffer of teacher actions only, its critic, the distillation guided by it (on the teacher's own train
-# cache), a buffer that adds the student's candidates, the deployed critic (recipes/synthetic-large/critic.yaml: with
-# the plan-interaction features, issue 18). LARGE_TEACHER defaults to the shipped teacher; `make teacher-large` and
+# cache), a buffer of 128 scenarios that adds the student's candidates, the deployed critic
+# (recipes/synthetic-large/critic.yaml: with the plan-interaction features, issue 18). LARGE_TEACHER defaults to the shipped teacher; `make teacher-large` and
 # its continuation (checkpoints/synthetic-large/README.md) make it.
 LARGE_TEACHER ?= checkpoints/synthetic-large/teacher.pt
 LARGE_BUNDLE  ?= runs/bundle-large
@@ -151,7 +151,7 @@ bundle-large: large-caches
 	  --config $(RECIPE)/critic.yaml --seed $(SEED) --no-progress
 	$(RAPID) distill --teacher $(LARGE_TEACHER) --cache $(LARGE)/cache/train --critic $(LARGE_BUNDLE)/critic0/critic.pt \
 	  --out $(LARGE_BUNDLE)/student --config $(RECIPE)/distill.yaml --seed $(SEED) --no-progress
-	$(LARGE_BUFFER) --student $(LARGE_BUNDLE)/student/student.pt --out $(LARGE_BUNDLE)/buffer
+	$(LARGE_BUFFER) --student $(LARGE_BUNDLE)/student/student.pt --max-scenarios 128 --out $(LARGE_BUNDLE)/buffer
 	$(RAPID) train-critic --buffer $(LARGE_BUNDLE)/buffer --out $(LARGE_BUNDLE)/critic \
 	  --config recipes/synthetic-large/critic.yaml --seed $(SEED) --no-progress
 	mkdir -p $(LARGE_BUNDLE)/bundle && cp $(LARGE_TEACHER) $(LARGE_BUNDLE)/student/student.pt \

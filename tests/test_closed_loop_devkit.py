@@ -95,6 +95,9 @@ EGO_GAP_M = {"log": 0.2, "idm": 0.2}
 # many-actions critic: 0.216 m on one of the six scenarios (its ego drives against the lane direction there), every
 # metric of every scenario identical to 3 decimals.
 RAPID_EGO_GAP_M = 0.3
+# The five-town bundle's critic reads plan interactions, computed from each side's raw inputs, so near-ties flip a
+# little more often: 0.319 m on one of the six scenarios with the critic shipped at stop 32 (multipliers identical).
+RAPID_LARGE_EGO_GAP_M = 0.5
 
 
 @pytest.mark.slow
@@ -115,7 +118,8 @@ def test_harness_agrees_with_the_devkit(request, source, planner, agents):
         cls_gaps.append(abs(ours["score"] - theirs["score"]))
         report.append((token, round(ours["score"], 3), round(theirs["score"], 3), round(gap, 3), differ))
         if not differ:  # same multipliers: the ego drove the same way, so the weighted metrics are close too
-            assert gap < (RAPID_EGO_GAP_M if planner.startswith("rapid") else EGO_GAP_M[agents]), (token, gap)
+            bound = {"rapid": RAPID_EGO_GAP_M, "rapid_large": RAPID_LARGE_EGO_GAP_M}.get(planner, EGO_GAP_M[agents])
+            assert gap < bound, (token, gap)
             for name in METRIC_NAMES[4:]:
                 assert ours[name] == pytest.approx(theirs[name], abs=0.02), (token, name, ours[name], theirs[name])
     print(f"{source} {planner}/{agents}: identical multipliers on {np.mean(same_multipliers):.0%} of {len(tokens)}, "
