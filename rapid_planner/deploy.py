@@ -265,7 +265,10 @@ class RAPiDPolicy:
         timer.mark("encoder")
         candidates = self.sample(ctx, generator)
         timer.mark("sampler")
-        raw = {k: v.to(self.device) for k, v in raw_features.items() if isinstance(v, Tensor)}
+        raw = None  # the raw inputs only for a critic that reads plan interactions (nothing added to other steps)
+        if self.config.selection == "critic" and bool(getattr(getattr(self.critic, "config", None), "interactions",
+                                                              False)):
+            raw = {k: v.to(self.device) for k, v in raw_features.items() if isinstance(v, Tensor)}
         index, q = self.select(encoded, candidates, generator, ego_dynamics, raw)
         best = candidates.gather(1, index.view(-1, 1, 1, 1).expand(-1, 1, *candidates.shape[2:])).squeeze(1)
         ego_plan = self.to_ego_plan(best)

@@ -238,6 +238,14 @@ def _mlp(in_dim: int, hidden: int, layers: int, out_dim: Optional[int], layer_no
     return nn.Sequential(*mods)
 
 
+@torch.no_grad()
+def _fit_standardisation(x: Tensor, mean: Tensor, std: Tensor) -> None:
+    """Per-feature mean / std of x [N, F] into the buffers (constant features keep std 1)."""
+    m, s = x.mean(0), x.std(0, unbiased=False)
+    mean.copy_(m)
+    std.copy_(torch.where(s > 1e-6, s, torch.ones_like(s)))
+
+
 class QNetwork(nn.Module):
     """One Q head: state and action embedded separately (the state once per scene), then an MLP -> scalar.
 
@@ -301,10 +309,7 @@ class Critic(nn.Module):
     @torch.no_grad()
     def set_state_statistics(self, states: Tensor) -> None:
         """Fit the standardisation of s on states [N, Ds] (constant features keep std 1)."""
-        x = states.float()
-        mean, std = x.mean(0), x.std(0, unbiased=False)
-        self.state_mean.copy_(mean)
-        self.state_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+        _fit_standardisation(states.float(), self.state_mean, self.state_std)
 
     @torch.no_grad()
     def set_action_statistics(self, actions: Tensor, interactions: Optional[Tensor] = None) -> None:
@@ -313,17 +318,12 @@ class Critic(nn.Module):
         `CriticConfig.interactions`, of their plan-interaction features [N, F] (`interactions_of`)."""
         c = self.config
         if c.standardize_actions:
-            f = action_features(actions.float(), self.action_origin, c.velocity_scale, c.accel_scale)
-            mean, std = f.mean(0), f.std(0, unbiased=False)
-            self.action_feature_mean.copy_(mean)
-            self.action_feature_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+            _fit_standardisation(action_features(actions.float(), self.action_origin, c.velocity_scale,
+                                                 c.accel_scale), self.action_feature_mean, self.action_feature_std)
         if c.interactions:
             if interactions is None:
                 raise ValueError("critic: this critic reads plan interactions; pass their features to fit them")
-            x = interactions.float()
-            mean, std = x.mean(0), x.std(0, unbiased=False)
-            self.interaction_mean.copy_(mean)
-            self.interaction_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+            _fit_standardisation(interactions.float(), self.interaction_mean, self.interaction_std)
         if not (c.standardize_actions or c.interactions):
             raise ValueError("critic: set_action_statistics needs standardize_actions or interactions")
 
