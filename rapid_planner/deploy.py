@@ -45,6 +45,7 @@ from torch import Tensor
 from rapid_planner.diffusion import sample_consistency
 from rapid_planner.diffusion.schedule import VPSchedule
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, empty_features, to_torch
+from rapid_planner.features.normalization import ego_plan_in_metres
 from rapid_planner.models.critic import load_critic
 from rapid_planner.models.student import ConsistencyStudent, StudentContext, load_student
 from rapid_planner.policy.deploy_config import DeployConfig
@@ -244,8 +245,7 @@ class RAPiDPolicy:
 
     def to_ego_plan(self, action: Tensor) -> Tensor:
         """Normalised ego future [..., F, 4] -> [..., F, 3] x, y (m) and heading atan2(sin, cos) (rad), ego frame."""
-        a = action * self._ego_std.to(action.dtype) + self._ego_mean.to(action.dtype)
-        return torch.cat([a[..., :2], torch.atan2(a[..., 3], a[..., 2]).unsqueeze(-1)], dim=-1)
+        return ego_plan_in_metres(action, self._ego_mean, self._ego_std)
 
     @torch.inference_mode()
     def plan(self, raw_features: Mapping[str, Tensor], generator: GeneratorArg = None,

@@ -21,6 +21,7 @@ from torch import Tensor
 from rapid_planner.checkpoint import PathLike
 from rapid_planner.diffusion.teacher_sampling import sample_teacher_x0
 from rapid_planner.features.normalization import ObservationNormalizer, StateNormalizer
+from rapid_planner.geometry.angles import xyh_from_xycs
 from rapid_planner.models.diffusion_planner.checkpoint_io import LoadedTeacher, load_teacher, save_teacher
 from rapid_planner.models.diffusion_planner.config import STATE_DIM, DiffusionPlannerConfig
 from rapid_planner.models.diffusion_planner.model import DiffusionPlanner
@@ -148,7 +149,7 @@ class Teacher:
         scenes' encoder outputs when the caller has them already (see `sample`)."""
         ego = self.sample(self.normalize(raw_inputs), noise=noise, generator=generator,
                           encoded=encoded)["prediction"][:, 0]
-        return torch.cat([ego[..., :2], torch.atan2(ego[..., 3], ego[..., 2]).unsqueeze(-1)], dim=-1)
+        return xyh_from_xycs(ego)
 
     def __repr__(self) -> str:
         c = self.config

@@ -11,7 +11,7 @@ import torch.nn as nn
 
 from rapid_planner.models.critic import Critic, CriticConfig, critic_state_dim, load_critic
 from rapid_planner.rank_correlation import spearman
-from rapid_planner.training.iql import (IQLConfig, ImplicitQLearning, asymmetric_l2_loss, td_loss,
+from rapid_planner.training.iql import (IQLConfig, ImplicitQLearning, asymmetric_l2_loss, ranking_loss, td_loss,
                                         td_target, train_critic, within_state_loss)
 from rapid_planner.training.trainer import ema_update
 from rapid_planner.training.replay_buffer import FORMAT_VERSION, SHARD_FORMAT, SOURCES, SUBSCORES
@@ -65,6 +65,28 @@ def test_within_state_loss_ignores_each_states_level():
     dq, dy = q[0] - q[0].mean(), y[0] - y[0].mean()
     expected = 2 * float(((dq - dy) ** 2).sum()) / 6  # both heads, mean over the 2 x 3 values
     assert float(within_state_loss(q, q, y)) == pytest.approx(expected)
+
+
+def test_ranking_loss_matches_hand_computation_and_ignores_scale():
+    import math
+
+    y = torch.tensor([[0.0, 0.5, 1.0]])
+    q = torch.tensor([[0.2, 0.1, 0.3]])  # pairs (better, worse): (1, 0) wrong, (2, 0), (2, 1) right
+    t = 0.1
+    pairs = [(1, 0), (2, 0), (2, 1)]
+    expected = 2 * sum(math.log1p(math.exp(-(float(q[0, j]) - float(q[0, k])) / t)) for j, k in pairs) / 3
+    assert float(ranking_loss(q, q, y, t, 0.01)) == pytest.approx(expected, rel=1e-5)
+    # a per-state offset costs nothing, and ties within the margin are not ranked
+    assert float(ranking_loss(q + 5.0, q - 2.0, y, t, 0.01)) == pytest.approx(expected, rel=1e-5)
+    assert float(ranking_loss(q, q, torch.tensor([[0.0, 0.004, 0.008]]), t, 0.01)) == 0.0
+    # weighted by the target differences (0.5, 1.0, 0.5)
+    w = [0.5, 1.0, 0.5]
+    weighted = 2 * sum(wi * math.log1p(math.exp(-(float(q[0, j]) - float(q[0, k])) / t))
+                       for wi, (j, k) in zip(w, pairs)) / sum(w)
+    assert float(ranking_loss(q, q, y, t, 0.01, by_difference=True)) == pytest.approx(weighted, rel=1e-5)
+    # ranking right by a wide margin costs almost nothing, whatever the targets' spacing
+    right = torch.tensor([[0.0, 10.0, 20.0]])
+    assert float(ranking_loss(right, right, torch.tensor([[0.0, 0.01, 1.0]]), t, 0.005)) < 1e-6
 
 
 def test_polyak_update_formula():
@@ -201,7 +223,7 @@ def test_the_within_state_loss_ranks_small_action_effects_under_a_large_state_le
 def test_the_within_state_loss_needs_a_buffer_with_alternatives(tmp_path):
     buf = tmp_path / "buffer"
     write_synthetic_buffer(buf, scenarios=2, per_scenario=10)  # one action per state
-    with pytest.raises(RuntimeError, match="needs a buffer with scored alternatives"):
+    with pytest.raises(RuntimeError, match="need a buffer with scored alternatives"):
         train_critic(IQLConfig(buffer=str(buf), out=str(tmp_path / "c"), steps=2, hidden_dim=16,
                                within_state_weight=1.0), progress=False)
 
@@ -328,7 +350,7 @@ def test_batch_sampler_draws_alternatives_with_their_rewards():
 
 
 def write_blocked_lane_buffer(folder, scenarios: int = 10, per_scenario: int = 40, seed: int = 0) -> None:
-    """A format-4 buffer whose reward needs the scene: per state a stopped car stands at a random distance ahead on
+    """A format-5 buffer whose reward needs the scene: per state a stopped car stands at a random distance ahead on
     the ego's lane (in the stored scene context only; the encoder summary is noise), and 9 straight plans of
     random speeds are scored 0 when they reach the car within 8 s and by their speed (progress) otherwise."""
     from tests.test_plan_interactions import AGENTS, LANES, POINTS, STATICS, raw_scene, straight_plan
@@ -355,10 +377,13 @@ def write_blocked_lane_buffer(folder, scenarios: int = 10, per_scenario: int = 4
         reward = torch.where(front >= gap[:, None] - 2.0, torch.zeros_like(speed), speed / 10.0)
         state = torch.randn(n, ds, generator=g)
         ego = torch.zeros(n, 6)
+        sub = torch.ones(n, j, len(SUBSCORES))  # sub-scores that make up such a reward: safe = 1, progress in m
+        sub[..., SUBSCORES.index("multiplicative")] = (reward > 0).float()
+        sub[..., SUBSCORES.index("progress_raw")] = 8.0 * speed
         shard = {"format": SHARD_FORMAT, "format_version": FORMAT_VERSION, "shard": i,
                  "scenario_tokens": [f"tok{i}"], "state": state.half(), "next_state": state.half(),
                  "action": actions[:, 0], "action_m": torch.zeros(n, 80, 3), "reward": reward[:, 0],
-                 "subscores": torch.zeros(n, len(SUBSCORES)), "done": torch.ones(n, dtype=torch.bool),
+                 "subscores": sub[:, 0], "done": torch.ones(n, dtype=torch.bool), "alt_subscores": sub[:, 1:],
                  "source": (torch.arange(n) % len(SOURCES)).to(torch.int8), "scenario": torch.zeros(n, dtype=torch.int32),
                  "iteration": torch.arange(n, dtype=torch.int32), "ego_dynamics": ego, "next_ego_dynamics": ego,
                  "alt_action": actions[:, 1:].half(), "alt_reward": reward[:, 1:],
@@ -387,6 +412,18 @@ def test_plan_interactions_let_the_critic_rank_the_actions_of_unseen_states(tmp_
     rho_without = without["held_out"]["within_state_spearman_median"]
     assert rho_with > 0.7, (rho_with, rho_without)
     assert rho_with > rho_without + 0.2, (rho_with, rho_without)
+    # with the route progress among the interactions and the rewards aggregated per state it ranks them as well
+    names = ["agent_clearance", "route_margin", "route_progress", "route_box_margin"]
+    routed = train_critic(IQLConfig(out=str(tmp_path / "routed"), interactions=True, interaction_features=names,
+                                    progress_per_state=True, **common), progress=False)
+    critic = load_critic(tmp_path / "routed" / "critic.pt")
+    assert critic.config.interaction_features == names and critic.config.interaction_dim == 4 * 16
+    assert routed["held_out"]["within_state_spearman_median"] > 0.7, routed["held_out"]
+    ranked = train_critic(IQLConfig(out=str(tmp_path / "ranked"), interactions=True, progress_per_state=True,
+                                    **{**common, "ranking_weight": 1.0}), progress=False)
+    assert ranked["held_out"]["within_state_spearman_median"] > 0.7, ranked["held_out"]
+    with pytest.raises(ValueError, match="needs interactions"):
+        IQLConfig(interaction_features=["route_progress"])
     # a buffer without the scene context is refused with the reason
     for path in (buf / "shards").glob("*.pt"):
         shard = torch.load(path, weights_only=True)

@@ -8,8 +8,9 @@ import pytest
 import torch
 
 from rapid_planner.dynamics.vehicle import pacifica
-from rapid_planner.features.plan_interactions import (FEATURES_PER_TIME, MARGIN_CLAMP, SAMPLE_STRIDE, context_dim,
-                                                      num_features, plan_context, plan_interactions)
+from rapid_planner.features.plan_interactions import (DEFAULT_FEATURES, FEATURES_PER_TIME, MARGIN_CLAMP,
+                                                      SAMPLE_STRIDE, context_dim, num_features, plan_context,
+                                                      plan_interactions)
 
 AGENTS, STATICS, LANES, POINTS, ROUTES = 4, 2, 3, 20, 2
 
@@ -107,6 +108,63 @@ def test_lane_route_and_red_margins_and_heading_error():
     # sideways: the box centre moves along y; the heading error is 1 − cos(90°) = 1
     torch.testing.assert_close(f[3, :, 3], torch.ones(16), atol=1e-5, rtol=0)
     assert float(f[3, 0, 2]) == pytest.approx(centre_offset - 2.0, abs=1e-3)
+
+
+def test_route_progress_measures_the_distance_along_the_route():
+    # the route bends: straight along x, then a lane going up along y; off-route lanes do not count
+    lanes = [((-10.0, 0.0), (30.0, 0.0), 2.0), ((30.0, 0.0), (30.0, 90.0), 2.0), ((-10.0, -40.0), (90.0, -40.0), 2.0)]
+    raw = raw_scene(lanes=lanes, route=[0, 1])
+    diagonal = straight_plan(4.0, heading=math.pi / 4)
+    diagonal[:, 1] = diagonal[:, 0] = diagonal[:, 0] / math.sqrt(2.0)  # 4 m/s at 45° to the route
+    plans = torch.stack([diagonal, straight_plan(2.0), straight_plan(0.0),
+                         straight_plan(5.0, heading=math.pi)])  # the last drives backwards, facing back
+    plans[3, :, 0] = -plans[3, :, 0]
+    names = (*DEFAULT_FEATURES, "route_progress")
+    f = plan_interactions(plan_context(raw), plans[None], AGENTS, STATICS, POINTS, features=names)[0]
+    assert f.shape == (4, num_features(80, names))
+    f = f.reshape(4, 16, len(names))
+    progress = f[..., -1]
+    t = 0.5 * torch.arange(1, 17)
+    torch.testing.assert_close(progress[1], 2.0 * t, atol=1e-3, rtol=0)  # stays on the straight part: all counts
+    torch.testing.assert_close(progress[2], torch.zeros(16), atol=1e-5, rtol=0)
+    assert bool((progress[3] < 0).all())  # backwards along the route
+    # 45° off the route only the part along it counts (the box centre starts ahead of the rear axle, on the route)
+    c = pacifica().rear_axle_to_center
+    torch.testing.assert_close(progress[0, :4], (4.0 * t[:4] + c) / math.sqrt(2.0) - c, atol=1e-3, rtol=0)
+    # the first six features are the same with or without it
+    plain = plan_interactions(plan_context(raw), plans[None], AGENTS, STATICS, POINTS)[0].reshape(4, 16, -1)
+    torch.testing.assert_close(f[..., :-1], plain)
+
+
+def test_route_progress_without_a_route_follows_the_heading():
+    f = plan_interactions(plan_context(raw_scene()), straight_plan(3.0)[None, None], AGENTS, STATICS, POINTS,
+                          features=["route_progress"]).reshape(16)
+    torch.testing.assert_close(f, 3.0 * 0.5 * torch.arange(1, 17), atol=1e-4, rtol=0)
+
+
+def test_box_margins_measure_the_corners():
+    ego = pacifica()
+    lanes = [((-10.0, 0.0), (90.0, 0.0), 2.0), ((-10.0, 6.0), (90.0, 6.0), 2.0)]
+    raw = raw_scene(lanes=lanes, route=[0], red=[1])
+    names = ["route_margin", "route_box_margin", "red_light_margin", "red_light_box_margin"]
+    # on the route's centerline, straight: the outer corners stand half the width off it, both sides alike
+    plans = torch.stack([straight_plan(5.0), straight_plan(5.0, y=1.5)])
+    f = plan_interactions(plan_context(raw), plans[None], AGENTS, STATICS, POINTS, features=names)[0]
+    f = f.reshape(2, 16, 4)
+    torch.testing.assert_close(f[0, :, 1], torch.full((16,), ego.half_width - 2.0), atol=1e-3, rtol=0)
+    torch.testing.assert_close(f[0, :, 0], torch.full((16,), -2.0), atol=1e-3, rtol=0)
+    # 1.5 m to the left: the centre is still inside the route lane, its left corners are not; towards the red lane
+    # (centerline at 6 m) the nearest corner is the half width closer than the centre
+    assert float(f[1, 0, 0]) < 0.0 < float(f[1, 0, 1])
+    torch.testing.assert_close(f[1, :, 1], torch.full((16,), 1.5 + ego.half_width - 2.0), atol=1e-3, rtol=0)
+    torch.testing.assert_close(f[1, :, 2], torch.full((16,), 6.0 - 1.5 - 2.0), atol=1e-3, rtol=0)
+    torch.testing.assert_close(f[1, :, 3], torch.full((16,), 6.0 - 1.5 - ego.half_width - 2.0), atol=1e-3, rtol=0)
+    # a yawed box sticks out farther than a straight one at the same place
+    yawed = plan_interactions(plan_context(raw), straight_plan(0.0, heading=0.3)[None, None], AGENTS, STATICS,
+                              POINTS, features=["route_box_margin"])[0, 0]
+    assert float(yawed[0]) > ego.half_width - 2.0 + 0.3
+    with pytest.raises(ValueError, match="unknown features"):
+        plan_interactions(plan_context(raw), plans[None], AGENTS, STATICS, POINTS, features=["speed"])
 
 
 def test_features_carry_gradients_to_the_plan():

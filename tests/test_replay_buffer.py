@@ -291,3 +291,31 @@ def test_many_actions_per_state_are_scored_against_the_same_reference(tmp_path, 
         assert buf.alt_reward[row, j].item() == pytest.approx(float(pair.total[0]), abs=2e-3)  # float16 actions
     assert buf.reward[row].item() == pytest.approx(float(score(scene, torch.as_tensor(expert[None])).total[0]),
                                                    abs=1e-6)
+    # format 5: the alternatives' sub-scores are stored beside their totals (and make them up)
+    assert buf.alt_subscores is not None and buf.alt_subscores.shape == (len(buf), a, len(SUBSCORES))
+    col = {k: buf.alt_subscores[..., i] for i, k in enumerate(SUBSCORES)}
+    weighted = (2 * col["progress"] + 5 * col["ttc"] + 5 * col["comfort"] + col["lane_following"]
+                + 5 * col["proximity"]) / 18
+    torch.testing.assert_close(col["multiplicative"] * weighted, buf.alt_reward, atol=1e-5, rtol=0)
+    # progress normalised over each state's own actions: the rewards of scoring all of them as one candidate set
+    per_state = buf.with_progress_per_state()
+    actions = [buf.action[row].double().numpy()] + [buf.alt_action[row, j].double().numpy() for j in range(a)]
+    plans = []
+    for xycs in actions:
+        xycs = xycs * std + mean
+        ego = np.concatenate([xycs[:, :2], np.arctan2(xycs[:, 3], xycs[:, 2])[:, None]], -1)
+        plans.append(ego_to_global(ego, origin, wrap_angle_atan2))
+    plans[0] = expert  # the executed log action, exactly
+    together = score(scene, torch.as_tensor(np.stack(plans))).total.float()
+    got = torch.cat([per_state.reward[row, None], per_state.alt_reward[row]])
+    torch.testing.assert_close(got, together, atol=3e-3, rtol=0)  # float16 actions
+    assert float(per_state.reward[row]) <= float(buf.reward[row]) + 1e-6  # the expert is no longer its own best
+    assert float((per_state.alt_reward - buf.alt_reward).abs().max()) > 0  # some plan outruns the expert
+
+
+def test_progress_per_state_needs_the_alternatives_subscores(built):
+    from dataclasses import replace
+
+    buf = built[2]
+    with pytest.raises(ReplayBufferError, match="format < 5"):
+        replace(buf, alt_subscores=None).with_progress_per_state("old-buffer")

@@ -6,14 +6,20 @@
   `lanes_has_speed_limit`) pass through unchanged.
 - `StateNormalizer`: the decoded joint trajectories [B, P, T, 4] (x, y, cos, sin) per agent slot P, no masking.
 
-Both are built from the checkpoint's `args.json` dicts (`from_dict`), serialise back with `to_dict`, and run on any
-device / float dtype (statistics are cached per device and dtype).
+`ego_plan_in_metres` / `ego_plan_normalised` convert one agent slot's plans between that normalised space and the
+ego frame in metres and radians (x, y, ψ): the one place where the deployed policy, the critic and the replay
+buffer turn a plan from one into the other.
+
+Both normalisers are built from the checkpoint's `args.json` dicts (`from_dict`), serialise back with `to_dict`, and
+run on any device / float dtype (statistics are cached per device and dtype).
 """
 from __future__ import annotations
 
 from typing import Dict, Mapping, Optional, Sequence, Tuple
 
 import torch
+
+from rapid_planner.geometry.angles import xycs_from_xyh, xyh_from_xycs
 
 Stats = Tuple[torch.Tensor, torch.Tensor]
 
@@ -58,6 +64,17 @@ class _Cache:
 
 def _is_zero_row(x: torch.Tensor) -> torch.Tensor:
     return ~(x != 0).any(dim=-1, keepdim=True)
+
+
+def ego_plan_in_metres(a: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """Normalised plans [..., T, 4] (x, y, cos ψ, sin ψ of one slot, `mean` / `std` [4]) -> [..., T, 3] x, y (m) and
+    ψ = atan2(sin, cos) (rad)."""
+    return xyh_from_xycs(a * std.to(a.device, a.dtype) + mean.to(a.device, a.dtype))
+
+
+def ego_plan_normalised(plan: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """The inverse of `ego_plan_in_metres`: plans [..., T, 3] (m, rad) -> normalised [..., T, 4]."""
+    return (xycs_from_xyh(plan) - mean.to(plan.device, plan.dtype)) / std.to(plan.device, plan.dtype)
 
 
 class ObservationNormalizer:

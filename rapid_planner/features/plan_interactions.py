@@ -21,13 +21,24 @@ Features, at S = T / `SAMPLE_STRIDE` sampled times t of the plan (every 0.5 s of
    width there; ≤ 0 inside that lane;
 4. heading error: 1 − cos(ψ − lane heading) at the nearest lane point (0 without lanes);
 5. route margin: feature 3 over on-route lanes only;
-6. red-light margin: feature 3 over lanes with a red light (positive when the ego box centre is outside all of them).
-Every value is clamped to [−`MARGIN_CLAMP`, `MARGIN_CLAMP`] m (an empty scene gives the clamp). The features are
-differentiable almost everywhere in the plan (min and clamp pass subgradients), so guidance may read them.
+6. red-light margin: feature 3 over lanes with a red light (positive when the ego box centre is outside all of them);
+7. route progress: the distance the box centre has travelled along the route up to t,
+   Σ over the sampled times of the displacement since the previous one projected on the tangent of the nearest
+   on-route lane point (the ego's heading without a route); the modified PDM scorer's EP measures the same along the
+   route centerline, and among the plans that pass its multipliers it orders them;
+8. route box margin: feature 5 of the box corner farthest from the route (> 0: a corner outside the on-route lanes,
+   which the scorer's drivable-area check (on-route lanes only) fails);
+9. red-light box margin: feature 6 of the box corner nearest the red lanes (≤ 0: a corner inside one, which the
+   scorer counts as running the light).
+The corners are measured against the lane point nearest the box centre. `DEFAULT_FEATURES` are 1–6 (what a critic
+without `interaction_features` in its config reads); `plan_interactions(..., features=names)` gives any of them, in
+the order named. Margins are clamped to [−`MARGIN_CLAMP`, `MARGIN_CLAMP`] m (an empty scene gives the clamp), the
+route progress to ± `PROGRESS_CLAMP`. The features are differentiable almost everywhere in the plan (min and clamp
+pass subgradients), so guidance may read them.
 """
 from __future__ import annotations
 
-from typing import Mapping, Tuple
+from typing import Mapping, Sequence, Tuple
 
 import torch
 from torch import Tensor
@@ -38,10 +49,14 @@ from rapid_planner.geometry.boxes import point_box_distance
 AGENT_FIELDS = 7  # x, y, heading, vx, vy, length, width of a neighbour's current state
 STATIC_FIELDS = 5  # x, y, heading, length, width of a static object
 LANE_POINT_FIELDS = 6  # x, y, half width, valid, red, on route of a lane point
-FEATURES_PER_TIME = 6  # agent / static clearance, drivable margin, heading error, route margin, red-light margin
+INTERACTION_FEATURES = ("agent_clearance", "static_clearance", "drivable_margin", "heading_error", "route_margin",
+                        "red_light_margin", "route_progress", "route_box_margin", "red_light_box_margin")  # 1–9 below
+DEFAULT_FEATURES = INTERACTION_FEATURES[:6]  # what a critic reads unless its config names others
+FEATURES_PER_TIME = len(DEFAULT_FEATURES)
 SAMPLE_STRIDE = 5  # plan poses between sampled times (0.5 s at 10 Hz)
 LANE_TIME_STRIDE = 2  # the lane features are measured at every 2nd sampled time (1 s) and held for the next
-MARGIN_CLAMP = 10.0  # [m] every feature is clamped to ± this
+MARGIN_CLAMP = 10.0  # [m] features 1–6 are clamped to ± this
+PROGRESS_CLAMP = 200.0  # [m] route progress is clamped to ± this
 DISCS = 3  # discs covering the ego box
 RED_INDEX = 10  # lane feature column of the red one-hot (green, yellow, red, unknown from column 8)
 
@@ -51,9 +66,9 @@ def context_dim(agents: int, statics: int, lanes: int, lane_len: int) -> int:
     return agents * AGENT_FIELDS + statics * STATIC_FIELDS + lanes * lane_len * LANE_POINT_FIELDS
 
 
-def num_features(future_len: int) -> int:
+def num_features(future_len: int, features: Sequence[str] = DEFAULT_FEATURES) -> int:
     """F of `plan_interactions` for plans of `future_len` poses."""
-    return FEATURES_PER_TIME * (future_len // SAMPLE_STRIDE)
+    return len(features) * (future_len // SAMPLE_STRIDE)
 
 
 def _heading(cos: Tensor, sin: Tensor) -> Tensor:
@@ -102,9 +117,13 @@ def _clearances(centres: Tensor, boxes: Tensor, radius: float, groups: Tuple[int
                         for x in torch.split(d, list(groups), dim=-1)], -1)
 
 
-def plan_interactions(context: Tensor, plans: Tensor, agents: int = 32, statics: int = 5, lane_len: int = 20
-                      ) -> Tensor:
-    """Features [B, K, F] of plans [B, K, T, 3] (ego frame, rear axle, m / rad) in their scenes' contexts [B, Dc]."""
+def plan_interactions(context: Tensor, plans: Tensor, agents: int = 32, statics: int = 5, lane_len: int = 20,
+                      features: Sequence[str] = DEFAULT_FEATURES) -> Tensor:
+    """Features [B, K, S·len(features)] (time-major) of plans [B, K, T, 3] (ego frame, rear axle, m / rad) in their
+    scenes' contexts [B, Dc]: the named `INTERACTION_FEATURES` at each sampled time."""
+    unknown = [f for f in features if f not in INTERACTION_FEATURES]
+    if unknown or not features:
+        raise ValueError(f"plan_interactions: unknown features {unknown} (known: {list(INTERACTION_FEATURES)})")
     b, k, t = plans.shape[:3]
     idx = torch.arange(SAMPLE_STRIDE - 1, t, SAMPLE_STRIDE, device=plans.device)
     times = (idx.to(plans.dtype) + 1.0) * 0.1  # [S] seconds after now
@@ -123,23 +142,31 @@ def plan_interactions(context: Tensor, plans: Tensor, agents: int = 32, statics:
                              ag[:, None, :, 5:7].expand(-1, n_t, -1, -1)], -1)
     boxes = torch.cat([agent_boxes, st[:, None].expand(-1, n_t, -1, -1)], 2)  # agents forecast, objects at rest
     clear = _clearances(discs, boxes, radius, (ag.shape[1], st.shape[1]))
-    agent_clear, static_clear = clear[..., 0], clear[..., 1]
     lane_t = slice(LANE_TIME_STRIDE - 1, None, LANE_TIME_STRIDE)  # the lane features at every LANE_TIME_STRIDE-th time
-    lane = _lane_features(centre[:, :, lane_t], heading_vec[:, :, lane_t], lanes)
-    lane_margin, heading_err, route_margin, red_margin = (x.repeat_interleave(LANE_TIME_STRIDE, 2)[:, :, :len(idx)]
-                                                          for x in lane)
-    out = torch.stack([agent_clear, static_clear, lane_margin, heading_err, route_margin, red_margin], -1)
-    return out.clamp(-MARGIN_CLAMP, MARGIN_CLAMP).flatten(2)  # [B, K, S·6] time-major
+    named = {name: x.repeat_interleave(LANE_TIME_STRIDE, 2)[:, :, :n_t]
+             for name, x in _lane_features(centre[:, :, lane_t], heading_vec[:, :, lane_t], lanes).items()}
+    named.update(agent_clearance=clear[..., 0], static_clearance=clear[..., 1])
+    if "route_progress" in features:
+        start = torch.tensor([ego.rear_axle_to_center, 0.0], dtype=plans.dtype, device=plans.device)  # centre now
+        prev = torch.cat([start.expand(b, k, 1, 2), centre[:, :, :-1]], 2)
+        along = ((centre - prev) * named["route_tangent"]).sum(-1).cumsum(-1)  # [B, K, S]
+        named["route_progress"] = along.clamp(-PROGRESS_CLAMP, PROGRESS_CLAMP)
+    out = torch.stack([named[f] if f == "route_progress" else named[f].clamp(-MARGIN_CLAMP, MARGIN_CLAMP)
+                       for f in features], -1)
+    return out.flatten(2)  # [B, K, S·F] time-major
 
 
 def _lane_features(centre: Tensor, heading_vec: Tensor, lanes: Tensor):
-    """(drivable margin, heading error, route margin, red-light margin), each [B, K, S], of box centres [B, K, S, 2]
-    with headings [B, K, S, 2] against lane points [B, L, P, 6].
+    """The lane features (each [B, K, S]) of box centres [B, K, S, 2] with headings [B, K, S, 2] against lane points
+    [B, L, P, 6], by name (module docstring), and "route_tangent" [B, K, S, 2]: the unit tangent of the nearest
+    on-route lane point (the box heading where the scene has no route).
 
     The nearest lane point of each subset (every lane, on-route, red light: searched as one batch) is found with one
     batched matrix product (|q|² − 2 q·p + |p|², with a penalty on |p|² that excludes the points outside the subset);
     its distance to the centerline is then measured along the point's tangent: sqrt(lateral² + max(|longitudinal| −
-    half the point spacing, 0)²), the distance to the piece of centerline the point stands for."""
+    half the point spacing, 0)²), the distance to the piece of centerline the point stands for. The box margins
+    measure the four corners of the ego box the same way against the centre's nearest point (their lateral offsets,
+    with the centre's distance past the piece)."""
     b, k, s = centre.shape[:3]
     n_lanes, n_points = lanes.shape[1], lanes.shape[2]
     pts = lanes[..., :2]
@@ -168,15 +195,36 @@ def _lane_features(centre: Tensor, heading_vec: Tensor, lanes: Tensor):
         1, index[..., None].expand(-1, -1, 6))  # [3B, KS, 6]
     rel = q - near[..., :2]
     t = near[..., 2:4]
+
     lon = (rel * t).sum(-1)
-    lat = rel[..., 0] * t[..., 1] - rel[..., 1] * t[..., 0]
-    d = torch.sqrt(lat * lat + (lon.abs() - near[..., 4]).clamp_min(0.0) ** 2 + 1e-12) - near[..., 5]
-    d = torch.where(subsets.any(-1, keepdim=True), d, torch.full_like(d, MARGIN_CLAMP)).view(b, 3, k, s)
-    lane_margin, route_margin, red_margin = d[:, 0], d[:, 1], d[:, 2]
+    beyond = (lon.abs() - near[..., 4]).clamp_min(0.0)  # past the piece of centerline the point stands for
+
+    def centerline_distance(r: Tensor) -> Tensor:  # [3B, KS, ...] offsets r [..., 2] from the nearest points
+        tt = t.reshape(*t.shape[:2], *([1] * (r.dim() - 3)), 2)
+        lat = r[..., 0] * tt[..., 1] - r[..., 1] * tt[..., 0]
+        shape = lat.shape[:2] + (1,) * (lat.dim() - 2)
+        return torch.sqrt(lat * lat + beyond.reshape(shape) ** 2 + 1e-12) - near[..., 5].reshape(shape)
+
+    # the box corners, measured against the same nearest point as the centre: half length / width along the heading
+    ego = pacifica()
+    h = heading_vec.reshape(b, 1, k * s, 2).expand(-1, 3, -1, -1).reshape(b * 3, k * s, 2)
+    n = torch.stack([-h[..., 1], h[..., 0]], -1)
+    signs = torch.tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]], dtype=q.dtype, device=q.device)
+    corners = (signs[:, 0, None] * 0.5 * ego.length * h[:, :, None] + signs[:, 1, None] * ego.half_width
+               * n[:, :, None])  # [3B, KS, 4, 2] corner offsets from the centre
+    has = subsets.any(-1, keepdim=True)
+    clamp = lambda x: torch.where(has, x, torch.full_like(x, MARGIN_CLAMP)).view(b, 3, k, s)  # noqa: E731
+    d = clamp(centerline_distance(rel))
+    box = centerline_distance(rel[:, :, None] + corners)  # [3B, KS, 4]
+    outer, inner = clamp(box.amax(-1)), clamp(box.amin(-1))
     cos_err = (heading_vec * t.view(b, 3, k, s, 2)[:, 0]).sum(-1)
     heading_err = torch.where(valid.flatten(1).any(-1)[:, None, None], 1.0 - cos_err, torch.zeros_like(cos_err))
-    return lane_margin, heading_err, route_margin, red_margin
+    has_route = subsets.view(b, 3, -1)[:, 1].any(-1)[:, None, None, None]
+    route_tangent = torch.where(has_route, t.view(b, 3, k, s, 2)[:, 1], heading_vec)
+    return {"drivable_margin": d[:, 0], "heading_error": heading_err, "route_margin": d[:, 1],
+            "red_light_margin": d[:, 2], "route_box_margin": outer[:, 1], "red_light_box_margin": inner[:, 2],
+            "route_tangent": route_tangent}
 
 
 __all__ = ["plan_context", "plan_interactions", "split_context", "context_dim", "num_features", "SAMPLE_STRIDE",
-           "FEATURES_PER_TIME"]
+           "FEATURES_PER_TIME", "PROGRESS_CLAMP", "INTERACTION_FEATURES", "DEFAULT_FEATURES"]

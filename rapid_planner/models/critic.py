@@ -60,7 +60,9 @@ from torch import Tensor
 from rapid_planner.checkpoint import (CheckpointError, config_from_dict, load_checkpoint, load_state_dict_strict,
                                       save_checkpoint)
 from rapid_planner.features.ego_dynamics import EGO_DYNAMICS_DIM
-from rapid_planner.features.plan_interactions import context_dim, num_features, plan_context, plan_interactions
+from rapid_planner.features.normalization import ego_plan_in_metres
+from rapid_planner.features.plan_interactions import (DEFAULT_FEATURES, INTERACTION_FEATURES, context_dim, num_features,
+                                                      plan_context, plan_interactions)
 
 NEAREST_AGENTS = 4  # fused tokens of the agents nearest to the ego kept verbatim in the state summary
 NEAREST_LANES = 2  # fused tokens of the lanes nearest to the ego kept verbatim in the state summary
@@ -174,6 +176,7 @@ class CriticConfig:
     state_embed_dim: int = 0  # width of each Q head's state embedding (0: hidden_dim); small = a bottleneck
     state_dropout: float = 0.0  # dropout on the standardised state features a Q head reads (train mode only)
     interactions: bool = False  # the Q heads also read `features.plan_interactions` of each plan with its scene
+    interaction_features: List[str] = field(default_factory=lambda: list(DEFAULT_FEATURES))  # which, in this order
     context_slots: List[int] = field(default_factory=lambda: [32, 5, 70, 20])  # agents, statics, lanes, lane points
     action_mean: List[float] = field(default_factory=lambda: [10.0, 0.0, 0.0, 0.0])  # ego normaliser mean (metres back)
     action_std: List[float] = field(default_factory=lambda: [20.0, 20.0, 1.0, 1.0])  # ego normaliser std
@@ -186,7 +189,7 @@ class CriticConfig:
     @property
     def interaction_dim(self) -> int:
         """Width of the plan-interaction features (0 without interactions)."""
-        return num_features(self.future_len) if self.interactions else 0
+        return num_features(self.future_len, self.interaction_features) if self.interactions else 0
 
     @property
     def action_feature_dim(self) -> int:
@@ -201,6 +204,10 @@ class CriticConfig:
         if self.ego_dynamics and self.state_dim <= EGO_DYNAMICS_DIM:
             raise ValueError(f"CriticConfig: with ego_dynamics the state input ({self.state_dim}) must be wider than "
                              f"the {EGO_DYNAMICS_DIM} dynamics values")
+        unknown = [f for f in self.interaction_features if f not in INTERACTION_FEATURES]
+        if unknown or not self.interaction_features:
+            raise ValueError(f"CriticConfig: unknown interaction_features {unknown} (known: "
+                             f"{list(INTERACTION_FEATURES)})")
         if len(self.action_origin) != self.action_dim:
             raise ValueError(f"CriticConfig: action_origin has {len(self.action_origin)} values, action_dim is "
                              f"{self.action_dim}")
@@ -375,8 +382,7 @@ class Critic(nn.Module):
 
     def plans_in_metres(self, a: Tensor) -> Tensor:
         """Normalised plans [..., T, 4] -> ego-frame [..., T, 3] (x, y in m, heading atan2(sin, cos))."""
-        m = a * self.action_std.to(a.dtype) + self.action_mean.to(a.dtype)
-        return torch.cat([m[..., :2], torch.atan2(m[..., 3], m[..., 2]).unsqueeze(-1)], dim=-1)
+        return ego_plan_in_metres(a, self.action_mean, self.action_std)
 
     def interactions_of(self, s: Tensor, a: Tensor) -> Tensor:
         """Raw plan-interaction features [*S, *K, F] of plans a [*S, *K, T, 4] in the scenes of s [*S, Ds + Dc]
@@ -385,7 +391,8 @@ class Critic(nn.Module):
         context = s[..., c.state_dim:]
         k_dims = a.shape[s.dim() - 1:-2]
         plans = self.plans_in_metres(a.to(self.action_mean.dtype)).reshape(s.shape[0], -1, *a.shape[-2:-1], 3)
-        f = plan_interactions(context.to(plans.dtype), plans, *c.context_slots[:2], c.context_slots[3])
+        f = plan_interactions(context.to(plans.dtype), plans, *c.context_slots[:2], c.context_slots[3],
+                              features=c.interaction_features)
         return f.reshape(*s.shape[:-1], *k_dims, f.shape[-1])
 
     def features(self, a: Tensor, interactions: Optional[Tensor] = None) -> Tensor:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from typing import Dict, Optional
+from typing import Dict, Optional, Tuple
 
 import torch
 
@@ -236,23 +236,36 @@ def score_states(states: torch.Tensor, obs: Observation, config: ScorerConfig,
 
     # --- aggregate ------------------------------------------------------------------------------------------------
     multiplicative = no_collision * drivable_area * driving_direction * speed_limit * centerline
-    weighted_progress = progress_raw * multiplicative
-    if progress_reference is None:
-        best = weighted_progress.max().expand(k_num)
-    else:
-        best = torch.maximum(weighted_progress, weighted_progress[int(progress_reference)])
-    progress = torch.where(best > config.progress_distance_threshold, weighted_progress / best.clamp(min=1e-12),
-                           (multiplicative != 0).to(torch.float64))
-    weights = torch.tensor([config.weight_progress, config.weight_ttc, config.weight_comfort,
-                            config.weight_lane_following, config.weight_proximity], dtype=torch.float64, device=dev)
-    terms = torch.stack([progress, ttc, comfort, lane_following, proximity], -1)
-    weighted = (terms * weights).sum(-1) / weights.sum()
+    progress, total = aggregate(multiplicative, progress_raw, ttc, comfort, lane_following, proximity, config,
+                                progress_reference)
     return ScoreResult(
-        total=multiplicative * weighted, multiplicative=multiplicative, no_collision=no_collision,
+        total=total, multiplicative=multiplicative, no_collision=no_collision,
         drivable_area=drivable_area, driving_direction=driving_direction, speed_limit=speed_limit,
         centerline=centerline, progress=progress, progress_raw=progress_raw, ttc=ttc, comfort=comfort,
         lane_following=lane_following, proximity=proximity, collision_step=collision_step, ttc_step=ttc_step,
         states=states)
+
+
+def aggregate(multiplicative: torch.Tensor, progress_raw: torch.Tensor, ttc: torch.Tensor, comfort: torch.Tensor,
+              lane_following: torch.Tensor, proximity: torch.Tensor, config: ScorerConfig,
+              progress_reference: Optional[int] = None) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(EP, total) of candidate sets from their sub-scores, each [..., K] (the last axis is one set):
+    EP = weighted progress / the best one, total = multiplicative × Σ w_i·m_i / Σ w_i (module docstring).
+
+    `progress_reference` as in `score`: None normalises progress over each set (PDM's rule), an index r each
+    candidate against itself and candidate r."""
+    weighted_progress = progress_raw * multiplicative
+    if progress_reference is None:
+        best = weighted_progress.amax(-1, keepdim=True).expand_as(weighted_progress)
+    else:
+        best = torch.maximum(weighted_progress, weighted_progress[..., int(progress_reference), None])
+    progress = torch.where(best > config.progress_distance_threshold, weighted_progress / best.clamp(min=1e-12),
+                           (multiplicative != 0).to(weighted_progress.dtype))
+    weights = torch.tensor([config.weight_progress, config.weight_ttc, config.weight_comfort,
+                            config.weight_lane_following, config.weight_proximity], dtype=weighted_progress.dtype,
+                           device=weighted_progress.device)
+    terms = torch.stack([progress, ttc, comfort, lane_following, proximity], -1)
+    return progress, multiplicative * (terms * weights).sum(-1) / weights.sum()
 
 
 def _broad_phase(centers: torch.Tensor, obs: Observation, samples: torch.Tensor, ego_radius: float):

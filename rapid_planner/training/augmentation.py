@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from rapid_planner.dynamics.vehicle import pacifica
-from rapid_planner.geometry.angles import wrap_angle
+from rapid_planner.geometry.angles import wrap_angle, xycs_from_xyh, xyh_from_xycs
 
 # noise order: x, y, heading, vx, vy, ax, ay, steering, yaw rate
 _NOISE_LOW = (0.0, -0.75, -0.35, -1.0, -0.5, -0.2, -0.1, 0.0, 0.0)
@@ -155,9 +155,7 @@ def perturb_state(batch: Mapping[str, Tensor], cfg: StatePerturbationConfig = St
     fut = batch["future"]
     valid = batch["future_valid"]
     ego = fut[:, 0]
-    ego_xyh = torch.cat([ego[..., :2], torch.atan2(ego[..., 3], ego[..., 2]).unsqueeze(-1)], dim=-1)
-    refit = refit_ego_future(ego_xyh, state, cfg)
-    refit = torch.cat([refit[..., :2], torch.cos(refit[..., 2:]), torch.sin(refit[..., 2:])], dim=-1)
+    refit = xycs_from_xyh(refit_ego_future(xyh_from_xycs(ego), state, cfg))
     fut = torch.cat([torch.where(flag[:, None, None], refit, ego)[:, None], fut[:, 1:]], dim=1)
 
     # move everything into the perturbed ego frame (identity for samples that are not perturbed)

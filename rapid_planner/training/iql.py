@@ -33,6 +33,14 @@ alternatives drawn for a state (a_0 … a_A, targets y_j) the within-state loss 
 
 which is zero for any Q that ranks and spaces the actions of each state as y does, whatever its level; it is added
 to L_Q with this weight (0: the paper's loss only).
+Ranking loss (`ranking_weight`; ours, issue 18). What deployment needs of Q is the order of a state's actions, and
+most of a state's pairs differ by a little (two safe plans, one a few metres longer) while a few differ by a lot (a
+collision), so a squared error spends its fit on the few. The pairwise logistic loss (RankNet) weighs every ordered
+pair alike: over the same actions, for each pair with y_j − y_k > `ranking_margin`,
+    L_R(φ) = Σ_{i=1,2} mean_{(j, k)} log(1 + exp(−(Q_φ,i(s, a_j) − Q_φ,i(s, a_k)) / `ranking_temperature`)),
+added to L_Q with this weight; with `ranking_by_difference` each pair is weighted by y_j − y_k, so that a pair
+of a safe plan and a collision counts more than two safe plans a metre apart. Held-out within-state Spearman of a state-free probe on the 128-scenario buffer:
+0.41 with L_W alone, 0.62 with L_W + L_R (`results/critic/README.md`).
 
 Ego dynamics (`ego_dynamics`; issue 18). The encoder summary carries no ego speed (see `models.critic`); with this
 option s and s' are the summary followed by the ego's dynamics the buffer stores (`ReplayBuffer.with_ego_dynamics`),
@@ -90,6 +98,20 @@ def td_target(reward: Tensor, next_v: Tensor, done: Tensor, gamma: float) -> Ten
 def td_loss(q1: Tensor, q2: Tensor, y: Tensor) -> Tensor:
     """L_Q = E[ Σ_i (y − Q_i)² ] (Alg. 1: the sum over the twin heads, the mean over the batch)."""
     return torch.mean((y - q1).square() + (y - q2).square())
+
+
+def ranking_loss(q1: Tensor, q2: Tensor, y: Tensor, temperature: float, margin: float,
+                 by_difference: bool = False) -> Tensor:
+    """L_R over [B, J] values of J actions per state (the module docstring): Σ_i of the mean, over the ordered
+    pairs (j, k) of one state with y_j − y_k > `margin`, of log(1 + exp(−(Q_i(s, a_j) − Q_i(s, a_k)) / T));
+    `by_difference`: a weighted mean, each pair weighted by y_j − y_k."""
+    dy = y[:, :, None] - y[:, None, :]
+    better = (dy > margin).to(q1.dtype)  # [B, J, J]
+    if by_difference:
+        better = better * dy
+    pairs = better.sum().clamp_min(1e-6)
+    return sum((nn.functional.softplus(-(q[:, :, None] - q[:, None, :]) / temperature) * better).sum() / pairs
+               for q in (q1, q2))
 
 
 def within_state_loss(q1: Tensor, q2: Tensor, y: Tensor) -> Tensor:
@@ -152,17 +174,23 @@ class ImplicitQLearning:
             y = td_target(r * c.reward_scale, next_v, done, c.gamma)
         q1, q2 = self.critic.q_nets[0](s, f), self.critic.q_nets[1](s, f)
         q_loss = td_loss(q1, q2, y)
-        if fa is not None and fa.shape[1] and (c.alternatives_weight > 0 or c.within_state_weight > 0):
+        if fa is not None and fa.shape[1] and (c.alternatives_weight > 0 or c.within_state_weight > 0
+                                               or c.ranking_weight > 0):
             y_alt = td_target(alt_r * c.reward_scale, next_v[:, None], done[:, None], c.gamma)
             qa1, qa2 = self.critic.q_nets[0](s, fa), self.critic.q_nets[1](s, fa)
             alt_loss = td_loss(qa1, qa2, y_alt)
             log["q_alt_loss"] = float(alt_loss.detach())
             q_loss = q_loss + c.alternatives_weight * alt_loss
+            every = (torch.cat([q1[:, None], qa1], 1), torch.cat([q2[:, None], qa2], 1),
+                     torch.cat([y[:, None], y_alt], 1))
             if c.within_state_weight > 0:
-                w_loss = within_state_loss(torch.cat([q1[:, None], qa1], 1), torch.cat([q2[:, None], qa2], 1),
-                                           torch.cat([y[:, None], y_alt], 1))
+                w_loss = within_state_loss(*every)
                 log["q_within_loss"] = float(w_loss.detach())
                 q_loss = q_loss + c.within_state_weight * w_loss
+            if c.ranking_weight > 0:
+                r_loss = ranking_loss(*every, c.ranking_temperature, c.ranking_margin, c.ranking_by_difference)
+                log["q_ranking_loss"] = float(r_loss.detach())
+                q_loss = q_loss + c.ranking_weight * r_loss
         self.q_optimizer.zero_grad(set_to_none=True)
         q_loss.backward()
         self._reduce_and_clip(self.critic.q_nets.parameters())
@@ -336,7 +364,8 @@ def critic_config_for(buffer: ReplayBuffer, config: IQLConfig) -> CriticConfig:
     hidden = int(m.get("encoder_hidden_dim", 0))
     sizes = dict(hidden_dim=config.hidden_dim, num_layers=config.num_layers, dropout=config.dropout,
                  ego_dynamics=bool(config.ego_dynamics), state_embed_dim=int(config.state_embed_dim),
-                 state_dropout=float(config.state_dropout), interactions=bool(config.interactions))
+                 state_dropout=float(config.state_dropout), interactions=bool(config.interactions),
+                 **({"interaction_features": list(config.interaction_features)} if config.interaction_features else {}))
     if config.interactions:
         if buffer.context is None:
             raise ReplayBufferError(f"{config.buffer}: --interactions needs the scene context of every state, which "
@@ -418,8 +447,10 @@ def train_critic(config: IQLConfig, progress: bool = True, buffer: Optional[Repl
     buffer = buffer if buffer is not None else load_buffer(config.buffer)
     if config.ego_dynamics:  # s = critic_state ‖ ego dynamics, as `Critic.state_input` builds it at run time
         buffer = buffer.with_ego_dynamics(config.buffer)
-    if config.within_state_weight > 0 and not buffer.alt_reward.shape[1]:
-        raise ReplayBufferError(f"{config.buffer}: within_state_weight {config.within_state_weight} needs a buffer "
+    if config.progress_per_state:  # rewards as a candidate set of the state is scored (diagnose, PDM selection)
+        buffer = buffer.with_progress_per_state(config.buffer)
+    if (config.within_state_weight > 0 or config.ranking_weight > 0) and not buffer.alt_reward.shape[1]:
+        raise ReplayBufferError(f"{config.buffer}: the within-state and ranking losses need a buffer "
                                 f"with scored alternatives per state; this one stores one action per state "
                                 f"(build it with teacher_samples / perturbations)")
     train_buf, held_buf = buffer.split_by_scenario(config.held_out_fraction, config.seed)

@@ -2,8 +2,8 @@
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
-from typing import Any, Dict, Optional
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional
 
 
 # Fields that may differ when a run is continued from train_state.pt (everything else must match).
@@ -31,8 +31,14 @@ class IQLConfig:
     bootstrap_time_limits: bool = True  # a rollout's last step is a time limit whose target bootstraps V(s) (not terminal)
     standardize_actions: bool = True  # standardise the critic's action features on the buffer's actions
     within_state_weight: float = 0.0  # weight of the within-state loss (Q − mean Q vs y − mean y over a state's actions)
+    ranking_weight: float = 0.0  # weight of the pairwise ranking loss over each state's actions (0: off)
+    ranking_temperature: float = 0.05  # Q difference per unit of the ranking loss's logistic (y is in [0, 1])
+    ranking_margin: float = 0.005  # pairs whose targets differ by less are not ranked
+    ranking_by_difference: bool = False  # weight each ranked pair by its target difference
     ego_dynamics: bool = False  # the critic reads the ego's speed, acceleration and yaw rate too (a buffer of format 3)
     interactions: bool = False  # the Q heads read each plan's clearances and lane margins too (a buffer of format 4)
+    interaction_features: List[str] = field(default_factory=list)  # which plan interactions (empty: the first six)
+    progress_per_state: bool = False  # re-aggregate rewards with progress normalised over each state's actions (v5)
     held_out_fraction: float = 0.1  # scenarios held out for the ranking metric (0 = none)
     hidden_dim: int = 256  # critic width
     num_layers: int = 2  # critic depth (see CriticConfig)
@@ -54,6 +60,10 @@ class IQLConfig:
             raise ValueError(f"polyak must be in (0, 1], got {self.polyak}")
         if self.v_target not in ("mean", "min"):
             raise ValueError(f"v_target must be 'mean' or 'min', got {self.v_target!r}")
+        if self.ranking_weight < 0 or self.ranking_temperature <= 0 or self.ranking_margin < 0:
+            raise ValueError("ranking_weight and ranking_margin must be >= 0, ranking_temperature > 0")
+        if self.interaction_features and not self.interactions:
+            raise ValueError("interaction_features names plan interactions: it needs interactions")
         if self.steps < 0 or self.batch_size < 1:
             raise ValueError("steps must be >= 0 and batch_size >= 1")
 

@@ -36,7 +36,9 @@ have no next state of their own: the critic's TD target for them uses the execut
 Every transition also stores the ego's dynamics at s and s' (`features.ego_dynamics`: vx, vy, ax, ay, steering, yaw
 rate; shard format 3), which the encoder summary lacks; a critic trained with `ego_dynamics` reads them. Format 4 adds
 the scene context of s (`features.plan_interactions.plan_context` of the raw inputs, in the state dtype), from which a
-critic with `interactions` computes how each stored action meets the scene.
+critic with `interactions` computes how each stored action meets the scene. Format 5 adds the alternatives'
+sub-scores, so that their totals can be aggregated again with progress normalised another way
+(`scoring.pdm_scorer.aggregate`, `IQLConfig.progress_normalisation`).
 
 On disk (`OUT/`): `buffer.json` (config, teacher, shard -> scenarios plan), `shards/shard_XXXXX.pt` (one group of
 scenarios, both sources, written atomically; `torch.load(weights_only=True)`), `summary.json` (counts, reward
@@ -65,6 +67,7 @@ from rapid_planner.figures import pyplot, save_figure
 from rapid_planner.data.scene_builder import NuPlanDataset, SceneBuilderConfig
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features_batch, to_torch
 from rapid_planner.features.ego_dynamics import EGO_DYNAMICS_DIM, ego_dynamics
+from rapid_planner.features.normalization import ego_plan_normalised
 from rapid_planner.features.plan_interactions import context_dim, plan_context
 from rapid_planner.geometry.angles import wrap_angle_atan2
 from rapid_planner.geometry.frames import ego_to_global, global_to_ego
@@ -72,7 +75,7 @@ from rapid_planner.geometry.plan_perturbations import structured_perturbations
 from rapid_planner.models.critic import critic_state, critic_state_dim
 from rapid_planner.models.diffusion_planner.config import PRESETS
 from rapid_planner.scoring.config import ScorerConfig, pdm_closed
-from rapid_planner.scoring.pdm_scorer import score
+from rapid_planner.scoring.pdm_scorer import aggregate, score
 from rapid_planner.sharded_job import pending, read_manifest, run_shards
 from rapid_planner.sim.learned_planner import TeacherPlanner
 from rapid_planner.sim.runner import SimulationConfig, run_scenario
@@ -82,8 +85,8 @@ from rapid_planner.training.replay_buffer_config import ALT_KINDS, SOURCES, Buff
 
 SHARD_FORMAT = "rapid-replay-shard"
 BUFFER_FORMAT = "rapid-replay-buffer"
-FORMAT_VERSION = 4  # 2: the alternative actions (alt_*), version-1 shards read as having none; 3: the ego dynamics;
-#                     4: the scene context of s
+FORMAT_VERSION = 5  # 2: the alternative actions (alt_*), version-1 shards read as having none; 3: the ego dynamics;
+#                     4: the scene context of s; 5: the alternatives' sub-scores
 SUBSCORES = ("multiplicative", "no_collision", "drivable_area", "driving_direction", "speed_limit", "centerline",
              "progress", "progress_raw", "ttc", "comfort", "lane_following", "proximity")
 _TENSOR_KEYS = ("state", "next_state", "action", "action_m", "reward", "subscores", "done", "source", "scenario",
@@ -91,6 +94,7 @@ _TENSOR_KEYS = ("state", "next_state", "action", "action_m", "reward", "subscore
 _ALT_KEYS = ("alt_action", "alt_reward", "alt_kind")  # [N, A, 80, 4] float16, [N, A] float32, [N, A] int8
 _EGO_KEYS = ("ego_dynamics", "next_ego_dynamics")  # [N, 6] float32 of s and s' (version 3; older shards lack them)
 _CONTEXT_KEY = "context"  # [N, Dc] the scene context of s (version 4; older shards lack it)
+_ALT_SUBSCORES_KEY = "alt_subscores"  # [N, A, len(SUBSCORES)] float32 the alternatives' sub-scores (version 5)
 
 
 class ReplayBufferError(RuntimeError):
@@ -99,12 +103,16 @@ class ReplayBufferError(RuntimeError):
 
 
 
+def scorer_config(name: str) -> ScorerConfig:
+    """The scorer configuration a buffer's rewards were computed with (`BufferConfig.scorer`)."""
+    return pdm_closed() if name == "pdm_closed" else ScorerConfig()
+
+
 def normalize_plan(plan_ego: np.ndarray, state_normalizer) -> np.ndarray:
     """Ego-frame plans [..., T, 3] (m, rad) -> the teacher's normalised [..., T, 4] (x, y, cos, sin; ego slot)."""
-    mean = state_normalizer.mean[0, 0].numpy().astype(np.float64)
-    std = state_normalizer.std[0, 0].numpy().astype(np.float64)
-    xycs = np.concatenate([plan_ego[..., :2], np.cos(plan_ego[..., 2:3]), np.sin(plan_ego[..., 2:3])], -1)
-    return ((xycs - mean) / std).astype(np.float32)
+    plan = torch.as_tensor(np.asarray(plan_ego, dtype=np.float64))
+    return ego_plan_normalised(plan, state_normalizer.mean[0, 0].double(),
+                               state_normalizer.std[0, 0].double()).numpy().astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------------------- the worker
@@ -128,7 +136,7 @@ class _ShardBuilder:
                                      config=SceneBuilderConfig(future_horizon_s=self.future_len * PLAN_DT_S,
                                                                future_samples=self.future_len))
         self.feature_config = FeatureConfig.from_model_config(self.teacher.config)
-        self.scorer_config = pdm_closed() if config.scorer == "pdm_closed" else ScorerConfig()
+        self.scorer_config = scorer_config(config.scorer)
         self.state_dtype = getattr(torch, config.state_dtype)
         self.student = None  # the deployed student's sampler, for the student alternatives
         if config.student_samples:
@@ -209,7 +217,8 @@ class _ShardBuilder:
 
         `references` maps a scene's iteration to the expert plan its progress is normalised against (see module doc).
         """
-        rows: Dict[str, list] = {k: [] for k in (*_TENSOR_KEYS, *_ALT_KEYS, *_EGO_KEYS, _CONTEXT_KEY)}
+        rows: Dict[str, list] = {k: [] for k in (*_TENSOR_KEYS, *_ALT_KEYS, *_EGO_KEYS, _CONTEXT_KEY,
+                                                 _ALT_SUBSCORES_KEY)}
         kinds = torch.tensor([ALT_KINDS.index(k) for k in self.config.alternative_kinds()], dtype=torch.int8)
         n = len(scenes)
         for k in steps:
@@ -225,6 +234,7 @@ class _ShardBuilder:
             rows["alt_action"].append(torch.from_numpy(normalize_plan(alt_ego, self.teacher.state_normalizer)))
             rows["alt_reward"].append(torch.from_numpy(totals[1:].astype(np.float32)))
             rows["alt_kind"].append(kinds)
+            rows[_ALT_SUBSCORES_KEY].append(torch.from_numpy(subscores[1:].astype(np.float32)))
             last = k + 1 >= n
             rows["state"].append(states[k])
             rows[_CONTEXT_KEY].append(contexts[k])
@@ -316,7 +326,7 @@ def _stack_rows(parts: List[Dict[str, list]], state_dtype: torch.dtype, hidden_d
                 future_len: int, alternatives: int = 0, context_width: int = 0) -> Dict[str, Any]:
     ds = critic_state_dim(hidden_dim)
     rows: Dict[str, list] = {k: sum((p[k] for p in parts), [])
-                             for k in (*_TENSOR_KEYS, *_ALT_KEYS, *_EGO_KEYS, _CONTEXT_KEY)}
+                             for k in (*_TENSOR_KEYS, *_ALT_KEYS, *_EGO_KEYS, _CONTEXT_KEY, _ALT_SUBSCORES_KEY)}
     n = len(rows["reward"])
 
     def stack(key, empty_shape, dtype):
@@ -336,6 +346,7 @@ def _stack_rows(parts: List[Dict[str, list]], state_dtype: torch.dtype, hidden_d
         "alt_action": stack("alt_action", (alternatives, future_len, 4), torch.float16),
         "alt_reward": stack("alt_reward", (alternatives,), torch.float32),
         "alt_kind": stack("alt_kind", (alternatives,), torch.int8),
+        _ALT_SUBSCORES_KEY: stack(_ALT_SUBSCORES_KEY, (alternatives, len(SUBSCORES)), torch.float32),
         "ego_dynamics": stack("ego_dynamics", (EGO_DYNAMICS_DIM,), torch.float32),
         "next_ego_dynamics": stack("next_ego_dynamics", (EGO_DYNAMICS_DIM,), torch.float32),
         _CONTEXT_KEY: stack(_CONTEXT_KEY, (context_width,), state_dtype),
@@ -377,8 +388,14 @@ def check_shard(shard: Mapping[str, Any], source: str) -> None:
         if not isinstance(ctx, Tensor) or ctx.dim() != 2 or ctx.shape[0] != n:
             raise ReplayBufferError(f"{source}: replay shard entry '{_CONTEXT_KEY}' is missing or not an [{n}, Dc] "
                                     f"tensor")
+    if int(shard.get("format_version", FORMAT_VERSION)) >= 5 or _ALT_SUBSCORES_KEY in shard:
+        alt_sub = shard.get(_ALT_SUBSCORES_KEY)
+        want = (n, int(shard["alt_reward"].shape[1]), len(SUBSCORES))
+        if not isinstance(alt_sub, Tensor) or tuple(alt_sub.shape) != want:
+            raise ReplayBufferError(f"{source}: replay shard entry '{_ALT_SUBSCORES_KEY}' is missing or not a "
+                                    f"{list(want)} tensor")
     for key in ("reward", "state", "next_state", "action", "subscores", "alt_action", "alt_reward",
-                *(k for k in (*_EGO_KEYS, _CONTEXT_KEY) if k in shard)):
+                *(k for k in (*_EGO_KEYS, _CONTEXT_KEY, _ALT_SUBSCORES_KEY) if k in shard)):
         x = shard[key]
         finite = torch.isfinite(x.float()).reshape(n, -1).all(-1) if n else torch.ones(0, dtype=torch.bool)
         if not bool(finite.all()):
@@ -480,6 +497,7 @@ class ReplayBuffer:
     ego_dynamics: Optional[Tensor] = None  # [N, 6] the ego's dynamics at s (`features.ego_dynamics`); None: a v1/v2 buffer
     next_ego_dynamics: Optional[Tensor] = None  # [N, 6] the same at s'
     context: Optional[Tensor] = None  # [N, Dc] the scene context of s (`plan_context`); None: a buffer before v4
+    alt_subscores: Optional[Tensor] = None  # [N, A, len(SUBSCORES)] the alternatives' sub-scores; None: before v5
     scenario_tokens: List[str] = field(default_factory=list)  # token per global scenario index
     manifest: Dict[str, Any] = field(default_factory=dict)  # buffer.json
 
@@ -501,6 +519,28 @@ class ReplayBuffer:
         fields = {n: getattr(self, n) for n in names}
         fields["state"] = torch.cat([self.state, self.ego_dynamics.to(self.state.dtype)], dim=-1)
         fields["next_state"] = torch.cat([self.next_state, self.next_ego_dynamics.to(self.state.dtype)], dim=-1)
+        return ReplayBuffer(**fields, scenario_tokens=self.scenario_tokens, manifest=self.manifest)
+
+    def with_progress_per_state(self, source: str = "buffer") -> "ReplayBuffer":
+        """The same transitions with every state's rewards aggregated again with progress normalised over the
+        state's own actions (the executed one and its alternatives, PDM's rule: `pdm_scorer.aggregate` with no
+        reference), as `rapid diagnose critic` and PDM selection score a candidate set. The stored rewards normalise
+        each action against the expert's plan alone, so every action that progresses further than the expert gets
+        EP = 1, and a critic trained on them has no reason to prefer the longer of two safe plans. Needs the
+        alternatives' sub-scores (shard format 5)."""
+        if self.alt_subscores is None:
+            raise ReplayBufferError(f"{source}: the buffer stores no sub-scores of its alternative actions (shard "
+                                    f"format < 5); rebuild it with `rapid build-buffer` to normalise progress per "
+                                    f"state")
+        sub = torch.cat([self.subscores[:, None], self.alt_subscores], 1).double()  # [N, 1 + A, len(SUBSCORES)]
+        col = {k: sub[..., i] for i, k in enumerate(SUBSCORES)}
+        _, total = aggregate(col["multiplicative"], col["progress_raw"], col["ttc"], col["comfort"],
+                             col["lane_following"], col["proximity"],
+                             scorer_config(str(self.manifest.get("config", {}).get("scorer", "diffusion_es"))))
+        total = total.float()
+        names = [f.name for f in dataclasses.fields(self) if isinstance(getattr(self, f.name), Tensor)]
+        fields = {n: getattr(self, n) for n in names}
+        fields.update(reward=total[:, 0].contiguous(), alt_reward=total[:, 1:].contiguous())
         return ReplayBuffer(**fields, scenario_tokens=self.scenario_tokens, manifest=self.manifest)
 
     def split_by_scenario(self, held_out_fraction: float, seed: int = 0) -> Tuple["ReplayBuffer", "ReplayBuffer"]:
@@ -554,18 +594,15 @@ def load_buffer(folder: Union[str, Path]) -> ReplayBuffer:
     if len(widths) > 1:
         raise ReplayBufferError(f"{folder}: shards hold different numbers of alternative actions {widths}")
     cat = {k: torch.cat([p[k] for p in parts]) for k in (*_TENSOR_KEYS, *_ALT_KEYS) if k != "action_m"}
-    with_ego = [all(k in p for k in _EGO_KEYS) for p in parts]
-    if all(with_ego):
-        cat.update({k: torch.cat([p[k] for p in parts]) for k in _EGO_KEYS})
-    elif any(with_ego):
-        raise ReplayBufferError(f"{folder}: some shards store the ego dynamics and some do not (built by different "
-                                f"versions); rebuild the buffer in a new folder")
-    with_context = [_CONTEXT_KEY in p for p in parts]
-    if all(with_context):
-        cat[_CONTEXT_KEY] = torch.cat([p[_CONTEXT_KEY] for p in parts])
-    elif any(with_context):
-        raise ReplayBufferError(f"{folder}: some shards store the scene context and some do not (built by different "
-                                f"versions); rebuild the buffer in a new folder")
+    optional = {"the ego dynamics": _EGO_KEYS, "the scene context": (_CONTEXT_KEY,),
+                "the alternatives' sub-scores": (_ALT_SUBSCORES_KEY,)}
+    for what, keys in optional.items():  # stored by every shard or by none
+        present = [all(k in p for k in keys) for p in parts]
+        if all(present):
+            cat.update({k: torch.cat([p[k] for p in parts]) for k in keys})
+        elif any(present):
+            raise ReplayBufferError(f"{folder}: some shards store {what} and some do not (built by different "
+                                    f"versions); rebuild the buffer in a new folder")
     if cat["reward"].numel() == 0:
         raise ReplayBufferError(f"{folder}: the buffer holds no transitions")
     return ReplayBuffer(state=cat["state"], next_state=cat["next_state"], action=cat["action"], reward=cat["reward"],
@@ -573,7 +610,8 @@ def load_buffer(folder: Union[str, Path]) -> ReplayBuffer:
                         iteration=cat["iteration"], subscores=cat["subscores"], alt_action=cat["alt_action"],
                         alt_reward=cat["alt_reward"], alt_kind=cat["alt_kind"],
                         ego_dynamics=cat.get("ego_dynamics"), next_ego_dynamics=cat.get("next_ego_dynamics"),
-                        context=cat.get(_CONTEXT_KEY), scenario_tokens=tokens,
+                        context=cat.get(_CONTEXT_KEY), alt_subscores=cat.get(_ALT_SUBSCORES_KEY),
+                        scenario_tokens=tokens,
                         manifest=manifest)
 
 
