@@ -28,5 +28,27 @@ for name in "${!variants[@]}"; do
     --data-root data/large-val --maps-root data/large-val/maps --split val --per-type 4 --max-scenarios 48 \
     --out "$runs/diagnose-$name" --no-progress
 done
+# on the buffer's own rewards (no --progress-per-state), ranking weight 1 and 0.25:
+for w in 1 0.25; do
+  name=refrank$([ "$w" = 1 ] || echo 025)-ego-se8
+  rapid train-critic --buffer "$runs/buffer-128" --config recipes/synthetic-large/critic.yaml --seed 0 \
+    --interaction-features $features --ranking-weight "$w" --alternatives-per-step 0 --batch-size 64 --ego-dynamics \
+    --state-embed-dim 8 --state-dropout 0.2 --no-progress --out "$runs/critic-$name"
+  rapid diagnose critic --checkpoint checkpoints/synthetic-large --critic "$runs/critic-$name/critic.pt" \
+    --data-root data/large-val --maps-root data/large-val/maps --split val --per-type 4 --max-scenarios 48 \
+    --out "$runs/diagnose-$name" --no-progress
+done
 # the state-free probe of the losses (held-out buffer states; no critic is written):
 python results/critic/five-town-v5/ranking_probe.py "$runs/buffer-128" "I,E,A@c;I,E,A@cp1;I,E,A@cp1d;I,E,A@cp4d" 2
+# closed loop, the best-ranking critic, the standard set (data/eval: generate-data --size eval), NR and R:
+types="following_lane_with_lead stopping_with_lead starting_left_turn starting_right_turn
+  starting_straight_traffic_light_intersection_traversal changing_lane stationary_in_traffic
+  waiting_for_pedestrian_to_cross near_multiple_vehicles high_magnitude_speed low_magnitude_speed"
+for agents in log idm; do
+  # shellcheck disable=SC2086
+  rapid simulate --data-root data/eval --maps-root data/eval/maps --split test --workers 1 --scenario-types $types \
+    --timestamp-threshold 15 --per-type 46 --planner rapid --checkpoint checkpoints/synthetic-large \
+    --critic "$runs/critic-rank-ego-se8/critic.pt" --seed 0 --agents "$agents" \
+    --label "RAPiD, five-town bundle, ranking critic (per-state progress, route / box features, pairwise loss)" \
+    --out "results/standard/sim/rapid-large-rank-$agents-s0" --no-progress
+done
