@@ -1,12 +1,13 @@
 """The interPlan table of the synthetic suite from the runs' aggregator files, with paired standard errors.
 
-    python results/interplan/table.py [PLANNER ...] [--compare A-B ...]
+    python results/interplan/table.py [PLANNER ...] [--compare A-B ...] [--against REFERENCE]
 
 Each planner's scenario rows come from `results/interplan/<planner>/aggregator.parquet` (the lane-change part) and
 `results/interplan/special/<planner>/aggregator.parquet` (the special part), whichever exist; a scenario's score is
 interPlan's (its weighted average times its multipliers, × 100). The aggregate is the mean over the scenarios run,
 as interPlan's final score weighs every scenario type 1 and every category has 10. Differences are paired over the
-scenarios both planners ran; 2 SE resolves.
+scenarios both planners ran; 2 SE resolves. `--against REFERENCE` adds a column with each planner's paired
+difference to REFERENCE (a planner name; names may hold "-", which `--compare` cannot take).
 """
 from __future__ import annotations
 
@@ -41,14 +42,23 @@ def scenario_rows(planner: str) -> pd.DataFrame:
     return rows.set_index("scenario")
 
 
-def table(planners: List[str]) -> str:
-    head = "| planner | " + " | ".join(SHORT[c] for c in CATEGORIES) + " | all | scenarios |"
-    lines = [head, "|" + "---|" * (len(CATEGORIES) + 3)]
+def table(planners: List[str], against: str = "") -> str:
+    extra = f" − {against} (2 SE resolves) |" if against else ""
+    head = "| planner | " + " | ".join(SHORT[c] for c in CATEGORIES) + " | all | scenarios |" + extra
+    lines = [head, "|" + "---|" * (len(CATEGORIES) + 3 + bool(against))]
     for name in planners:
         rows = scenario_rows(name)
         cells = [f"{rows[rows.scenario_type == c].score.mean():.1f}" if (rows.scenario_type == c).any() else "—"
                  for c in CATEGORIES]
-        lines.append(f"| {name} | " + " | ".join(cells) + f" | {rows.score.mean():.1f} | {len(rows)} |")
+        line = f"| {name} | " + " | ".join(cells) + f" | {rows.score.mean():.1f} | {len(rows)} |"
+        if against:
+            if name == against:
+                line += " — |"
+            else:
+                r = paired(name, against)
+                verdict = "resolved" if abs(r["mean"]) > 2 * r["se"] else "not resolved"
+                line += f" {r['mean']:+.1f} ± {r['se']:.1f}, {verdict} |"
+        lines.append(line)
     return "\n".join(lines)
 
 
@@ -78,9 +88,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("planners", nargs="*", default=["idm", "idm_mobil", "teacher", "rapid", "rapid_random"])
     parser.add_argument("--compare", nargs="*", default=[], help="A-B pairs of planner names")
+    parser.add_argument("--against", default="", help="a planner every row is paired with")
     args = parser.parse_args()
     planners = [p for p in args.planners if (HERE / p).exists() or (HERE / "special" / p).exists()]
-    print(table(planners))
+    print(table(planners, args.against))
     print()
     print(passes(planners))
     for pair in args.compare:
