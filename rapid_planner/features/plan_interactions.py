@@ -144,7 +144,8 @@ def plan_interactions(context: Tensor, plans: Tensor, agents: int = 32, statics:
     clear = _clearances(discs, boxes, radius, (ag.shape[1], st.shape[1]))
     lane_t = slice(LANE_TIME_STRIDE - 1, None, LANE_TIME_STRIDE)  # the lane features at every LANE_TIME_STRIDE-th time
     named = {name: x.repeat_interleave(LANE_TIME_STRIDE, 2)[:, :, :n_t]
-             for name, x in _lane_features(centre[:, :, lane_t], heading_vec[:, :, lane_t], lanes).items()}
+             for name, x in _lane_features(centre[:, :, lane_t], heading_vec[:, :, lane_t], lanes,
+                                           boxes=any("box" in f for f in features)).items()}
     named.update(agent_clearance=clear[..., 0], static_clearance=clear[..., 1])
     if "route_progress" in features:
         start = torch.tensor([ego.rear_axle_to_center, 0.0], dtype=plans.dtype, device=plans.device)  # centre now
@@ -156,7 +157,7 @@ def plan_interactions(context: Tensor, plans: Tensor, agents: int = 32, statics:
     return out.flatten(2)  # [B, K, S·F] time-major
 
 
-def _lane_features(centre: Tensor, heading_vec: Tensor, lanes: Tensor):
+def _lane_features(centre: Tensor, heading_vec: Tensor, lanes: Tensor, boxes: bool = True):
     """The lane features (each [B, K, S]) of box centres [B, K, S, 2] with headings [B, K, S, 2] against lane points
     [B, L, P, 6], by name (module docstring), and "route_tangent" [B, K, S, 2]: the unit tangent of the nearest
     on-route lane point (the box heading where the scene has no route).
@@ -166,7 +167,7 @@ def _lane_features(centre: Tensor, heading_vec: Tensor, lanes: Tensor):
     its distance to the centerline is then measured along the point's tangent: sqrt(lateral² + max(|longitudinal| −
     half the point spacing, 0)²), the distance to the piece of centerline the point stands for. The box margins
     measure the four corners of the ego box the same way against the centre's nearest point (their lateral offsets,
-    with the centre's distance past the piece)."""
+    with the centre's distance past the piece); `boxes=False` leaves them out (and their cost)."""
     b, k, s = centre.shape[:3]
     n_lanes, n_points = lanes.shape[1], lanes.shape[2]
     pts = lanes[..., :2]
@@ -205,25 +206,25 @@ def _lane_features(centre: Tensor, heading_vec: Tensor, lanes: Tensor):
         shape = lat.shape[:2] + (1,) * (lat.dim() - 2)
         return torch.sqrt(lat * lat + beyond.reshape(shape) ** 2 + 1e-12) - near[..., 5].reshape(shape)
 
-    # the box corners, measured against the same nearest point as the centre: half length / width along the heading
-    ego = pacifica()
-    h = heading_vec.reshape(b, 1, k * s, 2).expand(-1, 3, -1, -1).reshape(b * 3, k * s, 2)
-    n = torch.stack([-h[..., 1], h[..., 0]], -1)
-    signs = torch.tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]], dtype=q.dtype, device=q.device)
-    corners = (signs[:, 0, None] * 0.5 * ego.length * h[:, :, None] + signs[:, 1, None] * ego.half_width
-               * n[:, :, None])  # [3B, KS, 4, 2] corner offsets from the centre
     has = subsets.any(-1, keepdim=True)
     clamp = lambda x: torch.where(has, x, torch.full_like(x, MARGIN_CLAMP)).view(b, 3, k, s)  # noqa: E731
     d = clamp(centerline_distance(rel))
-    box = centerline_distance(rel[:, :, None] + corners)  # [3B, KS, 4]
-    outer, inner = clamp(box.amax(-1)), clamp(box.amin(-1))
+    out = {"drivable_margin": d[:, 0], "route_margin": d[:, 1], "red_light_margin": d[:, 2]}
+    if boxes:  # the box corners, against the same nearest point as the centre: half length / width along the heading
+        ego = pacifica()
+        h = heading_vec.reshape(b, 1, k * s, 2).expand(-1, 3, -1, -1).reshape(b * 3, k * s, 2)
+        n = torch.stack([-h[..., 1], h[..., 0]], -1)
+        signs = torch.tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]], dtype=q.dtype, device=q.device)
+        corners = (signs[:, 0, None] * 0.5 * ego.length * h[:, :, None] + signs[:, 1, None] * ego.half_width
+                   * n[:, :, None])  # [3B, KS, 4, 2] corner offsets from the centre
+        box = centerline_distance(rel[:, :, None] + corners)  # [3B, KS, 4]
+        out.update(route_box_margin=clamp(box.amax(-1))[:, 1], red_light_box_margin=clamp(box.amin(-1))[:, 2])
     cos_err = (heading_vec * t.view(b, 3, k, s, 2)[:, 0]).sum(-1)
     heading_err = torch.where(valid.flatten(1).any(-1)[:, None, None], 1.0 - cos_err, torch.zeros_like(cos_err))
     has_route = subsets.view(b, 3, -1)[:, 1].any(-1)[:, None, None, None]
     route_tangent = torch.where(has_route, t.view(b, 3, k, s, 2)[:, 1], heading_vec)
-    return {"drivable_margin": d[:, 0], "heading_error": heading_err, "route_margin": d[:, 1],
-            "red_light_margin": d[:, 2], "route_box_margin": outer[:, 1], "red_light_box_margin": inner[:, 2],
-            "route_tangent": route_tangent}
+    out.update(heading_error=heading_err, route_tangent=route_tangent)
+    return out
 
 
 __all__ = ["plan_context", "plan_interactions", "split_context", "context_dim", "num_features", "SAMPLE_STRIDE",

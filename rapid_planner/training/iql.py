@@ -39,8 +39,8 @@ collision), so a squared error spends its fit on the few. The pairwise logistic 
 pair alike: over the same actions, for each pair with y_j − y_k > `ranking_margin`,
     L_R(φ) = Σ_{i=1,2} mean_{(j, k)} log(1 + exp(−(Q_φ,i(s, a_j) − Q_φ,i(s, a_k)) / `ranking_temperature`)),
 added to L_Q with this weight; with `ranking_by_difference` each pair is weighted by y_j − y_k, so that a pair
-of a safe plan and a collision counts more than two safe plans a metre apart. Held-out within-state Spearman of a state-free probe on the 128-scenario buffer:
-0.41 with L_W alone, 0.62 with L_W + L_R (`results/critic/README.md`).
+of a safe plan and a collision counts more than two safe plans a metre apart. The measured effect is in
+`results/critic/README.md`.
 
 Ego dynamics (`ego_dynamics`; issue 18). The encoder summary carries no ego speed (see `models.critic`); with this
 option s and s' are the summary followed by the ego's dynamics the buffer stores (`ReplayBuffer.with_ego_dynamics`),
@@ -365,7 +365,8 @@ def critic_config_for(buffer: ReplayBuffer, config: IQLConfig) -> CriticConfig:
     sizes = dict(hidden_dim=config.hidden_dim, num_layers=config.num_layers, dropout=config.dropout,
                  ego_dynamics=bool(config.ego_dynamics), state_embed_dim=int(config.state_embed_dim),
                  state_dropout=float(config.state_dropout), interactions=bool(config.interactions),
-                 **({"interaction_features": list(config.interaction_features)} if config.interaction_features else {}))
+                 **({"interaction_features": list(config.interaction_features)}
+                    if config.interaction_features else {}))
     if config.interactions:
         if buffer.context is None:
             raise ReplayBufferError(f"{config.buffer}: --interactions needs the scene context of every state, which "
