@@ -76,7 +76,10 @@ def _interplan_native(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder (scenarios/, aggregator.parquet, summary.md; resumable)")
     p.add_argument("--compare", default=None, metavar="PARQUET",
                    help="interPlan's aggregator parquet of the same planner on the same filter: writes agreement.json")
-    p.add_argument("--max-scenarios", type=int, default=None, help="only the first N special scenarios")
+    p.add_argument("--part", default="all", choices=["all", "special", "lane_change"],
+                   help="which of the filter's scenarios: all, the special ones (-s<N>) or the lane-change ones "
+                        "(-d…g…o…) (default: all)")
+    p.add_argument("--max-scenarios", type=int, default=None, help="only the first N scenarios (filter order)")
     add_machine_arguments(p, progress=True)
 
 
@@ -356,8 +359,8 @@ COMMANDS: List[Command] = [
             _compare, "rapid_planner.report:_compare_cli"),
     Command("interplan-suite", "an interPlan scenario filter (tokens, modifications, goals) from a dataset's "
             "scenarios", _interplan_suite, "rapid_planner.data.interplan_suite:_cli"),
-    Command("interplan-native", "an interPlan filter's special scenarios in our harness, with interPlan's metrics and "
-            "score (no interPlan or devkit needed)", _interplan_native, "rapid_planner.commands:interplan_native"),
+    Command("interplan-native", "an interPlan filter's scenarios (special and lane-change) in our harness, with "
+            "interPlan's metrics and score (no interPlan or devkit needed)", _interplan_native, "rapid_planner.commands:interplan_native"),
     Command("render-scenes", "bird's-eye pictures of RAPiD's K candidates (for the report)", _render_scenes,
             "rapid_planner.commands:render_scenes"),
 ]

@@ -290,36 +290,40 @@ def simulate(args: argparse.Namespace) -> int:
 
 
 def interplan_native(args: argparse.Namespace) -> int:
-    """`rapid interplan-native`: the special scenarios of an interPlan filter in our harness (`sim/interplan_native`)."""
+    """`rapid interplan-native`: the scenarios of an interPlan filter in our harness (`sim/interplan_native`)."""
     import pandas as pd
     import torch
 
     from rapid_planner.atomic_io import atomic_write_json
     from rapid_planner.data.scene_builder import NuPlanDataset
-    from rapid_planner.sim.interplan_native import agreement, read_filter, run_suite, special_scenarios, write_outputs
+    from rapid_planner.sim.interplan_native import agreement, native_scenarios, read_filter, run_suite, write_outputs
     from rapid_planner.sim.simulate import PlannerSpec
 
     deploy = config_from_args(DeployConfig, args, "interplan-native")
     teacher_checkpoint, checkpoints, options = _planner_checkpoints("interplan-native", args, deploy)
     factory = PlannerSpec(args.planner, teacher_checkpoint, checkpoints, resolve_device(args.device), options)
     dataset = NuPlanDataset(str(args.data_root), str(args.maps_root), args.split)
+    parts = ("special", "lane_change") if args.part == "all" else (args.part,)
     try:
-        scenarios, skipped = special_scenarios(dataset, read_filter(Path(args.filter)), source=str(args.filter))
+        scenarios, skipped = native_scenarios(dataset, read_filter(Path(args.filter)), source=str(args.filter),
+                                              parts=parts)
     except ValueError as error:
         raise SystemExit(f"rapid interplan-native: {error}") from None
     if args.max_scenarios is not None:
         scenarios = scenarios[:args.max_scenarios]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    kinds = {"special": sum(s.item is not None for s in scenarios),
+             "lane_change": sum(s.spec is not None for s in scenarios)}
     atomic_write_json(out / "run.json", {"filter": str(args.filter), "planner": args.planner,
                                          "checkpoint": teacher_checkpoint, "checkpoints": checkpoints,
-                                         "options": options, "special_scenarios": len(scenarios),
-                                         "skipped_lane_change": len(skipped)})
+                                         "options": options, "part": args.part, "scenarios": kinds,
+                                         "skipped": len(skipped)})
     if skipped:
-        print(f"{len(skipped)} lane-change scenarios of the filter are not run natively (special scenarios only)")
+        print(f"{len(skipped)} scenarios of the filter are not in --part {args.part}")
     torch.set_num_threads(1)
     rows = run_suite(dataset, scenarios, factory, out, progress=args.progress)
-    print(write_outputs(rows, out, f"{args.planner} on {len(scenarios)} interPlan special scenarios, our harness"))
+    print(write_outputs(rows, out, f"{args.planner} on {len(scenarios)} interPlan scenarios, our harness"))
     if args.compare:
         found = agreement(pd.read_parquet(out / "aggregator.parquet"), pd.read_parquet(args.compare))
         atomic_write_json(out / "agreement.json", found, default=float)

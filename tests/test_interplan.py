@@ -169,14 +169,55 @@ def test_interplan_spawns_our_special_scenarios_and_scores_them_by_their_type(sy
     # the same five scenarios in our harness without interPlan (`rapid interplan-native`, our IDM port): the same
     # multiplier metrics on every scenario, and the suite score within 3 points (issue 19's agreement bar)
     from rapid_planner.data.scene_builder import NuPlanDataset
-    from rapid_planner.sim.interplan_native import agreement, read_filter, run_suite, special_scenarios
+    from rapid_planner.sim.interplan_native import agreement, native_scenarios, read_filter, run_suite
     from rapid_planner.sim.planners import build_planner
 
     dataset = NuPlanDataset(synthetic_tiny, synthetic_tiny / "maps", "train")
-    scenarios, _ = special_scenarios(dataset, read_filter(tmp_path / "config" / "scenario_filter" / "special_one.yaml"))
+    scenarios, _ = native_scenarios(dataset, read_filter(tmp_path / "config" / "scenario_filter" / "special_one.yaml"))
     rows = run_suite(dataset, scenarios, lambda: build_planner("idm"), tmp_path / "native", progress=False)
     assert all(r["status"] == "ok" for r in rows), rows
     found = agreement(pd.DataFrame(rows), pd.read_parquet(aggregate_file))
     assert found["scenarios"] == len(expected)
     assert found["multipliers_agree"] == len(expected), [p for p in found["per_scenario"] if not p["multipliers_agree"]]
+    assert abs(found["score_delta"]) <= 3.0, found
+
+
+@needs_interplan
+@pytest.mark.nuplan
+@pytest.mark.slow
+def test_our_lane_change_scenarios_agree_with_interplans_runner(synthetic_tiny, tmp_path):
+    """One lane-change scenario per density, written by `rapid interplan-suite`, with the devkit's IDM in interPlan's
+    runner and in our harness (spawned traffic, modified IDM agents, goal route, modified expert): the same multiplier
+    metrics on every scenario and the suite score within 3 points (issue 19's agreement bar)."""
+    import pandas as pd
+
+    from rapid_planner.data import interplan_suite as suite
+    from rapid_planner.data.scene_builder import NuPlanDataset
+    from rapid_planner.sim.interplan_native import agreement, native_scenarios, read_filter, run_suite
+    from rapid_planner.sim.planners import build_planner
+
+    written = suite.write_filter(synthetic_tiny, synthetic_tiny / "maps", "test", tmp_path / "config",
+                                 name="lane_change_one", categories=list(suite.DENSITIES), per_category=1)
+    tokens = [t for ts in written["tokens"].values() for t in ts]
+    assert len(tokens) == 3
+    out = _run(tmp_path, synthetic_tiny, [
+        "planner=idm_planner", "scenario_filter=lane_change_one",
+        f"scenario_builder.data_root={synthetic_tiny / 'nuplan-v1.1' / 'splits' / 'test'}", "worker=sequential",
+        "main_callback=[time_callback,metric_file_callback,metric_aggregator_callback]", "experiment_name=lc",
+        "--config-dir", str(tmp_path / "config")], timeout=1800)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    (report_file,) = (tmp_path / "exp").rglob("runner_report.parquet")
+    report = pd.read_parquet(report_file)
+    assert sorted(report.scenario_name) == sorted(tokens) and report.succeeded.all(), report.error_message.tolist()
+    (aggregate_file,) = (report_file.parent / "aggregator_metric").glob("*.parquet")
+
+    dataset = NuPlanDataset(synthetic_tiny, synthetic_tiny / "maps", "test")
+    scenarios, skipped = native_scenarios(dataset, read_filter(tmp_path / "config" / "scenario_filter" /
+                                                               "lane_change_one.yaml"))
+    assert skipped == [] and len(scenarios) == 3
+    rows = run_suite(dataset, scenarios, lambda: build_planner("idm"), tmp_path / "native", progress=False)
+    assert all(r["status"] == "ok" for r in rows), rows
+    found = agreement(pd.DataFrame(rows), pd.read_parquet(aggregate_file))
+    assert found["scenarios"] == 3
+    assert found["multipliers_agree"] == 3, [p for p in found["per_scenario"] if not p["multipliers_agree"]]
     assert abs(found["score_delta"]) <= 3.0, found

@@ -19,7 +19,7 @@ from rapid_planner.data.scene_builder import NuPlanDataset
 from rapid_planner.dynamics.vehicle import EgoStateIndex as S
 from rapid_planner.sim import interplan_metrics as ipm
 from rapid_planner.sim.agents import PEDESTRIAN, TRAFFIC_CONE, VEHICLE, log_frame, starting_segment
-from rapid_planner.sim.interplan_native import (agreement, read_filter, run_suite, special_scenarios,
+from rapid_planner.sim.interplan_native import (agreement, native_scenarios, read_filter, run_suite,
                                                 write_outputs)
 from rapid_planner.sim.interplan_objects import (ACTIVATION_M, CROSSING_ITERATIONS, SpecialObjects,
                                                  deleted_vehicle_order)
@@ -37,7 +37,7 @@ def native(synthetic_tiny, tmp_path_factory):
                                  categories=list(suite.SPECIAL), per_category=1)
     path = config / "scenario_filter" / "special.yaml"
     dataset = NuPlanDataset(synthetic_tiny, synthetic_tiny / "maps", SPLIT)
-    scenarios, skipped = special_scenarios(dataset, read_filter(path))
+    scenarios, skipped = native_scenarios(dataset, read_filter(path))
     return dataset, {s.item.kind: s for s in scenarios}, skipped, path, written
 
 
@@ -290,13 +290,13 @@ def test_a_filter_without_the_entry_or_the_base_scenario_is_refused(native, tmp_
     broken = json.loads(json.dumps(content))
     del broken["modifications"]["modification_details_dictionary"][base]["special_scenario"]["0"]
     with pytest.raises(ValueError, match=f"{token} has no special_scenario entry 0"):
-        special_scenarios(dataset, broken)
+        native_scenarios(dataset, broken)
     missing = json.loads(json.dumps(content))
     missing["scenario_tokens"] = ["00000000deadbeef-s0"]
     missing["modifications"]["modification_details_dictionary"]["00000000deadbeef"] = \
         missing["modifications"]["modification_details_dictionary"][base]
     with pytest.raises(Exception, match="00000000deadbeef"):
-        special_scenarios(dataset, missing)
+        native_scenarios(dataset, missing)
     with pytest.raises(ValueError, match="no scenario_tokens"):
         bad = tmp_path / "bad.yaml"
         bad.write_text("a: 1\n")

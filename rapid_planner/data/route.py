@@ -29,18 +29,12 @@ from shapely import STRtree
 from rapid_planner.data.errors import NuPlanDataError
 from rapid_planner.data.nuplan_map import ROADBLOCK_CONNECTORS, ROADBLOCKS, VectorMap
 from rapid_planner.geometry.angles import wrap_angle
+from rapid_planner.geometry.polylines import vertex_headings
 
 HEADING_ERROR_THRESH = np.pi / 4  # [rad] max heading error of a lane vertex to count as "ego is on this block"
 DISPLACEMENT_ERROR_THRESH = 3.0  # [m] max distance of a lane vertex to count as "ego is on this block"
 CANDIDATE_RADIUS = 1.0  # [m] half size of the square the ego block candidates must intersect
 LOOP_AREA_THRESH = 1.0  # [m²] overlap of two roadblock-connector polygons that marks a route loop
-
-
-def _baseline_headings(points: np.ndarray) -> np.ndarray:
-    """Heading of each vertex towards the next one; the last repeats the previous (devkit discrete_path)."""
-    vectors = np.diff(points, axis=0)
-    angles = np.arctan2(vectors[:, 1], vectors[:, 0])
-    return np.append(angles, angles[-1])
 
 
 def ego_block_candidates(vector_map: VectorMap, ego_pose: Sequence[float],
@@ -62,7 +56,7 @@ def ego_block_candidates(vector_map: VectorMap, ego_pose: Sequence[float],
             points = vector_map.baseline(lane_id, is_connector)
             distances = np.sqrt(((points - np.array([x, y])[None]) ** 2.0).sum(axis=-1))
             nearest = int(np.argmin(distances))
-            heading_error = abs(float(wrap_angle(_baseline_headings(points)[nearest] - heading)))
+            heading_error = abs(float(wrap_angle(vertex_headings(points)[nearest] - heading)))
             displacement = float(distances[nearest])
             best_displacement = min(best_displacement, displacement)
             if heading_error < HEADING_ERROR_THRESH and displacement < DISPLACEMENT_ERROR_THRESH:

@@ -8,6 +8,14 @@ import numpy as np
 import torch
 
 
+def vertex_headings(points: np.ndarray) -> np.ndarray:
+    """[P] heading of each vertex towards the next one, the last repeating the one before (devkit
+    `compute_linestring_heading`: the headings of a baseline's `discrete_path`)."""
+    d = np.diff(np.asarray(points, dtype=np.float64)[:, :2], axis=0)
+    angles = np.arctan2(d[:, 1], d[:, 0])
+    return np.append(angles, angles[-1])
+
+
 def concat_polylines(polylines: Sequence[np.ndarray]) -> tuple:
     """Flatten variable-length polylines: (points [ΣP, 2] float64, start offsets [L], point counts [L])."""
     counts = np.fromiter((len(p) for p in polylines), dtype=np.int64, count=len(polylines))

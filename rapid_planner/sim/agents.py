@@ -41,6 +41,7 @@ from rapid_planner.dynamics.vehicle import EgoStateIndex as S
 from rapid_planner.dynamics.vehicle import VehicleParameters
 from rapid_planner.geometry.angles import wrap_angle
 from rapid_planner.geometry.boxes import box_polygons
+from rapid_planner.geometry.polylines import vertex_headings
 from rapid_planner.sim.idm import idm_euler_step
 
 # devkit TrackedObjectType values
@@ -126,14 +127,6 @@ class IDMAgentsConfig:
     radius: float = 100.0  # [m] agents farther from the ego centre are removed
     max_route_len: int = 5  # route segments remembered per agent
     curvature_distance: float = 2.0  # [m] point spacing of the curvature estimate at a segment's start
-
-
-def _polyline_headings(points: np.ndarray) -> np.ndarray:
-    """Heading of every vertex towards the next, the last repeating the one before (devkit
-    `compute_linestring_heading`, the headings of a baseline's `discrete_path`)."""
-    d = np.diff(points[:, :2], axis=0)
-    angles = np.arctan2(d[:, 1], d[:, 0])
-    return np.append(angles, angles[-1])
 
 
 @dataclass
@@ -227,7 +220,7 @@ def _interp(x: float, xp: List[float], fp: List[float]) -> float:
     return value
 
 
-def _curvature_at_start(line: np.ndarray, d: float) -> float:
+def curvature_at_start(line: np.ndarray, d: float) -> float:
     """Curvature at a baseline's start from three points d apart (devkit `estimate_curvature_along_path` and
     `compute_curvature`: Heron's formula, 0 for nearly aligned points)."""
     ls = shapely.LineString(line)
@@ -244,9 +237,10 @@ def _curvature_at_start(line: np.ndarray, d: float) -> float:
     return float(side * curvature)
 
 
-def nearest_pose_on(line: np.ndarray, point: np.ndarray, heading_delta: float = 0.5):
-    """(pose on the polyline nearest to the point, its arc length) (devkit `get_nearest_pose_from_position`)."""
-    ls = shapely.LineString(line)
+def nearest_pose_on(line, point: np.ndarray, heading_delta: float = 0.5):
+    """(pose on the polyline nearest to the point, its arc length) (devkit `get_nearest_pose_from_position`).
+    `line`: [P, 2] points, or a shapely line (a merged chain of baselines)."""
+    ls = line if isinstance(line, shapely.Geometry) else shapely.LineString(line)
     s = float(ls.project(shapely.Point(float(point[0]), float(point[1]))))
     p1 = ls.interpolate(s)
     p2 = ls.interpolate(s + heading_delta)
@@ -316,9 +310,21 @@ class IDMAgents:
         center = np.array([[x + r * math.cos(h), y + r * math.sin(h), h]])
         return center[0], box_polygons(center, self.vehicle.length, self.vehicle.width)[0]
 
+    def initial_objects(self) -> ObjectFrame:
+        """The objects of iteration 0 the agents are built from (the log's; a modified world gives its own)."""
+        return log_frame(self.builder, self.builder.rows[0])
+
+    def extra_ego_obstacles(self, ego_state: np.ndarray) -> list:
+        """Geometries besides the ego's box that the agents treat as the ego this step (the devkit: none)."""
+        return []
+
+    def ignored_ego_obstacles(self, i: int, pose: np.ndarray, corridor) -> Sequence[int]:
+        """Which of `extra_ego_obstacles` agent i (box centre `pose`, path corridor `corridor`) ignores this step."""
+        return ()
+
     def _build(self, ego_state: np.ndarray) -> None:
-        cfg, vm, builder = self.config, self.map, self.builder
-        frame0 = log_frame(builder, builder.rows[0])
+        cfg, vm = self.config, self.map
+        frame0 = self.initial_objects()
         open_loop = frame0.select(np.isin(frame0.types, cfg.open_loop_types))
         _, ego_poly = self._ego_box(ego_state)
         occupied = list(box_polygons(open_loop.pose, open_loop.size[:, 1], open_loop.size[:, 0])) + [ego_poly]
@@ -346,7 +352,7 @@ class IDMAgents:
             widths.append(float(width))
             lengths.append(float(length))
             routes.append([segment])
-            paths.append(_AgentPath.build(lane.centerline, _polyline_headings(lane.centerline)))
+            paths.append(_AgentPath.build(lane.centerline, vertex_headings(lane.centerline)))
             snapped_boxes.append(box)
             progress.append(float(s0))
             velocity.append(speed)
@@ -424,13 +430,13 @@ class IDMAgents:
                         allowed.append(edge)
                 if not allowed:
                     break
-                curvature = [abs(_curvature_at_start(vm.lane(e).centerline, cfg.curvature_distance)) for e in allowed]
+                curvature = [abs(curvature_at_start(vm.lane(e).centerline, cfg.curvature_distance)) for e in allowed]
                 new = allowed[int(np.argmin(curvature))]
                 self.routes[i] = (self.routes[i] + [new])[-cfg.max_route_len:]
                 points, heading = self.paths[i].to_go(self.progress[i])
                 line = vm.lane(new).centerline
                 self.paths[i] = _AgentPath.build(np.concatenate([points, line[:, :2]]),
-                                                 np.concatenate([heading, _polyline_headings(line)]))
+                                                 np.concatenate([heading, vertex_headings(line)]))
                 self.progress[i] = 0.0
                 self._pose_valid[i] = False
 
@@ -487,11 +493,13 @@ class IDMAgents:
         open_loop = self._open_loop(nxt)
         # The devkit's occupancy map, in its insertion order: the agents (build order), the ego, the open-loop
         # objects; each agent adds the stop lines of the red connectors on its route while it is updated.
-        others = np.empty(1 + len(open_loop), dtype=object)
-        others[:] = [ego_poly] + list(box_polygons(open_loop.pose, open_loop.size[:, 1], open_loop.size[:, 0]))
+        extra = self.extra_ego_obstacles(ego_state)
+        others = np.empty(1 + len(extra) + len(open_loop), dtype=object)
+        others[:] = [ego_poly] + list(extra) + list(box_polygons(open_loop.pose, open_loop.size[:, 1],
+                                                                 open_loop.size[:, 0]))
         others_bounds = shapely.bounds(others).reshape(len(others), 4)
         other_is_ego = np.zeros(len(others), bool)
-        other_is_ego[0] = True
+        other_is_ego[:1 + len(extra)] = True
         stop_lines = self._stop_lines(lights)
         to_go = [self.paths[i].to_go(self.progress[i])[0] for i in alive]
         lead_search = _LeadSearch(self, alive, others, others_bounds, to_go)
@@ -513,7 +521,11 @@ class IDMAgents:
             for c in self.routes[i]:
                 for sid, polygon, bounds in stop_lines.get(c, []):
                     seen.setdefault(sid, (polygon, bounds))
-            lead = lead_search.lead(k, list(seen.values()))
+            ignored = self.ignored_ego_obstacles(i, pose[k], lead_search.corridor(k)) if extra else ()
+            if ignored:
+                lead = lead_search.lead(k, list(seen.values()), [len(alive) + 1 + j for j in ignored])
+            else:
+                lead = lead_search.lead(k, list(seen.values()))
             heading = pose[k, 2]
             if lead is None:  # free road: the end of the path
                 gap, v_lead, l_rear = self.paths[i].length - self.progress[i], 0.0, self.length[i] / 2
@@ -634,14 +646,16 @@ class _LeadSearch:
             return self.others[index - n_agents]
         return stop_lines[index - n_agents - n_others][0]
 
-    def lead(self, k: int, stop_lines: list) -> Optional[tuple]:
-        """`IDMAgents._nearest_lead` of the k-th alive agent with `stop_lines` ((polygon, bounds) list) appended."""
+    def lead(self, k: int, stop_lines: list, exclude: Sequence[int] = ()) -> Optional[tuple]:
+        """`IDMAgents._nearest_lead` of the k-th alive agent with `stop_lines` ((polygon, bounds) list) appended,
+        the geometries at indices `exclude` left out."""
         bounds = [self.agents._footprint_bounds[self.alive], self.others_bounds]
         if stop_lines:
             bounds.append(np.stack([b for _, b in stop_lines]))
         bounds = np.concatenate(bounds)
         maybe = _box_overlaps(self.corridor_bounds[k][None], bounds)[0]
         maybe[k] = False
+        maybe[list(exclude)] = False
         candidates = np.nonzero(maybe)[0]
         if len(candidates) == 0:
             return None
@@ -667,7 +681,7 @@ class _LeadSearch:
         distance = shapely.distance(own, geoms)
         order = np.argsort(distance, kind="stable")
         if len(order) > 1 and distance[order[1]] - distance[order[0]] <= _TIE_M:  # the devkit's trees break ties
-            every = [self._geometry(g, stop_lines) for g in range(len(bounds))]
+            every = [shapely.Polygon() if g in exclude else self._geometry(g, stop_lines) for g in range(len(bounds))]
             return IDMAgents._nearest_lead(k, every, corridor)
         p1, p2 = shapely.ops.nearest_points(own, geoms[order[0]])
         return int(candidates[order[0]]), float(p1.distance(p2))

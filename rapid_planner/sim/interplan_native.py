@@ -1,8 +1,9 @@
-"""interPlan's special scenarios run in our harness, without interPlan or the devkit (issue 19, item 3).
+"""interPlan's scenarios run in our harness, without interPlan or the devkit (issue 19, item 3).
 
 `rapid interplan-native` reads an interPlan scenario filter (`rapid interplan-suite` writes one), takes its special
-scenarios (`<token>-s<N>`), and simulates each for interPlan's 30 s from its base token. The world is
-`interplan_objects.SpecialObjects`, the loop `runner.run_scenario`, the tracker our two-stage controller. Each
+(`<token>-s<N>`) and lane-change scenarios, and simulates each for interPlan's 30 s from its base token. The world of
+a special scenario is `interplan_objects.SpecialObjects`, the loop `runner.run_scenario`, the tracker our two-stage
+controller. Each
 scenario is scored with nuPlan's metrics (`sim/metrics.py`) and interPlan's own (`interplan_metrics`). It writes:
 
 - `scenarios/<token>.json`, one per scenario, so a rerun resumes;
@@ -12,8 +13,9 @@ scenario is scored with nuPlan's metrics (`sim/metrics.py`) and interPlan's own 
 `agreement` sets such a table against interPlan's own `aggregator.parquet` for the same scenarios and planner. It
 reports how many scenarios have every multiplier metric equal, and the score differences per scenario and overall.
 
-Lane-change scenarios (`-d…` tokens: agents spawned by density, goals) are not run natively; they are listed as
-skipped.
+Lane-change scenarios (`<base>-d…g…o…`) run in the world of `interplan_traffic.LaneChangeTraffic`: interPlan's
+spawned traffic as its modified IDM agents, the goal's route and mission goal for the planner, and the modified expert
+for the metrics (`interplan_route`). Tokens of neither kind are listed as skipped.
 """
 from __future__ import annotations
 
@@ -28,9 +30,10 @@ import numpy as np
 
 from rapid_planner.atomic_io import atomic_write_json
 from rapid_planner.data.interplan_special import SCENARIO_S, SpecialScenario
-from rapid_planner.data.scenarios import ExtractionInfo
+from rapid_planner.data.scenarios import ExtractionInfo, ScenarioRef
 from rapid_planner.sim.interplan_metrics import SORTS_METRIC, interplan_columns, multiplier_metrics, suite_score
 from rapid_planner.sim.interplan_objects import SpecialObjects, pedestrian_activations, special_from_entry
+from rapid_planner.sim.interplan_traffic import LaneChangeSpec, LaneChangeTraffic, lane_change_spec
 from rapid_planner.sim.metrics import MapQueries, scenario_metrics
 from rapid_planner.sim.runner import SimulationConfig, run_scenario
 
@@ -40,11 +43,23 @@ INTERPLAN_EXTRACTION = ExtractionInfo(duration_s=SCENARIO_S, offset_s=0.0, subsa
 
 @dataclass(frozen=True)
 class NativeScenario:
-    """One special scenario of a filter, ready to simulate."""
+    """One scenario of a filter, ready to simulate: a special one (`item`) or a lane-change one (`spec`)."""
 
-    token: str  # interPlan's token `<base>-s<N>`
-    item: SpecialScenario  # its objects; `item.ref` is the base scenario cut to interPlan's 30 s
-    activation: Tuple[Optional[int], ...]  # per pedestrian: the iteration it walks from, None: by distance
+    token: str  # interPlan's token
+    ref: ScenarioRef  # the base scenario cut to interPlan's 30 s, with interPlan's scenario type
+    item: Optional[SpecialScenario] = None  # a special scenario's objects
+    activation: Tuple[Optional[int], ...] = ()  # per pedestrian: the iteration it walks from, None: by distance
+    spec: Optional[LaneChangeSpec] = None  # a lane-change scenario's traffic and goal
+
+    @property
+    def kind(self) -> str:
+        return self.ref.scenario_type
+
+    def world(self, builder, state: np.ndarray):
+        """The scenario's world for `run_scenario(world=…)`."""
+        if self.spec is not None:
+            return LaneChangeTraffic(builder, state, self.spec)
+        return SpecialObjects(builder, state, self.item, self.activation)
 
 
 def read_filter(path: Path) -> Dict[str, object]:
@@ -61,40 +76,46 @@ def read_filter(path: Path) -> Dict[str, object]:
     return content
 
 
-def special_scenarios(dataset, content: Dict[str, object], source: str = "the filter") \
-        -> Tuple[List[NativeScenario], List[str]]:
-    """(the filter's special scenarios found in `dataset`, the tokens it skips: lane-change ones)."""
-    details = (content.get("modifications") or {}).get("modification_details_dictionary") or {}
+def native_scenarios(dataset, content: Dict[str, object], source: str = "the filter",
+                     parts: Sequence[str] = ("special", "lane_change")) -> Tuple[List[NativeScenario], List[str]]:
+    """(the filter's scenarios of `parts` found in `dataset`, in filter order; the tokens it skips)."""
+    modifications = content.get("modifications") or {}
+    details = modifications.get("modification_details_dictionary") or {}
     found, skipped = [], []
     for token in content["scenario_tokens"]:
-        match = SPECIAL_TOKEN.match(str(token))
-        if match is None:
-            skipped.append(str(token))
-            continue
-        base, number = match.groups()
+        token = str(token)
+        match = SPECIAL_TOKEN.match(token)
         try:
-            entry = details[base]["special_scenario"][number]
-        except (KeyError, TypeError):
-            raise ValueError(f"{source}: {token} has no special_scenario entry {number} in "
-                             f"modification_details_dictionary[{base}]") from None
-        ref = dataset.scenario(base)  # NuPlanDataError naming the logs when the token is in none
-        ref = dataclasses.replace(ref, scenario_type=str(entry["type"]), extraction=INTERPLAN_EXTRACTION)
-        found.append(NativeScenario(str(token), special_from_entry(ref, entry), pedestrian_activations(entry)))
+            spec = None if match else lane_change_spec(token, details, modifications)
+        except ValueError as error:
+            raise ValueError(f"{source}: {error}") from None
+        if match is not None and "special" in parts:
+            base, number = match.groups()
+            try:
+                entry = details[base]["special_scenario"][number]
+            except (KeyError, TypeError):
+                raise ValueError(f"{source}: {token} has no special_scenario entry {number} in "
+                                 f"modification_details_dictionary[{base}]") from None
+            ref = dataset.scenario(base)  # NuPlanDataError naming the logs when the token is in none
+            ref = dataclasses.replace(ref, scenario_type=str(entry["type"]), extraction=INTERPLAN_EXTRACTION)
+            found.append(NativeScenario(token, ref, special_from_entry(ref, entry), pedestrian_activations(entry)))
+        elif spec is not None and "lane_change" in parts:
+            ref = dataclasses.replace(dataset.scenario(spec.base), scenario_type=spec.scenario_type,
+                                      extraction=INTERPLAN_EXTRACTION)
+            found.append(NativeScenario(token, ref, spec=spec))
+        else:
+            skipped.append(token)
     return found, skipped
 
 
 def run_one(dataset, scenario: NativeScenario, planner) -> Dict[str, object]:
-    """Simulate one special scenario and return its aggregator row (interPlan's columns and `score`)."""
-    item = scenario.item
-
-    def world(builder, state):
-        return SpecialObjects(builder, state, item, scenario.activation)
-
-    result = run_scenario(dataset, item.ref, planner, SimulationConfig(agents="log", duration_s=None), world=world)
+    """Simulate one scenario and return its aggregator row (interPlan's columns and `score`)."""
+    result = run_scenario(dataset, scenario.ref, planner, SimulationConfig(agents="log", duration_s=None),
+                          world=scenario.world)
     vector_map = dataset.map(result.map_name)
     metrics = scenario_metrics(result, vector_map)
-    columns = interplan_columns(result, metrics, vector_map, item.kind, item, MapQueries(vector_map))
-    return {"scenario": scenario.token, "log_name": result.log_name, "scenario_type": item.kind,
+    columns = interplan_columns(result, metrics, vector_map, scenario.kind, scenario.item, MapQueries(vector_map))
+    return {"scenario": scenario.token, "log_name": result.log_name, "scenario_type": scenario.kind,
             "planner_name": result.planner_name, **columns, "steps": result.num_steps,
             "planner_ms_mean": 1e3 * float(np.mean(result.planner_times_s))}
 
@@ -115,7 +136,7 @@ def run_suite(dataset, scenarios: Sequence[NativeScenario], planner_factory: Cal
         try:
             row = {**run_one(dataset, scenario, planner_factory()), "status": "ok"}
         except Exception as error:  # one failing scenario is recorded and does not stop the suite
-            row = {"scenario": scenario.token, "scenario_type": scenario.item.kind, "status": "failed",
+            row = {"scenario": scenario.token, "scenario_type": scenario.kind, "status": "failed",
                    "error": f"{type(error).__name__}: {error}"}
         atomic_write_json(path, row, default=float)
         rows.append(row)
@@ -186,5 +207,5 @@ def agreement(native, interplan) -> Dict[str, object]:
         "per_scenario": per}
 
 
-__all__ = ["NativeScenario", "read_filter", "special_scenarios", "run_one", "run_suite", "summary",
+__all__ = ["NativeScenario", "read_filter", "native_scenarios", "run_one", "run_suite", "summary",
            "write_outputs", "agreement", "INTERPLAN_EXTRACTION"]

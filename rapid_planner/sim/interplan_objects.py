@@ -25,6 +25,8 @@ iteration, the boxes interPlan's runner (`idm_modified_agents_observation`) give
   For a vehicle in a lane, that pose is snapped onto the lane's baseline, as interPlan's `get_past_tracked_objects`
   does. interPlan also adds Gaussian noise of 0.1 m along the lane; that noise is left out here.
 - Order in each frame: vehicles, then cones, then pedestrians (interPlan's: IDM agents, then open-loop objects).
+- The run ends early once the ego passes the expert's last pose along the lanes the expert drove, as interPlan's
+  simulation ends it (`goal_reached`, `interplan_route.GoalCheck`).
 
 Where the ego is in no lane and no intersection, interPlan's pedestrian update fails, and its runner records the
 scenario as failed. Here the pedestrian simply stays inactive that step. `bus` entries (`stopped_bus`) are refused:
@@ -46,6 +48,7 @@ from rapid_planner.dynamics.vehicle import VehicleParameters
 from rapid_planner.geometry.boxes import box_corners
 from rapid_planner.sim.agents import (PEDESTRIAN, TRAFFIC_CONE, VEHICLE, ObjectFrame, log_frame, nearest_pose_on,
                                       starting_segment)
+from rapid_planner.sim.interplan_route import GoalCheck, expert_lane_sequence, expert_path
 from rapid_planner.sim.metrics import ego_centers
 
 ACTIVATION_M = 50.0  # [m] a jaywalker activates once the ego is this close along its lane (interPlan's constant)
@@ -117,6 +120,15 @@ class SpecialObjects:
         activation = list(activation) + [None] * (len(item.pedestrians) - len(activation))
         self._activated: List[Optional[int]] = activation[:len(item.pedestrians)]
         self._ego_state = np.asarray(initial_ego_state, np.float64)
+        expert = builder.db.ego.rear_axle[np.asarray(builder.rows)]
+        path = expert_path(self.map, expert_lane_sequence(self.map, expert), ego_centers(self._ego_state[None, :3],
+                                                                                          vehicle)[0])
+        self._goal = GoalCheck(path, expert[-1, :2])
+
+    def goal_reached(self, ego_state: np.ndarray) -> bool:
+        """interPlan ends the run once the ego passes the expert's last pose along the expert's lanes
+        (`interplan_route.GoalCheck`)."""
+        return self._goal.reached(ego_centers(np.asarray(ego_state, np.float64)[None, :3], self.vehicle)[0])
 
     # ------------------------------------------------------------------------------------------- observation
     def observation(self, iteration: int) -> ObjectFrame:

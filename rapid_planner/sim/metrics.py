@@ -514,18 +514,23 @@ def _driving_direction(queries: MapQueries, centers: np.ndarray, route: List[Lis
     return float(abs(window.min())) if len(window) else 0.0
 
 
-def _roadblock_route(queries: MapQueries, expert_route: List[List[Key]]) -> List[Tuple[object, object]]:
-    """(roadblock polygon, baseline) per roadblock change of the simplified expert route."""
+def simplified_route(route: List[List[Key]]) -> List[List[Key]]:
+    """devkit `get_route_simplified`: empty entries dropped, consecutive entries sharing an object merged."""
     simplified: List[List[Key]] = []
-    first = next((i for i, objs in enumerate(expert_route) if objs), None)
+    first = next((i for i, objs in enumerate(route) if objs), None)
     if first is None:
         return []
-    simplified.append(expert_route[first])
-    for objs in expert_route[first + 1:]:
+    simplified.append(route[first])
+    for objs in route[first + 1:]:
         if objs and not (set(simplified[-1]) & set(objs)):
             simplified.append(objs)
+    return simplified
+
+
+def _roadblock_route(queries: MapQueries, expert_route: List[List[Key]]) -> List[Tuple[object, object]]:
+    """(roadblock polygon, baseline) per roadblock change of the simplified expert route."""
     pairs, prev = [], None
-    for objs in simplified:
+    for objs in simplified_route(expert_route):
         block, polygon = queries.roadblock(objs[0])
         if block != prev:
             prev = block

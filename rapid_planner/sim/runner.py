@@ -59,7 +59,7 @@ class ScenarioResult:
     timestamps_us: np.ndarray  # [N-1] iteration timestamps of the history
     ego_states: np.ndarray  # [N-1, 11] simulated ego states (EgoStateIndex layout)
     observations: List[ObjectFrame]  # [N-1] boxes at each history iteration
-    expert_rear_axle: np.ndarray  # [N, 3] log ego rear-axle poses of all iterations
+    expert_rear_axle: np.ndarray  # [N, 3] expert rear-axle poses of all iterations (the log, or a modified world's)
     plans: np.ndarray  # [N-1, F, 3] plans (t = 0.1 … F·0.1 s)
     route_roadblock_ids: List[str]  # the scenario's route (as the devkit's PlannerInitialization gives it)
     mission_goal: Optional[np.ndarray]  # [3] goal
@@ -199,8 +199,13 @@ class ScenarioRollout:
         self.builder = builder = dataset.builder(scenario)
         self.num_iterations = num_iterations(builder, config)
         self.state = ego_state_from_scene(builder.build(0)).numpy()
+        self._expert: Optional[np.ndarray] = None  # a modified world's expert (`_apply_modifications`)
+        self._goal_reached: Optional[Callable[[np.ndarray], bool]] = None  # a modified world's end condition
+        self._stopped = False  # the world's end condition held
         self._agents = build_agents(config.agents, builder, self.state, config.idm) if world is None else \
             world(builder, self.state)
+        if world is not None:
+            self._apply_modifications(self._agents)
         self._scenes = ClosedLoopSceneBuilder(builder, config.agents, self._agents if world is not None else None)
         self._rows = np.asarray(builder.rows[:self.num_iterations], dtype=np.int64)
         init = PlannerInitialization(route_roadblock_ids=list(builder.route_raw),
@@ -222,10 +227,30 @@ class ScenarioRollout:
         self._scene: Optional[Scene] = None
         self._scene_s = 0.0
 
+    def _apply_modifications(self, world) -> None:
+        """What a modified world may change besides the objects (`interplan_traffic.LaneChangeTraffic`): the ego's
+        start speed (`ego_speed`, body-frame longitudinal), the route (`route_roadblock_ids`) and the mission goal
+        (`mission_goal`) the planner gets, the expert the metrics read (`expert_rear_axle(N)`), and when the run
+        ends (`goal_reached(ego_state)`: True stops it after that iteration, as interPlan's simulation does). None
+        keeps the log's."""
+        speed = getattr(world, "ego_speed", None)
+        if speed is not None:
+            self.state = self.state.copy()
+            self.state[S.VELOCITY_X] = float(speed)
+        route = getattr(world, "route_roadblock_ids", None)
+        if route is not None:
+            self.builder.route_raw = list(route)
+        goal = getattr(world, "mission_goal", None)
+        if goal is not None:
+            self.builder.goal = np.asarray(goal, np.float64).copy()
+        expert = getattr(world, "expert_rear_axle", None)
+        self._expert = None if expert is None else expert(self.num_iterations)
+        self._goal_reached = getattr(world, "goal_reached", None)
+
     @property
     def done(self) -> bool:
-        """True once the planner has planned iterations 0 … N−2."""
-        return self.iteration >= self.num_iterations - 1
+        """True once the planner has planned iterations 0 … N−2 (or a modified world ended the run)."""
+        return self._stopped or self.iteration >= self.num_iterations - 1
 
     def scene(self) -> Scene:
         """The Scene the planner sees at the current iteration."""
@@ -284,7 +309,8 @@ class ScenarioRollout:
         self._lights.append({k: int(v) for k, v in scene.traffic_lights.items()})
         self._planner_times.append(planner_time_s)
         self._scene = None
-        if i + 1 < self.num_iterations - 1:
+        self._stopped = self._goal_reached is not None and bool(self._goal_reached(self.state))
+        if i + 1 < self.num_iterations - 1 and not self._stopped:
             self.state = new_state
             self._ego_states.append(new_state)
             t3 = time.perf_counter()
@@ -305,8 +331,10 @@ class ScenarioRollout:
         return ScenarioResult(
             scenario_token=b.scenario.token, scenario_type=b.scenario.scenario_type, log_name=b.db.log_name,
             map_name=b.db.map_name, planner_name=self.planner.name(), agents=self.config.agents,
-            timestamps_us=b.db.timestamps_us[rows[:-1]].astype(np.int64), ego_states=np.stack(self._ego_states),
-            observations=self._frames, expert_rear_axle=b.db.ego.rear_axle[rows].copy(), plans=np.stack(self._plans),
+            timestamps_us=b.db.timestamps_us[rows[:len(self._ego_states)]].astype(np.int64),
+            ego_states=np.stack(self._ego_states), observations=self._frames,
+            expert_rear_axle=b.db.ego.rear_axle[rows].copy() if self._expert is None else self._expert.copy(),
+            plans=np.stack(self._plans),
             route_roadblock_ids=list(b.route_raw), mission_goal=None if b.goal is None else b.goal.copy(),
             traffic_lights=self._lights, step_times_s=np.array(self._step_times),
             planner_times_s=np.array(self._planner_times), planner_reports=self._reports,
