@@ -201,9 +201,9 @@ evaluate: $(VENV)/.installed $(EVAL_DATA)/synthetic_manifest.json $(DIAG_DATA)/s
 	$(RAPID) report --results $(STD_RESULTS) --out $(STD_RESULTS) \
 	  --title "RAPiD on the standard evaluation set of the synthetic nuPlan-format dataset"
 
-# `make interplan-native`: interPlan's 50 special scenarios of the synthetic suite in our harness (issue 19; no
-# devkit or interPlan needed): IDM, the teacher, RAPiD with the critic, a random pick, K = 1 and PDM selection, each
-# into $(IP_NATIVE)/<name>/ (summary.md, aggregator.parquet in interPlan's columns); every run resumes.
+# `make interplan-native`: interPlan's 80 scenarios of the synthetic suite (30 lane-change, 50 special) in our harness
+# (issue 19; no devkit or interPlan needed): IDM, the teacher, RAPiD with the critic, a random pick, K = 1 and PDM
+# selection, each into $(IP_NATIVE)/<name>/ (summary.md, aggregator.parquet in interPlan's columns); every run resumes.
 IP_FILTER  ?= results/interplan/config/scenario_filter/synthetic_interplan.yaml
 IP_NATIVE  ?= runs/interplan-native
 IP_RUN      = $(RAPID) interplan-native --filter $(IP_FILTER) --data-root $(DATA) --maps-root $(DATA)/maps --no-progress
@@ -212,7 +212,7 @@ interplan-native: $(VENV)/.installed $(DATA)/synthetic_manifest.json
 	$(IP_RUN) --planner teacher --checkpoint $(CKPT) --out $(IP_NATIVE)/teacher
 	$(IP_RUN) --planner rapid --checkpoint $(CKPT) --out $(IP_NATIVE)/rapid
 	$(IP_RUN) --planner rapid --checkpoint $(CKPT) --selection random --out $(IP_NATIVE)/rapid_random
-	$(IP_RUN) --planner rapid --checkpoint $(CKPT) --num-candidates 1 --out $(IP_NATIVE)/rapid_k1
+	$(IP_RUN) --planner rapid --checkpoint $(CKPT) --num-candidates 1 --selection none --out $(IP_NATIVE)/rapid_k1
 	$(IP_RUN) --planner rapid --checkpoint $(CKPT) --selection pdm --out $(IP_NATIVE)/rapid_pdm
 
 # The sampler ablations of the paper that need no retraining (best-of-K, NFE, the paper's sampler details) on the

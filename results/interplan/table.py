@@ -1,13 +1,14 @@
 """The interPlan table of the synthetic suite from the runs' aggregator files, with paired standard errors.
 
-    python results/interplan/table.py [PLANNER ...] [--compare A-B ...] [--against REFERENCE]
+    python results/interplan/table.py [PLANNER | LABEL=PLANNER ...] [--compare A-B ...] [--against REFERENCE]
 
 Each planner's scenario rows come from `results/interplan/<planner>/aggregator.parquet` (the lane-change part) and
 `results/interplan/special/<planner>/aggregator.parquet` (the special part), whichever exist; a scenario's score is
 interPlan's (its weighted average times its multipliers, × 100). The aggregate is the mean over the scenarios run,
 as interPlan's final score weighs every scenario type 1 and every category has 10. Differences are paired over the
 scenarios both planners ran; 2 SE resolves. `--against REFERENCE` adds a column with each planner's paired
-difference to REFERENCE (a planner name; names may hold "-", which `--compare` cannot take).
+difference to REFERENCE (a planner name or label; names may hold "-", which `--compare` cannot take). A planner is a
+folder under `results/interplan/` (e.g. `native80/large-rapid`); `LABEL=PLANNER` names its row.
 """
 from __future__ import annotations
 
@@ -30,8 +31,12 @@ SORTS = {"approaching_construction_zone": "ego_sorts_construction_zone", "avoid_
          "nudge_around_parked_vehicle": "ego_sorts_stopped_vehicle", "overtake_parked_vehicle": "ego_sorts_stopped_vehicle"}
 
 
+LABELS: Dict[str, str] = {}  # row label → planner folder (`LABEL=PLANNER` arguments)
+
+
 def scenario_rows(planner: str) -> pd.DataFrame:
     """Scenario rows (not the per-type and final rows) of the planner's runs, indexed by scenario token."""
+    planner = LABELS.get(planner, planner)
     parts = [p for p in (HERE / planner / "aggregator.parquet", HERE / "special" / planner / "aggregator.parquet")
              if p.exists()]
     if not parts:
@@ -90,7 +95,13 @@ def main() -> None:
     parser.add_argument("--compare", nargs="*", default=[], help="A-B pairs of planner names")
     parser.add_argument("--against", default="", help="a planner every row is paired with")
     args = parser.parse_args()
-    planners = [p for p in args.planners if (HERE / p).exists() or (HERE / "special" / p).exists()]
+    planners = []
+    for item in args.planners:
+        label, _, folder = item.rpartition("=")
+        if label:
+            LABELS[label] = folder
+        if (HERE / folder).exists() or (HERE / "special" / folder).exists():
+            planners.append(label or folder)
     print(table(planners, args.against))
     print()
     print(passes(planners))
