@@ -107,7 +107,6 @@ def test_the_spawned_traffic_is_interplans_seeded_draw(lane_change):
         for v in first.frame.velocity:
             assert np.allclose(v, ego_velocity) or np.allclose(v, 0.0)
         # every vehicle stands on a baseline of a lane of the ego's roadblock or of its extensions
-        center = ego_centers(state[None, :3], vehicle)[0]
         for pose in first.frame.pose:
             nearest = min(shapely.LineString(vm.lane(k).centerline).distance(shapely.Point(*pose[:2]))
                           for k in vm.radius_query("lanes_polygons", float(pose[0]), float(pose[1]), 5.0)

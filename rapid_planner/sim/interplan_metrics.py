@@ -28,7 +28,7 @@ import shapely
 
 from rapid_planner.data.interplan_special import SpecialScenario
 from rapid_planner.data.nuplan_map import VectorMap
-from rapid_planner.sim.metrics import Key, MapQueries, ScenarioMetrics, driven_route, ego_centers
+from rapid_planner.sim.metrics import Key, MapQueries, ScenarioMetrics, driven_route, ego_centers, simplified_route
 
 # the score columns of a scenario row in interPlan's aggregator (nuPlan's names), with their weights in the mean
 METRIC_WEIGHTS = {"ego_progress_along_expert_route": 5.0, "time_to_collision_within_bound": 5.0,
@@ -104,18 +104,6 @@ def ego_sorts_obstacle(expert_rear_axle: np.ndarray, progress_ratio: float, item
 
 
 # ------------------------------------------------------------------------------------------------ lane_changes_to_goal
-def _simplified(route: List[List[Key]]) -> List[List[Key]]:
-    """devkit `get_route_simplified`: consecutive entries sharing an object are merged (empty entries dropped)."""
-    first = next((i for i, objs in enumerate(route) if objs), None)
-    if first is None:
-        return []
-    out = [route[first]]
-    for objs in route[first + 1:]:
-        if objs and not ({o[1] for o in out[-1]} & {o[1] for o in objs}):
-            out.append(objs)
-    return out
-
-
 class _Lanes:
     """The lane graph queries of interPlan's `get_adjacent_lanes` / `get_number_of_lane_changes_to_goal`."""
 
@@ -191,11 +179,11 @@ def lane_changes_to_goal(ego_rear_axle: np.ndarray, expert_rear_axle: np.ndarray
     n = len(ego_rear_axle)
     expert_route = driven_route(queries, ego_centers(np.asarray(expert_rear_axle[:n], np.float64))[:, :2])
     ego_route = driven_route(queries, ego_centers(np.asarray(ego_rear_axle, np.float64))[:, :2])
-    expert_simple = [objs[0] for objs in _simplified(expert_route)]
+    expert_simple = [objs[0] for objs in simplified_route(expert_route)]
     if not expert_simple or len(expert_route) < 2 or not expert_route[0] or not expert_route[1] or not ego_route[0]:
         return None
     expert_ids = {k[1] for k in expert_simple}
-    ego_simple = [k for objs in _simplified(ego_route) for k in objs if len(objs) == 1 or k[1] in expert_ids]
+    ego_simple = [k for objs in simplified_route(ego_route) for k in objs if len(objs) == 1 or k[1] in expert_ids]
     if not ego_simple or ego_simple[0] != expert_simple[0]:
         ego_simple.insert(0, expert_simple[0])
     expert_blocks = [lanes.block(k) for k in expert_simple]

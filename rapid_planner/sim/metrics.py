@@ -515,14 +515,15 @@ def _driving_direction(queries: MapQueries, centers: np.ndarray, route: List[Lis
 
 
 def simplified_route(route: List[List[Key]]) -> List[List[Key]]:
-    """devkit `get_route_simplified`: empty entries dropped, consecutive entries sharing an object merged."""
+    """devkit `get_route_simplified`: empty entries dropped, consecutive entries sharing an object id merged (the
+    devkit compares ids alone, so a lane and a lane connector with the same id count as shared)."""
     simplified: List[List[Key]] = []
     first = next((i for i, objs in enumerate(route) if objs), None)
     if first is None:
         return []
     simplified.append(route[first])
     for objs in route[first + 1:]:
-        if objs and not (set(simplified[-1]) & set(objs)):
+        if objs and not ({o[1] for o in simplified[-1]} & {o[1] for o in objs}):
             simplified.append(objs)
     return simplified
 
