@@ -7,7 +7,8 @@ the IDM agents, that iteration's traffic lights, the route corrected for the sim
 returns its global plan (F poses at 0.1 s; F from the planner's model), and the ego is propagated by one step of the two-stage controller
 (`track_trajectories(state, plan, horizon=1)`: LQR tracker → kinematic bicycle); then the agents advance. The
 history the metrics read holds iterations 0 … N−2 (the devkit records no sample for the last iteration), the expert
-all N.
+all N. A modified world (interPlan's scenarios) may end the run earlier, as interPlan's simulation does
+(`ScenarioRollout._apply_modifications`).
 """
 from __future__ import annotations
 
