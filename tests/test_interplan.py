@@ -89,6 +89,25 @@ def _run(tmp_path: Path, root: Path, overrides, timeout: int = 900) -> subproces
                           capture_output=True, text=True, timeout=timeout, cwd=tmp_path, env=env)
 
 
+def _run_idm_suite(tmp_path: Path, root: Path, name: str, split: str, tokens) -> Path:
+    """The devkit's IDM on filter `name` (in tmp_path/config) in interPlan's runner: every token ran and succeeded;
+    returns its aggregator parquet."""
+    import pandas as pd
+
+    out = _run(tmp_path, root, [
+        "planner=idm_planner", f"scenario_filter={name}",
+        f"scenario_builder.data_root={root / 'nuplan-v1.1' / 'splits' / split}", "worker=sequential",
+        "main_callback=[time_callback,metric_file_callback,metric_aggregator_callback]", f"experiment_name={name}",
+        "--config-dir", str(tmp_path / "config")], timeout=1800)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    (report_file,) = (tmp_path / "exp").rglob("runner_report.parquet")
+    report = pd.read_parquet(report_file)
+    assert sorted(report.scenario_name) == list(tokens)
+    assert report.succeeded.all(), report.error_message.tolist()
+    (aggregate_file,) = (report_file.parent / "aggregator_metric").glob("*.parquet")
+    return aggregate_file
+
+
 @needs_interplan
 @pytest.mark.nuplan
 def test_both_planners_resolve_in_interplans_runner(synthetic_tiny, tmp_path):
@@ -146,17 +165,7 @@ def test_interplan_spawns_our_special_scenarios_and_scores_them_by_their_type(sy
                                  name="special_one", categories=list(suite.SPECIAL), per_category=1)
     expected = {t: category for category, ts in written["tokens"].items() for t in ts}
     assert len(expected) == len(suite.SPECIAL)
-    out = _run(tmp_path, synthetic_tiny, [
-        "planner=idm_planner", "scenario_filter=special_one",
-        f"scenario_builder.data_root={synthetic_tiny / 'nuplan-v1.1' / 'splits' / 'train'}", "worker=sequential",
-        "main_callback=[time_callback,metric_file_callback,metric_aggregator_callback]", "experiment_name=special",
-        "--config-dir", str(tmp_path / "config")], timeout=1800)
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    (report_file,) = (tmp_path / "exp").rglob("runner_report.parquet")
-    report = pd.read_parquet(report_file)
-    assert sorted(report.scenario_name) == sorted(expected)
-    assert report.succeeded.all(), report.error_message.tolist()
-    (aggregate_file,) = (report_file.parent / "aggregator_metric").glob("*.parquet")
+    aggregate_file = _run_idm_suite(tmp_path, synthetic_tiny, "special_one", "train", sorted(expected))
     aggregate = pd.read_parquet(aggregate_file).set_index("scenario")
     for token, category in expected.items():
         assert aggregate.loc[token, "scenario_type"] == category
@@ -200,16 +209,7 @@ def test_our_lane_change_scenarios_agree_with_interplans_runner(synthetic_tiny, 
                                  name="lane_change_one", categories=list(suite.DENSITIES), per_category=1)
     tokens = [t for ts in written["tokens"].values() for t in ts]
     assert len(tokens) == 3
-    out = _run(tmp_path, synthetic_tiny, [
-        "planner=idm_planner", "scenario_filter=lane_change_one",
-        f"scenario_builder.data_root={synthetic_tiny / 'nuplan-v1.1' / 'splits' / 'test'}", "worker=sequential",
-        "main_callback=[time_callback,metric_file_callback,metric_aggregator_callback]", "experiment_name=lc",
-        "--config-dir", str(tmp_path / "config")], timeout=1800)
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    (report_file,) = (tmp_path / "exp").rglob("runner_report.parquet")
-    report = pd.read_parquet(report_file)
-    assert sorted(report.scenario_name) == sorted(tokens) and report.succeeded.all(), report.error_message.tolist()
-    (aggregate_file,) = (report_file.parent / "aggregator_metric").glob("*.parquet")
+    aggregate_file = _run_idm_suite(tmp_path, synthetic_tiny, "lane_change_one", "test", sorted(tokens))
 
     dataset = NuPlanDataset(synthetic_tiny, synthetic_tiny / "maps", "test")
     scenarios, skipped = native_scenarios(dataset, read_filter(tmp_path / "config" / "scenario_filter" /
