@@ -28,6 +28,8 @@ from rapid_planner.features.plan_interactions import (INTERACTION_FEATURES, plan
                                                       split_context)
 from rapid_planner.geometry.frames import ego_to_global, global_to_ego
 from rapid_planner.geometry.plan_perturbations import structured_perturbations
+from rapid_planner.models.critic import action_features
+from rapid_planner.training.replay_buffer import normalize_plan
 from rapid_planner.rank_correlation import spearman
 from rapid_planner.dynamics.vehicle import EGO_STATE_DIM
 from rapid_planner.scoring.config import ScorerConfig
@@ -62,7 +64,17 @@ def main() -> None:
     p.add_argument("--data-root", required=True)
     p.add_argument("--maps-root", required=True)
     p.add_argument("--out", required=True)
+    p.add_argument("--da-head", nargs="*", default=None,
+                   help="multiplier heads saved by da_probe.py (drivable_area, no_collision, ...): adds their rules")
     args = p.parse_args()
+    heads = {}
+    for path in args.da_head or []:  # multiplier heads saved by da_probe.py
+        saved = torch.load(path, weights_only=False)
+        net = torch.nn.Sequential(torch.nn.Linear(len(saved["mean"]), 128), torch.nn.LayerNorm(128),
+                                  torch.nn.SiLU(), torch.nn.Linear(128, 128), torch.nn.LayerNorm(128),
+                                  torch.nn.SiLU(), torch.nn.Linear(128, 1))
+        net.load_state_dict(saved["net"])
+        heads[saved["report"].get("target", "drivable_area")] = (net, saved)
     torch.set_num_threads(1)
     config = DiagnoseConfig(split="val", per_type=4, max_scenarios=48)
     b = Path(args.checkpoint)
@@ -143,6 +155,20 @@ def main() -> None:
             agree["flag only"] += int((a & ~b).sum())
             agree["scorer only"] += int((~a & b).sum())
             agree["neither"] += int((~a & ~b).sum())
+        p_ok = {}
+        for target, (net, saved) in heads.items():  # learned multiplier heads on the buffer plans' inputs
+            a = torch.as_tensor(normalize_plan(full, teacher.state_normalizer)).float()
+            x = torch.cat([torch.as_tensor(feats.reshape(len(full), -1)).float(), ego.float().expand(len(full), -1),
+                           action_features(a, saved["action_origin"], 10., 100.)], -1)
+            with torch.no_grad():
+                p_ok[target] = 1 - torch.sigmoid(net(((x - saved["mean"]) / saved["std"]).clamp(-8, 8))) \
+                    .squeeze(-1).numpy()
+        if "drivable_area" in p_ok:
+            found["learned DA head (p < 0.5), then feature progress"] = (p_ok["drivable_area"] > 0.5) * big + progress
+            found["learned DA head: (1 - p) x feature progress"] = p_ok["drivable_area"] * np.maximum(progress, 0.0)
+        if len(p_ok) > 1:
+            found["learned heads: product of (1 - p) x feature progress"] = \
+                np.prod(list(p_ok.values()), 0) * np.maximum(progress, 0.0)
         for rule, s in found.items():
             out.setdefault(rule, []).append(spearman(s, pdm))
     summary = {rule: ({"median": float(np.median(v)), "scenes": len(v)} if isinstance(v, list) else v)
