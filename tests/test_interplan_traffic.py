@@ -18,7 +18,6 @@ from rapid_planner.data.scene_builder import NuPlanDataset
 from rapid_planner.dynamics.tracking import ego_state_from_scene
 from rapid_planner.dynamics.vehicle import EgoStateIndex as S
 from rapid_planner.dynamics.vehicle import VehicleParameters
-from rapid_planner.geometry.boxes import box_polygons
 from rapid_planner.sim.agents import VEHICLE, log_frame, starting_segment
 from rapid_planner.sim.interplan_native import native_scenarios, read_filter, run_suite
 from rapid_planner.sim.interplan_route import GoalCheck, expert_centers, goal_route
@@ -126,8 +125,7 @@ def test_the_goal_route_starts_on_the_neighbour_lane_and_ends_at_the_goal(lane_c
         vm = builder.map
         center = ego_centers(state[None, :3], vehicle)[0]
         route = goal_route(vm, center, scenario.spec.goal_xy, scenario.token)
-        corners = np.array(shapely.get_coordinates(box_polygons(center[None], vehicle.length, vehicle.width)[0]))[:4]
-        segment, _ = starting_segment(vm, center, corners)  # where interPlan starts the ego (its box centre)
+        segment, _ = starting_segment(vm, center, (vehicle.length, vehicle.width))  # where interPlan starts the ego
         first = vm.lane(route.lanes[0])
         assert first.roadblock_id == vm.lane(segment).roadblock_id and route.lanes[0] != segment  # a lane change
         if not vm.lane(segment).is_connector:
@@ -183,18 +181,20 @@ def test_cautious_agents_yield_to_an_ego_cutting_in_and_assertive_ones_do_not(la
                 if not shapely.intersects(ego_expanded(ego), corridor):
                     continue
                 if behaviour == "CAUTIOUS":
-                    assert agents.ignored_ego_obstacles(i, pose, corridor) == ()  # it yields
+                    assert agents.ignored_ego_obstacles(i, pose, corridor.bounds, lambda: corridor) == ()  # it yields
                     behind = ego.copy()
                     q = base.interpolate(max(0.0, along - 20.0))
                     behind[S.X], behind[S.Y] = q.x - r * math.cos(pose[2]), q.y - r * math.sin(pose[2])
                     behind[S.HEADING] = pose[2]
                     agents.extra_ego_obstacles(behind)
                     wide = corridor.buffer(30.0)  # the rule, not the geometry, decides here
-                    assert agents.ignored_ego_obstacles(i, pose, wide) == (0,)  # an ego behind it is ignored
+                    # an ego behind it is ignored
+                    assert agents.ignored_ego_obstacles(i, pose, wide.bounds, lambda: wide) == (0,)
                 elif behaviour == "ASSERTIVE":
-                    assert agents.ignored_ego_obstacles(i, pose, corridor) == (0,)
+                    assert agents.ignored_ego_obstacles(i, pose, corridor.bounds, lambda: corridor) == (0,)
                 else:
-                    flips = {agents.ignored_ego_obstacles(i, pose, corridor) for _ in range(40)}
+                    flips = {agents.ignored_ego_obstacles(i, pose, corridor.bounds, lambda: corridor)
+                             for _ in range(40)}
                     assert flips == {(), (0,)}  # a coin flip each time
                 found = True
                 break

@@ -29,7 +29,7 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import shapely
@@ -40,7 +40,7 @@ from rapid_planner.data.scene import TrafficLight
 from rapid_planner.dynamics.vehicle import EgoStateIndex as S
 from rapid_planner.dynamics.vehicle import VehicleParameters
 from rapid_planner.geometry.angles import wrap_angle
-from rapid_planner.geometry.boxes import box_polygons
+from rapid_planner.geometry.boxes import box_corners, box_polygons
 from rapid_planner.geometry.polylines import vertex_headings
 from rapid_planner.sim.idm import idm_euler_step
 
@@ -252,33 +252,36 @@ def nearest_pose_on(line, point: np.ndarray, heading_delta: float = 0.5):
     return np.array([p1.x, p1.y, heading]), s
 
 
-def starting_segment(vector_map, center: np.ndarray, corners: Optional[np.ndarray] = None):
+def segments_containing(vector_map, x: float, y: float, layer: str) -> List[str]:
+    """Ids (layer order) of the lanes (`layer` LANES) or lane connectors (LANE_CONNECTORS, their polygons) that contain
+    the point (devkit `get_all_map_objects`)."""
+    if layer == LANES:
+        return vector_map.contains(LANES, x, y)
+    point = shapely.Point(x, y)
+    return [c for c in vector_map.radius_query(LANE_CONNECTORS, x, y, 50.0)
+            if shapely.Polygon(vector_map.lane(c).polygon).contains(point)]
+
+
+def starting_segment(vector_map, center: np.ndarray, box: Optional[Tuple[float, float]] = None):
     """(lane or connector id the pose lies on, arc length along its baseline), or (None, None) (devkit
     `idm_agents_builder.get_starting_segment`): the lanes containing the point, or inside an intersection the lane
     connectors containing it; the one whose baseline heading at the nearest point is closest to the pose's (plain
-    difference, not wrapped, as the devkit's). interPlan's copy also tries the box `corners` [4, 2] when the centre lies
-    in no segment of the layer."""
+    difference, not wrapped, as the devkit's). interPlan's copy also tries the corners of the box (length, width)
+    centred at the pose when the centre lies in no segment of the layer."""
     vm = vector_map
     x, y = float(center[0]), float(center[1])
-
-    def segments_at(px: float, py: float, layer: str) -> List[str]:
-        if layer == LANES:
-            return vm.contains(LANES, px, py)
-        point = shapely.Point(px, py)
-        return [c for c in vm.radius_query(LANE_CONNECTORS, px, py, 50.0)
-                if shapely.Polygon(vm.lane(c).polygon).contains(point)]
-
     if vm.contains(LANES, x, y):
         layer = LANES
     elif vm.contains(INTERSECTIONS, x, y):
         layer = LANE_CONNECTORS
     else:
         return None, None
-    segments = segments_at(x, y, layer)
-    for corner in (() if segments or corners is None else corners):
-        segments = segments_at(float(corner[0]), float(corner[1]), layer)
-        if segments:
-            break
+    segments = segments_containing(vm, x, y, layer)
+    if not segments and box is not None:
+        for corner in box_corners(np.asarray(center[:2], np.float64), float(center[2]), *box):
+            segments = segments_containing(vm, float(corner[0]), float(corner[1]), layer)
+            if segments:
+                break
     if not segments:
         return None, None
     diffs = [abs(nearest_pose_on(vm.lane(seg).centerline, center)[0][2] - center[2]) for seg in segments]
@@ -318,8 +321,9 @@ class IDMAgents:
         """Geometries besides the ego's box that the agents treat as the ego this step (the devkit: none)."""
         return []
 
-    def ignored_ego_obstacles(self, i: int, pose: np.ndarray, corridor) -> Sequence[int]:
-        """Which of `extra_ego_obstacles` agent i (box centre `pose`, path corridor `corridor`) ignores this step."""
+    def ignored_ego_obstacles(self, i: int, pose: np.ndarray, corridor_bounds: np.ndarray, corridor) -> Sequence[int]:
+        """Which of `extra_ego_obstacles` agent i (box centre `pose`) ignores this step; `corridor_bounds` [4] is a
+        box containing its path corridor, `corridor()` builds the corridor itself."""
         return ()
 
     def _build(self, ego_state: np.ndarray) -> None:
@@ -521,7 +525,8 @@ class IDMAgents:
             for c in self.routes[i]:
                 for sid, polygon, bounds in stop_lines.get(c, []):
                     seen.setdefault(sid, (polygon, bounds))
-            ignored = self.ignored_ego_obstacles(i, pose[k], lead_search.corridor(k)) if extra else ()
+            ignored = self.ignored_ego_obstacles(i, pose[k], lead_search.corridor_bounds[k],
+                                                 lambda: lead_search.corridor(k)) if extra else ()
             if ignored:
                 lead = lead_search.lead(k, list(seen.values()), [len(alive) + 1 + j for j in ignored])
             else:

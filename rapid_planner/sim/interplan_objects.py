@@ -40,12 +40,10 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import shapely
-import torch
 
 from rapid_planner.data.interplan_special import SpecialScenario
 from rapid_planner.data.scene import StaticObjects, StaticObjectType
 from rapid_planner.dynamics.vehicle import VehicleParameters
-from rapid_planner.geometry.boxes import box_corners
 from rapid_planner.sim.agents import (PEDESTRIAN, TRAFFIC_CONE, VEHICLE, ObjectFrame, log_frame, nearest_pose_on,
                                       starting_segment)
 from rapid_planner.sim.interplan_route import GoalCheck, expert_lane_sequence, expert_path
@@ -147,9 +145,7 @@ class SpecialObjects:
 
     def _ego_lane_progress(self):
         center = ego_centers(self._ego_state[None, :3], self.vehicle)[0]
-        corners = box_corners(torch.as_tensor(center[None, :2]), torch.as_tensor(center[None, 2]),
-                              self.vehicle.length, self.vehicle.width)[0].numpy()
-        return starting_segment(self.map, center, corners)
+        return starting_segment(self.map, center, (self.vehicle.length, self.vehicle.width))
 
     def _pedestrians(self, iteration: int) -> ObjectFrame:
         rows = []

@@ -35,7 +35,7 @@ import shapely.ops
 from rapid_planner.data.nuplan_map import LANE_CONNECTORS, LANES, ROADBLOCK_CONNECTORS, ROADBLOCKS, VectorMap
 from rapid_planner.dynamics.vehicle import VehicleParameters
 from rapid_planner.geometry.polylines import vertex_headings
-from rapid_planner.sim.agents import nearest_pose_on, starting_segment
+from rapid_planner.sim.agents import nearest_pose_on, segments_containing, starting_segment
 from rapid_planner.sim.metrics import MapQueries, driven_route, ego_centers, simplified_route
 
 PROXIMAL_RADIUS_M = 300.0  # [m] half side of the square whose roadblocks the search may use (interPlan's)
@@ -55,12 +55,7 @@ class GoalRoute:
 
 def route_objects(vm: VectorMap, x: float, y: float) -> List[str]:
     """devkit `get_current_route_objects`: the lane containing the point, else the lane connectors containing it."""
-    lanes = vm.contains(LANES, x, y)
-    if lanes:
-        return lanes[:1]
-    point = shapely.Point(x, y)
-    return [c for c in vm.radius_query(LANE_CONNECTORS, x, y, 50.0)
-            if shapely.Polygon(vm.lane(c).polygon).contains(point)]
+    return segments_containing(vm, x, y, LANES)[:1] or segments_containing(vm, x, y, LANE_CONNECTORS)
 
 
 def _lane_index(vm: VectorMap, lane_id: str) -> Optional[int]:
@@ -130,13 +125,8 @@ def goal_route(vm: VectorMap, ego_center: np.ndarray, goal_xy: Sequence[float], 
     """The route plan, mission goal and expert path of a goal at `goal_xy` for an ego whose box centre pose at
     iteration 0 is `ego_center` [3] (module docstring). A ValueError names the scenario when interPlan's asserts
     would fail (goal too far, no path)."""
-    from rapid_planner.geometry.boxes import box_corners
-    import torch
-
     ego_center = np.asarray(ego_center, np.float64)
-    corners = box_corners(torch.as_tensor(ego_center[None, :2]), torch.as_tensor(ego_center[None, 2]),
-                          vehicle.length, vehicle.width)[0].numpy()
-    segment, _ = starting_segment(vm, ego_center, corners)
+    segment, _ = starting_segment(vm, ego_center, (vehicle.length, vehicle.width))
     if segment is None:
         raise ValueError(f"scenario {token}: the ego starts on no lane or lane connector")
     start_block = vm.lane(segment).roadblock_id

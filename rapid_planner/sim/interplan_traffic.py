@@ -318,16 +318,24 @@ class InterplanIDMAgents(IDMAgents):
         return self._lane_polygons[segment]
 
     def extra_ego_obstacles(self, ego_state: np.ndarray) -> list:
-        center = ego_centers(np.asarray(ego_state, np.float64)[None, :3], self.vehicle)[0]
-        segment, _ = starting_segment(self.map, center)
-        self._ego_block = None if segment is None else self.map.lane(segment).roadblock_id
-        self._ego_center = center
+        self._ego_center = ego_centers(np.asarray(ego_state, np.float64)[None, :3], self.vehicle)[0]
+        self._ego_block = ...  # the ego's roadblock, looked up when a rule first needs it this step
         self._expanded = ego_expanded(ego_state, self.vehicle)
+        self._expanded_bounds = np.asarray(shapely.bounds(self._expanded), np.float64)
         return [self._expanded]
 
-    def ignored_ego_obstacles(self, i: int, pose: np.ndarray, corridor) -> Sequence[int]:
+    def _ego_roadblock(self) -> Optional[str]:
+        if self._ego_block is ...:
+            segment, _ = starting_segment(self.map, self._ego_center)
+            self._ego_block = None if segment is None else self.map.lane(segment).roadblock_id
+        return self._ego_block
+
+    def ignored_ego_obstacles(self, i: int, pose: np.ndarray, corridor_bounds: np.ndarray, corridor) -> Sequence[int]:
         """interPlan's rule for agent i (pose: its box centre now): () keeps the expanded footprint, (0,) drops it."""
-        if not shapely.intersects(self._expanded, corridor):
+        a, b = self._expanded_bounds, corridor_bounds
+        if a[0] > b[2] or a[2] < b[0] or a[1] > b[3] or a[3] < b[1]:  # boxes apart: the corridor misses it
+            return ()
+        if not shapely.intersects(self._expanded, corridor()):
             return ()
         point = shapely.Point(float(pose[0]), float(pose[1]))
         lane = next((seg for seg in self.routes[i] if self._polygon(seg).contains(point)), None)
@@ -336,7 +344,7 @@ class InterplanIDMAgents(IDMAgents):
         ego = shapely.Point(float(self._ego_center[0]), float(self._ego_center[1]))
         if self._polygon(lane).contains(ego):
             return (0,)
-        if self._ego_block == self.map.lane(lane).roadblock_id:
+        if self._ego_roadblock() == self.map.lane(lane).roadblock_id:
             ahead = (self._ego_center[0] - pose[0]) * math.cos(pose[2]) + \
                 (self._ego_center[1] - pose[1]) * math.sin(pose[2])
             if ahead < 0 or self.behaviour == "ASSERTIVE":
@@ -411,15 +419,9 @@ class LaneChangeTraffic:
     def past_frames(self, count: int) -> List[ObjectFrame]:
         """The `count` frames before iteration 0 (interPlan's `get_past_tracked_objects`, without its noise): each
         spawned vehicle moved back along its lane by its velocity's first component × 0.05 s × (23 − sample)."""
-        from rapid_planner.geometry.boxes import box_corners
-        import torch
-
         f = self.spawned
-        segments = []
-        for k in range(len(f)):
-            corners = box_corners(torch.as_tensor(f.pose[k:k + 1, :2]), torch.as_tensor(f.pose[k:k + 1, 2]),
-                                  float(f.size[k, 1]), float(f.size[k, 0]))[0].numpy()
-            segments.append(starting_segment(self.map, f.pose[k], corners))
+        segments = [starting_segment(self.map, f.pose[k], (float(f.size[k, 1]), float(f.size[k, 0])))
+                    for k in range(len(f))]
         frames = []
         for sample in range(count):
             poses = f.pose.copy()
