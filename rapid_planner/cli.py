@@ -23,6 +23,7 @@ from rapid_planner.cli_options import (
     add_max_scenarios,
 )
 from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
+from rapid_planner.models.critic_scores import SCORES
 from rapid_planner.policy.deploy_config import SELECTIONS, SKIP_NOISE, DeployConfig
 from rapid_planner.training.distillation_config import DISTANCES, GUIDANCE_READOUTS, WEIGHTINGS, DistillConfig
 from rapid_planner.training.feature_cache_config import CacheConfig
@@ -118,7 +119,8 @@ def _build_buffer(p: argparse.ArgumentParser) -> None:
 
 
 def _train_critic(p: argparse.ArgumentParser) -> None:
-    add_config_arguments(p, IQLConfig, choices={"v_target": ("mean", "min")}, required=("buffer", "out"))
+    add_config_arguments(p, IQLConfig, choices={"v_target": ("mean", "min"), "score": SCORES},
+                         required=("buffer", "out"))
     add_machine_arguments(p, progress=True)
 
 
@@ -223,6 +225,9 @@ def _diagnose_critic(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p, DiagnoseConfig, skip=("num_samples", "temperatures", "nfe_sweep", "fit_samples"))
     add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS + ("noise_scale", "skip_noise"),
                          choices={"skip_noise": SKIP_NOISE}, recipe=False)
+    p.add_argument("--critic-score", choices=SCORES, default=None,
+                   help="rank by this score of the critic instead of the one it was saved with (a critic with "
+                        "multiplier heads; see models/critic.py)")
     p.add_argument("--out", required=True, help="output folder (diagnose.md, diagnose.json)")
     add_machine_arguments(p, progress=True)
 

@@ -8,6 +8,7 @@ the checkpoints of a `--checkpoint` bundle.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import time
@@ -177,6 +178,8 @@ def diagnose_critic(args: argparse.Namespace) -> int:
                                           device=resolve_device(args.device), num_candidates=sampler.num_candidates,
                                           nfe=sampler.nfe, selection="critic", noise_scale=sampler.noise_scale,
                                           skip_noise=sampler.skip_noise, seed=config.seed, measure_time=False)
+    if args.critic_score is not None:  # compare the scores of one critic without retraining it
+        policy.critic.config = dataclasses.replace(policy.critic.config, score=args.critic_score)
     scenes = sd.load_scenes(args.data_root, args.maps_root, config)
     out = Path(args.out)
     critic_ranking.run(policy, scenes, config, out, {**{k: v for k, v in paths.items() if v},

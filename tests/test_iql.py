@@ -379,6 +379,7 @@ def write_blocked_lane_buffer(folder, scenarios: int = 10, per_scenario: int = 4
         ego = torch.zeros(n, 6)
         sub = torch.ones(n, j, len(SUBSCORES))  # sub-scores that make up such a reward: safe = 1, progress in m
         sub[..., SUBSCORES.index("multiplicative")] = (reward > 0).float()
+        sub[..., SUBSCORES.index("no_collision")] = (reward > 0).float()  # the blocked plans hit the car
         sub[..., SUBSCORES.index("progress_raw")] = 8.0 * speed
         shard = {"format": SHARD_FORMAT, "format_version": FORMAT_VERSION, "shard": i,
                  "scenario_tokens": [f"tok{i}"], "state": state.half(), "next_state": state.half(),
@@ -432,3 +433,40 @@ def test_plan_interactions_let_the_critic_rank_the_actions_of_unseen_states(tmp_
         atomic_torch_save(shard, path)
     with pytest.raises(RuntimeError, match="stores no scene context|does not store"):
         train_critic(IQLConfig(out=str(tmp_path / "c"), interactions=True, **{**common, "steps": 2}), progress=False)
+
+
+def test_multiplier_heads_learn_the_scorers_verdict_and_rank_unseen_states(tmp_path):
+    """A state-free head learns which plans reach the car (no_collision < 1) from the stored sub-scores: on held-out
+    states it separates them (AUC) and, times the route progress, ranks each state's plans; a buffer without the
+    alternatives' sub-scores is refused with the reason; training with heads resumes exactly."""
+    buf = tmp_path / "buffer"
+    write_blocked_lane_buffer(buf)
+    names = ["agent_clearance", "route_margin", "route_progress", "route_box_margin"]
+    common = dict(buffer=str(buf), batch_size=64, hidden_dim=32, steps=600, eval_every=600, save_every=300,
+                  held_out_fraction=0.3, gamma=0.0, lr=1e-3, interactions=True, interaction_features=names,
+                  multiplier_heads=["no_collision"], score="multipliers_x_progress")
+    metrics = train_critic(IQLConfig(out=str(tmp_path / "heads"), **common), progress=False)
+    held = metrics["held_out"]
+    assert held["multiplier_auc_no_collision"] > 0.95, held
+    assert held["within_state_spearman_median"] > 0.8, held
+    critic = load_critic(tmp_path / "heads" / "critic.pt")
+    assert critic.config.score == "multipliers_x_progress" and critic.multipliers is not None
+    history = json.loads((tmp_path / "heads" / "metrics.json").read_text())["history"]
+    assert history["multiplier_loss"][-1] < 0.5 * history["multiplier_loss"][0]
+    # resume: 300 steps, then on to 600, gives the same heads as one run
+    train_critic(IQLConfig(out=str(tmp_path / "resumed"), **{**common, "steps": 300}), progress=False)
+    train_critic(IQLConfig(out=str(tmp_path / "resumed"), **common), progress=False)
+    resumed = load_critic(tmp_path / "resumed" / "critic.pt")
+    for (name, pa), pb in zip(critic.state_dict().items(), resumed.state_dict().values()):
+        torch.testing.assert_close(pa, pb, rtol=0, atol=0, msg=f"parameter {name} differs after resuming")
+    with pytest.raises(ValueError, match="need interactions"):
+        IQLConfig(multiplier_heads=["no_collision"])
+    with pytest.raises(ValueError, match="name them"):
+        IQLConfig(interactions=True, score="multipliers_x_q")
+    for path in (buf / "shards").glob("*.pt"):
+        shard = torch.load(path, weights_only=True)
+        shard.pop("alt_subscores")
+        shard["format_version"] = 4
+        atomic_torch_save(shard, path)
+    with pytest.raises(RuntimeError, match="stores none for its alternatives"):
+        train_critic(IQLConfig(out=str(tmp_path / "old"), **{**common, "steps": 2}), progress=False)

@@ -39,6 +39,18 @@ action features. They need the scene's raw inputs: `state_input(encoded, ego_dyn
 context (`plan_context(raw)`, `context_dim` wide) to the state, and only the state part before it is standardised
 and embedded; V never reads it. A buffer of format 4 stores that context for every state.
 
+Multiplier heads (ours, issue 18; `CriticConfig.multiplier_heads`). The modified PDM score is the product of its
+multipliers (no collision, drivable area, driving direction) times a weighted mean of progress, TTC and comfort, and
+within one scene the multipliers make most of its spread. A TD head that must find "this plan leaves the drivable
+area" in pooled tokens of one state at a time does not (held-out within-state Spearman 0.3); a state-free classifier
+on what a plan does in its scene does (held-out AUC 0.93 for drivable area and for collisions, 0.99 for driving
+direction; `results/critic/five-town-v6/`). Each head reads the action features, the plan-interaction features and
+the ego's dynamics (the standardised tail of the state, with `ego_dynamics`) and gives the logit of
+p_m = P(multiplier m < 1), trained with a binary cross-entropy on the buffer's sub-scores of every stored action.
+`CriticConfig.score` says what `q` returns for selection and guidance (`models.critic_scores.SCORES`): Q̄, or
+Π_m (1 − p_m) times max(Q̄, 0) or times the route progress at `progress_time`, the last two being the scorer's own form: multipliers times what orders the plans that pass them (with γ = 0 the
+TD heads regress the reward itself, so Q̄ ≥ 0 there).
+
 Networks (CORL-style `TwinQ` / `ValueFunction`): s is standardised per feature with statistics of the training
 buffer (stored in the critic); each Q head embeds the state (Linear -> LayerNorm -> SiLU) and the action features
 (Linear -> LayerNorm -> SiLU) separately, so that for K candidates of one scene the
@@ -60,9 +72,10 @@ from torch import Tensor
 from rapid_planner.checkpoint import (CheckpointError, config_from_dict, load_checkpoint, load_state_dict_strict,
                                       save_checkpoint)
 from rapid_planner.features.ego_dynamics import EGO_DYNAMICS_DIM
+from rapid_planner.models.critic_scores import MULTIPLIERS, SCORES
 from rapid_planner.features.normalization import ego_plan_in_metres
-from rapid_planner.features.plan_interactions import (DEFAULT_FEATURES, INTERACTION_FEATURES, context_dim, num_features,
-                                                      plan_context, plan_interactions)
+from rapid_planner.features.plan_interactions import (DEFAULT_FEATURES, INTERACTION_FEATURES, SAMPLE_STRIDE,
+                                                      context_dim, num_features, plan_context, plan_interactions)
 
 NEAREST_AGENTS = 4  # fused tokens of the agents nearest to the ego kept verbatim in the state summary
 NEAREST_LANES = 2  # fused tokens of the lanes nearest to the ego kept verbatim in the state summary
@@ -178,6 +191,10 @@ class CriticConfig:
     interactions: bool = False  # the Q heads also read `features.plan_interactions` of each plan with its scene
     interaction_features: List[str] = field(default_factory=lambda: list(DEFAULT_FEATURES))  # which, in this order
     context_slots: List[int] = field(default_factory=lambda: [32, 5, 70, 20])  # agents, statics, lanes, lane points
+    multiplier_heads: List[str] = field(default_factory=list)  # scorer multipliers (`MULTIPLIERS`) given a head each
+    multiplier_hidden_dim: int = 128  # width of the multiplier heads' two hidden layers
+    score: str = "q"  # what `q` returns: one of `SCORES` (module docstring)
+    progress_time: float = 4.0  # [s] the route progress "multipliers_x_progress" reads (the scorer's 4 s horizon)
     action_mean: List[float] = field(default_factory=lambda: [10.0, 0.0, 0.0, 0.0])  # ego normaliser mean (metres back)
     action_std: List[float] = field(default_factory=lambda: [20.0, 20.0, 1.0, 1.0])  # ego normaliser std
 
@@ -190,6 +207,11 @@ class CriticConfig:
     def interaction_dim(self) -> int:
         """Width of the plan-interaction features (0 without interactions)."""
         return num_features(self.future_len, self.interaction_features) if self.interactions else 0
+
+    @property
+    def progress_index(self) -> int:
+        """The sampled time of `plan_interactions` at `progress_time` (every `SAMPLE_STRIDE` poses of 0.1 s)."""
+        return int(round(self.progress_time / (0.1 * SAMPLE_STRIDE))) - 1
 
     @property
     def action_feature_dim(self) -> int:
@@ -208,6 +230,23 @@ class CriticConfig:
         if unknown or not self.interaction_features:
             raise ValueError(f"CriticConfig: unknown interaction_features {unknown} (known: "
                              f"{list(INTERACTION_FEATURES)})")
+        bad = [m for m in self.multiplier_heads if m not in MULTIPLIERS]
+        if bad or len(set(self.multiplier_heads)) != len(self.multiplier_heads):
+            raise ValueError(f"CriticConfig: multiplier_heads {self.multiplier_heads} must name distinct multipliers "
+                             f"of {list(MULTIPLIERS)}")
+        if self.multiplier_heads and not self.interactions:
+            raise ValueError("CriticConfig: multiplier_heads read the plan-interaction features: set interactions")
+        if self.score not in SCORES:
+            raise ValueError(f"CriticConfig: score must be one of {list(SCORES)}, got {self.score!r}")
+        if self.score != "q" and not self.multiplier_heads:
+            raise ValueError(f"CriticConfig: score {self.score!r} multiplies by the multiplier heads: name them")
+        if self.score == "multipliers_x_progress":
+            if "route_progress" not in self.interaction_features:
+                raise ValueError("CriticConfig: score 'multipliers_x_progress' reads the route_progress interaction "
+                                 "feature: add it to interaction_features")
+            if not 0 <= self.progress_index < self.future_len // SAMPLE_STRIDE:
+                raise ValueError(f"CriticConfig: progress_time {self.progress_time} s is not a sampled time of a "
+                                 f"{self.future_len}-pose plan")
         if len(self.action_origin) != self.action_dim:
             raise ValueError(f"CriticConfig: action_origin has {len(self.action_origin)} values, action_dim is "
                              f"{self.action_dim}")
@@ -290,6 +329,29 @@ class ValueFunction(nn.Module):
         return self.net(s).squeeze(-1)
 
 
+class MultiplierHeads(nn.Module):
+    """P(multiplier < 1) of each named scorer multiplier, state-free: one MLP on the action features (plan
+    interactions included) and the ego's dynamics -> one logit per multiplier."""
+
+    def __init__(self, config: CriticConfig):
+        super().__init__()
+        c = config
+        self.ego_dim = EGO_DYNAMICS_DIM if c.ego_dynamics else 0
+        self.net = _mlp(c.action_feature_dim + self.ego_dim, c.multiplier_hidden_dim, 2, len(c.multiplier_heads),
+                        c.layer_norm, c.dropout)
+
+    def forward(self, s: Tensor, a_features: Tensor) -> Tensor:
+        """Standardised s [*S, Ds] (its ego-dynamics tail is read), action features [*S, *K, F] -> logits
+        [*S, *K, M]."""
+        x = a_features
+        if self.ego_dim:
+            ego = s[..., -self.ego_dim:]
+            extra = a_features.dim() - s.dim()
+            ego = ego.reshape(*ego.shape[:-1], *([1] * extra), self.ego_dim).expand(*a_features.shape[:-1], -1)
+            x = torch.cat([a_features, ego.to(a_features)], dim=-1)
+        return self.net(x)
+
+
 class Critic(nn.Module):
     """Twin Q and V. `q(s [B, Ds], a [B, K, 80, 4]) -> [B, K]`; `a` may have any extra leading dims after s's."""
 
@@ -298,6 +360,7 @@ class Critic(nn.Module):
         self.config = config
         self.q_nets = nn.ModuleList([QNetwork(config), QNetwork(config)])
         self.value = ValueFunction(config)
+        self.multipliers = MultiplierHeads(config) if config.multiplier_heads else None
         self.register_buffer("action_origin", torch.tensor(config.action_origin, dtype=torch.float32),
                              persistent=False)
         # per-feature standardisation of s, fitted on the training buffer (`set_state_statistics`), saved with it
@@ -409,15 +472,16 @@ class Critic(nn.Module):
             f = torch.cat([f, x], dim=-1)
         return f
 
-    def _features_of(self, s: Tensor, a: Tensor) -> Tensor:
+    def _inputs(self, s: Tensor, a: Tensor) -> Tuple[Tensor, Tensor, Optional[Tensor]]:
+        """(standardised state, action features, raw plan interactions or None) of plans a in the scenes of s."""
+        self._check(s, a)
         a = a.to(self.action_origin.dtype)
-        return self.features(a, self.interactions_of(s, a) if self.config.interactions else None)
+        inter = self.interactions_of(s, a) if self.config.interactions else None
+        return self.normalize_state(s), self.features(a, inter), inter
 
     def q_both(self, s: Tensor, a: Tensor) -> Tuple[Tensor, Tensor]:
         """(Q1, Q2), each [*S, *K]; the action features are computed once."""
-        self._check(s, a)
-        f = self._features_of(s, a)
-        s = self.normalize_state(s)
+        s, f, _ = self._inputs(s, a)
         return self.q_nets[0](s, f), self.q_nets[1](s, f)
 
     def q1(self, s: Tensor, a: Tensor) -> Tensor:
@@ -426,10 +490,28 @@ class Critic(nn.Module):
     def q2(self, s: Tensor, a: Tensor) -> Tensor:
         return self.q_both(s, a)[1]
 
+    def multiplier_logits(self, s: Tensor, a: Tensor) -> Tensor:
+        """Logits [*S, *K, M] of P(multiplier < 1), M = `CriticConfig.multiplier_heads` in order."""
+        if self.multipliers is None:
+            raise ValueError("critic: this critic has no multiplier heads (CriticConfig.multiplier_heads)")
+        s, f, _ = self._inputs(s, a)
+        return self.multipliers(s, f)
+
     def q(self, s: Tensor, a: Tensor) -> Tensor:
-        """Q̄ = ½(Q1 + Q2) (what selection and guidance use)."""
-        q1, q2 = self.q_both(s, a)
-        return 0.5 * (q1 + q2)
+        """What selection and guidance rank by, [*S, *K]: Q̄ = ½(Q1 + Q2), or with multiplier heads the product
+        `CriticConfig.score` names (module docstring)."""
+        c = self.config
+        sn, f, inter = self._inputs(s, a)
+        if c.score == "multipliers_x_progress":
+            base = inter.unflatten(-1, (-1, len(c.interaction_features)))[
+                ..., c.progress_index, c.interaction_features.index("route_progress")].to(f).clamp_min(0.0)
+        else:
+            base = 0.5 * (self.q_nets[0](sn, f) + self.q_nets[1](sn, f))
+            if c.score == "q":
+                return base
+            base = base.clamp_min(0.0)
+        keep = torch.sigmoid(-self.multipliers(sn, f)).prod(-1)  # Π_m (1 − p_m)
+        return keep * base
 
     def v(self, s: Tensor) -> Tensor:
         self._check(s)
@@ -458,5 +540,5 @@ def load_critic(path: Union[str, Path], device: Union[str, torch.device] = "cpu"
     return critic.to(device).eval().requires_grad_(False)
 
 
-__all__ = ["Critic", "CriticConfig", "QNetwork", "ValueFunction", "critic_state", "critic_state_dim",
+__all__ = ["Critic", "CriticConfig", "QNetwork", "ValueFunction", "MultiplierHeads", "MULTIPLIERS", "SCORES", "critic_state", "critic_state_dim",
            "action_features", "save_critic", "load_critic", "NEAREST_AGENTS", "NEAREST_LANES"]

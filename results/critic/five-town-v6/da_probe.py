@@ -20,21 +20,10 @@ import torch
 
 from rapid_planner.features.plan_interactions import INTERACTION_FEATURES
 from rapid_planner.models.critic import Critic, action_features
+from rapid_planner.rank_correlation import roc_auc
 from rapid_planner.training.iql import buffer_interactions, critic_config_for
 from rapid_planner.training.iql_config import IQLConfig
 from rapid_planner.training.replay_buffer import SUBSCORES, load_buffer
-
-
-def auc(score: np.ndarray, positive: np.ndarray) -> float:
-    """Area under the ROC curve (rank statistic; ties averaged)."""
-    order = score.argsort(kind="stable")
-    ranks = np.empty(len(score))
-    ranks[order] = np.arange(1, len(score) + 1)
-    for value in np.unique(score):  # average tied ranks
-        tied = score == value
-        ranks[tied] = ranks[tied].mean()
-    n_pos, n_neg = positive.sum(), (~positive).sum()
-    return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
 def recall_at_rate(score: np.ndarray, positive: np.ndarray) -> float:
@@ -83,9 +72,9 @@ def main() -> None:
     out = {"target": target, "held-out plans": int(hm.sum() * fail.shape[1]),
            "failures among them": int(fail[hm].sum())}
     for key, s in (("learned head", logit), ("feature rule (corner off route within 4 s)", rule)):
-        out[key] = {"auc": round(auc(s[hm].ravel(), fail[hm].ravel()), 3),
+        out[key] = {"auc": round(roc_auc(s[hm].ravel(), fail[hm].ravel()), 3),
                     "recall at the failure rate": round(recall_at_rate(s[hm].ravel(), fail[hm].ravel()), 3),
-                    "auc on training scenarios": round(auc(s[~hm].ravel(), fail[~hm].ravel()), 3)}
+                    "auc on training scenarios": round(roc_auc(s[~hm].ravel(), fail[~hm].ravel()), 3)}
     print(json.dumps(out, indent=1))
     if len(sys.argv) > 3:
         torch.save({"net": net.state_dict(), "mean": mean, "std": std, "action_origin": critic.action_origin,
