@@ -227,7 +227,7 @@ def _diagnose_critic(p: argparse.ArgumentParser) -> None:
                          choices={"skip_noise": SKIP_NOISE}, recipe=False)
     p.add_argument("--critic-score", choices=SCORES, default=None,
                    help="rank by this score of the critic instead of the one it was saved with (a critic with "
-                        "multiplier heads; see models/critic.py)")
+                        "sub-score heads; see models/critic_scores.py)")
     p.add_argument("--out", required=True, help="output folder (diagnose.md, diagnose.json)")
     add_machine_arguments(p, progress=True)
 

@@ -263,19 +263,20 @@ def test_a_critic_with_plan_interactions_reads_the_scene_context(tmp_path):
     torch.testing.assert_close(loaded.q(s_blocked, a), critic.q(s_blocked, a), rtol=0, atol=0)
 
 
-def test_multiplier_heads_scale_what_the_critic_ranks_by(tmp_path):
-    """With multiplier heads `q` is Π(1 − p_m) times Q̄ or the route progress, as `CriticConfig.score` says; the
-    heads read the ego's dynamics, pass gradients to the plans (guidance) and survive a save / load exactly."""
+def test_subscore_heads_give_what_the_critic_ranks_by(tmp_path):
+    """With sub-score heads `q` is Π m̂ (multipliers) times Q̄ or the route progress, or the scorer's formula, as
+    `CriticConfig.score` says; the heads read the ego's dynamics, pass gradients to the plans (guidance) and survive a
+    save / load exactly."""
     import dataclasses
 
     from tests.test_plan_interactions import AGENTS, LANES, POINTS, STATICS, raw_scene, straight_plan
 
     torch.manual_seed(0)
     names = ["agent_clearance", "route_margin", "route_progress", "route_box_margin"]
+    heads = ["no_collision", "drivable_area", "ttc", "comfort", "lane_following", "proximity"]
     config = CriticConfig.for_teacher(D, hidden_dim=32, interactions=True, interaction_features=names,
                                       ego_dynamics=True, context_slots=[AGENTS, STATICS, LANES, POINTS],
-                                      multiplier_heads=["no_collision", "drivable_area"], score="multipliers_x_q",
-                                      multiplier_hidden_dim=16)
+                                      subscore_heads=heads, score="multipliers_x_q", subscore_hidden_dim=16)
     critic = Critic(config).eval()
     raw = raw_scene(agents=[(12.0, 0.0, 0.0, 0.0, 0.0, 4.0, 2.0)], lanes=[((-10.0, 0.0), (90.0, 0.0), 2.0)],
                     route=[0])
@@ -284,31 +285,35 @@ def test_multiplier_heads_scale_what_the_critic_ranks_by(tmp_path):
     metres = torch.stack([straight_plan(v) for v in (0.5, 3.0, 6.0)])
     xycs = torch.cat([metres[..., :2], torch.cos(metres[..., 2:]), torch.sin(metres[..., 2:])], -1)
     a = ((xycs - torch.tensor(config.action_mean)) / torch.tensor(config.action_std))[None]  # [1, 3, 80, 4]
-    logits = critic.multiplier_logits(s, a)
-    assert logits.shape == (1, 3, 2)
-    keep = torch.sigmoid(-logits).prod(-1)
+    m = torch.sigmoid(critic.subscore_logits(s, a))
+    assert m.shape == (1, 3, 6)
+    keep = m[..., 0] * m[..., 1]  # the multiplier heads only
     q_bar = 0.5 * sum(critic.q_both(s, a))
     torch.testing.assert_close(critic.q(s, a), keep * q_bar.clamp_min(0.0))
     progress = critic.interactions_of(s, a).reshape(1, 3, 16, 4)[..., 7, 2]  # the 4 s sample, route progress
     assert bool((progress[0, 1:] > progress[0, :-1]).all())  # faster plans get further
     critic.config = dataclasses.replace(config, score="multipliers_x_progress")
     torch.testing.assert_close(critic.q(s, a), keep * progress.clamp_min(0.0))
+    critic.config = dataclasses.replace(config, score="pdm")
+    ep = keep * progress / (keep * progress).max()  # progress over the best of the set, as the scorer has it
+    by_hand = keep * (2 * ep + 5 * m[..., 2] + 5 * m[..., 3] + 1 * m[..., 4] + 5 * m[..., 5]) / 18
+    torch.testing.assert_close(critic.q(s, a), by_hand)
     critic.config = dataclasses.replace(config, score="q")
     torch.testing.assert_close(critic.q(s, a), q_bar)
     critic.config = config
     other = critic.state_input(fake_encoded(batch=1), torch.tensor([[0.0, 0, -3.0, 0, 0, 0.2]]), raw)
-    assert not torch.allclose(critic.multiplier_logits(other, a), logits)  # the heads read the ego's dynamics
+    assert not torch.allclose(critic.subscore_logits(other, a), critic.subscore_logits(s, a))  # they read the ego
     plans = a.clone().requires_grad_(True)
     critic.q(s, plans).sum().backward()
     assert torch.isfinite(plans.grad).all() and float(plans.grad.abs().sum()) > 0
     loaded = load_critic(save_critic(tmp_path / "heads.pt", critic))
-    assert loaded.config.multiplier_heads == ["no_collision", "drivable_area"]
+    assert loaded.config.subscore_heads == heads
     torch.testing.assert_close(loaded.q(s, a), critic.q(s, a), rtol=0, atol=0)
     plain = Critic(small_config()).eval()
-    with pytest.raises(ValueError, match="no multiplier heads"):
-        plain.multiplier_logits(critic_state(fake_encoded(batch=1)), a)
-    for bad, match in (({"multiplier_heads": ["progress"]}, "must name distinct multipliers"),
-                       ({"multiplier_heads": ["no_collision"]}, "set interactions"),
+    with pytest.raises(ValueError, match="no sub-score heads"):
+        plain.subscore_logits(critic_state(fake_encoded(batch=1)), a)
+    for bad, match in (({"subscore_heads": ["progress"]}, "must name distinct sub-scores"),
+                       ({"subscore_heads": ["no_collision"]}, "set interactions"),
                        ({"score": "multipliers_x_q"}, "name them"),
                        ({"score": "banana"}, "score must be one of")):
         with pytest.raises(ValueError, match=match):
@@ -317,3 +322,5 @@ def test_multiplier_heads_scale_what_the_critic_ranks_by(tmp_path):
         dataclasses.replace(config, interaction_features=["agent_clearance"], score="multipliers_x_progress")
     with pytest.raises(ValueError, match="not a sampled time"):
         dataclasses.replace(config, progress_time=9.0, score="multipliers_x_progress")
+    with pytest.raises(ValueError, match=r"lacks \['ttc'"):
+        dataclasses.replace(config, subscore_heads=["no_collision"], score="pdm")

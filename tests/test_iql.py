@@ -435,7 +435,7 @@ def test_plan_interactions_let_the_critic_rank_the_actions_of_unseen_states(tmp_
         train_critic(IQLConfig(out=str(tmp_path / "c"), interactions=True, **{**common, "steps": 2}), progress=False)
 
 
-def test_multiplier_heads_learn_the_scorers_verdict_and_rank_unseen_states(tmp_path):
+def test_subscore_heads_learn_the_scorers_verdict_and_rank_unseen_states(tmp_path):
     """A state-free head learns which plans reach the car (no_collision < 1) from the stored sub-scores: on held-out
     states it separates them (AUC) and, times the route progress, ranks each state's plans; a buffer without the
     alternatives' sub-scores is refused with the reason; training with heads resumes exactly."""
@@ -444,15 +444,15 @@ def test_multiplier_heads_learn_the_scorers_verdict_and_rank_unseen_states(tmp_p
     names = ["agent_clearance", "route_margin", "route_progress", "route_box_margin"]
     common = dict(buffer=str(buf), batch_size=64, hidden_dim=32, steps=600, eval_every=600, save_every=300,
                   held_out_fraction=0.3, gamma=0.0, lr=1e-3, interactions=True, interaction_features=names,
-                  multiplier_heads=["no_collision"], score="multipliers_x_progress")
+                  subscore_heads=["no_collision"], score="multipliers_x_progress")
     metrics = train_critic(IQLConfig(out=str(tmp_path / "heads"), **common), progress=False)
     held = metrics["held_out"]
-    assert held["multiplier_auc_no_collision"] > 0.95, held
+    assert held["subscore_auc_no_collision"] > 0.95 and held["subscore_mae_no_collision"] < 0.1, held
     assert held["within_state_spearman_median"] > 0.8, held
     critic = load_critic(tmp_path / "heads" / "critic.pt")
-    assert critic.config.score == "multipliers_x_progress" and critic.multipliers is not None
+    assert critic.config.score == "multipliers_x_progress" and critic.subscores is not None
     history = json.loads((tmp_path / "heads" / "metrics.json").read_text())["history"]
-    assert history["multiplier_loss"][-1] < 0.5 * history["multiplier_loss"][0]
+    assert history["subscore_loss"][-1] < 0.5 * history["subscore_loss"][0]
     # resume: 300 steps, then on to 600, gives the same heads as one run
     train_critic(IQLConfig(out=str(tmp_path / "resumed"), **{**common, "steps": 300}), progress=False)
     train_critic(IQLConfig(out=str(tmp_path / "resumed"), **common), progress=False)
@@ -460,7 +460,7 @@ def test_multiplier_heads_learn_the_scorers_verdict_and_rank_unseen_states(tmp_p
     for (name, pa), pb in zip(critic.state_dict().items(), resumed.state_dict().values()):
         torch.testing.assert_close(pa, pb, rtol=0, atol=0, msg=f"parameter {name} differs after resuming")
     with pytest.raises(ValueError, match="need interactions"):
-        IQLConfig(multiplier_heads=["no_collision"])
+        IQLConfig(subscore_heads=["no_collision"])
     with pytest.raises(ValueError, match="name them"):
         IQLConfig(interactions=True, score="multipliers_x_q")
     for path in (buf / "shards").glob("*.pt"):

@@ -39,17 +39,18 @@ action features. They need the scene's raw inputs: `state_input(encoded, ego_dyn
 context (`plan_context(raw)`, `context_dim` wide) to the state, and only the state part before it is standardised
 and embedded; V never reads it. A buffer of format 4 stores that context for every state.
 
-Multiplier heads (ours, issue 18; `CriticConfig.multiplier_heads`). The modified PDM score is the product of its
-multipliers (no collision, drivable area, driving direction) times a weighted mean of progress, TTC and comfort, and
-within one scene the multipliers make most of its spread. A TD head that must find "this plan leaves the drivable
-area" in pooled tokens of one state at a time does not (held-out within-state Spearman 0.3); a state-free classifier
-on what a plan does in its scene does (held-out AUC 0.93 for drivable area and for collisions, 0.99 for driving
-direction; `results/critic/five-town-v6/`). Each head reads the action features, the plan-interaction features and
-the ego's dynamics (the standardised tail of the state, with `ego_dynamics`) and gives the logit of
-p_m = P(multiplier m < 1), trained with a binary cross-entropy on the buffer's sub-scores of every stored action.
-`CriticConfig.score` says what `q` returns for selection and guidance (`models.critic_scores.SCORES`): Q̄, or
-Π_m (1 − p_m) times max(Q̄, 0) or times the route progress at `progress_time`, the last two being the scorer's own form: multipliers times what orders the plans that pass them (with γ = 0 the
-TD heads regress the reward itself, so Q̄ ≥ 0 there).
+Sub-score heads (ours, issue 18; `CriticConfig.subscore_heads`). The modified PDM score is the product of its
+multipliers (no collision, drivable area, driving direction, speed limit) times a weighted mean of progress, TTC,
+comfort, lane following and proximity, and within one scene the multipliers make most of its spread. A TD head that
+must find "this plan leaves the drivable area" in pooled tokens of one state at a time does not (held-out within-state
+Spearman 0.3); a state-free classifier of what a plan does in its scene does (held-out AUC 0.93 for drivable area
+and for collisions, 0.99 for driving direction; `results/critic/five-town-v6/`). Each head reads the action
+features, the plan-interaction features and the ego's dynamics (the standardised tail of the state, with
+`ego_dynamics`) and predicts the sub-score's value m̂ = σ(logit) ∈ (0, 1), trained with a binary cross-entropy
+against the buffer's sub-scores of every stored action (soft targets for the graded ones). `CriticConfig.score` says
+what `q` returns for selection and guidance (`models.critic_scores`): Q̄, Π m̂ over the multiplier heads times
+max(Q̄, 0) or times the route progress at `progress_time`, or the scorer's whole formula ("pdm") with every sub-score
+predicted and the route progress normalised over the candidate set the query holds (its K axis).
 
 Networks (CORL-style `TwinQ` / `ValueFunction`): s is standardised per feature with statistics of the training
 buffer (stored in the critic); each Q head embeds the state (Linear -> LayerNorm -> SiLU) and the action features
@@ -72,7 +73,7 @@ from torch import Tensor
 from rapid_planner.checkpoint import (CheckpointError, config_from_dict, load_checkpoint, load_state_dict_strict,
                                       save_checkpoint)
 from rapid_planner.features.ego_dynamics import EGO_DYNAMICS_DIM
-from rapid_planner.models.critic_scores import MULTIPLIERS, SCORES
+from rapid_planner.models.critic_scores import HEAD_SUBSCORES, MULTIPLIERS, SCORES, WEIGHTED
 from rapid_planner.features.normalization import ego_plan_in_metres
 from rapid_planner.features.plan_interactions import (DEFAULT_FEATURES, INTERACTION_FEATURES, SAMPLE_STRIDE,
                                                       context_dim, num_features, plan_context, plan_interactions)
@@ -191,10 +192,12 @@ class CriticConfig:
     interactions: bool = False  # the Q heads also read `features.plan_interactions` of each plan with its scene
     interaction_features: List[str] = field(default_factory=lambda: list(DEFAULT_FEATURES))  # which, in this order
     context_slots: List[int] = field(default_factory=lambda: [32, 5, 70, 20])  # agents, statics, lanes, lane points
-    multiplier_heads: List[str] = field(default_factory=list)  # scorer multipliers (`MULTIPLIERS`) given a head each
-    multiplier_hidden_dim: int = 128  # width of the multiplier heads' two hidden layers
+    subscore_heads: List[str] = field(default_factory=list)  # scorer sub-scores (`HEAD_SUBSCORES`) given a head each
+    subscore_hidden_dim: int = 128  # width of the sub-score heads' two hidden layers
     score: str = "q"  # what `q` returns: one of `SCORES` (module docstring)
-    progress_time: float = 4.0  # [s] the route progress "multipliers_x_progress" reads (the scorer's 4 s horizon)
+    progress_time: float = 4.0  # [s] the route progress the scores read (the scorer's 4 s horizon)
+    pdm_weights: List[float] = field(default_factory=lambda: [2.0, 5.0, 5.0, 1.0, 5.0])  # progress, then `WEIGHTED`
+    pdm_progress_threshold: float = 0.1  # [m] below this best progress of a set every plan gets EP = 1 ("pdm")
     action_mean: List[float] = field(default_factory=lambda: [10.0, 0.0, 0.0, 0.0])  # ego normaliser mean (metres back)
     action_std: List[float] = field(default_factory=lambda: [20.0, 20.0, 1.0, 1.0])  # ego normaliser std
 
@@ -230,20 +233,27 @@ class CriticConfig:
         if unknown or not self.interaction_features:
             raise ValueError(f"CriticConfig: unknown interaction_features {unknown} (known: "
                              f"{list(INTERACTION_FEATURES)})")
-        bad = [m for m in self.multiplier_heads if m not in MULTIPLIERS]
-        if bad or len(set(self.multiplier_heads)) != len(self.multiplier_heads):
-            raise ValueError(f"CriticConfig: multiplier_heads {self.multiplier_heads} must name distinct multipliers "
-                             f"of {list(MULTIPLIERS)}")
-        if self.multiplier_heads and not self.interactions:
-            raise ValueError("CriticConfig: multiplier_heads read the plan-interaction features: set interactions")
+        bad = [m for m in self.subscore_heads if m not in HEAD_SUBSCORES]
+        if bad or len(set(self.subscore_heads)) != len(self.subscore_heads):
+            raise ValueError(f"CriticConfig: subscore_heads {self.subscore_heads} must name distinct sub-scores of "
+                             f"{list(HEAD_SUBSCORES)}")
+        if self.subscore_heads and not self.interactions:
+            raise ValueError("CriticConfig: subscore_heads read the plan-interaction features: set interactions")
         if self.score not in SCORES:
             raise ValueError(f"CriticConfig: score must be one of {list(SCORES)}, got {self.score!r}")
-        if self.score != "q" and not self.multiplier_heads:
-            raise ValueError(f"CriticConfig: score {self.score!r} multiplies by the multiplier heads: name them")
-        if self.score == "multipliers_x_progress":
+        if self.score != "q" and not set(self.subscore_heads) & set(MULTIPLIERS):
+            raise ValueError(f"CriticConfig: score {self.score!r} multiplies by the multiplier heads: name them "
+                             f"(subscore_heads, of {list(MULTIPLIERS)})")
+        missing = [t for t in WEIGHTED if t not in self.subscore_heads]
+        if self.score == "pdm" and missing:
+            raise ValueError(f"CriticConfig: score 'pdm' predicts every weighted term: subscore_heads lacks {missing}")
+        if len(self.pdm_weights) != 1 + len(WEIGHTED):
+            raise ValueError(f"CriticConfig: pdm_weights holds progress then {list(WEIGHTED)}: "
+                             f"{1 + len(WEIGHTED)} values, got {len(self.pdm_weights)}")
+        if self.score in ("multipliers_x_progress", "pdm"):
             if "route_progress" not in self.interaction_features:
-                raise ValueError("CriticConfig: score 'multipliers_x_progress' reads the route_progress interaction "
-                                 "feature: add it to interaction_features")
+                raise ValueError(f"CriticConfig: score {self.score!r} reads the route_progress interaction feature: "
+                                 f"add it to interaction_features")
             if not 0 <= self.progress_index < self.future_len // SAMPLE_STRIDE:
                 raise ValueError(f"CriticConfig: progress_time {self.progress_time} s is not a sampled time of a "
                                  f"{self.future_len}-pose plan")
@@ -329,15 +339,15 @@ class ValueFunction(nn.Module):
         return self.net(s).squeeze(-1)
 
 
-class MultiplierHeads(nn.Module):
-    """P(multiplier < 1) of each named scorer multiplier, state-free: one MLP on the action features (plan
-    interactions included) and the ego's dynamics -> one logit per multiplier."""
+class SubscoreHeads(nn.Module):
+    """The predicted value of each named scorer sub-score, state-free: one MLP on the action features (plan
+    interactions included) and the ego's dynamics -> one logit per sub-score (m̂ = σ(logit))."""
 
     def __init__(self, config: CriticConfig):
         super().__init__()
         c = config
         self.ego_dim = EGO_DYNAMICS_DIM if c.ego_dynamics else 0
-        self.net = _mlp(c.action_feature_dim + self.ego_dim, c.multiplier_hidden_dim, 2, len(c.multiplier_heads),
+        self.net = _mlp(c.action_feature_dim + self.ego_dim, c.subscore_hidden_dim, 2, len(c.subscore_heads),
                         c.layer_norm, c.dropout)
 
     def forward(self, s: Tensor, a_features: Tensor) -> Tensor:
@@ -360,7 +370,7 @@ class Critic(nn.Module):
         self.config = config
         self.q_nets = nn.ModuleList([QNetwork(config), QNetwork(config)])
         self.value = ValueFunction(config)
-        self.multipliers = MultiplierHeads(config) if config.multiplier_heads else None
+        self.subscores = SubscoreHeads(config) if config.subscore_heads else None
         self.register_buffer("action_origin", torch.tensor(config.action_origin, dtype=torch.float32),
                              persistent=False)
         # per-feature standardisation of s, fitted on the training buffer (`set_state_statistics`), saved with it
@@ -490,28 +500,37 @@ class Critic(nn.Module):
     def q2(self, s: Tensor, a: Tensor) -> Tensor:
         return self.q_both(s, a)[1]
 
-    def multiplier_logits(self, s: Tensor, a: Tensor) -> Tensor:
-        """Logits [*S, *K, M] of P(multiplier < 1), M = `CriticConfig.multiplier_heads` in order."""
-        if self.multipliers is None:
-            raise ValueError("critic: this critic has no multiplier heads (CriticConfig.multiplier_heads)")
+    def subscore_logits(self, s: Tensor, a: Tensor) -> Tensor:
+        """Logits [*S, *K, M] of the predicted sub-scores, M = `CriticConfig.subscore_heads` in order."""
+        if self.subscores is None:
+            raise ValueError("critic: this critic has no sub-score heads (CriticConfig.subscore_heads)")
         s, f, _ = self._inputs(s, a)
-        return self.multipliers(s, f)
+        return self.subscores(s, f)
 
     def q(self, s: Tensor, a: Tensor) -> Tensor:
-        """What selection and guidance rank by, [*S, *K]: Q̄ = ½(Q1 + Q2), or with multiplier heads the product
-        `CriticConfig.score` names (module docstring)."""
+        """What selection and guidance rank by, [*S, *K]: Q̄ = ½(Q1 + Q2), or with sub-score heads the
+        combination `CriticConfig.score` names (module docstring; "pdm" normalises progress over the last axis K)."""
         c = self.config
         sn, f, inter = self._inputs(s, a)
-        if c.score == "multipliers_x_progress":
-            base = inter.unflatten(-1, (-1, len(c.interaction_features)))[
-                ..., c.progress_index, c.interaction_features.index("route_progress")].to(f).clamp_min(0.0)
-        else:
-            base = 0.5 * (self.q_nets[0](sn, f) + self.q_nets[1](sn, f))
+        if c.score == "q" or c.score == "multipliers_x_q":
+            q_bar = 0.5 * (self.q_nets[0](sn, f) + self.q_nets[1](sn, f))
             if c.score == "q":
-                return base
-            base = base.clamp_min(0.0)
-        keep = torch.sigmoid(-self.multipliers(sn, f)).prod(-1)  # Π_m (1 − p_m)
-        return keep * base
+                return q_bar
+        m = torch.sigmoid(self.subscores(sn, f))
+        value = {name: m[..., i] for i, name in enumerate(c.subscore_heads)}
+        keep = torch.stack([value[n] for n in MULTIPLIERS if n in value], -1).prod(-1)
+        if c.score == "multipliers_x_q":
+            return keep * q_bar.clamp_min(0.0)
+        progress = inter.unflatten(-1, (-1, len(c.interaction_features)))[
+            ..., c.progress_index, c.interaction_features.index("route_progress")].to(f).clamp_min(0.0)
+        if c.score == "multipliers_x_progress":
+            return keep * progress
+        weighted = keep * progress  # PDM: progress over the best of the plans that pass the multipliers
+        best = weighted.amax(-1, keepdim=True)
+        ep = torch.where(best > c.pdm_progress_threshold, weighted / best.clamp_min(1e-6), torch.ones_like(best))
+        w = torch.tensor(c.pdm_weights, dtype=f.dtype, device=f.device)
+        terms = torch.stack([ep, *(value[t] for t in WEIGHTED)], -1)
+        return keep * (terms * w).sum(-1) / w.sum()
 
     def v(self, s: Tensor) -> Tensor:
         self._check(s)
@@ -540,5 +559,5 @@ def load_critic(path: Union[str, Path], device: Union[str, torch.device] = "cpu"
     return critic.to(device).eval().requires_grad_(False)
 
 
-__all__ = ["Critic", "CriticConfig", "QNetwork", "ValueFunction", "MultiplierHeads", "MULTIPLIERS", "SCORES", "critic_state", "critic_state_dim",
+__all__ = ["Critic", "CriticConfig", "QNetwork", "ValueFunction", "SubscoreHeads", "HEAD_SUBSCORES", "MULTIPLIERS", "SCORES", "critic_state", "critic_state_dim",
            "action_features", "save_critic", "load_critic", "NEAREST_AGENTS", "NEAREST_LANES"]

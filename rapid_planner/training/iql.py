@@ -50,11 +50,12 @@ Plan interactions (`interactions`; issue 18). The Q heads also read `features.pl
 its state's scene (the buffer's format-4 context). They are computed once for every stored action before training
 (`buffer_interactions`), so a step costs what it did without them.
 
-Multiplier heads (`multiplier_heads`; issue 18). Each named scorer multiplier gets a state-free classifier of
-P(multiplier < 1) (`models.critic.MultiplierHeads`), trained in the same step with its own optimiser by a binary
+Sub-score heads (`subscore_heads`; issue 18). Each named scorer sub-score gets a state-free head predicting its
+value m̂ = σ(logit) (`models.critic.SubscoreHeads`), trained in the same step with its own optimiser by a binary
 cross-entropy on the sub-scores the buffer stores of the executed action and of the alternatives drawn (a buffer of
-format 5), L_M = mean over plans and heads of BCE(logit_m, 1{multiplier_m < 1}); `score` then says how Q̄ and the
-heads combine into what the critic ranks by. The held-out evaluation reports each head's AUC.
+format 5), L_M = mean over plans and heads of BCE(logit_m, m) (soft targets for the graded ones); `score` then says
+how Q̄ and the heads combine into what the critic ranks by. The held-out evaluation reports, per head, the AUC with
+which m̂ separates the plans the scorer marks down (m < 1) and its mean absolute error.
 
 Batches are drawn with replacement, 50/50 from the two sources when the buffer has both (`balance_sources`), from
 the training scenarios; whole scenarios (`held_out_fraction`) are held out to measure the ranking quality:
@@ -139,8 +140,8 @@ class ImplicitQLearning:
         self.target_q = copy.deepcopy(critic.q_nets).requires_grad_(False)
         self.q_optimizer = torch.optim.Adam(critic.q_nets.parameters(), lr=config.lr)
         self.v_optimizer = torch.optim.Adam(critic.value.parameters(), lr=config.lr)
-        self.m_optimizer = (torch.optim.Adam(critic.multipliers.parameters(), lr=config.lr)
-                            if critic.multipliers is not None else None)
+        self.m_optimizer = (torch.optim.Adam(critic.subscores.parameters(), lr=config.lr)
+                            if critic.subscores is not None else None)
         self.step = 0
 
     def target_q_value(self, s: Tensor, f: Tensor) -> Tensor:
@@ -206,21 +207,22 @@ class ImplicitQLearning:
         log["q_loss"] = float(q_loss.detach())
         log["q_mean"] = float((0.5 * (q1 + q2)).detach().mean())
 
-    def _update_multipliers(self, s: Tensor, f: Tensor, fa: Optional[Tensor], batch: Mapping[str, Tensor],
-                            log: Dict[str, float]) -> None:
-        """BCE of the multiplier heads on the sub-scores of the executed action and the drawn alternatives (L_M)."""
-        heads = self.critic.multipliers
-        cols = [SUBSCORES.index(m) for m in self.critic.config.multiplier_heads]
-        logits, failed = [heads(s, f)], [batch["subscores"][:, cols] < 1]
+    def _update_subscores(self, s: Tensor, f: Tensor, fa: Optional[Tensor], batch: Mapping[str, Tensor],
+                          log: Dict[str, float]) -> None:
+        """BCE of the sub-score heads on the sub-scores of the executed action and the drawn alternatives (L_M)."""
+        heads = self.critic.subscores
+        cols = [SUBSCORES.index(m) for m in self.critic.config.subscore_heads]
+        logits, target = [heads(s, f)], [batch["subscores"][:, cols]]
         if fa is not None and "alt_subscores" in batch:
             logits.append(heads(s, fa).flatten(0, 1))
-            failed.append(batch["alt_subscores"][..., cols].flatten(0, 1) < 1)
-        loss = nn.functional.binary_cross_entropy_with_logits(torch.cat(logits), torch.cat(failed).to(s.dtype))
+            target.append(batch["alt_subscores"][..., cols].flatten(0, 1))
+        loss = nn.functional.binary_cross_entropy_with_logits(torch.cat(logits),
+                                                              torch.cat(target).to(s.dtype).clamp(0.0, 1.0))
         self.m_optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self._reduce_and_clip(heads.parameters())
         self.m_optimizer.step()
-        log["multiplier_loss"] = float(loss.detach())
+        log["subscore_loss"] = float(loss.detach())
 
     def _update_target(self) -> None:
         """φ⁻ ← (1 − ρ) φ⁻ + ρ φ."""
@@ -238,7 +240,7 @@ class ImplicitQLearning:
         alt_r = batch["alt_reward"].to(s.dtype) if "alt_reward" in batch else None
         self._update_q(s, f, batch["reward"].to(s.dtype), s_next, batch["done"], log, fa, alt_r)
         if self.m_optimizer is not None:
-            self._update_multipliers(s, f, fa, batch, log)
+            self._update_subscores(s, f, fa, batch, log)
         self._update_target()
         self.step += 1
         return log
@@ -274,7 +276,7 @@ class BatchSampler:
                  interactions: Optional[Mapping[str, Tensor]] = None, subscores: bool = False):
         """`interactions`: the plan-interaction features of the buffer's actions ({"interaction": [N, F],
         "alt_interaction": [N, A, F]}, `buffer_interactions`), drawn with their actions; `subscores`: draw the
-        actions' sub-scores too (for the multiplier heads)."""
+        actions' sub-scores too (for the sub-score heads)."""
         self.device = torch.device(device)
         self.alternatives_per_step = int(alternatives_per_step)
         self.data = {"state": buffer.state, "next_state": buffer.next_state, "action": buffer.action,
@@ -367,19 +369,19 @@ def evaluate(critic: Critic, buffer: ReplayBuffer, device: Union[str, torch.devi
             out[f"spearman_q_r_{name}"] = spearman(q[m], buffer.reward[m])
     if buffer.alt_reward.shape[1]:
         out.update(within_state_ranking(critic, buffer, device, chunk=max(1, chunk // 32)))
-    if critic.multipliers is not None:
-        out.update(multiplier_auc(critic, buffer, device, chunk=max(1, chunk // 32)))
+    if critic.subscores is not None:
+        out.update(subscore_fit(critic, buffer, device, chunk=max(1, chunk // 32)))
     return out
 
 
 @torch.no_grad()
-def multiplier_auc(critic: Critic, buffer: ReplayBuffer, device: Union[str, torch.device], chunk: int = 128
-                   ) -> Dict[str, float]:
-    """ROC AUC of each multiplier head's logit against the scorer's verdict (multiplier < 1) over every stored
-    action of `buffer` (the alternatives' too when it stores their sub-scores)."""
-    names = critic.config.multiplier_heads
+def subscore_fit(critic: Critic, buffer: ReplayBuffer, device: Union[str, torch.device], chunk: int = 128
+                 ) -> Dict[str, float]:
+    """Per sub-score head, over every stored action of `buffer` (the alternatives' too when it stores their
+    sub-scores): the ROC AUC with which low m̂ finds the plans the scorer marks down (m < 1) and the mean |m̂ − m|."""
+    names = critic.config.subscore_heads
     cols = [SUBSCORES.index(m) for m in names]
-    logits, failed = [], []
+    predicted, actual = [], []
     alts = buffer.alt_subscores is not None and buffer.alt_reward.shape[1] > 0
     for i in range(0, len(buffer), chunk):
         s = buffer_states(critic, buffer, slice(i, i + chunk)).to(device).float()
@@ -387,10 +389,14 @@ def multiplier_auc(critic: Critic, buffer: ReplayBuffer, device: Union[str, torc
         if alts:
             a = torch.cat([a, buffer.alt_action[i:i + chunk]], 1)
             sub = torch.cat([sub, buffer.alt_subscores[i:i + chunk]], 1)
-        logits.append(critic.multiplier_logits(s, a.to(device).float()).flatten(0, 1).cpu())
-        failed.append(sub.flatten(0, 1)[:, cols] < 1)
-    x, y = torch.cat(logits), torch.cat(failed)
-    return {f"multiplier_auc_{m}": roc_auc(x[:, j], y[:, j]) for j, m in enumerate(names)}
+        predicted.append(torch.sigmoid(critic.subscore_logits(s, a.to(device).float())).flatten(0, 1).cpu())
+        actual.append(sub.flatten(0, 1)[:, cols].float())
+    x, y = torch.cat(predicted), torch.cat(actual)
+    out = {}
+    for j, m in enumerate(names):
+        out[f"subscore_auc_{m}"] = roc_auc(-x[:, j], y[:, j] < 1)
+        out[f"subscore_mae_{m}"] = float((x[:, j] - y[:, j]).abs().mean())
+    return out
 
 
 @torch.no_grad()
@@ -422,7 +428,7 @@ def critic_config_for(buffer: ReplayBuffer, config: IQLConfig) -> CriticConfig:
     sizes = dict(hidden_dim=config.hidden_dim, num_layers=config.num_layers, dropout=config.dropout,
                  ego_dynamics=bool(config.ego_dynamics), state_embed_dim=int(config.state_embed_dim),
                  state_dropout=float(config.state_dropout), interactions=bool(config.interactions),
-                 multiplier_heads=list(config.multiplier_heads), score=config.score,
+                 subscore_heads=list(config.subscore_heads), score=config.score,
                  **({"interaction_features": list(config.interaction_features)}
                     if config.interaction_features else {}))
     if config.interactions:
@@ -492,7 +498,7 @@ class CriticStage(Stage):
         return None  # the curve goes into metrics.json at the end
 
     def curves(self, points: List[Dict[str, Any]]) -> Dict[str, List[float]]:
-        keys = [*self.HISTORY_KEYS, *(["multiplier_loss"] if points and "multiplier_loss" in points[0] else [])]
+        keys = [*self.HISTORY_KEYS, *(["subscore_loss"] if points and "subscore_loss" in points[0] else [])]
         return {"step": [p["step"] for p in points], **{k: [p[k] for p in points] for k in keys}}
 
     def plot(self, points: List[Dict[str, Any]]) -> None:
@@ -513,8 +519,8 @@ def train_critic(config: IQLConfig, progress: bool = True, buffer: Optional[Repl
         raise ReplayBufferError(f"{config.buffer}: the within-state and ranking losses need a buffer "
                                 f"with scored alternatives per state; this one stores one action per state "
                                 f"(build it with teacher_samples / perturbations)")
-    if config.multiplier_heads and buffer.alt_reward.shape[1] and buffer.alt_subscores is None:
-        raise ReplayBufferError(f"{config.buffer}: the multiplier heads learn from every action's sub-scores; this "
+    if config.subscore_heads and buffer.alt_reward.shape[1] and buffer.alt_subscores is None:
+        raise ReplayBufferError(f"{config.buffer}: the sub-score heads learn from every action's sub-scores; this "
                                 f"buffer stores none for its alternatives (shard format < 5); rebuild it with "
                                 f"`rapid build-buffer`")
     train_buf, held_buf = buffer.split_by_scenario(config.held_out_fraction, config.seed)
@@ -531,7 +537,7 @@ def train_critic(config: IQLConfig, progress: bool = True, buffer: Optional[Repl
     critic = critic.to(device)
     learner = ImplicitQLearning(critic, config, dist)
     sampler = BatchSampler(train_buf, device, config.balance_sources, torch.Generator().manual_seed(config.seed),
-                           config.alternatives_per_step, interactions, subscores=bool(config.multiplier_heads))
+                           config.alternatives_per_step, interactions, subscores=bool(config.subscore_heads))
     stage = CriticStage(learner, sampler, held_buf, config, dist)
     trainer = Trainer(stage, out, total_steps=config.steps, config=dataclasses.asdict(config),
                       resumable=RESUMABLE_FIELDS, snapshot_file=TRAIN_STATE_FILE, log_every=config.log_every,
@@ -575,8 +581,8 @@ def plot_losses(history: Mapping[str, List[float]], evals: List[Mapping[str, flo
     steps = history.get("step", [])
     axes[0].plot(steps, history.get("v_loss", []), label="L_V (expectile)")
     axes[0].plot(steps, history.get("q_loss", []), label="L_Q (TD, both heads)")
-    if history.get("multiplier_loss"):
-        axes[0].plot(steps, history["multiplier_loss"], label="L_M (multiplier heads, BCE)")
+    if history.get("subscore_loss"):
+        axes[0].plot(steps, history["subscore_loss"], label="L_M (sub-score heads, BCE)")
     axes[0].set_yscale("log")
     axes[0].set_xlabel("step")
     axes[0].legend()
@@ -595,9 +601,9 @@ def plot_losses(history: Mapping[str, List[float]], evals: List[Mapping[str, flo
         if any("within_state_spearman_median" in e for e in evals):
             axes[2].plot([e["step"] for e in evals], [e.get("within_state_spearman_median", float("nan"))
                                                       for e in evals], "s-", label="within-state median")
-        for key in sorted({k for e in evals for k in e if k.startswith("multiplier_auc_")}):
+        for key in sorted({k for e in evals for k in e if k.startswith("subscore_auc_")}):
             axes[2].plot([e["step"] for e in evals], [e.get(key, float("nan")) for e in evals], "^:",
-                         label=f"held-out AUC, {key[len('multiplier_auc_'):]}")
+                         label=f"held-out AUC, {key[len('subscore_auc_'):]}")
         axes[2].legend()
     axes[2].set_xlabel("step")
     axes[2].set_title("ranking quality")
@@ -605,4 +611,4 @@ def plot_losses(history: Mapping[str, List[float]], evals: List[Mapping[str, flo
 
 
 __all__ = ["IQLConfig", "ImplicitQLearning", "CriticStage", "asymmetric_l2_loss", "td_target", "td_loss", "spearman",
-           "evaluate", "train_critic", "BatchSampler", "plot_losses", "multiplier_auc"]
+           "evaluate", "train_critic", "BatchSampler", "plot_losses", "subscore_fit"]

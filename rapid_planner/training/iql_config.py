@@ -38,8 +38,8 @@ class IQLConfig:
     ego_dynamics: bool = False  # the critic reads the ego's speed, acceleration and yaw rate too (a buffer of format 3)
     interactions: bool = False  # the Q heads read each plan's clearances and lane margins too (a buffer of format 4)
     interaction_features: List[str] = field(default_factory=list)  # which plan interactions (empty: the first six)
-    multiplier_heads: List[str] = field(default_factory=list)  # scorer multipliers given a classifier head (v5 buffer)
-    score: str = "q"  # what the critic ranks by: "q", "multipliers_x_q", "multipliers_x_progress" (models.critic)
+    subscore_heads: List[str] = field(default_factory=list)  # scorer sub-scores given a head each (a v5 buffer)
+    score: str = "q"  # what the critic ranks by (models.critic_scores.SCORES)
     progress_per_state: bool = False  # re-aggregate rewards with progress normalised over each state's actions (v5)
     held_out_fraction: float = 0.1  # scenarios held out for the ranking metric (0 = none)
     hidden_dim: int = 256  # critic width
@@ -66,10 +66,10 @@ class IQLConfig:
             raise ValueError("ranking_weight and ranking_margin must be >= 0, ranking_temperature > 0")
         if self.interaction_features and not self.interactions:
             raise ValueError("interaction_features names plan interactions: it needs interactions")
-        if self.multiplier_heads and not self.interactions:
-            raise ValueError("multiplier_heads read the plan interactions: they need interactions")
-        if self.score != "q" and not self.multiplier_heads:
-            raise ValueError(f"score {self.score!r} multiplies by the multiplier heads: name them (multiplier_heads)")
+        if self.subscore_heads and not self.interactions:
+            raise ValueError("subscore_heads read the plan interactions: they need interactions")
+        if self.score != "q" and not self.subscore_heads:
+            raise ValueError(f"score {self.score!r} combines sub-score heads: name them (subscore_heads)")
         if self.steps < 0 or self.batch_size < 1:
             raise ValueError("steps must be >= 0 and batch_size >= 1")
 
