@@ -298,6 +298,9 @@ def test_subscore_heads_give_what_the_critic_ranks_by(tmp_path):
     ep = keep * progress / (keep * progress).max()  # progress over the best of the set, as the scorer has it
     by_hand = keep * (2 * ep + 5 * m[..., 2] + 5 * m[..., 3] + 1 * m[..., 4] + 5 * m[..., 5]) / 18
     torch.testing.assert_close(critic.q(s, a), by_hand)
+    alone = torch.stack([critic.q(s, a[:, j]) for j in range(3)], -1)  # no K axis: each plan is its own set
+    torch.testing.assert_close(alone, keep * (2 * (progress > 0.1) + 5 * m[..., 2] + 5 * m[..., 3] + m[..., 4]
+                                              + 5 * m[..., 5]) / 18)
     critic.config = dataclasses.replace(config, score="q")
     torch.testing.assert_close(critic.q(s, a), q_bar)
     critic.config = config

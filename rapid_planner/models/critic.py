@@ -509,7 +509,8 @@ class Critic(nn.Module):
 
     def q(self, s: Tensor, a: Tensor) -> Tensor:
         """What selection and guidance rank by, [*S, *K]: Q̄ = ½(Q1 + Q2), or with sub-score heads the
-        combination `CriticConfig.score` names (module docstring; "pdm" normalises progress over the last axis K)."""
+        combination `CriticConfig.score` names (module docstring; "pdm" normalises progress over the last axis K of
+        the plans, a plan queried without one being a set of its own)."""
         c = self.config
         sn, f, inter = self._inputs(s, a)
         if c.score == "q" or c.score == "multipliers_x_q":
@@ -526,7 +527,8 @@ class Critic(nn.Module):
         if c.score == "multipliers_x_progress":
             return keep * progress
         weighted = keep * progress  # PDM: progress over the best of the plans that pass the multipliers
-        best = weighted.amax(-1, keepdim=True)
+        has_set = a.dim() - 2 > s.dim() - 1  # a K axis after the state's dims (else each plan is its own set)
+        best = weighted.amax(-1, keepdim=True) if has_set else weighted
         ep = torch.where(best > c.pdm_progress_threshold, weighted / best.clamp_min(1e-6), torch.ones_like(best))
         w = torch.tensor(c.pdm_weights, dtype=f.dtype, device=f.device)
         terms = torch.stack([ep, *(value[t] for t in WEIGHTED)], -1)
