@@ -289,3 +289,10 @@ def test_diagnose_critic_ranks_by_the_critics_values(synthetic_tiny, bundle, tmp
     assert row["spearman_q_reach_deployed"] == pytest.approx(-1.0)  # this critic ranks by reach, backwards
     assert -1.0 <= row["spearman_pdm_reach_deployed"] <= 1.0 or np.isnan(row["spearman_pdm_reach_deployed"])
     assert set(critic_ranking.REACH_KEYS) <= set(result["summary"])
+    # against the buffer's reward: the same plans, each plan's progress against the expert's (appended to the deployed)
+    expert = critic_ranking.global_to_ego(scenes[0].ego_future.rear_axle[:ego.shape[1]], scenes[0].ego.current)
+    ref = pdm_scores(scenes[0], np.concatenate([ego, expert[None]]), progress_reference=len(ego))[:len(ego)]
+    assert row["gain_expert_ref"] == pytest.approx(ref[shortest] - ref.mean())
+    assert row["gap_expert_ref"] == pytest.approx(ref.max() - ref.mean())
+    assert "expert_reference" in result["summary"] and "Against the buffer's reward" in (out_md := (
+        tmp_path / "critic" / "diagnose.md").read_text()), out_md

@@ -17,6 +17,11 @@ spread (PDM std ≥ `SPREAD_MIN`), the mean regret, and the share of the oracle-
 (Σ gain / Σ gap over scenes). Per candidate source of the full set (student, expert, teacher, each perturbation):
 its mean PDM and its mean Q̄ rank within the scene (1 = the critic's favourite), which shows what the critic prefers
 where the scorer disagrees.
+
+Against the buffer's reward (ours, stop 35). The critic is trained on the replay buffer's reward: the same scorer
+with each plan's progress measured against the expert's plan (`progress_reference`, a plan that goes further than
+the expert gets EP = 1), not over the set. Beside the figures above, each set is also scored that way (the deployed
+set with the expert appended as the reference) and the Spearman and the gap closed are reported against it.
 """
 from __future__ import annotations
 
@@ -24,7 +29,7 @@ import json
 import math
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Sequence
+from typing import Any, Dict, List, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -80,6 +85,8 @@ def scene_rows(policy: Any, scene: Scene, generator: torch.Generator) -> Dict[st
     pdm_full = pdm_scores(scene, full)
     q_dep = q[:k]
     pick = int(np.argmax(q_dep))
+    ref_full = pdm_scores(scene, full, progress_reference=k)  # the buffer's reward: progress against the expert
+    ref_dep = pdm_scores(scene, np.concatenate([deployed, expert[None]]), progress_reference=k)[:k]
     row: Dict[str, Any] = {
         "scenario_token": scene.scenario_token, "scenario_type": scene.scenario_type, "map_name": scene.map_name,
         "spearman_deployed": spearman(q_dep, pdm_dep),
@@ -92,6 +99,9 @@ def scene_rows(policy: Any, scene: Scene, generator: torch.Generator) -> Dict[st
         "pdm_best": float(pdm_dep.max()), "pdm_mean": float(pdm_dep.mean()), "pdm_picked": float(pdm_dep[pick]),
         "regret": float(pdm_dep.max() - pdm_dep[pick]), "gap": float(pdm_dep.max() - pdm_dep.mean()),
         "gain": float(pdm_dep[pick] - pdm_dep.mean()),
+        "spearman_full_expert_ref": spearman(q, ref_full), "spearman_deployed_expert_ref": spearman(q_dep, ref_dep),
+        "pdm_std_full_expert_ref": float(ref_full.std()), "pdm_std_deployed_expert_ref": float(ref_dep.std()),
+        "gap_expert_ref": float(ref_dep.max() - ref_dep.mean()), "gain_expert_ref": float(ref_dep[pick] - ref_dep.mean()),
     }
     ranks = _ranks_desc(q)
     row["by_source"] = {s: {"pdm": float(np.mean([p for p, t in zip(pdm_full, sources) if t == s])),
@@ -119,7 +129,25 @@ def summarize(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
             "gap_mean": gap / max(len(rows), 1), "gain_mean": sum(r["gain"] for r in rows) / max(len(rows), 1),
             "gap_closed": sum(r["gain"] for r in rows) / gap if gap > 0 else float("nan"),
             "q_std_deployed": float(np.mean([r["q_std_deployed"] for r in rows])) if rows else float("nan"),
-            **{key: median_spearman(key, "pdm_std_deployed") for key in REACH_KEYS if all(key in r for r in rows)}}
+            **{key: median_spearman(key, "pdm_std_deployed") for key in REACH_KEYS if all(key in r for r in rows)},
+            **(expert_reference(rows) if rows and all(EXPERT_REF_KEY in r for r in rows) else {})}
+
+
+EXPERT_REF_KEY = "spearman_full_expert_ref"  # (absent from older diagnose.json files)
+
+
+def expert_reference(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
+    """The summary's figures against the buffer's reward (progress against the expert; module docstring)."""
+    def median(key: str, spread: str) -> Dict[str, Any]:
+        v = [r[key] for r in rows if r[spread] >= SPREAD_MIN and np.isfinite(r[key])]
+        return {"median": float(np.median(v)) if v else float("nan"), "scenes": len(v),
+                "pdm_std": float(np.mean([r[spread] for r in rows]))}
+
+    gap = sum(r["gap_expert_ref"] for r in rows)
+    return {"expert_reference": {
+        "spearman_full": median("spearman_full_expert_ref", "pdm_std_full_expert_ref"),
+        "spearman_deployed": median("spearman_deployed_expert_ref", "pdm_std_deployed_expert_ref"),
+        "gap_closed": sum(r["gain_expert_ref"] for r in rows) / gap if gap > 0 else float("nan")}}
 
 
 def by_source(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Dict[str, float]]:
@@ -166,6 +194,13 @@ def markdown(summary: Mapping[str, Any], per_type: Mapping[str, Mapping[str, Any
         lines += ["", f"What each ranks by among the deployed (median within-scene Spearman with the plan's reach, "
                       f"its ego-frame x at the horizon, same {q['scenes']} scenes): Q̄ {q['median']:+.3f}, PDM "
                       f"{p['median']:+.3f}."]
+    if "expert_reference" in summary:
+        e = summary["expert_reference"]
+        f, d = e["spearman_full"], e["spearman_deployed"]
+        lines += ["", f"Against the buffer's reward (the same scorer, each plan's progress against the expert's plan, "
+                      f"as the critic is trained): Spearman, full set {f['median']:.3f} ({f['scenes']}; "
+                      f"{f['pdm_std']:.3f}); deployed {d['median']:.3f} ({d['scenes']}; {d['pdm_std']:.3f}); gap "
+                      f"closed {e['gap_closed']:.2f}."]
     lines += ["", "Per candidate source of the full set: mean PDM and mean rank by Q̄ within the scene (1 = the "
               "critic's favourite):", "", "| source | PDM | Q̄ rank |", "|---|---|---|"]
     lines += [f"| {s} | {v['pdm']:.3f} | {v['q_rank']:.1f} |" for s, v in sources.items()]

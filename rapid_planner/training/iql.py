@@ -604,7 +604,7 @@ def plot_losses(history: Mapping[str, List[float]], evals: List[Mapping[str, flo
         for key in sorted({k for e in evals for k in e if k.startswith("subscore_auc_")}):
             axes[2].plot([e["step"] for e in evals], [e.get(key, float("nan")) for e in evals], "^:",
                          label=f"held-out AUC, {key[len('subscore_auc_'):]}")
-        axes[2].legend()
+        axes[2].legend(fontsize=7, ncol=2)
     axes[2].set_xlabel("step")
     axes[2].set_title("ranking quality")
     return save_figure(fig, path, dpi=100)
