@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Sequence
 
@@ -58,9 +58,25 @@ def _ranks_desc(x: np.ndarray) -> np.ndarray:
     return ranks
 
 
-def scene_rows(policy: Any, scene: Scene, generator: torch.Generator) -> Dict[str, Any]:
-    """The critic's and the scorer's view of one scene's candidate sets (see the module docstring)."""
-    teacher, critic = policy.teacher, policy.critic
+@dataclass
+class CandidateSets:
+    """One scene's sets as the diagnose builds them: the deployed K and the full set (module docstring), with what
+    the critic reads of the scene."""
+
+    raw: Dict[str, torch.Tensor]  # the scene's raw DiffusionPlanner inputs (batch of one, on the policy's device)
+    ego: torch.Tensor  # [1, 6] its ego dynamics
+    encoded: Dict[str, torch.Tensor]  # the teacher encoder's output
+    deployed: np.ndarray  # [K, F, 3] the deployed candidates, ego frame
+    expert: np.ndarray  # [F, 3] the expert's future, ego frame
+    full: np.ndarray  # [K + 2 + 2·len(PERTURBATIONS), F, 3] the deployed, the expert, a teacher plan, perturbations
+    sources: List[str]  # the source of each plan of `full`
+    actions: torch.Tensor  # [len(full), F, 4] `full` normalised as the critic reads plans
+
+
+def candidate_sets(policy: Any, scene: Scene, generator: torch.Generator) -> CandidateSets:
+    """The deployed and the full candidate set of one scene (the deployed pass draws from `generator` first, then
+    the teacher plan)."""
+    teacher = policy.teacher
     raw = to_torch({k: v[None] for k, v in build_features(scene, FeatureConfig.from_model_config(teacher.config)).items()},
                    policy.device)
     ego = torch.from_numpy(ego_dynamics(scene)[None]).to(policy.device)
@@ -78,8 +94,17 @@ def scene_rows(policy: Any, scene: Scene, generator: torch.Generator) -> Dict[st
     sources = ["student"] * len(deployed) + ["expert", "teacher"] + [f"expert {p}" for p in PERTURBATIONS] + [
         f"teacher {p}" for p in PERTURBATIONS]
     actions = torch.from_numpy(normalize_plan(full, teacher.state_normalizer)).to(policy.device)
+    return CandidateSets(raw, ego, out.encoded, deployed, expert, full, sources, actions)
+
+
+def scene_rows(policy: Any, scene: Scene, generator: torch.Generator) -> Dict[str, Any]:
+    """The critic's and the scorer's view of one scene's candidate sets (see the module docstring)."""
+    critic = policy.critic
+    sets = candidate_sets(policy, scene, generator)
+    deployed, expert, full, sources = sets.deployed, sets.expert, sets.full, sets.sources
     with torch.inference_mode():
-        q = critic.q(critic.state_input(out.encoded, ego, raw), actions[None])[0].to("cpu", torch.float64).numpy()
+        q = critic.q(critic.state_input(sets.encoded, sets.ego, sets.raw), sets.actions[None])[0].to(
+            "cpu", torch.float64).numpy()
     k = len(deployed)
     pdm_dep = pdm_scores(scene, deployed)
     pdm_full = pdm_scores(scene, full)
@@ -233,5 +258,5 @@ def run(policy: Any, scenes: Sequence[Scene], config: DiagnoseConfig, out: Path,
     return summary
 
 
-__all__ = ["run", "scene_rows", "summarize", "by_source", "markdown", "summary_row", "summary_header", "explanation",
+__all__ = ["run", "scene_rows", "candidate_sets", "CandidateSets", "summarize", "by_source", "markdown", "summary_row", "summary_header", "explanation",
            "SPREAD_MIN", "SOURCES", "SUMMARY_COLUMNS"]

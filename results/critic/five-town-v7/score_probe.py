@@ -23,16 +23,11 @@ import torch
 
 from rapid_planner.deploy import RAPiDPolicy
 from rapid_planner.diagnostics import sampler_diversity as sd
-from rapid_planner.diagnostics.critic_ranking import SPREAD_MIN
+from rapid_planner.diagnostics.critic_ranking import SPREAD_MIN, candidate_sets
 from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
-from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features, to_torch
-from rapid_planner.features.ego_dynamics import ego_dynamics
-from rapid_planner.geometry.frames import global_to_ego
 from rapid_planner.models.critic_scores import MULTIPLIERS, WEIGHTED
-from rapid_planner.geometry.plan_perturbations import structured_perturbations
 from rapid_planner.rank_correlation import spearman
 from rapid_planner.scoring.pdm_selection import pdm_scores
-from rapid_planner.training.replay_buffer import normalize_plan
 
 
 def rules(q: np.ndarray, m: dict, progress: np.ndarray, weights: list) -> dict:
@@ -76,26 +71,15 @@ def main() -> None:
     policy = RAPiDPolicy.from_checkpoints(teacher=b / "teacher.pt", student=b / "student.pt", critic=args.critic,
                                           device="cpu", num_candidates=32, nfe=2, selection="critic",
                                           seed=config.seed, measure_time=False)
-    critic, teacher = policy.critic, policy.teacher
+    critic = policy.critic
     c = critic.config
     progress_col = c.interaction_features.index("route_progress")
     stats: dict = {}
     for scene in sd.load_scenes(args.data_root, args.maps_root, config):
-        generator = torch.Generator().manual_seed(config.seed)  # as `critic_ranking.run` seeds each scene
-        raw = to_torch({k: v[None] for k, v in build_features(scene, FeatureConfig.from_model_config(
-            teacher.config)).items()}, policy.device)
-        ego = torch.from_numpy(ego_dynamics(scene)[None])
+        sets = candidate_sets(policy, scene, torch.Generator().manual_seed(config.seed))  # as the diagnose does
+        deployed, full, actions = sets.deployed, sets.full, sets.actions[None].float()
         with torch.inference_mode():
-            o = policy.plan(raw, generator=generator, ego_dynamics=ego)
-            deployed = policy.to_ego_plan(o.candidates[0]).to("cpu", torch.float64).numpy()
-            teacher_plan = teacher.plan(raw, noise=teacher.noise(1, generator), encoded=o.encoded)
-            teacher_plan = teacher_plan.to("cpu", torch.float64).numpy()[0]
-        expert = global_to_ego(scene.ego_future.rear_axle[:deployed.shape[1]], scene.ego.current)
-        full = np.concatenate([deployed, expert[None], teacher_plan[None], structured_perturbations(expert)[0],
-                               structured_perturbations(teacher_plan)[0]])
-        actions = torch.from_numpy(normalize_plan(full, teacher.state_normalizer)).float()[None]
-        with torch.inference_mode():
-            s = critic.state_input(o.encoded, ego, raw)
+            s = critic.state_input(sets.encoded, sets.ego, sets.raw)
             q = (0.5 * sum(critic.q_both(s, actions)))[0].double().numpy()
             heads = torch.sigmoid(critic.subscore_logits(s, actions))[0].double().numpy()
             m = {name: heads[:, i] for i, name in enumerate(c.subscore_heads)}
