@@ -42,7 +42,7 @@ for agents in log idm; do
     --label "RAPiD, five-town bundle, sub-score-head critic (score pdm), 128-scenario buffer" \
     --out "results/standard/sim/rapid-large-pdmheads-$agents-s0" --no-progress
 done
-# the same critic re-saved with its other scores (what costs closed loop: the score or the critic), NR only
+# the same critic re-saved with its other scores (what costs closed loop: the score or the critic), NR and R
 for score in q multipliers_x_q; do
   python - "$runs" "$score" <<'PY'
 import dataclasses, sys
@@ -58,4 +58,10 @@ PY
     --critic "$runs/critic-pdm-$score/critic.pt" --seed 0 --agents log \
     --label "RAPiD, five-town bundle, sub-score-head critic (score $score), 128-scenario buffer" \
     --out "results/standard/sim/rapid-large-heads-$score-log-s0" --no-progress
+  # shellcheck disable=SC2086
+  rapid simulate --data-root data/eval --maps-root data/eval/maps --split test --workers 1 --scenario-types $types \
+    --timestamp-threshold 15 --per-type 46 --planner rapid --checkpoint checkpoints/synthetic-large \
+    --critic "$runs/critic-pdm-$score/critic.pt" --seed 0 --agents idm \
+    --label "RAPiD, five-town bundle, sub-score-head critic (score $score), 128-scenario buffer" \
+    --out "results/standard/sim/rapid-large-heads-$score-idm-s0" --no-progress
 done
