@@ -1,6 +1,6 @@
 """Spearman's rank correlation, the one measure of ranking quality the critic's training, its diagnostics and the
 precision benchmark share (ties take their average rank, as bfloat16 critic values often tie), and the ROC AUC of a
-score against a binary verdict (the critic's multiplier heads)."""
+score against a binary verdict (the critic's sub-score heads)."""
 
 from __future__ import annotations
 

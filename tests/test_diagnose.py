@@ -293,6 +293,10 @@ def test_diagnose_critic_ranks_by_the_critics_values(synthetic_tiny, bundle, tmp
     expert = critic_ranking.global_to_ego(scenes[0].ego_future.rear_axle[:ego.shape[1]], scenes[0].ego.current)
     ref = pdm_scores(scenes[0], np.concatenate([ego, expert[None]]), progress_reference=len(ego))[:len(ego)]
     assert row["gain_expert_ref"] == pytest.approx(ref[shortest] - ref.mean())
+    from rapid_planner.scoring.pdm_selection import pdm_scores_both_ways
+    both = pdm_scores_both_ways(scenes[0], np.concatenate([ego, expert[None]]), len(ego))  # one simulation, two rules
+    np.testing.assert_allclose(both[0], pdm_scores(scenes[0], np.concatenate([ego, expert[None]])), atol=1e-12)
+    np.testing.assert_allclose(both[1][:len(ego)], ref, atol=1e-12)
     assert row["gap_expert_ref"] == pytest.approx(ref.max() - ref.mean())
     assert "expert_reference" in result["summary"] and "Against the buffer's reward" in (out_md := (
         tmp_path / "critic" / "diagnose.md").read_text()), out_md

@@ -349,6 +349,15 @@ def test_batch_sampler_draws_alternatives_with_their_rewards():
     assert full["alt_reward"].shape == (8, a)
 
 
+def downgrade_shards(folder, key: str, version: int) -> None:
+    """Rewrite every shard of a buffer folder as an older format: without `key`, marked `version`."""
+    for path in (folder / "shards").glob("*.pt"):
+        shard = torch.load(path, weights_only=True)
+        shard.pop(key)
+        shard["format_version"] = version
+        atomic_torch_save(shard, path)
+
+
 def write_blocked_lane_buffer(folder, scenarios: int = 10, per_scenario: int = 40, seed: int = 0) -> None:
     """A format-5 buffer whose reward needs the scene: per state a stopped car stands at a random distance ahead on
     the ego's lane (in the stored scene context only; the encoder summary is noise), and 9 straight plans of
@@ -426,11 +435,7 @@ def test_plan_interactions_let_the_critic_rank_the_actions_of_unseen_states(tmp_
     with pytest.raises(ValueError, match="needs interactions"):
         IQLConfig(interaction_features=["route_progress"])
     # a buffer without the scene context is refused with the reason
-    for path in (buf / "shards").glob("*.pt"):
-        shard = torch.load(path, weights_only=True)
-        shard.pop("context")
-        shard["format_version"] = 3
-        atomic_torch_save(shard, path)
+    downgrade_shards(buf, "context", 3)
     with pytest.raises(RuntimeError, match="stores no scene context|does not store"):
         train_critic(IQLConfig(out=str(tmp_path / "c"), interactions=True, **{**common, "steps": 2}), progress=False)
 
@@ -463,10 +468,6 @@ def test_subscore_heads_learn_the_scorers_verdict_and_rank_unseen_states(tmp_pat
         IQLConfig(subscore_heads=["no_collision"])
     with pytest.raises(ValueError, match="name them"):
         IQLConfig(interactions=True, score="multipliers_x_q")
-    for path in (buf / "shards").glob("*.pt"):
-        shard = torch.load(path, weights_only=True)
-        shard.pop("alt_subscores")
-        shard["format_version"] = 4
-        atomic_torch_save(shard, path)
+    downgrade_shards(buf, "alt_subscores", 4)
     with pytest.raises(RuntimeError, match="stores none for its alternatives"):
         train_critic(IQLConfig(out=str(tmp_path / "old"), **{**common, "steps": 2}), progress=False)

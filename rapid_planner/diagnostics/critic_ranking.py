@@ -42,7 +42,7 @@ from rapid_planner.geometry.frames import global_to_ego
 from rapid_planner.markdown import table
 from rapid_planner.geometry.plan_perturbations import PERTURBATIONS, structured_perturbations
 from rapid_planner.rank_correlation import spearman
-from rapid_planner.scoring.pdm_selection import pdm_scores
+from rapid_planner.scoring.pdm_selection import pdm_scores, pdm_scores_both_ways
 from rapid_planner.training.replay_buffer import normalize_plan
 
 SPREAD_MIN = 0.02  # PDM std of a candidate set below which its ranking is not counted (nothing to rank)
@@ -107,10 +107,9 @@ def scene_rows(policy: Any, scene: Scene, generator: torch.Generator) -> Dict[st
             "cpu", torch.float64).numpy()
     k = len(deployed)
     pdm_dep = pdm_scores(scene, deployed)
-    pdm_full = pdm_scores(scene, full)
+    pdm_full, ref_full = pdm_scores_both_ways(scene, full, k)  # ref: the buffer's reward, against the expert (k)
     q_dep = q[:k]
     pick = int(np.argmax(q_dep))
-    ref_full = pdm_scores(scene, full, progress_reference=k)  # the buffer's reward: progress against the expert
     ref_dep = pdm_scores(scene, np.concatenate([deployed, expert[None]]), progress_reference=k)[:k]
     row: Dict[str, Any] = {
         "scenario_token": scene.scenario_token, "scenario_type": scene.scenario_type, "map_name": scene.map_name,
@@ -138,40 +137,38 @@ def scene_rows(policy: Any, scene: Scene, generator: torch.Generator) -> Dict[st
 REACH_KEYS = ("spearman_q_reach_deployed", "spearman_pdm_reach_deployed")  # (absent from older diagnose.json files)
 
 
+EXPERT_REF_KEY = "spearman_full_expert_ref"  # (absent from older diagnose.json files)
+
+
+def _median_spearman(rows: Sequence[Mapping[str, Any]], key: str, spread: str) -> Dict[str, Any]:
+    """The median of `key` over the rows whose set spreads (`spread` ≥ SPREAD_MIN), their count, the mean spread."""
+    v = [r[key] for r in rows if r[spread] >= SPREAD_MIN and np.isfinite(r[key])]
+    return {"median": float(np.median(v)) if v else float("nan"), "scenes": len(v),
+            "pdm_std": float(np.mean([r[spread] for r in rows])) if rows else float("nan")}
+
+
 def summarize(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
     """The summary of a group of scene rows (see the module docstring)."""
-    def median_spearman(key: str, spread: str) -> Dict[str, Any]:
-        v = [r[key] for r in rows if r[spread] >= SPREAD_MIN and np.isfinite(r[key])]
-        return {"median": float(np.median(v)) if v else float("nan"), "scenes": len(v),
-                "pdm_std": float(np.mean([r[spread] for r in rows])) if rows else float("nan")}
-
     gap = sum(r["gap"] for r in rows)
     regret = np.array([r["regret"] for r in rows])
-    return {"scenes": len(rows), "spearman_full": median_spearman("spearman_full", "pdm_std_full"),
-            "spearman_deployed": median_spearman("spearman_deployed", "pdm_std_deployed"),
+    return {"scenes": len(rows), "spearman_full": _median_spearman(rows, "spearman_full", "pdm_std_full"),
+            "spearman_deployed": _median_spearman(rows, "spearman_deployed", "pdm_std_deployed"),
             "regret": {"mean": float(regret.mean()) if len(regret) else float("nan"),
                        "se": float(regret.std(ddof=1) / math.sqrt(len(regret))) if len(regret) > 1 else 0.0},
             "gap_mean": gap / max(len(rows), 1), "gain_mean": sum(r["gain"] for r in rows) / max(len(rows), 1),
             "gap_closed": sum(r["gain"] for r in rows) / gap if gap > 0 else float("nan"),
             "q_std_deployed": float(np.mean([r["q_std_deployed"] for r in rows])) if rows else float("nan"),
-            **{key: median_spearman(key, "pdm_std_deployed") for key in REACH_KEYS if all(key in r for r in rows)},
+            **{key: _median_spearman(rows, key, "pdm_std_deployed") for key in REACH_KEYS
+               if all(key in r for r in rows)},
             **(expert_reference(rows) if rows and all(EXPERT_REF_KEY in r for r in rows) else {})}
-
-
-EXPERT_REF_KEY = "spearman_full_expert_ref"  # (absent from older diagnose.json files)
 
 
 def expert_reference(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
     """The summary's figures against the buffer's reward (progress against the expert; module docstring)."""
-    def median(key: str, spread: str) -> Dict[str, Any]:
-        v = [r[key] for r in rows if r[spread] >= SPREAD_MIN and np.isfinite(r[key])]
-        return {"median": float(np.median(v)) if v else float("nan"), "scenes": len(v),
-                "pdm_std": float(np.mean([r[spread] for r in rows]))}
-
     gap = sum(r["gap_expert_ref"] for r in rows)
     return {"expert_reference": {
-        "spearman_full": median("spearman_full_expert_ref", "pdm_std_full_expert_ref"),
-        "spearman_deployed": median("spearman_deployed_expert_ref", "pdm_std_deployed_expert_ref"),
+        "spearman_full": _median_spearman(rows, "spearman_full_expert_ref", "pdm_std_full_expert_ref"),
+        "spearman_deployed": _median_spearman(rows, "spearman_deployed_expert_ref", "pdm_std_deployed_expert_ref"),
         "gap_closed": sum(r["gain_expert_ref"] for r in rows) / gap if gap > 0 else float("nan")}}
 
 
@@ -258,5 +255,5 @@ def run(policy: Any, scenes: Sequence[Scene], config: DiagnoseConfig, out: Path,
     return summary
 
 
-__all__ = ["run", "scene_rows", "candidate_sets", "CandidateSets", "summarize", "by_source", "markdown", "summary_row", "summary_header", "explanation",
-           "SPREAD_MIN", "SOURCES", "SUMMARY_COLUMNS"]
+__all__ = ["run", "scene_rows", "candidate_sets", "CandidateSets", "summarize", "expert_reference", "by_source",
+           "markdown", "summary_row", "summary_header", "explanation", "SPREAD_MIN", "SOURCES", "SUMMARY_COLUMNS"]

@@ -22,7 +22,7 @@ import torch
 from rapid_planner.data.scene import Scene
 from rapid_planner.geometry.frames import ego_to_global
 from rapid_planner.scoring.config import ScorerConfig
-from rapid_planner.scoring.pdm_scorer import score
+from rapid_planner.scoring.pdm_scorer import aggregate, score
 
 def pdm_scores(scene: Scene, ego_candidates: np.ndarray, config: Optional[ScorerConfig] = None,
                progress_reference: Optional[int] = None) -> np.ndarray:
@@ -31,6 +31,18 @@ def pdm_scores(scene: Scene, ego_candidates: np.ndarray, config: Optional[Scorer
     glob = ego_to_global(np.asarray(ego_candidates, dtype=np.float64), scene.ego.current)
     return score(scene, torch.as_tensor(glob), config, progress_reference=progress_reference).total.detach().to(
         "cpu", torch.float64).numpy()
+
+
+def pdm_scores_both_ways(scene: Scene, ego_candidates: np.ndarray, reference: int,
+                         config: Optional[ScorerConfig] = None) -> Tuple[np.ndarray, np.ndarray]:
+    """(`pdm_scores` with progress over the set, with progress against candidate `reference`) of one scene's
+    candidates, simulated and scored once and aggregated twice (`pdm_scorer.aggregate`)."""
+    config = config or ScorerConfig()
+    glob = ego_to_global(np.asarray(ego_candidates, dtype=np.float64), scene.ego.current)
+    r = score(scene, torch.as_tensor(glob), config)
+    against = aggregate(r.multiplicative, r.progress_raw, r.ttc, r.comfort, r.lane_following, r.proximity, config,
+                        progress_reference=reference)[1]
+    return tuple(x.detach().to("cpu", torch.float64).numpy() for x in (r.total, against))
 
 
 def pdm_selector(config: Optional[ScorerConfig] = None):
@@ -49,4 +61,4 @@ def scene_selector_for(selection: str, config: Optional[ScorerConfig] = None):
     return pdm_selector(config) if selection == "pdm" else None
 
 
-__all__ = ["pdm_scores", "pdm_selector", "scene_selector_for"]
+__all__ = ["pdm_scores", "pdm_scores_both_ways", "pdm_selector", "scene_selector_for"]
