@@ -228,6 +228,18 @@ def _diagnose_critic(p: argparse.ArgumentParser) -> None:
     p.add_argument("--critic-score", choices=SCORES, default=None,
                    help="rank by this score of the critic instead of the one it was saved with (a critic with "
                         "sub-score heads; see models/critic_scores.py)")
+    p.add_argument("--closed-loop", choices=("log", "idm"), default=None,
+                   help="also rank against each plan's closed-loop outcome with these agents: every plan of the "
+                        "full set is held for --commit-steps, then the bundle's deployed planner drives "
+                        "(diagnostics/closed_loop_outcomes.py; writes OUT/outcomes-AGENTS.json)")
+    p.add_argument("--commit-steps", type=int, default=10, help="iterations (0.1 s) each plan is held (default 10)")
+    p.add_argument("--closed-loop-duration", type=float, default=8.0,
+                   help="[s] simulated time of each closed-loop run (default 8)")
+    p.add_argument("--continuation-critic", default=None,
+                   help="critic of the deployed planner that drives after the held plan (default: the bundle's)")
+    p.add_argument("--outcomes", default=None,
+                   help="an outcomes-AGENTS.json of an earlier --closed-loop run of the same bundle and scenes, "
+                        "reused instead of simulating again")
     p.add_argument("--out", required=True, help="output folder (diagnose.md, diagnose.json)")
     add_machine_arguments(p, progress=True)
 

@@ -182,10 +182,54 @@ def diagnose_critic(args: argparse.Namespace) -> int:
         policy.critic.config = dataclasses.replace(policy.critic.config, score=args.critic_score)
     scenes = sd.load_scenes(args.data_root, args.maps_root, config)
     out = Path(args.out)
+    outcomes = None
+    if args.closed_loop or args.outcomes:
+        outcomes = _closed_loop_outcomes(args, policy, scenes, config, sampler, paths, out)
     critic_ranking.run(policy, scenes, config, out, {**{k: v for k, v in paths.items() if v},
-                                                     "data_root": str(args.data_root)}, progress=args.progress)
+                                                     "data_root": str(args.data_root)}, progress=args.progress,
+                       outcomes=outcomes)
     print((out / "diagnose.md").read_text())
     return 0
+
+
+def _closed_loop_outcomes(args: argparse.Namespace, policy, scenes, config, sampler: DeployConfig,
+                          paths: Dict[str, Optional[str]], out: Path):
+    """Each diagnosed plan's closed-loop outcome (`diagnostics.closed_loop_outcomes`): read from --outcomes, or
+    simulated with the bundle's deployed planner as the continuation and written to OUT/outcomes-AGENTS.json."""
+    import torch
+
+    from rapid_planner.data.scenarios import ScenarioFilter
+    from rapid_planner.data.scene_builder import NuPlanDataset
+    from rapid_planner.diagnostics import closed_loop_outcomes as clo
+    from rapid_planner.diagnostics import critic_ranking
+    from rapid_planner.geometry.frames import ego_to_global
+    from rapid_planner.sim.simulate import PlannerSpec
+
+    plans = [critic_ranking.candidate_sets(policy, s, torch.Generator().manual_seed(config.seed)).full
+             for s in scenes]
+    if args.outcomes:
+        try:
+            return clo.load(Path(args.outcomes), scenes, plans)["outcomes"]
+        except ValueError as error:
+            raise SystemExit(f"rapid diagnose critic: --outcomes {error}") from error
+    bundle = checkpoint_paths("diagnose critic", args.checkpoint, {"critic": args.continuation_critic}, ("critic",),
+                              must_exist=True)
+    continuation = PlannerSpec("rapid", checkpoints={"teacher": paths["teacher"], "student": paths["student"],
+                                                     "critic": bundle["critic"]},
+                               device=resolve_device(args.device),
+                               options={"seed": config.seed, **{n: getattr(sampler, n) for n in DEPLOY_OPTIONS
+                                                                if n != "selection"}, "selection": "critic"})
+    oc = clo.OutcomeConfig(agents=args.closed_loop or "log", commit_steps=args.commit_steps,
+                           duration_s=args.closed_loop_duration)
+    flt = ScenarioFilter(num_scenarios_per_type=config.per_type, limit_total_scenarios=config.max_scenarios)
+    dataset = NuPlanDataset(args.data_root, args.maps_root, config.split, scenario_filter=flt)
+    refs = [dataset.scenario(s.scenario_token) for s in scenes]
+    glob = [ego_to_global(p, s.ego.current) for p, s in zip(plans, scenes)]
+    outcomes = clo.simulate_outcomes(dataset, refs, glob, continuation, oc, progress=args.progress)
+    out.mkdir(parents=True, exist_ok=True)
+    clo.save(out / f"outcomes-{oc.agents}.json", oc, {"continuation": json.dumps(dataclasses.asdict(continuation)),
+                                                      "data_root": str(args.data_root)}, scenes, plans, outcomes)
+    return outcomes
 
 
 def build_buffer(args: argparse.Namespace) -> int:

@@ -293,10 +293,48 @@ def test_diagnose_critic_ranks_by_the_critics_values(synthetic_tiny, bundle, tmp
     expert = critic_ranking.global_to_ego(scenes[0].ego_future.rear_axle[:ego.shape[1]], scenes[0].ego.current)
     ref = pdm_scores(scenes[0], np.concatenate([ego, expert[None]]), progress_reference=len(ego))[:len(ego)]
     assert row["gain_expert_ref"] == pytest.approx(ref[shortest] - ref.mean())
-    from rapid_planner.scoring.pdm_selection import pdm_scores_both_ways
-    both = pdm_scores_both_ways(scenes[0], np.concatenate([ego, expert[None]]), len(ego))  # one simulation, two rules
-    np.testing.assert_allclose(both[0], pdm_scores(scenes[0], np.concatenate([ego, expert[None]])), atol=1e-12)
-    np.testing.assert_allclose(both[1][:len(ego)], ref, atol=1e-12)
+    from rapid_planner.scoring.config import hindsight
+    from rapid_planner.scoring.pdm_selection import CandidateScoring
+    with_expert = np.concatenate([ego, expert[None]])
+    scoring = CandidateScoring(scenes[0], with_expert)  # one simulation, every set and rule
+    np.testing.assert_allclose(scoring.scores(), pdm_scores(scenes[0], with_expert), atol=1e-12)
+    np.testing.assert_allclose(scoring.scores(slice(len(ego))), pdm, atol=1e-12)
+    np.testing.assert_allclose(scoring.scores(progress_reference=len(ego))[:len(ego)], ref, atol=1e-12)
     assert row["gap_expert_ref"] == pytest.approx(ref.max() - ref.mean())
     assert "expert_reference" in result["summary"] and "Against the buffer's reward" in (out_md := (
         tmp_path / "critic" / "diagnose.md").read_text()), out_md
+    # against hindsight: the same plans scored with the log's agents; the critic's pick and PDM selection's
+    hs = pdm_scores(scenes[0], ego, hindsight())
+    np.testing.assert_allclose(scoring.scores(slice(len(ego)), forecast="log"), hs, atol=1e-12)
+    assert row["gain_hindsight"] == pytest.approx(hs[shortest] - hs.mean())
+    assert row["gain_hindsight_pdm_pick"] == pytest.approx(hs[int(np.argmax(pdm))] - hs.mean())
+    assert row["gap_hindsight"] == pytest.approx(row["regret_hindsight"] + row["gain_hindsight"])
+    assert "hindsight" in result["summary"] and "Against the hindsight score" in out_md
+
+
+def test_diagnose_critic_against_closed_loop_outcomes_computes_them_once(synthetic_tiny, bundle, tmp_path):
+    """--closed-loop simulates every plan of the full set and writes the outcomes; --outcomes reuses them for the same
+    plans (the same figures) and refuses them for others, naming the file."""
+    from rapid_planner.cli import main
+
+    base = ["diagnose", "critic", "--checkpoint", str(bundle), "--data-root", str(synthetic_tiny), "--maps-root",
+            str(synthetic_tiny / "maps"), "--split", "val", "--per-type", "1", "--max-scenarios", "2",
+            "--num-candidates", "4", "--no-progress", "--device", "cpu"]
+    first = tmp_path / "first"
+    assert main(base + ["--closed-loop", "log", "--commit-steps", "3", "--closed-loop-duration", "0.6",
+                        "--out", str(first)]) == 0
+    saved = json.loads((first / "outcomes-log.json").read_text())
+    assert saved["config"] == {"agents": "log", "commit_steps": 3, "duration_s": 0.6, "batch_scenarios": None}
+    from rapid_planner.geometry.plan_perturbations import PERTURBATIONS
+    full = 4 + 2 + 2 * len(PERTURBATIONS)  # the deployed, the expert, a teacher plan, their perturbations
+    assert [(len(s["outcomes"]), len(s["plans"])) for s in saved["scenes"]] == [(full, full)] * 2
+    result = json.loads((first / "diagnose.json").read_text())
+    assert "closed_loop" in result["summary"] and all("gain_closed_loop" in r for r in result["rows"])
+    assert "closed-loop outcome" in (first / "diagnose.md").read_text()
+    again = tmp_path / "again"
+    assert main(base + ["--outcomes", str(first / "outcomes-log.json"), "--out", str(again)]) == 0
+    assert json.loads((again / "diagnose.json").read_text())["summary"]["closed_loop"] == result["summary"][
+        "closed_loop"]
+    with pytest.raises(SystemExit, match="outcomes-log.json.*not the diagnose's"):
+        main(base[:-5] + ["--num-candidates", "3", "--no-progress", "--device", "cpu", "--outcomes",
+                          str(first / "outcomes-log.json"), "--out", str(tmp_path / "other")])

@@ -221,3 +221,47 @@ def test_bad_candidates_are_rejected():
         score(scene, torch.full((1, 80, 3), float("nan"), dtype=torch.float64))
     with pytest.raises(ValueError, match="needs 40"):
         score(scene, torch.zeros(1, 10, 3, dtype=torch.float64))
+
+
+def _with_log_future(scene, poses: np.ndarray, valid=None):
+    """`scene` with its one agent's logged future set to `poses` [80, 3] (0.1 s apart, the first at 0.1 s)."""
+    from rapid_planner.data.scene import Agents
+
+    a = scene.agents
+    n, f = len(a), len(poses)
+    pose = np.broadcast_to(poses, (n, f, 3)).copy()
+    seen = np.ones((n, f), bool) if valid is None else np.broadcast_to(valid, (n, f)).copy()
+    scene.agents_future = Agents(list(a.track_ids), a.types.copy(), pose, np.zeros((n, f, 2)),
+                                 np.broadcast_to(a.size[:, -1:], (n, f, 2)).copy(), seen)
+    return scene
+
+
+def test_hindsight_moves_the_agents_as_the_log_did():
+    """A head-on car that the log shows turning off the road is a collision for the deployable scorer and none in
+    hindsight; a parked car that the log shows pulling into the lane is the reverse."""
+    from rapid_planner.scoring.config import hindsight
+
+    head_on = road_scene(10.0, agents=[(30.0, 0.0, math.pi, 10.0, VEHICLE)])
+    off_road = np.stack([np.full(80, 30.0), np.full(80, 40.0), np.full(80, math.pi)], -1)
+    _with_log_future(head_on, off_road)
+    assert float(run(head_on, const(10.0)).no_collision[0]) == 0.0
+    assert float(run(head_on, const(10.0), config=hindsight()).no_collision[0]) == 1.0
+
+    parked = road_scene(10.0, agents=[(25.0, -3.0, 0.0, 0.0, VEHICLE)])  # beside the lane, standing
+    pulls_in = np.stack([np.full(80, 25.0), np.where(T < 0.5, -3.0, 0.0), np.zeros(80)], -1)
+    _with_log_future(parked, pulls_in)
+    assert float(run(parked, const(10.0)).no_collision[0]) == 1.0
+    assert float(run(parked, const(10.0), config=hindsight()).no_collision[0]) == 0.0
+
+
+def test_hindsight_drops_an_agent_the_log_has_lost_and_needs_the_future():
+    from rapid_planner.scoring.config import hindsight
+
+    ahead = road_scene(10.0, agents=[(30.0, 0.0, math.pi, 0.0, VEHICLE)])  # standing in the lane, head-on
+    _with_log_future(ahead, np.tile([30.0, 0.0, math.pi], (80, 1)), valid=np.arange(80) < 3)  # lost after 0.3 s
+    assert float(run(ahead, const(10.0), config=hindsight()).no_collision[0]) == 1.0
+    ahead.agents_future = None
+    with pytest.raises(ValueError, match="agents' future"):
+        run(ahead, const(10.0), config=hindsight())
+    with pytest.raises(ValueError, match="forecast"):
+        ScorerConfig(forecast="oracle")

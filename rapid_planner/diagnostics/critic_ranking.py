@@ -22,6 +22,13 @@ Against the buffer's reward (ours, stop 35). The critic is trained on the replay
 with each plan's progress measured against the expert's plan (`progress_reference`, a plan that goes further than
 the expert gets EP = 1), not over the set. Beside the figures above, each set is also scored that way (the deployed
 set with the expert appended as the reference) and the Spearman and the gap closed are reported against it.
+
+Against hindsight (ours, stop 36). The scorer forecasts the agents at constant velocity, as it must at run time; the
+critic is trained by TD on what the log's agents then did. Where the scenes carry the agents' logged future
+(`Scene.agents_future`), each set is also scored with the agents where the log moved them (`ScorerConfig.forecast =
+"log"`): what each plan, driven open loop for the scorer's 4 s, would have met. Reported for the critic and, beside
+it, for the deployable PDM score itself (its Spearman with the hindsight score, and its pick's regret and gap closed:
+PDM selection's pick), with the paired difference of the two picks.
 """
 from __future__ import annotations
 
@@ -29,12 +36,13 @@ import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Sequence
+from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 import torch
 
 from rapid_planner.data.scene import Scene
+from rapid_planner.diagnostics import closed_loop_outcomes
 from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features, to_torch
 from rapid_planner.features.ego_dynamics import ego_dynamics
@@ -42,7 +50,7 @@ from rapid_planner.geometry.frames import global_to_ego
 from rapid_planner.markdown import table
 from rapid_planner.geometry.plan_perturbations import PERTURBATIONS, structured_perturbations
 from rapid_planner.rank_correlation import spearman
-from rapid_planner.scoring.pdm_selection import pdm_scores, pdm_scores_both_ways
+from rapid_planner.scoring.pdm_selection import CandidateScoring
 from rapid_planner.training.replay_buffer import normalize_plan
 
 SPREAD_MIN = 0.02  # PDM std of a candidate set below which its ranking is not counted (nothing to rank)
@@ -97,20 +105,23 @@ def candidate_sets(policy: Any, scene: Scene, generator: torch.Generator) -> Can
     return CandidateSets(raw, ego, out.encoded, deployed, expert, full, sources, actions)
 
 
-def scene_rows(policy: Any, scene: Scene, generator: torch.Generator) -> Dict[str, Any]:
-    """The critic's and the scorer's view of one scene's candidate sets (see the module docstring)."""
+def scene_rows(policy: Any, scene: Scene, generator: torch.Generator,
+               outcomes: Optional[Sequence[Mapping[str, float]]] = None) -> Dict[str, Any]:
+    """The critic's and the scorer's view of one scene's candidate sets (see the module docstring); `outcomes`:
+    the closed-loop outcome of each plan of the full set (`closed_loop_outcomes`), when measured."""
     critic = policy.critic
     sets = candidate_sets(policy, scene, generator)
-    deployed, expert, full, sources = sets.deployed, sets.expert, sets.full, sets.sources
+    deployed, full, sources = sets.deployed, sets.full, sets.sources
     with torch.inference_mode():
         q = critic.q(critic.state_input(sets.encoded, sets.ego, sets.raw), sets.actions[None])[0].to(
             "cpu", torch.float64).numpy()
     k = len(deployed)
-    pdm_dep = pdm_scores(scene, deployed)
-    pdm_full, ref_full = pdm_scores_both_ways(scene, full, k)  # ref: the buffer's reward, against the expert (k)
+    scoring = CandidateScoring(scene, full)  # full = [deployed, expert, ...]: every set below is a part of it
+    pdm_dep, pdm_full = scoring.scores(slice(k)), scoring.scores()
+    ref_full = scoring.scores(progress_reference=k)  # the buffer's reward: progress against the expert (k)
+    ref_dep = scoring.scores(slice(k + 1), progress_reference=k)[:k]
     q_dep = q[:k]
     pick = int(np.argmax(q_dep))
-    ref_dep = pdm_scores(scene, np.concatenate([deployed, expert[None]]), progress_reference=k)[:k]
     row: Dict[str, Any] = {
         "scenario_token": scene.scenario_token, "scenario_type": scene.scenario_type, "map_name": scene.map_name,
         "spearman_deployed": spearman(q_dep, pdm_dep),
@@ -127,11 +138,44 @@ def scene_rows(policy: Any, scene: Scene, generator: torch.Generator) -> Dict[st
         "pdm_std_full_expert_ref": float(ref_full.std()), "pdm_std_deployed_expert_ref": float(ref_dep.std()),
         "gap_expert_ref": float(ref_dep.max() - ref_dep.mean()), "gain_expert_ref": float(ref_dep[pick] - ref_dep.mean()),
     }
+    if scene.agents_future is not None:
+        row.update(target_row("hindsight", q, pdm_dep, pdm_full, scoring.scores(forecast="log"), pick,
+                              scoring.scores(slice(k), forecast="log")))
+    if outcomes is not None:
+        row.update(target_row("closed_loop", q, pdm_dep, pdm_full, closed_loop_outcomes.scores(outcomes), pick))
     ranks = _ranks_desc(q)
     row["by_source"] = {s: {"pdm": float(np.mean([p for p, t in zip(pdm_full, sources) if t == s])),
                             "q_rank": float(np.mean([r for r, t in zip(ranks, sources) if t == s]))}
                         for s in dict.fromkeys(sources)}
     return row
+
+
+TARGETS = {  # what else a set is ranked against, beside the open-loop PDM score: name → the markdown's description
+    "hindsight": "the hindsight score (the same scorer and plans, the agents where the log moved them instead of "
+                 "forecast at constant velocity: what each plan, driven open loop for 4 s, would have met among the "
+                 "logged agents)",
+    "closed_loop": "each plan's closed-loop outcome (`closed_loop_outcomes`: the ego holds the plan for the first "
+                   "iterations, then the deployed planner drives; the run's CLS)",
+}
+
+
+def target_row(name: str, q: np.ndarray, pdm_dep: np.ndarray, pdm_full: np.ndarray, target_full: np.ndarray,
+               pick: int, target_dep: Optional[np.ndarray] = None) -> Dict[str, float]:
+    """One scene's figures against another target (`TARGETS`), per plan of the full set (its first K: the
+    deployed; `target_dep` when the target of the deployed set differs, as a set-normalised score does): the
+    critic's Spearman, the deployable PDM score's own Spearman with it, and the regret and gain of the critic's pick
+    and of PDM selection's pick (argmax of the PDM score among the deployed), in the target."""
+    k = len(pdm_dep)
+    t_dep = target_full[:k] if target_dep is None else target_dep
+    pdm_pick = int(np.argmax(pdm_dep))
+    return {f"spearman_full_{name}": spearman(q, target_full), f"spearman_deployed_{name}": spearman(q[:k], t_dep),
+            f"spearman_pdm_full_{name}": spearman(pdm_full, target_full),
+            f"spearman_pdm_deployed_{name}": spearman(pdm_dep, t_dep),
+            f"{name}_std_full": float(target_full.std()), f"{name}_std_deployed": float(t_dep.std()),
+            f"gap_{name}": float(t_dep.max() - t_dep.mean()), f"gain_{name}": float(t_dep[pick] - t_dep.mean()),
+            f"gain_{name}_pdm_pick": float(t_dep[pdm_pick] - t_dep.mean()),
+            f"regret_{name}": float(t_dep.max() - t_dep[pick]),
+            f"regret_{name}_pdm_pick": float(t_dep.max() - t_dep[pdm_pick])}
 
 
 REACH_KEYS = ("spearman_q_reach_deployed", "spearman_pdm_reach_deployed")  # (absent from older diagnose.json files)
@@ -160,7 +204,9 @@ def summarize(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
             "q_std_deployed": float(np.mean([r["q_std_deployed"] for r in rows])) if rows else float("nan"),
             **{key: _median_spearman(rows, key, "pdm_std_deployed") for key in REACH_KEYS
                if all(key in r for r in rows)},
-            **(expert_reference(rows) if rows and all(EXPERT_REF_KEY in r for r in rows) else {})}
+            **(expert_reference(rows) if rows and all(EXPERT_REF_KEY in r for r in rows) else {}),
+            **{name: against(rows, name) for name in TARGETS
+               if rows and all(f"spearman_full_{name}" in r for r in rows)}}
 
 
 def expert_reference(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
@@ -170,6 +216,28 @@ def expert_reference(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
         "spearman_full": _median_spearman(rows, "spearman_full_expert_ref", "pdm_std_full_expert_ref"),
         "spearman_deployed": _median_spearman(rows, "spearman_deployed_expert_ref", "pdm_std_deployed_expert_ref"),
         "gap_closed": sum(r["gain_expert_ref"] for r in rows) / gap if gap > 0 else float("nan")}}
+
+
+def _mean_se(v: np.ndarray) -> Dict[str, float]:
+    return {"mean": float(v.mean()) if len(v) else float("nan"),
+            "se": float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else 0.0}
+
+
+def against(rows: Sequence[Mapping[str, Any]], name: str) -> Dict[str, Any]:
+    """The summary's figures against target `name` (`target_row`), for the critic and for the deployable PDM
+    score; `critic_minus_pdm_pick`: the two picks' difference in the target, paired over scenes."""
+    gap = sum(r[f"gap_{name}"] for r in rows)
+    std_full, std_dep = f"{name}_std_full", f"{name}_std_deployed"
+    return {
+        "spearman_full": _median_spearman(rows, f"spearman_full_{name}", std_full),
+        "spearman_deployed": _median_spearman(rows, f"spearman_deployed_{name}", std_dep),
+        "pdm_spearman_full": _median_spearman(rows, f"spearman_pdm_full_{name}", std_full),
+        "pdm_spearman_deployed": _median_spearman(rows, f"spearman_pdm_deployed_{name}", std_dep),
+        "gap_closed": sum(r[f"gain_{name}"] for r in rows) / gap if gap > 0 else float("nan"),
+        "gap_closed_pdm_pick": sum(r[f"gain_{name}_pdm_pick"] for r in rows) / gap if gap > 0 else float("nan"),
+        "regret": _mean_se(np.array([r[f"regret_{name}"] for r in rows])),
+        "regret_pdm_pick": _mean_se(np.array([r[f"regret_{name}_pdm_pick"] for r in rows])),
+        "critic_minus_pdm_pick": _mean_se(np.array([r[f"gain_{name}"] - r[f"gain_{name}_pdm_pick"] for r in rows]))}
 
 
 def by_source(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Dict[str, float]]:
@@ -207,6 +275,20 @@ def summary_header(first: str) -> List[str]:
     return table((first,) + SUMMARY_COLUMNS, [])
 
 
+def target_markdown(h: Mapping[str, Any], description: str) -> List[str]:
+    """The markdown lines of one `against` summary."""
+    m = h["critic_minus_pdm_pick"]
+    lines = ["", f"Against {description}:", "",
+             "| ranking | Spearman, full set | Spearman, deployed | top-1 regret | gap closed |", "|---|---|---|---|---|"]
+    for who, f, d, r, g in (("critic (Q̄)", h["spearman_full"], h["spearman_deployed"], h["regret"], h["gap_closed"]),
+                            ("open-loop PDM score (PDM selection)", h["pdm_spearman_full"], h["pdm_spearman_deployed"],
+                             h["regret_pdm_pick"], h["gap_closed_pdm_pick"])):
+        lines.append(f"| {who} | {f['median']:.3f} ({f['scenes']}; {f['pdm_std']:.3f}) | {d['median']:.3f} "
+                     f"({d['scenes']}; {d['pdm_std']:.3f}) | {r['mean']:.3f} ± {r['se']:.3f} | {g:.2f} |")
+    return lines + ["", f"The critic's pick − PDM selection's pick in it, paired over the scenes: {m['mean']:+.4f} ± "
+                        f"{m['se']:.4f}."]
+
+
 def markdown(summary: Mapping[str, Any], per_type: Mapping[str, Mapping[str, Any]],
              sources: Mapping[str, Mapping[str, float]], title: str, full_size: int) -> str:
     lines = [f"## {title}", "", explanation(full_size), "", *summary_header("scenes"), summary_row("all", summary)]
@@ -223,6 +305,9 @@ def markdown(summary: Mapping[str, Any], per_type: Mapping[str, Mapping[str, Any
                       f"as the critic is trained): Spearman, full set {f['median']:.3f} ({f['scenes']}; "
                       f"{f['pdm_std']:.3f}); deployed {d['median']:.3f} ({d['scenes']}; {d['pdm_std']:.3f}); gap "
                       f"closed {e['gap_closed']:.2f}."]
+    for name, description in TARGETS.items():
+        if name in summary:
+            lines += target_markdown(summary[name], description)
     lines += ["", "Per candidate source of the full set: mean PDM and mean rank by Q̄ within the scene (1 = the "
               "critic's favourite):", "", "| source | PDM | Q̄ rank |", "|---|---|---|"]
     lines += [f"| {s} | {v['pdm']:.3f} | {v['q_rank']:.1f} |" for s, v in sources.items()]
@@ -230,15 +315,17 @@ def markdown(summary: Mapping[str, Any], per_type: Mapping[str, Mapping[str, Any
 
 
 def run(policy: Any, scenes: Sequence[Scene], config: DiagnoseConfig, out: Path, source: Mapping[str, str],
-        progress: bool = True) -> Dict[str, Any]:
-    """Diagnose every scene, write out/diagnose.json and out/diagnose.md; returns the overall summary."""
+        progress: bool = True, outcomes: Optional[Sequence[Sequence[Mapping[str, float]]]] = None) -> Dict[str, Any]:
+    """Diagnose every scene, write out/diagnose.json and out/diagnose.md; returns the overall summary. `outcomes`:
+    per scene, the closed-loop outcome of each plan of its full set (`closed_loop_outcomes`), when measured."""
     from tqdm import tqdm
 
     if policy.critic is None:
         raise ValueError("rapid diagnose critic: the policy has no critic")
     rows: List[Dict[str, Any]] = []
-    for scene in tqdm(scenes, desc="diagnose critic", unit="scene", disable=not progress):
-        rows.append(scene_rows(policy, scene, torch.Generator().manual_seed(config.seed)))
+    for n, scene in enumerate(tqdm(scenes, desc="diagnose critic", unit="scene", disable=not progress)):
+        rows.append(scene_rows(policy, scene, torch.Generator().manual_seed(config.seed),
+                               None if outcomes is None else outcomes[n]))
     summary = summarize(rows)
     types = sorted({r["scenario_type"] for r in rows})
     per_type = {t: summarize([r for r in rows if r["scenario_type"] == t]) for t in types}
@@ -256,4 +343,4 @@ def run(policy: Any, scenes: Sequence[Scene], config: DiagnoseConfig, out: Path,
 
 
 __all__ = ["run", "scene_rows", "candidate_sets", "CandidateSets", "summarize", "expert_reference", "by_source",
-           "markdown", "summary_row", "summary_header", "explanation", "SPREAD_MIN", "SOURCES", "SUMMARY_COLUMNS"]
+           "against", "target_row", "target_markdown", "TARGETS", "markdown", "summary_row", "summary_header", "explanation", "SPREAD_MIN", "SOURCES", "SUMMARY_COLUMNS"]

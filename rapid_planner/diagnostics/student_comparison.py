@@ -10,7 +10,7 @@ teacher's on the same scenes (mean ± SE); then each distillation loss beside it
 from __future__ import annotations
 
 import math
-from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, List, Mapping, Optional, Sequence, Tuple
 
 TEACHER_PREFIX = "teacher "  # the teacher's sampler name in diagnose.json ("teacher K=32 T=0.5")
 

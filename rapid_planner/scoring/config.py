@@ -27,6 +27,9 @@ class ComfortBounds:
     lon_jerk_window: Optional[int] = 15  # SG window of the longitudinal-jerk derivative (None: all states)
 
 
+FORECASTS = ("constant_velocity", "log")  # how the scorer moves the agents (`observation.build_observation`)
+
+
 @dataclass
 class ScorerConfig:
     """Weights, thresholds and switches of the PDM scorer (defaults: the Diffusion-ES variant RAPiD uses)."""
@@ -46,6 +49,7 @@ class ScorerConfig:
     track_full_reference: bool = False  # fit the tracker's reference on all candidate poses (PDM: the scored horizon)
     # observation
     velocity_ratios: Tuple[float, ...] = (0.8, 1.0)  # constant-velocity forecasts per agent (all polygons occupy)
+    forecast: str = "constant_velocity"  # agents' future: constant_velocity (deployable) | log (hindsight; the log's)
     observation_resolution_steps: int = 2  # forecasts are held for this many 0.1 s steps (PDM: occupancy every 0.2 s)
     map_radius: float = 50.0  # [m] objects farther from the ego centre are ignored
     max_vehicles: int = 50  # nearest vehicles kept
@@ -81,6 +85,10 @@ class ScorerConfig:
     proximity_steps: Tuple[int, ...] = (0, 10, 20, 30, 40)  # steps at which the lead clearance is measured
     comfort: ComfortBounds = field(default_factory=ComfortBounds)  # comfort limits
 
+    def __post_init__(self):
+        if self.forecast not in FORECASTS:
+            raise ValueError(f"ScorerConfig.forecast must be one of {FORECASTS}, got {self.forecast!r}")
+
     @property
     def area_shrink(self) -> float:
         """[m] length and width reduction of the ego box for area, progress and direction checks."""
@@ -97,6 +105,12 @@ def nuplan_comfort() -> ComfortBounds:
 def diffusion_es() -> ScorerConfig:
     """The modified PDM scorer of Diffusion-ES (the reward RAPiD trains on)."""
     return ScorerConfig()
+
+
+def hindsight(config: "ScorerConfig | None" = None) -> ScorerConfig:
+    """`config` (default: the modified scorer) with the agents moved as the log moved them: what a plan executed open
+    loop for the horizon would have met among the logged agents (needs `Scene.agents_future`)."""
+    return replace(config or ScorerConfig(), forecast="log")
 
 
 def pdm_closed() -> ScorerConfig:

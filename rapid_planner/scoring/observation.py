@@ -1,7 +1,8 @@
 """What the PDM scorer sees of a `Scene`, built once per planning step and shared by all candidates.
 
 - Objects: agents forecast at constant velocity along their heading, once per velocity ratio (0.8 and 1.0; every
-  forecast polygon occupies), static objects fixed; forecasts are held for `observation_resolution_steps` (PDM's
+  forecast polygon occupies), or, with `forecast="log"` (hindsight, ours), moved as the log moved them; static
+  objects fixed; forecasts are held for `observation_resolution_steps` (PDM's
   0.2 s occupancy maps). Objects beyond `map_radius` or past the per-type caps are dropped.
 - Red lights: red lane connectors on the route, as blocking polygons.
 - Drivable area: lane / connector polygons (on-route only for Diffusion-ES) and car parks; on-route flags.
@@ -218,18 +219,24 @@ def build_observation(scene: Scene, config: ScorerConfig = ScorerConfig(), devic
     times = torch.arange(n_samples, **f64) * res * config.dt  # [S]
     a_center = torch.as_tensor(a_pose[:, :2] - origin, **f64)
     a_heading = torch.as_tensor(a_pose[:, 2], **f64)
-    a_dir = torch.stack([torch.cos(a_heading), torch.sin(a_heading)], -1) * torch.as_tensor(speed, **f64)[:, None]
-    ratio_t = torch.as_tensor(ratios, **f64)
-    # [S, R, A, 2] forecast centres: x + t·ratio·|v|·(cos ψ, sin ψ)
-    dyn_centers = a_center + times[:, None, None, None] * ratio_t[None, :, None, None] * a_dir[None, None]
-    dyn_centers = dyn_centers.reshape(n_samples, len(ratios) * n_agents, 2)
+    if config.forecast == "log":
+        ratios = (1.0,)  # one polygon per agent: where the log has it
+        dyn_centers, dyn_heading = _log_forecast(scene, a_idx[keep], a_pose, origin, res, n_samples, f64)
+    else:
+        a_dir = torch.stack([torch.cos(a_heading), torch.sin(a_heading)], -1) * torch.as_tensor(speed, **f64)[:, None]
+        ratio_t = torch.as_tensor(ratios, **f64)
+        # [S, R, A, 2] forecast centres: x + t·ratio·|v|·(cos ψ, sin ψ)
+        dyn_centers = a_center + times[:, None, None, None] * ratio_t[None, :, None, None] * a_dir[None, None]
+        dyn_centers = dyn_centers.reshape(n_samples, len(ratios) * n_agents, 2)
+        dyn_heading = a_heading.repeat(len(ratios))[None].expand(n_samples, -1)
     s_center = torch.as_tensor(s_pose[:, :2] - origin, **f64)[None].expand(n_samples, -1, -1)
     centers = torch.cat([dyn_centers, s_center], 1)  # [S, M, 2]
-    heading = torch.cat([a_heading.repeat(len(ratios)), torch.as_tensor(s_pose[:, 2], **f64)])
+    heading = torch.cat([a_heading.repeat(len(ratios)), torch.as_tensor(s_pose[:, 2], **f64)])  # at t = 0
+    sample_heading = torch.cat([dyn_heading, torch.as_tensor(s_pose[:, 2], **f64)[None].expand(n_samples, -1)], 1)
     # sizes are (width, length)
     length = torch.as_tensor(np.concatenate([np.tile(a_size[:, 1], len(ratios)), s_size[:, 1]]), **f64)
     width = torch.as_tensor(np.concatenate([np.tile(a_size[:, 0], len(ratios)), s_size[:, 0]]), **f64)
-    corners = box_corners(centers, heading[None].expand(n_samples, -1), length[None], width[None])
+    corners = box_corners(centers, sample_heading, length[None], width[None])
     poly_object = torch.cat([torch.arange(n_agents, device=dev).repeat(len(ratios)),
                              n_agents + torch.arange(n_static, device=dev)])
     poly_nominal = torch.cat([torch.arange(len(ratios) * n_agents, device=dev) >= (len(ratios) - 1) * n_agents,
@@ -323,6 +330,36 @@ def build_observation(scene: Scene, config: ScorerConfig = ScorerConfig(), devic
         route_lane_heading=torch.as_tensor(lh, **f64), route_lane_valid=torch.as_tensor(lv, device=dev),
         centerline=centerline, nearby_centerline=nearby, speed_limit=speed_limit, lead_object=lead,
     )
+
+
+GONE = 1.0e6  # [m] where a log forecast puts an agent at the samples the log no longer has it (never met)
+
+
+def _log_forecast(scene: Scene, rows: np.ndarray, pose_now: np.ndarray, origin: np.ndarray, res: int, n_samples: int,
+                  f64) -> "tuple[torch.Tensor, torch.Tensor]":
+    """Centres [S, A, 2] and headings [S, A] of agents `rows` of `scene.agents` at the forecast samples (step s·res,
+    0.1 s apart) as the log has them (`scene.agents_future`, sample j at (j + 1)·0.1 s). Sample 0 is now; past the
+    log's last future sample the last one is held; where the log has lost an agent it is moved out of reach."""
+    future = scene.agents_future
+    if future is None:
+        raise ValueError(f"scene {scene.token!r}: the log forecast (ScorerConfig.forecast='log') needs the agents' "
+                         f"future; build the scene with SceneBuilderConfig(future_samples > 0)")
+    steps = np.arange(n_samples) * res
+    n = len(rows)
+    pose = np.empty((n_samples, n, 3))
+    pose[0] = pose_now
+    if n_samples > 1:
+        gone = np.array([origin[0] + GONE, origin[1] + GONE, 0.0])
+        if future.pose.shape[1] == 0 or n == 0:
+            pose[1:] = gone
+        else:
+            j = np.minimum(steps[1:] - 1, future.pose.shape[1] - 1)
+            later = np.transpose(future.pose[rows][:, j], (1, 0, 2))  # [S - 1, A, 3]
+            seen = np.transpose(future.valid[rows][:, j])  # [S - 1, A]
+            pose[1:] = np.where(seen[..., None], later, gone)
+    if not np.isfinite(pose).all():
+        raise ValueError(f"scene {scene.token!r}: non-finite agent poses in the log's future")
+    return torch.as_tensor(pose[..., :2] - origin, **f64), torch.as_tensor(pose[..., 2], **f64)
 
 
 def _lead_agent(nearby, centers, corners, heading, length, width, poly_object, poly_nominal, is_agent, collided,

@@ -14,7 +14,8 @@ here, in the scoring layer, and handed to the step as its `scene_selector`.
 """
 from __future__ import annotations
 
-from typing import Optional, Sequence, Tuple
+from dataclasses import replace
+from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -22,7 +23,8 @@ import torch
 from rapid_planner.data.scene import Scene
 from rapid_planner.geometry.frames import ego_to_global
 from rapid_planner.scoring.config import ScorerConfig
-from rapid_planner.scoring.pdm_scorer import aggregate, score
+from rapid_planner.scoring.observation import Observation, build_observation
+from rapid_planner.scoring.pdm_scorer import ScoreResult, score, score_states, simulate_candidates
 
 def pdm_scores(scene: Scene, ego_candidates: np.ndarray, config: Optional[ScorerConfig] = None,
                progress_reference: Optional[int] = None) -> np.ndarray:
@@ -33,16 +35,34 @@ def pdm_scores(scene: Scene, ego_candidates: np.ndarray, config: Optional[Scorer
         "cpu", torch.float64).numpy()
 
 
-def pdm_scores_both_ways(scene: Scene, ego_candidates: np.ndarray, reference: int,
-                         config: Optional[ScorerConfig] = None) -> Tuple[np.ndarray, np.ndarray]:
-    """(`pdm_scores` with progress over the set, with progress against candidate `reference`) of one scene's
-    candidates, simulated and scored once and aggregated twice (`pdm_scorer.aggregate`)."""
-    config = config or ScorerConfig()
-    glob = ego_to_global(np.asarray(ego_candidates, dtype=np.float64), scene.ego.current)
-    r = score(scene, torch.as_tensor(glob), config)
-    against = aggregate(r.multiplicative, r.progress_raw, r.ttc, r.comfort, r.lane_following, r.proximity, config,
-                        progress_reference=reference)[1]
-    return tuple(x.detach().to("cpu", torch.float64).numpy() for x in (r.total, against))
+class CandidateScoring:
+    """One scene's ego-frame candidates [K, F, 3] tracked once (`pdm_scorer.simulate_candidates`), then scored as any
+    set of them: progress over that set or against one of its plans, agents forecast as deployed or as the log moved
+    them (`ScorerConfig.forecast`; "log" is hindsight, for diagnostics only). Every score equals `pdm_scores` of the
+    same set; the tracking, which dominates the cost, is done once."""
+
+    def __init__(self, scene: Scene, ego_candidates: np.ndarray, config: Optional[ScorerConfig] = None):
+        self.scene, self.config = scene, config or ScorerConfig()
+        glob = torch.as_tensor(ego_to_global(np.asarray(ego_candidates, dtype=np.float64), scene.ego.current))
+        if not torch.isfinite(glob).all():
+            raise ValueError(f"scene {scene.token!r}: candidates contain non-finite values")
+        self.states = simulate_candidates(scene, glob, self.config)  # [K, T, 11]
+        self._observations: Dict[str, Observation] = {}
+
+    def result(self, subset=slice(None), progress_reference: Optional[int] = None,
+               forecast: Optional[str] = None) -> ScoreResult:
+        """The scorer's result of the candidates `subset` (a slice or indices) scored as one set; `progress_reference`
+        indexes into the subset; `forecast` overrides the config's."""
+        config = replace(self.config, forecast=forecast) if forecast else self.config
+        if config.forecast not in self._observations:
+            self._observations[config.forecast] = build_observation(self.scene, config, self.states.device)
+        return score_states(self.states[subset], self._observations[config.forecast], config,
+                            progress_reference=progress_reference)
+
+    def scores(self, subset=slice(None), progress_reference: Optional[int] = None,
+               forecast: Optional[str] = None) -> np.ndarray:
+        """`result(...).total` as float64 numpy [len(subset)]."""
+        return self.result(subset, progress_reference, forecast).total.detach().to("cpu", torch.float64).numpy()
 
 
 def pdm_selector(config: Optional[ScorerConfig] = None):
@@ -61,4 +81,4 @@ def scene_selector_for(selection: str, config: Optional[ScorerConfig] = None):
     return pdm_selector(config) if selection == "pdm" else None
 
 
-__all__ = ["pdm_scores", "pdm_scores_both_ways", "pdm_selector", "scene_selector_for"]
+__all__ = ["pdm_scores", "CandidateScoring", "pdm_selector", "scene_selector_for"]

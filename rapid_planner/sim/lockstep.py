@@ -83,34 +83,41 @@ def _track_group(rollouts: Sequence[ScenarioRollout], references: Sequence) -> D
 
 
 def run_lockstep(dataset, scenarios: Sequence, planner_factory: Callable[[], Planner],
-                 config: Optional[SimulationConfig] = None, batch_scenarios: int = 8) -> Iterator[Tuple[str, Outcome]]:
+                 config: Optional[SimulationConfig] = None, batch_scenarios: int = 8,
+                 labels: Optional[Sequence[Hashable]] = None) -> Iterator[Tuple[Hashable, Outcome]]:
     """Simulate `scenarios` (tokens or `ScenarioRef`s) closed loop, `batch_scenarios` at a time in lock step; yields
     (token, ScenarioResult or exception) as each scenario ends, in the order they end.
 
-    :param planner_factory: a fresh `Planner` per scenario (learned planners share their networks through the
-        process-wide model cache, hence one `batch_key`).
+    :param planner_factory: a fresh `Planner` per scenario, called once per scenario in the order given (learned
+        planners share their networks through the process-wide model cache, hence one `batch_key`).
+    :param labels: what to yield instead of the token, one per scenario (a scenario may then appear more than once,
+        each time with a planner of its own).
     """
     if batch_scenarios < 1:
         raise ValueError(f"batch_scenarios must be ≥ 1, got {batch_scenarios}")
+    if labels is not None and len(labels) != len(scenarios):
+        raise ValueError(f"{len(labels)} labels for {len(scenarios)} scenarios")
     config = config or SimulationConfig()
-    queue = deque(scenarios)
-    active: List[Tuple[str, ScenarioRollout]] = []
 
     def token_of(scenario) -> str:
         return scenario if isinstance(scenario, str) else scenario.token
 
+    names = list(labels) if labels is not None else [token_of(s) for s in scenarios]
+    queue = deque(zip(names, scenarios))
+    active: List[Tuple[Hashable, ScenarioRollout]] = []
+
     while queue or active:
         while queue and len(active) < batch_scenarios:
-            scenario = queue.popleft()
+            name, scenario = queue.popleft()
             try:
                 rollout = ScenarioRollout(dataset, scenario, planner_factory(), config)
             except Exception as error:
-                yield token_of(scenario), error
+                yield name, error
                 continue
             if rollout.done:
-                yield token_of(scenario), rollout.result()
+                yield name, rollout.result()
             else:
-                active.append((token_of(scenario), rollout))
+                active.append((name, rollout))
         if not active:
             continue
         ended: Dict[int, Outcome] = {}
