@@ -50,6 +50,7 @@ def _expert_and_stop(tiny, scenario):
     return scene, expert, stop
 
 
+@pytest.mark.slow
 def test_committed_plan_is_driven_then_the_continuation_plans(tiny, scenario):
     scene, expert, _ = _expert_and_stop(tiny, scenario)
     then = _Straight()
@@ -68,6 +69,7 @@ def test_committed_plan_is_driven_then_the_continuation_plans(tiny, scenario):
         clo.CommittedPlanner(expert[:4], 5, then)
 
 
+@pytest.mark.slow
 def test_outcome_tells_the_expert_from_a_stop_and_labels_runs_of_one_scenario(tiny, scenario):
     scene, expert, stop = _expert_and_stop(tiny, scenario)
     config = clo.OutcomeConfig(commit_steps=40, duration_s=4.0, batch_scenarios=3)

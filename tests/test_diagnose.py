@@ -312,6 +312,7 @@ def test_diagnose_critic_ranks_by_the_critics_values(synthetic_tiny, bundle, tmp
     assert "hindsight" in result["summary"] and "Against the hindsight score" in out_md
 
 
+@pytest.mark.slow
 def test_diagnose_critic_against_closed_loop_outcomes_computes_them_once(synthetic_tiny, bundle, tmp_path):
     """--closed-loop simulates every plan of the full set and writes the outcomes; --outcomes reuses them for the same
     plans (the same figures) and refuses them for others, naming the file."""
