@@ -84,7 +84,9 @@ class CommittedPlanner(Planner):
         return self.plan_batch([self], [scene])[0]
 
     def report(self) -> Dict[str, float]:
-        return {} if self.committed or self.iteration == self.commit_steps else self.then.report()
+        """The continuation's timings of the last step, none for a committed one (`iteration` counts the steps
+        planned so far)."""
+        return {} if self.iteration <= self.commit_steps else self.then.report()
 
     def noise_state(self):
         return self.then.noise_state()

@@ -23,12 +23,16 @@ with each plan's progress measured against the expert's plan (`progress_referenc
 the expert gets EP = 1), not over the set. Beside the figures above, each set is also scored that way (the deployed
 set with the expert appended as the reference) and the Spearman and the gap closed are reported against it.
 
-Against hindsight (ours, stop 36). The scorer forecasts the agents at constant velocity, as it must at run time; the
-critic is trained by TD on what the log's agents then did. Where the scenes carry the agents' logged future
+Against hindsight (ours, stop 36). The scorer forecasts the agents at constant velocity, as it must at run time (and
+so do the buffer's rewards). Where the scenes carry the agents' logged future
 (`Scene.agents_future`), each set is also scored with the agents where the log moved them (`ScorerConfig.forecast =
 "log"`): what each plan, driven open loop for the scorer's 4 s, would have met. Reported for the critic and, beside
 it, for the deployable PDM score itself (its Spearman with the hindsight score, and its pick's regret and gap closed:
 PDM selection's pick), with the paired difference of the two picks.
+
+Against each plan's closed-loop outcome (ours, stop 36; `--closed-loop` or `--outcomes`): the CLS of a closed-loop run
+in which the ego holds that plan for the first iterations and the deployed planner drives after
+(`closed_loop_outcomes`), reported the same way.
 """
 from __future__ import annotations
 
