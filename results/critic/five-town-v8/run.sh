@@ -3,7 +3,8 @@
 # diagnostic predicts how the critics of stops 32-35 drive. Run from the repository root with data/large-val, the
 # critics under runs/ (results/critic/five-town-v4 ... v7) and their closed-loop runs in results/standard/sim:
 #   bash results/critic/five-town-v8/run.sh [RUNS_DIR]
-# Each --closed-loop diagnose simulates 48 scenes x 50 plans (2,400 runs of 8 s; about 25 min on 2 CPU cores).
+# Each --closed-loop diagnose simulates 48 scenes x 50 plans (2,400 runs of 8 s): 31 min NR, 66 min R on 2 CPU
+# cores, each beside other jobs.
 set -euo pipefail
 runs=${1:-runs/critic-v8}
 for agents in log idm; do
