@@ -198,10 +198,9 @@ def _closed_loop_outcomes(args: argparse.Namespace, policy, scenes, config, samp
     simulated with the bundle's deployed planner as the continuation and written to OUT/outcomes-AGENTS.json."""
     import torch
 
-    from rapid_planner.data.scenarios import ScenarioFilter
     from rapid_planner.data.scene_builder import NuPlanDataset
     from rapid_planner.diagnostics import closed_loop_outcomes as clo
-    from rapid_planner.diagnostics import critic_ranking
+    from rapid_planner.diagnostics import critic_ranking, sampler_diversity
     from rapid_planner.geometry.frames import ego_to_global
     from rapid_planner.sim.simulate import PlannerSpec
 
@@ -221,8 +220,8 @@ def _closed_loop_outcomes(args: argparse.Namespace, policy, scenes, config, samp
                                                                 if n != "selection"}, "selection": "critic"})
     oc = clo.OutcomeConfig(agents=args.closed_loop or "log", commit_steps=args.commit_steps,
                            duration_s=args.closed_loop_duration)
-    flt = ScenarioFilter(num_scenarios_per_type=config.per_type, limit_total_scenarios=config.max_scenarios)
-    dataset = NuPlanDataset(args.data_root, args.maps_root, config.split, scenario_filter=flt)
+    dataset = NuPlanDataset(args.data_root, args.maps_root, config.split,
+                            scenario_filter=sampler_diversity.scenario_filter(config))  # the diagnosed scenarios
     refs = [dataset.scenario(s.scenario_token) for s in scenes]
     glob = [ego_to_global(p, s.ego.current) for p, s in zip(plans, scenes)]
     outcomes = clo.simulate_outcomes(dataset, refs, glob, continuation, oc, progress=args.progress)

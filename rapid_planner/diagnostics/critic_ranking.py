@@ -195,14 +195,17 @@ def _median_spearman(rows: Sequence[Mapping[str, Any]], key: str, spread: str) -
             "pdm_std": float(np.mean([r[spread] for r in rows])) if rows else float("nan")}
 
 
+def _mean_se(v: np.ndarray) -> Dict[str, float]:
+    return {"mean": float(v.mean()) if len(v) else float("nan"),
+            "se": float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else 0.0}
+
+
 def summarize(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
     """The summary of a group of scene rows (see the module docstring)."""
     gap = sum(r["gap"] for r in rows)
-    regret = np.array([r["regret"] for r in rows])
     return {"scenes": len(rows), "spearman_full": _median_spearman(rows, "spearman_full", "pdm_std_full"),
             "spearman_deployed": _median_spearman(rows, "spearman_deployed", "pdm_std_deployed"),
-            "regret": {"mean": float(regret.mean()) if len(regret) else float("nan"),
-                       "se": float(regret.std(ddof=1) / math.sqrt(len(regret))) if len(regret) > 1 else 0.0},
+            "regret": _mean_se(np.array([r["regret"] for r in rows])),
             "gap_mean": gap / max(len(rows), 1), "gain_mean": sum(r["gain"] for r in rows) / max(len(rows), 1),
             "gap_closed": sum(r["gain"] for r in rows) / gap if gap > 0 else float("nan"),
             "q_std_deployed": float(np.mean([r["q_std_deployed"] for r in rows])) if rows else float("nan"),
@@ -220,11 +223,6 @@ def expert_reference(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
         "spearman_full": _median_spearman(rows, "spearman_full_expert_ref", "pdm_std_full_expert_ref"),
         "spearman_deployed": _median_spearman(rows, "spearman_deployed_expert_ref", "pdm_std_deployed_expert_ref"),
         "gap_closed": sum(r["gain_expert_ref"] for r in rows) / gap if gap > 0 else float("nan")}}
-
-
-def _mean_se(v: np.ndarray) -> Dict[str, float]:
-    return {"mean": float(v.mean()) if len(v) else float("nan"),
-            "se": float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else 0.0}
 
 
 def against(rows: Sequence[Mapping[str, Any]], name: str) -> Dict[str, Any]:
@@ -347,4 +345,5 @@ def run(policy: Any, scenes: Sequence[Scene], config: DiagnoseConfig, out: Path,
 
 
 __all__ = ["run", "scene_rows", "candidate_sets", "CandidateSets", "summarize", "expert_reference", "by_source",
-           "against", "target_row", "target_markdown", "TARGETS", "markdown", "summary_row", "summary_header", "explanation", "SPREAD_MIN", "SOURCES", "SUMMARY_COLUMNS"]
+           "against", "target_row", "target_markdown", "TARGETS", "markdown", "summary_row", "summary_header",
+           "explanation", "SPREAD_MIN", "SOURCES", "SUMMARY_COLUMNS"]

@@ -129,10 +129,14 @@ def summarize(rows: Sequence[Dict[str, float]], metrics: Sequence[str] = METRICS
     return out
 
 
+def scenario_filter(cfg: DiagnoseConfig) -> ScenarioFilter:
+    """Which scenarios of the split a diagnose reads."""
+    return ScenarioFilter(num_scenarios_per_type=cfg.per_type, limit_total_scenarios=cfg.max_scenarios)
+
+
 def load_scenes(data_root: str, maps_root: str, cfg: DiagnoseConfig) -> List[Scene]:
     """The diagnosed scenes, each with the expert's 8 s future."""
-    flt = ScenarioFilter(num_scenarios_per_type=cfg.per_type, limit_total_scenarios=cfg.max_scenarios)
-    dataset = NuPlanDataset(data_root, maps_root, cfg.split, scenario_filter=flt,
+    dataset = NuPlanDataset(data_root, maps_root, cfg.split, scenario_filter=scenario_filter(cfg),
                             config=SceneBuilderConfig(future_horizon_s=8.0, future_samples=80))
     if not dataset.scenarios:
         raise SystemExit(f"rapid diagnose: no scenarios in split {cfg.split!r} of {data_root}")

@@ -24,15 +24,14 @@ from rapid_planner.data.scene import Scene
 from rapid_planner.geometry.frames import ego_to_global
 from rapid_planner.scoring.config import ScorerConfig
 from rapid_planner.scoring.observation import Observation, build_observation
-from rapid_planner.scoring.pdm_scorer import ScoreResult, score, score_states, simulate_candidates
+from rapid_planner.scoring.pdm_scorer import ScoreResult, score_states, simulate_candidates
+
 
 def pdm_scores(scene: Scene, ego_candidates: np.ndarray, config: Optional[ScorerConfig] = None,
                progress_reference: Optional[int] = None) -> np.ndarray:
     """The modified PDM score [K] of one scene's ego-frame candidates [K, F, 3] (scored together; progress over the
     set, or against candidate `progress_reference` as `pdm_scorer.score` has it)."""
-    glob = ego_to_global(np.asarray(ego_candidates, dtype=np.float64), scene.ego.current)
-    return score(scene, torch.as_tensor(glob), config, progress_reference=progress_reference).total.detach().to(
-        "cpu", torch.float64).numpy()
+    return CandidateScoring(scene, ego_candidates, config).scores(progress_reference=progress_reference)
 
 
 class CandidateScoring:
