@@ -14,7 +14,7 @@ from rapid_planner.dynamics.vehicle import EGO_STATE_DIM
 from rapid_planner.dynamics.vehicle import EgoStateIndex as S
 from rapid_planner.geometry.boxes import box_corners, box_distance, boxes_overlap
 from rapid_planner.geometry.polygon_index import PolygonIndex
-from rapid_planner.scoring.config import ScorerConfig, pdm_closed
+from rapid_planner.scoring.config import ScorerConfig, pdm_closed, run_time_selection
 from rapid_planner.scoring.observation import build_observation
 from rapid_planner.scoring.pdm_scorer import score
 from rapid_planner.scoring.synthetic import candidate_fan, road_scene
@@ -112,6 +112,36 @@ def test_leaving_the_drivable_area_scores_zero():
     assert float(run(scene, off, config=pdm_closed()).drivable_area[0]) == 0.0
 
 
+def _veer(scene_speed: float, after_s: float) -> np.ndarray:
+    """Straight at `scene_speed`, then 1.5 m to the right over 3 s from `after_s` on: the right corners leave the
+    road, the centre stays in the lane (no oncoming travel)."""
+    plan = straight(np.full(80, scene_speed))
+    plan[:, 1] = -1.5 * np.clip((T - after_s) / 3.0, 0, 1) ** 2
+    plan[:, 2] = np.arctan2(np.gradient(plan[:, 1]), np.gradient(plan[:, 0]))
+    return plan
+
+
+def test_when_every_candidate_leaves_the_road_run_time_selection_keeps_the_latest_leaver():
+    scene = road_scene(8.0)
+    early, late = _veer(8.0, 0.0), _veer(8.0, 1.5)
+    # the reward (Diffusion-ES): all compliant, so DA cannot tell the two apart
+    assert run(scene, early, late).drivable_area.tolist() == [1.0, 1.0]
+    assert run(scene, early, late, config=replace(ScorerConfig(), all_offroad="zero")).drivable_area.tolist() == [0, 0]
+    r = run(scene, early, late, config=run_time_selection())
+    da = r.drivable_area.tolist()
+    assert da[1] == 1.0 and 0.0 < da[0] < 0.8, da
+    assert float(r.total[1]) > float(r.total[0])
+    # with one candidate on the road the rule does not apply: the leavers score 0 as always
+    assert run(scene, early, late, const(8.0), config=run_time_selection()).drivable_area.tolist() == [0.0, 0.0, 1.0]
+    # the selector ranks with the run-time rule
+    from rapid_planner.scoring.pdm_selection import pdm_selector
+    ego = np.stack([early, late])[None]
+    index, scores = pdm_selector()([scene], ego)
+    assert int(index[0]) == 1 and scores[0, 1] > scores[0, 0]
+    with pytest.raises(ValueError, match="all_offroad"):
+        ScorerConfig(all_offroad="sometimes")
+
+
 @pytest.mark.parametrize("metres, expected", [(3.0, 0.5), (7.0, 0.0), (1.0, 1.0)])
 def test_driving_in_the_oncoming_lane(metres, expected):
     """Start in the oncoming lane (y = 4) at 5 m/s and return after `metres` of oncoming travel."""
@@ -196,7 +226,7 @@ def test_batched_equals_one_by_one():
                                     (15.0, -8.0, math.pi / 2, 1.0, PEDESTRIAN)], statics=[(30.0, 1.8, 0.0)])
     cands = torch.as_tensor(candidate_fan(scene, 12, seed=3))
     # DA's "all candidates off-road" rule and the progress normalisation are the only cross-candidate terms
-    config = replace(ScorerConfig(), all_offroad_is_compliant=False)
+    config = replace(ScorerConfig(), all_offroad="zero")
     obs = build_observation(scene, config)
     batched = score(scene, cands, config, observation=obs)
     per_term = ["no_collision", "drivable_area", "driving_direction", "speed_limit", "centerline", "progress_raw",

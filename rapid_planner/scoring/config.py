@@ -28,6 +28,7 @@ class ComfortBounds:
 
 
 FORECASTS = ("constant_velocity", "log")  # how the scorer moves the agents (`observation.build_observation`)
+ALL_OFFROAD = ("compliant", "latest", "zero")  # DA when every candidate leaves the drivable area (`ScorerConfig.all_offroad`)
 
 
 @dataclass
@@ -60,7 +61,7 @@ class ScorerConfig:
     red_light_score: float = 0.0  # NC value of running a red light
     # ego areas
     drivable_area_on_route_only: bool = True  # drivable area = on-route lanes / connectors + car parks
-    all_offroad_is_compliant: bool = True  # if every candidate leaves the drivable area, DA = 1 for all
+    all_offroad: str = "compliant"  # every candidate leaves the drivable area: DA 1 for all | latest leaver 1 | 0
     max_drivable_area_violation: float = 0.3  # [m] ego box shrunk by this·√2 (length and width) for area checks
     # collision / TTC
     stopped_speed_threshold: float = 5e-2  # [m/s] ego or track at most this fast is "stopped" (collision type)
@@ -88,6 +89,8 @@ class ScorerConfig:
     def __post_init__(self):
         if self.forecast not in FORECASTS:
             raise ValueError(f"ScorerConfig.forecast must be one of {FORECASTS}, got {self.forecast!r}")
+        if self.all_offroad not in ALL_OFFROAD:
+            raise ValueError(f"ScorerConfig.all_offroad must be one of {ALL_OFFROAD}, got {self.all_offroad!r}")
 
     @property
     def area_shrink(self) -> float:
@@ -107,6 +110,14 @@ def diffusion_es() -> ScorerConfig:
     return ScorerConfig()
 
 
+def run_time_selection(config: "ScorerConfig | None" = None) -> ScorerConfig:
+    """`config` (default: the modified scorer) as PDM selection ranks a step's candidates at run time: when every
+    candidate leaves the drivable area within the horizon, the one that stays on longest gets DA 1 and the others
+    their share of its steps (`all_offroad="latest"`), where the reward's rule (DA 1 for all) would leave the pick
+    to the other terms while the ego drifts off the road."""
+    return replace(config or ScorerConfig(), all_offroad="latest")
+
+
 def hindsight(config: "ScorerConfig | None" = None) -> ScorerConfig:
     """`config` (default: the modified scorer) with the agents moved as the log moved them: what a plan executed open
     loop for the horizon would have met among the logged agents (needs `Scene.agents_future`)."""
@@ -119,7 +130,7 @@ def pdm_closed() -> ScorerConfig:
         ScorerConfig(),
         weight_progress=5.0, weight_ttc=5.0, weight_comfort=2.0, weight_lane_following=0.0, weight_proximity=0.0,
         speed_limit_multiplier=False, centerline_multiplier=False, velocity_ratios=(1.0,),
-        drivable_area_on_route_only=False, all_offroad_is_compliant=False, ttc_fixed_speed=None, ttc_min_speed=0.0,
+        drivable_area_on_route_only=False, all_offroad="zero", ttc_fixed_speed=None, ttc_min_speed=0.0,
         ttc_skip_stopped_speed=5e-3, progress_on_nearby_centerline=False, progress_clip_negative=True,
         comfort=ComfortBounds(max_lon_accel=2.40, min_lon_accel=-4.05, max_abs_lon_jerk=4.13, accel_at_center=False,
                               lon_jerk_window=None),

@@ -98,6 +98,24 @@ def score(scene: Scene, candidates, config: Optional[ScorerConfig] = None,
     return score_states(states, obs, config, vehicle, progress_reference)
 
 
+def _drivable_area(non_drivable: torch.Tensor, all_offroad: str) -> torch.Tensor:
+    """DA [K] from the per-step non-drivable flags [K, T]: 0 for a candidate with a corner off the drivable area at
+    some step, else 1. When every candidate leaves (`ScorerConfig.all_offroad`): "compliant" DA = 1 for all
+    (Diffusion-ES); "zero" DA = 0 for all (PDM); "latest" DA = the steps a candidate stays on / the most any stays
+    on (1 for all when every one starts off)."""
+    off_road = non_drivable.any(-1)
+    drivable_area = (~off_road).to(torch.float64)
+    if not bool(off_road.all()) or all_offroad == "zero":
+        return drivable_area
+    if all_offroad == "compliant":
+        return torch.ones_like(drivable_area)
+    t_num = non_drivable.shape[-1]
+    steps = torch.arange(t_num, device=non_drivable.device)
+    first_off = torch.where(non_drivable, steps, t_num).amin(-1).to(torch.float64)  # [K] steps on before leaving
+    latest = first_off.max()
+    return torch.ones_like(drivable_area) if latest <= 0 else first_off / latest
+
+
 def score_states(states: torch.Tensor, obs: Observation, config: ScorerConfig,
                  vehicle: VehicleParameters = VehicleParameters(),
                  progress_reference: Optional[int] = None) -> ScoreResult:
@@ -189,10 +207,7 @@ def score_states(states: torch.Tensor, obs: Observation, config: ScorerConfig,
             ttc_step.scatter_reduce_(0, k_i[violation], t_i[violation], reduce="amin")
 
     # --- DA, DD, SPD --------------------------------------------------------------------------------------------
-    off_road = non_drivable.any(-1)
-    drivable_area = (~off_road).to(torch.float64)
-    if config.all_offroad_is_compliant and bool(off_road.all()):
-        drivable_area = torch.ones_like(drivable_area)
+    drivable_area = _drivable_area(non_drivable, config.all_offroad)
     displacement = torch.zeros(k_num, t_num, dtype=torch.float64, device=dev)
     displacement[:, 1:] = (center[:, 1:] - center[:, :-1]).norm(dim=-1)
     displacement = torch.where(oncoming, displacement, torch.zeros_like(displacement))

@@ -5,7 +5,10 @@
 
 The student draws its K candidates as for every selection (`deploy.RAPiDPolicy`); each is then tracked and scored
 on its scene by `pdm_scorer.score` (the replay buffer's reward: the Diffusion-ES weights, progress normalised over
-the K candidates as PDM-Closed does) and the best is driven. It is the upper bound of any learned ranking of those
+the K candidates as PDM-Closed does) and the best is driven. One rule differs from the reward
+(`config.run_time_selection`): when every candidate leaves the drivable area within the horizon, the reward calls
+them all compliant, and the pick would fall to the other terms while the ego drifts off the road; here the candidate
+that stays on longest scores DA 1 and the others their share of its steps. It is the upper bound of any learned ranking of those
 candidates (the critic of Stage 2 is trained to approximate exactly this score) and a planner of its own, at the cost
 of the scorer's run time (`pdm_ms` in the step's timings).
 
@@ -22,7 +25,7 @@ import torch
 
 from rapid_planner.data.scene import Scene
 from rapid_planner.geometry.frames import ego_to_global
-from rapid_planner.scoring.config import ScorerConfig
+from rapid_planner.scoring.config import ScorerConfig, run_time_selection
 from rapid_planner.scoring.observation import Observation, build_observation
 from rapid_planner.scoring.pdm_scorer import ScoreResult, score_states, simulate_candidates
 
@@ -66,7 +69,10 @@ class CandidateScoring:
 
 def pdm_selector(config: Optional[ScorerConfig] = None):
     """A `scene_selector` for `RAPiDStep`: per scene, the candidate with the highest modified PDM score (the first
-    of equal best ones)."""
+    of equal best ones); `config` defaults to `config.run_time_selection()`, the reward's scorer with the latest
+    leaver of the drivable area preferred when every candidate leaves."""
+    config = config or run_time_selection()
+
     def select(scenes: Sequence[Scene], ego_candidates: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         if len(scenes) != len(ego_candidates):
             raise ValueError(f"pdm selection: {len(scenes)} scenes but {len(ego_candidates)} candidate sets")
