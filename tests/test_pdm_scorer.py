@@ -121,7 +121,7 @@ def _veer(scene_speed: float, after_s: float) -> np.ndarray:
     return plan
 
 
-def test_when_every_candidate_leaves_the_road_run_time_selection_keeps_the_latest_leaver():
+def test_run_time_selection_keeps_the_latest_leaver_of_the_road_and_the_centred_plan():
     scene = road_scene(8.0)
     early, late = _veer(8.0, 0.0), _veer(8.0, 1.5)
     # the reward (Diffusion-ES): all compliant, so DA cannot tell the two apart
@@ -133,7 +133,15 @@ def test_when_every_candidate_leaves_the_road_run_time_selection_keeps_the_lates
     assert float(r.total[1]) > float(r.total[0])
     # with one candidate on the road the rule does not apply: the leavers score 0 as always
     assert run(scene, early, late, const(8.0), config=run_time_selection()).drivable_area.tolist() == [0.0, 0.0, 1.0]
-    # the selector ranks with the run-time rule
+    # the run-time scorer also multiplies by [LANE]: a plan 0.6 m off the centerline (on the road) loses to the
+    # centred one by its share of 10 m, where the reward tells them apart only through lane following
+    offset = straight(np.full(80, 8.0), y=-0.6)
+    reward, at_run_time = run(scene, const(8.0), offset), run(scene, const(8.0), offset, config=run_time_selection())
+    assert reward.drivable_area.tolist() == [1.0, 1.0] and at_run_time.drivable_area.tolist() == [1.0, 1.0]
+    assert float(reward.centerline[1]) == 1.0 and 0.94 < float(at_run_time.centerline[1]) < 0.98
+    assert float(reward.total[0] - reward.total[1]) < 0.005
+    assert float(at_run_time.total[0] - at_run_time.total[1]) > 0.03
+    # the selector ranks with the run-time rules
     from rapid_planner.scoring.pdm_selection import pdm_selector
     ego = np.stack([early, late])[None]
     index, scores = pdm_selector()([scene], ego)

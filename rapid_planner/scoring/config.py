@@ -111,11 +111,15 @@ def diffusion_es() -> ScorerConfig:
 
 
 def run_time_selection(config: "ScorerConfig | None" = None) -> ScorerConfig:
-    """`config` (default: the modified scorer) as PDM selection ranks a step's candidates at run time: when every
-    candidate leaves the drivable area within the horizon, the one that stays on longest gets DA 1 and the others
-    their share of its steps (`all_offroad="latest"`), where the reward's rule (DA 1 for all) would leave the pick
-    to the other terms while the ego drifts off the road."""
-    return replace(config or ScorerConfig(), all_offroad="latest")
+    """`config` (default: the modified scorer) as PDM selection ranks a step's candidates at run time, with two rules
+    the reward does not have:
+    - when every candidate leaves the drivable area within the horizon, the one that stays on longest gets DA 1 and
+      the others their share of its steps (`all_offroad="latest"`), where the reward's rule (DA 1 for all) leaves
+      the pick to the other terms while the ego drifts off the road;
+    - Diffusion-ES's optional [LANE] multiplier (`centerline_multiplier`): the mean distance to the route centerline
+      costs its share of 10 m, where lane following (weight 1 of 18) lets a plan on the lane's edge win by a little
+      more progress."""
+    return replace(config or ScorerConfig(), all_offroad="latest", centerline_multiplier=True)
 
 
 def hindsight(config: "ScorerConfig | None" = None) -> ScorerConfig:

@@ -5,10 +5,11 @@
 
 The student draws its K candidates as for every selection (`deploy.RAPiDPolicy`); each is then tracked and scored
 on its scene by `pdm_scorer.score` (the replay buffer's reward: the Diffusion-ES weights, progress normalised over
-the K candidates as PDM-Closed does) and the best is driven. One rule differs from the reward
-(`config.run_time_selection`): when every candidate leaves the drivable area within the horizon, the reward calls
-them all compliant, and the pick would fall to the other terms while the ego drifts off the road; here the candidate
-that stays on longest scores DA 1 and the others their share of its steps. It is the upper bound of any learned ranking of those
+the K candidates as PDM-Closed does) and the best is driven. Two rules differ from the reward
+(`config.run_time_selection`), both against drifting off the road, which the reward's binary 4-s drivable-area check
+lets a pick do: when every candidate leaves the drivable area within the horizon the candidate that stays on longest
+scores DA 1 and the others their share of its steps (the reward calls them all compliant), and the distance to the
+route centerline is a multiplier (Diffusion-ES's optional [LANE] term). It is the upper bound of any learned ranking of those
 candidates (the critic of Stage 2 is trained to approximate exactly this score) and a planner of its own, at the cost
 of the scorer's run time (`pdm_ms` in the step's timings).
 
@@ -69,8 +70,7 @@ class CandidateScoring:
 
 def pdm_selector(config: Optional[ScorerConfig] = None):
     """A `scene_selector` for `RAPiDStep`: per scene, the candidate with the highest modified PDM score (the first
-    of equal best ones); `config` defaults to `config.run_time_selection()`, the reward's scorer with the latest
-    leaver of the drivable area preferred when every candidate leaves."""
+    of equal best ones); `config` defaults to `config.run_time_selection()` (module docstring)."""
     config = config or run_time_selection()
 
     def select(scenes: Sequence[Scene], ego_candidates: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
