@@ -187,7 +187,7 @@ def diagnose_critic(args: argparse.Namespace) -> int:
         outcomes = _closed_loop_outcomes(args, policy, scenes, config, sampler, paths, out)
     critic_ranking.run(policy, scenes, config, out, {**{k: v for k, v in paths.items() if v},
                                                      "data_root": str(args.data_root)}, progress=args.progress,
-                       outcomes=outcomes)
+                       outcomes=outcomes, scorer=args.scorer)
     print((out / "diagnose.md").read_text())
     return 0
 

@@ -310,6 +310,23 @@ def test_diagnose_critic_ranks_by_the_critics_values(synthetic_tiny, bundle, tmp
     assert row["gain_hindsight_pdm_pick"] == pytest.approx(hs[int(np.argmax(pdm))] - hs.mean())
     assert row["gap_hindsight"] == pytest.approx(row["regret_hindsight"] + row["gain_hindsight"])
     assert "hindsight" in result["summary"] and "Against the hindsight score" in out_md
+    # --scorer run_time: the same plans scored as PDM selection scores them at run time
+    from rapid_planner.scoring.config import run_time_selection
+    at_run_time = critic_ranking.scene_rows(policy, scenes[0], torch.Generator().manual_seed(0),
+                                            scorer=run_time_selection())
+    rt = pdm_scores(scenes[0], ego, run_time_selection())
+    assert at_run_time["pdm_picked"] == pytest.approx(rt[shortest]) and at_run_time["pdm_best"] == pytest.approx(rt.max())
+    full = critic_ranking.candidate_sets(policy, scenes[0], torch.Generator().manual_seed(0)).full
+    full_rt, full_reward = pdm_scores(scenes[0], full, run_time_selection()), pdm_scores(scenes[0], full)
+    assert not np.allclose(full_rt, full_reward)  # the [LANE] multiplier moves the expert's and its perturbations'
+    assert at_run_time["pdm_std_full"] == pytest.approx(full_rt.std())
+    assert row["pdm_std_full"] == pytest.approx(full_reward.std())
+    assert main(argv[:-5] + ["--scorer", "run_time", "--out", str(tmp_path / "rt"), "--no-progress", "--device",
+                             "cpu"]) == 0
+    stored = json.loads((tmp_path / "rt" / "diagnose.json").read_text())
+    assert stored["scorer"] == "run_time" and "run_time scorer" in (tmp_path / "rt" / "diagnose.md").read_text()
+    with pytest.raises(ValueError, match="scorer must be one of"):
+        critic_ranking.run(policy, scenes[:1], config, tmp_path / "bad", {}, progress=False, scorer="hindsight")
 
 
 @pytest.mark.slow

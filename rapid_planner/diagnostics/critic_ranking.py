@@ -30,6 +30,11 @@ so do the buffer's rewards). Where the scenes carry the agents' logged future
 it, for the deployable PDM score itself (its Spearman with the hindsight score, and its pick's regret and gap closed:
 PDM selection's pick), with the paired difference of the two picks.
 
+Against PDM selection's scorer (ours, stop 37; `--scorer run_time`): the sets are scored by the scorer PDM selection
+ranks with at run time (`config.run_time_selection`: the reward's scorer with the [LANE] multiplier and the
+latest leaver of the drivable area preferred when every plan leaves) instead of the reward's; every figure above is
+then against it.
+
 Against each plan's closed-loop outcome (ours, stop 36; `--closed-loop` or `--outcomes`): the CLS of a closed-loop run
 in which the ego holds that plan for the first iterations and the deployed planner drives after
 (`closed_loop_outcomes`), reported the same way.
@@ -54,9 +59,11 @@ from rapid_planner.geometry.frames import global_to_ego
 from rapid_planner.markdown import table
 from rapid_planner.geometry.plan_perturbations import PERTURBATIONS, structured_perturbations
 from rapid_planner.rank_correlation import spearman
+from rapid_planner.scoring.config import ScorerConfig, run_time_selection
 from rapid_planner.scoring.pdm_selection import CandidateScoring
 from rapid_planner.training.replay_buffer import normalize_plan
 
+SCORERS = {"reward": ScorerConfig, "run_time": run_time_selection}  # what the sets are scored by (`--scorer`)
 SPREAD_MIN = 0.02  # PDM std of a candidate set below which its ranking is not counted (nothing to rank)
 SOURCES = ("student", "expert", "teacher", *(f"expert {p}" for p in PERTURBATIONS),
            *(f"teacher {p}" for p in PERTURBATIONS))
@@ -110,9 +117,11 @@ def candidate_sets(policy: Any, scene: Scene, generator: torch.Generator) -> Can
 
 
 def scene_rows(policy: Any, scene: Scene, generator: torch.Generator,
-               outcomes: Optional[Sequence[Mapping[str, float]]] = None) -> Dict[str, Any]:
+               outcomes: Optional[Sequence[Mapping[str, float]]] = None,
+               scorer: Optional[ScorerConfig] = None) -> Dict[str, Any]:
     """The critic's and the scorer's view of one scene's candidate sets (see the module docstring); `outcomes`:
-    the closed-loop outcome of each plan of the full set (`closed_loop_outcomes`), when measured."""
+    the closed-loop outcome of each plan of the full set (`closed_loop_outcomes`), when measured; `scorer`: the
+    scorer's settings (default: the reward's)."""
     critic = policy.critic
     sets = candidate_sets(policy, scene, generator)
     deployed, full, sources = sets.deployed, sets.full, sets.sources
@@ -120,7 +129,7 @@ def scene_rows(policy: Any, scene: Scene, generator: torch.Generator,
         q = critic.q(critic.state_input(sets.encoded, sets.ego, sets.raw), sets.actions[None])[0].to(
             "cpu", torch.float64).numpy()
     k = len(deployed)
-    scoring = CandidateScoring(scene, full)  # full = [deployed, expert, ...]: every set below is a part of it
+    scoring = CandidateScoring(scene, full, scorer)  # full = [deployed, expert, ...]: every set below is a part of it
     pdm_dep, pdm_full = scoring.scores(slice(k)), scoring.scores()
     ref_full = scoring.scores(progress_reference=k)  # the buffer's reward: progress against the expert (k)
     ref_dep = scoring.scores(slice(k + 1), progress_reference=k)[:k]
@@ -317,9 +326,13 @@ def markdown(summary: Mapping[str, Any], per_type: Mapping[str, Mapping[str, Any
 
 
 def run(policy: Any, scenes: Sequence[Scene], config: DiagnoseConfig, out: Path, source: Mapping[str, str],
-        progress: bool = True, outcomes: Optional[Sequence[Sequence[Mapping[str, float]]]] = None) -> Dict[str, Any]:
+        progress: bool = True, outcomes: Optional[Sequence[Sequence[Mapping[str, float]]]] = None,
+        scorer: str = "reward") -> Dict[str, Any]:
     """Diagnose every scene, write out/diagnose.json and out/diagnose.md; returns the overall summary. `outcomes`:
-    per scene, the closed-loop outcome of each plan of its full set (`closed_loop_outcomes`), when measured."""
+    per scene, the closed-loop outcome of each plan of its full set (`closed_loop_outcomes`), when measured;
+    `scorer`: a name of `SCORERS`, what the sets are scored by."""
+    if scorer not in SCORERS:
+        raise ValueError(f"rapid diagnose critic: scorer must be one of {sorted(SCORERS)}, got {scorer!r}")
     from tqdm import tqdm
 
     if policy.critic is None:
@@ -327,7 +340,7 @@ def run(policy: Any, scenes: Sequence[Scene], config: DiagnoseConfig, out: Path,
     rows: List[Dict[str, Any]] = []
     for n, scene in enumerate(tqdm(scenes, desc="diagnose critic", unit="scene", disable=not progress)):
         rows.append(scene_rows(policy, scene, torch.Generator().manual_seed(config.seed),
-                               None if outcomes is None else outcomes[n]))
+                               None if outcomes is None else outcomes[n], SCORERS[scorer]()))
     summary = summarize(rows)
     types = sorted({r["scenario_type"] for r in rows})
     per_type = {t: summarize([r for r in rows if r["scenario_type"] == t]) for t in types}
@@ -335,8 +348,8 @@ def run(policy: Any, scenes: Sequence[Scene], config: DiagnoseConfig, out: Path,
     out.mkdir(parents=True, exist_ok=True)
     full_size = policy.config.candidates + 2 + 2 * len(PERTURBATIONS)
     title = (f"Critic ranking: {len(rows)} scenes of split {config.split}, K = {policy.config.candidates}, "
-             f"NFE = {policy.config.nfe}")
-    (out / "diagnose.json").write_text(json.dumps({"config": asdict(config), "source": dict(source),
+             f"NFE = {policy.config.nfe}" + ("" if scorer == "reward" else f", scored by the {scorer} scorer"))
+    (out / "diagnose.json").write_text(json.dumps({"config": asdict(config), "source": dict(source), "scorer": scorer,
                                                    "full_size": full_size,
                                                    "summary": summary, "per_type": per_type, "by_source": sources,
                                                    "rows": rows}, indent=1))
@@ -346,4 +359,4 @@ def run(policy: Any, scenes: Sequence[Scene], config: DiagnoseConfig, out: Path,
 
 __all__ = ["run", "scene_rows", "candidate_sets", "CandidateSets", "summarize", "expert_reference", "by_source",
            "against", "target_row", "target_markdown", "TARGETS", "markdown", "summary_row", "summary_header",
-           "explanation", "SPREAD_MIN", "SOURCES", "SUMMARY_COLUMNS"]
+           "explanation", "SCORERS", "SPREAD_MIN", "SOURCES", "SUMMARY_COLUMNS"]
