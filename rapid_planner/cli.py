@@ -24,7 +24,7 @@ from rapid_planner.cli_options import (
 )
 from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
 from rapid_planner.models.critic_scores import SCORES
-from rapid_planner.policy.deploy_config import SELECTIONS, SKIP_NOISE, DeployConfig
+from rapid_planner.policy.deploy_config import PDM_RULES, SELECTIONS, SKIP_NOISE, DeployConfig
 from rapid_planner.training.distillation_config import DISTANCES, GUIDANCE_READOUTS, WEIGHTINGS, DistillConfig
 from rapid_planner.training.feature_cache_config import CacheConfig
 from rapid_planner.training.iql_config import IQLConfig
@@ -157,8 +157,9 @@ def _simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--label", default=None,
                    help="free-form name of this run (kept in run.json; `rapid report` shows it)")
     p.add_argument("--seed", type=int, default=0, help="noise seed of learned planners (reset for every scenario)")
-    add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS + ("selection", "clip", "noise_scale", "skip_noise"),
-                         choices={"selection": SELECTIONS, "skip_noise": SKIP_NOISE})
+    add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS + ("selection", "pdm_rules", "clip", "noise_scale",
+                                                                   "skip_noise"),
+                         choices={"selection": SELECTIONS, "pdm_rules": PDM_RULES, "skip_noise": SKIP_NOISE})
     add_machine_arguments(p, workers=True, progress=True)
 
 

@@ -148,6 +148,18 @@ def test_run_time_selection_keeps_the_latest_leaver_of_the_road_and_the_centred_
     assert int(index[0]) == 1 and scores[0, 1] > scores[0, 0]
     with pytest.raises(ValueError, match="all_offroad"):
         ScorerConfig(all_offroad="sometimes")
+    # the deployed rules are named (DeployConfig.pdm_rules): "reward" is PDM selection as it was before stop 37
+    from rapid_planner.policy.deploy_config import DeployConfig
+    from rapid_planner.scoring.pdm_selection import scene_selector_for
+    _, reward_scores = scene_selector_for("pdm", "reward")([scene], ego)
+    _, run_time_scores = scene_selector_for("pdm", DeployConfig(selection="pdm").pdm_rules)([scene], ego)
+    np.testing.assert_allclose(run_time_scores, scores)
+    assert reward_scores[0, 0] > run_time_scores[0, 0] + 0.2  # the reward calls the early leaver compliant too
+    assert scene_selector_for("critic", "reward") is None
+    with pytest.raises(ValueError, match="pdm rules"):
+        scene_selector_for("pdm", "hindsight")
+    with pytest.raises(ValueError, match="pdm_rules"):
+        DeployConfig(pdm_rules="hindsight")
 
 
 @pytest.mark.parametrize("metres, expected", [(3.0, 0.5), (7.0, 0.0), (1.0, 1.0)])

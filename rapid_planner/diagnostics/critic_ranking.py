@@ -59,11 +59,11 @@ from rapid_planner.geometry.frames import global_to_ego
 from rapid_planner.markdown import table
 from rapid_planner.geometry.plan_perturbations import PERTURBATIONS, structured_perturbations
 from rapid_planner.rank_correlation import spearman
-from rapid_planner.scoring.config import ScorerConfig, run_time_selection
-from rapid_planner.scoring.pdm_selection import CandidateScoring
+from rapid_planner.scoring.config import ScorerConfig
+from rapid_planner.scoring.pdm_selection import SCORER_RULES, CandidateScoring
 from rapid_planner.training.replay_buffer import normalize_plan
 
-SCORERS = {"reward": ScorerConfig, "run_time": run_time_selection}  # what the sets are scored by (`--scorer`)
+SCORERS = SCORER_RULES  # what the sets are scored by (`--scorer`): the reward's or PDM selection's run-time rules
 SPREAD_MIN = 0.02  # PDM std of a candidate set below which its ranking is not counted (nothing to rank)
 SOURCES = ("student", "expert", "teacher", *(f"expert {p}" for p in PERTURBATIONS),
            *(f"teacher {p}" for p in PERTURBATIONS))

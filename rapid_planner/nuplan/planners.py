@@ -203,4 +203,6 @@ class RAPiDPlanner(_LearnedPlanner):
     def _load_step(self) -> PolicyStep:
         return load_rapid_step(self._teacher_checkpoint, self._student_checkpoint, self._critic_checkpoint,
                                model_cache.resolve_device(self._device_request),
-                               scene_selector=scene_selector_for(self._deploy["selection"]), **self._deploy)
+                               scene_selector=scene_selector_for(self._deploy["selection"],
+                                                                 self._deploy.get("pdm_rules", "run_time")),
+                               **self._deploy)

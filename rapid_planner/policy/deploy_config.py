@@ -14,6 +14,7 @@ if TYPE_CHECKING:
 SELECTIONS = ("critic", "random", "pdm", "none")
 # selections the policy cannot make on features alone: the caller that holds the scenes picks (`policy_step.RAPiDStep`)
 SCENE_SELECTIONS = ("pdm",)
+PDM_RULES = ("run_time", "reward")  # the scorer's rules of selection "pdm" (`scoring.pdm_selection.SCORER_RULES`)
 
 
 # The paper clips actions to ±1 in the normalised space. With DiffusionPlanner's state normaliser (x = 10 + 20 a) that
@@ -37,6 +38,7 @@ class DeployConfig:
     num_candidates: int = 32  # K, candidates drawn per planning step (ignored by selection "none": K = 1)
     nfe: int = 2  # student calls per candidate: readout at T, then NFE - 1 re-noise + readout steps
     selection: str = "critic"  # "critic" (argmax Q̄), "random" (uniform pick), "pdm" (argmax modified PDM score), "none" (K = 1)
+    pdm_rules: str = "run_time"  # selection "pdm" scores with: "run_time" (config.run_time_selection) or "reward" (before stop 37)
     clip: float = ACTION_CLIP  # final readout clamped to [-clip, clip] (normalised action space; see ACTION_CLIP)
     seed: int = 0  # seed of the policy's noise generator (same seed and inputs -> same plan)
     t_max: float = 0.98  # T, the time of the first readout (the student's maximum time)
@@ -54,6 +56,8 @@ class DeployConfig:
             raise ValueError(f"num_candidates and nfe must be >= 1, got {self.num_candidates}, {self.nfe}")
         if not (0.0 <= self.t_floor < self.t_max <= 1.0):
             raise ValueError(f"need 0 <= t_floor < t_max <= 1, got t_floor={self.t_floor}, t_max={self.t_max}")
+        if self.pdm_rules not in PDM_RULES:
+            raise ValueError(f"pdm_rules must be one of {PDM_RULES}, got {self.pdm_rules!r}")
         if self.skip_noise not in SKIP_NOISE:
             raise ValueError(f"skip_noise must be one of {SKIP_NOISE}, got {self.skip_noise!r}")
         if self.clip <= 0:

@@ -81,9 +81,15 @@ def pdm_selector(config: Optional[ScorerConfig] = None):
     return select
 
 
-def scene_selector_for(selection: str, config: Optional[ScorerConfig] = None):
-    """The `scene_selector` a RAPiD step needs for `selection` (None for the selections the policy makes itself)."""
-    return pdm_selector(config) if selection == "pdm" else None
+SCORER_RULES = {"run_time": run_time_selection, "reward": ScorerConfig}  # `DeployConfig.pdm_rules` → scorer settings
 
 
-__all__ = ["pdm_scores", "CandidateScoring", "pdm_selector", "scene_selector_for"]
+def scene_selector_for(selection: str, rules: str = "run_time"):
+    """The `scene_selector` a RAPiD step needs for `selection` (None for the selections the policy makes itself);
+    `rules`: the scorer's, a name of `SCORER_RULES` (`DeployConfig.pdm_rules`)."""
+    if rules not in SCORER_RULES:
+        raise ValueError(f"pdm rules must be one of {sorted(SCORER_RULES)}, got {rules!r}")
+    return pdm_selector(SCORER_RULES[rules]()) if selection == "pdm" else None
+
+
+__all__ = ["pdm_scores", "CandidateScoring", "pdm_selector", "scene_selector_for", "SCORER_RULES"]

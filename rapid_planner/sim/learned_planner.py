@@ -113,7 +113,8 @@ class RAPiDPlanner(LearnedPlanner):
 
     def __init__(self, teacher: str, student: str, critic: Optional[str] = None, device: Optional[str] = None,
                  seed: int = 0, **deploy_overrides) -> None:
-        selector = scene_selector_for(deploy_overrides.get("selection", "critic"))
+        selector = scene_selector_for(deploy_overrides.get("selection", "critic"),
+                                      deploy_overrides.get("pdm_rules", "run_time"))
         super().__init__(lambda: load_rapid_step(teacher, student, critic, device, scene_selector=selector,
                                                  **deploy_overrides), seed)
 
