@@ -229,7 +229,7 @@ def _diagnose_critic(p: argparse.ArgumentParser) -> None:
     p.add_argument("--critic-score", choices=SCORES, default=None,
                    help="rank by this score of the critic instead of the one it was saved with (a critic with "
                         "sub-score heads; see models/critic_scores.py)")
-    p.add_argument("--scorer", choices=("reward", "run_time"), default="reward",
+    p.add_argument("--scorer", choices=PDM_RULES, default="reward",
                    help="what the candidate sets are scored by: the replay buffer's reward (the modified PDM scorer) "
                         "or PDM selection's run-time scorer (scoring/config.py: run_time_selection) (default reward)")
     p.add_argument("--closed-loop", choices=("log", "idm"), default=None,

@@ -88,7 +88,8 @@ def policy_draw(policy: Any) -> Draw:
                           ego_dynamics=ego)
         plans = policy.to_ego_plan(out.candidates[0]).detach().to("cpu", torch.float64).numpy()
         if policy.config.selection in SCENE_SELECTIONS:  # "pdm": ranked on the scene, as `RAPiDStep` does
-            return plans, int(scene_selector_for(policy.config.selection, policy.config.pdm_rules)([scene], plans[None])[0][0])
+            select = scene_selector_for(policy.config.selection, policy.config.pdm_rules)
+            return plans, int(select([scene], plans[None])[0][0])
         return plans, int(out.index[0])
     return draw
 

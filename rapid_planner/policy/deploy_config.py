@@ -38,7 +38,7 @@ class DeployConfig:
     num_candidates: int = 32  # K, candidates drawn per planning step (ignored by selection "none": K = 1)
     nfe: int = 2  # student calls per candidate: readout at T, then NFE - 1 re-noise + readout steps
     selection: str = "critic"  # "critic" (argmax Q̄), "random" (uniform pick), "pdm" (argmax modified PDM score), "none" (K = 1)
-    pdm_rules: str = "run_time"  # selection "pdm" scores with: "run_time" (config.run_time_selection) or "reward" (before stop 37)
+    pdm_rules: str = "run_time"  # selection "pdm" scores by "run_time" (config.run_time_selection) or "reward" rules
     clip: float = ACTION_CLIP  # final readout clamped to [-clip, clip] (normalised action space; see ACTION_CLIP)
     seed: int = 0  # seed of the policy's noise generator (same seed and inputs -> same plan)
     t_max: float = 0.98  # T, the time of the first readout (the student's maximum time)

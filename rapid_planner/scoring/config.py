@@ -28,7 +28,7 @@ class ComfortBounds:
 
 
 FORECASTS = ("constant_velocity", "log")  # how the scorer moves the agents (`observation.build_observation`)
-ALL_OFFROAD = ("compliant", "latest", "zero")  # DA when every candidate leaves the drivable area (`ScorerConfig.all_offroad`)
+ALL_OFFROAD = ("compliant", "latest", "zero")  # DA when every candidate leaves the drivable area (`all_offroad`)
 
 
 @dataclass
