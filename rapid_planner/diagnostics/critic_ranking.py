@@ -63,7 +63,6 @@ from rapid_planner.scoring.config import ScorerConfig
 from rapid_planner.scoring.pdm_selection import SCORER_RULES, CandidateScoring
 from rapid_planner.training.replay_buffer import normalize_plan
 
-SCORERS = SCORER_RULES  # what the sets are scored by (`--scorer`): the reward's or PDM selection's run-time rules
 SPREAD_MIN = 0.02  # PDM std of a candidate set below which its ranking is not counted (nothing to rank)
 SOURCES = ("student", "expert", "teacher", *(f"expert {p}" for p in PERTURBATIONS),
            *(f"teacher {p}" for p in PERTURBATIONS))
@@ -330,9 +329,9 @@ def run(policy: Any, scenes: Sequence[Scene], config: DiagnoseConfig, out: Path,
         scorer: str = "reward") -> Dict[str, Any]:
     """Diagnose every scene, write out/diagnose.json and out/diagnose.md; returns the overall summary. `outcomes`:
     per scene, the closed-loop outcome of each plan of its full set (`closed_loop_outcomes`), when measured;
-    `scorer`: a name of `SCORERS`, what the sets are scored by."""
-    if scorer not in SCORERS:
-        raise ValueError(f"rapid diagnose critic: scorer must be one of {sorted(SCORERS)}, got {scorer!r}")
+    `scorer`: what the sets are scored by, a name of `pdm_selection.SCORER_RULES`."""
+    if scorer not in SCORER_RULES:
+        raise ValueError(f"rapid diagnose critic: scorer must be one of {sorted(SCORER_RULES)}, got {scorer!r}")
     from tqdm import tqdm
 
     if policy.critic is None:
@@ -340,7 +339,7 @@ def run(policy: Any, scenes: Sequence[Scene], config: DiagnoseConfig, out: Path,
     rows: List[Dict[str, Any]] = []
     for n, scene in enumerate(tqdm(scenes, desc="diagnose critic", unit="scene", disable=not progress)):
         rows.append(scene_rows(policy, scene, torch.Generator().manual_seed(config.seed),
-                               None if outcomes is None else outcomes[n], SCORERS[scorer]()))
+                               None if outcomes is None else outcomes[n], SCORER_RULES[scorer]()))
     summary = summarize(rows)
     types = sorted({r["scenario_type"] for r in rows})
     per_type = {t: summarize([r for r in rows if r["scenario_type"] == t]) for t in types}
@@ -359,4 +358,4 @@ def run(policy: Any, scenes: Sequence[Scene], config: DiagnoseConfig, out: Path,
 
 __all__ = ["run", "scene_rows", "candidate_sets", "CandidateSets", "summarize", "expert_reference", "by_source",
            "against", "target_row", "target_markdown", "TARGETS", "markdown", "summary_row", "summary_header",
-           "explanation", "SCORERS", "SPREAD_MIN", "SOURCES", "SUMMARY_COLUMNS"]
+           "explanation", "SPREAD_MIN", "SOURCES", "SUMMARY_COLUMNS"]

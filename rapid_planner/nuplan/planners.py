@@ -201,8 +201,7 @@ class RAPiDPlanner(_LearnedPlanner):
         self._deploy.update(num_candidates=int(num_candidates), nfe=int(nfe), selection=selection)
 
     def _load_step(self) -> PolicyStep:
+        deploy = DeployConfig(**self._deploy)  # the defaults of the fields not given (pdm_rules), checked
         return load_rapid_step(self._teacher_checkpoint, self._student_checkpoint, self._critic_checkpoint,
                                model_cache.resolve_device(self._device_request),
-                               scene_selector=scene_selector_for(self._deploy["selection"],
-                                                                 self._deploy.get("pdm_rules", "run_time")),
-                               **self._deploy)
+                               scene_selector=scene_selector_for(deploy.selection, deploy.pdm_rules), **self._deploy)

@@ -85,7 +85,7 @@ def pdm_selector(config: Optional[ScorerConfig] = None):
 SCORER_RULES = {"run_time": run_time_selection, "reward": ScorerConfig}  # `DeployConfig.pdm_rules` → scorer settings
 
 
-def scene_selector_for(selection: str, rules: str = "run_time"):
+def scene_selector_for(selection: str, rules: str):
     """The `scene_selector` a RAPiD step needs for `selection` (None for the selections the policy makes itself);
     `rules`: the scorer's, a name of `SCORER_RULES` (`DeployConfig.pdm_rules`)."""
     if rules not in SCORER_RULES:

@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from rapid_planner.data.scene import Scene
+from rapid_planner.policy.deploy_config import DeployConfig
 from rapid_planner.policy.policy_step import PolicyStep, StepOutput, TeacherStep, load_rapid_step, load_teacher_step
 from rapid_planner.scoring.pdm_selection import scene_selector_for
 from rapid_planner.sim.planner import Planner, PlannerInitialization
@@ -113,8 +114,8 @@ class RAPiDPlanner(LearnedPlanner):
 
     def __init__(self, teacher: str, student: str, critic: Optional[str] = None, device: Optional[str] = None,
                  seed: int = 0, **deploy_overrides) -> None:
-        selector = scene_selector_for(deploy_overrides.get("selection", "critic"),
-                                      deploy_overrides.get("pdm_rules", "run_time"))
+        deploy = DeployConfig(**deploy_overrides)  # the defaults of the fields not given, checked
+        selector = scene_selector_for(deploy.selection, deploy.pdm_rules)
         super().__init__(lambda: load_rapid_step(teacher, student, critic, device, scene_selector=selector,
                                                  **deploy_overrides), seed)
 
