@@ -25,6 +25,7 @@ from rapid_planner.cli_options import (
 from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
 from rapid_planner.models.critic_scores import SCORES
 from rapid_planner.policy.deploy_config import PDM_RULES, SELECTIONS, SKIP_NOISE, DeployConfig
+from rapid_planner.scoring.config import SCORERS
 from rapid_planner.training.distillation_config import DISTANCES, GUIDANCE_READOUTS, WEIGHTINGS, DistillConfig
 from rapid_planner.training.feature_cache_config import CacheConfig
 from rapid_planner.training.iql_config import IQLConfig
@@ -113,7 +114,7 @@ def _train_teacher(p: argparse.ArgumentParser) -> None:
 def _build_buffer(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p, BufferConfig, choices={
         "sources": SOURCES, "state_dtype": ("float16", "float32"), "sim_agents": ("log", "idm"),
-        "scorer": ("diffusion_es", "pdm_closed"), "progress_reference": ("log", "none")})
+        "scorer": tuple(SCORERS), "progress_reference": ("log", "none")})
     add_checkpoint_arguments(p, roles=())
     add_machine_arguments(p, workers=True, progress=True)
 

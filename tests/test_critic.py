@@ -327,3 +327,24 @@ def test_subscore_heads_give_what_the_critic_ranks_by(tmp_path):
         dataclasses.replace(config, progress_time=9.0, score="multipliers_x_progress")
     with pytest.raises(ValueError, match=r"lacks \['ttc'"):
         dataclasses.replace(config, subscore_heads=["no_collision"], score="pdm")
+
+
+def test_a_lane_multiplier_head_joins_the_product_of_the_multipliers():
+    """"centerline" ([LANE], on in a buffer of the run-time selection's scorer) is a multiplier head: the score
+    multiplies by its m̂ beside the others."""
+    from tests.test_plan_interactions import AGENTS, LANES, POINTS, STATICS, raw_scene, straight_plan
+
+    torch.manual_seed(0)
+    config = CriticConfig.for_teacher(D, hidden_dim=32, interactions=True, interaction_features=["route_progress"],
+                                      context_slots=[AGENTS, STATICS, LANES, POINTS],
+                                      subscore_heads=["no_collision", "centerline"], score="multipliers_x_progress",
+                                      subscore_hidden_dim=16)
+    critic = Critic(config).eval()
+    raw = raw_scene(lanes=[((-10.0, 0.0), (90.0, 0.0), 2.0)], route=[0])
+    s = critic.state_input(fake_encoded(batch=1), None, raw)
+    metres = torch.stack([straight_plan(v) for v in (1.0, 4.0)])
+    xycs = torch.cat([metres[..., :2], torch.cos(metres[..., 2:]), torch.sin(metres[..., 2:])], -1)
+    a = ((xycs - torch.tensor(config.action_mean)) / torch.tensor(config.action_std))[None]
+    m = torch.sigmoid(critic.subscore_logits(s, a))
+    progress = critic.interactions_of(s, a).reshape(1, 2, 16, 1)[..., 7, 0]
+    torch.testing.assert_close(critic.q(s, a), m[..., 0] * m[..., 1] * progress.clamp_min(0.0))

@@ -319,3 +319,30 @@ def test_progress_per_state_needs_the_alternatives_subscores(built):
     buf = built[2]
     with pytest.raises(ReplayBufferError, match="format < 5"):
         replace(buf, alt_subscores=None).with_progress_per_state("old-buffer")
+
+
+def test_a_run_time_buffer_is_scored_by_the_run_time_selections_rules(tmp_path, teacher_path):
+    """scorer="run_time": every reward is the score of `run_time_selection()` (the latest leaver, [LANE]) on the same
+    scene and action, the [LANE] multiplier marks the untrained teacher's drifting plans down, and the buffer's name
+    for its scorer is what re-aggregation reads; an unknown name is refused."""
+    from rapid_planner.scoring.config import run_time_selection
+    from rapid_planner.scoring.pdm_scorer import score
+    from rapid_planner.training.replay_buffer import _ShardBuilder, scorer_config
+
+    cfg = config(tmp_path / "rt", teacher_path, max_scenarios=1, scorer="run_time")
+    build_buffer(cfg, progress=False)
+    buf = load_buffer(cfg.out)
+    assert buf.manifest["config"]["scorer"] == "run_time"
+    assert scorer_config("run_time") == run_time_selection()
+    builder = _ShardBuilder(cfg)
+    row = int(torch.nonzero(buf.source == 0).flatten()[0])
+    scene = builder.dataset.build_scene(buf.scenario_tokens[0], int(buf.iteration[row]))
+    expert = torch.as_tensor(scene.ego_future.rear_axle[:80][None])
+    assert buf.reward[row].item() == pytest.approx(float(score(scene, expert, run_time_selection()).total[0]),
+                                                   abs=1e-6)
+    centerline = buf.subscores[:, SUBSCORES.index("centerline")]
+    assert float(centerline[buf.source == 1].min()) < 1.0  # [LANE] is on (the reward's rules keep it at 1)
+    with pytest.raises(ValueError, match="scorer must be one of"):
+        config(tmp_path / "bad", teacher_path, scorer="run-time")
+    with pytest.raises(ReplayBufferError, match="'pdm' is not one of"):
+        scorer_config("pdm")

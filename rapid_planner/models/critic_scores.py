@@ -14,7 +14,9 @@ predicted value, and `CriticConfig.score` combines them:
                               best of the candidate set (the set is the K axis of the query)
 """
 
-MULTIPLIERS = ("no_collision", "drivable_area", "driving_direction", "speed_limit")  # the scorer's multipliers
+# the scorer's multipliers; "centerline" is [LANE], which only the run-time selection's rules (`scoring.config.
+# run_time_selection`, a buffer of `--scorer run_time`) turn on: on the reward's buffers it is 1 for every plan
+MULTIPLIERS = ("no_collision", "drivable_area", "driving_direction", "speed_limit", "centerline")
 WEIGHTED = ("ttc", "comfort", "lane_following", "proximity")  # its weighted terms besides progress, in `pdm_weights`
 HEAD_SUBSCORES = MULTIPLIERS + WEIGHTED  # the sub-scores a head may predict
 SCORES = ("q", "multipliers_x_q", "multipliers_x_progress", "pdm")  # what `Critic.q` may return

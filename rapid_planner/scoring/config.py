@@ -139,3 +139,8 @@ def pdm_closed() -> ScorerConfig:
         comfort=ComfortBounds(max_lon_accel=2.40, min_lon_accel=-4.05, max_abs_lon_jerk=4.13, accel_at_center=False,
                               lon_jerk_window=None),
     )
+
+
+# The named scorer settings (`BufferConfig.scorer`, the buffer's reward): the modified scorer RAPiD trains on, the
+# same with the run-time selection's rules, and plain PDM-Closed.
+SCORERS = {"diffusion_es": diffusion_es, "run_time": run_time_selection, "pdm_closed": pdm_closed}

@@ -74,7 +74,7 @@ from rapid_planner.geometry.frames import ego_to_global, global_to_ego
 from rapid_planner.geometry.plan_perturbations import structured_perturbations
 from rapid_planner.models.critic import critic_state, critic_state_dim
 from rapid_planner.models.diffusion_planner.config import PRESETS
-from rapid_planner.scoring.config import ScorerConfig, pdm_closed
+from rapid_planner.scoring.config import SCORERS, ScorerConfig
 from rapid_planner.scoring.pdm_scorer import aggregate, score
 from rapid_planner.sharded_job import pending, read_manifest, run_shards
 from rapid_planner.sim.learned_planner import TeacherPlanner
@@ -105,7 +105,9 @@ class ReplayBufferError(RuntimeError):
 
 def scorer_config(name: str) -> ScorerConfig:
     """The scorer configuration a buffer's rewards were computed with (`BufferConfig.scorer`)."""
-    return pdm_closed() if name == "pdm_closed" else ScorerConfig()
+    if name not in SCORERS:
+        raise ReplayBufferError(f"the buffer's scorer {name!r} is not one of {sorted(SCORERS)}")
+    return SCORERS[name]()
 
 
 def normalize_plan(plan_ego: np.ndarray, state_normalizer) -> np.ndarray:

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, Tuple
 
 from rapid_planner.geometry.plan_perturbations import PERTURBATIONS
+from rapid_planner.scoring.config import SCORERS
 
 SOURCES = ("log", "teacher")  # source ids are the positions in this tuple
 ALT_KINDS = ("teacher", "student", *PERTURBATIONS)  # kinds of alternative actions; ids are the positions
@@ -33,7 +34,7 @@ class BufferConfig:
     encode_batch: int = 64  # scenes per encoder call
     sim_agents: str = "log"  # teacher rollouts: "log" (non-reactive) or "idm" agents
     sim_duration_s: Optional[float] = None  # teacher rollout length (None = the simulation's default)
-    scorer: str = "diffusion_es"  # reward: "diffusion_es" (the paper's modified PDM) or "pdm_closed"
+    scorer: str = "diffusion_es"  # reward (`scoring.config.SCORERS`): "diffusion_es" (the paper's), "run_time", "pdm_closed"
     progress_reference: str = "log"  # progress normalised against the expert's plan ("log") or not at all ("none")
     teacher_samples: int = 0  # extra teacher plans per kept state, scored but not executed (0: the paper's one action)
     student: Optional[str] = None  # student checkpoint whose candidates join each kept state's action set
@@ -55,8 +56,8 @@ class BufferConfig:
             raise ValueError("teacher_samples and student_samples must be >= 0")
         if self.student_samples and not self.student:
             raise ValueError("student_samples needs a student checkpoint (student=...)")
-        if self.scorer not in ("diffusion_es", "pdm_closed"):
-            raise ValueError(f"scorer must be 'diffusion_es' or 'pdm_closed', got {self.scorer!r}")
+        if self.scorer not in SCORERS:
+            raise ValueError(f"scorer must be one of {sorted(SCORERS)}, got {self.scorer!r}")
 
     @property
     def alternatives(self) -> int:
