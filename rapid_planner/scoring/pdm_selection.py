@@ -27,7 +27,7 @@ import torch
 
 from rapid_planner.data.scene import Scene
 from rapid_planner.geometry.frames import ego_to_global
-from rapid_planner.scoring.config import ScorerConfig, run_time_selection
+from rapid_planner.scoring.config import SCORERS, ScorerConfig, run_time_selection
 from rapid_planner.scoring.observation import Observation, build_observation
 from rapid_planner.scoring.pdm_scorer import ScoreResult, score_states, simulate_candidates
 
@@ -82,7 +82,8 @@ def pdm_selector(config: Optional[ScorerConfig] = None):
     return select
 
 
-SCORER_RULES = {"run_time": run_time_selection, "reward": ScorerConfig}  # `DeployConfig.pdm_rules` → scorer settings
+# `DeployConfig.pdm_rules` → scorer settings, by their names in `SCORERS` ("reward": the buffer's default reward)
+SCORER_RULES = {"run_time": SCORERS["run_time"], "reward": SCORERS["diffusion_es"]}
 
 
 def scene_selector_for(selection: str, rules: str):
