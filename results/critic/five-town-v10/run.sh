@@ -30,13 +30,14 @@ for name in "${!variants[@]}"; do
     --scorer run_time --data-root data/large-val --maps-root data/large-val/maps --split val --per-type 4 \
     --max-scenarios 48 --out "results/critic/five-town-v10/diagnose-$name" --no-progress
 done
-# seed 1 of the two critics run closed loop (the diagnose's spread over training seeds):
-for name in rank-ego-se8-rt pdm-heads-rt; do
+# more training seeds of the two critics run closed loop (the diagnose's spread over seeds):
+for run in rank-ego-se8-rt:1 pdm-heads-rt:1 pdm-heads-rt:2; do
+  name=${run%%:*}; seed=${run#*:}
   # shellcheck disable=SC2086
-  rapid train-critic "${common[@]}" --seed 1 ${variants[$name]} --out "$runs/critic-$name-s1"
-  rapid diagnose critic --checkpoint checkpoints/synthetic-large --critic "$runs/critic-$name-s1/critic.pt" \
+  rapid train-critic "${common[@]}" --seed "$seed" ${variants[$name]} --out "$runs/critic-$name-s$seed"
+  rapid diagnose critic --checkpoint checkpoints/synthetic-large --critic "$runs/critic-$name-s$seed/critic.pt" \
     --scorer run_time --data-root data/large-val --maps-root data/large-val/maps --split val --per-type 4 \
-    --max-scenarios 48 --out "results/critic/five-town-v10/diagnose-$name-s1" --no-progress
+    --max-scenarios 48 --out "results/critic/five-town-v10/diagnose-$name-s$seed" --no-progress
 done
 # closed loop on the standard set (data/eval: generate-data --size eval), NR and R:
 types="following_lane_with_lead stopping_with_lead starting_left_turn starting_right_turn
