@@ -31,7 +31,7 @@ for name in "${!variants[@]}"; do
     --max-scenarios 48 --out "results/critic/five-town-v10/diagnose-$name" --no-progress
 done
 # more training seeds of the two critics run closed loop (the diagnose's spread over seeds):
-for run in rank-ego-se8-rt:1 pdm-heads-rt:1 pdm-heads-rt:2; do
+for run in rank-ego-se8-rt:1 rank-ego-se8-rt:2 pdm-heads-rt:1 pdm-heads-rt:2; do
   name=${run%%:*}; seed=${run#*:}
   # shellcheck disable=SC2086
   rapid train-critic "${common[@]}" --seed "$seed" ${variants[$name]} --out "$runs/critic-$name-s$seed"
