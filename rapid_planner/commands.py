@@ -29,7 +29,8 @@ from rapid_planner.training.iql_config import IQLConfig
 from rapid_planner.training.replay_buffer_config import BufferConfig
 from rapid_planner.training.teacher_training_config import TeacherTrainConfig
 
-DEPLOY_OPTIONS = ("num_candidates", "nfe", "selection", "pdm_rules", "clip", "noise_scale", "skip_noise")  # recorded in run.json
+# recorded in run.json
+DEPLOY_OPTIONS = ("num_candidates", "nfe", "selection", "pdm_rules", "clip", "noise_scale", "skip_noise")
 
 
 def cache_features(args: argparse.Namespace) -> int:

@@ -315,7 +315,8 @@ def test_diagnose_critic_ranks_by_the_critics_values(synthetic_tiny, bundle, tmp
     at_run_time = critic_ranking.scene_rows(policy, scenes[0], torch.Generator().manual_seed(0),
                                             scorer=run_time_selection())
     rt = pdm_scores(scenes[0], ego, run_time_selection())
-    assert at_run_time["pdm_picked"] == pytest.approx(rt[shortest]) and at_run_time["pdm_best"] == pytest.approx(rt.max())
+    assert at_run_time["pdm_picked"] == pytest.approx(rt[shortest])
+    assert at_run_time["pdm_best"] == pytest.approx(rt.max())
     full = critic_ranking.candidate_sets(policy, scenes[0], torch.Generator().manual_seed(0)).full
     full_rt, full_reward = pdm_scores(scenes[0], full, run_time_selection()), pdm_scores(scenes[0], full)
     assert not np.allclose(full_rt, full_reward)  # the [LANE] multiplier moves the expert's and its perturbations'

@@ -160,6 +160,9 @@ def test_run_time_selection_keeps_the_latest_leaver_of_the_road_and_the_centred_
         scene_selector_for("pdm", "hindsight")
     with pytest.raises(ValueError, match="pdm_rules"):
         DeployConfig(pdm_rules="hindsight")
+    from rapid_planner.policy.deploy_config import PDM_RULES
+    from rapid_planner.scoring.pdm_selection import SCORER_RULES
+    assert set(PDM_RULES) == set(SCORER_RULES)  # the torch-free names the command line offers are the table's keys
 
 
 @pytest.mark.parametrize("metres, expected", [(3.0, 0.5), (7.0, 0.0), (1.0, 1.0)])

@@ -11,8 +11,9 @@ lets a pick do: when every candidate leaves the drivable area within the horizon
 scores DA 1 and the others their share of its steps (the reward calls them all compliant), and the distance to the
 route centerline is a multiplier (Diffusion-ES's optional [LANE] term); `DeployConfig.pdm_rules = "reward"` scores
 with the reward's rules instead (`SCORER_RULES`). It is the upper bound of any learned ranking of those candidates
-(the critic of Stage 2 is trained on the reward's version of this score) and a planner of its own, at the cost of the
-scorer's run time (`pdm_ms` in the step's timings).
+(the critic of Stage 2 is trained on the buffer's reward: the reward's rules by default, these with
+`rapid build-buffer --scorer run_time`) and a planner of its own, at the cost of the scorer's run time (`pdm_ms` in
+the step's timings).
 
 The scorer needs the `Scene` (map, objects, lights), which the feature-level policy never sees, so the pick is made
 here, in the scoring layer, and handed to the step as its `scene_selector`.

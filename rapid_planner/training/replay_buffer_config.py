@@ -34,7 +34,7 @@ class BufferConfig:
     encode_batch: int = 64  # scenes per encoder call
     sim_agents: str = "log"  # teacher rollouts: "log" (non-reactive) or "idm" agents
     sim_duration_s: Optional[float] = None  # teacher rollout length (None = the simulation's default)
-    scorer: str = "diffusion_es"  # reward (`scoring.config.SCORERS`): "diffusion_es" (the paper's), "run_time", "pdm_closed"
+    scorer: str = "diffusion_es"  # reward, a name of `scoring.config.SCORERS` ("diffusion_es": the paper's)
     progress_reference: str = "log"  # progress normalised against the expert's plan ("log") or not at all ("none")
     teacher_samples: int = 0  # extra teacher plans per kept state, scored but not executed (0: the paper's one action)
     student: Optional[str] = None  # student checkpoint whose candidates join each kept state's action set
