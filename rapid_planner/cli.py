@@ -158,8 +158,8 @@ def _simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--label", default=None,
                    help="free-form name of this run (kept in run.json; `rapid report` shows it)")
     p.add_argument("--seed", type=int, default=0, help="noise seed of learned planners (reset for every scenario)")
-    add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS + ("selection", "pdm_rules", "clip", "noise_scale",
-                                                                   "skip_noise"),
+    add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS + ("selection", "pdm_rules", "cascade_top", "clip",
+                                                                   "noise_scale", "skip_noise"),
                          choices={"selection": SELECTIONS, "pdm_rules": PDM_RULES, "skip_noise": SKIP_NOISE})
     add_machine_arguments(p, workers=True, progress=True)
 
@@ -283,7 +283,10 @@ def _bench_scorer(p: argparse.ArgumentParser) -> None:
     p.add_argument("--k", type=int, nargs="+", default=[32, 128], help="candidate counts")
     p.add_argument("--repeats", type=int, default=20, help="timed repetitions (median reported)")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
-    p.add_argument("--pdm-closed", action="store_true", help="plain PDM weights instead of Diffusion-ES")
+    p.add_argument("--scorer", choices=tuple(SCORERS), default="diffusion_es",
+                   help="the scorer's settings (scoring/config.py SCORERS): the replay buffer's reward "
+                        "(diffusion_es, default), PDM selection's run-time rules (run_time, also what selection "
+                        "cascade scores its few candidates with) or plain PDM weights (pdm_closed)")
     add_machine_arguments(p)
 
 

@@ -30,7 +30,8 @@ from rapid_planner.training.replay_buffer_config import BufferConfig
 from rapid_planner.training.teacher_training_config import TeacherTrainConfig
 
 # recorded in run.json
-DEPLOY_OPTIONS = ("num_candidates", "nfe", "selection", "pdm_rules", "clip", "noise_scale", "skip_noise")
+DEPLOY_OPTIONS = ("num_candidates", "nfe", "selection", "pdm_rules", "cascade_top", "clip", "noise_scale",
+                  "skip_noise")
 
 
 def cache_features(args: argparse.Namespace) -> int:
@@ -115,8 +116,8 @@ def diagnose_student(args: argparse.Namespace) -> int:
                                                                    ("teacher", "student", "critic")},
                              ("teacher", "student"), must_exist=True)
     sampler = config_from_args(DeployConfig, args, "diagnose student")
-    if sampler.selection == "critic" and not paths["critic"]:
-        raise SystemExit("rapid diagnose student: --selection critic needs --critic PATH or a --checkpoint bundle "
+    if sampler.uses_critic and not paths["critic"]:
+        raise SystemExit(f"rapid diagnose student: --selection {sampler.selection} needs --critic PATH or a --checkpoint bundle "
                          "with critic.pt (or pass --selection random)")
     config = config_from_args(DiagnoseConfig, args, "diagnose student", num_samples=sampler.num_candidates,
                               temperatures=[sampler.noise_scale])
@@ -280,7 +281,7 @@ def _planner_checkpoints(command: str, args: argparse.Namespace, deploy: DeployC
     """(the teacher checkpoint of `--planner teacher`, RAPiD's {role: path}, the planner options) of a command that
     builds one planner per scenario (`rapid simulate`, `rapid interplan-native`); paths resolved from the bundle."""
     roles = {"teacher": ("teacher",), "rapid": ("teacher", "student", "critic")}.get(args.planner, ())
-    required = roles if args.planner != "rapid" or deploy.selection == "critic" else roles[:2]
+    required = roles if args.planner != "rapid" or deploy.uses_critic else roles[:2]
     paths = checkpoint_paths(command, args.checkpoint, {r: getattr(args, r) for r in roles}, required)
     teacher_checkpoint = paths["teacher"] if args.planner == "teacher" else None
     checkpoints = {r: p for r, p in paths.items() if p is not None} if args.planner == "rapid" else {}

@@ -20,7 +20,9 @@ One planning step (Alg. 2; method.md "Deployment"):
 Selections: "critic" (the deployed rule), "random" (a uniformly random candidate: the ablation that separates sampling
 K from ranking them; the critic is not evaluated), "pdm" (the candidate the modified PDM scorer ranks first, PDM-Closed
 style: the upper bound of any learned ranking; it needs the scene, so the policy returns the K candidates with index 0
-and `policy_step.RAPiDStep` picks) and "none" (a single candidate, K = 1, as the paper's "single" column;
+and `policy_step.RAPiDStep` picks), "cascade" (the critic ranks the K as for "critic", then `RAPiDStep` scores its
+`cascade_top` best on the scene with the same scorer and drives the scorer's pick: PDM selection at the cost of a few
+plans' scoring instead of K) and "none" (a single candidate, K = 1, as the paper's "single" column;
 `num_candidates` is ignored). Speed: the student decodes only the ego trajectory, its cross-attention keys and
 values are computed once per step from the encoder output and shared by all K candidates and all NFE calls
 (`ConsistencyStudent.context`), and nothing in the sampling loop reads a value back to the host. The only host syncs
@@ -142,8 +144,9 @@ class RAPiDPolicy:
         self.device = teacher.device
         self.student = student.to(self.device).eval()
         self.critic = critic.to(self.device).eval() if critic is not None else None
-        if self.config.selection == "critic" and self.critic is None:
-            raise ValueError("selection 'critic' needs a critic (pass critic=..., or selection='random' / 'none')")
+        if self.config.uses_critic and self.critic is None:
+            raise ValueError(f"selection {self.config.selection!r} needs a critic (pass critic=..., or "
+                             f"selection='random' / 'pdm' / 'none')")
         if student.config.model_config.to_dict() != teacher.config.to_dict():
             raise ValueError("the student was built for a different teacher configuration than this teacher's")
         self.schedule: VPSchedule = student.schedule
@@ -223,9 +226,9 @@ class RAPiDPolicy:
 
     @property
     def needs_ego_dynamics(self) -> bool:
-        """Whether `plan` needs the scenes' ego dynamics (a critic that reads them, selection "critic")."""
+        """Whether `plan` needs the scenes' ego dynamics (a critic that reads them, a selection that evaluates it)."""
         config = getattr(self.critic, "config", None)
-        return self.config.selection == "critic" and bool(getattr(config, "ego_dynamics", False))
+        return self.config.uses_critic and bool(getattr(config, "ego_dynamics", False))
 
     def select(self, encoded: Mapping[str, Tensor], candidates: Tensor, generator: GeneratorArg = None,
                ego_dynamics: Optional[Tensor] = None, raw: Optional[Mapping[str, Tensor]] = None
@@ -235,7 +238,7 @@ class RAPiDPolicy:
         critic that reads plan interactions (`CriticConfig.interactions`)."""
         b, k = candidates.shape[:2]
         sel = self.config.selection
-        if sel == "critic":
+        if self.config.uses_critic:  # "cascade": the caller re-ranks the critic's best on the scenes
             ego = None if ego_dynamics is None else ego_dynamics.to(self.device)
             q = self.critic.q(self.critic.state_input(encoded, ego, raw), candidates)
             return q.argmax(dim=-1), q
@@ -266,8 +269,7 @@ class RAPiDPolicy:
         candidates = self.sample(ctx, generator)
         timer.mark("sampler")
         raw = None  # the raw inputs only for a critic that reads plan interactions (nothing added to other steps)
-        if self.config.selection == "critic" and bool(getattr(getattr(self.critic, "config", None), "interactions",
-                                                              False)):
+        if self.config.uses_critic and bool(getattr(getattr(self.critic, "config", None), "interactions", False)):
             raw = {k: v.to(self.device) for k, v in raw_features.items() if isinstance(v, Tensor)}
         index, q = self.select(encoded, candidates, generator, ego_dynamics, raw)
         best = candidates.gather(1, index.view(-1, 1, 1, 1).expand(-1, 1, *candidates.shape[2:])).squeeze(1)

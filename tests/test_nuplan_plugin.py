@@ -574,6 +574,34 @@ def test_devkit_rapid_planner_with_pdm_selection_needs_no_critic(roots, rapid_ch
     model_cache.clear()
 
 
+@needs_devkit
+@pytest.mark.nuplan
+def test_devkit_rapid_planner_with_cascade_selection(roots, rapid_checkpoints):
+    """planner.rapid.selection=cascade (deploy_overrides.cascade_top): needs the critic; the scorer's pick among the
+    critic's best, the same pick and plan as the harness planner on the reader's scene."""
+    from rapid_planner.nuplan import planners as devkit_planners
+    from rapid_planner.policy import model_cache
+    from rapid_planner.sim import learned_planner as harness_planners
+
+    data, maps = roots
+    (scenario,) = _devkit_scenarios(data, maps, SCENARIO_TOKENS[:1])
+    teacher, student, critic = (str(p) for p in rapid_checkpoints)
+    with pytest.raises(ValueError, match="critic"):
+        devkit_planners.RAPiDPlanner(teacher, student, None, selection="cascade")
+    model_cache.clear()
+    devkit = devkit_planners.RAPiDPlanner(teacher, student, critic, num_candidates=8, device="cpu", seed=3,
+                                          selection="cascade", deploy_overrides={"cascade_top": 3})
+    theirs = _first_devkit_plan(devkit, scenario)
+    assert devkit._step.model.config.cascade_top == 3 and "pdm_ms" in devkit.last_timings
+    harness = harness_planners.RAPiDPlanner(teacher, student, critic, device="cpu", seed=3, num_candidates=8,
+                                            selection="cascade", cascade_top=3)
+    ours = _first_harness_plan(harness, data, maps, scenario)
+    assert np.abs(ours - theirs).max() < 1e-3
+    top = np.argsort(-harness.last.scores[0].double().numpy())[:3]
+    assert int(harness.last.index[0]) in top.tolist()
+    model_cache.clear()
+
+
 @pytest.fixture(scope="module")
 def synthetic_tokens(synthetic_tiny):
     """Scenarios of the tiny synthetic test split that `scenario_filter=synthetic_test` selects (types, 15 s apart)."""

@@ -201,6 +201,53 @@ def test_pdm_selection_picks_the_best_scored_candidate(bundle, scenes, fresh_cac
         _rapid(bundle, selection="pdm")
 
 
+def test_cascade_selection_rescores_the_critics_best_candidates(bundle, scenes, fresh_cache):
+    """selection "cascade": the critic's Q̄ of the same K candidates, the scorer's pick among the critic's
+    `cascade_top` best (progress over those); top 1 is the critic's pick, top K the pdm selection's."""
+    from rapid_planner.policy.policy_step import cascade_candidates
+    from rapid_planner.scoring.pdm_selection import pdm_scores, pdm_selector
+
+    gens = lambda: [PolicyStep.generator(s) for s in (3, 4)]  # noqa: E731
+    critic = _rapid(bundle, selection="critic").plan(scenes[:2], gens())
+    pdm = _rapid(bundle, selection="pdm", scene_selector=pdm_selector()).plan(scenes[:2], gens())
+    out = _rapid(bundle, selection="cascade", cascade_top=3, scene_selector=pdm_selector()).plan(scenes[:2], gens())
+    torch.testing.assert_close(out.candidates, critic.candidates)
+    torch.testing.assert_close(out.scores, critic.scores)  # the critic's values of all K are reported
+    ego = _rapid(bundle, selection="critic").model.to_ego_plan(out.candidates).double().numpy()
+    q = critic.scores.double().numpy()
+    for b, scene in enumerate(scenes[:2]):
+        top = np.argsort(-q[b])[:3]
+        assert q[b, top].min() >= np.delete(q[b], top).max()
+        assert int(out.index[b]) == int(top[np.argmax(pdm_scores(scene, ego[b, top]))])
+        np.testing.assert_array_equal(out.ego_plans[b], ego[b, int(out.index[b])])
+    assert out.timings["pdm_ms"] > 0
+    one = _rapid(bundle, selection="cascade", cascade_top=1, scene_selector=pdm_selector()).plan(scenes[:2], gens())
+    every = _rapid(bundle, selection="cascade", cascade_top=50, scene_selector=pdm_selector()).plan(scenes[:2], gens())
+    torch.testing.assert_close(one.index, critic.index)
+    for b in range(2):  # all K scored: a pick of the pdm selection's best score (ties are broken in another order)
+        assert float(pdm.scores[b, int(every.index[b])]) == float(pdm.scores[b].max())
+    np.testing.assert_array_equal(cascade_candidates(np.array([[0.1, 0.3, 0.3, 0.2]]), 3), [[1, 2, 3]])
+    with pytest.raises(ValueError, match="scene_selector"):
+        _rapid(bundle, selection="cascade")
+    with pytest.raises(ValueError, match="needs a critic"):
+        load_rapid_step(str(bundle / "teacher.pt"), str(bundle / "student.pt"), None, "cpu", selection="cascade",
+                        scene_selector=pdm_selector())
+    with pytest.raises(ValueError, match="cascade_top"):
+        _rapid(bundle, selection="cascade", cascade_top=0, scene_selector=pdm_selector())
+
+
+def test_harness_rapid_planner_with_cascade_selection(dataset, bundle, fresh_cache):
+    """The harness planner wires the scene selector for "cascade" too; the critic is required."""
+    tagged = [s for s in dataset.scenarios if s.scenario_type != "unknown"]
+    planner = RAPiDPlanner(teacher=str(bundle / "teacher.pt"), student=str(bundle / "student.pt"),
+                           critic=str(bundle / "critic.pt"), device="cpu", seed=1, num_candidates=8,
+                           selection="cascade", cascade_top=2)
+    result = run_scenario(dataset, tagged[0], planner, SimulationConfig(duration_s=0.3))
+    assert np.isfinite(result.plans).all() and all("pdm_ms" in r for r in result.planner_reports)
+    top = np.argsort(-planner.last.scores[0].double().numpy())[:2]
+    assert int(planner.last.index[0]) in top.tolist()
+
+
 def test_harness_rapid_planner_with_pdm_selection(dataset, bundle, fresh_cache):
     """The harness planner wires the scene selector itself: no critic needed, the scorer's pick is driven."""
     tagged = [s for s in dataset.scenarios if s.scenario_type != "unknown"]

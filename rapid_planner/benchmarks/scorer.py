@@ -29,20 +29,20 @@ def _median_ms(fn: Callable[[], object], repeats: int, warmup: int = 2) -> float
 def run(args: argparse.Namespace) -> int:
     from rapid_planner.benchmarks.features import busy_scene
     from rapid_planner.cli_options import resolve_device
-    from rapid_planner.scoring.config import ScorerConfig, pdm_closed
+    from rapid_planner.scoring.config import SCORERS
     from rapid_planner.scoring.observation import build_observation
     from rapid_planner.scoring.pdm_scorer import score_states, simulate_candidates
     from rapid_planner.scoring.synthetic import candidate_fan
 
     torch.set_num_threads(args.threads)
     device = torch.device(resolve_device(args.device))
-    config = pdm_closed() if args.pdm_closed else ScorerConfig()
+    config = SCORERS[args.scorer]()
     scene = busy_scene()
     obs_ms = _median_ms(lambda: build_observation(scene, config, device), args.repeats)
     obs = build_observation(scene, config, device)
     print(f"scene: {len(scene.agents)} agents, {len(scene.static_objects)} static objects, {len(scene.map.lanes)} "
           f"lanes; kept {len(obs.object_ids)} objects; device {device}, {torch.get_num_threads()} thread(s)")
-    print(f"observation build: {obs_ms:.2f} ms (once per scene)")
+    print(f"scorer {args.scorer}; observation build: {obs_ms:.2f} ms (once per scene)")
     print(f"{'K':>5} {'track ms':>10} {'score ms':>10} {'track+score ms':>15}")
     for k in args.k:
         cands = torch.as_tensor(candidate_fan(scene, k), device=device)

@@ -32,7 +32,7 @@ from nuplan.planning.simulation.planner.planner_report import MLPlannerReport, P
 from nuplan.planning.simulation.trajectory.abstract_trajectory import AbstractTrajectory
 from nuplan.planning.simulation.trajectory.interpolated_trajectory import InterpolatedTrajectory
 
-from rapid_planner.policy.deploy_config import SELECTIONS, DeployConfig
+from rapid_planner.policy.deploy_config import CRITIC_SELECTIONS, SELECTIONS, DeployConfig
 from rapid_planner.nuplan.scene_adapter import SceneAdapter, SceneAdapterConfig
 from rapid_planner.nuplan.trajectory import plan_to_ego_states
 from rapid_planner.policy import model_cache
@@ -167,13 +167,14 @@ class RAPiDPlanner(_LearnedPlanner):
 
     :param teacher_checkpoint: the frozen teacher (its encoder feeds student and critic; its normalisers are used).
     :param student_checkpoint: the distilled consistency student.
-    :param critic_checkpoint: the IQL critic (may be null when `selection` is "random" or "none").
+    :param critic_checkpoint: the IQL critic (may be null when `selection` is "random", "pdm" or "none").
     :param checkpoint: a RAPiD bundle folder holding teacher.pt, student.pt and critic.pt (`rapid_planner.policy.
         bundle`); each explicit path above takes precedence over the bundle's file of that role.
     :param num_candidates: K, candidates per step.
     :param nfe: student network calls per candidate (1 or 2).
     :param selection: "critic" (argmax Q), "random", "pdm" (argmax of the modified PDM score, scored on the scene at
-        run time: `rapid_planner.scoring.pdm_selection`), or "none" (the first candidate).
+        run time: `rapid_planner.scoring.pdm_selection`), "cascade" (the critic's `cascade_top` best, re-ranked by
+        that score; deploy_overrides.cascade_top), or "none" (the first candidate).
     :param device: torch device; "auto" = cuda when available.
     :param num_threads: torch CPU threads (None: torch's default).
     :param deploy_overrides: further `rapid_planner.deploy.DeployConfig` fields (e.g. clip, skip_noise).
@@ -194,7 +195,7 @@ class RAPiDPlanner(_LearnedPlanner):
             raise ValueError(f"num_candidates and nfe must be >= 1, got {num_candidates}, {nfe}")
         self._teacher_checkpoint, self._student_checkpoint, self._critic_checkpoint = resolve_checkpoints(
             checkpoint, teacher_checkpoint, student_checkpoint, critic_checkpoint,
-            critic_required=selection == "critic")
+            critic_required=selection in CRITIC_SELECTIONS)
         self._deploy = dict(deploy_overrides or {})
         if "seed" in self._deploy:
             raise ValueError("RAPiDPlanner: give the noise seed as planner.rapid.seed, not in deploy_overrides")

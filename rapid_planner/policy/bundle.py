@@ -53,7 +53,7 @@ def resolve_checkpoints(checkpoint: Optional[object] = None, teacher: Optional[o
                              f"{TEACHER_FILE}, {STUDENT_FILE}, {CRITIC_FILE}>) or explicit paths "
                              f"({', '.join(f'planner.rapid.{r}_checkpoint=<path>' for r in missing)})")
         if critic_required and paths["critic"] is None:
-            raise ValueError("RAPiDPlanner with selection='critic' needs a critic: planner.rapid.checkpoint="
+            raise ValueError("RAPiDPlanner with selection='critic' or 'cascade' needs a critic: planner.rapid.checkpoint="
                              "<bundle folder> or planner.rapid.critic_checkpoint=<path>")
         return paths["teacher"], paths["student"], paths["critic"]
 
@@ -68,6 +68,7 @@ def resolve_checkpoints(checkpoint: Optional[object] = None, teacher: Optional[o
         if path.is_file():
             paths[role] = str(path)
         elif role != "critic" or critic_required:
-            hint = "" if role != "critic" else " (needed by selection='critic'; or set planner.rapid.critic_checkpoint)"
+            hint = "" if role != "critic" else (" (needed by selection='critic' and 'cascade'; or set "
+                                                "planner.rapid.critic_checkpoint)")
             raise BundleError(f"RAPiD checkpoint bundle {root}: {name} is missing{hint}")
     return paths["teacher"], paths["student"], paths["critic"]

@@ -11,9 +11,10 @@ if TYPE_CHECKING:
     import torch
     from torch import Tensor
 
-SELECTIONS = ("critic", "random", "pdm", "none")
+SELECTIONS = ("critic", "random", "pdm", "cascade", "none")
 # selections the policy cannot make on features alone: the caller that holds the scenes picks (`policy_step.RAPiDStep`)
-SCENE_SELECTIONS = ("pdm",)
+SCENE_SELECTIONS = ("pdm", "cascade")
+CRITIC_SELECTIONS = ("critic", "cascade")  # selections that evaluate the critic (and need one)
 PDM_RULES = ("run_time", "reward")  # the scorer's rules of selection "pdm" (`scoring.pdm_selection.SCORER_RULES`)
 
 
@@ -37,8 +38,9 @@ class DeployConfig:
 
     num_candidates: int = 32  # K, candidates drawn per planning step (ignored by selection "none": K = 1)
     nfe: int = 2  # student calls per candidate: readout at T, then NFE - 1 re-noise + readout steps
-    selection: str = "critic"  # "critic" (argmax Q̄), "random" (uniform pick), "pdm" (argmax modified PDM score), "none" (K = 1)
-    pdm_rules: str = "run_time"  # selection "pdm" scores by "run_time" (config.run_time_selection) or "reward" rules
+    selection: str = "critic"  # "critic" (argmax Q̄), "random" (uniform pick), "pdm" (argmax modified PDM score), "cascade" (the critic's top, re-ranked by PDM), "none" (K = 1)
+    pdm_rules: str = "run_time"  # selections "pdm" / "cascade" score by "run_time" (config.run_time_selection) or "reward" rules
+    cascade_top: int = 4  # selection "cascade": the critic's this many best candidates are scored by the PDM scorer
     clip: float = ACTION_CLIP  # final readout clamped to [-clip, clip] (normalised action space; see ACTION_CLIP)
     seed: int = 0  # seed of the policy's noise generator (same seed and inputs -> same plan)
     t_max: float = 0.98  # T, the time of the first readout (the student's maximum time)
@@ -56,12 +58,19 @@ class DeployConfig:
             raise ValueError(f"num_candidates and nfe must be >= 1, got {self.num_candidates}, {self.nfe}")
         if not (0.0 <= self.t_floor < self.t_max <= 1.0):
             raise ValueError(f"need 0 <= t_floor < t_max <= 1, got t_floor={self.t_floor}, t_max={self.t_max}")
+        if int(self.cascade_top) < 1:
+            raise ValueError(f"cascade_top must be >= 1, got {self.cascade_top}")
         if self.pdm_rules not in PDM_RULES:
             raise ValueError(f"pdm_rules must be one of {PDM_RULES}, got {self.pdm_rules!r}")
         if self.skip_noise not in SKIP_NOISE:
             raise ValueError(f"skip_noise must be one of {SKIP_NOISE}, got {self.skip_noise!r}")
         if self.clip <= 0:
             raise ValueError(f"clip must be positive, got {self.clip}")
+
+    @property
+    def uses_critic(self) -> bool:
+        """Whether the selection evaluates the critic (`CRITIC_SELECTIONS`)."""
+        return self.selection in CRITIC_SELECTIONS
 
     @property
     def candidates(self) -> int:

@@ -49,7 +49,7 @@ class StepOutput:
     plans: np.ndarray  # [B, F, 3] float64 rear-axle x, y, heading in the GLOBAL frame at t = dt … F·dt
     ego_plans: np.ndarray  # [B, F, 3] float64 the same plans in each scene's ego frame
     candidates: Optional[Tensor] = None  # [B, K, F, 4] RAPiD's candidates (normalised action space), else None
-    scores: Optional[Tensor] = None  # [B, K] the critic's Q̄ (selection "critic") or PDM score ("pdm") per candidate, else None
+    scores: Optional[Tensor] = None  # [B, K] the critic's Q̄ ("critic", "cascade") or PDM score ("pdm") per candidate, else None
     index: Optional[Tensor] = None  # [B] the chosen candidate (RAPiD), else None
     timings: Dict[str, float] = field(default_factory=dict)  # ms: feature_ms, inference_ms, and the model's stages
 
@@ -125,7 +125,7 @@ class TeacherStep(PolicyStep):
 
 
 # scene_selector(scenes, ego-frame candidates [B, K, F, 3] float64) -> (index [B] int, scores [B, K]): a selection
-# that needs the scenes (selection "pdm": `scoring.pdm_selection.pdm_selector`)
+# that needs the scenes (selections "pdm" and "cascade": `scoring.pdm_selection.pdm_selector`)
 SceneSelector = Callable[[Sequence[Scene], np.ndarray], Tuple[np.ndarray, np.ndarray]]
 
 
@@ -134,7 +134,8 @@ class RAPiDStep(PolicyStep):
 
     With a `scene_selector` (selection "pdm") the K candidates are re-ranked on the scenes after the policy's pass:
     `index`, `scores`, `plans` and `ego_plans` are the selector's, its time is `pdm_ms` in the timings and is part of
-    `inference_ms`."""
+    `inference_ms`. Selection "cascade" hands the selector only the critic's `cascade_top` best candidates of each
+    scene (`cascade_candidates`) and drives its pick among them; `scores` stay the critic's Q̄ of all K."""
 
     name = "rapid"
 
@@ -159,12 +160,17 @@ class RAPiDStep(PolicyStep):
             return out
         t0 = time.perf_counter()
         ego = _to_numpy(self.model.to_ego_plan(out.candidates))  # [B, K, F, 3]
-        index, scores = self.scene_selector(scenes, ego)
         rows = np.arange(len(scenes))
+        if self.model.config.selection == "cascade":
+            top = cascade_candidates(_to_numpy(out.scores), self.model.config.cascade_top)  # [B, m]
+            picked, _ = self.scene_selector(scenes, ego[rows[:, None], top])
+            index = top[rows, picked]
+        else:
+            index, scores = self.scene_selector(scenes, ego)
+            out.scores = torch.as_tensor(scores)
         out.ego_plans = ego[rows, index]
         out.plans = np.stack([ego_to_global(p, s.ego.current) for p, s in zip(out.ego_plans, scenes)])
         out.index = torch.as_tensor(index)
-        out.scores = torch.as_tensor(scores)
         ms = 1e3 * (time.perf_counter() - t0)
         out.timings.update(pdm_ms=ms, inference_ms=out.timings.get("inference_ms", 0.0) + ms)
         return out
@@ -177,6 +183,13 @@ class RAPiDStep(PolicyStep):
         stages = {k: float(v) for k, v in (out.timings or {}).items()}
         return StepOutput(plans=np.empty(0), ego_plans=_to_numpy(out.ego_plan), candidates=out.candidates,
                           scores=out.q, index=out.index, timings=stages)
+
+
+def cascade_candidates(q: np.ndarray, top: int) -> np.ndarray:
+    """Indices [B, m] of the m = min(top, K) candidates with the highest critic values q [B, K], best first (the
+    first of equal ones first): what selection "cascade" hands the scorer."""
+    m = min(int(top), q.shape[1])
+    return np.argsort(-q, axis=1, kind="stable")[:, :m]
 
 
 # ------------------------------------------------------------------------------------------------ loading

@@ -16,7 +16,9 @@ with the reward's rules instead (`SCORER_RULES`). It is the upper bound of any l
 the step's timings).
 
 The scorer needs the `Scene` (map, objects, lights), which the feature-level policy never sees, so the pick is made
-here, in the scoring layer, and handed to the step as its `scene_selector`.
+here, in the scoring layer, and handed to the step as its `scene_selector`. Selection "cascade" uses the same
+selector on the critic's `DeployConfig.cascade_top` best candidates only (progress normalised over those), which
+costs a few plans' scoring instead of K.
 """
 from __future__ import annotations
 
@@ -28,6 +30,7 @@ import torch
 
 from rapid_planner.data.scene import Scene
 from rapid_planner.geometry.frames import ego_to_global
+from rapid_planner.policy.deploy_config import SCENE_SELECTIONS
 from rapid_planner.scoring.config import SCORERS, ScorerConfig, run_time_selection
 from rapid_planner.scoring.observation import Observation, build_observation
 from rapid_planner.scoring.pdm_scorer import ScoreResult, score_states, simulate_candidates
@@ -88,11 +91,12 @@ SCORER_RULES = {"run_time": SCORERS["run_time"], "reward": SCORERS["diffusion_es
 
 
 def scene_selector_for(selection: str, rules: str):
-    """The `scene_selector` a RAPiD step needs for `selection` (None for the selections the policy makes itself);
+    """The `scene_selector` a RAPiD step needs for `selection` ("pdm", and "cascade" on the critic's best; None for
+    the selections the policy makes itself);
     `rules`: the scorer's, a name of `SCORER_RULES` (`DeployConfig.pdm_rules`)."""
     if rules not in SCORER_RULES:
         raise ValueError(f"pdm rules must be one of {sorted(SCORER_RULES)}, got {rules!r}")
-    return pdm_selector(SCORER_RULES[rules]()) if selection == "pdm" else None
+    return pdm_selector(SCORER_RULES[rules]()) if selection in SCENE_SELECTIONS else None
 
 
 __all__ = ["pdm_scores", "CandidateScoring", "pdm_selector", "scene_selector_for", "SCORER_RULES"]

@@ -106,7 +106,7 @@ class RAPiDPlanner(LearnedPlanner):
     """RAPiD (`policy_step.RAPiDStep`): K student candidates in one batched pass, the critic picks one.
 
     :param teacher, student, critic: checkpoint paths (the critic may be None with selection "random" / "pdm" /
-        "none"; "pdm" ranks the candidates on the scene, `scoring.pdm_selection`).
+        "none"; "pdm" ranks the candidates on the scene, `scoring.pdm_selection`, "cascade" the critic's best few).
     :param device: torch device (None: cuda when available).
     :param seed: seed of each scenario's noise stream (`DeployConfig.seed`).
     :param deploy_overrides: further `DeployConfig` fields (num_candidates, nfe, selection, clip, ...).
