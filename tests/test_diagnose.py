@@ -310,6 +310,16 @@ def test_diagnose_critic_ranks_by_the_critics_values(synthetic_tiny, bundle, tmp
     assert row["gain_hindsight_pdm_pick"] == pytest.approx(hs[int(np.argmax(pdm))] - hs.mean())
     assert row["gap_hindsight"] == pytest.approx(row["regret_hindsight"] + row["gain_hindsight"])
     assert "hindsight" in result["summary"] and "Against the hindsight score" in out_md
+    # the cascade: the critic's m shortest plans re-scored as a set of their own, the best of them picked
+    assert set(row["cascade"]) == {"2", "4"}  # m < K = 6
+    for m in (2, 4):
+        top = np.argsort(ego[:, -1, 0], kind="stable")[:m]
+        pick = int(top[np.argmax(pdm_scores(scenes[0], ego[top]))])
+        assert row["cascade"][str(m)] == pytest.approx(pdm[pick])
+        assert row["cascade_gain_hindsight"][str(m)] == pytest.approx(hs[pick] - hs.mean())
+    cascade = result["summary"]["cascade"]
+    assert set(cascade) == {"2", "4"} and all(c["regret"]["mean"] >= 0 for c in cascade.values())
+    assert "| cascade, m = 4 |" in out_md and "| PDM selection (m = K) | 1.00 |" in out_md
     # --scorer run_time: the same plans scored as PDM selection scores them at run time
     from rapid_planner.scoring.config import run_time_selection
     at_run_time = critic_ranking.scene_rows(policy, scenes[0], torch.Generator().manual_seed(0),

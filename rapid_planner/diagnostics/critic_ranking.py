@@ -35,6 +35,11 @@ ranks with at run time (`config.run_time_selection`: the reward's scorer with th
 latest leaver of the drivable area preferred when every plan leaves) instead of the reward's; every figure above is
 then against it.
 
+The cascade (ours, stop 39; selection "cascade" of `deploy`): among the deployed, the critic's m best re-ranked by
+the scorer the sets are scored by (progress over those m), for m in `CASCADE_TOPS`; per m the share of the gap its
+pick closes and its regret, open loop and (with the logged futures) in hindsight. m = 1 is the critic's pick, m = K
+PDM selection's.
+
 Against each plan's closed-loop outcome (ours, stop 36; `--closed-loop` or `--outcomes`): the CLS of a closed-loop run
 in which the ego holds that plan for the first iterations and the deployed planner drives after
 (`closed_loop_outcomes`), reported the same way.
@@ -64,6 +69,7 @@ from rapid_planner.scoring.pdm_selection import SCORER_RULES, CandidateScoring
 from rapid_planner.training.replay_buffer import normalize_plan
 
 SPREAD_MIN = 0.02  # PDM std of a candidate set below which its ranking is not counted (nothing to rank)
+CASCADE_TOPS = (2, 4, 8)  # m of the cascade rows: the critic's m best of the deployed re-ranked by the scorer
 SOURCES = ("student", "expert", "teacher", *(f"expert {p}" for p in PERTURBATIONS),
            *(f"teacher {p}" for p in PERTURBATIONS))
 
@@ -150,9 +156,13 @@ def scene_rows(policy: Any, scene: Scene, generator: torch.Generator,
         "pdm_std_full_expert_ref": float(ref_full.std()), "pdm_std_deployed_expert_ref": float(ref_dep.std()),
         "gap_expert_ref": float(ref_dep.max() - ref_dep.mean()), "gain_expert_ref": float(ref_dep[pick] - ref_dep.mean()),
     }
+    order = np.argsort(-q_dep, kind="stable")
+    cascade = {m: int(order[:m][np.argmax(scoring.scores(order[:m]))]) for m in CASCADE_TOPS if m < k}
+    row["cascade"] = {str(m): float(pdm_dep[i]) for m, i in cascade.items()}
     if scene.agents_future is not None:
-        row.update(target_row("hindsight", q, pdm_dep, pdm_full, scoring.scores(forecast="log"), pick,
-                              scoring.scores(slice(k), forecast="log")))
+        hind_dep = scoring.scores(slice(k), forecast="log")
+        row.update(target_row("hindsight", q, pdm_dep, pdm_full, scoring.scores(forecast="log"), pick, hind_dep))
+        row["cascade_gain_hindsight"] = {str(m): float(hind_dep[i] - hind_dep.mean()) for m, i in cascade.items()}
     if outcomes is not None:
         row.update(target_row("closed_loop", q, pdm_dep, pdm_full, closed_loop_outcomes.scores(outcomes), pick))
     ranks = _ranks_desc(q)
@@ -221,7 +231,8 @@ def summarize(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
                if all(key in r for r in rows)},
             **(expert_reference(rows) if rows and all(EXPERT_REF_KEY in r for r in rows) else {}),
             **{name: against(rows, name) for name in TARGETS
-               if rows and all(f"spearman_full_{name}" in r for r in rows)}}
+               if rows and all(f"spearman_full_{name}" in r for r in rows)},
+            **({"cascade": cascade_summary(rows)} if rows and all("cascade" in r for r in rows) else {})}
 
 
 def expert_reference(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
@@ -248,6 +259,27 @@ def against(rows: Sequence[Mapping[str, Any]], name: str) -> Dict[str, Any]:
         "regret": _mean_se(np.array([r[f"regret_{name}"] for r in rows])),
         "regret_pdm_pick": _mean_se(np.array([r[f"regret_{name}_pdm_pick"] for r in rows])),
         "critic_minus_pdm_pick": _mean_se(np.array([r[f"gain_{name}"] - r[f"gain_{name}_pdm_pick"] for r in rows]))}
+
+
+def cascade_summary(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Dict[str, Any]]:
+    """Per m of the cascade rows: the share of the gap its pick closes and its regret, open loop and, where every
+    row has them, in hindsight (the deployed set scored with the logged futures)."""
+    out: Dict[str, Dict[str, Any]] = {}
+    gap = sum(r["gap"] for r in rows)
+    hindsight = all("cascade_gain_hindsight" in r for r in rows)
+    gap_h = sum(r["gap_hindsight"] for r in rows) if hindsight else 0.0
+    for m in sorted({m for r in rows for m in r.get("cascade", {})}, key=int):
+        if not all(m in r.get("cascade", {}) for r in rows):
+            continue
+        picked = np.array([r["cascade"][m] for r in rows])
+        s: Dict[str, Any] = {
+            "gap_closed": float((picked - [r["pdm_mean"] for r in rows]).sum() / gap) if gap > 0 else float("nan"),
+            "regret": _mean_se(np.array([r["pdm_best"] for r in rows]) - picked)}
+        if hindsight:
+            gain_h = sum(r["cascade_gain_hindsight"][m] for r in rows)
+            s["gap_closed_hindsight"] = float(gain_h / gap_h) if gap_h > 0 else float("nan")
+        out[m] = s
+    return out
 
 
 def by_source(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Dict[str, float]]:
@@ -299,6 +331,23 @@ def target_markdown(h: Mapping[str, Any], description: str) -> List[str]:
                         f"{m['se']:.4f}."]
 
 
+def cascade_markdown(summary: Mapping[str, Any]) -> List[str]:
+    """The cascade's table: the critic's pick (m = 1), the cascade per m, PDM selection's pick (m = K)."""
+    h = summary.get("hindsight")
+    rows = [("critic (m = 1)", summary["gap_closed"], summary["regret"], h["gap_closed"] if h else None)]
+    rows += [(f"cascade, m = {m}", c["gap_closed"], c["regret"], c.get("gap_closed_hindsight"))
+             for m, c in summary["cascade"].items()]
+    if h:
+        rows.append(("PDM selection (m = K)", 1.0, {"mean": 0.0, "se": 0.0}, h["gap_closed_pdm_pick"]))
+    lines = ["", "The cascade (selection \"cascade\"): among the deployed, the critic's m best re-ranked by the "
+                 "scorer; gap closed open loop and in hindsight:", "",
+             "| pick | gap closed | top-1 regret | gap closed, hindsight |", "|---|---|---|---|"]
+    for name, g, r, gh in rows:
+        lines.append(f"| {name} | {g:.2f} | {r['mean']:.3f} ± {r['se']:.3f} | "
+                     f"{'—' if gh is None else f'{gh:.2f}'} |")
+    return lines
+
+
 def markdown(summary: Mapping[str, Any], per_type: Mapping[str, Mapping[str, Any]],
              sources: Mapping[str, Mapping[str, float]], title: str, full_size: int) -> str:
     lines = [f"## {title}", "", explanation(full_size), "", *summary_header("scenes"), summary_row("all", summary)]
@@ -318,6 +367,8 @@ def markdown(summary: Mapping[str, Any], per_type: Mapping[str, Mapping[str, Any
     for name, description in TARGETS.items():
         if name in summary:
             lines += target_markdown(summary[name], description)
+    if summary.get("cascade"):
+        lines += cascade_markdown(summary)
     lines += ["", "Per candidate source of the full set: mean PDM and mean rank by Q̄ within the scene (1 = the "
               "critic's favourite):", "", "| source | PDM | Q̄ rank |", "|---|---|---|"]
     lines += [f"| {s} | {v['pdm']:.3f} | {v['q_rank']:.1f} |" for s, v in sources.items()]
@@ -357,5 +408,6 @@ def run(policy: Any, scenes: Sequence[Scene], config: DiagnoseConfig, out: Path,
 
 
 __all__ = ["run", "scene_rows", "candidate_sets", "CandidateSets", "summarize", "expert_reference", "by_source",
+           "cascade_summary", "cascade_markdown", "CASCADE_TOPS",
            "against", "target_row", "target_markdown", "TARGETS", "markdown", "summary_row", "summary_header",
            "explanation", "SPREAD_MIN", "SOURCES", "SUMMARY_COLUMNS"]
