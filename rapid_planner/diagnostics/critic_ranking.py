@@ -62,6 +62,7 @@ from rapid_planner.features.diffusion_planner_features import FeatureConfig, bui
 from rapid_planner.features.ego_dynamics import ego_dynamics
 from rapid_planner.geometry.frames import global_to_ego
 from rapid_planner.markdown import table
+from rapid_planner.policy.policy_step import cascade_candidates
 from rapid_planner.geometry.plan_perturbations import PERTURBATIONS, structured_perturbations
 from rapid_planner.rank_correlation import spearman
 from rapid_planner.scoring.config import ScorerConfig
@@ -156,8 +157,8 @@ def scene_rows(policy: Any, scene: Scene, generator: torch.Generator,
         "pdm_std_full_expert_ref": float(ref_full.std()), "pdm_std_deployed_expert_ref": float(ref_dep.std()),
         "gap_expert_ref": float(ref_dep.max() - ref_dep.mean()), "gain_expert_ref": float(ref_dep[pick] - ref_dep.mean()),
     }
-    order = np.argsort(-q_dep, kind="stable")
-    cascade = {m: int(order[:m][np.argmax(scoring.scores(order[:m]))]) for m in CASCADE_TOPS if m < k}
+    tops = {m: cascade_candidates(q_dep[None], m)[0] for m in CASCADE_TOPS if m < k}
+    cascade = {m: int(top[np.argmax(scoring.scores(top))]) for m, top in tops.items()}
     row["cascade"] = {str(m): float(pdm_dep[i]) for m, i in cascade.items()}
     if scene.agents_future is not None:
         hind_dep = scoring.scores(slice(k), forecast="log")
