@@ -56,6 +56,29 @@ def test_polygon_index_matches_shapely_on_a_non_convex_polygon():
         assert (got[:, j] == expected).all()
 
 
+def test_polygon_index_in_global_coordinates_triangulates_each_ring_once():
+    """Rings in UTM-sized coordinates with the ego's `origin` subtracted: the same membership as the local rings
+    (exact, as shapely says), and a ring met again (the next planning step) comes from the triangulation cache."""
+    from rapid_planner.geometry import polygon_index
+
+    origin = np.array([664_321.25, 3_997_512.75])
+    ring = np.array([[0, 0], [10, 0], [10, 10], [5, 3], [0, 10]], dtype=np.float64)
+    square = np.array([[20, 0], [25, 0], [25, 5], [20, 5]], dtype=np.float64)
+    pts = np.random.default_rng(1).uniform(-2, 27, (4000, 2))
+    before = polygon_index._triangles.cache_info()
+    index = PolygonIndex([ring + origin, np.zeros((2, 2)), square + origin], cell_size=3.0, origin=origin)
+    got = index.contains(torch.as_tensor(pts)).numpy()
+    assert got.shape == (4000, 3) and not got[:, 1].any()  # a degenerate ring keeps its slot, never contains
+    for j, r in ((0, ring), (2, square)):
+        assert (got[:, j] == shapely.contains_xy(shapely.Polygon(r), pts[:, 0], pts[:, 1])).all()
+    moved = origin + [3.0, -1.0]  # the next step: the ego moved, the map did not
+    again = PolygonIndex([ring + origin, square + origin], cell_size=3.0, origin=moved)
+    after = polygon_index._triangles.cache_info()
+    assert after.hits - before.hits == 2 and after.misses - before.misses <= 2
+    shifted = again.contains(torch.as_tensor(pts - [3.0, -1.0])).numpy()
+    np.testing.assert_array_equal(shifted, got[:, [0, 2]])
+
+
 def test_box_overlap_and_distance():
     a = box_corners(torch.zeros(2, dtype=torch.float64), torch.tensor(0.0, dtype=torch.float64), 4.0, 2.0)
     b = box_corners(torch.tensor([5.0, 0.0], dtype=torch.float64), torch.tensor(math.pi / 4, dtype=torch.float64),

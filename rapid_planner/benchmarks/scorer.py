@@ -2,8 +2,10 @@
 
 Scene: the feature benchmark's busy grid of two-way roads in UTM-sized coordinates (120 agents, 20 static objects,
 a route through it). Candidates: a fan of 8 s rear-axle trajectories (speed and lateral-offset variations). Reported
-separately: building the observation (once per planning step, shared by all candidates), tracking (LQR + bicycle,
-40 steps) and scoring. Target: track + score ≤ 20 ms for K = 32 on the CPU.
+separately: building the observation (once per planning step, shared by all candidates; with the map polygons'
+triangles cached, as at every step of a scenario after its first, and with the cache cleared before each build, as at
+a scenario's first step), tracking (LQR + bicycle, 40 steps) and scoring. Target: track + score ≤ 20 ms for K = 32
+on the CPU.
 """
 from __future__ import annotations
 
@@ -38,11 +40,19 @@ def run(args: argparse.Namespace) -> int:
     device = torch.device(resolve_device(args.device))
     config = SCORERS[args.scorer]()
     scene = busy_scene()
+    from rapid_planner.geometry.polygon_index import _triangles
+
+    def cold():
+        _triangles.cache_clear()
+        return build_observation(scene, config, device)
+
+    cold_ms = _median_ms(cold, args.repeats)
     obs_ms = _median_ms(lambda: build_observation(scene, config, device), args.repeats)
     obs = build_observation(scene, config, device)
     print(f"scene: {len(scene.agents)} agents, {len(scene.static_objects)} static objects, {len(scene.map.lanes)} "
           f"lanes; kept {len(obs.object_ids)} objects; device {device}, {torch.get_num_threads()} thread(s)")
-    print(f"scorer {args.scorer}; observation build: {obs_ms:.2f} ms (once per scene)")
+    print(f"scorer {args.scorer}; observation build: {obs_ms:.2f} ms (once per scene; {cold_ms:.2f} ms with the map "
+          f"triangulated anew, ratio {cold_ms / obs_ms:.1f})")
     print(f"{'K':>5} {'track ms':>10} {'score ms':>10} {'track+score ms':>15}")
     for k in args.k:
         cands = torch.as_tensor(candidate_fan(scene, k), device=device)

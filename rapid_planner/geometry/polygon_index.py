@@ -2,44 +2,68 @@
 hash grid)."""
 from __future__ import annotations
 
-from typing import List, Optional, Sequence
+import functools
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 import shapely
 import torch
 
 BOUNDARY_TOLERANCE = 1e-4  # [m] points this close outside a triangle count as inside (float32 rounding, shared edges)
+TRIANGULATION_CACHE_SIZE = 16384  # polygons whose triangles are kept per process (map polygons recur every step)
+
+
+@functools.lru_cache(maxsize=TRIANGULATION_CACHE_SIZE)
+def _triangles(ring_bytes: bytes, n: int) -> Tuple[np.ndarray, np.ndarray]:
+    """(triangles [T, 3, 2] relative to the ring's first vertex, that vertex [2]) of the polygon ring [n, 2] float64
+    given as bytes: its valid parts split into constrained-Delaunay triangles. Triangulated relative to its own first
+    vertex, so that a ring in UTM coordinates loses no precision; cached, so that a map polygon met at every planning
+    step is triangulated once (arrays read-only)."""
+    ring = np.frombuffer(ring_bytes, dtype=np.float64).reshape(n, 2)
+    base = ring[0].copy()
+    poly = shapely.make_valid(shapely.Polygon(ring - base))
+    parts = [p for p in shapely.get_parts(poly) if isinstance(p, shapely.Polygon) and p.area > 0]
+    tris = [shapely.get_coordinates(t).reshape(len(t), 4, 2)[:, :3]
+            for t in (shapely.get_parts(shapely.constrained_delaunay_triangles(part)) for part in parts) if len(t)]
+    out = np.concatenate(tris) if tris else np.zeros((0, 3, 2))
+    out.setflags(write=False)
+    base.setflags(write=False)
+    return out, base
 
 
 class PolygonIndex:
     """Point-in-polygon for many points against a fixed set of (possibly non-convex) polygons.
 
-    Each polygon is split into constrained-Delaunay triangles once; triangles are bucketed in a uniform hash grid.
+    Each polygon is split into constrained-Delaunay triangles once (per process: `_triangles` caches them, so a map
+    polygon given again, in the same global coordinates, is not triangulated again); the triangles, moved into the
+    index's frame (`origin` subtracted), are bucketed in a uniform hash grid.
     A query looks up its cell, tests the few triangles listed there against their edges' unit normals (signed
     distances; within `BOUNDARY_TOLERANCE` outside counts as inside) and returns per-polygon membership — all tensor
-    operations, on the device of the index. Coordinates should be local (tens of metres): the test runs in float32.
+    operations, on the device of the index. Queries are in the index's frame, which should be local (tens of metres
+    around `origin`): the test runs in float32.
+
+    :param polygons: rings [n, 2] (n ≥ 3; others, and rings with non-finite values, are skipped but keep their index).
+    :param origin: [2] subtracted from the polygons' coordinates (e.g. global map rings and the ego's position).
     """
 
     def __init__(self, polygons: Sequence[np.ndarray], cell_size: float = 2.0,
-                 device: Optional[torch.device] = None, dtype: torch.dtype = torch.float32):
+                 device: Optional[torch.device] = None, dtype: torch.dtype = torch.float32,
+                 origin: Optional[np.ndarray] = None):
         self.num_polygons = len(polygons)
         self.cell_size = float(cell_size)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         tris: List[np.ndarray] = []
         owners: List[np.ndarray] = []
+        shift = np.zeros(2) if origin is None else np.asarray(origin, dtype=np.float64).reshape(2)
         for idx, ring in enumerate(polygons):
-            ring = np.asarray(ring, dtype=np.float64)
-            if ring.ndim != 2 or ring.shape[0] < 3 or not np.isfinite(ring).all():
+            ring = np.ascontiguousarray(ring, dtype=np.float64)
+            if ring.ndim != 2 or ring.shape[0] < 3 or ring.shape[1] != 2 or not np.isfinite(ring).all():
                 continue
-            poly = shapely.make_valid(shapely.Polygon(ring))
-            parts = [p for p in shapely.get_parts(poly) if isinstance(p, shapely.Polygon) and p.area > 0]
-            for part in parts:
-                tri = shapely.get_parts(shapely.constrained_delaunay_triangles(part))
-                if len(tri) == 0:
-                    continue
-                coords = shapely.get_coordinates(tri).reshape(len(tri), 4, 2)[:, :3]
-                tris.append(coords)
-                owners.append(np.full(len(tri), idx, np.int64))
+            tri, base = _triangles(ring.tobytes(), ring.shape[0])
+            if len(tri) == 0:
+                continue
+            tris.append(tri + (base - shift))
+            owners.append(np.full(len(tri), idx, np.int64))
         if tris:
             tri_arr = np.concatenate(tris)
             owner_arr = np.concatenate(owners)

@@ -261,7 +261,7 @@ def build_observation(scene: Scene, config: ScorerConfig = ScorerConfig(), devic
     route_ids = [str(r) for r in scene.route_roadblock_ids]
     route_index = {rid: i for i, rid in enumerate(route_ids)}
     on_route = [lane.roadblock_id in route_index for lane in lanes]
-    polys_local = [lane_polygon(lane) - origin for lane in lanes]
+    polys = [lane_polygon(lane) for lane in lanes]  # global: PolygonIndex caches their triangles across steps
     drivable_polys, drivable_flags = [], []
     # PDM keeps the drivable-area polygons within map_radius of the ego
     reach = config.map_radius + 4.0 * vehicle.length
@@ -269,23 +269,23 @@ def build_observation(scene: Scene, config: ScorerConfig = ScorerConfig(), devic
     def near(ring: np.ndarray) -> bool:
         return len(ring) >= 3 and float(np.abs(np.clip(0.0, ring.min(0), ring.max(0))).max()) <= reach
 
-    for lane, ring, flag in zip(lanes, polys_local, on_route):
-        if (flag or not config.drivable_area_on_route_only) and near(ring):
+    for lane, ring, flag in zip(lanes, polys, on_route):
+        if (flag or not config.drivable_area_on_route_only) and near(ring - origin):
             drivable_polys.append(ring)
             drivable_flags.append(flag)
     for park in scene.map.car_parks:
-        ring = np.asarray(park, dtype=np.float64) - origin
-        if near(ring):
+        ring = np.asarray(park, dtype=np.float64)
+        if near(ring - origin):
             drivable_polys.append(ring)
             drivable_flags.append(False)
-    drivable = PolygonIndex(drivable_polys, device=dev)
-    red = [(lane.id, ring) for lane, ring, flag in zip(lanes, polys_local, on_route)
+    drivable = PolygonIndex(drivable_polys, device=dev, origin=origin)
+    red = [(lane.id, ring) for lane, ring, flag in zip(lanes, polys, on_route)
            if flag and lane.is_connector and lane.traffic_light == TrafficLight.RED]
-    red_index = PolygonIndex([r for _, r in red], device=dev)
+    red_index = PolygonIndex([r for _, r in red], device=dev, origin=origin)
     ego_points0 = torch.cat([ego_box, ego_center_local[None]])
     red_collided = red_index.contains(ego_points0).any(0)
-    intersections = PolygonIndex([np.asarray(p, dtype=np.float64) - origin for p in scene.map.intersections],
-                                 device=dev)
+    intersections = PolygonIndex([np.asarray(p, dtype=np.float64) for p in scene.map.intersections], device=dev,
+                                 origin=origin)
 
     route_lanes = [lane for lane, flag in zip(lanes, on_route) if flag and len(lane.centerline) >= 1]
     lane_pts = []
@@ -303,7 +303,7 @@ def build_observation(scene: Scene, config: ScorerConfig = ScorerConfig(), devic
         lh[i, :len(pts)], lh[i, len(pts):] = _headings(pts), _headings(pts)[-1]
         lv[i, :len(pts)] = True
 
-    route_polys = [ring + origin for lane, ring, flag in zip(lanes, polys_local, on_route) if flag]
+    route_polys = [ring for ring, flag in zip(polys, on_route) if flag]
     start = _starting_lane([ln for ln, f in zip(lanes, on_route) if f], route_polys, ego_pose)
     speed_limit = _lane_speed_limit(start, lane_dict)
     centerline = nearby = None
