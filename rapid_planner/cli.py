@@ -249,6 +249,16 @@ def _diagnose_critic(p: argparse.ArgumentParser) -> None:
     add_machine_arguments(p, progress=True)
 
 
+def _diagnose_critic_compare(p: argparse.ArgumentParser) -> None:
+    p.add_argument("folders", nargs="+", help="`rapid diagnose critic --out` folders (or their diagnose.json) to compare")
+    p.add_argument("--baseline", required=True,
+                   help="the diagnosis the others are paired against (e.g. the shipped critic's); same scenes and "
+                        "candidate sets")
+    p.add_argument("--names", nargs="+", default=(),
+                   help="a name per diagnosis, the baseline first (default: the folder names)")
+    p.add_argument("--out", default=None, help="also write the tables (markdown) and a .json beside it")
+
+
 # ---------------------------------------------------------------------------------------------------- benchmarks
 def _bench_features(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeats", type=int, default=200, help="timed runs")
@@ -420,6 +430,9 @@ DIAGNOSTICS: List[Command] = [
     Command("critic", "does the critic rank the candidates it chooses between: within-state Spearman(Q, PDM), "
             "top-1 regret, share of the oracle-over-random gap", _diagnose_critic,
             "rapid_planner.commands:diagnose_critic"),
+    Command("critic-compare", "critics' diagnoses side by side: each figure ± its scene-bootstrap SE, paired "
+            "differences from a baseline, the issue's targets met / missed / not resolved", _diagnose_critic_compare,
+            "rapid_planner.commands:diagnose_critic_compare"),
 ]
 
 

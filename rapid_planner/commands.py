@@ -194,6 +194,25 @@ def diagnose_critic(args: argparse.Namespace) -> int:
     return 0
 
 
+def diagnose_critic_compare(args: argparse.Namespace) -> int:
+    """`rapid diagnose critic-compare`: critics' diagnoses paired on the same scenes (`diagnostics.critic_comparison`)."""
+    from rapid_planner.atomic_io import atomic_write_json, atomic_write_text
+    from rapid_planner.diagnostics import critic_comparison
+
+    try:
+        result = critic_comparison.run(args.folders, args.baseline, args.names)
+    except ValueError as error:
+        raise SystemExit(f"rapid diagnose critic-compare: {error}") from error
+    text = critic_comparison.markdown(result)
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out, text)
+        atomic_write_json(out.with_suffix(".json"), result, indent=1)
+    print(text, end="")
+    return 0
+
+
 def _closed_loop_outcomes(args: argparse.Namespace, policy, scenes, config, sampler: DeployConfig,
                           paths: Dict[str, Optional[str]], out: Path):
     """Each diagnosed plan's closed-loop outcome (`diagnostics.closed_loop_outcomes`): read from --outcomes, or

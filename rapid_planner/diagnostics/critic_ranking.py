@@ -14,9 +14,10 @@ computed over. On the deployed set also: the top-1 regret (best candidate's PDM 
 oracle-over-random gap (best − mean PDM; a random pick scores the mean in expectation) and the critic's gain (picked
 − mean). Summaries, per scenario type and over all scenes: the median Spearman over the scenes whose set has real
 spread (PDM std ≥ `SPREAD_MIN`), the mean regret, and the share of the oracle-over-random gap the critic closes
-(Σ gain / Σ gap over scenes). Per candidate source of the full set (student, expert, teacher, each perturbation):
-its mean PDM and its mean Q̄ rank within the scene (1 = the critic's favourite), which shows what the critic prefers
-where the scorer disagrees.
+(Σ gain / Σ gap over scenes); the medians and the gap closed with their scene-bootstrap standard errors
+(`scene_bootstrap`; `critic_comparison` pairs two critics' figures on the same scenes). Per candidate source of the
+full set (student, expert, teacher, each perturbation): its mean PDM and its mean Q̄ rank within the scene (1 = the
+critic's favourite), which shows what the critic prefers where the scorer disagrees.
 
 Against the buffer's reward (ours, stop 35). The critic is trained on the replay buffer's reward: the same scorer
 with each plan's progress measured against the expert's plan (`progress_reference`, a plan that goes further than
@@ -58,6 +59,7 @@ import torch
 from rapid_planner.data.scene import Scene
 from rapid_planner.diagnostics import closed_loop_outcomes
 from rapid_planner.diagnostics.diagnose_config import DiagnoseConfig
+from rapid_planner.diagnostics.scene_bootstrap import BOOTSTRAP_DRAWS, bootstrap_se, median_ignoring_nan, ratio_of_sums
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, build_features, to_torch
 from rapid_planner.features.ego_dynamics import ego_dynamics
 from rapid_planner.geometry.frames import global_to_ego
@@ -207,11 +209,27 @@ REACH_KEYS = ("spearman_q_reach_deployed", "spearman_pdm_reach_deployed")  # (ab
 EXPERT_REF_KEY = "spearman_full_expert_ref"  # (absent from older diagnose.json files)
 
 
-def _median_spearman(rows: Sequence[Mapping[str, Any]], key: str, spread: str) -> Dict[str, Any]:
-    """The median of `key` over the rows whose set spreads (`spread` ≥ SPREAD_MIN), their count, the mean spread."""
-    v = [r[key] for r in rows if r[spread] >= SPREAD_MIN and np.isfinite(r[key])]
-    return {"median": float(np.median(v)) if v else float("nan"), "scenes": len(v),
-            "pdm_std": float(np.mean([r[spread] for r in rows])) if rows else float("nan")}
+def spearman_values(rows: Sequence[Mapping[str, Any]], key: str, spread: str) -> np.ndarray:
+    """[n] the rows' `key`, NaN where the set does not spread (`spread` < SPREAD_MIN) or the value is undefined: what
+    the median Spearman counts, one entry per scene (for `scene_bootstrap`)."""
+    return np.array([r[key] if r[spread] >= SPREAD_MIN and np.isfinite(r[key]) else np.nan for r in rows], float)
+
+
+def gap_values(rows: Sequence[Mapping[str, Any]], gain: str = "gain", gap: str = "gap") -> np.ndarray:
+    """[n, 2] each row's (gain, gap): the gap closed is Σ gain / Σ gap (`scene_bootstrap.ratio_of_sums`)."""
+    return np.array([[r[gain], r[gap]] for r in rows], float).reshape(len(rows), 2)
+
+
+def _median_spearman(rows: Sequence[Mapping[str, Any]], key: str, spread: str, se: bool = False) -> Dict[str, Any]:
+    """The median of `key` over the rows whose set spreads (`spread` ≥ SPREAD_MIN), their count, the mean spread;
+    with `se`, the median's scene-bootstrap standard error."""
+    v = spearman_values(rows, key, spread)
+    counted = v[np.isfinite(v)]
+    out = {"median": float(np.median(counted)) if len(counted) else float("nan"), "scenes": len(counted),
+           "pdm_std": float(np.mean([r[spread] for r in rows])) if rows else float("nan")}
+    if se:
+        out["se"] = bootstrap_se(v, median_ignoring_nan)
+    return out
 
 
 def _mean_se(v: np.ndarray) -> Dict[str, float]:
@@ -222,11 +240,12 @@ def _mean_se(v: np.ndarray) -> Dict[str, float]:
 def summarize(rows: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
     """The summary of a group of scene rows (see the module docstring)."""
     gap = sum(r["gap"] for r in rows)
-    return {"scenes": len(rows), "spearman_full": _median_spearman(rows, "spearman_full", "pdm_std_full"),
-            "spearman_deployed": _median_spearman(rows, "spearman_deployed", "pdm_std_deployed"),
+    return {"scenes": len(rows), "spearman_full": _median_spearman(rows, "spearman_full", "pdm_std_full", se=True),
+            "spearman_deployed": _median_spearman(rows, "spearman_deployed", "pdm_std_deployed", se=True),
             "regret": _mean_se(np.array([r["regret"] for r in rows])),
             "gap_mean": gap / max(len(rows), 1), "gain_mean": sum(r["gain"] for r in rows) / max(len(rows), 1),
             "gap_closed": sum(r["gain"] for r in rows) / gap if gap > 0 else float("nan"),
+            "gap_closed_se": bootstrap_se(gap_values(rows), ratio_of_sums) if gap > 0 else float("nan"),
             "q_std_deployed": float(np.mean([r["q_std_deployed"] for r in rows])) if rows else float("nan"),
             **{key: _median_spearman(rows, key, "pdm_std_deployed") for key in REACH_KEYS
                if all(key in r for r in rows)},
@@ -302,15 +321,19 @@ def explanation(full_size: int) -> str:
     return (f"Spearman: median within-state Spearman(Q̄, PDM) over the scenes whose set has PDM std ≥ {SPREAD_MIN} "
             f"(in brackets: those scenes; the mean PDM std of the set). Full set: the deployed candidates plus "
             f"the expert, a teacher plan and their structured perturbations ({full_size} plans). Regret: best − "
-            f"picked PDM among the deployed; gap: best − mean; closed: Σ(picked − mean) / Σ gap.")
+            f"picked PDM among the deployed; gap: best − mean; closed: Σ(picked − mean) / Σ gap. ± after a median or "
+            f"the gap closed: its standard error by the scene bootstrap ({BOOTSTRAP_DRAWS} draws; "
+            f"`diagnostics.scene_bootstrap`).")
 
 
 def summary_row(name: str, s: Mapping[str, Any]) -> str:
     """One markdown table row of a `summarize` result: the name, then `SUMMARY_COLUMNS`."""
     f, d = s["spearman_full"], s["spearman_deployed"]
-    return (f"| {name} | {s['scenes']} | {f['median']:.3f} ({f['scenes']}; {f['pdm_std']:.3f}) | "
-            f"{d['median']:.3f} ({d['scenes']}; {d['pdm_std']:.3f}) | {s['regret']['mean']:.3f} ± "
-            f"{s['regret']['se']:.3f} | {s['gap_mean']:.3f} | {s['gap_closed']:.2f} | {s['q_std_deployed']:.4f} |")
+    pm = lambda se, digits: f" ± {se:.{digits}f}" if se is not None and np.isfinite(se) else ""  # noqa: E731
+    return (f"| {name} | {s['scenes']} | {f['median']:.3f}{pm(f.get('se'), 3)} ({f['scenes']}; {f['pdm_std']:.3f}) | "
+            f"{d['median']:.3f}{pm(d.get('se'), 3)} ({d['scenes']}; {d['pdm_std']:.3f}) | {s['regret']['mean']:.3f} ± "
+            f"{s['regret']['se']:.3f} | {s['gap_mean']:.3f} | {s['gap_closed']:.2f}{pm(s.get('gap_closed_se'), 2)} | "
+            f"{s['q_std_deployed']:.4f} |")
 
 
 def summary_header(first: str) -> List[str]:
@@ -408,7 +431,7 @@ def run(policy: Any, scenes: Sequence[Scene], config: DiagnoseConfig, out: Path,
     return summary
 
 
-__all__ = ["run", "scene_rows", "candidate_sets", "CandidateSets", "summarize", "expert_reference", "by_source",
+__all__ = ["run", "scene_rows", "candidate_sets", "CandidateSets", "summarize", "spearman_values", "gap_values", "expert_reference", "by_source",
            "cascade_summary", "cascade_markdown", "CASCADE_TOPS",
            "against", "target_row", "target_markdown", "TARGETS", "markdown", "summary_row", "summary_header",
            "explanation", "SPREAD_MIN", "SOURCES", "SUMMARY_COLUMNS"]

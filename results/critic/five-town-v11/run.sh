@@ -32,6 +32,10 @@ for seed in 0 1; do
   rapid diagnose critic "${diagnose[@]}" --critic "$runs/critic-pdm-heads-256$suffix/critic.pt" \
     --out "$out/diagnose96-pdm-heads-256$suffix"
 done
+# every figure with its scene-bootstrap SE, paired against the shipped critic on the same 96 scenes:
+rapid diagnose critic-compare --baseline "$out/diagnose96-shipped" "$out"/diagnose96-pdm-heads-rt{,-s1,-s2} \
+  "$out"/diagnose96-pdm-heads-256{,-s1} --names shipped heads-rt heads-rt-s1 heads-rt-s2 heads-256 heads-256-s1 \
+  --out "$out/compare96.md"
 # closed loop on the standard set (data/eval: generate-data --size eval), NR and R:
 types="following_lane_with_lead stopping_with_lead starting_left_turn starting_right_turn
   starting_straight_traffic_light_intersection_traversal changing_lane stationary_in_traffic
