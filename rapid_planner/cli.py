@@ -250,7 +250,8 @@ def _diagnose_critic(p: argparse.ArgumentParser) -> None:
 
 
 def _diagnose_critic_compare(p: argparse.ArgumentParser) -> None:
-    p.add_argument("folders", nargs="+", help="`rapid diagnose critic --out` folders (or their diagnose.json) to compare")
+    p.add_argument("folders", nargs="*",
+                   help="`rapid diagnose critic --out` folders (or their diagnose.json) to compare with the baseline")
     p.add_argument("--baseline", required=True,
                    help="the diagnosis the others are paired against (e.g. the shipped critic's); same scenes and "
                         "candidate sets")

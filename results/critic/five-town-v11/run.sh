@@ -32,6 +32,10 @@ for seed in 0 1; do
   rapid diagnose critic "${diagnose[@]}" --critic "$runs/critic-pdm-heads-256$suffix/critic.pt" \
     --out "$out/diagnose96-pdm-heads-256$suffix"
 done
+# the shipped critic on 400 held-out val scenes (24 per type), for the resolution the targets need:
+wide=(--checkpoint checkpoints/synthetic-large --scorer run_time --data-root data/large-val
+  --maps-root data/large-val/maps --split val --per-type 24 --max-scenarios 400 --no-progress)
+rapid diagnose critic "${wide[@]}" --out "$out/diagnose-wide-shipped"
 # every figure with its scene-bootstrap SE, paired against the shipped critic on the same 96 scenes:
 rapid diagnose critic-compare --baseline "$out/diagnose96-shipped" "$out"/diagnose96-pdm-heads-rt{,-s1,-s2} \
   "$out"/diagnose96-pdm-heads-256{,-s1} --names shipped heads-rt heads-rt-s1 heads-rt-s2 heads-256 heads-256-s1 \
