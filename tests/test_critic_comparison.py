@@ -134,3 +134,12 @@ def test_cli_names_the_problem(tmp_path):
     base = _write(tmp_path, "base", _rows(10, 8))
     with pytest.raises(SystemExit, match="rapid diagnose critic-compare: .*no such file"):
         main(["diagnose", "critic-compare", str(tmp_path / "nothing"), "--baseline", str(base)])
+
+
+def test_the_baseline_alone_is_judged_against_the_targets(tmp_path, capsys):
+    from rapid_planner.cli import main
+
+    base = _write(tmp_path, "base", _rows(200, 9, gain_share=0.2))
+    assert main(["diagnose", "critic-compare", "--baseline", str(base)]) == 0
+    printed = capsys.readouterr().out
+    assert "| base | " in printed and "(missed ≥ 0.5)" in printed and "Paired difference" not in printed
