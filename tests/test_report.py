@@ -347,7 +347,8 @@ def test_diagnostics_section_sets_critic_and_student_runs_side_by_side(tmp_path)
                                                                           "ratio": 0.5}}}))
     md = build_report(results, tmp_path / "out").read_text()
     section = md[md.index("## 8."):md.index("## Simulation runs read")]
-    assert "| `ego` | 2 | 0.500 (2; 0.300) | -0.100 (2; 0.100) | 0.050 ± 0.050 |" in section
+    # every scene ranks alike (0.5, -0.1), so the medians' bootstrap SE is 0
+    assert "| `ego` | 2 | 0.500 ± 0.000 (2; 0.300) | -0.100 ± 0.000 (2; 0.100) | 0.050 ± 0.050 |" in section
     assert "| `shipped` | 2 |" in section and "0.200 ± 0.100" in section
     # the picks paired scene by scene against the first run (no `bundle` here): ego picks +0.1 and +0.2 better
     assert "| `shipped` − `ego` | 2 | -0.1500 ± 0.0500 | 0.1000 | `shipped` picks worse |" in section
