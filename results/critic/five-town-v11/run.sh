@@ -36,6 +36,15 @@ done
 wide=(--checkpoint checkpoints/synthetic-large --scorer run_time --data-root data/large-val
   --maps-root data/large-val/maps --split val --per-type 24 --max-scenarios 400 --no-progress)
 rapid diagnose critic "${wide[@]}" --out "$out/diagnose-wide-shipped"
+# the stop-38 sub-score-head critics (seeds 0, 1; rebuilt by five-town-v10/run.sh) on the same 400 scenes:
+for suffix in "" -s1; do
+  rapid diagnose critic "${wide[@]}" --critic "runs/critic-v10/critic-pdm-heads-rt$suffix/critic.pt" \
+    --out "$out/diagnose-wide-pdm-heads-rt$suffix"
+done
+rapid diagnose critic-compare --baseline "$out/diagnose-wide-shipped" "$out"/diagnose-wide-pdm-heads-rt{,-s1} \
+  --names shipped heads-rt heads-rt-s1 --out "$out/compare400.md"
+rapid bench latency --checkpoint checkpoints/synthetic-large --threads 1 --repeats 30 --no-official \
+  --json "$out/latency_shipped.json"
 # every figure with its scene-bootstrap SE, paired against the shipped critic on the same 96 scenes:
 rapid diagnose critic-compare --baseline "$out/diagnose96-shipped" "$out"/diagnose96-pdm-heads-rt{,-s1,-s2} \
   "$out"/diagnose96-pdm-heads-256{,-s1} --names shipped heads-rt heads-rt-s1 heads-rt-s2 heads-256 heads-256-s1 \
