@@ -40,10 +40,10 @@ def run(args: argparse.Namespace) -> int:
     device = torch.device(resolve_device(args.device))
     config = SCORERS[args.scorer]()
     scene = busy_scene()
-    from rapid_planner.geometry.polygon_index import _triangles
+    from rapid_planner.geometry.polygon_index import clear_triangulation_cache
 
     def cold():
-        _triangles.cache_clear()
+        clear_triangulation_cache()
         return build_observation(scene, config, device)
 
     cold_ms = _median_ms(cold, args.repeats)

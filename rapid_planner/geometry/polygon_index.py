@@ -31,6 +31,12 @@ def _triangles(ring_bytes: bytes, n: int) -> Tuple[np.ndarray, np.ndarray]:
     return out, base
 
 
+def clear_triangulation_cache() -> None:
+    """Forget every cached triangulation (`_triangles`): the next index triangulates its polygons anew, as at a
+    process's first planning step."""
+    _triangles.cache_clear()
+
+
 class PolygonIndex:
     """Point-in-polygon for many points against a fixed set of (possibly non-convex) polygons.
 
