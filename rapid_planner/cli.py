@@ -308,7 +308,7 @@ def _bench_latency(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's current setting)")
     p.add_argument("--repeats", type=int, default=20, help="timed repetitions (median reported)")
     p.add_argument("--warmup", type=int, default=3, help="untimed repetitions before timing")
-    add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS + ("compile_student",), recipe=False)
+    add_config_arguments(p, DeployConfig, fields=SAMPLER_FIELDS + ("compile_student", "compile_critic"), recipe=False)
     p.add_argument("--official", action=argparse.BooleanOptionalAction, default=True,
                    help="also time the official DiffusionPlanner planner's step where its code is importable "
                         "(skipped with the reason otherwise)")

@@ -30,9 +30,11 @@ of a step are the optional input-finiteness check (one, before the encoder) and,
 stage timers at the end (CUDA events; CPU perf_counter).
 
 `compile_student`: the student's per-call network f_θ(x, t, s) runs through `torch.compile`, compiled and warmed up
-when the policy is built (one sampling pass on an empty scene at batch 1 and the configured K, so no planning step pays
-for it; another batch size compiles on its first step). Where compilation fails (no C++ compiler, an unsupported
-platform) the policy warns and runs the student eagerly; `student_compiled` says which.
+when the policy is built (one planning step on an empty scene at batch 1 and the configured K, so no planning step pays
+for it; another batch size compiles on its first step). `compile_critic` does the same for the critic's scoring of the
+candidates (its state summary, the plan interactions, the Q heads: a few hundred small operations on CPU, which the
+compiler fuses). Where compilation fails (no C++ compiler, an unsupported platform) the policy warns and runs that
+part eagerly; `student_compiled` and `critic_compiled` say which.
 """
 from __future__ import annotations
 
@@ -47,6 +49,7 @@ from torch import Tensor
 from rapid_planner.diffusion import sample_consistency
 from rapid_planner.diffusion.schedule import VPSchedule
 from rapid_planner.features.diffusion_planner_features import FeatureConfig, empty_features, to_torch
+from rapid_planner.features.ego_dynamics import EGO_DYNAMICS_DIM
 from rapid_planner.features.normalization import ego_plan_in_metres
 from rapid_planner.models.critic import load_critic
 from rapid_planner.models.student import ConsistencyStudent, StudentContext, load_student
@@ -157,9 +160,12 @@ class RAPiDPolicy:
         self._ego_mean = state.mean[0, 0].to(self.device)
         self._ego_std = state.std[0, 0].to(self.device)
         self._student_call: Any = self.student  # f_θ(x, t, ctx): the student, or its compiled forward
-        self.student_compiled = False
+        self._critic_call: Any = self._critic_scores  # Q̄ of the candidates: eager, or compiled
+        self.student_compiled = self.critic_compiled = False
         if self.config.compile_student:
-            self._compile_student()
+            self._compile("student")
+        if self.config.compile_critic and self.config.uses_critic:
+            self._compile("critic")
 
     @classmethod
     def from_checkpoints(cls, teacher: Any, student: Any, critic: Any = None,
@@ -171,22 +177,22 @@ class RAPiDPolicy:
             critic = load_critic(critic, device=device)
         return cls(teacher, student, critic, DeployConfig(**deploy_overrides))
 
-    def _compile_student(self) -> None:
-        """Compile the student's forward and warm it up (see `compile_student` in the module docstring)."""
-        compiled = torch.compile(self.student)
+    def _compile(self, part: str) -> None:
+        """torch.compile the student's forward or the critic's scoring ("student" / "critic") and warm it up with one
+        planning step on an empty scene (`compile_student`, `compile_critic` in the module docstring)."""
+        attr, eager = ("_student_call", self.student) if part == "student" else ("_critic_call", self._critic_scores)
         try:
-            empty = empty_features(FeatureConfig.from_model_config(self.teacher.config))
-            with torch.inference_mode():
-                raw = to_torch({k: v[None] for k, v in empty.items()}, self.device)
-                ctx = self.student.context(self.teacher.encode(self.normalize(raw)))
-                self._student_call = compiled
-                self.sample(ctx, torch.Generator(device="cpu").manual_seed(0))
-            self.student_compiled = True
-        except Exception as e:  # noqa: BLE001 - any compiler failure falls back to the eager student
-            self._student_call = self.student
+            setattr(self, attr, torch.compile(eager))
+            raw = to_torch({k: v[None] for k, v in empty_features(FeatureConfig.from_model_config(
+                self.teacher.config)).items()}, self.device)
+            ego = torch.zeros(1, EGO_DYNAMICS_DIM, device=self.device) if self.needs_ego_dynamics else None
+            self.plan(raw, torch.Generator(device="cpu").manual_seed(0), ego_dynamics=ego)
+            setattr(self, f"{part}_compiled", True)
+        except Exception as e:  # noqa: BLE001 - any compiler failure falls back to the eager network
+            setattr(self, attr, eager)
             reason = (str(e).strip().splitlines() or [""])[0][:300]
-            warnings.warn(f"RAPiDPolicy: compile_student: torch.compile of the student failed "
-                          f"({type(e).__name__}: {reason}); running the student eagerly", RuntimeWarning, stacklevel=3)
+            warnings.warn(f"RAPiDPolicy: compile_{part}: torch.compile of the {part} failed "
+                          f"({type(e).__name__}: {reason}); running the {part} eagerly", RuntimeWarning, stacklevel=3)
 
     def reset(self, seed: Optional[int] = None) -> None:
         """Re-seed the noise generator (a new episode with the same seed replays the same noise)."""
@@ -240,11 +246,16 @@ class RAPiDPolicy:
         sel = self.config.selection
         if self.config.uses_critic:  # "cascade": the caller re-ranks the critic's best on the scenes
             ego = None if ego_dynamics is None else ego_dynamics.to(self.device)
-            q = self.critic.q(self.critic.state_input(encoded, ego, raw), candidates)
+            q = self._critic_call(encoded, ego, raw, candidates)
             return q.argmax(dim=-1), q
         if sel == "random":
             return BatchNoise(self.generator if generator is None else generator, b, self.device).randint(k), None
         return torch.zeros(b, dtype=torch.long, device=self.device), None
+
+    def _critic_scores(self, encoded: Mapping[str, Tensor], ego_dynamics: Optional[Tensor],
+                       raw: Optional[Mapping[str, Tensor]], candidates: Tensor) -> Tensor:
+        """The critic's scores [B, K] of the candidates (what `select` ranks; compiled with `compile_critic`)."""
+        return self.critic.q(self.critic.state_input(encoded, ego_dynamics, raw), candidates)
 
     def to_ego_plan(self, action: Tensor) -> Tensor:
         """Normalised ego future [..., F, 4] -> [..., F, 3] x, y (m) and heading atan2(sin, cos) (rad), ego frame."""

@@ -10,7 +10,8 @@ import torch
 
 from rapid_planner.data.route import graph_search
 from rapid_planner.geometry.angles import wrap_angle, wrap_angle_atan2
-from rapid_planner.geometry.boxes import FRONT_LEFT, FRONT_RIGHT, REAR_LEFT, box_corners, box_polygons
+from rapid_planner.geometry.boxes import (FRONT_LEFT, FRONT_RIGHT, REAR_LEFT, box_corners, box_polygons,
+                                         points_to_boxes_distance)
 from rapid_planner.geometry.frames import (
     ego_to_global, global_to_ego, global_to_ego_cos_sin, points_to_ego_frame, vectors_to_ego_frame)
 
@@ -66,6 +67,27 @@ def test_box_corners_agree_in_numpy_and_torch_and_follow_the_corner_order():
     polygons = box_polygons(np.column_stack([center, heading]), length, width)
     np.testing.assert_allclose(shapely.area(polygons), length * width, rtol=1e-12)
     assert box_polygons(np.array([0.0, 0.0, 0.0]), 4.0, 2.0)[0].equals(shapely.box(-2.0, -1.0, 2.0, 1.0))
+
+
+def test_points_to_boxes_distance_is_the_distance_to_each_box_polygon():
+    g = torch.Generator().manual_seed(0)
+    points = torch.randn(2, 40, 2, generator=g, dtype=torch.float64) * 6
+    boxes = torch.cat([torch.randn(2, 5, 2, generator=g, dtype=torch.float64) * 4,
+                       torch.rand(2, 5, 1, generator=g, dtype=torch.float64) * 6 - 3,
+                       1 + 4 * torch.rand(2, 5, 2, generator=g, dtype=torch.float64)], -1)
+    d = points_to_boxes_distance(points, boxes)
+    d2 = points_to_boxes_distance(points, boxes, squared=True)
+    assert d.shape == (2, 40, 5)
+    polygons = [box_polygons(b[:, :3].numpy(), b[:, 3].numpy(), b[:, 4].numpy()) for b in boxes]
+    expected = np.array([[[shapely.Point(*p).distance(polygons[gi][j]) for j in range(5)] for p in points[gi].numpy()]
+                         for gi in range(2)])
+    np.testing.assert_allclose(d.numpy(), expected, atol=1e-9)
+    np.testing.assert_allclose(d2.numpy(), expected ** 2, atol=1e-9)
+    assert (d == 0).any() and (d > 0).any()  # points inside and outside some box
+    # differentiable everywhere: 0 inside a box gives a zero gradient there, not NaN
+    points.requires_grad_(True)
+    points_to_boxes_distance(points, boxes).sum().backward()
+    assert bool(torch.isfinite(points.grad).all()) and float(points.grad.abs().sum()) > 0
 
 
 def test_graph_search_keeps_the_devkit_semantics():

@@ -191,3 +191,5 @@ def test_context_of_real_features_marks_the_route_lanes(synthetic_tiny):
     np.testing.assert_array_equal(lanes[:, 0, 3].numpy() > 0, valid.numpy())
     n_route = int((raw["route_lanes"][0].abs().amax(-1).amax(-1) > 0).sum())
     assert int((lanes[:, 0, 5] > 0).sum()) == n_route > 0
+    # the valid, red and route flags hold for a whole lane (the lane search masks whole lanes by them)
+    torch.testing.assert_close(lanes[:, :, 3:], lanes[:, :1, 3:].expand(-1, 20, -1), rtol=0, atol=0)

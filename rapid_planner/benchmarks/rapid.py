@@ -16,8 +16,9 @@ Beside them, where asked and possible:
   not importable): the official planner's own per-step path on the same raw features and the teacher's weights
   (`benchmarks/official.py`: its normaliser, `Diffusion_Planner.forward` with autograd as the planner leaves it, its
   output handling);
-- RAPiD with the student compiled (`--compile-student`: `DeployConfig.compile_student`, compiled and warmed up before
-  the timed loop; skipped with the warning printed where compilation fails).
+- RAPiD compiled (`--compile-student`, `--compile-critic`: `DeployConfig.compile_student` / `compile_critic`, the
+  student's network and / or the critic's scoring compiled and warmed up before the timed loop; a part whose
+  compilation fails runs eagerly, with the warning printed, and the row says which parts compiled).
 
 The steps are interleaved (teacher, RAPiD, [RAPiD compiled], [official], teacher, …) so that background load on a
 shared machine hits all alike. Reported: medians (ms) of every stage and of the whole step, the ratios of the whole step
@@ -153,7 +154,7 @@ def run(config_name: str = "default", repeats: int = 20, warmup: int = 3, device
         nfe: int = DeployConfig.nfe,
         nfe_sweep: Sequence[int] = NFE_SWEEP, k_sweep: Sequence[int] = K_SWEEP,
         teacher_path: Optional[str] = None, student_path: Optional[str] = None, critic_path: Optional[str] = None,
-        official: bool = True, compile_student: bool = False,
+        official: bool = True, compile_student: bool = False, compile_critic: bool = False,
         print_fn: Callable[[str], None] = print) -> Dict[str, object]:
     """Run the benchmark; returns every median (ms) and the ratios."""
     previous = torch.get_num_threads()
@@ -181,16 +182,19 @@ def run(config_name: str = "default", repeats: int = 20, warmup: int = 3, device
         eager = policy()
         steps: Dict[str, Callable[[], Dict[str, float]]] = {
             "teacher": lambda: teacher_step(teacher, raw, noise), "rapid": lambda: rapid_step(eager, raw)}
-        if compile_student:
+        if compile_student or compile_critic:
             t0 = time.perf_counter()
-            compiled = policy(compile_student=True)
-            if compiled.student_compiled:
+            compiled = policy(compile_student=compile_student, compile_critic=compile_critic)
+            parts = [p for p, ok in (("student", compiled.student_compiled), ("critic", compiled.critic_compiled))
+                     if ok]
+            if parts:
                 result["compile_warmup_s"] = time.perf_counter() - t0
+                result["compiled_parts"] = parts
                 steps["rapid_compiled"] = lambda: rapid_step(compiled, raw)
-                print_fn(f"  student compiled (torch.compile) and warmed up in {result['compile_warmup_s']:.1f} s, "
-                         f"before the timed loop")
+                print_fn(f"  compiled (torch.compile): {' and '.join(parts)}, warmed up in "
+                         f"{result['compile_warmup_s']:.1f} s, before the timed loop")
             else:
-                result["rapid_compiled_skipped"] = "torch.compile of the student failed (see the warning)"
+                result["rapid_compiled_skipped"] = "torch.compile failed (see the warnings)"
                 print_fn(f"  RAPiD compiled: skipped: {result['rapid_compiled_skipped']}")
         if official:
             try:
@@ -227,7 +231,8 @@ def run(config_name: str = "default", repeats: int = 20, warmup: int = 3, device
             print_fn(f"  complete step: official / RAPiD = {result['ratio_official_rapid']:.2f}x;  official / teacher "
                      f"= {result['ratio_official_teacher']:.2f}x")
         if "rapid_compiled" in medians_by:
-            print_fn(f"  complete step: RAPiD eager / compiled student = {result['ratio_rapid_compiled']:.2f}x")
+            print_fn(f"  complete step: RAPiD eager / compiled ({' and '.join(result['compiled_parts'])}) = "
+                     f"{result['ratio_rapid_compiled']:.2f}x")
 
         sweep_nfe = {}
         for n in nfe_sweep:
@@ -257,7 +262,8 @@ def _main(args: argparse.Namespace) -> int:
                  teacher_path=paths["teacher"], student_path=paths["student"], critic_path=paths["critic"],
                  nfe_sweep=NFE_SWEEP if args.nfe_sweep is None else args.nfe_sweep,
                  k_sweep=K_SWEEP if args.k_sweep is None else args.k_sweep,
-                 official=args.official, compile_student=sampler.compile_student)
+                 official=args.official, compile_student=sampler.compile_student,
+                 compile_critic=sampler.compile_critic)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=1)

@@ -44,7 +44,7 @@ import torch
 from torch import Tensor
 
 from rapid_planner.dynamics.vehicle import pacifica
-from rapid_planner.geometry.boxes import point_box_distance
+from rapid_planner.geometry.boxes import points_to_boxes_distance, sqrt_zero_safe
 
 AGENT_FIELDS = 7  # x, y, heading, vx, vy, length, width of a neighbour's current state
 STATIC_FIELDS = 5  # x, y, heading, length, width of a static object
@@ -92,8 +92,8 @@ def plan_context(raw: Mapping[str, Tensor]) -> Tensor:
     half_width = 0.5 * (lanes[..., 4:6].norm(dim=-1) + lanes[..., 6:8].norm(dim=-1))
     points = lanes.shape[2]
     flag = lambda m: m[:, :, None].to(lanes.dtype).expand(-1, -1, points)  # noqa: E731
-    lp = torch.stack([lanes[..., 0], lanes[..., 1], half_width, flag(valid), lanes[..., RED_INDEX] * flag(valid),
-                      flag(on_route)], -1)
+    red = lanes[:, :, 0, RED_INDEX] > 0.5  # [B, L] one light per lane (the feature builders write it at every point)
+    lp = torch.stack([lanes[..., 0], lanes[..., 1], half_width, flag(valid), flag(red & valid), flag(on_route)], -1)
     return torch.cat([a.flatten(1), s.flatten(1), lp.flatten(1)], -1)
 
 
@@ -109,12 +109,16 @@ def split_context(context: Tensor, agents: int, statics: int, lane_len: int):
 def _clearances(centres: Tensor, boxes: Tensor, radius: float, groups: Tuple[int, ...]) -> Tensor:
     """min over the boxes of each group and over the discs of (disc centre to box distance − radius): centres
     [B, K, S, D, 2], boxes [B, S, N, 5] (x, y, heading, length, width; length 0 = empty), N = sum(groups) ->
-    [B, K, S, len(groups)] (`MARGIN_CLAMP` for a group without boxes)."""
-    bx = boxes[:, None, :, :, None, :]  # [B, 1, S, N, 1, 5]
-    d = point_box_distance(centres[:, :, :, None], bx[..., :2], bx[..., 2], bx[..., 3], bx[..., 4]).amin(-1) - radius
-    d = torch.where(boxes[:, None, ..., 3] > 0, d, torch.full_like(d, MARGIN_CLAMP))  # [B, K, S, N]
-    return torch.stack([x.amin(-1) if x.shape[-1] else d.new_full(d.shape[:3], MARGIN_CLAMP)
-                        for x in torch.split(d, list(groups), dim=-1)], -1)
+    [B, K, S, len(groups)] (at least `MARGIN_CLAMP` for a group without boxes, which the features clamp to it)."""
+    b, k, s, n_discs = centres.shape[:4]
+    points = centres.permute(0, 2, 1, 3, 4).reshape(b * s, k * n_discs, 2)  # every disc of a time against its boxes
+    d = points_to_boxes_distance(points, boxes.reshape(b * s, -1, 5), squared=True).view(b, s, k, n_discs, -1)
+    d = sqrt_zero_safe(d.amin(3))  # the nearest disc (the square root is monotone)
+    d = torch.where(boxes[:, :, None, :, 3] > 0, d, torch.full((), 2.0 * MARGIN_CLAMP + radius, dtype=d.dtype,
+                                                               device=d.device)) - radius  # [B, S, K, N]
+    mins = [x.amin(-1) if x.shape[-1] else d.new_full(d.shape[:3], MARGIN_CLAMP)
+            for x in torch.split(d, list(groups), dim=-1)]
+    return torch.stack(mins, -1).transpose(1, 2)
 
 
 def plan_interactions(context: Tensor, plans: Tensor, agents: int = 32, statics: int = 5, lane_len: int = 20,
@@ -162,9 +166,10 @@ def _lane_features(centre: Tensor, heading_vec: Tensor, lanes: Tensor, boxes: bo
     [B, L, P, 6], by name (module docstring), and "route_tangent" [B, K, S, 2]: the unit tangent of the nearest
     on-route lane point (the box heading where the scene has no route).
 
-    The nearest lane point of each subset (every lane, on-route, red light: searched as one batch) is found with one
-    batched matrix product (|q|² − 2 q·p + |p|², with a penalty on |p|² that excludes the points outside the subset);
-    its distance to the centerline is then measured along the point's tangent: sqrt(lateral² + max(|longitudinal| −
+    The nearest lane point of each subset (every lane, on-route, red light; a subset holds whole lanes, by the flags
+    of a lane's first point, which `plan_context` writes at every point) is found with one batched matrix product
+    for all three (|p|² − 2 q·p: |q|² is the same for every point), its minimum over each lane's points, the nearest
+    lane of each subset, then the nearest point within that lane; its distance to the centerline is then measured along the point's tangent: sqrt(lateral² + max(|longitudinal| −
     half the point spacing, 0)²), the distance to the piece of centerline the point stands for. The box margins
     measure the four corners of the ego box the same way against the centre's nearest point (their lateral offsets,
     with the centre's distance past the piece); `boxes=False` leaves them out (and their cost)."""
@@ -174,26 +179,25 @@ def _lane_features(centre: Tensor, heading_vec: Tensor, lanes: Tensor, boxes: bo
     nxt = torch.cat([pts[:, :, 1:] - pts[:, :, :-1], pts[:, :, -1:] - pts[:, :, -2:-1]], 2)  # forward differences
     spacing = nxt.norm(dim=-1).clamp_min(1e-6)
     half = 0.5 * torch.cat([spacing[:, :, :1], 0.5 * (spacing[:, :, 1:] + spacing[:, :, :-1])], 2)
-    valid = lanes[..., 3] > 0
+    valid = lanes[..., 0, 3] > 0  # [B, L] the subsets are per lane: a lane's flags are those of its first point
     # per point, point-major (index = point · L + lane, so that the search over a lane's points reduces a
-    # non-innermost axis): x, y, tangent x, y, half spacing, half width; the subsets every lane, on-route, red light
+    # non-innermost axis): x, y, tangent x, y, half spacing, half width
     per_point = torch.cat([pts, nxt / spacing[..., None], half[..., None], lanes[..., 2:3]], -1)
     per_point = per_point.transpose(1, 2).reshape(b, n_points * n_lanes, 6)
-    subsets = torch.stack([valid, (lanes[..., 5] > 0.5) & valid, (lanes[..., 4] > 0.5) & valid], 1)  # [B, 3, L, P]
-    subsets = subsets.transpose(2, 3).reshape(b * 3, n_points * n_lanes)
-    q = centre.reshape(b, 1, k * s, 2).expand(-1, 3, -1, -1).reshape(b * 3, k * s, 2)  # the scenes, once per subset
-    p = per_point[:, None, :, :2].expand(-1, 3, -1, -1).reshape(b * 3, -1, 2)
+    subsets = torch.stack([valid, (lanes[..., 0, 5] > 0.5) & valid, (lanes[..., 0, 4] > 0.5) & valid], 1)  # [B, 3, L]
     # the nearest point of each subset: argmin |q − p|² = argmin |p|² − 2 q·p (|q|² is the same for every point), one
-    # batched product, the points outside the subset pushed away through |p|²; the lane holding the nearest point
-    # first, then the point within it
-    pp = (p * p).sum(-1)
-    far = torch.where(subsets, pp, pp + 1e9)
-    d2 = torch.baddbmm(far[:, None], q, p.transpose(1, 2), alpha=-2.0).view(b * 3, k * s, n_points, n_lanes)
-    lane = d2.amin(2).argmin(-1)  # [3B, KS]
-    point = d2.gather(3, lane[:, :, None, None].expand(-1, -1, n_points, 1))[..., 0].argmin(-1)
-    index = point * n_lanes + lane
-    near = per_point[:, None].expand(-1, 3, -1, -1).reshape(b * 3, -1, 6).gather(
-        1, index[..., None].expand(-1, -1, 6))  # [3B, KS, 6]
+    # batched product for all three subsets; the lane holding the nearest point first (the subsets mask whole lanes),
+    # then the point within it
+    p = per_point[..., :2]
+    d2 = torch.baddbmm((p * p).sum(-1)[:, None], centre.reshape(b, k * s, 2), p.transpose(1, 2), alpha=-2.0)
+    d2 = d2.view(b, k * s, n_points, n_lanes)
+    per_lane = torch.where(subsets[:, :, None], d2.amin(2)[:, None], torch.full((), float("inf"), dtype=d2.dtype,
+                                                                              device=d2.device))  # [B, 3, KS, L]
+    lane = per_lane.argmin(-1)  # [B, 3, KS]
+    point = d2[:, None].expand(-1, 3, -1, -1, -1).gather(4, lane[..., None, None].expand(-1, -1, -1, n_points, 1))
+    index = (point[..., 0].argmin(-1) * n_lanes + lane).view(b, 3 * k * s)
+    near = per_point.gather(1, index[..., None].expand(-1, -1, 6)).view(b * 3, k * s, 6)  # [3B, KS, 6]
+    q = centre.reshape(b, 1, k * s, 2).expand(-1, 3, -1, -1).reshape(b * 3, k * s, 2)  # the scenes, once per subset
     rel = q - near[..., :2]
     t = near[..., 2:4]
 
@@ -206,7 +210,7 @@ def _lane_features(centre: Tensor, heading_vec: Tensor, lanes: Tensor, boxes: bo
         shape = lat.shape[:2] + (1,) * (lat.dim() - 2)
         return torch.sqrt(lat * lat + beyond.reshape(shape) ** 2 + 1e-12) - near[..., 5].reshape(shape)
 
-    has = subsets.any(-1, keepdim=True)
+    has = subsets.any(-1).view(b * 3, 1)
     clamp = lambda x: torch.where(has, x, torch.full_like(x, MARGIN_CLAMP)).view(b, 3, k, s)  # noqa: E731
     d = clamp(centerline_distance(rel))
     out = {"drivable_margin": d[:, 0], "route_margin": d[:, 1], "red_light_margin": d[:, 2]}
@@ -220,8 +224,8 @@ def _lane_features(centre: Tensor, heading_vec: Tensor, lanes: Tensor, boxes: bo
         box = centerline_distance(rel[:, :, None] + corners)  # [3B, KS, 4]
         out.update(route_box_margin=clamp(box.amax(-1))[:, 1], red_light_box_margin=clamp(box.amin(-1))[:, 2])
     cos_err = (heading_vec * t.view(b, 3, k, s, 2)[:, 0]).sum(-1)
-    heading_err = torch.where(valid.flatten(1).any(-1)[:, None, None], 1.0 - cos_err, torch.zeros_like(cos_err))
-    has_route = subsets.view(b, 3, -1)[:, 1].any(-1)[:, None, None, None]
+    heading_err = torch.where(valid.any(-1)[:, None, None], 1.0 - cos_err, torch.zeros_like(cos_err))
+    has_route = subsets[:, 1].any(-1)[:, None, None, None]
     route_tangent = torch.where(has_route, t.view(b, 3, k, s, 2)[:, 1], heading_vec)
     out.update(heading_error=heading_err, route_tangent=route_tangent)
     return out

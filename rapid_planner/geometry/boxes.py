@@ -94,3 +94,29 @@ def point_box_distance(points: torch.Tensor, center: torch.Tensor, heading: torc
     return torch.hypot(u.clamp_min(0), v.clamp_min(0))
 
 
+
+
+def points_to_boxes_distance(points: torch.Tensor, boxes: torch.Tensor, squared: bool = False) -> torch.Tensor:
+    """Distance from every point to every box of its group, 0 inside: points [G, M, 2], boxes [G, N, 5] (x, y,
+    heading, length, width) -> [G, M, N]; the values of `point_box_distance` (their squares with `squared`, for a
+    caller that takes a minimum first).
+
+    Both box-frame coordinates of all M points against all N boxes come from one batched product: the point's
+    projections on the boxes' axes, minus the centre's (p·d − c·d, p·n − c·n), so the work per pair is a few
+    elementwise passes instead of a frame transform."""
+    cos, sin = torch.cos(boxes[..., 2]), torch.sin(boxes[..., 2])
+    axes = torch.cat([torch.stack([cos, sin], 1), torch.stack([-sin, cos], 1)], 2)  # [G, 2, 2N]: d_i, then n_i
+    x, y = boxes[..., 0], boxes[..., 1]
+    offset = torch.cat([x * cos + y * sin, y * cos - x * sin], -1)  # [G, 2N] c·d_i, c·n_i
+    half = 0.5 * torch.cat([boxes[..., 3], boxes[..., 4]], -1)  # [G, 2N]
+    excess = (torch.baddbmm(-offset[:, None], points, axes).abs() - half[:, None]).clamp_min(0.0)  # [G, M, 2N]
+    u, v = excess.chunk(2, -1)
+    d2 = u * u + v * v
+    return d2 if squared else sqrt_zero_safe(d2)
+
+
+def sqrt_zero_safe(x: torch.Tensor) -> torch.Tensor:
+    """sqrt(x) for x >= 0, with gradient 0 (not NaN) where x = 0: a distance that is 0 inside a box stays
+    differentiable elsewhere."""
+    positive = x > 0
+    return torch.where(positive, torch.where(positive, x, torch.ones_like(x)).sqrt(), torch.zeros_like(x))
