@@ -18,5 +18,5 @@ rapid:
   device: auto                        # torch device; auto = cuda when this simulation was given a GPU, else cpu
   num_threads: ${number_of_cpus_allocated_per_simulation}  # torch CPU threads per simulation (null = torch default)
   seed: 0                             # noise seed of each scenario's candidates, re-seeded per scenario
-  deploy_overrides: {}                # further DeployConfig fields, e.g. {clip: 1.0, skip_noise: keep} (the paper's sampler), {cascade_top: 4}; one field: +planner.rapid.deploy_overrides.cascade_top=4
+  deploy_overrides: {}                # further DeployConfig fields, e.g. {clip: 1.0, skip_noise: keep} (the paper's sampler), {cascade_top: 4}, {compile_critic: true}; one field: +planner.rapid.deploy_overrides.cascade_top=4
   map_half_size_m: 120.0              # [m] half side of the map square fetched around the ego each step
