@@ -31,3 +31,13 @@ for agents in log idm; do
     --label "RAPiD, five-town bundle, cascade: the shipped critic's 8 best of 32 re-ranked by the run-time PDM scorer" \
     --out "results/standard/sim/rapid-large-cascade8-$agents-s0"
 done
+# the cascade at m = 4 behind the stop-38 sub-score-head critic (rebuilt by results/critic/five-town-v10/run.sh,
+# RUNS_DIR runs/critic-v10):
+for agents in log idm; do
+  # shellcheck disable=SC2086
+  rapid simulate --data-root data/eval --maps-root data/eval/maps --split test --workers 1 --scenario-types $types \
+    --timestamp-threshold 15 --per-type 46 --planner rapid --checkpoint checkpoints/synthetic-large --seed 0 \
+    --agents "$agents" --selection cascade --cascade-top 4 --critic runs/critic-v10/critic-pdm-heads-rt/critic.pt \
+    --no-progress --label "RAPiD, five-town bundle, cascade: the sub-score-head critic's 4 best of 32 (stop 38, run-time buffer) re-ranked by the run-time PDM scorer" \
+    --out "results/standard/sim/rapid-large-heads-cascade4-$agents-s0"
+done
