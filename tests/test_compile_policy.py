@@ -37,14 +37,15 @@ def test_compiled_student_plans_what_the_eager_student_plans(parts):
         torch.testing.assert_close(a.candidates, b.candidates, rtol=0, atol=5e-5)
 
 
+def broken_compile(module, *args, **kwargs):
+    """A torch.compile whose compiled function fails on its first call, as without a C++ compiler."""
+    def call(*a, **k):
+        raise RuntimeError("no C++ compiler found")
+    return call
+
+
 def test_failed_compilation_warns_and_runs_the_student_eagerly(parts, monkeypatch):
     teacher, student, critic = parts
-
-    def broken_compile(module, *args, **kwargs):
-        def call(*a, **k):
-            raise RuntimeError("no C++ compiler found")
-        return call
-
     monkeypatch.setattr(torch, "compile", broken_compile)
     with pytest.warns(RuntimeWarning, match="compile_student.*no C\\+\\+ compiler found.*eagerly"):
         fallback = RAPiDPolicy(teacher, student, critic, DeployConfig(num_candidates=4, compile_student=True))
@@ -87,8 +88,7 @@ def test_compiled_critic_scores_what_the_eager_critic_scores(parts):
 def test_failed_critic_compilation_warns_and_runs_the_critic_eagerly(parts, monkeypatch):
     teacher, student, _ = parts
     critic = scene_critic(teacher)
-    monkeypatch.setattr(torch, "compile", lambda fn, *a, **k: (lambda *x, **y: (_ for _ in ()).throw(
-        RuntimeError("no C++ compiler found"))))
+    monkeypatch.setattr(torch, "compile", broken_compile)
     with pytest.warns(RuntimeWarning, match="compile_critic.*no C\\+\\+ compiler found.*eagerly"):
         fallback = RAPiDPolicy(teacher, student, critic, DeployConfig(num_candidates=4, compile_critic=True))
     assert not fallback.critic_compiled

@@ -114,8 +114,7 @@ def _clearances(centres: Tensor, boxes: Tensor, radius: float, groups: Tuple[int
     points = centres.permute(0, 2, 1, 3, 4).reshape(b * s, k * n_discs, 2)  # every disc of a time against its boxes
     d = points_to_boxes_distance(points, boxes.reshape(b * s, -1, 5), squared=True).view(b, s, k, n_discs, -1)
     d = sqrt_zero_safe(d.amin(3))  # the nearest disc (the square root is monotone)
-    d = torch.where(boxes[:, :, None, :, 3] > 0, d, torch.full((), 2.0 * MARGIN_CLAMP + radius, dtype=d.dtype,
-                                                               device=d.device)) - radius  # [B, S, K, N]
+    d = torch.where(boxes[:, :, None, :, 3] > 0, d - radius, d.new_full((), 2.0 * MARGIN_CLAMP))  # [B, S, K, N]
     mins = [x.amin(-1) if x.shape[-1] else d.new_full(d.shape[:3], MARGIN_CLAMP)
             for x in torch.split(d, list(groups), dim=-1)]
     return torch.stack(mins, -1).transpose(1, 2)
@@ -169,8 +168,9 @@ def _lane_features(centre: Tensor, heading_vec: Tensor, lanes: Tensor, boxes: bo
     The nearest lane point of each subset (every lane, on-route, red light; a subset holds whole lanes, by the flags
     of a lane's first point, which `plan_context` writes at every point) is found with one batched matrix product
     for all three (|p|² − 2 q·p: |q|² is the same for every point), its minimum over each lane's points, the nearest
-    lane of each subset, then the nearest point within that lane; its distance to the centerline is then measured along the point's tangent: sqrt(lateral² + max(|longitudinal| −
-    half the point spacing, 0)²), the distance to the piece of centerline the point stands for. The box margins
+    lane of each subset, then the nearest point within that lane; its distance to the centerline is then measured
+    along the point's tangent: sqrt(lateral² + max(|longitudinal| − half the point spacing, 0)²), the distance to the
+    piece of centerline the point stands for. The box margins
     measure the four corners of the ego box the same way against the centre's nearest point (their lateral offsets,
     with the centre's distance past the piece); `boxes=False` leaves them out (and their cost)."""
     b, k, s = centre.shape[:3]
@@ -191,8 +191,7 @@ def _lane_features(centre: Tensor, heading_vec: Tensor, lanes: Tensor, boxes: bo
     p = per_point[..., :2]
     d2 = torch.baddbmm((p * p).sum(-1)[:, None], centre.reshape(b, k * s, 2), p.transpose(1, 2), alpha=-2.0)
     d2 = d2.view(b, k * s, n_points, n_lanes)
-    per_lane = torch.where(subsets[:, :, None], d2.amin(2)[:, None], torch.full((), float("inf"), dtype=d2.dtype,
-                                                                              device=d2.device))  # [B, 3, KS, L]
+    per_lane = torch.where(subsets[:, :, None], d2.amin(2)[:, None], d2.new_full((), float("inf")))  # [B, 3, KS, L]
     lane = per_lane.argmin(-1)  # [B, 3, KS]
     point = d2[:, None].expand(-1, 3, -1, -1, -1).gather(4, lane[..., None, None].expand(-1, -1, -1, n_points, 1))
     index = (point[..., 0].argmin(-1) * n_lanes + lane).view(b, 3 * k * s)

@@ -94,8 +94,6 @@ def point_box_distance(points: torch.Tensor, center: torch.Tensor, heading: torc
     return torch.hypot(u.clamp_min(0), v.clamp_min(0))
 
 
-
-
 def points_to_boxes_distance(points: torch.Tensor, boxes: torch.Tensor, squared: bool = False) -> torch.Tensor:
     """Distance from every point to every box of its group, 0 inside: points [G, M, 2], boxes [G, N, 5] (x, y,
     heading, length, width) -> [G, M, N]; the values of `point_box_distance` (their squares with `squared`, for a

@@ -50,7 +50,7 @@ class DeployConfig:
     check_finite: bool = True  # raise on NaN / inf inputs (one host sync per step, before the encoder)
     measure_time: bool = True  # fill `PlanOutput.timings` (reading the timers syncs once, at the end)
     compile_student: bool = False  # torch.compile the student's per-call network, warmed up when the policy is built
-    compile_critic: bool = False  # torch.compile the critic's scoring of the candidates (state summary to Q̄), warmed up likewise
+    compile_critic: bool = False  # torch.compile the critic's scoring of the candidates, warmed up likewise
 
     def __post_init__(self) -> None:
         if self.selection not in SELECTIONS:
